@@ -1,0 +1,172 @@
+"""Channel process: the acoustic link between the vehicles' γ publishers and subscribers.
+
+``python -m channel --run-id ID --scenario FILE [--connect tcp/HOST:7447]``
+
+Every γ packet travels vehicle → channel → vehicle (DESIGN §Channel). Per tick k ≥ 1 it waits for
+the world's Truth(k−1) and every vehicle's TxBatch(k−1), hands those packets to
+:class:`channel.model.ChannelModel` with the true positions at t_k, and publishes each vehicle's
+RxBatch(k) (possibly empty) and the fates decided at k as ChannelEvents(k). At the end it flushes
+the fates of packets in flight.
+
+The positions at t_k are the true positions at t_{k−1} advanced by the true ground velocity over
+one tick (error ≤ ½·a·tick², below a millimetre for these vehicles). That takes the channel off
+the lockstep's critical path: it computes RxBatch(k) while the world integrates to k, instead of
+waiting for Truth(k) (docs/decisions.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import sys
+
+from channel.model import ChannelModel
+from fleet.bus import (
+    Mailbox,
+    add_bus_arguments,
+    install_stop_handlers,
+    linger_until_gone,
+    open_session,
+    publisher,
+    read_scenario_arg,
+    setup_logging,
+    wait_matching,
+)
+from fleet.keys import Keys
+from fleet.messages import (
+    ChannelEvents,
+    Control,
+    Delivered,
+    Finished,
+    Message,
+    MessageError,
+    Packet,
+    PacketFate,
+    RxBatch,
+    Truth,
+    TxBatch,
+    decode,
+)
+
+log = logging.getLogger("channel")
+
+
+def to_fate(f) -> PacketFate:
+    nan = float("nan")
+    return PacketFate(
+        src=f.src,
+        dst=f.dst,
+        seq=f.seq,
+        t_sent_s=f.t_sent,
+        fate=f.fate,
+        t_delivered_s=f.t_arrival if f.t_arrival is not None else nan,
+        delay_s=f.delay_s if f.delay_s is not None else nan,
+        detail=f.detail,
+    )
+
+
+def predicted_positions(truth: Truth, dt_s: float) -> dict[str, tuple[float, float]]:
+    """True positions one tick after ``truth``: p + dt·J(ψ)(u, v) (ground velocity in {I})."""
+    out = {}
+    for v in truth.vehicles:
+        c, s = math.cos(v.psi_rad), math.sin(v.psi_rad)
+        out[v.vid] = (v.x_m + dt_s * (c * v.u_mps - s * v.v_mps), v.y_m + dt_s * (s * v.u_mps + c * v.v_mps))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m channel", description=__doc__.splitlines()[0])
+    add_bus_arguments(ap)
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    sc = read_scenario_arg(args.scenario)
+    keys = Keys(args.run_id)
+    ids = list(sc.vehicle_ids)
+    model = ChannelModel(sc.channel, seed=sc.scenario.seed, nodes=ids, tick_s=sc.time.tick_s)
+    mb = Mailbox()
+    install_stop_handlers(mb)
+    counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0}
+
+    def file_truth(m: Message) -> object:
+        return ("truth", m.k) if isinstance(m, Truth) else None
+
+    def file_tx(m: Message) -> object:
+        return ("tx", m.k, m.vid) if isinstance(m, TxBatch) and m.vid in ids else None
+
+    with open_session(args) as session:
+        mb.watch_liveliness(session, keys)
+        mb.watch_control(session, keys)
+        mb.subscribe(session, keys.truth, file_truth, Truth)
+        mb.subscribe(session, keys.tx_all, file_tx, TxBatch)
+        pub_rx = {vid: publisher(session, keys.rx(vid)) for vid in ids}
+        pub_events = publisher(session, keys.events)
+        pub_fin = publisher(session, keys.finished("channel", "channel"))
+        wait_matching([*pub_rx.values(), pub_events], mb, 60.0)
+        token = session.liveliness().declare_token(keys.alive("channel", "channel"))
+        status = 0
+        k = 0
+        while True:
+
+            def inputs_in(k: int = k) -> bool:
+                if k == 0:  # tick 0 starts when the world does
+                    return ("truth", 0) in mb.slots
+                return (("truth", k - 1) in mb.slots and all(("tx", k - 1, v) in mb.slots for v in ids))
+
+            def ready(k: int = k) -> bool:
+                return inputs_in(k) or mb.control is not None or ("world", "world") in mb.lost
+
+            if not mb.wait(ready, None):
+                status = 1
+                break
+            if inputs_in(k):
+                if k > 0:
+                    truth = mb.pop(("truth", k - 1))
+                    positions = predicted_positions(truth, sc.time.tick_s)
+                    for vid in ids:  # scenario order: deterministic whatever the arrival order
+                        batch = mb.pop(("tx", k - 1, vid))
+                        for p in batch.packets:
+                            dsts = p.dsts or tuple(d for d in ids if d != vid)
+                            model.transmit(k - 1, vid, p.seq, p.encode(), dsts)
+                            counts["packets_in"] += 1
+                else:
+                    truth = mb.slots[("truth", 0)]  # kept: tick 1 needs it too
+                    positions = {v.vid: (v.x_m, v.y_m) for v in truth.vehicles}
+                deliveries, fates = model.step(k, positions)
+                per_dst: dict[str, list[Delivered]] = {vid: [] for vid in ids}
+                for d in deliveries:
+                    try:
+                        pkt = decode(d.payload, Packet)
+                    except MessageError:
+                        counts["bad_payloads"] += 1
+                        continue
+                    per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
+                    counts["deliveries"] += 1
+                for vid in ids:
+                    pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(per_dst[vid])).encode())
+                if fates:
+                    pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in fates)).encode())
+                k += 1
+                continue
+            ctl = mb.control
+            if not (isinstance(ctl, Control) and ctl.kind == "done"):
+                status = 1
+            break
+        # the vehicles' last batch (tick K−1) and whatever is still in flight get their fates
+        for vid in ids:
+            batch = mb.pop(("tx", k - 1, vid)) if k > 0 else None
+            for p in batch.packets if batch is not None else ():
+                model.transmit(k - 1, vid, p.seq, p.encode(), p.dsts or tuple(d for d in ids if d != vid))
+        rest = model.flush()
+        if rest:
+            pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in rest)).encode())
+        stats = {key: float(v) for key, v in counts.items()}
+        stats["malformed"] = float(mb.malformed)
+        pub_fin.put(Finished(role="channel", pid="channel", stats=stats).encode())
+        token.undeclare()
+        linger_until_gone(mb, ("recorder", "recorder"))
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

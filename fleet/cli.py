@@ -1,0 +1,136 @@
+"""``fleet``: the command line (docs/cli.md).
+
+    fleet list                                  bundled scenarios, one line each
+    fleet run SCENARIO [--out DIR] [--seed N] [--controller NAME] [--duration S]
+                       [--set KEY=VALUE]… [--realtime F] [--no-rrd]
+    fleet show SCENARIO [--set …]               print the resolved scenario
+
+Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import sys
+from pathlib import Path
+
+from fleet.schema import ScenarioError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own exit code is 2 too; keep it one line
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
+    from fleet.config import parse_value
+
+    out = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ScenarioError("--set", item, "expected KEY=VALUE")
+        out.append((key.strip(), parse_value(value.strip())))
+    return tuple(out)
+
+
+def _load(args: argparse.Namespace):
+    from fleet.config import load_scenario
+
+    return load_scenario(args.scenario, overrides=_overrides(args.set), seed=getattr(args, "seed", None),
+                         duration_s=getattr(args, "duration", None), controller=getattr(args, "controller", None))
+
+
+def cmd_list(_args: argparse.Namespace) -> int:
+    from fleet.config import bundled_description, bundled_names
+
+    names = bundled_names()
+    width = max(len(n) for n in names)
+    for name in names:
+        print(f"{name:<{width}}  {bundled_description(name)}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from fleet.config import dump_scenario
+
+    print(dump_scenario(_load(args)), end="")
+    return 0
+
+
+def _fmt_metric(v: object) -> str:
+    if isinstance(v, float):
+        return "nan" if not math.isfinite(v) else f"{v:.3g}"
+    return str(v)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from fleet.launcher import Fleet
+
+    sc = _load(args)
+    if args.realtime is not None and args.realtime <= 0:
+        raise ScenarioError("--realtime", "", "must be positive")
+    out = Path(args.out) if args.out else Path("runs") / (
+        f"{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-s{sc.scenario.seed}")
+    if out.exists() and any(out.iterdir()):
+        raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
+          f"simulated) → {out}", flush=True)
+    res = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd).run()
+    m = res.metrics
+    for vid, vm in (m.get("vehicles") or {}).items():
+        keys = ("controller", "converge_time_s", "cross_track_error_final_m", "position_error_final_m")
+        print(f"  {vid}: " + ", ".join(f"{k}={_fmt_metric(vm.get(k))}" for k in keys))
+    rtf = m.get("realtime_factor")
+    print(f"  status={m.get('status')} ticks={m.get('ticks')} realtime_factor={_fmt_metric(rtf)} "
+          f"wall_per_tick_ms={_fmt_metric(m.get('wall_per_tick_ms'))}")
+    if res.exit_code != 0:
+        print(f"fleet: run failed: {res.reason or m.get('reason')}", file=sys.stderr)
+    return res.exit_code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub.add_parser("list", help="list the bundled scenarios").set_defaults(func=cmd_list)
+
+    def scenario_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("scenario", help="bundled scenario name (fleet list) or a .toml file")
+        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="override a scenario key, e.g. channel.loss_probability=0.3 "
+                       "or vehicles.asc1.flc.delta_m=-0.2")
+        p.add_argument("--seed", type=int, default=None, help="random seed (sensors, channel)")
+        p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
+        p.add_argument("--controller", default=None, help="outer loop for every vehicle: flc, mpc, lmpc, lmpc-vt")
+
+    p_run = sub.add_parser("run", help="run a scenario as a fleet of processes")
+    scenario_args(p_run)
+    p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
+    p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
+    p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p_run.add_argument("--log-level", default="WARNING")
+    p_run.set_defaults(func=cmd_run)
+
+    p_show = sub.add_parser("show", help="print the resolved scenario")
+    scenario_args(p_show)
+    p_show.set_defaults(func=cmd_show)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ScenarioError as exc:
+        print(f"fleet: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("fleet: interrupted", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

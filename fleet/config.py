@@ -1,0 +1,420 @@
+"""The scenario: every number a run depends on, loaded from TOML into frozen, validated sections.
+
+The launcher loads and validates the scenario (bundled name or file), applies the CLI overrides
+(``--seed``, ``--duration``, ``--controller``, ``--set KEY=VALUE``), writes the resolved file to
+the run folder and hands *that* file to every process, so all processes of a run, on any host,
+read the same numbers. ``docs/scenarios.md`` documents every key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import importlib.resources
+import math
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any, ClassVar
+
+from fleet.config_channel import ChannelConfig
+from fleet.config_estimation import MHEConfig, ObserverConfig
+from fleet.config_mpc import MPCConfig
+from fleet.paths import Circle, Line, Path, Sinusoid, SpeedProfile
+from fleet.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
+from fleet.vehicles import VehicleModel
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class Controller(enum.Enum):
+    """Outer-loop path-following law (SPEC §2)."""
+
+    FLC = "flc"  # feedback-linearising reference law (4.15), saturated to U
+    MPC = "mpc"  # receding horizon, no contractive constraint
+    LMPC = "lmpc"  # with the contractive constraint against the saturated reference law
+    LMPC_VT = "lmpc-vt"  # L-MPC with a bounded virtual-target speed (SPEC §2.2 decision (3))
+
+
+@dataclass(frozen=True)
+class ScenarioMeta:
+    name: str
+    duration_s: float
+    description: str = ""
+    seed: int = 0
+
+    def validate(self) -> None:
+        if self.duration_s <= 0:
+            raise FieldError("duration_s", "must be positive")
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    """Time grids (DESIGN §Time). All rates are integer multiples of ``tick_s``."""
+
+    tick_s: float = 0.05  # bus tick: one lockstep exchange; the inner loop runs every tick
+    plant_step_s: float = 0.01  # RK4 step of the world (SPEC §1)
+    control_step_s: float = 0.2  # outer loop t_s (Table 6-3)
+
+    def validate(self) -> None:
+        for name in ("tick_s", "plant_step_s", "control_step_s"):
+            if getattr(self, name) <= 0:
+                raise FieldError(name, "must be positive")
+        if not _is_multiple(self.tick_s, self.plant_step_s):
+            raise FieldError("tick_s", f"must be an integer multiple of plant_step_s ({self.plant_step_s})")
+        if not _is_multiple(self.control_step_s, self.tick_s):
+            raise FieldError("control_step_s", f"must be an integer multiple of tick_s ({self.tick_s})")
+
+    @property
+    def substeps(self) -> int:
+        return round(self.tick_s / self.plant_step_s)
+
+    @property
+    def ticks_per_control(self) -> int:
+        return round(self.control_step_s / self.tick_s)
+
+
+def _is_multiple(a: float, b: float) -> bool:
+    n = a / b
+    return round(n) >= 1 and abs(n - round(n)) < 1e-9
+
+
+@dataclass(frozen=True)
+class CurrentConfig:
+    """Constant irrotational ocean current in {I} (SPEC §1: towards −x unless stated)."""
+
+    velocity_mps: tuple[float, float] = (0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    center: tuple[float, float]  # [m] in {I}
+    radius: float  # [m]
+
+    def validate(self) -> None:
+        if self.radius <= 0:
+            raise FieldError("radius", "must be positive")
+
+
+class PathType(enum.Enum):
+    LINE = "line"
+    CIRCLE = "circle"
+    SINUSOID = "sinusoid"
+
+
+@dataclass(frozen=True)
+class PathConfig:
+    """p_ref(γ): ``line`` (origin, direction), ``circle`` (center, radius), ``sinusoid``
+    (amplitude, wavenumber: p = (γ, A sin(ω γ)))."""
+
+    type: PathType
+    origin: tuple[float, float] | None = None
+    direction: tuple[float, float] | None = None
+    center: tuple[float, float] | None = None
+    radius: float | None = None
+    amplitude: float | None = None
+    wavenumber: float | None = None
+
+    _NEEDS: ClassVar[dict[PathType, tuple[str, ...]]] = {
+        PathType.LINE: ("origin", "direction"),
+        PathType.CIRCLE: ("center", "radius"),
+        PathType.SINUSOID: ("amplitude", "wavenumber"),
+    }
+
+    def validate(self) -> None:
+        needs = self._NEEDS[self.type]
+        for name in ("origin", "direction", "center", "radius", "amplitude", "wavenumber"):
+            given = getattr(self, name) is not None
+            if name in needs and not given:
+                raise FieldError(name, f"required for a {self.type.value} path")
+            if name not in needs and given:
+                raise FieldError(name, f"not a key of a {self.type.value} path (it takes {', '.join(needs)})")
+        if self.type is PathType.CIRCLE and self.radius <= 0:
+            raise FieldError("radius", "must be positive")
+        if self.type is PathType.LINE and math.hypot(*self.direction) == 0:
+            raise FieldError("direction", "must be non-zero")
+
+    def build(self) -> Path:
+        if self.type is PathType.LINE:
+            return Line(origin=self.origin, direction=self.direction)
+        if self.type is PathType.CIRCLE:
+            return Circle(center=self.center, radius=self.radius)
+        return Sinusoid(amplitude=self.amplitude, wavenumber=self.wavenumber)
+
+
+@dataclass(frozen=True)
+class SpeedConfig:
+    """Speed assignment u_ref(γ): either a path speed ``mps`` (+ ``amplitude_mps``·sin(``wavenumber``·γ))
+    or a γ-rate ``gamma_rate`` [γ-units/s], piecewise constant with ``gamma_breakpoints``."""
+
+    mps: float | None = None
+    amplitude_mps: float = 0.0
+    wavenumber: float = 0.0
+    gamma_rate: tuple[float, ...] | None = None
+    gamma_breakpoints: tuple[float, ...] = ()
+
+    def validate(self) -> None:
+        if (self.mps is None) == (self.gamma_rate is None):
+            raise FieldError("mps", "give exactly one of mps and gamma_rate")
+        if self.gamma_rate is not None:
+            if len(self.gamma_rate) != len(self.gamma_breakpoints) + 1:
+                raise FieldError("gamma_breakpoints", "needs one value fewer than gamma_rate")
+            if list(self.gamma_breakpoints) != sorted(self.gamma_breakpoints):
+                raise FieldError("gamma_breakpoints", "must be increasing")
+
+    def build(self) -> SpeedProfile:
+        if self.mps is not None:
+            return SpeedProfile(unit="mps", base=self.mps, amplitude=self.amplitude_mps, wavenumber=self.wavenumber)
+        return SpeedProfile(unit="gamma_rate", breakpoints=self.gamma_breakpoints, values=self.gamma_rate)
+
+
+@dataclass(frozen=True)
+class InputSetConfig:
+    """Input set U of the outer loop (Table 6-2)."""
+
+    u_min_mps: float = 0.0
+    u_max_mps: float = 1.5
+    r_max_radps: float = 0.5
+
+    def validate(self) -> None:
+        if not self.u_min_mps < self.u_max_mps:
+            raise FieldError("u_max_mps", "must exceed u_min_mps")
+        if self.r_max_radps <= 0:
+            raise FieldError("r_max_radps", "must be positive")
+
+
+@dataclass(frozen=True)
+class FLCConfig:
+    """Reference law (4.15): δ < 0 and K_k (Table B1)."""
+
+    delta_m: float = -0.5
+    kk: tuple[float, float] = (1.0, 0.6)
+
+    def validate(self) -> None:
+        if self.delta_m >= 0:
+            raise FieldError("delta_m", "must be negative (δ < 0, thesis §4.2)")
+        if min(self.kk) <= 0:
+            raise FieldError("kk", "gains must be positive")
+
+
+@dataclass(frozen=True)
+class InnerLoopConfig:
+    """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (SPEC §2.3)."""
+
+    kd: tuple[float, float] = (50.0, 50.0)
+
+    def validate(self) -> None:
+        if min(self.kd) <= 0:
+            raise FieldError("kd", "gain magnitudes must be positive (the stable sign is applied)")
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    """Thrust saturation and optional slew limits of the world's actuators (SPEC §1)."""
+
+    tau_u_min_n: float = -20.0
+    tau_u_max_n: float = 100.0
+    tau_r_max_nm: float = 20.0
+    tau_u_rate_n_per_s: float | None = None
+    tau_r_rate_nm_per_s: float | None = None
+
+    def validate(self) -> None:
+        if not self.tau_u_min_n < self.tau_u_max_n:
+            raise FieldError("tau_u_max_n", "must exceed tau_u_min_n")
+        if self.tau_r_max_nm <= 0:
+            raise FieldError("tau_r_max_nm", "must be positive")
+        for name in ("tau_u_rate_n_per_s", "tau_r_rate_nm_per_s"):
+            v = getattr(self, name)
+            if v is not None and v <= 0:
+                raise FieldError(name, "must be positive (omit it for no rate limit)")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Measurement noise variances (SPEC §1); zero means exact."""
+
+    sigma2_x_m2: float = 0.0
+    sigma2_y_m2: float = 0.0
+    sigma2_psi_rad2: float = 0.0
+    sigma2_u_m2ps2: float = 0.0
+    sigma2_r_rad2ps2: float = 0.0
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            if getattr(self, f.name) < 0:
+                raise FieldError(f.name, "a variance cannot be negative")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    id: str
+    model: VehicleModel
+    start: tuple[float, float, float]  # (x [m], y [m], ψ [rad])
+    path: PathConfig
+    speed: SpeedConfig
+    gamma0: float = 0.0
+    start_speed_mps: float = 0.0  # initial surge speed relative to water
+    controller: Controller = Controller.FLC
+    inputs: InputSetConfig = field(default_factory=InputSetConfig)
+    flc: FLCConfig = field(default_factory=FLCConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    inner: InnerLoopConfig = field(default_factory=InnerLoopConfig)
+    actuator: ActuatorConfig = field(default_factory=ActuatorConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    mhe: MHEConfig = field(default_factory=MHEConfig)
+    observer: ObserverConfig = field(default_factory=ObserverConfig)
+    plant_overrides: dict[str, float] = field(default_factory=dict)  # true-plant coefficients (§6.3)
+
+    def validate(self) -> None:
+        if not self.id or not self.id.replace("_", "").replace("-", "").isalnum():
+            raise FieldError("id", f"must be a non-empty name of letters, digits, '-' or '_', got {self.id!r}")
+        try:
+            self.model.params.with_overrides(**self.plant_overrides)
+        except KeyError as exc:
+            raise FieldError("plant_overrides", str(exc.args[0])) from None
+
+
+@dataclass(frozen=True)
+class Scenario:
+    scenario: ScenarioMeta
+    vehicles: tuple[VehicleConfig, ...]
+    time: TimeConfig = field(default_factory=TimeConfig)
+    current: CurrentConfig = field(default_factory=CurrentConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    obstacles: tuple[ObstacleConfig, ...] = ()
+
+    def validate(self) -> None:
+        if not self.vehicles:
+            raise FieldError("vehicles", "at least one vehicle is needed")
+        ids = [v.id for v in self.vehicles]
+        for i, vid in enumerate(ids):
+            if vid in ids[:i]:
+                raise FieldError(f"vehicles[{i}].id", f"duplicate vehicle id {vid!r}")
+        for i, v in enumerate(self.vehicles):
+            ratio = v.mhe.step_s / self.time.tick_s
+            if v.mhe.enabled and (round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9):
+                raise FieldError(f"vehicles[{i}].mhe.step_s", "must be an integer multiple of time.tick_s")
+        if hasattr(self.channel, "check_ids"):
+            self.channel.check_ids(ids)
+
+    # -- conveniences ------------------------------------------------------------------------
+    @property
+    def ticks(self) -> int:
+        """Number of bus ticks of the mission (t = k·tick_s, k = 0 … ticks)."""
+        return round(self.scenario.duration_s / self.time.tick_s)
+
+    def vehicle(self, vid: str) -> VehicleConfig:
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        raise KeyError(vid)
+
+    @property
+    def vehicle_ids(self) -> tuple[str, ...]:
+        return tuple(v.id for v in self.vehicles)
+
+
+# -- loading --------------------------------------------------------------------------------------
+def bundled_names() -> list[str]:
+    root = importlib.resources.files("scenarios")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def bundled_description(name: str) -> str:
+    raw = tomllib.loads(importlib.resources.files("scenarios").joinpath(f"{name}.toml").read_text())
+    return str(raw.get("scenario", {}).get("description", ""))
+
+
+def read_raw(spec: str) -> tuple[dict[str, Any], str]:
+    """The raw TOML tables of a bundled scenario name or a file path, and a name for errors."""
+    p = FsPath(spec)
+    if spec.endswith(".toml") or p.exists():
+        if not p.is_file():
+            raise ScenarioError(spec, "", "no such scenario file")
+        text, label = p.read_text(encoding="utf-8"), str(p)
+    else:
+        res = importlib.resources.files("scenarios").joinpath(f"{spec}.toml")
+        if not res.is_file():
+            names = ", ".join(bundled_names())
+            raise ScenarioError(spec, "", f"not a bundled scenario (bundled: {names}) nor a .toml file")
+        text, label = res.read_text(encoding="utf-8"), f"scenarios/{spec}.toml"
+    try:
+        return tomllib.loads(text), label
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(label, "", f"invalid TOML: {exc}") from None
+
+
+def parse_value(text: str) -> Any:
+    """A ``--set`` value: TOML syntax (numbers, booleans, arrays, quoted strings), else a bare string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_override(raw: dict[str, Any], dotted: str, value: Any, label: str) -> None:
+    """Set ``dotted`` (e.g. ``channel.loss_probability`` or ``vehicles.asc1.flc.delta_m``; the
+    form ``vehicles.*.KEY`` sets every vehicle) in the raw tables. Keys are checked when built."""
+    parts = dotted.split(".")
+    if not all(parts):
+        raise ScenarioError(label, dotted, "malformed key in --set")
+    if parts[0] == "vehicles":
+        if len(parts) < 3:
+            raise ScenarioError(label, dotted, "use vehicles.<id>.<key> (or vehicles.*.<key>)")
+        vehicles = raw.get("vehicles", [])
+        targets = [v for v in vehicles if parts[1] in ("*", v.get("id"))]
+        if not targets:
+            known = ", ".join(str(v.get("id")) for v in vehicles)
+            raise ScenarioError(label, dotted, f"no vehicle {parts[1]!r} (vehicles: {known})")
+        for v in targets:
+            _set_in(v, parts[2:], value, label, dotted)
+        return
+    _set_in(raw, parts, value, label, dotted)
+
+
+def _set_in(table: dict[str, Any], parts: list[str], value: Any, label: str, dotted: str) -> None:
+    for p in parts[:-1]:
+        nxt = table.setdefault(p, {})
+        if not isinstance(nxt, dict):
+            raise ScenarioError(label, dotted, f"{p!r} is not a table")
+        table = nxt
+    table[parts[-1]] = value
+
+
+def load_scenario(
+    spec: str,
+    *,
+    overrides: tuple[tuple[str, Any], ...] = (),
+    seed: int | None = None,
+    duration_s: float | None = None,
+    controller: str | None = None,
+) -> Scenario:
+    """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason."""
+    raw, label = read_raw(spec)
+    for key, value in overrides:
+        apply_override(raw, key, value, label)
+    meta = raw.setdefault("scenario", {})
+    if not isinstance(meta, dict):
+        raise ScenarioError(label, "scenario", "expected a table")
+    if seed is not None:
+        meta["seed"] = seed
+    if duration_s is not None:
+        meta["duration_s"] = duration_s
+    if controller is not None:
+        valid = [c.value for c in Controller]
+        if controller not in valid:
+            reason = f"unknown controller {controller!r} (choose from {', '.join(valid)})"
+            raise ScenarioError("--controller", "", reason)
+        for v in raw.get("vehicles", []):
+            if isinstance(v, dict):
+                v["controller"] = controller
+    return build(Scenario, raw, file=label)
+
+
+def dump_scenario(sc: Scenario) -> str:
+    """The resolved scenario as TOML (what every process of the run loads)."""
+    head = "# Resolved scenario: defaults filled in, CLI overrides applied; every process reads this.\n"
+    return head + dumps_toml(to_plain(sc))

@@ -1,0 +1,116 @@
+"""Scenario sections ``[vehicles.mhe]`` and ``[vehicles.observer]`` (SPEC §2.4, §2.5).
+
+Read by the vehicle process's estimators (``vehicle/mhe.py``, ``vehicle/observer.py``); validated
+by the launcher with the rest of the scenario. The measurement variances themselves are not here:
+they are the scenario's ``[vehicles.sensors]`` (the same numbers the world uses to make the noise,
+so the MHE's Q*, R* (4.45), (4.47) are the true covariances, as in the thesis).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+from fleet.schema import FieldError
+
+
+class VelocityInput(enum.Enum):
+    """Where an estimator takes the vehicle's speeds u_M = (u_r, r) from (SPEC §2.4, §2.5)."""
+
+    MEASUREMENT = "measurement"  # the speed sensors z_ν (scenario 5)
+    COMMAND = "command"  # the outer loop's command u_d, "speed sensors suppressed" (scenario 4, Fig. 6-1)
+
+
+class PositionInput(enum.Enum):
+    """Which position the current observer is fed with (SPEC §2.5)."""
+
+    MEASUREMENT = "measurement"  # the raw z_η (default)
+    MHE = "mhe"  # the MHE's estimate, as in the thesis (the measurement where the MHE is off)
+
+
+class MHESolver(enum.Enum):
+    """NLP solver of the MHE. All are CasADi plugins built once at construction."""
+
+    FATROP = "fatrop"  # structure-exploiting interior point (default; ~0.3 ms for N = 10)
+    SQP_QRQP = "sqp-qrqp"  # sqpmethod, exact Hessian clipped to PD ('eigen-clip'), qrqp QPs
+    IPOPT = "ipopt"  # the thesis's reference/baseline (MUMPS)
+
+
+def _positive(value: float) -> bool:
+    return math.isfinite(value) and value > 0.0
+
+
+@dataclass(frozen=True)
+class MHEConfig:
+    """Moving horizon estimator (4.44)–(4.51). Off unless ``enabled``.
+
+    ``window`` is N_MHE of (4.48): the window holds the N_MHE + 1 newest position/heading samples
+    z_M(k − N_MHE … k) and the N_MHE velocity samples u_M(k − N_MHE … k − 1) between them.
+    ``command_sigma2_nu`` is the *assumed* variance of (u − u_d, r − r_d) [(m/s)², (rad/s)²] used as
+    R* when ``velocity_input = "command"`` (the commands are not measurements, their error is the
+    inner loop's tracking error; see ``vehicle/mhe.py``). ``min_sigma2`` floors every variance, so a
+    zero variance ("trusted exactly", SPEC §2.4) becomes the large finite weight 1/min_sigma2.
+    ``arrival_cost`` adds an EKF-propagated prior on the first state of a full window;
+    ``arrival_process_sigma2`` [m², m², rad²] per MHE step is the model-error covariance added in
+    that propagation (sway, inner-loop lag, current error, Euler). ``position_box_m`` =
+    (x_min, x_max, y_min, y_max) is an optional state set X (4.50); none by default.
+    """
+
+    enabled: bool = False
+    step_s: float = 0.1  # MHE sampling time (Table 6-3)
+    window: int = 10  # N_MHE (Table 6-3)
+    velocity_input: VelocityInput = VelocityInput.MEASUREMENT
+    command_sigma2_nu: tuple[float, float] = (0.01, 0.1)  # σ_u,cmd = 0.1 m/s, σ_r,cmd ≈ 0.32 rad/s
+    min_sigma2: float = 1e-6  # variance floor: weight ≤ 1e6
+    solver: MHESolver = MHESolver.FATROP
+    tol: float = 1e-8  # NLP tolerance, the same for every solver
+    max_iter: int = 100
+    arrival_cost: bool = False
+    arrival_process_sigma2: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
+    position_box_m: tuple[float, float, float, float] | None = None
+
+    def validate(self) -> None:
+        if self.window < 1:
+            raise FieldError("window", "must be at least 1")
+        if not _positive(self.step_s):
+            raise FieldError("step_s", "must be positive")
+        if not all(_positive(v) for v in self.command_sigma2_nu):
+            raise FieldError("command_sigma2_nu", "variances must be positive")
+        if not _positive(self.min_sigma2):
+            raise FieldError("min_sigma2", "must be positive")
+        if not _positive(self.tol):
+            raise FieldError("tol", "must be positive")
+        if self.max_iter < 1:
+            raise FieldError("max_iter", "must be at least 1")
+        if not all(math.isfinite(v) and v >= 0.0 for v in self.arrival_process_sigma2):
+            raise FieldError("arrival_process_sigma2", "variances must be finite and >= 0")
+        if self.position_box_m is not None:
+            x_min, x_max, y_min, y_max = self.position_box_m
+            if not (x_min < x_max and y_min < y_max):
+                raise FieldError("position_box_m", "needs x_min < x_max and y_min < y_max")
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """Ocean-current state observer (4.52)–(4.58). Off unless ``enabled``.
+
+    ``kp``, ``kc`` are the diagonals of K_p_obs, K_c_obs (Table B1: identity) [1/s, 1/s²].
+    ``position_input`` chooses p: the raw measurement (default) or the MHE's estimate. The thesis
+    feeds the MHE's estimate, but that estimate was computed with v̂_c in its model, which closes a
+    loop MHE → observer → MHE that hides the current from the observer's innovation and, with a
+    long effective window (e.g. the arrival cost), is unstable (``vehicle/observer.py``).
+    ``velocity_input`` chooses u_r as for the MHE.
+    """
+
+    enabled: bool = False
+    kp: tuple[float, float] = (1.0, 1.0)
+    kc: tuple[float, float] = (1.0, 1.0)
+    velocity_input: VelocityInput = VelocityInput.MEASUREMENT
+    position_input: PositionInput = PositionInput.MEASUREMENT
+    c0_mps: tuple[float, float] = (0.0, 0.0)  # initial current estimate v̂_c(0) in {I}
+
+    def validate(self) -> None:
+        for name in ("kp", "kc"):
+            if not all(_positive(v) for v in getattr(self, name)):
+                raise FieldError(name, "observer gains must be positive (K_p, K_c > 0 for convergence)")

@@ -1,0 +1,71 @@
+"""Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (SPEC §2.2, Table B1, 6-3).
+
+Read by the vehicle process's MPC/L-MPC builder (``vehicle/mpc.py``); validated by the launcher.
+The control step t_s is not here: it is ``time.control_step_s`` of the scenario (Table 6-3).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from fleet.schema import FieldError
+
+# NLP solvers the builder knows (``vehicle.mpc.SOLVERS`` maps them to CasADi plugins and options).
+SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Weights, constraints and numerics of the MPC / L-MPC OCP (4.30)–(4.37).
+
+    Defaults: Table B1 for Q, R; Table 6-3 for N. Choices where the thesis is silent:
+    ``vehicle_radius_m`` 0.5 m (half a Medusa hull length of ~1 m) and ``obstacle_margin_m``
+    0.5 m (absorbs the sway and the Euler error of the prediction model against the 3-DOF plant);
+    a predicted position must keep (x − c_x)² + (y − c_y)² ≥ (radius + vehicle_radius_m +
+    obstacle_margin_m)². ``slack_weight`` ρ = 1e5 of the exact penalty ρ·s + s² on the
+    contractive constraint (SPEC §2.2 decision (2)).
+    """
+
+    horizon: int = 10  # N (Table 6-3)
+    q: tuple[float, float, float] = (2.0, 2.0, 0.1)  # Q on (x, y, ψ) (Table B1)
+    r: tuple[float, float] = (1.0, 0.5)  # R on (u, r) (Table B1)
+    solver: str = "fatrop"  # one of SOLVER_NAMES; "ipopt" is the thesis's reference
+    obstacle_margin_m: float = 0.5  # extra clearance beyond the vehicle radius [m]
+    vehicle_radius_m: float = 0.5  # radius of the circle enclosing the hull [m]
+    slack_weight: float = 1e5  # ρ of the contractive constraint's slack penalty ρ·s + s²
+    budget_ms: float = 50.0  # CPU-time budget of one solve [ms]; an overrun falls back to the FLC
+    tol: float = 1e-6  # NLP tolerance, the same for every solver (FIELD-NOTES: fatrop at 1e-8 fails)
+    max_iter: int = 100  # iteration cap of the NLP solver (tiny values force failures in tests)
+    retry_cold: bool = True  # a failed warm-started solve is repeated once from the cold guess (in budget)
+    vt_max_mps: float = 1.0  # L-MPC-VT: |v_γ|·|∂p/∂γ| ≤ this: the target's speed may change by ±1 m/s
+    vt_weight: float = 1.0  # L-MPC-VT: penalty on (|∂p/∂γ| v_γ)² [s²/m²]
+    detour: bool = True  # push the reference path around obstacles (see vehicle.mpc.detour_reference)
+    detour_clearance_m: float = 0.5  # the detour keeps this much beyond the inflated obstacle [m]
+
+    def validate(self) -> None:
+        if self.horizon < 1:
+            raise FieldError("horizon", "must be at least 1")
+        if len(self.q) != 3 or min(self.q) < 0:
+            raise FieldError("q", "Q = diag(q_x, q_y, q_ψ) needs three non-negative weights")
+        if len(self.r) != 2 or min(self.r) < 0:
+            raise FieldError("r", "R = diag(r_u, r_r) needs two non-negative weights")
+        if self.solver not in SOLVER_NAMES:
+            raise FieldError("solver", f"unknown solver {self.solver!r} (choose from {', '.join(SOLVER_NAMES)})")
+        for name in ("obstacle_margin_m", "vehicle_radius_m"):
+            if getattr(self, name) < 0:
+                raise FieldError(name, "cannot be negative")
+        if not self.slack_weight > 0:
+            raise FieldError("slack_weight", "must be positive (an exact penalty needs a large ρ)")
+        if not (self.budget_ms > 0 and math.isfinite(self.budget_ms)):
+            raise FieldError("budget_ms", "must be a positive number of milliseconds")
+        if not 0 < self.tol < 1:
+            raise FieldError("tol", "must be in (0, 1)")
+        if self.max_iter < 1:
+            raise FieldError("max_iter", "must be at least 1")
+        if self.vt_max_mps < 0:
+            raise FieldError("vt_max_mps", "cannot be negative")
+        if self.vt_weight < 0:
+            raise FieldError("vt_weight", "cannot be negative")
+        if self.detour_clearance_m < 0:
+            raise FieldError("detour_clearance_m", "cannot be negative")

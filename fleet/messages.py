@@ -1,0 +1,302 @@
+"""Every message on the bus: typed, frozen dataclasses over msgpack, with a schema version.
+
+Data flow of one tick k (DESIGN §Time, docs/architecture.md):
+
+    world ──Truth(k)──────────────▶ channel, recorder
+    world ──Meas(k)───────────────▶ vehicle i
+    channel ──RxBatch(k)──────────▶ vehicle i          (packets delivered at tick k, maybe none)
+    channel ──ChannelEvents(k)────▶ recorder           (fates decided at tick k)
+    vehicle i ──TxBatch(k)────────▶ channel            (γ packets handed to the modem, maybe none)
+    vehicle i ──Cmd(k)────────────▶ world              (τ to hold over [t_k, t_k+1))
+    vehicle i ──Telemetry(k)──────▶ recorder           (at outer-loop steps)
+    world ──Control(done/abort)───▶ everyone
+
+``encode()`` gives bytes; ``decode(data)`` returns the message or raises :class:`MessageError`
+(unknown type, wrong version, missing or mistyped field): the receiving process counts and drops
+it, never crashes (DESIGN §Messages).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, get_args, get_origin, get_type_hints
+
+import msgpack
+
+SCHEMA_VERSION = 1
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected kind."""
+
+
+_REGISTRY: dict[str, type[Message]] = {}
+
+
+class Message:
+    """Base of all messages: ``TYPE`` names the kind on the wire."""
+
+    TYPE: ClassVar[str] = ""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.TYPE:
+            _REGISTRY[cls.TYPE] = cls
+
+    def to_wire(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            out[f.name] = _to_wire(getattr(self, f.name))
+        return out
+
+    def encode(self) -> bytes:
+        body = self.to_wire()
+        body["_t"] = self.TYPE
+        body["_v"] = SCHEMA_VERSION
+        return msgpack.packb(body, use_bin_type=True)
+
+    @classmethod
+    def from_wire(cls, body: Any) -> Message:
+        if not isinstance(body, dict):
+            raise MessageError(f"{cls.__name__}: expected a map, got {type(body).__name__}")
+        hints = _hints(cls)
+        kwargs = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in body:
+                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
+                    continue
+                raise MessageError(f"{cls.__name__}: missing field {f.name!r}")
+            kwargs[f.name] = _from_wire(hints[f.name], body[f.name], f"{cls.__name__}.{f.name}")
+        return cls(**kwargs)
+
+
+_HINTS: dict[type, dict[str, Any]] = {}
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    h = _HINTS.get(cls)
+    if h is None:
+        h = _HINTS[cls] = get_type_hints(cls)
+    return h
+
+
+def _to_wire(v: Any) -> Any:
+    if isinstance(v, Message):
+        return v.to_wire()
+    if isinstance(v, tuple | list):
+        return [_to_wire(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _to_wire(x) for k, x in v.items()}
+    return v
+
+
+def _from_wire(tp: Any, v: Any, where: str) -> Any:
+    origin = get_origin(tp)
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise MessageError(f"{where}: expected a number")
+        return float(v)
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise MessageError(f"{where}: expected an integer")
+        return v
+    if tp is str:
+        if not isinstance(v, str):
+            raise MessageError(f"{where}: expected a string")
+        return v
+    if tp is bytes:
+        if not isinstance(v, bytes):
+            raise MessageError(f"{where}: expected bytes")
+        return v
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise MessageError(f"{where}: expected a boolean")
+        return v
+    if isinstance(tp, type) and issubclass(tp, Message):
+        return tp.from_wire(v)
+    if origin is tuple:
+        if not isinstance(v, list | tuple):
+            raise MessageError(f"{where}: expected an array")
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_from_wire(args[0], x, where) for x in v)
+        if len(v) != len(args):
+            raise MessageError(f"{where}: expected {len(args)} values")
+        return tuple(_from_wire(a, x, where) for a, x in zip(args, v, strict=True))
+    if origin is dict:
+        if not isinstance(v, dict):
+            raise MessageError(f"{where}: expected a map")
+        _, v_tp = get_args(tp)
+        return {str(k): _from_wire(v_tp, x, where) for k, x in v.items()}
+    raise TypeError(f"unsupported message field type {tp!r}")  # a bug in this module
+
+
+def decode(data: bytes, expect: type[Message] | None = None) -> Message:
+    """Decode bytes into a message (of type ``expect`` if given) or raise :class:`MessageError`."""
+    try:
+        body = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception as exc:  # msgpack raises several unrelated types for garbage
+        raise MessageError(f"not msgpack: {exc.__class__.__name__}") from None
+    if not isinstance(body, dict):
+        raise MessageError("not a message map")
+    if body.get("_v") != SCHEMA_VERSION:
+        raise MessageError(f"schema version {body.get('_v')!r}, expected {SCHEMA_VERSION}")
+    cls = _REGISTRY.get(body.get("_t"))  # type: ignore[arg-type]
+    if cls is None:
+        raise MessageError(f"unknown message type {body.get('_t')!r}")
+    if expect is not None and cls is not expect:
+        raise MessageError(f"expected {expect.TYPE}, got {cls.TYPE}")
+    return cls.from_wire(body)
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(x) for x in values)
+
+
+# -- world → everyone ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class VehicleTruth(Message):
+    """True state of one vehicle at t_k: η, ν (body-frame ground velocity), applied τ."""
+
+    TYPE: ClassVar[str] = "vehicle_truth"
+    vid: str
+    x_m: float
+    y_m: float
+    psi_rad: float
+    u_mps: float
+    v_mps: float
+    r_radps: float
+    tau_u_n: float
+    tau_r_nm: float
+    clearance_m: float  # distance to the nearest obstacle boundary (inf without obstacles)
+
+
+@dataclass(frozen=True)
+class Truth(Message):
+    TYPE: ClassVar[str] = "truth"
+    k: int
+    vehicles: tuple[VehicleTruth, ...]
+
+
+@dataclass(frozen=True)
+class Meas(Message):
+    """Sensor readings of one vehicle at t_k: z_η = η + n_η, z_ν = (u_r, r) + n_ν (SPEC §1)."""
+
+    TYPE: ClassVar[str] = "meas"
+    k: int
+    vid: str
+    x_m: float
+    y_m: float
+    psi_rad: float
+    u_mps: float
+    r_radps: float
+
+
+# -- vehicle → world / channel / recorder ---------------------------------------------------------
+@dataclass(frozen=True)
+class Cmd(Message):
+    """Thrust command of vehicle ``vid`` for [t_k, t_{k+1}) (zero-order hold)."""
+
+    TYPE: ClassVar[str] = "cmd"
+    k: int
+    vid: str
+    tau_u_n: float
+    tau_r_nm: float
+
+
+@dataclass(frozen=True)
+class Packet(Message):
+    """Information pack C_i = (t_k, γ_i(t_k), ũ_c^i(t_k)) of (5.8)–(5.10), with sender and sequence."""
+
+    TYPE: ClassVar[str] = "packet"
+    src: str
+    seq: int
+    t_s: float
+    gamma: float
+    u_c: float
+    dsts: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TxBatch(Message):
+    """The packets vehicle ``vid`` hands its modem at tick k (often none: the barrier still needs it)."""
+
+    TYPE: ClassVar[str] = "tx"
+    k: int
+    vid: str
+    packets: tuple[Packet, ...] = ()
+
+
+@dataclass(frozen=True)
+class Telemetry(Message):
+    """One outer-loop step of vehicle ``vid``: named scalars (docs/outputs.md) and the predicted plan."""
+
+    TYPE: ClassVar[str] = "telemetry"
+    k: int
+    vid: str
+    values: dict[str, float] = field(default_factory=dict)
+    plan_xy: tuple[tuple[float, float], ...] = ()
+
+
+# -- channel → vehicles / recorder -------------------------------------------------------------
+@dataclass(frozen=True)
+class Delivered(Message):
+    TYPE: ClassVar[str] = "delivered"
+    packet: Packet
+    t_arrival_s: float
+
+
+@dataclass(frozen=True)
+class RxBatch(Message):
+    """Packets delivered to vehicle ``vid`` at tick k, in a deterministic order."""
+
+    TYPE: ClassVar[str] = "rx"
+    k: int
+    vid: str
+    packets: tuple[Delivered, ...] = ()
+
+
+@dataclass(frozen=True)
+class PacketFate(Message):
+    """What became of one packet at one receiver (DESIGN §Channel)."""
+
+    TYPE: ClassVar[str] = "fate"
+    src: str
+    dst: str
+    seq: int
+    t_sent_s: float
+    fate: str
+    t_delivered_s: float  # NaN unless delivered
+    delay_s: float  # NaN unless delivered
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class ChannelEvents(Message):
+    TYPE: ClassVar[str] = "events"
+    k: int
+    fates: tuple[PacketFate, ...] = ()
+
+
+# -- control ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Control(Message):
+    """Run control from the world: ``done`` after the last tick, ``abort`` with a reason."""
+
+    TYPE: ClassVar[str] = "control"
+    kind: str  # "done" | "abort"
+    k: int
+    reason: str = ""
+    stats: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Finished(Message):
+    """A process's goodbye with its counters (malformed messages dropped, deadline misses …)."""
+
+    TYPE: ClassVar[str] = "finished"
+    role: str
+    pid: str
+    stats: dict[str, float] = field(default_factory=dict)

@@ -1,0 +1,71 @@
+"""Run metrics from the recorded rows (``metrics.json``; docs/outputs.md documents every key).
+
+Pure functions of the trace rows, so ``fleet report`` and tests can recompute them from
+``trace.csv`` alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+CONVERGE_THRESHOLD_M = 0.5  # cross-track distance below which a vehicle counts as on the path
+
+
+def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
+    """Mean over the last ``fraction`` of the samples (at least one)."""
+    if not values:
+        return math.nan
+    n = max(1, math.ceil(len(values) * fraction))
+    return float(np.mean(values[-n:]))
+
+
+def converge_time(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> float:
+    """First time after which ``err`` stays below ``threshold`` to the end (NaN if never)."""
+    if not t:
+        return math.nan
+    above = [i for i, e in enumerate(err) if not e < threshold]
+    if not above:
+        return float(t[0])
+    last = above[-1]
+    return float(t[last + 1]) if last + 1 < len(t) else math.nan
+
+
+def percentile(values: Sequence[float], q: float) -> float:
+    return float(np.percentile(values, q)) if len(values) else math.nan
+
+
+def vehicle_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
+    """Per-vehicle metrics from its trace rows (dicts with at least t, e_pos, cross_track)."""
+    t = [r["t"] for r in rows]
+    e_pos = [r["e_pos"] for r in rows]
+    xt = [r["cross_track"] for r in rows]
+    out = {
+        "position_error_final_m": tail_mean(e_pos),
+        "position_error_last_m": e_pos[-1] if e_pos else math.nan,
+        "cross_track_error_final_m": tail_mean(xt),
+        "cross_track_error_rms_m": float(np.sqrt(np.mean(np.square(xt)))) if xt else math.nan,
+        "converge_time_s": converge_time(t, xt),
+        "samples": float(len(rows)),
+    }
+    sat = [r.get("saturated") for r in rows if r.get("saturated") is not None]
+    if sat:
+        out["saturated_steps"] = float(sum(1 for s in sat if s > 0.5))
+    u_d = [r.get("u_d") for r in rows if r.get("u_d") is not None]
+    if u_d:
+        out["u_d_max_mps"] = float(max(u_d))
+        out["u_d_final_mps"] = tail_mean(u_d)
+    return out
+
+
+def json_safe(obj: object) -> object:
+    """NaN/inf become null so the file is strict JSON."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj

@@ -1,0 +1,212 @@
+"""Reference paths p_ref(γ) and speed assignments u_ref(γ) (thesis §4.1, SPEC §2 and §4).
+
+Used by the vehicles (guidance: FLC, MPC, cooperative layer), by the world (nothing but the
+obstacles) and by the recorder (cross-track error metrics), so it lives in ``fleet``.
+
+Every path gives p(γ), ∂p/∂γ and ∂²p/∂γ² as tuples of two scalars, written once against an
+array namespace ``xp`` so that the same expressions serve numpy (floats and arrays) and CasADi
+(SX symbols inside the MPC's prediction model). The speed assignment is a *path* speed in m/s or
+a γ-rate in γ-units/s; both give the virtual target's nominal dynamics γ̇ = u_ref(γ) (4.28).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+
+Scalar = Any  # float, numpy array or casadi SX/MX
+
+
+class Path:
+    """A planar path parametrised by γ. Subclasses implement ``_p``, ``_dp``, ``_ddp``."""
+
+    kind: str = "path"
+
+    def p(self, gamma: Scalar, xp: ModuleType = np) -> tuple[Scalar, Scalar]:
+        return self._p(gamma, xp)
+
+    def dp(self, gamma: Scalar, xp: ModuleType = np) -> tuple[Scalar, Scalar]:
+        return self._dp(gamma, xp)
+
+    def ddp(self, gamma: Scalar, xp: ModuleType = np) -> tuple[Scalar, Scalar]:
+        return self._ddp(gamma, xp)
+
+    # -- derived geometry ------------------------------------------------------------------
+    def tangent_norm(self, gamma: Scalar, xp: ModuleType = np) -> Scalar:
+        """|∂p/∂γ| [m per γ-unit]."""
+        dx, dy = self._dp(gamma, xp)
+        return xp.sqrt(dx * dx + dy * dy)
+
+    def heading(self, gamma: Scalar, xp: ModuleType = np) -> Scalar:
+        """Tangent heading ψ_ref(γ) = atan2(∂y/∂γ, ∂x/∂γ) [rad]."""
+        dx, dy = self._dp(gamma, xp)
+        return xp.arctan2(dy, dx) if xp is np else xp.atan2(dy, dx)
+
+    def curvature_per_gamma(self, gamma: Scalar, xp: ModuleType = np) -> Scalar:
+        """dψ_ref/dγ = (x' y'' − y' x'') / |p'|² [rad per γ-unit]."""
+        dx, dy = self._dp(gamma, xp)
+        ddx, ddy = self._ddp(gamma, xp)
+        return (dx * ddy - dy * ddx) / (dx * dx + dy * dy)
+
+    def closest_gamma(self, point: np.ndarray, gamma_guess: float, window: float | None = None) -> float:
+        """γ of the point of the path nearest to ``point``, searched around ``gamma_guess``.
+
+        The generic version samples a window and refines by Newton steps on
+        d/dγ ½|p(γ) − point|²; subclasses with closed forms override it.
+        """
+        w = self.default_window() if window is None else window
+        grid = np.linspace(gamma_guess - w, gamma_guess + w, 401)
+        px, py = self._p(grid, np)
+        d2 = (px - point[0]) ** 2 + (py - point[1]) ** 2
+        g = float(grid[int(np.argmin(d2))])
+        for _ in range(20):
+            px, py = self._p(g, np)
+            dx, dy = self._dp(g, np)
+            ddx, ddy = self._ddp(g, np)
+            ex, ey = px - point[0], py - point[1]
+            grad = ex * dx + ey * dy
+            hess = dx * dx + dy * dy + ex * ddx + ey * ddy
+            if hess <= 1e-12:
+                break
+            step = grad / hess
+            g -= float(np.clip(step, -w / 10, w / 10))
+            if abs(step) < 1e-12:
+                break
+        return g
+
+    def distance(self, point: np.ndarray, gamma_guess: float) -> float:
+        """Cross-track distance [m] from ``point`` to the path curve near ``gamma_guess``."""
+        g = self.closest_gamma(point, gamma_guess)
+        px, py = self._p(g, np)
+        return float(math.hypot(point[0] - px, point[1] - py))
+
+    def default_window(self) -> float:
+        return 50.0
+
+    def polyline(self, gamma_from: float, gamma_to: float, n: int = 400) -> np.ndarray:
+        """Points of the path for drawing, shape (n, 2)."""
+        g = np.linspace(gamma_from, gamma_to, n)
+        px, py = self._p(g, np)
+        return np.column_stack([np.broadcast_to(px, g.shape), np.broadcast_to(py, g.shape)])
+
+    def _p(self, gamma: Scalar, xp: ModuleType) -> tuple[Scalar, Scalar]:
+        raise NotImplementedError
+
+    def _dp(self, gamma: Scalar, xp: ModuleType) -> tuple[Scalar, Scalar]:
+        raise NotImplementedError
+
+    def _ddp(self, gamma: Scalar, xp: ModuleType) -> tuple[Scalar, Scalar]:
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class Line(Path):
+    """p(γ) = origin + direction·γ (scenarios 1a, 2a: origin (30, 30), direction (0.7, 0.7))."""
+
+    origin: tuple[float, float]
+    direction: tuple[float, float]
+    kind = "line"
+
+    def _p(self, gamma, xp):
+        return self.origin[0] + self.direction[0] * gamma, self.origin[1] + self.direction[1] * gamma
+
+    def _dp(self, gamma, xp):
+        zero = 0.0 * gamma
+        return self.direction[0] + zero, self.direction[1] + zero
+
+    def _ddp(self, gamma, xp):
+        zero = 0.0 * gamma
+        return zero, zero
+
+    def closest_gamma(self, point, gamma_guess, window=None):
+        d = np.asarray(self.direction, float)
+        return float(np.dot(np.asarray(point[:2], float) - np.asarray(self.origin, float), d) / np.dot(d, d))
+
+
+@dataclass(frozen=True)
+class Circle(Path):
+    """p(γ) = centre + R (cos γ, sin γ), γ in radians, counter-clockwise (scenarios 1b, 3a, 4, 5)."""
+
+    center: tuple[float, float]
+    radius: float
+    kind = "circle"
+
+    def _p(self, gamma, xp):
+        return self.center[0] + self.radius * xp.cos(gamma), self.center[1] + self.radius * xp.sin(gamma)
+
+    def _dp(self, gamma, xp):
+        return -self.radius * xp.sin(gamma), self.radius * xp.cos(gamma)
+
+    def _ddp(self, gamma, xp):
+        return -self.radius * xp.cos(gamma), -self.radius * xp.sin(gamma)
+
+    def closest_gamma(self, point, gamma_guess, window=None):
+        ang = math.atan2(point[1] - self.center[1], point[0] - self.center[0])
+        # the branch of the angle nearest to the guess, so γ stays continuous over laps
+        return ang + 2.0 * math.pi * round((gamma_guess - ang) / (2.0 * math.pi))
+
+    def default_window(self) -> float:
+        return math.pi
+
+
+@dataclass(frozen=True)
+class Sinusoid(Path):
+    """p(γ) = (γ, A sin(ω γ)) (scenario 2b: A = 10 m, ω = 0.1 per m)."""
+
+    amplitude: float
+    wavenumber: float
+    kind = "sinusoid"
+
+    def _p(self, gamma, xp):
+        return gamma, self.amplitude * xp.sin(self.wavenumber * gamma)
+
+    def _dp(self, gamma, xp):
+        return 1.0 + 0.0 * gamma, self.amplitude * self.wavenumber * xp.cos(self.wavenumber * gamma)
+
+    def _ddp(self, gamma, xp):
+        return 0.0 * gamma, -self.amplitude * self.wavenumber**2 * xp.sin(self.wavenumber * gamma)
+
+    def default_window(self) -> float:
+        return 20.0
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """Speed assignment u_ref(γ) of the virtual target (4.28).
+
+    ``unit`` is ``"mps"`` (a speed along the path, v(γ) = base + amplitude·sin(wavenumber·γ),
+    converted to γ̇ = v/|∂p/∂γ|) or ``"gamma_rate"`` (γ̇ directly, piecewise constant in γ with
+    ``breakpoints`` γ_0 < γ_1 < … and ``values`` for [−∞, γ_1), [γ_1, γ_2), …).
+    """
+
+    unit: str
+    base: float = 0.0
+    amplitude: float = 0.0
+    wavenumber: float = 0.0
+    breakpoints: tuple[float, ...] = ()
+    values: tuple[float, ...] = ()
+
+    def speed_mps(self, path: Path, gamma: Scalar, xp: ModuleType = np) -> Scalar:
+        """Speed of the virtual target along the path [m/s] at nominal γ̇."""
+        if self.unit == "mps":
+            return self.base + self.amplitude * xp.sin(self.wavenumber * gamma)
+        return self.gamma_dot(path, gamma, xp) * path.tangent_norm(gamma, xp)
+
+    def gamma_dot(self, path: Path, gamma: Scalar, xp: ModuleType = np) -> Scalar:
+        """γ̇ = u_ref(γ) [γ-units/s]."""
+        if self.unit == "mps":
+            return self.speed_mps(path, gamma, xp) / path.tangent_norm(gamma, xp)
+        return self._piecewise(gamma, xp)
+
+    def _piecewise(self, gamma: Scalar, xp: ModuleType) -> Scalar:
+        out = self.values[0] + 0.0 * gamma
+        for g_k, v_prev, v_k in zip(self.breakpoints, self.values[:-1], self.values[1:], strict=True):
+            if xp is np:
+                out = out + np.where(np.asarray(gamma) >= g_k, v_k - v_prev, 0.0)
+            else:
+                out = out + xp.if_else(gamma >= g_k, v_k - v_prev, 0.0)
+        return out

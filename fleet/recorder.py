@@ -1,0 +1,297 @@
+"""Recorder process: hears everything of a run and writes the run folder (docs/outputs.md).
+
+``python -m fleet.recorder --run-id ID --scenario FILE --out DIR [--connect …]``
+
+It joins the world's Truth(k) with each vehicle's Telemetry(k) into ``trace.csv`` rows, written
+in (tick, vehicle) order as soon as a tick is complete, ``timing.csv`` for wall-clock columns,
+``events.csv`` for packet fates, ``run.rrd`` (rerun) and, at the end, ``metrics.json``. Files are
+flushed every second and on every exit path (done, abort, lost world, SIGINT/SIGTERM), so what
+happened is on disk whatever ends the run. It ends after every process's Finished message (with
+its sent counters) has arrived, or after a grace period.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import math
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+from fleet.bus import Mailbox, add_bus_arguments, install_stop_handlers, open_session, read_scenario_arg, setup_logging
+from fleet.config import Scenario
+from fleet.keys import Keys
+from fleet.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
+from fleet.metrics import json_safe, percentile, vehicle_metrics
+from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, TRACE_NAMES, fmt
+
+log = logging.getLogger("recorder")
+
+
+class RunRecorder:
+    """The recorder's pure part: messages in, files out (no Zenoh; tests drive it directly)."""
+
+    def __init__(self, sc: Scenario, out: Path, *, run_id: str, rrd: bool = True) -> None:
+        self.sc, self.out, self.run_id = sc, out, run_id
+        self.ids = list(sc.vehicle_ids)
+        self.paths = {v.id: v.path.build() for v in sc.vehicles}
+        self.tpc = sc.time.ticks_per_control
+        self.tick_s = sc.time.tick_s
+        out.mkdir(parents=True, exist_ok=True)
+        self._trace_f = open(out / "trace.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+        self._timing_f = open(out / "timing.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+        self._events_f = open(out / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
+        self.trace = csv.writer(self._trace_f, lineterminator="\n")
+        self.trace.writerow(TRACE_NAMES)
+        self.events = csv.writer(self._events_f, lineterminator="\n")
+        self.events.writerow(EVENT_NAMES)
+        self.timing = csv.writer(self._timing_f, lineterminator="\n")
+        self.timing_cols: list[str] | None = None
+        self.truth: dict[int, Truth] = {}
+        self.tel: dict[tuple[int, str], Telemetry] = {}
+        self.next_k = 0  # next control tick to write
+        self.rows: dict[str, list[dict[str, float]]] = {vid: [] for vid in self.ids}
+        self.timings: dict[str, dict[str, list[float]]] = {vid: {} for vid in self.ids}
+        self.gamma_track = {v.id: v.gamma0 for v in sc.vehicles}
+        self.fates: list[tuple[str, str, str]] = []
+        self.telemetry_received = {vid: 0 for vid in self.ids}
+        self.finished: dict[tuple[str, str], Finished] = {}
+        self.control: Control | None = None
+        self.final_truth: Truth | None = None
+        self.unknown_keys: set[str] = set()
+        self.own_malformed = 0
+        self._last_flush = time.monotonic()
+        self.rr = None
+        if rrd:
+            from fleet.rrlog import RunLog  # rerun costs ~1 s to import: only where it is used
+
+            self.rr = RunLog(sc, run_id=run_id, path=out / "run.rrd")
+
+    # -- input ---------------------------------------------------------------------------------
+    def handle(self, msg: Message) -> None:
+        if isinstance(msg, Truth):
+            self.truth[msg.k] = msg
+            if msg.k % self.tpc != 0:
+                self.truth.pop(msg.k)
+            if self.final_truth is None or msg.k >= self.final_truth.k:
+                self.final_truth = msg
+            if self.rr is not None:
+                self.rr.truth(msg, self.tick_s)
+        elif isinstance(msg, Telemetry):
+            if msg.vid in self.telemetry_received:
+                self.telemetry_received[msg.vid] += 1
+                self.tel[(msg.k, msg.vid)] = msg
+                if self.rr is not None:
+                    self.rr.telemetry(msg, self.tick_s)
+        elif isinstance(msg, ChannelEvents):
+            for f in msg.fates:
+                delivered = f.fate == "delivered"
+                self.events.writerow([fmt(f.t_sent_s), fmt(f.t_delivered_s) if delivered else "", f.src, f.dst,
+                                      f.seq, f.fate, fmt(f.delay_s) if delivered else "", f.detail])
+                self.fates.append((f.src, f.dst, f.fate))
+                if self.rr is not None:
+                    self.rr.fate(f)
+        elif isinstance(msg, Finished):
+            self.finished[(msg.role, msg.pid)] = msg
+        elif isinstance(msg, Control):
+            self.control = msg
+        self._drain()
+
+    def _drain(self) -> None:
+        """Write every complete control tick, in order."""
+        while True:
+            k = self.next_k
+            tr = self.truth.get(k)
+            if tr is None or any((k, vid) not in self.tel for vid in self.ids):
+                break
+            self._write_tick(k, tr)
+            self.next_k += self.tpc
+        if time.monotonic() - self._last_flush > 1.0:
+            self.flush()
+
+    def _write_tick(self, k: int, tr: Truth | None) -> None:
+        truths = {v.vid: v for v in tr.vehicles} if tr is not None else {}
+        for vid in self.ids:
+            tel = self.tel.pop((k, vid), None)
+            vt = truths.get(vid)
+            if tel is None and vt is None:
+                continue
+            row: dict[str, Any] = {"t": k * self.tick_s, "k": k, "vehicle": vid}
+            if vt is not None:
+                row.update(x=vt.x_m, y=vt.y_m, psi=vt.psi_rad, u=vt.u_mps, v=vt.v_mps, r=vt.r_radps,
+                           tau_u_applied=vt.tau_u_n, tau_r_applied=vt.tau_r_nm,
+                           clearance=vt.clearance_m if math.isfinite(vt.clearance_m) else None)
+            if tel is not None:
+                for key, val in tel.values.items():
+                    if key.endswith("_ms"):
+                        self.timings[vid].setdefault(key, []).append(val)
+                    elif key in TRACE_NAMES:
+                        row[key] = val
+                    elif key not in self.unknown_keys:
+                        self.unknown_keys.add(key)
+                        log.info("telemetry key %r is not a trace column; not written", key)
+                self._write_timing(k, vid, tel)
+            if vt is not None and tel is not None:
+                row["e_pos"] = math.hypot(vt.x_m - row["x_ref"], vt.y_m - row["y_ref"])
+                path = self.paths[vid]
+                g = path.closest_gamma((vt.x_m, vt.y_m), self.gamma_track[vid])
+                self.gamma_track[vid] = g
+                px, py = path.p(g)
+                row["cross_track"] = math.hypot(vt.x_m - float(px), vt.y_m - float(py))
+                self.rows[vid].append({k2: v2 for k2, v2 in row.items() if isinstance(v2, float | int)})
+                if self.rr is not None:
+                    self.rr.errors(vid, k, self.tick_s, row["e_pos"], row["cross_track"])
+            self.trace.writerow([fmt(row.get(name)) for name in TRACE_NAMES])
+        self.truth.pop(k, None)
+
+    def _write_timing(self, k: int, vid: str, tel: Telemetry) -> None:
+        keys = sorted(key for key in tel.values if key.endswith("_ms"))
+        if not keys:
+            return
+        if self.timing_cols is None:
+            self.timing_cols = keys
+            self.timing.writerow([*TIMING_COLUMNS, *keys])
+        self.timing.writerow([fmt(k * self.tick_s), k, vid, *(fmt(tel.values.get(c)) for c in self.timing_cols)])
+
+    def flush(self) -> None:
+        for f in (self._trace_f, self._timing_f, self._events_f):
+            f.flush()
+        self._last_flush = time.monotonic()
+
+    # -- end -------------------------------------------------------------------------------------
+    def complete(self, expected: set[tuple[str, str]]) -> bool:
+        """Every process said goodbye and every telemetry message it sent is here."""
+        if not expected <= set(self.finished):
+            return False
+        for vid in self.ids:
+            fin = self.finished.get(("vehicle", vid))
+            if fin is not None and self.telemetry_received[vid] < fin.stats.get("telemetry_sent", 0):
+                return False
+        return True
+
+    def finalize(self, *, status: str, reason: str, wall_time_s: float) -> dict[str, Any]:
+        # ticks that never completed (a crash mid-tick) are still written, in order, for every
+        # vehicle whose telemetry arrived (the world's final state alone is no outer-loop step)
+        pending = sorted({k for k, _ in self.tel})
+        for k in pending:
+            self._write_tick(k, self.truth.get(k))
+        ticks = self.control.k if self.control is not None else (self.final_truth.k if self.final_truth else 0)
+        sim_time = ticks * self.tick_s
+        metrics: dict[str, Any] = {
+            "run_id": self.run_id,
+            "scenario": self.sc.scenario.name,
+            "seed": self.sc.scenario.seed,
+            "status": status,
+            "reason": reason,
+            "ticks": ticks,
+            "sim_time_s": sim_time,
+            "wall_time_s": wall_time_s,
+            "realtime_factor": sim_time / wall_time_s if wall_time_s > 0 else None,
+            "malformed_messages": self.own_malformed + sum(f.stats.get("malformed", 0.0)
+                                                           for f in self.finished.values()),
+            "vehicles": {},
+        }
+        wstats = self.control.stats if self.control is not None else {}
+        if "lockstep_wall_s" in wstats and ticks:
+            metrics["lockstep_wall_s"] = wstats["lockstep_wall_s"]
+            metrics["wall_per_tick_ms"] = 1e3 * wstats["lockstep_wall_s"] / ticks
+        for v in self.sc.vehicles:
+            vm = vehicle_metrics(self.rows[v.id])
+            vm["controller"] = v.controller.value
+            fin = self.finished.get(("vehicle", v.id))
+            if fin is not None:
+                for key in ("fallbacks", "slack_steps", "failures", "packets_sent"):
+                    if key in fin.stats:
+                        vm[key] = fin.stats[key]
+            for key in ("deadline_misses", "min_clearance_m", "penetration_ticks"):
+                val = wstats.get(f"{key}.{v.id}")
+                if val is not None and (key != "min_clearance_m" or self.sc.obstacles):
+                    vm["min_obstacle_clearance_m" if key == "min_clearance_m" else key] = val
+            for key, vals in sorted(self.timings[v.id].items()):
+                stem = key[: -len("_ms")]
+                vm[f"{stem}_ms_p50"] = percentile(vals, 50)
+                vm[f"{stem}_ms_p95"] = percentile(vals, 95)
+                vm[f"{stem}_ms_max"] = max(vals)
+            metrics["vehicles"][v.id] = vm
+        if self.fates:
+            metrics["messages_sent_to_receivers"] = len(self.fates)
+            metrics["messages_delivered"] = sum(1 for _, _, f in self.fates if f == "delivered")
+        self.flush()
+        for f in (self._trace_f, self._timing_f, self._events_f):
+            f.close()
+        if self.rr is not None:
+            self.rr.close()
+        (self.out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, sort_keys=True) + "\n")
+        return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m fleet.recorder", description=__doc__.splitlines()[0])
+    add_bus_arguments(ap)
+    ap.add_argument("--out", required=True, help="run folder")
+    ap.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    ap.add_argument("--grace", type=float, default=15.0, help="seconds to wait for goodbyes after the end")
+    args = ap.parse_args(argv)
+    setup_logging(args.log_level)
+    sc = read_scenario_arg(args.scenario)
+    keys = Keys(args.run_id)
+    rec = RunRecorder(sc, Path(args.out), run_id=args.run_id, rrd=not args.no_rrd)
+    inbox: deque[Message] = deque()
+    mb = Mailbox()
+    install_stop_handlers(mb)
+    expected = {("world", "world"), ("channel", "channel")} | {("vehicle", vid) for vid in sc.vehicle_ids}
+    t0 = time.perf_counter()
+    status, reason = "completed", ""
+    with open_session(args) as session:
+        mb.watch_liveliness(session, keys)
+        for key in (keys.truth, keys.telemetry_all, keys.events, keys.control, keys.finished_all):
+            mb.subscribe_stream(session, key, None, inbox.append)
+        token = session.liveliness().declare_token(keys.alive("recorder", "recorder"))
+        end_deadline = None
+        started = False
+        world_lost_at = None
+        while True:
+            with mb.cond:
+                if not inbox and not mb.stopped:
+                    mb.cond.wait(0.2)
+                batch = [inbox.popleft() for _ in range(len(inbox))]
+            for msg in batch:
+                if isinstance(msg, Truth) and msg.k == 0:
+                    started = True
+                rec.handle(msg)
+            if rec.control is not None and end_deadline is None:
+                grace = args.grace if rec.control.kind == "done" else 3.0
+                end_deadline = time.monotonic() + grace
+                if rec.control.kind == "abort":
+                    status, reason = "aborted", rec.control.reason
+            if mb.stopped:
+                status, reason = "interrupted", mb.stop_reason
+                break
+            if end_deadline is not None and (rec.complete(expected) or time.monotonic() > end_deadline):
+                if not rec.complete(expected) and status == "completed":
+                    missing = sorted(f"{r}/{i}" for r, i in expected - set(rec.finished))
+                    reason = f"incomplete goodbyes: {', '.join(missing) or 'telemetry short'}"
+                break
+            if started and ("world", "world") in mb.lost and rec.control is None:
+                if world_lost_at is None:
+                    world_lost_at = time.monotonic()  # its last messages may still be on the way
+                elif time.monotonic() - world_lost_at > 2.0:
+                    status, reason = "failed", "world process lost"
+                    break
+        wall = time.perf_counter() - t0
+        with mb.cond:
+            for msg in [inbox.popleft() for _ in range(len(inbox))]:
+                rec.handle(msg)
+        rec.own_malformed = mb.malformed
+        rec.finalize(status=status, reason=reason, wall_time_s=wall)
+        token.undeclare()
+    return 0 if status == "completed" else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

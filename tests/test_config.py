@@ -1,0 +1,121 @@
+"""Scenario validation: every bad input is rejected with file, key and reason."""
+
+from __future__ import annotations
+
+import pytest
+
+from fleet.config import Controller, apply_override, bundled_names, dump_scenario, load_scenario, parse_value
+from fleet.schema import ScenarioError
+
+GOOD = """
+[scenario]
+name = "t"
+duration_s = 10.0
+
+[[vehicles]]
+id = "asc1"
+model = "medusa"
+start = [0.0, 0.0, 0.0]
+[vehicles.path]
+type = "circle"
+center = [0.0, 0.0]
+radius = 30.0
+[vehicles.speed]
+mps = 1.0
+"""
+
+
+def write(tmp_path, text: str):
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    return str(p)
+
+
+def test_bundled_scenarios_load():
+    names = bundled_names()
+    assert {"1a", "1b"} <= set(names)
+    for name in names:
+        sc = load_scenario(name)
+        assert sc.scenario.name == name
+
+
+def test_good_file_and_defaults(tmp_path):
+    sc = load_scenario(write(tmp_path, GOOD))
+    assert sc.vehicle("asc1").controller is Controller.FLC
+    assert sc.time.ticks_per_control == 4 and sc.time.substeps == 5
+    assert sc.ticks == 200
+
+
+@pytest.mark.parametrize(
+    ("patch", "match"),
+    [
+        (("duration_s = 10.0", "duration_s = 10.0\ncolour = 3"), r"s\.toml: scenario\.colour: unknown key"),
+        (("duration_s = 10.0", 'duration_s = "long"'), r"scenario\.duration_s: expected a number"),
+        (("duration_s = 10.0", "duration_s = -1.0"), r"scenario\.duration_s: must be positive"),
+        (('model = "medusa"', 'model = "nautilus"'), r"vehicles\[0\]\.model: expected one of 'medusa', 'mares'"),
+        (("start = [0.0, 0.0, 0.0]", "start = [0.0, 0.0]"), r"vehicles\[0\]\.start: expected an array of 3 values"),
+        (("radius = 30.0", "radius = -3.0"), r"vehicles\[0\]\.path\.radius: must be positive"),
+        (("radius = 30.0", "radius = 30.0\norigin = [1.0, 2.0]"), r"path\.origin: not a key of a circle path"),
+        (("mps = 1.0", "mps = 1.0\ngamma_rate = [0.1]"), r"vehicles\[0\]\.speed\.mps: give exactly one"),
+        (('id = "asc1"', 'id = "a/b"'), r"vehicles\[0\]\.id: must be a non-empty name"),
+        (("[scenario]", "[scenario]\n[time]\ntick_s = 0.03\n[scenario2]"), r"unknown key"),
+    ],
+)
+def test_bad_values_are_rejected_with_file_key_reason(tmp_path, patch, match):
+    old, new = patch
+    with pytest.raises(ScenarioError, match=match):
+        load_scenario(write(tmp_path, GOOD.replace(old, new, 1)))
+
+
+def test_tick_multiples(tmp_path):
+    text = GOOD + "\n[time]\ntick_s = 0.05\ncontrol_step_s = 0.12\n"
+    with pytest.raises(ScenarioError, match=r"time\.control_step_s: must be an integer multiple of tick_s"):
+        load_scenario(write(tmp_path, text))
+
+
+def test_missing_required_key(tmp_path):
+    with pytest.raises(ScenarioError, match=r"vehicles\[0\]\.speed: missing required key"):
+        load_scenario(write(tmp_path, GOOD.replace("[vehicles.speed]\nmps = 1.0\n", "")))
+
+
+def test_invalid_toml_and_missing_file(tmp_path):
+    with pytest.raises(ScenarioError, match=r"invalid TOML"):
+        load_scenario(write(tmp_path, "[scenario\n"))
+    with pytest.raises(ScenarioError, match=r"no such scenario file"):
+        load_scenario(str(tmp_path / "nope.toml"))
+    with pytest.raises(ScenarioError, match=r"not a bundled scenario"):
+        load_scenario("9z")
+
+
+def test_overrides(tmp_path):
+    path = write(tmp_path, GOOD)
+    sc = load_scenario(path, overrides=(("channel.loss_probability", 0.3), ("vehicles.asc1.flc.delta_m", -0.2)))
+    assert sc.channel.loss_probability == 0.3
+    assert sc.vehicle("asc1").flc.delta_m == -0.2
+    with pytest.raises(ScenarioError, match=r"channel\.loss_probability: must be within \[0, 1\]"):
+        load_scenario(path, overrides=(("channel.loss_probability", 1.5),))
+    with pytest.raises(ScenarioError, match=r"no vehicle 'auv9'"):
+        load_scenario(path, overrides=(("vehicles.auv9.flc.delta_m", -0.2),))
+    with pytest.raises(ScenarioError, match=r"channel\.los_probability: unknown key"):
+        load_scenario(path, overrides=(("channel.los_probability", 0.1),))
+    with pytest.raises(ScenarioError, match=r"--controller: unknown controller 'pid'"):
+        load_scenario(path, controller="pid")
+    assert load_scenario(path, controller="lmpc").vehicle("asc1").controller is Controller.LMPC
+
+
+def test_parse_value():
+    assert parse_value("0.3") == 0.3
+    assert parse_value("[1, 2]") == [1, 2]
+    assert parse_value("true") is True
+    assert parse_value("fatrop") == "fatrop"
+    raw = {"vehicles": [{"id": "a"}, {"id": "b"}]}
+    apply_override(raw, "vehicles.*.controller", "mpc", "x")
+    assert [v["controller"] for v in raw["vehicles"]] == ["mpc", "mpc"]
+
+
+def test_resolved_scenario_round_trips(tmp_path):
+    for name in bundled_names():
+        sc = load_scenario(name)
+        p = tmp_path / f"{name}.toml"
+        p.write_text(dump_scenario(sc))
+        assert load_scenario(str(p)) == sc

@@ -1,0 +1,204 @@
+"""Integration: the real fleet — world, channel, vehicle(s), recorder — as OS processes over Zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from fleet.bus import zenoh_config
+
+pytestmark = pytest.mark.timeout(180)
+
+NEAR_CIRCLE = """
+[scenario]
+name = "near-circle"
+description = "test: a Medusa starting close to a circle"
+duration_s = {duration}
+seed = {seed}
+
+[[vehicles]]
+id = "asc1"
+model = "medusa"
+start = [33.0, -2.0, 1.4]
+start_speed_mps = 0.5
+[vehicles.path]
+type = "circle"
+center = [0.0, 0.0]
+radius = 30.0
+[vehicles.speed]
+mps = 1.0
+[vehicles.flc]
+delta_m = -0.2
+[vehicles.sensors]
+sigma2_x_m2 = {noise}
+sigma2_y_m2 = {noise}
+"""
+
+
+def fleet(*args: str, timeout: float = 150.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def scenario(tmp_path: Path, *, duration: float = 20.0, seed: int = 1, noise: float = 0.0) -> str:
+    p = tmp_path / f"near-{duration}-{seed}-{noise}.toml"
+    p.write_text(NEAR_CIRCLE.format(duration=duration, seed=seed, noise=noise))
+    return str(p)
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """PIDs whose command line mentions ``text`` (the run folder is in every child's arguments)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmd and int(d.name) != os.getpid():
+                out.append(int(d.name))
+    return out
+
+
+def wait_for(cond, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_short_run_converges_and_writes_every_file(tmp_path):
+    out = tmp_path / "run"
+    res = fleet("run", scenario(tmp_path), "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    for name in ("scenario.toml", "trace.csv", "events.csv", "metrics.json", "run.rrd", "timing.csv"):
+        assert (out / name).is_file(), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed"
+    assert m["ticks"] == 400 and m["sim_time_s"] == pytest.approx(20.0)
+    v = m["vehicles"]["asc1"]
+    assert v["samples"] == 100  # one row per outer-loop step (20 s / 0.2 s)
+    assert v["cross_track_error_final_m"] < 0.2
+    assert v["converge_time_s"] < 15.0
+    rows = (out / "trace.csv").read_text().splitlines()
+    assert len(rows) == 101 and rows[0].startswith("t,k,vehicle,x,y,psi,u,v,r,gamma,x_ref,y_ref,u_d,r_d,tau_u,tau_r")
+    assert m["malformed_messages"] == 0
+    assert not processes_mentioning(str(out))
+
+
+def test_determinism_same_seed_same_bytes(tmp_path):
+    """Two runs with the same scenario and seed: byte-identical trace; another seed differs."""
+    sc = scenario(tmp_path, duration=8.0, noise=0.1)
+    traces = []
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
+        res = fleet("run", sc, "--seed", seed, "--out", str(tmp_path / name), "--no-rrd")
+        assert res.returncode == 0, res.stderr
+        traces.append((tmp_path / name / "trace.csv").read_bytes())
+    assert traces[0] == traces[1]
+    assert traces[0] != traces[2]
+
+
+def test_bad_input_exits_2_with_one_line_and_starts_nothing(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(NEAR_CIRCLE.format(duration=10.0, seed=1, noise=0.0).replace('model = "medusa"', 'model = "x"'))
+    out = tmp_path / "never"
+    res = fleet("run", str(bad), "--out", str(out))
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "bad.toml: vehicles[0].model: expected one of" in lines[0]
+    assert "Traceback" not in res.stderr and not out.exists()
+    res = fleet("run", scenario(tmp_path), "--set", "channel.loss_probability=2", "--out", str(out))
+    assert res.returncode == 2 and "channel.loss_probability: must be within [0, 1]" in res.stderr
+    res = fleet("run", "no-such-scenario")
+    assert res.returncode == 2 and "not a bundled scenario" in res.stderr
+
+
+def test_killed_vehicle_ends_run_with_reason_and_no_orphans(tmp_path):
+    out = tmp_path / "crash"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", scenario(tmp_path, duration=600.0),
+                             "--out", str(out), "--realtime", "5"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 5,
+                 60, "the run to start")
+        marker = b"\0-m\0vehicle\0"
+        vehicle = wait_for(lambda: [p for p in processes_mentioning(str(out))
+                                    if marker in Path(f"/proc/{p}/cmdline").read_bytes()], 10, "the vehicle")
+        t_kill = time.monotonic()
+        os.kill(vehicle[0], signal.SIGKILL)
+        _, err = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t_kill
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1
+    assert elapsed < 10.0
+    assert "vehicle" in err and "asc1" in err
+    assert len([ln for ln in err.splitlines() if ln.startswith("fleet: run failed")]) == 1
+    assert wait_for(lambda: not processes_mentioning(str(out)), 5, "no orphans") is True
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] in ("aborted", "failed") and m["launcher"]["exit_code"] == 1
+    assert len((out / "trace.csv").read_text().splitlines()) > 5  # what was recorded is kept
+
+
+def test_sigint_stops_the_fleet_cleanly(tmp_path):
+    out = tmp_path / "int"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", scenario(tmp_path, duration=600.0),
+                             "--out", str(out), "--realtime", "5"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 5,
+                 60, "the run to start")
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1 and "interrupted" in err
+    assert elapsed < 10.0
+    assert wait_for(lambda: not processes_mentioning(str(out)), 5, "no orphans") is True
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] in ("aborted", "interrupted")
+    rows = (out / "trace.csv").read_text().splitlines()
+    assert len(rows) > 5 and all(r.count(",") == rows[0].count(",") for r in rows)  # complete lines only
+
+
+def test_malformed_messages_are_counted_and_dropped(tmp_path):
+    out = tmp_path / "garbage"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", scenario(tmp_path, duration=10.0),
+                             "--out", str(out), "--realtime", "2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        bus = wait_for(lambda: (out / "bus.json").is_file() and json.loads((out / "bus.json").read_text()),
+                       30, "bus.json")
+        wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 2,
+                 60, "the run to start")
+        base = f"cpf/{bus['run_id']}"
+        with zenoh.open(zenoh_config(listen=[], connect=[bus["endpoint"]])) as s:
+            # wait until this session knows every process of the run (world, channel, vehicle, recorder)
+            wait_for(lambda: len(list(s.info.peers_zid())) >= 4, 20, "peers")
+            for key in (f"{base}/vehicle/asc1/cmd", f"{base}/world/meas/asc1", f"{base}/world/truth"):
+                for payload in (b"\x00garbage", b"\x93\x01\x02\x03"):
+                    s.put(key, payload)
+            time.sleep(0.5)  # let the puts leave this short-lived session
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed"
+    assert m["malformed_messages"] == 8  # world (cmd), vehicle (meas), channel and recorder (truth): 2 each

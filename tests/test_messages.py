@@ -1,0 +1,78 @@
+"""Messages round-trip through msgpack; bad payloads are rejected, never crash the decoder."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import pytest
+
+from fleet.keys import Keys
+from fleet.messages import (
+    Cmd,
+    Control,
+    Delivered,
+    Meas,
+    MessageError,
+    Packet,
+    RxBatch,
+    Telemetry,
+    Truth,
+    TxBatch,
+    VehicleTruth,
+    decode,
+)  # fmt: skip
+
+SAMPLES = [
+    Meas(k=3, vid="asc1", x_m=1.0, y_m=-2.5, psi_rad=0.1, u_mps=1.2, r_radps=-0.01),
+    Cmd(k=3, vid="asc1", tau_u_n=10.0, tau_r_nm=-1.5),
+    Truth(k=4, vehicles=(VehicleTruth(vid="a", x_m=1.0, y_m=2.0, psi_rad=3.0, u_mps=0.5, v_mps=0.0, r_radps=0.1,
+                                      tau_u_n=1.0, tau_r_nm=0.0, clearance_m=math.inf),)),
+    TxBatch(k=5, vid="auv1", packets=(Packet(src="auv1", seq=7, t_s=0.25, gamma=1.5, u_c=-0.01, dsts=("auv2",)),)),
+    TxBatch(k=5, vid="auv1"),
+    RxBatch(k=6, vid="auv2", packets=(Delivered(packet=Packet(src="auv1", seq=7, t_s=0.25, gamma=1.5, u_c=0.0),
+                                                t_arrival_s=0.27),)),
+    Telemetry(k=8, vid="asc1", values={"gamma": 0.5, "vdot": -0.1}, plan_xy=((1.0, 2.0), (3.0, 4.0))),
+    Control(kind="done", k=100, stats={"ticks": 100.0}),
+]
+
+
+@pytest.mark.parametrize("msg", SAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    back = decode(msg.encode())
+    assert back == msg
+    assert decode(msg.encode(), type(msg)) == msg
+
+
+def test_garbage_is_rejected():
+    for payload in (b"", b"\xc1", b"hello", msgpack.packb([1, 2, 3]), msgpack.packb({"_t": "meas"})):
+        with pytest.raises(MessageError):
+            decode(payload)
+
+
+def test_wrong_version_type_or_field():
+    good = msgpack.unpackb(SAMPLES[0].encode())
+    with pytest.raises(MessageError, match="schema version"):
+        decode(msgpack.packb({**good, "_v": 99}))
+    with pytest.raises(MessageError, match="unknown message type"):
+        decode(msgpack.packb({**good, "_t": "teleport"}))
+    with pytest.raises(MessageError, match=r"Meas\.x_m: expected a number"):
+        decode(msgpack.packb({**good, "x_m": "far"}))
+    with pytest.raises(MessageError, match=r"missing field 'k'"):
+        decode(msgpack.packb({key: v for key, v in good.items() if key != "k"}))
+    with pytest.raises(MessageError, match="expected cmd, got meas"):
+        decode(SAMPLES[0].encode(), Cmd)
+    with pytest.raises(MessageError, match="expected an integer"):
+        decode(msgpack.packb({**good, "k": True}))
+
+
+def test_keys_are_scoped_by_run():
+    a, b = Keys("run1"), Keys("run2")
+    assert a.meas("asc1") == "cpf/run1/world/meas/asc1"
+    assert a.meas("asc1") != b.meas("asc1")
+    assert a.parse_alive(a.alive("vehicle", "asc1")) == ("vehicle", "asc1")
+    assert a.parse_alive(b.alive("vehicle", "asc1")) is None
+    with pytest.raises(ValueError, match="invalid vehicle id"):
+        a.meas("a/b")
+    with pytest.raises(ValueError, match="unknown role"):
+        a.alive("submarine", "x")
