@@ -3,6 +3,8 @@
     fleet list                                  bundled scenarios, one line each
     fleet run SCENARIO [--out DIR] [--seed N] [--controller NAME] [--duration S]
                        [--set KEY=VALUE]… [--realtime F] [--no-rrd]
+    fleet compare SCENARIO [--controllers flc,mpc,lmpc] [--out DIR] [--set …]
+                                                the same case with each outer loop, as a table
     fleet show SCENARIO [--set …]               print the resolved scenario
 
 Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started).
@@ -40,7 +42,10 @@ def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
 def _load(args: argparse.Namespace):
     from fleet.config import load_scenario
 
-    return load_scenario(args.scenario, overrides=_overrides(args.set), seed=getattr(args, "seed", None),
+    overrides = _overrides(args.set)
+    if getattr(args, "solver", None):
+        overrides += (("vehicles.*.mpc.solver", args.solver),)
+    return load_scenario(args.scenario, overrides=overrides, seed=getattr(args, "seed", None),
                          duration_s=getattr(args, "duration", None), controller=getattr(args, "controller", None))
 
 
@@ -92,6 +97,25 @@ def cmd_run(args: argparse.Namespace) -> int:
     return res.exit_code
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from fleet.compare import compare
+    from fleet.config import Controller
+
+    sc = _load(args)
+    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    valid = {c.value: c for c in Controller}
+    for n in names:
+        if n not in valid:
+            raise ScenarioError("--controllers", n, f"unknown controller (choose from {', '.join(valid)})")
+    out = Path(args.out) if args.out else Path("runs") / (
+        f"compare-{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and any(out.iterdir()):
+        raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    rows = compare(sc, [valid[n] for n in names], out, log_level=args.log_level)
+    return 0 if all(r.get("status") == "completed" for r in rows) and rows else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -105,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=None, help="random seed (sensors, channel)")
         p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
         p.add_argument("--controller", default=None, help="outer loop for every vehicle: flc, mpc, lmpc, lmpc-vt")
+        p.add_argument("--solver", default=None, help="NLP solver of the receding-horizon loops: fatrop, ipopt, "
+                       "sqpmethod")
 
     p_run = sub.add_parser("run", help="run a scenario as a fleet of processes")
     scenario_args(p_run)
@@ -113,6 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
     p_run.add_argument("--log-level", default="WARNING")
     p_run.set_defaults(func=cmd_run)
+
+    p_cmp = sub.add_parser("compare", help="run a scenario with each outer loop and tabulate the metrics")
+    scenario_args(p_cmp)
+    p_cmp.add_argument("--controllers", default="flc,mpc,lmpc", help="comma-separated (default flc,mpc,lmpc)")
+    p_cmp.add_argument("--out", default=None, metavar="DIR")
+    p_cmp.add_argument("--log-level", default="WARNING")
+    p_cmp.set_defaults(func=cmd_compare)
 
     p_show = sub.add_parser("show", help="print the resolved scenario")
     scenario_args(p_show)

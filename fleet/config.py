@@ -257,7 +257,7 @@ class VehicleConfig:
     speed: SpeedConfig
     gamma0: float = 0.0
     start_speed_mps: float = 0.0  # initial surge speed relative to water
-    controller: Controller = Controller.FLC
+    controller: Controller = Controller.LMPC
     inputs: InputSetConfig = field(default_factory=InputSetConfig)
     flc: FLCConfig = field(default_factory=FLCConfig)
     mpc: MPCConfig = field(default_factory=MPCConfig)

@@ -41,6 +41,7 @@ class MPCConfig:
     vt_max_mps: float = 1.0  # L-MPC-VT: |v_γ|·|∂p/∂γ| ≤ this: the target's speed may change by ±1 m/s
     vt_weight: float = 1.0  # L-MPC-VT: penalty on (|∂p/∂γ| v_γ)² [s²/m²]
     detour: bool = True  # push the reference path around obstacles (see vehicle.mpc.detour_reference)
+    shadow_solver: str | None = None  # benchmarking: also solve every step with this solver (not applied)
     detour_clearance_m: float = 0.5  # the detour keeps this much beyond the inflated obstacle [m]
 
     def validate(self) -> None:
@@ -67,5 +68,8 @@ class MPCConfig:
             raise FieldError("vt_max_mps", "cannot be negative")
         if self.vt_weight < 0:
             raise FieldError("vt_weight", "cannot be negative")
+        if self.shadow_solver is not None and self.shadow_solver not in SOLVER_NAMES:
+            raise FieldError("shadow_solver", f"unknown solver {self.shadow_solver!r} (choose from "
+                             f"{', '.join(SOLVER_NAMES)})")
         if self.detour_clearance_m < 0:
             raise FieldError("detour_clearance_m", "cannot be negative")

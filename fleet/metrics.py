@@ -12,6 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 
 CONVERGE_THRESHOLD_M = 0.5  # cross-track distance below which a vehicle counts as on the path
+VDOT_TOL = 1e-4  # relative tolerance on V̇ ≤ bound (the NLP solves to 1e-6)
 
 
 def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
@@ -20,6 +21,11 @@ def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
         return math.nan
     n = max(1, math.ceil(len(values) * fraction))
     return float(np.mean(values[-n:]))
+
+
+def reach_time(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> float:
+    """First time ``err`` is below ``threshold`` (NaN if never)."""
+    return next((float(ti) for ti, e in zip(t, err, strict=True) if e < threshold), math.nan)
 
 
 def converge_time(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> float:
@@ -48,11 +54,20 @@ def vehicle_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
         "cross_track_error_final_m": tail_mean(xt),
         "cross_track_error_rms_m": float(np.sqrt(np.mean(np.square(xt)))) if xt else math.nan,
         "converge_time_s": converge_time(t, xt),
+        "reach_time_s": reach_time(t, xt),
         "samples": float(len(rows)),
     }
     sat = [r.get("saturated") for r in rows if r.get("saturated") is not None]
     if sat:
         out["saturated_steps"] = float(sum(1 for s in sat if s > 0.5))
+    # along the contractive constraint: steps where V̇ exceeded the enforced bound with no slack used
+    def exceeds(r: dict[str, float], bound: str) -> bool:
+        return "vdot" in r and bound in r and r["vdot"] > r[bound] + VDOT_TOL * max(1.0, abs(r[bound]))
+
+    if any("vdot_bound" in r for r in rows):
+        no_slack = [r for r in rows if not r.get("slack", 0.0) > 0.0]
+        out["vdot_above_bound_steps"] = float(sum(1 for r in no_slack if exceeds(r, "vdot_bound")))
+        out["vdot_above_ref_steps"] = float(sum(1 for r in rows if exceeds(r, "vdot_ref")))
     u_d = [r.get("u_d") for r in rows if r.get("u_d") is not None]
     if u_d:
         out["u_d_max_mps"] = float(max(u_d))

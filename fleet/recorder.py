@@ -33,6 +33,11 @@ from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, TRACE_NAMES, fmt
 log = logging.getLogger("recorder")
 
 
+def _is_timing(key: str) -> bool:
+    """Wall-clock measurements and the shadow solver's results: timing.csv, not trace.csv."""
+    return key.endswith("_ms") or key.startswith("shadow_")
+
+
 class RunRecorder:
     """The recorder's pure part: messages in, files out (no Zenoh; tests drive it directly)."""
 
@@ -128,7 +133,7 @@ class RunRecorder:
                            clearance=vt.clearance_m if math.isfinite(vt.clearance_m) else None)
             if tel is not None:
                 for key, val in tel.values.items():
-                    if key.endswith("_ms"):
+                    if _is_timing(key):
                         self.timings[vid].setdefault(key, []).append(val)
                     elif key in TRACE_NAMES:
                         row[key] = val
@@ -150,7 +155,7 @@ class RunRecorder:
         self.truth.pop(k, None)
 
     def _write_timing(self, k: int, vid: str, tel: Telemetry) -> None:
-        keys = sorted(key for key in tel.values if key.endswith("_ms"))
+        keys = sorted(key for key in tel.values if _is_timing(key))
         if not keys:
             return
         if self.timing_cols is None:
@@ -213,10 +218,14 @@ class RunRecorder:
                 if val is not None and (key != "min_clearance_m" or self.sc.obstacles):
                     vm["min_obstacle_clearance_m" if key == "min_clearance_m" else key] = val
             for key, vals in sorted(self.timings[v.id].items()):
-                stem = key[: -len("_ms")]
-                vm[f"{stem}_ms_p50"] = percentile(vals, 50)
-                vm[f"{stem}_ms_p95"] = percentile(vals, 95)
-                vm[f"{stem}_ms_max"] = max(vals)
+                if key.endswith("_ms"):
+                    vm[f"{key}_p50"] = percentile(vals, 50)
+                    vm[f"{key}_p95"] = percentile(vals, 95)
+                    vm[f"{key}_max"] = max(vals)
+                elif key == "shadow_du":
+                    vm["shadow_du_max"] = max(vals)
+                elif key == "shadow_status":
+                    vm["shadow_failures"] = float(sum(1 for s in vals if s != 0))
             metrics["vehicles"][v.id] = vm
         if self.fates:
             metrics["messages_sent_to_receivers"] = len(self.fates)

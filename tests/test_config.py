@@ -41,7 +41,7 @@ def test_bundled_scenarios_load():
 
 def test_good_file_and_defaults(tmp_path):
     sc = load_scenario(write(tmp_path, GOOD))
-    assert sc.vehicle("asc1").controller is Controller.FLC
+    assert sc.vehicle("asc1").controller is Controller.LMPC  # the thesis's controller is the default
     assert sc.time.ticks_per_control == 4 and sc.time.substeps == 5
     assert sc.ticks == 200
 

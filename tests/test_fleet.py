@@ -78,9 +78,10 @@ def wait_for(cond, timeout: float, what: str):
     raise AssertionError(f"timed out waiting for {what}")
 
 
-def test_short_run_converges_and_writes_every_file(tmp_path):
+@pytest.mark.parametrize("controller", ["flc", "lmpc"])
+def test_short_run_converges_and_writes_every_file(tmp_path, controller):
     out = tmp_path / "run"
-    res = fleet("run", scenario(tmp_path), "--out", str(out))
+    res = fleet("run", scenario(tmp_path), "--out", str(out), "--controller", controller)
     assert res.returncode == 0, res.stderr
     for name in ("scenario.toml", "trace.csv", "events.csv", "metrics.json", "run.rrd", "timing.csv"):
         assert (out / name).is_file(), name
@@ -88,6 +89,7 @@ def test_short_run_converges_and_writes_every_file(tmp_path):
     assert m["status"] == "completed"
     assert m["ticks"] == 400 and m["sim_time_s"] == pytest.approx(20.0)
     v = m["vehicles"]["asc1"]
+    assert v["controller"] == controller
     assert v["samples"] == 100  # one row per outer-loop step (20 s / 0.2 s)
     assert v["cross_track_error_final_m"] < 0.2
     assert v["converge_time_s"] < 15.0

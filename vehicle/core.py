@@ -40,7 +40,8 @@ def build_outer_loop(sc: Scenario, vid: str):
 
     obstacles = [(o.center[0], o.center[1], o.radius) for o in sc.obstacles]
     return build_mpc(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
-                     control_step_s=sc.time.control_step_s, variant=v.controller)
+                     control_step_s=sc.time.control_step_s, variant=v.controller,
+                     shadow_solver=v.mpc.shadow_solver)
 
 
 @dataclass
@@ -63,12 +64,14 @@ class VehicleCore:
         self.inner = InnerLoop(params=v.model.params, kd=v.inner.kd)  # nominal model, never the plant's
         self.gamma = v.gamma0
         self.u_c = 0.0  # cooperative correction ũ_c (0 for a vehicle alone)
+        self.v_gamma = 0.0  # L-MPC-VT: the optimised change of the target's speed, held over t_s
         self.u_d, self.r_d = 0.0, 0.0
         self.current_hat = (0.0, 0.0)
         self.last_out: OuterOutput | None = None
 
     def gamma_dot(self, gamma: float) -> float:
-        return float(self.speed.gamma_dot(self.path, gamma)) + self.u_c
+        """γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6) (+ v_γ for lmpc-vt, SPEC §2.2 decision (3))."""
+        return float(self.speed.gamma_dot(self.path, gamma)) + self.u_c + self.v_gamma
 
     def _advance_gamma(self) -> None:
         """γ over one tick by RK4 on γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6), ũ_c held."""
@@ -88,12 +91,12 @@ class VehicleCore:
             x = OuterInput(eta=eta_hat, v_r=0.0, current=self.current_hat, gamma=self.gamma, u_c=self.u_c)
             out = self.outer.step(x)
             self.u_d, self.r_d = out.u_d, out.r_d
+            self.v_gamma = float(out.telemetry.get("v_gamma", 0.0))
             self.last_out = out
             plan = out.plan
             px, py = self.path.p(self.gamma)
             telemetry = {
                 "gamma": self.gamma,
-                "gamma_dot": self.gamma_dot(self.gamma),
                 "x_ref": float(px),
                 "y_ref": float(py),
                 "u_d": self.u_d,
@@ -109,6 +112,7 @@ class VehicleCore:
                 "u_c": self.u_c,
             }
             telemetry.update(out.telemetry)
+            telemetry["gamma_dot"] = self.gamma_dot(self.gamma)
         tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas)
         if telemetry is not None:
             telemetry["tau_u"], telemetry["tau_r"] = tau

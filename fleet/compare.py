@@ -1,0 +1,81 @@
+"""``fleet compare``: the same case with each outer loop, as the thesis's comparison (§6.2.1, 6.2.2).
+
+Runs the scenario once per controller (each a full fleet of processes, one after the other so they
+do not compete for the two cores), then prints and writes a table of the metrics that carry the
+thesis's claims: time to reach and to stay on the path, final errors, the speed command, V̇ against
+its bound, the obstacle clearance and the solver's cost.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import replace
+from pathlib import Path
+
+from fleet.config import Controller, Scenario
+from fleet.launcher import Fleet
+
+COLUMNS = (
+    ("controller", "controller"),
+    ("reach_time_s", "reach [s]"),
+    ("converge_time_s", "converge [s]"),
+    ("cross_track_error_final_m", "cross-track final [m]"),
+    ("position_error_final_m", "|p − p_ref| final [m]"),
+    ("cross_track_error_rms_m", "cross-track RMS [m]"),
+    ("u_d_max_mps", "u_d max [m/s]"),
+    ("u_d_final_mps", "u_d final [m/s]"),
+    ("vdot_above_bound_steps", "V̇ > bound, slack 0 [steps]"),
+    ("vdot_above_ref_steps", "V̇ > (4.21) [steps]"),
+    ("slack_steps", "slack > 0 [steps]"),
+    ("fallbacks", "fallbacks"),
+    ("min_obstacle_clearance_m", "min clearance [m]"),
+    ("solve_ms_p50", "solve p50 [ms]"),
+    ("solve_ms_p95", "solve p95 [ms]"),
+)
+
+
+def with_controller(sc: Scenario, controller: Controller) -> Scenario:
+    return replace(sc, vehicles=tuple(replace(v, controller=controller) for v in sc.vehicles))
+
+
+def _cell(v: object) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "–"
+        return f"{v:.0f}" if v == int(v) and abs(v) >= 1 else f"{v:.3g}"
+    return str(v)
+
+
+def compare(sc: Scenario, controllers: list[Controller], out: Path, *, log_level: str = "WARNING",
+            echo=print) -> list[dict]:
+    rows = []
+    for c in controllers:
+        run_dir = out / c.value
+        echo(f"fleet compare: {sc.scenario.name} with {c.value} → {run_dir}")
+        res = Fleet(with_controller(sc, c), run_dir, log_level=log_level).run()
+        if res.exit_code != 0:
+            echo(f"fleet compare: the {c.value} run failed: {res.reason}")
+        for vid, vm in (res.metrics.get("vehicles") or {}).items():
+            rows.append({"vehicle": vid, "status": res.metrics.get("status"), **vm, "controller": c.value})
+    with open(out / "compare.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["vehicle", "status", *(k for k, _ in COLUMNS)])
+        for r in rows:
+            w.writerow([r["vehicle"], r["status"], *(r.get(k) for k, _ in COLUMNS)])
+    table = markdown(rows)
+    (out / "compare.md").write_text(f"# {sc.scenario.name}: {sc.scenario.description}\n\n{table}\n")
+    echo(table)
+    return rows
+
+
+def markdown(rows: list[dict]) -> str:
+    multi = len({r["vehicle"] for r in rows}) > 1
+    head = (["vehicle"] if multi else []) + [title for _, title in COLUMNS]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = ([r["vehicle"]] if multi else []) + [_cell(r.get(k)) for k, _ in COLUMNS]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
