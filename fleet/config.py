@@ -213,11 +213,15 @@ class InnerLoopConfig:
 
 @dataclass(frozen=True)
 class ActuatorConfig:
-    """Thrust saturation and optional slew limits of the world's actuators (SPEC §1)."""
+    """Thrust saturation and optional slew limits of the world's actuators (SPEC §1).
 
-    tau_u_min_n: float = -20.0
+    The thesis gives no thrust limits. The defaults are wide enough that neither vehicle saturates in
+    steady motion (Mares' Munk moment (m − Y_v̇ − m + X_u̇)·u·v reaches ~20 N m in a tight turn, so a
+    20 N m limit lets its yaw run away) and bind only in hard transients; docs/decisions.md."""
+
+    tau_u_min_n: float = -100.0
     tau_u_max_n: float = 100.0
-    tau_r_max_nm: float = 20.0
+    tau_r_max_nm: float = 100.0
     tau_u_rate_n_per_s: float | None = None
     tau_r_rate_nm_per_s: float | None = None
 

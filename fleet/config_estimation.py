@@ -29,6 +29,11 @@ class PositionInput(enum.Enum):
     MHE = "mhe"  # the MHE's estimate, as in the thesis (the measurement where the MHE is off)
 
 
+class SwayEstimate(enum.Enum):
+    NONE = "none"  # v_r = (u_r, 0), as in the thesis
+    MODEL = "model"  # v̂ from the nominal model's sway equation driven by the measured (u, r)
+
+
 class MHESolver(enum.Enum):
     """NLP solver of the MHE. All are CasADi plugins built once at construction."""
 
@@ -101,6 +106,10 @@ class ObserverConfig:
     loop MHE → observer → MHE that hides the current from the observer's innovation and, with a
     long effective window (e.g. the arrival cost), is unstable (``vehicle/observer.py``).
     ``velocity_input`` chooses u_r as for the MHE.
+    ``sway``: the thesis's observer uses v_r = (u_r, 0); the unmeasured sway then shows up as a
+    current (for Mares on R = 30 m at 1 m/s, |v| ≈ 0.1 m/s: half of a 0.2 m/s current). ``"model"``
+    adds a sway estimate v̂ integrated from the sway row of the nominal model with the measured
+    (u, r) (``vehicle/sway.py``), used by the observer and as (0, v_r) in the outer loop.
     """
 
     enabled: bool = False
@@ -109,6 +118,7 @@ class ObserverConfig:
     velocity_input: VelocityInput = VelocityInput.MEASUREMENT
     position_input: PositionInput = PositionInput.MEASUREMENT
     c0_mps: tuple[float, float] = (0.0, 0.0)  # initial current estimate v̂_c(0) in {I}
+    sway: SwayEstimate = SwayEstimate.NONE
 
     def validate(self) -> None:
         for name in ("kp", "kc"):

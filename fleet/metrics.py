@@ -69,9 +69,48 @@ def vehicle_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
         out["vdot_above_bound_steps"] = float(sum(1 for r in no_slack if exceeds(r, "vdot_bound")))
         out["vdot_above_ref_steps"] = float(sum(1 for r in rows if exceeds(r, "vdot_ref")))
     u_d = [r.get("u_d") for r in rows if r.get("u_d") is not None]
+    r_d = [r.get("r_d") for r in rows if r.get("r_d") is not None]
+    if len(r_d) > 2 and len(t) == len(r_d):
+        dt = float(t[1] - t[0])
+        # smoothness of the outer loop's commands: RMS of their step-to-step rate of change
+        out["u_d_roughness_mps2"] = float(np.sqrt(np.mean(np.square(np.diff(u_d) / dt))))
+        out["r_d_roughness_radps2"] = float(np.sqrt(np.mean(np.square(np.diff(r_d) / dt))))
     if u_d:
         out["u_d_max_mps"] = float(max(u_d))
         out["u_d_final_mps"] = tail_mean(u_d)
+    return out
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return np.arctan2(np.sin(a), np.cos(a))
+
+
+def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[float]) -> dict[str, float]:
+    """Estimator quality against the truth: position and heading RMSE of the estimate the outer loop
+    used and of the raw measurement, and the current observer's error (SPEC §2.4–2.5)."""
+    out: dict[str, float] = {}
+    est = [r for r in rows if "x_hat" in r and "x" in r]
+    if est:
+        dx = np.array([r["x_hat"] - r["x"] for r in est])
+        dy = np.array([r["y_hat"] - r["y"] for r in est])
+        dpsi = _wrap(np.array([r["psi_hat"] - r["psi"] for r in est]))
+        out["estimate_rmse_xy_m"] = float(np.sqrt(np.mean(dx**2 + dy**2)))
+        out["estimate_rmse_psi_rad"] = float(np.sqrt(np.mean(dpsi**2)))
+    meas = [r for r in rows if "x_meas" in r and "x" in r]
+    if meas:
+        mx = np.array([r["x_meas"] - r["x"] for r in meas])
+        my = np.array([r["y_meas"] - r["y"] for r in meas])
+        mpsi = _wrap(np.array([r["psi_meas"] - r["psi"] for r in meas]))
+        out["measurement_rmse_xy_m"] = float(np.sqrt(np.mean(mx**2 + my**2)))
+        out["measurement_rmse_psi_rad"] = float(np.sqrt(np.mean(mpsi**2)))
+    cur = [r for r in rows if "cx_hat" in r]
+    if cur:
+        err = [math.hypot(r["cx_hat"] - current_mps[0], r["cy_hat"] - current_mps[1]) for r in cur]
+        out["current_error_final_mps"] = tail_mean(err)
+        out["current_error_rms_mps"] = float(np.sqrt(np.mean(np.square(err))))
+        speed = math.hypot(*current_mps)
+        if speed > 0:
+            out["current_converge_time_s"] = converge_time([r["t"] for r in cur], err, 0.1 * speed)
     return out
 
 

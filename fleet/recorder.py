@@ -27,7 +27,7 @@ from fleet.bus import Mailbox, add_bus_arguments, install_stop_handlers, open_se
 from fleet.config import Scenario
 from fleet.keys import Keys
 from fleet.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
-from fleet.metrics import json_safe, percentile, vehicle_metrics
+from fleet.metrics import estimation_metrics, json_safe, percentile, vehicle_metrics
 from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, TRACE_NAMES, fmt
 
 log = logging.getLogger("recorder")
@@ -210,14 +210,18 @@ class RunRecorder:
             vm["controller"] = v.controller.value
             fin = self.finished.get(("vehicle", v.id))
             if fin is not None:
-                for key in ("fallbacks", "slack_steps", "failures", "packets_sent"):
+                for key in ("fallbacks", "slack_steps", "failures", "packets_sent", "mhe_ms_p50", "mhe_ms_p95",
+                            "mhe_ms_max", "mhe_solves", "mhe_failures"):
                     if key in fin.stats:
                         vm[key] = fin.stats[key]
             for key in ("deadline_misses", "min_clearance_m", "penetration_ticks"):
                 val = wstats.get(f"{key}.{v.id}")
                 if val is not None and (key != "min_clearance_m" or self.sc.obstacles):
                     vm["min_obstacle_clearance_m" if key == "min_clearance_m" else key] = val
+            vm.update(estimation_metrics(self.rows[v.id], self.sc.current.velocity_mps))
             for key, vals in sorted(self.timings[v.id].items()):
+                if key == "mhe_ms":
+                    continue  # the vehicle reports every MHE solve in its goodbye (above)
                 if key.endswith("_ms"):
                     vm[f"{key}_p50"] = percentile(vals, 50)
                     vm[f"{key}_p95"] = percentile(vals, 95)

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleet.config import Controller, Scenario
+from fleet.config_estimation import PositionInput, SwayEstimate, VelocityInput
 from fleet.messages import Delivered, Meas, Packet
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput, OuterOutput
 from vehicle.inner import InnerLoop
@@ -68,6 +69,74 @@ class VehicleCore:
         self.u_d, self.r_d = 0.0, 0.0
         self.current_hat = (0.0, 0.0)
         self.last_out: OuterOutput | None = None
+        self._build_estimators(sc, v)
+
+    # -- navigation: MHE (§2.4) and current observer (§2.5) ------------------------------------------
+    def _build_estimators(self, sc: Scenario, v) -> None:
+        self.mhe = None
+        self.mhe_ticks = 0
+        self.mhe_times_ms: list[float] = []
+        self.nu_hat: np.ndarray | None = None
+        self.eta_mhe: np.ndarray | None = None  # the newest MHE estimate and the tick it belongs to
+        self.k_mhe = 0
+        if v.mhe.enabled:
+            from vehicle.mhe import MHE  # CasADi only where it is needed
+
+            s = v.sensors
+            self.mhe = MHE(v.mhe, sigma2_eta=(s.sigma2_x_m2, s.sigma2_y_m2, s.sigma2_psi_rad2),
+                           sigma2_nu=(s.sigma2_u_m2ps2, s.sigma2_r_rad2ps2),
+                           inputs=InputSet(u_min=v.inputs.u_min_mps, u_max=v.inputs.u_max_mps,
+                                           r_max=v.inputs.r_max_radps))
+            self.mhe_ticks = round(v.mhe.step_s / sc.time.tick_s)
+        self.sway = None
+        self.v_hat = 0.0  # sway estimate (0 where none exists, SPEC §2.1)
+        if v.observer.enabled and v.observer.sway is SwayEstimate.MODEL:
+            from vehicle.sway import SwayModel
+
+            self.sway = SwayModel(v.model.params)
+        self.observer = None
+        if v.observer.enabled:
+            from vehicle.observer import CurrentObserver
+
+            self.observer = CurrentObserver(v.observer, p0=v.start[:2], dt_s=sc.time.tick_s)
+            self.current_hat = tuple(float(c) for c in v.observer.c0_mps)
+
+    def _navigate(self, k: int, meas: Meas) -> tuple[np.ndarray, dict[str, float]]:
+        """The pose estimate the outer loop uses, and navigation telemetry."""
+        z_eta = np.array([meas.x_m, meas.y_m, meas.psi_rad])
+        z_nu = np.array([meas.u_mps, meas.r_radps])
+        u_cmd = np.array([self.u_d, self.r_d])  # the command in force over the interval now ending
+        tel: dict[str, float] = {}
+        if self.mhe is not None:
+            if k % self.mhe_ticks == 0:
+                u_m = z_nu if self.cfg.mhe.velocity_input is VelocityInput.MEASUREMENT else u_cmd
+                est = self.mhe.step(z_eta, u_m, self.current_hat)
+                self.eta_mhe, self.nu_hat, self.k_mhe = est[:3].copy(), est[3:].copy(), k
+                self.mhe_times_ms.append(float(self.mhe.last_solve_ms))
+            tel["mhe_ms"] = self.mhe_times_ms[-1]
+            tel["mhe_failed"] = float(not self.mhe.last_ok)
+            eta_hat = self._propagate(self.eta_mhe, self.nu_hat, (k - self.k_mhe) * self.tick_s)
+        else:
+            eta_hat = z_eta
+        if self.observer is not None:
+            oc = self.cfg.observer
+            p = z_eta[:2] if oc.position_input is PositionInput.MEASUREMENT else eta_hat[:2]
+            u_r = z_nu[0] if oc.velocity_input is VelocityInput.MEASUREMENT else self.u_d
+            psi = float(eta_hat[2])
+            if self.sway is not None:
+                # R(ψ)(u_r, v̂) = |(u_r, v̂)| (cos(ψ + β), sin(ψ + β)), β = atan2(v̂, u_r): the observer's
+                # (4.52) with the sway included
+                self.v_hat = self.sway.step(float(z_nu[0]), float(z_nu[1]), self.tick_s)
+                psi, u_r = psi + math.atan2(self.v_hat, u_r), math.hypot(u_r, self.v_hat)
+            self.current_hat = tuple(float(c) for c in self.observer.step(p, psi, float(u_r), self.tick_s))
+        return eta_hat, tel
+
+    def _propagate(self, eta: np.ndarray, nu: np.ndarray, dt: float) -> np.ndarray:
+        """The MHE estimate carried forward by the kinematics between its samples (4.49)."""
+        if dt <= 0:
+            return eta.copy()
+        c, s = math.cos(eta[2]), math.sin(eta[2])
+        return eta + dt * np.array([nu[0] * c + self.current_hat[0], nu[0] * s + self.current_hat[1], nu[1]])
 
     def gamma_dot(self, gamma: float) -> float:
         """γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6) (+ v_γ for lmpc-vt, SPEC §2.2 decision (3))."""
@@ -83,12 +152,12 @@ class VehicleCore:
         self.gamma = g + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
     def step(self, k: int, meas: Meas, rx: tuple[Delivered, ...] = ()) -> StepResult:
-        eta_hat = np.array([meas.x_m, meas.y_m, meas.psi_rad])
+        eta_hat, nav_tel = self._navigate(k, meas)
         u_meas, r_meas = meas.u_mps, meas.r_radps
         telemetry = None
         plan = None
         if k % self.ticks_per_control == 0:
-            x = OuterInput(eta=eta_hat, v_r=0.0, current=self.current_hat, gamma=self.gamma, u_c=self.u_c)
+            x = OuterInput(eta=eta_hat, v_r=self.v_hat, current=self.current_hat, gamma=self.gamma, u_c=self.u_c)
             out = self.outer.step(x)
             self.u_d, self.r_d = out.u_d, out.r_d
             self.v_gamma = float(out.telemetry.get("v_gamma", 0.0))
@@ -112,6 +181,10 @@ class VehicleCore:
                 "u_c": self.u_c,
             }
             telemetry.update(out.telemetry)
+            telemetry.update(nav_tel)
+            telemetry["cx_hat"], telemetry["cy_hat"] = self.current_hat
+            if self.nu_hat is not None:
+                telemetry["u_hat"], telemetry["r_hat"] = float(self.nu_hat[0]), float(self.nu_hat[1])
             telemetry["gamma_dot"] = self.gamma_dot(self.gamma)
         tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas)
         if telemetry is not None:
@@ -125,4 +198,8 @@ class VehicleCore:
         for name in ("fallbacks", "slack_steps", "failures"):
             if hasattr(self.outer, name):
                 out[name] = float(getattr(self.outer, name))
+        if self.mhe is not None and self.mhe_times_ms:
+            t = np.asarray(self.mhe_times_ms)
+            out.update(mhe_ms_p50=float(np.percentile(t, 50)), mhe_ms_p95=float(np.percentile(t, 95)),
+                       mhe_ms_max=float(t.max()), mhe_solves=float(t.size), mhe_failures=float(self.mhe.failures))
         return out
