@@ -1,0 +1,89 @@
+"""Solver benchmark over whole closed-loop runs of the real fleet (processes over Zenoh).
+
+    python bench/bench_solvers.py [--repeats 3] [--scenarios 1b,2a] [--mhe-scenario 4a-ii]
+
+L-MPC: each repeat runs the scenario with the fast solver (the scenario's, fatrop by default)
+applied and warm-started IPOPT solving the same problem at every step as a shadow
+(``mpc.shadow_solver = "ipopt"``), so both are timed on identical inputs in the same run. Per-solve
+CPU times come from timing.csv (``solve_ms``, ``shadow_solve_ms``); agreement is the largest
+difference of the first control (``shadow_du``) over the steps where both succeeded.
+MHE: the estimation scenario run once with each solver per repeat (mhe_ms_* in metrics.json).
+Reports medians over repeats; writes bench/results/solvers.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def run(args: list[str], out: Path) -> Path:
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", *args, "--out", str(out), "--no-rrd"],
+                         capture_output=True, text=True)
+    if res.returncode != 0:
+        raise SystemExit(f"fleet run {' '.join(args)} failed: {res.stderr.strip()}")
+    return out
+
+
+def lmpc_case(scenario: str, out: Path) -> dict:
+    run([scenario, "--controller", "lmpc", "--set", 'vehicles.*.mpc.shadow_solver="ipopt"'], out)
+    with open(out / "timing.csv") as f:
+        rows = list(csv.DictReader(f))
+    fast = np.array([float(r["solve_ms"]) for r in rows])
+    ipopt = np.array([float(r["shadow_solve_ms"]) for r in rows])
+    both = [r for r in rows if float(r["shadow_status"]) == 0.0]
+    du = max((float(r["shadow_du"]) for r in both), default=float("nan"))
+    m = json.loads((out / "metrics.json").read_text())
+    vm = next(iter(m["vehicles"].values()))
+    return {
+        "steps": len(rows),
+        "fast_p50_ms": float(np.median(fast)), "fast_p95_ms": float(np.percentile(fast, 95)),
+        "fast_max_ms": float(fast.max()),
+        "ipopt_p50_ms": float(np.median(ipopt)), "ipopt_p95_ms": float(np.percentile(ipopt, 95)),
+        "ipopt_max_ms": float(ipopt.max()),
+        "speedup_p50": float(np.median(ipopt) / np.median(fast)),
+        "max_first_control_diff": du, "ipopt_failures": len(rows) - len(both),
+        "fallbacks": vm.get("fallbacks", 0.0), "failures": vm.get("failures", 0.0),
+    }  # fmt: skip
+
+
+def mhe_case(scenario: str, solver: str, out: Path) -> dict:
+    run([scenario, "--set", f'vehicles.*.mhe.solver="{solver}"'], out)
+    vm = next(iter(json.loads((out / "metrics.json").read_text())["vehicles"].values()))
+    return {k: vm[k] for k in ("mhe_ms_p50", "mhe_ms_p95", "mhe_ms_max", "mhe_solves", "mhe_failures")}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--scenarios", default="1b,2a")
+    ap.add_argument("--mhe-scenario", default="4a-ii")
+    args = ap.parse_args()
+    med = statistics.median
+    result: dict = {"repeats": args.repeats, "lmpc": {}, "mhe": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for sc in args.scenarios.split(","):
+            runs = [lmpc_case(sc, Path(tmp) / f"{sc}-{i}") for i in range(args.repeats)]
+            result["lmpc"][sc] = {k: (med(r[k] for r in runs) if k != "max_first_control_diff"
+                                      else max(r[k] for r in runs)) for k in runs[0]}
+        for solver in ("fatrop", "ipopt"):
+            runs = [mhe_case(args.mhe_scenario, solver, Path(tmp) / f"mhe-{solver}-{i}") for i in range(args.repeats)]
+            result["mhe"][solver] = {k: med(r[k] for r in runs) for k in runs[0]}
+    result["mhe"]["speedup_p50"] = result["mhe"]["ipopt"]["mhe_ms_p50"] / result["mhe"]["fatrop"]["mhe_ms_p50"]
+    out = Path(__file__).parent / "results"
+    out.mkdir(exist_ok=True)
+    (out / "solvers.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
