@@ -5,6 +5,7 @@
                        [--set KEY=VALUE]… [--realtime F] [--no-rrd]
     fleet compare SCENARIO [--controllers flc,mpc,lmpc] [--out DIR] [--set …]
                                                 the same case with each outer loop, as a table
+    fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run or compare folder
     fleet show SCENARIO [--set …]               print the resolved scenario
 
 Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started).
@@ -116,6 +117,19 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0 if all(r.get("status") == "completed" for r in rows) and rows else 1
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    from fleet.report import make_report
+
+    try:
+        written = make_report(Path(args.dir), Path(args.out) if args.out else None)
+    except RuntimeError as exc:
+        print(f"fleet: error: {exc}", file=sys.stderr)
+        return 2
+    for p in written:
+        print(p)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -146,6 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
     p_cmp.add_argument("--out", default=None, metavar="DIR")
     p_cmp.add_argument("--log-level", default="WARNING")
     p_cmp.set_defaults(func=cmd_compare)
+
+    p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run or compare folder")
+    p_rep.add_argument("dir", help="a run folder (fleet run) or a compare folder (fleet compare)")
+    p_rep.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR/report)")
+    p_rep.set_defaults(func=cmd_report)
 
     p_show = sub.add_parser("show", help="print the resolved scenario")
     scenario_args(p_show)

@@ -56,12 +56,14 @@ def compare(sc: Scenario, controllers: list[Controller], out: Path, *, log_level
         run_dir = out / c.value
         echo(f"fleet compare: {sc.scenario.name} with {c.value} → {run_dir}")
         res = Fleet(with_controller(sc, c), run_dir, log_level=log_level).run()
+        status = res.metrics.get("status") if res.exit_code == 0 else "failed"
         if res.exit_code != 0:
             echo(f"fleet compare: the {c.value} run failed: {res.reason}")
-        for vid, vm in (res.metrics.get("vehicles") or {}).items():
-            rows.append({"vehicle": vid, "status": res.metrics.get("status"), **vm, "controller": c.value})
+        vehicles = res.metrics.get("vehicles") or {v.id: {} for v in sc.vehicles}
+        for vid, vm in vehicles.items():
+            rows.append({"vehicle": vid, **vm, "status": status, "controller": c.value})
     with open(out / "compare.csv", "w", newline="") as f:
-        w = csv.writer(f)
+        w = csv.writer(f, lineterminator="\n")
         w.writerow(["vehicle", "status", *(k for k, _ in COLUMNS)])
         for r in rows:
             w.writerow([r["vehicle"], r["status"], *(r.get(k) for k, _ in COLUMNS)])

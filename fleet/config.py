@@ -18,6 +18,7 @@ from pathlib import Path as FsPath
 from typing import Any, ClassVar
 
 from fleet.config_channel import ChannelConfig
+from fleet.config_coop import CooperationConfig
 from fleet.config_estimation import MHEConfig, ObserverConfig
 from fleet.config_mpc import MPCConfig
 from fleet.paths import Circle, Line, Path, Sinusoid, SpeedProfile
@@ -49,6 +50,8 @@ class ScenarioMeta:
     def validate(self) -> None:
         if self.duration_s <= 0:
             raise FieldError("duration_s", "must be positive")
+        if self.seed < 0:
+            raise FieldError("seed", "must be a non-negative integer")
 
 
 @dataclass(frozen=True)
@@ -288,6 +291,7 @@ class Scenario:
     time: TimeConfig = field(default_factory=TimeConfig)
     current: CurrentConfig = field(default_factory=CurrentConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
+    cooperation: CooperationConfig = field(default_factory=CooperationConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
 
     def validate(self) -> None:
@@ -301,8 +305,8 @@ class Scenario:
             ratio = v.mhe.step_s / self.time.tick_s
             if v.mhe.enabled and (round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9):
                 raise FieldError(f"vehicles[{i}].mhe.step_s", "must be an integer multiple of time.tick_s")
-        if hasattr(self.channel, "check_ids"):
-            self.channel.check_ids(ids)
+        self.channel.check_ids(ids)
+        self.cooperation.check_ids(ids)
 
     # -- conveniences ------------------------------------------------------------------------
     @property

@@ -34,7 +34,10 @@ class MPCConfig:
     obstacle_margin_m: float = 0.5  # extra clearance beyond the vehicle radius [m]
     vehicle_radius_m: float = 0.5  # radius of the circle enclosing the hull [m]
     slack_weight: float = 1e5  # ρ of the contractive constraint's slack penalty ρ·s + s²
-    budget_ms: float = 50.0  # CPU-time budget of one solve [ms]; an overrun falls back to the FLC
+    # CPU-time budget of one solve [ms]; an overrun falls back to the FLC. Off by default: a budget
+    # in time makes the run depend on the machine's speed and load (the trace would no longer be
+    # reproducible); max_iter is the deterministic budget. Set it for real-time experiments.
+    budget_ms: float | None = None
     tol: float = 1e-6  # NLP tolerance, the same for every solver (FIELD-NOTES: fatrop at 1e-8 fails)
     max_iter: int = 100  # iteration cap of the NLP solver (tiny values force failures in tests)
     retry_cold: bool = True  # a failed warm-started solve is repeated once from the cold guess (in budget)
@@ -58,7 +61,7 @@ class MPCConfig:
                 raise FieldError(name, "cannot be negative")
         if not self.slack_weight > 0:
             raise FieldError("slack_weight", "must be positive (an exact penalty needs a large ρ)")
-        if not (self.budget_ms > 0 and math.isfinite(self.budget_ms)):
+        if self.budget_ms is not None and not (self.budget_ms > 0 and math.isfinite(self.budget_ms)):
             raise FieldError("budget_ms", "must be a positive number of milliseconds")
         if not 0 < self.tol < 1:
             raise FieldError("tol", "must be in (0, 1)")

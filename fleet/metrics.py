@@ -114,6 +114,26 @@ def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[f
     return out
 
 
+def formation_metrics(ticks: Sequence[tuple[float, float, float, float]], sim_time_s: float) -> dict[str, float]:
+    """Cooperation (SPEC §3) from per-tick (t, max pairwise γ error, min separation, broadcasts)."""
+    if not ticks:
+        return {}
+    t = np.array([x[0] for x in ticks])
+    err = np.array([x[1] for x in ticks])
+    sep = np.array([x[2] for x in ticks])
+    sent = np.array([x[3] for x in ticks])
+    span = max(sim_time_s, float(t[-1]))
+    first, last = t < 0.2 * span, t >= 0.8 * span
+    return {
+        "gamma_error_final": tail_mean(list(err)),
+        "formation_error_rms": float(np.sqrt(np.nanmean(err**2))),
+        "gamma_error_max_last_20pct": float(np.nanmax(err[last])) if last.any() else math.nan,
+        "min_separation_m": float(np.nanmin(sep)),
+        "message_rate_first_20pct_hz": float(sent[first].sum() / (0.2 * span)),
+        "message_rate_last_20pct_hz": float(sent[last].sum() / (0.2 * span)),
+    }
+
+
 def json_safe(obj: object) -> object:
     """NaN/inf become null so the file is strict JSON."""
     if isinstance(obj, float):

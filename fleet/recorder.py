@@ -27,8 +27,8 @@ from fleet.bus import Mailbox, add_bus_arguments, install_stop_handlers, open_se
 from fleet.config import Scenario
 from fleet.keys import Keys
 from fleet.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
-from fleet.metrics import estimation_metrics, json_safe, percentile, vehicle_metrics
-from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, TRACE_NAMES, fmt
+from fleet.metrics import estimation_metrics, formation_metrics, json_safe, percentile, vehicle_metrics
+from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
 
 log = logging.getLogger("recorder")
 
@@ -52,11 +52,14 @@ class RunRecorder:
         self._timing_f = open(out / "timing.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
         self._events_f = open(out / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
         self.trace = csv.writer(self._trace_f, lineterminator="\n")
-        self.trace.writerow(TRACE_NAMES)
+        self.names = trace_names(sc.vehicle_ids, sc.cooperation.enabled)
+        self.known = set(self.names)
+        self.trace.writerow(self.names)
+        self.fleet_ticks: list[tuple[float, float, float, float]] = []  # (t, γ error, separation, messages)
         self.events = csv.writer(self._events_f, lineterminator="\n")
         self.events.writerow(EVENT_NAMES)
         self.timing = csv.writer(self._timing_f, lineterminator="\n")
-        self.timing_cols: list[str] | None = None
+        self.timing.writerow(TIMING_COLUMNS)
         self.truth: dict[int, Truth] = {}
         self.tel: dict[tuple[int, str], Telemetry] = {}
         self.next_k = 0  # next control tick to write
@@ -121,6 +124,7 @@ class RunRecorder:
 
     def _write_tick(self, k: int, tr: Truth | None) -> None:
         truths = {v.vid: v for v in tr.vehicles} if tr is not None else {}
+        written: dict[str, dict[str, Any]] = {}
         for vid in self.ids:
             tel = self.tel.pop((k, vid), None)
             vt = truths.get(vid)
@@ -135,7 +139,7 @@ class RunRecorder:
                 for key, val in tel.values.items():
                     if _is_timing(key):
                         self.timings[vid].setdefault(key, []).append(val)
-                    elif key in TRACE_NAMES:
+                    elif key in self.known:
                         row[key] = val
                     elif key not in self.unknown_keys:
                         self.unknown_keys.add(key)
@@ -151,17 +155,27 @@ class RunRecorder:
                 self.rows[vid].append({k2: v2 for k2, v2 in row.items() if isinstance(v2, float | int)})
                 if self.rr is not None:
                     self.rr.errors(vid, k, self.tick_s, row["e_pos"], row["cross_track"])
-            self.trace.writerow([fmt(row.get(name)) for name in TRACE_NAMES])
+            self.trace.writerow([fmt(row.get(name)) for name in self.names])
+            written[vid] = row
+        if len(written) == len(self.ids) and len(self.ids) > 1:
+            self._fleet_row(k, written)
         self.truth.pop(k, None)
 
+    def _fleet_row(self, k: int, rows: dict[str, dict[str, Any]]) -> None:
+        """Formation quantities of one control tick: max pairwise |(γ_i − s_i) − (γ_j − s_j)|, the
+        smallest distance between two vehicles, the broadcasts."""
+        theta = [rows[v]["gamma"] - (rows[v].get("gamma_offset") or 0.0) for v in self.ids if "gamma" in rows[v]]
+        err = max(theta) - min(theta) if len(theta) == len(self.ids) else math.nan
+        pos = [(rows[v]["x"], rows[v]["y"]) for v in self.ids if "x" in rows[v]]
+        sep = min((math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]), default=math.nan)
+        sent = sum(rows[v].get("broadcast") or 0.0 for v in self.ids)
+        self.fleet_ticks.append((k * self.tick_s, err, sep, sent))
+
     def _write_timing(self, k: int, vid: str, tel: Telemetry) -> None:
-        keys = sorted(key for key in tel.values if _is_timing(key))
-        if not keys:
-            return
-        if self.timing_cols is None:
-            self.timing_cols = keys
-            self.timing.writerow([*TIMING_COLUMNS, *keys])
-        self.timing.writerow([fmt(k * self.tick_s), k, vid, *(fmt(tel.values.get(c)) for c in self.timing_cols)])
+        """Long format (t, k, vehicle, key, value): vehicles may carry different timers."""
+        t = fmt(k * self.tick_s)
+        for key in sorted(key for key in tel.values if _is_timing(key)):
+            self.timing.writerow([t, k, vid, key, fmt(tel.values[key])])
 
     def flush(self) -> None:
         for f in (self._trace_f, self._timing_f, self._events_f):
@@ -211,7 +225,8 @@ class RunRecorder:
             fin = self.finished.get(("vehicle", v.id))
             if fin is not None:
                 for key in ("fallbacks", "slack_steps", "failures", "packets_sent", "mhe_ms_p50", "mhe_ms_p95",
-                            "mhe_ms_max", "mhe_solves", "mhe_failures"):
+                            "mhe_ms_max", "mhe_solves", "mhe_failures", "messages_sent", "packets_received",
+                            "packets_discarded"):
                     if key in fin.stats:
                         vm[key] = fin.stats[key]
             for key in ("deadline_misses", "min_clearance_m", "penetration_ticks"):
@@ -227,13 +242,22 @@ class RunRecorder:
                     vm[f"{key}_p95"] = percentile(vals, 95)
                     vm[f"{key}_max"] = max(vals)
                 elif key == "shadow_du":
-                    vm["shadow_du_max"] = max(vals)
+                    finite = [x for x in vals if math.isfinite(x)]
+                    vm["shadow_du_max"] = max(finite) if finite else math.nan
                 elif key == "shadow_status":
                     vm["shadow_failures"] = float(sum(1 for s in vals if s != 0))
             metrics["vehicles"][v.id] = vm
         if self.fates:
             metrics["messages_sent_to_receivers"] = len(self.fates)
             metrics["messages_delivered"] = sum(1 for _, _, f in self.fates if f == "delivered")
+            links: dict[str, dict[str, float]] = {}
+            for src, dst, fate in self.fates:
+                d = links.setdefault(f"{src}->{dst}", {"delivered": 0.0, "lost": 0.0})
+                d["delivered" if fate == "delivered" else "lost"] += 1
+            metrics["links"] = links
+        if self.sc.cooperation.enabled:
+            metrics.update(formation_metrics(self.fleet_ticks, sim_time))
+            metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
             f.close()

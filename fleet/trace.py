@@ -2,8 +2,8 @@
 
 ``trace.csv`` holds one row per vehicle per outer-loop step, ordered by (tick, scenario vehicle
 order), every value a deterministic function of scenario and seed, so two runs give byte-identical
-files. Wall-clock measurements (any telemetry key ending in ``_ms``) go to ``timing.csv`` instead:
-they differ between runs by nature.
+files. Wall-clock measurements (any telemetry key ending in ``_ms``) and the benchmark's shadow-solver
+results (``shadow_*``) go to ``timing.csv`` instead: they differ between runs by nature.
 """
 
 from __future__ import annotations
@@ -63,7 +63,22 @@ TRACE_COLUMNS: tuple[tuple[str, str], ...] = (
 )
 TRACE_NAMES = tuple(name for name, _ in TRACE_COLUMNS)
 
-TIMING_COLUMNS: tuple[str, ...] = ("t", "k", "vehicle")  # + every telemetry key ending in _ms, sorted
+# cooperative runs add, per neighbour j, the vehicle's estimate γ̂_j (5.8) and the age of the
+# information behind it, plus ξ̂_i and a broadcast flag
+COOP_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("xi", "γ-units, ξ̂_i = (γ_i − s_i) − mean_j (γ̂_j − s_j)"),
+    ("broadcast", "1 if the vehicle broadcast its information pack at this step"),
+)
+
+
+def trace_names(vehicle_ids: tuple[str, ...], cooperative: bool) -> tuple[str, ...]:
+    """The trace.csv header of a run (fixed by the scenario, so every row has the same columns)."""
+    if not cooperative:
+        return TRACE_NAMES
+    per = tuple(f"{stem}_{j}" for j in vehicle_ids for stem in ("gamma_hat", "info_age"))
+    return TRACE_NAMES + tuple(n for n, _ in COOP_COLUMNS) + per
+
+TIMING_COLUMNS: tuple[str, ...] = ("t", "k", "vehicle", "key", "value")  # long format, one row per timer
 
 EVENT_COLUMNS: tuple[tuple[str, str], ...] = (
     ("t_sent", "s, time the packet entered the sender's modem"),

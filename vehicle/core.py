@@ -21,6 +21,7 @@ import numpy as np
 from fleet.config import Controller, Scenario
 from fleet.config_estimation import PositionInput, SwayEstimate, VelocityInput
 from fleet.messages import Delivered, Meas, Packet
+from vehicle.coop import Cooperation
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput, OuterOutput
 from vehicle.inner import InnerLoop
 
@@ -70,6 +71,14 @@ class VehicleCore:
         self.current_hat = (0.0, 0.0)
         self.last_out: OuterOutput | None = None
         self._build_estimators(sc, v)
+        self.coop: Cooperation | None = None
+        self.inbox: list[Delivered] = []  # γ packets delivered since the last outer-loop step
+        self.coop_out = None
+        if sc.cooperation.enabled:
+            self.coop = Cooperation(sc.cooperation, vid=vid, ids=sc.vehicle_ids, path=self.path, speed=self.speed,
+                                    u_max_mps=v.inputs.u_max_mps,
+                                    profiles={w.id: (w.path.build(), w.speed.build()) for w in sc.vehicles})
+        self._is_mpc = v.controller is not Controller.FLC
 
     # -- navigation: MHE (§2.4) and current observer (§2.5) ------------------------------------------
     def _build_estimators(self, sc: Scenario, v) -> None:
@@ -156,9 +165,24 @@ class VehicleCore:
         u_meas, r_meas = meas.u_mps, meas.r_radps
         telemetry = None
         plan = None
+        packets: list[Packet] = []
+        self.inbox.extend(rx)
         if k % self.ticks_per_control == 0:
+            u_c_stages = None
+            if self.coop is not None:
+                co = self.coop.step(k * self.tick_s, self.gamma, self.inbox)
+                self.inbox = []
+                self.coop_out = co
+                self.u_c = co.u_c
+                if co.broadcast is not None:
+                    b = co.broadcast
+                    packets.append(Packet(src=self.vid, seq=b["seq"], t_s=b["t_s"], gamma=b["gamma"], u_c=b["u_c"],
+                                          dsts=tuple(self.coop.neighbours)))
+                if self._is_mpc:
+                    n = self.cfg.mpc.horizon
+                    u_c_stages = self.coop.horizon_u_c(self.gamma, self.u_c, n, self.sc.time.control_step_s)
             x = OuterInput(eta=eta_hat, v_r=self.v_hat, current=self.current_hat, gamma=self.gamma, u_c=self.u_c)
-            out = self.outer.step(x)
+            out = self.outer.step(x, u_c_stages) if u_c_stages is not None else self.outer.step(x)
             self.u_d, self.r_d = out.u_d, out.r_d
             self.v_gamma = float(out.telemetry.get("v_gamma", 0.0))
             self.last_out = out
@@ -186,11 +210,19 @@ class VehicleCore:
             if self.nu_hat is not None:
                 telemetry["u_hat"], telemetry["r_hat"] = float(self.nu_hat[0]), float(self.nu_hat[1])
             telemetry["gamma_dot"] = self.gamma_dot(self.gamma)
+            if self.coop_out is not None:
+                co = self.coop_out
+                telemetry["gamma_offset"] = co.offset
+                telemetry["xi"] = co.xi
+                telemetry["broadcast"] = float(co.broadcast is not None)
+                for j, g in co.estimates.items():
+                    telemetry[f"gamma_hat_{j}"] = g
+                    telemetry[f"info_age_{j}"] = co.ages[j]
         tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas)
         if telemetry is not None:
             telemetry["tau_u"], telemetry["tau_r"] = tau
         self._advance_gamma()
-        return StepResult(tau=tau, telemetry=telemetry, plan=plan)
+        return StepResult(tau=tau, packets=packets, telemetry=telemetry, plan=plan)
 
     def stats(self) -> dict[str, float]:
         """Counters for the vehicle's Finished message (fallbacks of a receding-horizon loop …)."""
@@ -198,6 +230,9 @@ class VehicleCore:
         for name in ("fallbacks", "slack_steps", "failures"):
             if hasattr(self.outer, name):
                 out[name] = float(getattr(self.outer, name))
+        if self.coop is not None:
+            out.update(messages_sent=float(self.coop.broadcasts), packets_received=float(self.coop.received),
+                       packets_discarded=float(self.coop.discarded))
         if self.mhe is not None and self.mhe_times_ms:
             t = np.asarray(self.mhe_times_ms)
             out.update(mhe_ms_p50=float(np.percentile(t, 50)), mhe_ms_p95=float(np.percentile(t, 95)),

@@ -733,11 +733,11 @@ class MPC:
         if res.status is not SolveStatus.SUCCESS and runner.prev is not None and self.cfg.retry_cold:
             # a warm start can lead an interior-point method astray: once more from the cold guess
             spent = res.solve_ms
-            if spent < self.cfg.budget_ms:
+            if self.cfg.budget_ms is None or spent < self.cfg.budget_ms:
                 res = runner.solve(prob.p, self.cold_guess(prob, vc))
                 res.solve_ms += spent
                 res.retried = True
-        if res.status is SolveStatus.SUCCESS and res.solve_ms > self.cfg.budget_ms:
+        if res.status is SolveStatus.SUCCESS and self.cfg.budget_ms is not None and res.solve_ms > self.cfg.budget_ms:
             res.status = SolveStatus.OVER_BUDGET
         # warm start of the next step: the last good solution (a converged but late one is good)
         runner.prev = res if res.status in (SolveStatus.SUCCESS, SolveStatus.OVER_BUDGET) else None

@@ -70,8 +70,17 @@ def main(argv: list[str] | None = None) -> int:
         wait_matching([pub_truth, *pub_meas.values()], mb, args.start_timeout)
         token = session.liveliness().declare_token(keys.alive("world", "world"))
 
+        def collect(ticks: int, wall: float) -> None:
+            stats.update({f"deadline_misses.{vid}": float(n) for vid, n in misses.items()})
+            stats.update({f"min_clearance_m.{vid}": c for vid, c in world.min_clearance.items()})
+            stats.update({f"penetration_ticks.{vid}": float(n) for vid, n in world.penetration_ticks.items()})
+            stats.update({"malformed": float(mb.malformed), "ticks": float(ticks), "lockstep_wall_s": wall})
+
+        t_start = time.perf_counter()
+
         def abort(reason: str, k: int) -> int:
             log.error("aborting run: %s", reason)
+            collect(k, time.perf_counter() - t_start)
             pub_control.put(Control(kind="abort", k=k, reason=reason, stats=stats).encode())
             pub_finished.put(Finished(role="world", pid="world", stats=stats).encode())
             print(f"world: run aborted at tick {k}: {reason}", file=sys.stderr)
@@ -121,10 +130,7 @@ def main(argv: list[str] | None = None) -> int:
         current["k"] = n_ticks
         pub_truth.put(world.truth().encode())
         wall = time.perf_counter() - t_start
-        stats.update({f"deadline_misses.{vid}": float(n) for vid, n in misses.items()})
-        stats.update({f"min_clearance_m.{vid}": c for vid, c in world.min_clearance.items()})
-        stats.update({f"penetration_ticks.{vid}": float(n) for vid, n in world.penetration_ticks.items()})
-        stats.update({"malformed": float(mb.malformed), "ticks": float(n_ticks), "lockstep_wall_s": wall})
+        collect(n_ticks, wall)
         pub_control.put(Control(kind="done", k=n_ticks, stats=stats).encode())
         pub_finished.put(Finished(role="world", pid="world", stats=stats).encode())
         linger_until_gone(mb, ("recorder", "recorder"))

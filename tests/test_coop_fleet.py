@@ -1,0 +1,51 @@
+"""Cooperation in the real fleet: three vehicle processes agree on γ through the channel process."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.timeout(300)
+
+# 3a shortened: one constant common speed (0.03 rad/s: ≤ 1.2 m/s on every circle), FLC, one minute
+FAST = ("--duration", "60", "--set", "vehicles.*.speed.gamma_rate=[0.03, 0.03]",
+        "--set", "vehicles.*.controller=\"flc\"")
+
+
+def run(tmp_path, name: str, *extra: str) -> tuple[dict, list[dict]]:
+    out = tmp_path / name
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "3a", "--out", str(out), "--no-rrd", *FAST,
+                          *extra], capture_output=True, text=True, timeout=250)
+    assert res.returncode == 0, res.stderr
+    with open(out / "events.csv") as f:
+        events = list(csv.DictReader(f))
+    return json.loads((out / "metrics.json").read_text()), events
+
+
+def test_event_triggered_agreement_with_fewer_messages_than_periodic(tmp_path):
+    etc, events = run(tmp_path, "etc")
+    per, _ = run(tmp_path, "periodic", "--set", 'cooperation.mode="continuous"')
+    for m in (etc, per):
+        assert m["status"] == "completed"
+        assert m["gamma_error_final"] < 0.02  # agreement on γ − s [rad]
+    # every packet crossed the channel: one fate per packet per receiver (complete graph: 2 each)
+    assert len(events) == 2 * etc["messages_sent"]
+    assert all(e["fate"] == "delivered" for e in events)
+    assert etc["messages_delivered"] == len(events)
+    # the thesis's point: far fewer messages for the same agreement
+    assert etc["messages_sent"] < 0.1 * per["messages_sent"]
+    # and the broadcasts fade once γ agree
+    assert etc["message_rate_last_20pct_hz"] <= 0.1 * etc["message_rate_first_20pct_hz"]
+
+
+def test_lossy_channel_is_recorded_and_tolerated(tmp_path):
+    m, events = run(tmp_path, "lossy", "--set", "channel.loss_probability=0.3",
+                    "--set", "cooperation.max_silence_s=5.0")
+    assert m["status"] == "completed"
+    fates = {e["fate"] for e in events}
+    assert fates <= {"delivered", "lost", "in_flight"} and "lost" in fates
+    assert m["gamma_error_final"] < 0.05

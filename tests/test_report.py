@@ -1,0 +1,267 @@
+"""``fleet report``'s engine (fleet/report.py): the figures drawn from a real run folder's files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import struct
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("matplotlib")
+
+from fleet import report
+from fleet.config import dump_scenario, load_scenario
+from fleet.report import ReportError, make_report, sweep_figure
+
+pytestmark = pytest.mark.timeout(180)
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+SINGLE_FIGURES = {"paths.png", "error.png", "controls.png", "vdot.png", "gamma.png"}
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) in pixels from the IHDR chunk, after checking the signature."""
+    head = path.read_bytes()[:24]
+    assert head[:8] == PNG_SIGNATURE, f"{path.name} is not a PNG"
+    assert head[12:16] == b"IHDR"
+    return struct.unpack(">II", head[16:24])
+
+
+def assert_png(path: Path, *, min_bytes: int = 15_000) -> tuple[int, int]:
+    assert path.is_file(), path
+    size = path.stat().st_size
+    assert min_bytes < size < 3_000_000, f"{path.name}: implausible size {size} B"
+    w, h = png_size(path)
+    assert 600 <= w <= 1600 and 400 <= h <= 1600, f"{path.name}: {w}×{h} px"
+    return w, h
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short real fleet run of scenario 1b (one Medusa, L-MPC, on a circle): ~3 s."""
+    out = tmp_path_factory.mktemp("report") / "r"
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "1b", "--duration", "10", "--out", str(out)],
+                         capture_output=True, text=True, timeout=150)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert (out / "trace.csv").is_file()
+    return out
+
+
+def copy_run(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("report", "run.rrd", "logs"))
+    return dst
+
+
+def rewrite_trace(run: Path, edit) -> None:
+    """Apply ``edit(row: dict) -> list[dict]`` to every row of run/trace.csv."""
+    with open(run / "trace.csv", newline="") as f:
+        reader = csv.DictReader(f)
+        header, rows = reader.fieldnames, list(reader)
+    out = [r2 for r in rows for r2 in edit(r)]
+    with open(run / "trace.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=header, lineterminator="\n")
+        w.writeheader()
+        w.writerows(out)
+
+
+# -- one real run ------------------------------------------------------------------------------------
+def test_single_run_figures(run_dir: Path, tmp_path: Path) -> None:
+    written = make_report(run_dir, tmp_path / "fig")
+    assert {p.name for p in written} == SINGLE_FIGURES  # u_c ≡ 0, no packets, no estimator: skipped
+    assert all(p.parent == tmp_path / "fig" for p in written)
+    for p in written:
+        w, h = assert_png(p)
+        if p.name != "vdot.png":  # one vehicle: every figure is the standard 8 × 5 in at 120 dpi
+            assert (w, h) == (960, 600), p.name
+    assert sorted(p.name for p in (tmp_path / "fig").iterdir()) == sorted(SINGLE_FIGURES)
+
+
+def test_default_out_dir_is_report_subfolder(run_dir: Path, tmp_path: Path) -> None:
+    run = copy_run(run_dir, tmp_path / "r")
+    written = make_report(run)
+    assert written and all(p.parent == run / "report" for p in written)
+
+
+def test_vdot_counts_match_the_metrics(run_dir: Path) -> None:
+    """The V̇ panel's count of steps above the bound is the recorder's metric, from the same rows."""
+    from matplotlib.figure import Figure
+
+    run = report.load_run(run_dir)
+    fig = report.fig_vdot(run, Figure)
+    metrics = json.loads((run_dir / "metrics.json").read_text())["vehicles"]["asc1"]
+    title = fig.axes[0].get_title(loc="left")
+    assert title.startswith("asc1 (lmpc)")
+    assert f"V̇ > vdot_bound at {int(metrics['vdot_above_bound_steps'])} steps" in title
+    assert f"V̇ > (4.21) at {int(metrics['vdot_above_ref_steps'])} steps" in title
+
+
+def test_run_data_reads_empty_cells_as_nan(run_dir: Path) -> None:
+    run = report.load_run(run_dir)
+    assert run.ids == ["asc1"]
+    s = run.series["asc1"]
+    assert s["t"][0] == 0.0 and (s["t"][1:] > s["t"][:-1]).all()
+    assert run.col("asc1", "u_hat") is None  # no MHE: the column is empty
+    assert run.col("asc1", "e_pos") is not None
+    assert run.scenario is not None and run.scenario.scenario.name == "1b"
+
+
+# -- bad folders -----------------------------------------------------------------------------------
+def test_folder_without_trace_is_a_clear_error(run_dir: Path, tmp_path: Path) -> None:
+    run = copy_run(run_dir, tmp_path / "r")
+    (run / "trace.csv").unlink()
+    with pytest.raises(ReportError, match=r"r: no trace\.csv here"):
+        make_report(run, tmp_path / "fig")
+    assert not (tmp_path / "fig").exists()
+    with pytest.raises(RuntimeError, match="no such run folder"):  # ReportError is a RuntimeError
+        make_report(tmp_path / "nowhere")
+
+
+def test_trace_with_header_only_is_a_clear_error(run_dir: Path, tmp_path: Path) -> None:
+    run = copy_run(run_dir, tmp_path / "r")
+    rewrite_trace(run, lambda r: [])
+    with pytest.raises(ReportError, match="no rows"):
+        make_report(run, tmp_path / "fig")
+
+
+def test_missing_matplotlib_says_how_to_install(run_dir: Path, tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
+    with pytest.raises(RuntimeError) as exc:
+        make_report(run_dir, tmp_path / "fig")
+    assert str(exc.value) == "fleet report needs matplotlib: pip install 'cpf-fleet[report]'"
+
+
+def test_importing_the_module_does_not_import_matplotlib() -> None:
+    code = "import sys, fleet.report; assert 'matplotlib' not in sys.modules, 'imported eagerly'"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+
+
+def test_scenario_that_no_longer_loads_still_draws(run_dir: Path, tmp_path: Path) -> None:
+    run = copy_run(run_dir, tmp_path / "r")
+    (run / "scenario.toml").write_text("[scenario]\nname = 1\n")
+    written = make_report(run, tmp_path / "fig")
+    assert {p.name for p in written} == SINGLE_FIGURES  # reference path from x_ref/y_ref, default bounds
+
+
+# -- multi-vehicle, cooperation, channel and estimators, on a doctored copy --------------------------
+@pytest.fixture()
+def fleet_of_two(run_dir: Path, tmp_path: Path) -> Path:
+    """The 1b run as two vehicles (asc2 = asc1 shifted) with γ packets, ũ_c ≠ 0 and a noisy x̂."""
+    run = copy_run(run_dir, tmp_path / "two")
+    sc = load_scenario(str(run / "scenario.toml"))
+    v = sc.vehicles[0]
+    asc2 = replace(v, id="asc2", start=(v.start[0] + 5.0, v.start[1], v.start[2]),
+                   path=replace(v.path, radius=35.0))
+    (run / "scenario.toml").write_text(dump_scenario(replace(sc, vehicles=(v, asc2))))
+
+    def edit(r: dict) -> list[dict]:
+        t = float(r["t"])
+        r1 = dict(r, u_c=repr(-0.01 * (1 - t / 10)), gamma_offset="0.0")
+        r2 = dict(r, vehicle="asc2", x=repr(float(r["x"]) + 5.0), gamma=repr(float(r["gamma"]) + 0.05 + 0.2),
+                  gamma_offset="0.2", u_c=repr(0.01 * (1 - t / 10)), x_hat=repr(float(r["x"]) + 5.0 + 0.1))
+        return [r1, r2]
+
+    rewrite_trace(run, edit)
+    with open(run / "events.csv", "w", newline="") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(["t_sent", "t_delivered", "src", "dst", "seq", "fate", "delay_s", "detail"])
+        for i in range(20):
+            t = 0.5 * i
+            for src, dst in (("asc1", "asc2"), ("asc2", "asc1")):
+                fate = "lost" if i % 5 == 4 else "delivered"
+                ok = fate == "delivered"
+                w.writerow([t, t + 0.01 if ok else "", src, dst, i, fate, 0.01 if ok else "", ""])
+    return run
+
+
+def test_fleet_figures(fleet_of_two: Path, tmp_path: Path) -> None:
+    written = make_report(fleet_of_two, tmp_path / "fig")
+    assert {p.name for p in written} == SINGLE_FIGURES | {"u_c.png", "comms.png", "estimates.png"}
+    for p in written:
+        assert_png(p)
+
+
+def test_fleet_figure_contents(fleet_of_two: Path) -> None:
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    run = report.load_run(fleet_of_two)
+    assert run.ids == ["asc1", "asc2"]
+    from fleet.rrlog import PALETTE
+
+    pal = ["#{:02x}{:02x}{:02x}".format(*c) for c in PALETTE]
+    assert report._colours(run) == {"asc1": pal[0], "asc2": pal[1]}
+    # γ − s: s is taken off, and the disagreement panel shows the 0.05 lead of asc2 as ±0.025
+    fig = report.fig_gamma(run, Figure)
+    assert len(fig.axes) == 2
+    lines = {ln.get_label(): ln for ln in fig.axes[1].get_lines() if not ln.get_label().startswith("_")}
+    assert lines["asc2"].get_ydata() == pytest.approx([0.025] * len(lines["asc2"].get_ydata()), abs=1e-9)
+    assert lines["asc1"].get_ydata() == pytest.approx([-0.025] * len(lines["asc1"].get_ydata()), abs=1e-9)
+    # comms: one row per directed link, a legend entry per fate with its count
+    fig = report.fig_comms(run, Figure)
+    ax = fig.axes[0]
+    assert [t.get_text() for t in ax.get_yticklabels()] == ["asc1 → asc2", "asc2 → asc1"]
+    assert sorted(t.get_text() for t in ax.get_legend().get_texts()) == ["delivered (32)", "lost (8)"]
+    # estimates: only asc2's x̂ differs from the truth
+    fig = report.fig_estimates(run, Figure)
+    assert len(fig.axes) == 1
+    assert [ln.get_label() for ln in fig.axes[0].get_lines() if not ln.get_label().startswith("_")] == ["asc2 x"]
+    # paths: both references, trajectories, and the formation joined at a few instants
+    fig = report.fig_paths(run, Figure, Circle)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels[:2] == ["asc1 (lmpc)", "asc2 (lmpc)"]
+    assert "formation (positions joined)" in labels
+
+
+# -- fleet compare -----------------------------------------------------------------------------------
+def test_compare_folder(run_dir: Path, tmp_path: Path) -> None:
+    cmp_dir = tmp_path / "cmp"
+    cmp_dir.mkdir()
+    for c in ("flc", "lmpc"):
+        copy_run(run_dir, cmp_dir / c)
+    with open(cmp_dir / "compare.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["vehicle", "status", "controller", "reach_time_s"])
+        w.writerow(["asc1", "completed", "flc", "5.0"])
+        w.writerow(["asc1", "completed", "lmpc", "4.0"])
+    written = make_report(cmp_dir, tmp_path / "fig")
+    names = {str(p.relative_to(tmp_path / "fig")) for p in written}
+    assert names == {"compare.png"} | {f"{c}/{n}" for c in ("flc", "lmpc") for n in SINGLE_FIGURES}
+    w, h = assert_png(tmp_path / "fig" / "compare.png")
+    assert (w, h) == (1320, 600)
+    runs = report.compare_runs(cmp_dir)
+    assert [name for name, _ in runs] == ["flc", "lmpc"]
+
+
+def test_compare_folder_without_runs_is_an_error(tmp_path: Path) -> None:
+    (tmp_path / "compare.csv").write_text("vehicle,status,controller\nasc1,completed,flc\n")
+    with pytest.raises(ReportError, match="no run folder"):
+        make_report(tmp_path)
+
+
+# -- sweep hook --------------------------------------------------------------------------------------
+def test_sweep_figure(tmp_path: Path) -> None:
+    summary = tmp_path / "summary.csv"
+    with open(summary, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["channel.loss_probability", "cooperation.epsilon", "seed", "status", "converge_time_s",
+                    "messages_delivered", "empty_metric"])
+        for p in (0.0, 0.2, 0.4):
+            for eps in (0.01, 0.02):
+                for seed in (1, 2):
+                    w.writerow([p, eps, seed, "completed", 30 + 20 * p + seed, int(300 * (1 - p)), ""])
+    png = sweep_figure(summary, tmp_path / "out" / "sweep.png")
+    assert png == tmp_path / "out" / "sweep.png"
+    assert_png(png, min_bytes=10_000)
+    # a sweep folder: make_report finds summary.csv
+    assert [p.name for p in make_report(tmp_path, tmp_path / "fig")] == ["sweep.png"]
+    # nothing numeric to plot: no figure
+    (tmp_path / "bare.csv").write_text("name,status\na,ok\n")
+    assert sweep_figure(tmp_path / "bare.csv", tmp_path / "bare.png") is None
