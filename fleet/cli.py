@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import importlib
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -73,10 +75,18 @@ def _fmt_metric(v: object) -> str:
     return str(v)
 
 
+def resolve_view(view: str | None) -> str | None:
+    """``--view``: native where a display exists, else the web viewer."""
+    if view == "auto":
+        return "native" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else "web"
+    return view
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from fleet.launcher import Fleet
 
     sc = _load(args)
+    args.view = resolve_view(args.view)
     if args.realtime is not None and args.realtime <= 0:
         raise ScenarioError("--realtime", "", "must be positive")
     out = Path(args.out) if args.out else Path("runs") / (
@@ -85,7 +95,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError("--out", str(out), "folder exists and is not empty")
     print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
           f"simulated) → {out}", flush=True)
-    res = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd).run()
+    res = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
+                view=args.view, web_port=args.web_port).run()
     m = res.metrics
     for vid, vm in (m.get("vehicles") or {}).items():
         keys = ("controller", "converge_time_s", "cross_track_error_final_m", "position_error_final_m")
@@ -151,6 +162,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p_run.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
+                       help="live viewer while the fleet runs: native where a display exists, else web")
+    p_run.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
     p_run.add_argument("--log-level", default="WARNING")
     p_run.set_defaults(func=cmd_run)
 
@@ -169,7 +183,19 @@ def build_parser() -> argparse.ArgumentParser:
     p_show = sub.add_parser("show", help="print the resolved scenario")
     scenario_args(p_show)
     p_show.set_defaults(func=cmd_show)
+    # more commands live in their own modules, each with add_commands(sub, scenario_args)
+    for name in EXTENSIONS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue
+        module.add_commands(sub, scenario_args)
     return ap
+
+
+EXTENSIONS = ("fleet.experiments", "fleet.viewer")
 
 
 def main(argv: list[str] | None = None) -> int:

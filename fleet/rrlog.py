@@ -36,11 +36,13 @@ def vehicle_colour(index: int) -> tuple[int, int, int]:
 
 class RunLog:
     def __init__(
-        self, sc: Scenario, *, run_id: str, path: Path | None = None, stream: rr.RecordingStream | None = None
+        self, sc: Scenario, *, run_id: str, path: Path | None = None, stream: rr.RecordingStream | None = None,
+        view: str | None = None, web_port: int = 9090,
     ) -> None:
         self.rec = stream or rr.RecordingStream("cpf_fleet", recording_id=run_id)
         if path is not None:
             self.rec.save(str(path))
+        self.view, self.web_port = view, web_port  # live viewer: fleet/viewer.py (issue 7)
         self.colour = {v.id: vehicle_colour(i) for i, v in enumerate(sc.vehicles)}
         self._static(sc)
 
