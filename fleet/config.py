@@ -21,7 +21,7 @@ from fleet.config_channel import ChannelConfig
 from fleet.config_coop import CooperationConfig
 from fleet.config_estimation import MHEConfig, ObserverConfig
 from fleet.config_mpc import MPCConfig
-from fleet.paths import Circle, Line, Path, Sinusoid, SpeedProfile
+from fleet.paths import Circle, Line, Path, Sinusoid, SpeedProfile, UTurn
 from fleet.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
 from fleet.vehicles import VehicleModel
 
@@ -106,12 +106,14 @@ class PathType(enum.Enum):
     LINE = "line"
     CIRCLE = "circle"
     SINUSOID = "sinusoid"
+    U_TURN = "u_turn"
 
 
 @dataclass(frozen=True)
 class PathConfig:
     """p_ref(γ): ``line`` (origin, direction), ``circle`` (center, radius), ``sinusoid``
-    (amplitude, wavenumber: p = (γ, A sin(ω γ)))."""
+    (amplitude, wavenumber: p = (γ, A sin(ω γ))), ``u_turn`` (center, radius, ref_radius, leg_length:
+    one U of a lawn-mower survey, fleet.paths.UTurn)."""
 
     type: PathType
     origin: tuple[float, float] | None = None
@@ -120,23 +122,28 @@ class PathConfig:
     radius: float | None = None
     amplitude: float | None = None
     wavenumber: float | None = None
+    ref_radius: float | None = None
+    leg_length: float | None = None
 
     _NEEDS: ClassVar[dict[PathType, tuple[str, ...]]] = {
         PathType.LINE: ("origin", "direction"),
         PathType.CIRCLE: ("center", "radius"),
         PathType.SINUSOID: ("amplitude", "wavenumber"),
+        PathType.U_TURN: ("center", "radius", "ref_radius", "leg_length"),
     }
 
     def validate(self) -> None:
         needs = self._NEEDS[self.type]
-        for name in ("origin", "direction", "center", "radius", "amplitude", "wavenumber"):
+        for name in ("origin", "direction", "center", "radius", "amplitude", "wavenumber", "ref_radius", "leg_length"):
             given = getattr(self, name) is not None
             if name in needs and not given:
                 raise FieldError(name, f"required for a {self.type.value} path")
             if name not in needs and given:
                 raise FieldError(name, f"not a key of a {self.type.value} path (it takes {', '.join(needs)})")
-        if self.type is PathType.CIRCLE and self.radius <= 0:
+        if self.type in (PathType.CIRCLE, PathType.U_TURN) and self.radius <= 0:
             raise FieldError("radius", "must be positive")
+        if self.type is PathType.U_TURN and (self.ref_radius <= 0 or self.leg_length <= 0):
+            raise FieldError("ref_radius" if self.ref_radius <= 0 else "leg_length", "must be positive")
         if self.type is PathType.LINE and math.hypot(*self.direction) == 0:
             raise FieldError("direction", "must be non-zero")
 
@@ -145,6 +152,9 @@ class PathConfig:
             return Line(origin=self.origin, direction=self.direction)
         if self.type is PathType.CIRCLE:
             return Circle(center=self.center, radius=self.radius)
+        if self.type is PathType.U_TURN:
+            return UTurn(center=self.center, radius=self.radius, ref_radius=self.ref_radius,
+                         leg_length=self.leg_length)
         return Sinusoid(amplitude=self.amplitude, wavenumber=self.wavenumber)
 
 

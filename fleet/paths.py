@@ -174,6 +174,69 @@ class Sinusoid(Path):
         return 20.0
 
 
+def _select(xp: ModuleType, cond: Scalar, a: Scalar, b: Scalar) -> Scalar:
+    """``a`` where ``cond`` else ``b``, for numpy and CasADi alike."""
+    return np.where(cond, a, b) if xp is np else xp.if_else(cond, a, b)
+
+
+@dataclass(frozen=True)
+class UTurn(Path):
+    """One "U" of a lawn-mower survey (scenario 3b): up a straight leg, a semicircle, down a leg.
+
+    Concentric U's share the centre ``center`` of their semicircles; ``radius`` is this path's,
+    ``ref_radius`` the one whose arc length γ measures (the middle vehicle's in 3b, so that
+    "1 m/s on AUV2's path" is γ̇ = 1). With s₁ = L (``leg_length``) and s₂ = L + π·R_ref:
+
+        γ < s₁:        p = (c_x + R, c_y − L + γ)                    (up)
+        s₁ ≤ γ < s₂:   p = c + R (cos θ, sin θ),  θ = (γ − s₁)/R_ref   (counter-clockwise)
+        γ ≥ s₂:        p = (c_x − R, c_y − (γ − s₂))                  (down)
+
+    Every vehicle is at the same θ (or the same height on its leg) for the same γ, so γ-consensus
+    aligns them; the legs extend beyond both ends.
+    """
+
+    center: tuple[float, float]
+    radius: float
+    ref_radius: float
+    leg_length: float
+    kind = "u_turn"
+
+    @property
+    def s1(self) -> float:
+        return self.leg_length
+
+    @property
+    def s2(self) -> float:
+        return self.leg_length + math.pi * self.ref_radius
+
+    def _theta(self, gamma, xp):
+        g = _select(xp, gamma < self.s1, self.s1, _select(xp, gamma > self.s2, self.s2, gamma))
+        return (g - self.s1) / self.ref_radius
+
+    def _p(self, gamma, xp):
+        cx, cy, R = self.center[0], self.center[1], self.radius
+        th = self._theta(gamma, xp)
+        x = _select(xp, gamma < self.s1, cx + R, _select(xp, gamma >= self.s2, cx - R, cx + R * xp.cos(th)))
+        y = _select(xp, gamma < self.s1, cy - self.leg_length + gamma,
+                    _select(xp, gamma >= self.s2, cy - (gamma - self.s2), cy + R * xp.sin(th)))
+        return x, y
+
+    def _dp(self, gamma, xp):
+        th, k = self._theta(gamma, xp), self.radius / self.ref_radius
+        dx = _select(xp, gamma < self.s1, 0.0, _select(xp, gamma >= self.s2, 0.0, -k * xp.sin(th)))
+        dy = _select(xp, gamma < self.s1, 1.0, _select(xp, gamma >= self.s2, -1.0, k * xp.cos(th)))
+        return dx + 0.0 * gamma, dy + 0.0 * gamma
+
+    def _ddp(self, gamma, xp):
+        th, k = self._theta(gamma, xp), self.radius / self.ref_radius**2
+        on_arc = (gamma >= self.s1) * (gamma < self.s2) if xp is np else xp.logic_and(gamma >= self.s1,
+                                                                                       gamma < self.s2)
+        return _select(xp, on_arc, -k * xp.cos(th), 0.0), _select(xp, on_arc, -k * xp.sin(th), 0.0)
+
+    def default_window(self) -> float:
+        return 10.0
+
+
 @dataclass(frozen=True)
 class SpeedProfile:
     """Speed assignment u_ref(γ) of the virtual target (4.28).
