@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import struct
 import sys
 
 from channel.model import ChannelModel
@@ -40,13 +41,11 @@ from fleet.messages import (
     Delivered,
     Finished,
     Message,
-    MessageError,
     Packet,
     PacketFate,
     RxBatch,
     Truth,
     TxBatch,
-    decode,
 )
 
 log = logging.getLogger("channel")
@@ -64,6 +63,16 @@ def to_fate(f) -> PacketFate:
         delay_s=f.delay_s if f.delay_s is not None else nan,
         detail=f.detail,
     )
+
+
+FRAME = struct.Struct("<BHfff")  # sender index, seq mod 2¹⁶, t_k, γ, ũ_c: 15 bytes
+
+
+def frame(p: Packet, ids: list[str]) -> bytes:
+    """The information pack C_i as a modem would send it: 15 bytes, plus the channel's
+    ``header_bytes`` (so airtime and frame-size limits see a realistic frame, not our msgpack).
+    The delivered packet is the original, at full precision."""
+    return FRAME.pack(ids.index(p.src), p.seq & 0xFFFF, p.t_s, p.gamma, p.u_c)
 
 
 def predicted_positions(truth: Truth, dt_s: float) -> dict[str, tuple[float, float]]:
@@ -87,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     mb = Mailbox()
     install_stop_handlers(mb)
     counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0}
+    in_flight: dict[tuple[str, int], Packet] = {}  # what each frame on the medium stands for
 
     def file_truth(m: Message) -> object:
         return ("truth", m.k) if isinstance(m, Truth) else None
@@ -127,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
                         batch = mb.pop(("tx", k - 1, vid))
                         for p in batch.packets:
                             dsts = p.dsts or tuple(d for d in ids if d != vid)
-                            model.transmit(k - 1, vid, p.seq, p.encode(), dsts)
+                            in_flight[(vid, p.seq)] = p
+                            model.transmit(k - 1, vid, p.seq, frame(p, ids), dsts)
                             counts["packets_in"] += 1
                 else:
                     truth = mb.slots[("truth", 0)]  # kept: tick 1 needs it too
@@ -135,9 +146,8 @@ def main(argv: list[str] | None = None) -> int:
                 deliveries, fates = model.step(k, positions)
                 per_dst: dict[str, list[Delivered]] = {vid: [] for vid in ids}
                 for d in deliveries:
-                    try:
-                        pkt = decode(d.payload, Packet)
-                    except MessageError:
+                    pkt = in_flight.get((d.src, d.seq))
+                    if pkt is None:  # cannot happen: every delivery is of a packet handed in
                         counts["bad_payloads"] += 1
                         continue
                     per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
@@ -156,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         for vid in ids:
             batch = mb.pop(("tx", k - 1, vid)) if k > 0 else None
             for p in batch.packets if batch is not None else ():
-                model.transmit(k - 1, vid, p.seq, p.encode(), p.dsts or tuple(d for d in ids if d != vid))
+                model.transmit(k - 1, vid, p.seq, frame(p, ids), p.dsts or tuple(d for d in ids if d != vid))
         rest = model.flush()
         if rest:
             pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in rest)).encode())

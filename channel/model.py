@@ -460,7 +460,7 @@ class ChannelModel:
         queue = self._queue[src]
         while queue:
             tx = queue[0]
-            start = max(tx.t_sent, self._busy_until[src])
+            start = self._slot_start(src, max(tx.t_sent, self._busy_until[src]))
             if start > t_k + _TIME_EPS_S:
                 return
             queue.popleft()
@@ -472,6 +472,17 @@ class ChannelModel:
                 addressed = n in tx.dsts
                 if n != src and (addressed or self.cfg.collisions):
                     self._propagating.append(_Signal(tx, n, addressed))
+
+    def _slot_start(self, src: str, t: float) -> float:
+        """TDMA (``tdma_slot_s``): node i may start only at i·slot + m·n·slot, the first such time
+        ≥ t. Without TDMA a frame starts as soon as the modem is free."""
+        slot = self.cfg.tdma_slot_s
+        if not slot:
+            return t
+        period = slot * len(self.nodes)
+        offset = self.nodes.index(src) * slot
+        m = math.ceil((t - offset) / period - 1e-9)
+        return offset + max(m, 0) * period
 
     def _arrival_time(self, sig: _Signal, t_k: float) -> float:
         """Exact first-bit arrival in [max(t_{k−1}, t_start), t_k], receiver linear between ticks.

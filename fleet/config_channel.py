@@ -203,6 +203,9 @@ class ChannelConfig:
     max_frame_bytes: int | None = None  # larger frames are refused: fate "too_large"
     processing_latency_s: float = 0.0  # receiver decode latency after the last bit [s]
     tx_queue_max: int | None = None  # frames waiting at a busy modem; overflow drops the oldest
+    # TDMA medium access: node i (scenario order) starts frames only in its slot i of every round of
+    # n slots; None = start at once (ALOHA). A slot should hold airtime + propagation + a guard.
+    tdma_slot_s: float | None = None
     half_duplex: bool = False  # a node cannot receive while transmitting: fate "half_duplex"
     collisions: bool = False  # overlapping receptions at a node are all lost: fate "collision"
     loss_probability: float = 0.0  # Bernoulli loss per packet and receiver
@@ -217,6 +220,8 @@ class ChannelConfig:
     links: dict[str, LinkOverride] = field(default_factory=dict)  # per-link overrides
 
     def validate(self) -> None:
+        if self.tdma_slot_s is not None and not self.tdma_slot_s > 0:
+            raise FieldError("tdma_slot_s", "must be positive (omit it for no TDMA)")
         if self.sound_speed_mps <= 0:
             raise FieldError("sound_speed_mps", "must be positive")
         if self.bitrate_bps is not None and self.bitrate_bps < 0:

@@ -89,7 +89,7 @@ class RunRecorder:
                 self.truth.pop(msg.k)
             if self.final_truth is None or msg.k >= self.final_truth.k:
                 self.final_truth = msg
-            if self.rr is not None:
+            if self.rr is not None and msg.k % self.tpc == 0:  # poses at the outer-loop rate: cheap
                 self.rr.truth(msg, self.tick_s)
         elif isinstance(msg, Telemetry):
             if msg.vid in self.telemetry_received:

@@ -701,3 +701,29 @@ def test_per_link_keys_can_be_set_from_the_command_line():
         0.5,
         0.1,
     )
+
+
+def test_tdma_slots_separate_simultaneous_broadcasts():
+    """Three nodes broadcasting at the same instant: without TDMA every frame is lost to half-duplex
+    (each node is on air while the others' frames arrive); with TDMA slots every frame arrives."""
+    from fleet.config_channel import ChannelConfig
+
+    def run(cfg: ChannelConfig) -> list[str]:
+        nodes = ["a", "b", "c"]
+        m = ChannelModel(cfg, seed=1, nodes=nodes, tick_s=0.05)
+        pos = {"a": (0.0, 0.0), "b": (10.0, 0.0), "c": (0.0, 10.0)}
+        fates: list[str] = []
+        for k in range(200):
+            _, f = m.step(k, pos)
+            fates += [x.fate for x in f]
+            if k == 0:
+                for i, n in enumerate(nodes):
+                    m.transmit(k, n, 1, bytes(32 - i), [d for d in nodes if d != n])
+        fates += [x.fate for x in m.flush()]
+        return fates
+
+    base = {"bitrate_bps": 1000.0, "half_duplex": True, "collisions": True}
+    aloha = run(ChannelConfig(**base))
+    tdma = run(ChannelConfig(**base, tdma_slot_s=0.4))
+    assert aloha.count("delivered") == 0 and len(aloha) == 6
+    assert tdma == ["delivered"] * 6
