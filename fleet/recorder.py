@@ -33,6 +33,27 @@ from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
 log = logging.getLogger("recorder")
 
 
+def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dict[str, float]]:
+    """Per directed link: delivered, lost (every fate but delivered and in_flight), in flight at
+    the end, and the longest run of consecutive losses in send order."""
+    links: dict[str, dict[str, float]] = {}
+    for src, dst, fate, _t_sent, _seq in sorted(fates, key=lambda f: (f[0], f[1], f[3], f[4])):
+        d = links.setdefault(f"{src}->{dst}", {"delivered": 0.0, "lost": 0.0, "in_flight": 0.0,
+                                               "longest_loss_run": 0.0, "_run": 0.0})
+        if fate == "delivered":
+            d["delivered"] += 1
+            d["_run"] = 0.0
+        elif fate == "in_flight":
+            d["in_flight"] += 1
+        else:
+            d["lost"] += 1
+            d["_run"] += 1
+            d["longest_loss_run"] = max(d["longest_loss_run"], d["_run"])
+    for d in links.values():
+        del d["_run"]
+    return links
+
+
 def _is_timing(key: str) -> bool:
     """Wall-clock measurements and the shadow solver's results: timing.csv, not trace.csv."""
     return key.endswith("_ms") or key.startswith("shadow_")
@@ -67,7 +88,7 @@ class RunRecorder:
         self.rows: dict[str, list[dict[str, float]]] = {vid: [] for vid in self.ids}
         self.timings: dict[str, dict[str, list[float]]] = {vid: {} for vid in self.ids}
         self.gamma_track = {v.id: v.gamma0 for v in sc.vehicles}
-        self.fates: list[tuple[str, str, str]] = []
+        self.fates: list[tuple[str, str, str, float, int]] = []  # (src, dst, fate, t_sent, seq)
         self.telemetry_received = {vid: 0 for vid in self.ids}
         self.finished: dict[tuple[str, str], Finished] = {}
         self.control: Control | None = None
@@ -102,7 +123,7 @@ class RunRecorder:
                 delivered = f.fate == "delivered"
                 self.events.writerow([fmt(f.t_sent_s), fmt(f.t_delivered_s) if delivered else "", f.src, f.dst,
                                       f.seq, f.fate, fmt(f.delay_s) if delivered else "", f.detail])
-                self.fates.append((f.src, f.dst, f.fate))
+                self.fates.append((f.src, f.dst, f.fate, f.t_sent_s, f.seq))
                 if self.rr is not None:
                     self.rr.fate(f)
         elif isinstance(msg, Finished):
@@ -235,6 +256,10 @@ class RunRecorder:
                 if val is not None and (key != "min_clearance_m" or self.sc.obstacles):
                     vm["min_obstacle_clearance_m" if key == "min_clearance_m" else key] = val
             vm.update(estimation_metrics(self.rows[v.id], self.sc.current.velocity_mps))
+            ages = [r[key] for r in self.rows[v.id] for key in r if key.startswith("info_age_")
+                    and math.isfinite(r[key])]
+            if ages:
+                vm["info_age_mean_s"] = float(sum(ages) / len(ages))  # age of the neighbour information used
             for key, vals in sorted(self.timings[v.id].items()):
                 if key == "mhe_ms":
                     continue  # the vehicle reports every MHE solve in its goodbye (above)
@@ -250,12 +275,8 @@ class RunRecorder:
             metrics["vehicles"][v.id] = vm
         if self.fates:
             metrics["messages_sent_to_receivers"] = len(self.fates)
-            metrics["messages_delivered"] = sum(1 for _, _, f in self.fates if f == "delivered")
-            links: dict[str, dict[str, float]] = {}
-            for src, dst, fate in self.fates:
-                d = links.setdefault(f"{src}->{dst}", {"delivered": 0.0, "lost": 0.0})
-                d["delivered" if fate == "delivered" else "lost"] += 1
-            metrics["links"] = links
+            metrics["messages_delivered"] = sum(1 for f in self.fates if f[2] == "delivered")
+            metrics["links"] = link_metrics(self.fates)
         if self.sc.cooperation.enabled:
             metrics.update(formation_metrics(self.fleet_ticks, sim_time))
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
