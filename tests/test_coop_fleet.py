@@ -49,3 +49,13 @@ def test_lossy_channel_is_recorded_and_tolerated(tmp_path):
     fates = {e["fate"] for e in events}
     assert fates <= {"delivered", "lost", "in_flight"} and "lost" in fates
     assert m["gamma_error_final"] < 0.05
+
+
+def test_cooperative_run_is_reproducible(tmp_path):
+    """Three vehicles, a lossy jittery channel: same seed ⇒ byte-identical trace and events."""
+    lossy = ("--set", "channel.loss_probability=0.2", "--set", "channel.jitter_s=0.3", "--duration", "30")
+    outs = []
+    for name in ("a", "b"):
+        run(tmp_path, name, *lossy)
+        outs.append(((tmp_path / name / "trace.csv").read_bytes(), (tmp_path / name / "events.csv").read_bytes()))
+    assert outs[0] == outs[1]
