@@ -83,17 +83,18 @@ def main(argv: list[str] | None = None) -> int:
                 meas = mb.pop(("meas", k))
                 rx = mb.pop(("rx", k))
                 res = core.step(k, meas, rx.packets)
+                tau_u, tau_r = res.tau
+                if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
+                    log.error("non-finite thrust at tick %d; holding zero thrust", k)
+                    tau_u, tau_r = 0.0, 0.0
+                # the two messages the next tick waits for first, the recorder's after them
+                pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
                 pub_tx.put(TxBatch(k=k, vid=vid, packets=tuple(res.packets)).encode())
                 sent["packets"] += len(res.packets)
                 if res.telemetry is not None:
                     plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)
                     pub_tel.put(Telemetry(k=k, vid=vid, values=res.telemetry, plan_xy=plan).encode())
                     sent["telemetry"] += 1
-                tau_u, tau_r = res.tau
-                if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
-                    log.error("non-finite thrust at tick %d; holding zero thrust", k)
-                    tau_u, tau_r = 0.0, 0.0
-                pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
                 k += 1
                 continue
             ctl = mb.control

@@ -103,9 +103,9 @@ def main(argv: list[str] | None = None) -> int:
                 delay = wall0 + k * period - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            pub_truth.put(world.truth().encode())
-            for vid in ids:
+            for vid in ids:  # the vehicles wait for these; the channel needs Truth(k) only at k + 1
                 pub_meas[vid].put(world.measure(vid).encode())
+            pub_truth.put(world.truth().encode())
 
             def ready(k: int = k) -> bool:
                 return all(("cmd", k, vid) in mb.slots for vid in ids) or bool(mb.lost)
