@@ -1,0 +1,879 @@
+"""``fleet sweep`` and ``fleet sensitivity``: batches of isolated fleet runs, in parallel (docs/experiments.md).
+
+    fleet sweep SCENARIO --grid KEY=V1,V2,… [--grid …] [--seeds K] [--jobs J] [--out DIR] [--set …]
+                                    the product of the grids × K seeds, one full fleet per point
+    fleet sensitivity SCENARIO [--samples FILE] [--jobs J] [--out DIR] [--set …]
+                                    the thesis's §6.3: the nominal plant and 30 sampled Mares plants
+
+Where it sits: above the launcher. Each run of a batch is a complete ``fleet run … --out DIR``
+in a child process of its own (``python -m fleet.cli run``), so every run has its own run id,
+its own free port and its own processes, and concurrent runs never hear each other. A
+:class:`BatchRunner` keeps ``--jobs`` of them going from a thread pool (the work happens in the
+children), shows one progress line on stderr, turns a failed run into a row with its exit
+status, and on Ctrl-C (or SIGTERM) starts nothing new and sends SIGINT to each running
+``fleet run``, whose launcher then aborts its fleet cleanly. Every scenario of a batch is loaded
+and validated before anything starts (bad input: exit 2, one line, nothing written).
+
+Why children and not ``Fleet(...).run()`` on worker threads: ``Fleet.run`` installs SIGINT and
+SIGTERM handlers with ``signal.signal``, which raises ``ValueError`` outside the main thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import datetime
+import importlib.resources
+import itertools
+import json
+import math
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, TextIO
+
+from fleet.schema import ScenarioError
+
+CONVERGED_M = 0.5  # the thesis's convergence threshold on the final cross-track error (CONVERGE_THRESHOLD_M)
+STOP_GRACE_S = 45.0  # after SIGINT, how long a run may take to abort before it gets SIGKILL
+NOT_STARTED = "not_started"
+TIMEOUT = "timeout"
+SAMPLES_RESOURCE = "data/mares_plant_samples.csv"
+
+# The child: ``python -m fleet.cli run …`` with PR_SET_PDEATHSIG set first, so a `fleet run` never
+# outlives a killed batch (its launcher then aborts its own fleet). Set here rather than with
+# Popen(preexec_fn=…), which is unsafe in a process with threads. argv[1] is the batch's pid.
+_CHILD = """\
+import ctypes, os, runpy, signal, sys
+try:
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
+except (OSError, AttributeError):
+    pass
+if os.getppid() != int(sys.argv[1]):
+    sys.exit(1)
+sys.argv = ["fleet", *sys.argv[2:]]
+runpy.run_module("fleet.cli", run_name="__main__", alter_sys=True)
+"""
+
+
+# -- command-line values ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Setting:
+    """One ``KEY=VALUE`` as given (``raw``, passed on to ``fleet run --set``) and as parsed."""
+
+    key: str
+    raw: str
+    value: Any
+
+    @property
+    def arg(self) -> str:
+        return f"{self.key}={self.raw}"
+
+
+@dataclass(frozen=True)
+class Grid:
+    key: str
+    values: tuple[Setting, ...]
+
+
+def split_values(text: str) -> list[str]:
+    """Split ``V1,V2,…`` at the commas outside brackets, braces and quotes (``[0,1],[2,3]`` is two)."""
+    parts: list[str] = []
+    cur: list[str] = []
+    depth, quote = 0, ""
+    for ch in text:
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{":
+            depth += 1
+        elif ch in "]}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            parts.append("".join(cur).strip())
+            cur = []
+            continue
+        cur.append(ch)
+    parts.append("".join(cur).strip())
+    return parts
+
+
+def parse_settings(items: Iterable[str], option: str = "--set") -> tuple[Setting, ...]:
+    from fleet.config import parse_value
+
+    out = []
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ScenarioError(option, item, "expected KEY=VALUE")
+        out.append(Setting(key.strip(), raw.strip(), parse_value(raw.strip())))
+    return tuple(out)
+
+
+def parse_grid(item: str) -> Grid:
+    from fleet.config import parse_value
+
+    key, sep, rest = item.partition("=")
+    key = key.strip()
+    values = split_values(rest) if sep else []
+    if not key or not values or any(not v for v in values):
+        raise ScenarioError("--grid", item, "expected KEY=V1,V2,… (no empty value)")
+    return Grid(key, tuple(Setting(key, v, parse_value(v)) for v in values))
+
+
+def _solver_settings(args: argparse.Namespace) -> tuple[Setting, ...]:
+    # what fleet.cli._load does with --solver (applied after every --set)
+    solver = getattr(args, "solver", None)
+    return (Setting("vehicles.*.mpc.solver", json.dumps(solver), solver),) if solver else ()
+
+
+def _load(args: argparse.Namespace, settings: Sequence[Setting]):
+    """The scenario as ``fleet run`` would resolve it with these ``--set``s (validated)."""
+    from fleet.config import load_scenario
+
+    overrides = tuple((s.key, s.value) for s in (*settings, *_solver_settings(args)))
+    return load_scenario(args.scenario, overrides=overrides, seed=args.seed, duration_s=args.duration,
+                         controller=args.controller)
+
+
+def _scenario_spec(spec: str) -> str:
+    """A scenario file as an absolute path (the record in sweep.json works from anywhere)."""
+    p = Path(spec)
+    return str(p.resolve()) if p.is_file() else spec
+
+
+def _run_argv(args: argparse.Namespace, settings: Sequence[Setting], seed: int) -> tuple[str, ...]:
+    """Arguments of ``fleet run`` (after ``run``, before ``--out``) for one run of a batch."""
+    argv = [_scenario_spec(args.scenario), "--seed", str(seed)]
+    if args.duration is not None:
+        argv += ["--duration", repr(args.duration)]
+    if args.controller:
+        argv += ["--controller", args.controller]
+    if args.solver:
+        argv += ["--solver", args.solver]
+    for s in settings:
+        argv += ["--set", s.arg]
+    argv += ["--log-level", args.log_level]
+    if not args.rrd:
+        argv.append("--no-rrd")
+    return tuple(argv)
+
+
+def _out_dir(args: argparse.Namespace, kind: str, name: str) -> Path:
+    out = Path(args.out) if args.out else Path("runs") / (
+        f"{kind}-{name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    return out
+
+
+def _jobs(args: argparse.Namespace) -> int:
+    if args.jobs is not None and args.jobs < 1:
+        raise ScenarioError("--jobs", str(args.jobs), "must be at least 1")
+    return args.jobs or os.cpu_count() or 1
+
+
+def _slug(text: str, limit: int = 80) -> str:
+    return re.sub(r"[^A-Za-z0-9._=,+-]+", "_", text).strip("_")[:limit] or "run"
+
+
+# -- the batch runner -----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RunSpec:
+    """One run of a batch: its folder name under ``DIR/runs/`` and its ``fleet run`` arguments."""
+
+    index: int
+    name: str
+    argv: tuple[str, ...]
+    columns: dict[str, Any] = field(default_factory=dict)  # summary columns known before the run
+
+
+@dataclass
+class RunOutcome:
+    spec: RunSpec
+    exit_code: int | None  # of `fleet run` (0, 1, 2; negative: killed by that signal); None: never started
+    status: str  # metrics.json status, or failed / timeout / not_started
+    reason: str
+    metrics: dict
+    run_dir: Path
+    wall_s: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.exit_code == 0 and self.status == "completed"
+
+
+def _fmt_duration(s: float) -> str:
+    s = max(0, round(s))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    return f"{s // 3600}h{s % 3600 // 60:02d}m"
+
+
+class Progress:
+    """``[12/96] done, 2 running, eta 3m10s`` on one line of ``stream`` (a terminal: redrawn in
+    place every second; otherwise a new line each time a run ends)."""
+
+    def __init__(self, total: int, stream: TextIO) -> None:
+        self.total, self.stream = total, stream
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.t0 = time.monotonic()
+        self.drawn = False
+        self.last_done = -1
+
+    def line(self, done: int, running: int, failed: int) -> str:
+        elapsed = time.monotonic() - self.t0
+        eta = _fmt_duration(elapsed / done * (self.total - done)) if done else "?"
+        bad = f", {failed} failed" if failed else ""
+        return f"[{done}/{self.total}] done, {running} running{bad}, eta {eta}"
+
+    def show(self, done: int, running: int, failed: int) -> None:
+        text = self.line(done, running, failed)
+        if self.tty:
+            self.stream.write("\r\x1b[K" + text)
+            self.drawn = True
+        elif done != self.last_done:
+            self.stream.write(text + "\n")
+        self.last_done = done
+        self.stream.flush()
+
+    def note(self, text: str) -> None:
+        if self.tty and self.drawn:
+            self.stream.write("\r\x1b[K")
+            self.drawn = False
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.tty and self.drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self.drawn = False
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM stops a batch as Ctrl-C does (only the main thread can install a handler)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _send(proc: subprocess.Popen, sig: int) -> None:
+    if proc.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(sig)
+
+
+def _last_line(path: Path) -> str:
+    try:
+        lines = [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return ""
+    return lines[-1].strip() if lines else ""
+
+
+class BatchRunner:
+    """Runs :class:`RunSpec` s as ``fleet run`` children, ``jobs`` at a time.
+
+    Run ``spec`` writes ``out/runs/<name>/`` (the run folder) and ``out/logs/<name>.log`` (what
+    ``fleet run`` printed). :meth:`run` returns one :class:`RunOutcome` per spec, in order, and
+    whether the batch was interrupted; it never raises for a failed run.
+    """
+
+    def __init__(self, out: Path, *, jobs: int, run_timeout_s: float | None = None,
+                 stream: TextIO | None = None, label: str = "fleet") -> None:
+        self.out = out
+        self.jobs = max(1, jobs)
+        self.run_timeout_s = run_timeout_s if run_timeout_s and run_timeout_s > 0 else None
+        self.stream = stream if stream is not None else sys.stderr
+        self.label = label
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._running: dict[int, subprocess.Popen] = {}
+
+    # worker side -------------------------------------------------------------------------------
+    def _execute(self, spec: RunSpec) -> RunOutcome:
+        run_dir = self.out / "runs" / spec.name
+        log_path = self.out / "logs" / f"{spec.name}.log"
+        t0 = time.monotonic()
+        cmd = [sys.executable, "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
+        try:
+            with self._lock:  # so that an interrupt either sees this run in _running or stops it here
+                if self._stop.is_set():
+                    return RunOutcome(spec, None, NOT_STARTED, "the batch was interrupted first", {}, run_dir)
+                with open(log_path, "wb") as log_f:
+                    proc = subprocess.Popen(cmd, stdout=log_f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                            start_new_session=True)  # a terminal's Ctrl-C reaches the batch only
+                self._running[spec.index] = proc
+            try:
+                timed_out = self._wait(proc, t0)
+            finally:
+                with self._lock:
+                    self._running.pop(spec.index, None)
+            return self._outcome(spec, proc.returncode, run_dir, log_path, time.monotonic() - t0, timed_out)
+        except OSError as exc:
+            return RunOutcome(spec, None, "failed", f"could not start the run: {exc}", {}, run_dir,
+                              time.monotonic() - t0)
+
+    def _wait(self, proc: subprocess.Popen, t0: float) -> bool:
+        timed_out, kill_at = False, math.inf
+        while True:
+            try:
+                proc.wait(timeout=0.25)
+                return timed_out
+            except subprocess.TimeoutExpired:
+                pass
+            now = time.monotonic()
+            if self.run_timeout_s is not None and not timed_out and now - t0 > self.run_timeout_s:
+                timed_out, kill_at = True, now + STOP_GRACE_S
+                _send(proc, signal.SIGINT)
+            if now > kill_at:
+                _send(proc, signal.SIGKILL)
+
+    def _outcome(self, spec: RunSpec, code: int, run_dir: Path, log_path: Path, wall: float,
+                 timed_out: bool) -> RunOutcome:
+        try:
+            metrics = json.loads((run_dir / "metrics.json").read_text())
+            if not isinstance(metrics, dict):
+                metrics = {}
+        except (OSError, ValueError):
+            metrics = {}
+        status = str(metrics.get("status") or "failed")
+        if code != 0 and status == "completed":
+            status = "failed"
+        reason = str(metrics.get("reason") or (metrics.get("launcher") or {}).get("reason") or "")
+        if timed_out:
+            status, reason = TIMEOUT, f"stopped after --run-timeout {self.run_timeout_s:g} s" + (
+                f" ({reason})" if reason else "")
+        elif code < 0:
+            reason = reason or f"fleet run killed by {signal.Signals(-code).name}"
+        elif code != 0 and not reason:
+            reason = _last_line(log_path) or f"fleet run exited with code {code}"
+        return RunOutcome(spec, code, status, reason, metrics, run_dir, wall)
+
+    # main-thread side ---------------------------------------------------------------------------
+    def _signal_running(self, sig: int) -> None:
+        with self._lock:
+            self._stop.set()
+            procs = list(self._running.values())
+        for p in procs:
+            _send(p, sig)
+
+    def run(self, specs: Sequence[RunSpec]) -> tuple[list[RunOutcome], bool]:
+        (self.out / "runs").mkdir(parents=True, exist_ok=True)
+        (self.out / "logs").mkdir(parents=True, exist_ok=True)
+        results: dict[int, RunOutcome] = {}
+        progress = Progress(len(specs), self.stream)
+        interrupted = False
+
+        def collect(done: Iterable[Any]) -> None:
+            for f in done:
+                o: RunOutcome = f.result()
+                results[o.spec.index] = o
+                if not o.ok and o.status != NOT_STARTED:
+                    progress.note(f"{self.label}: run {o.spec.name} {o.status}"
+                                  f" (exit {o.exit_code}): {o.reason}")
+
+        def show() -> None:
+            with self._lock:
+                running = len(self._running)
+            failed = sum(1 for o in results.values() if not o.ok and o.status != NOT_STARTED)
+            progress.show(len(results), running, failed)
+
+        with _sigterm_as_interrupt(), ThreadPoolExecutor(max_workers=min(self.jobs, max(1, len(specs))),
+                                                         thread_name_prefix="fleet-run") as pool:
+            pending = {pool.submit(self._execute, s) for s in specs}
+            try:
+                while pending:
+                    done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                    collect(done)
+                    show()
+            except KeyboardInterrupt:
+                interrupted = True
+                progress.note(f"{self.label}: interrupted: stopping the running fleets "
+                              "(Ctrl-C again to kill them)")
+                self._signal_running(signal.SIGINT)
+                kill_at = time.monotonic() + STOP_GRACE_S
+                while pending:
+                    try:
+                        done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                        collect(done)
+                        if time.monotonic() > kill_at:
+                            self._signal_running(signal.SIGKILL)
+                    except KeyboardInterrupt:
+                        self._signal_running(signal.SIGKILL)
+                show()
+            finally:
+                progress.close()
+        return [results[s.index] for s in specs], interrupted
+
+
+# -- summary files -----------------------------------------------------------------------------
+def flatten_metrics(metrics: dict) -> dict[str, Any]:
+    """metrics.json as columns: the run keys, then ``<vid>.<key>`` for each vehicle.
+
+    Left out: ``status``/``reason``/``seed`` (columns of their own), the ``launcher`` block and
+    any other nested value (``links``)."""
+    out: dict[str, Any] = {}
+    for k in sorted(metrics):
+        v = metrics[k]
+        if k not in ("status", "reason", "seed") and not isinstance(v, (dict, list)):
+            out[k] = v
+    for vid, vm in (metrics.get("vehicles") or {}).items():
+        for k in sorted(vm or {}):
+            if not isinstance(vm[k], (dict, list)):
+                out[f"{vid}.{k}"] = vm[k]
+    return out
+
+
+def _csv_value(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    return str(v)
+
+
+def write_csv(path: Path, rows: Sequence[dict[str, Any]], first: Sequence[str]) -> list[str]:
+    """``first`` columns, then every other key of the rows in order of first appearance
+    (run keys before vehicle keys). Returns the header."""
+    header = list(first)
+    seen = set(header)
+    rest_run: list[str] = []
+    rest_vehicle: list[str] = []
+    for r in rows:
+        for k in r:
+            if k not in seen:
+                seen.add(k)
+                (rest_vehicle if "." in k else rest_run).append(k)
+    header += rest_run + rest_vehicle
+    with open(path, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(header)
+        for r in rows:
+            w.writerow([_csv_value(r.get(k)) for k in header])
+    return header
+
+
+def _finite(values: Iterable[Any]) -> list[float]:
+    return [float(v) for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)
+            and math.isfinite(v)]
+
+
+def _mean(values: Iterable[Any]) -> float | None:
+    xs = _finite(values)
+    return sum(xs) / len(xs) if xs else None
+
+
+def _cell(v: Any) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, float):
+        return f"{v:.0f}" if v == int(v) and abs(v) >= 1 else f"{v:.3g}"
+    return str(v)
+
+
+def markdown_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines += ["| " + " | ".join(_cell(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _figure_note(exc: Exception) -> str:
+    return f"no figure: {exc}"
+
+
+def _matplotlib_missing() -> str | None:
+    try:
+        import matplotlib  # noqa: F401
+        from matplotlib.backends import backend_agg  # noqa: F401
+    except ImportError:
+        return "matplotlib is not installed (pip install 'cpf-fleet[report]')"
+    return None
+
+
+# -- fleet sweep ----------------------------------------------------------------------------------
+SWEEP_MEANS = (  # (title, how to get the value of one run from its metrics)
+    ("γ error final", lambda m: m.get("gamma_error_final")),
+    ("messages sent", lambda m: m.get("messages_sent")),
+    ("to receivers", lambda m: m.get("messages_sent_to_receivers")),
+    ("delivered", lambda m: m.get("messages_delivered")),
+    ("cross-track final [m]",
+     lambda m: _mean(vm.get("cross_track_error_final_m") for vm in (m.get("vehicles") or {}).values())),
+)
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    settings: tuple[Setting, ...]  # one value per grid, in grid order
+
+    def columns(self) -> dict[str, Any]:
+        return {s.key: s.value if isinstance(s.value, (int, float, str)) else s.raw for s in self.settings}
+
+
+def plan_sweep(args: argparse.Namespace) -> tuple[list[Grid], list[int], list[RunSpec]]:
+    """Parse and validate everything; raise ScenarioError before anything is written."""
+    grids = [parse_grid(g) for g in args.grid]
+    keys = [g.key for g in grids]
+    for i, k in enumerate(keys):
+        if k in keys[:i]:
+            raise ScenarioError("--grid", k, "the same key is given twice")
+    if "scenario.seed" in keys:
+        raise ScenarioError("--grid", "scenario.seed", "use --seeds K (and --seed) to repeat runs over seeds")
+    if args.seeds < 1:
+        raise ScenarioError("--seeds", str(args.seeds), "must be at least 1")
+    base = parse_settings(args.set)
+    sc = _load(args, base)  # the base scenario: --set, --seed, --duration, --controller, --solver
+    seeds = [sc.scenario.seed + i for i in range(args.seeds)]
+    points = [SweepPoint(tuple(combo)) for combo in itertools.product(*(g.values for g in grids))]
+    for p in points:
+        try:
+            _load(args, (*base, *p.settings))
+        except ScenarioError as exc:
+            where = ", ".join(f"--grid {s.arg}" for s in p.settings)
+            raise ScenarioError(exc.file, exc.key, f"{exc.reason} (with {where})") from None
+    total = len(points) * len(seeds)
+    width = max(3, len(str(total - 1)))
+    specs = []
+    for i, (p, seed) in enumerate(itertools.product(points, seeds)):
+        label = ",".join(s.arg for s in p.settings)
+        name = f"{i:0{width}d}-" + (f"{_slug(label)}-" if label else "") + f"s{seed}"
+        specs.append(RunSpec(i, name, _run_argv(args, (*base, *p.settings), seed),
+                             {"run": i, **p.columns(), "seed": seed}))
+    return grids, seeds, specs
+
+
+def sweep_rows(outcomes: Sequence[RunOutcome]) -> list[dict[str, Any]]:
+    rows = []
+    for o in outcomes:
+        rows.append({**o.spec.columns, "exit_code": o.exit_code, "status": o.status, "reason": o.reason,
+                     "folder": f"runs/{o.spec.name}", **flatten_metrics(o.metrics)})
+    return rows
+
+
+def sweep_means(grids: Sequence[Grid], outcomes: Sequence[RunOutcome]) -> tuple[list[str], list[list[Any]]]:
+    """The mean metrics per grid point (over its seeds; runs that have the value)."""
+    keys = [g.key for g in grids]
+    groups: dict[tuple[str, ...], list[RunOutcome]] = {}
+    for o in outcomes:
+        groups.setdefault(tuple(_csv_value(o.spec.columns.get(k)) for k in keys), []).append(o)
+    head = [*keys, "completed", *(t for t, _ in SWEEP_MEANS)]
+    rows = []
+    for point, runs in groups.items():
+        ok = sum(1 for o in runs if o.ok)
+        rows.append([*point, f"{ok}/{len(runs)}", *(_mean(get(o.metrics) for o in runs) for _, get in SWEEP_MEANS)])
+    return head, rows
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    grids, seeds, specs = plan_sweep(args)
+    out = _out_dir(args, "sweep", Path(args.scenario).stem)
+    jobs = _jobs(args)
+    print(f"fleet sweep: {args.scenario}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
+          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time → {out}", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.json").write_text(json.dumps({
+        "scenario": _scenario_spec(args.scenario),
+        "grid": {g.key: [s.raw for s in g.values] for g in grids},
+        "seeds": seeds,
+        "set": list(args.set),
+        "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
+    }, indent=2) + "\n")
+    outcomes, interrupted = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sweep").run(specs)
+    params = [g.key for g in grids]
+    write_csv(out / "summary.csv", sweep_rows(outcomes), ["run", *params, "seed", "exit_code", "status", "reason"])
+    head, rows = sweep_means(grids, outcomes)
+    table = markdown_table(head, rows)
+    (out / "summary.md").write_text(f"# sweep of {args.scenario}: mean over {len(seeds)} seed(s)\n\n{table}\n")
+    print(table)
+    missing = _matplotlib_missing()
+    if missing:
+        print(f"fleet sweep: no sweep.png: {missing}")
+    else:
+        from fleet.report import sweep_figure
+
+        try:
+            png = sweep_figure(out / "summary.csv", out / "sweep.png", params=params or ["seed"])
+            print(f"fleet sweep: {png}" if png else "fleet sweep: no sweep.png (nothing numeric to plot)")
+        except (RuntimeError, ValueError, OSError) as exc:
+            print(f"fleet sweep: {_figure_note(exc)}")
+    ok = sum(1 for o in outcomes if o.ok)
+    print(f"fleet sweep: {ok}/{len(outcomes)} run(s) completed → {out / 'summary.csv'}")
+    if interrupted:
+        print("fleet sweep: interrupted", file=sys.stderr)
+    return 0 if ok == len(outcomes) and not interrupted else 1
+
+
+# -- fleet sensitivity ---------------------------------------------------------------------------
+def _plant_fields() -> set[str]:
+    from fleet.vehicles import HydroParams
+
+    return {f.name for f in fields(HydroParams)}
+
+
+def read_samples(path: Path | None) -> tuple[str, dict[str, str], list[dict[str, float]]]:
+    """(label, {CSV column: HydroParams field}, one {field: value} per row) of a samples file.
+
+    Columns are those of ``fleet.vehicles.SAMPLE_COLUMNS`` (Table 6-6: ``Xup`` = X_u̇, …) or
+    HydroParams field names (``Xu_dot``). Without ``path``: the thesis's 30 plants (package data).
+    """
+    from fleet.vehicles import SAMPLE_COLUMNS
+
+    if path is None:
+        res = importlib.resources.files("fleet").joinpath(SAMPLES_RESOURCE)
+        label, text = f"fleet/{SAMPLES_RESOURCE}", res.read_text(encoding="utf-8")
+    else:
+        label = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ScenarioError(label, "", f"cannot read the samples file ({exc.strerror or exc})") from None
+    reader = csv.DictReader(text.splitlines())
+    columns = [c.strip() for c in (reader.fieldnames or [])]
+    known = _plant_fields()
+    mapping = {}
+    for c in columns:
+        f = SAMPLE_COLUMNS.get(c, c if c in known else None)
+        if f is None:
+            raise ScenarioError(label, c, f"unknown column (expected {', '.join(SAMPLE_COLUMNS)} "
+                                "or HydroParams field names)")
+        mapping[c] = f
+    if len(set(mapping.values())) != len(mapping):
+        raise ScenarioError(label, "", "two columns name the same parameter")
+    samples = []
+    for i, row in enumerate(reader, start=2):
+        values = {c.strip(): (v or "").strip() for c, v in row.items() if c is not None}
+        if not any(values.values()):
+            continue
+        sample = {}
+        for c, v in values.items():
+            if not v:
+                continue
+            try:
+                sample[mapping[c]] = float(v)
+            except ValueError:
+                raise ScenarioError(label, f"line {i}, {c}", f"expected a number, got {v!r}") from None
+            if not math.isfinite(sample[mapping[c]]):
+                raise ScenarioError(label, f"line {i}, {c}", "must be finite")
+        samples.append(sample)
+    if not samples:
+        raise ScenarioError(label, "", "no samples (a header line, then one plant per line)")
+    return label, mapping, samples
+
+
+def _inline_table(values: dict[str, float]) -> str:
+    return "{" + ", ".join(f"{k} = {float(v)!r}" for k, v in values.items()) + "}"
+
+
+def plan_sensitivity(args: argparse.Namespace) -> tuple[Any, list[str], list[RunSpec]]:
+    """(scenario, Mares vehicle ids, run specs: the nominal plant, then each sample)."""
+    from fleet.vehicles import VehicleModel
+
+    label, col_field, samples = read_samples(Path(args.samples) if args.samples else None)
+    columns = list(col_field)
+    base = parse_settings(args.set)
+    sc = _load(args, base)
+    mares = [v for v in sc.vehicles if v.model is VehicleModel.MARES]
+    if not mares:
+        raise ScenarioError(args.scenario, "vehicles", "no Mares vehicle (the §6.3 samples are Mares plants)")
+    ids = [v.id for v in mares]
+    nominal = mares[0].model.params.with_overrides(**mares[0].plant_overrides)
+    seed = sc.scenario.seed  # the same noise and channel draws for every plant: only the plant differs
+    width = len(str(len(samples)))
+    specs = [RunSpec(0, "nominal", _run_argv(args, base, seed),
+                     {"sample": "nominal", **{c: getattr(nominal, col_field[c]) for c in columns}})]
+    for i, sample in enumerate(samples, start=1):
+        settings = tuple(
+            Setting(f"vehicles.{v.id}.plant_overrides", _inline_table({**v.plant_overrides, **sample}),
+                    {**v.plant_overrides, **sample})
+            for v in mares)
+        try:
+            _load(args, (*base, *settings))
+        except ScenarioError as exc:
+            raise ScenarioError(label, f"sample {i}", str(exc)) from None
+        cols = {c: sample.get(col_field[c]) for c in columns}
+        specs.append(RunSpec(i, f"sample-{i:0{width}d}", _run_argv(args, (*base, *settings), seed),
+                             {"sample": i, **cols}))
+    return sc, ids, specs
+
+
+SENSITIVITY_VEHICLE_KEYS = ("cross_track_error_final_m", "cross_track_error_rms_m", "position_error_final_m",
+                            "converge_time_s")
+
+
+def converged(o: RunOutcome, vehicle_ids: Sequence[str]) -> bool:
+    """Completed, and every vehicle's final cross-track error below 0.5 m."""
+    vehicles = o.metrics.get("vehicles") or {}
+    if not o.ok:
+        return False
+    for vid in vehicle_ids:
+        e = (vehicles.get(vid) or {}).get("cross_track_error_final_m")
+        if not isinstance(e, (int, float)) or not math.isfinite(e) or e >= CONVERGED_M:
+            return False
+    return True
+
+
+def sensitivity_rows(sc: Any, outcomes: Sequence[RunOutcome]) -> list[dict[str, Any]]:
+    ids = list(sc.vehicle_ids)
+    rows = []
+    for o in outcomes:
+        vehicles = o.metrics.get("vehicles") or {}
+        row = {"sample": o.spec.columns["sample"], "converged": int(converged(o, ids)), "exit_code": o.exit_code,
+               "status": o.status, "reason": o.reason}
+        for vid in ids:
+            for k in SENSITIVITY_VEHICLE_KEYS:
+                row[f"{vid}.{k}"] = (vehicles.get(vid) or {}).get(k)
+        row["gamma_error_final"] = o.metrics.get("gamma_error_final")
+        row.update({k: v for k, v in o.spec.columns.items() if k != "sample"})
+        row["folder"] = f"runs/{o.spec.name}"
+        rows.append(row)
+    return rows
+
+
+def read_error_norms(run_dir: Path) -> dict[str, tuple[list[float], list[float]]]:
+    """vehicle → (t, e_pos) from a run's trace.csv (rows without e_pos left out)."""
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    try:
+        with open(run_dir / "trace.csv", newline="", encoding="utf-8") as f:
+            for r in csv.DictReader(f):
+                if r.get("e_pos"):
+                    t, e = out.setdefault(r["vehicle"], ([], []))
+                    t.append(float(r["t"]))
+                    e.append(float(r["e_pos"]))
+    except OSError:
+        return {}
+    return out
+
+
+def sensitivity_figure(outcomes: Sequence[RunOutcome], vehicle_ids: Sequence[str], out: Path,
+                       title: str) -> Path | None:
+    """‖p − p_ref‖ against t per Mares vehicle: the nominal plant bold, each sampled plant thin
+    (as the thesis's Figure 6-65). Returns the PNG, or None without any trace to draw."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    traces = [(o, read_error_norms(o.run_dir)) for o in outcomes]
+    if not any(tr for _, tr in traces):
+        return None
+    n = len(vehicle_ids)
+    fig = Figure(figsize=(8.0, 2.6 * n + 1.0), layout="constrained")
+    axes = fig.subplots(n, 1, squeeze=False, sharex=True).ravel()
+    samples = [(o, tr) for o, tr in traces if o.spec.columns.get("sample") != "nominal"]
+    nominal = [(o, tr) for o, tr in traces if o.spec.columns.get("sample") == "nominal"]
+    cmap = None
+    with contextlib.suppress(ImportError, KeyError, ValueError):
+        import matplotlib
+
+        cmap = matplotlib.colormaps["viridis"]
+    for ax, vid in zip(axes, vehicle_ids, strict=True):
+        for j, (_o, tr) in enumerate(samples):
+            if vid in tr:
+                colour = cmap(j / max(1, len(samples) - 1)) if cmap is not None else "tab:blue"
+                ax.plot(*tr[vid], lw=0.7, alpha=0.75, color=colour,
+                        label=f"sampled plants ({len(samples)})" if j == 0 else None)
+        for _o, tr in nominal:
+            if vid in tr:
+                ax.plot(*tr[vid], lw=2.4, color="black", label="nominal plant")
+        ax.axhline(CONVERGED_M, color="grey", ls="--", lw=0.8, label=f"{CONVERGED_M:g} m")
+        ax.set_ylabel(f"{vid}: ‖p − p_ref‖ [m]")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(title, fontsize=10)
+    FigureCanvasAgg(fig)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    return out
+
+
+def cmd_sensitivity(args: argparse.Namespace) -> int:
+    sc, mares, specs = plan_sensitivity(args)
+    out = _out_dir(args, "sensitivity", sc.scenario.name)
+    jobs = _jobs(args)
+    n = len(specs) - 1
+    print(f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on "
+          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time → {out}", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    outcomes, interrupted = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout,
+                                        label="fleet sensitivity").run(specs)
+    rows = sensitivity_rows(sc, outcomes)
+    write_csv(out / "summary.csv", rows, list(rows[0]))  # the order of sensitivity_rows
+    ids = list(sc.vehicle_ids)
+    head = ["sample", "status", "converged",
+            *(f"{vid} cross-track final [m]" for vid in ids), *(f"{vid} cross-track RMS [m]" for vid in ids)]
+    table = markdown_table(head, [[r["sample"], r["status"], "yes" if r["converged"] else "no",
+                                   *(r[f"{vid}.cross_track_error_final_m"] for vid in ids),
+                                   *(r[f"{vid}.cross_track_error_rms_m"] for vid in ids)] for r in rows])
+    n_conv = sum(r["converged"] for r in rows[1:])
+    verdict = (f"{n_conv}/{n} sampled plant(s) converged (every vehicle's final cross-track error < "
+               f"{CONVERGED_M:g} m); nominal: {'converged' if rows[0]['converged'] else 'not converged'}")
+    (out / "summary.md").write_text(f"# sensitivity of {sc.scenario.name} (§6.3)\n\n{table}\n\n{verdict}\n")
+    print(table)
+    missing = _matplotlib_missing()
+    if missing:
+        print(f"fleet sensitivity: no sensitivity.png: {missing}")
+    else:
+        try:
+            png = sensitivity_figure(outcomes, mares, out / "sensitivity.png",
+                                     f"{sc.scenario.name}: error norm, nominal plant (bold) and {n} sampled "
+                                     "plants (thin), controllers on the nominal model")
+            print(f"fleet sensitivity: {png}" if png else "fleet sensitivity: no sensitivity.png (no trace)")
+        except (RuntimeError, ValueError, OSError) as exc:
+            print(f"fleet sensitivity: {_figure_note(exc)}")
+    print(f"fleet sensitivity: {verdict} → {out / 'summary.csv'}")
+    if interrupted:
+        print("fleet sensitivity: interrupted", file=sys.stderr)
+    return 0 if all(o.ok for o in outcomes) and not interrupted else 1
+
+
+# -- command line ---------------------------------------------------------------------------------
+def _batch_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=int, default=None, metavar="J",
+                   help=f"runs at a time (default: the number of cores, {os.cpu_count() or 1} here)")
+    p.add_argument("--out", default=None, metavar="DIR", help="batch folder (must not exist or be empty)")
+    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                   help="stop a run after S s of wall time (its row gets status timeout)")
+    p.add_argument("--rrd", action="store_true", help="write each run's run.rrd (off by default in a batch)")
+    p.add_argument("--log-level", default="WARNING", help="log level of every run's processes")
+
+
+def add_commands(sub: Any, scenario_args: Callable[[argparse.ArgumentParser], None]) -> None:
+    p = sub.add_parser("sweep", help="run the product of parameter grids × seeds, in parallel, and tabulate")
+    scenario_args(p)
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,…",
+                   help="a scenario key (as for --set) and its values; repeat for a product")
+    p.add_argument("--seeds", type=int, default=1, metavar="K",
+                   help="seeds per grid point: the scenario's seed (or --seed) + 0 … K−1 (default 1)")
+    _batch_args(p)
+    p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("sensitivity", help="§6.3: the nominal and the sampled Mares plants, controllers nominal")
+    scenario_args(p)
+    p.add_argument("--samples", default=None, metavar="FILE",
+                   help="CSV of plants, one per line (default: the thesis's 30, Table 6-6)")
+    _batch_args(p)
+    p.set_defaults(func=cmd_sensitivity)

@@ -1,0 +1,213 @@
+"""``fleet sweep`` and ``fleet sensitivity`` (fleet/experiments.py) on real fleets of processes.
+
+Whole file: ~25 s on 2 cores (two 1b runs of 5 s, three 4-current runs of 10 s, one interrupted run).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from fleet import experiments
+from fleet.experiments import flatten_metrics, parse_grid, read_samples, split_values
+from fleet.schema import ScenarioError
+from fleet.vehicles import MARES, SAMPLE_COLUMNS
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+pytestmark = pytest.mark.timeout(120)
+
+HAVE_MPL = experiments._matplotlib_missing() is None
+
+
+def fleet(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with open(path, newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def positions(run_dir: Path) -> list[tuple[float, float]]:
+    _, rows = read_csv(run_dir / "trace.csv")
+    return [(float(r["x"]), float(r["y"])) for r in rows]
+
+
+# -- pure helpers ---------------------------------------------------------------------------------
+def test_split_values_keeps_arrays_and_strings_whole() -> None:
+    assert split_values("0, 0.5,1") == ["0", "0.5", "1"]
+    assert split_values("[0,0],[0.1, 0]") == ["[0,0]", "[0.1, 0]"]
+    assert split_values('"a,b",{m = 1, Iz = 2}') == ['"a,b"', "{m = 1, Iz = 2}"]
+    g = parse_grid("channel.loss_probability=0,0.3")
+    assert g.key == "channel.loss_probability" and [s.value for s in g.values] == [0, 0.3]
+    for bad in ("channel.loss_probability", "=1,2", "channel.loss_probability=0,,1"):
+        with pytest.raises(ScenarioError, match="expected KEY=V1,V2"):
+            parse_grid(bad)
+
+
+def test_bundled_samples_are_table_6_6() -> None:
+    label, mapping, samples = read_samples(None)  # package data, through importlib.resources
+    assert label.endswith("mares_plant_samples.csv")
+    assert mapping == SAMPLE_COLUMNS
+    assert len(samples) == 30
+    assert samples[0]["m"] == 17.943 and samples[0]["Xu_dot"] == -1.6466  # first row of Table 6-6
+    assert all(set(s) == set(SAMPLE_COLUMNS.values()) for s in samples)
+    # the samples really are other plants than the nominal one (Table B3)
+    assert all(s["m"] != MARES.m and s["Yvv"] != MARES.Yvv for s in samples)
+
+
+def test_samples_file_errors(tmp_path: Path) -> None:
+    cases = {"Iz,Bogus\n1,2\n": "Bogus: unknown column", "Iz,m\n1,abc\n": "line 2, m: expected a number",
+             "Iz,m\n": "no samples", "Xup,Xu_dot\n1,2\n": "two columns name the same parameter"}
+    for i, (text, message) in enumerate(cases.items()):
+        p = tmp_path / f"s{i}.csv"
+        p.write_text(text)
+        with pytest.raises(ScenarioError, match=message):
+            read_samples(p)
+    with pytest.raises(ScenarioError, match="cannot read"):
+        read_samples(tmp_path / "missing.csv")
+
+
+def test_flatten_metrics() -> None:
+    m = {"status": "completed", "reason": "", "seed": 3, "ticks": 100, "links": {"a->b": {}},
+         "launcher": {"exit_code": 0}, "vehicles": {"auv1": {"samples": 5.0, "converge_time_s": None}}}
+    assert flatten_metrics(m) == {"ticks": 100, "auv1.converge_time_s": None, "auv1.samples": 5.0}
+
+
+# -- fleet sweep ----------------------------------------------------------------------------------
+def test_sweep_1b_two_delays_in_parallel(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    res = fleet("sweep", "1b", "--duration", "5", "--grid", "channel.extra_delay_s=0,1", "--seeds", "1",
+                "--jobs", "2", "--out", str(out))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert re.search(r"\[2/2\] done, 0 running, eta \w+", res.stderr), res.stderr
+    assert "| channel.extra_delay_s | completed | γ error final |" in res.stdout
+    header, rows = read_csv(out / "summary.csv")
+    assert header[:6] == ["run", "channel.extra_delay_s", "seed", "exit_code", "status", "reason"]
+    assert "asc1.cross_track_error_final_m" in header and "ticks" in header
+    assert [r["channel.extra_delay_s"] for r in rows] == ["0", "1"]
+    assert [r["status"] for r in rows] == ["completed", "completed"]
+    assert [r["exit_code"] for r in rows] == ["0", "0"]
+    assert {r["seed"] for r in rows} == {"1"}  # 1b's seed + 0
+    assert all(r["ticks"] == "100" for r in rows)
+    assert rows[0]["run_id"] != rows[1]["run_id"]  # isolated runs
+    for r, delay in zip(rows, (0.0, 1.0), strict=True):
+        run_dir = out / r["folder"]
+        assert run_dir.name.startswith(f"00{r['run']}-channel.extra_delay_s=")
+        sc = tomllib.loads((run_dir / "scenario.toml").read_text())
+        assert sc["channel"]["extra_delay_s"] == delay
+        assert not (run_dir / "run.rrd").exists()  # batches default to --no-rrd
+    assert (out / "sweep.json").is_file() and (out / "summary.md").is_file()
+    assert (out / "sweep.png").is_file() == HAVE_MPL
+
+
+def test_sweep_bad_input_starts_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "never"
+    cases = {("--grid", "channel.nope=0,1"): "channel.nope",
+             ("--grid", "channel.extra_delay_s=0,-1"): "channel.extra_delay_s: cannot be negative",
+             ("--grid", "channel.extra_delay_s"): "--grid",
+             ("--grid", "scenario.seed=1,2"): "--seeds",
+             ("--grid", "channel.extra_delay_s=0", "--seeds", "0"): "--seeds"}
+    for args, message in cases.items():
+        res = fleet("sweep", "1b", "--duration", "5", *args, "--out", str(out), timeout=60)
+        assert res.returncode == 2, (args, res.stdout, res.stderr)
+        lines = res.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0] and lines[0].startswith("fleet: error: "), res.stderr
+        assert not out.exists()
+    out.mkdir()
+    (out / "x").write_text("")
+    res = fleet("sweep", "1b", "--grid", "channel.extra_delay_s=0", "--out", str(out), timeout=60)
+    assert res.returncode == 2 and "not empty" in res.stderr
+
+
+def test_sweep_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "sweep", "1b", "--duration", "300", "--jobs", "1",
+                             "--grid", "channel.extra_delay_s=0,1", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not list(out.glob("runs/000-*/trace.csv")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert list(out.glob("runs/000-*/trace.csv")), "the first run never started"
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, stdout + stderr
+    assert "interrupted" in stderr
+    _, rows = read_csv(out / "summary.csv")
+    assert rows[0]["status"] == "aborted" and rows[0]["exit_code"] == "1", rows[0]
+    assert "interrupted" in rows[0]["reason"]
+    assert rows[1]["status"] == "not_started" and rows[1]["exit_code"] == ""
+    assert not (out / rows[1]["folder"]).exists()
+    # every process of the interrupted fleet was reaped by its launcher
+    launcher = json.loads((out / rows[0]["folder"] / "metrics.json").read_text())["launcher"]
+    assert launcher["processes"] and all(rc is not None for rc in launcher["processes"].values())
+    ticks = int(rows[0]["ticks"])
+    assert 0 < ticks < 6000
+
+
+# -- fleet sensitivity ----------------------------------------------------------------------------
+def test_sensitivity_two_plants_reach_the_world(tmp_path: Path) -> None:
+    samples = tmp_path / "samples.csv"
+    # two plants far from Mares' nominal one (Table B3: m 32, Iz 4.73, Xuu −4.05, Yvv −113, Nrr −1.57)
+    plants = [{"m": 16.0, "Iz": 2.5, "Xuu": -8.0, "Yvv": -60.0, "Nrr": -3.0},
+              {"m": 48.0, "Iz": 7.0, "Xuu": -2.0, "Yvv": -170.0, "Nrr": -1.0}]
+    samples.write_text("m,Iz,Xuu,Yvv,Nrr\n" + "".join(",".join(repr(p[c]) for c in p) + "\n" for p in plants))
+    out = tmp_path / "sens"
+    t0 = time.monotonic()
+    res = fleet("sensitivity", "4-current", "--duration", "10", "--samples", str(samples), "--jobs", "2",
+                "--out", str(out))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert time.monotonic() - t0 < 60
+    header, rows = read_csv(out / "summary.csv")
+    assert [r["sample"] for r in rows] == ["nominal", "1", "2"]
+    assert header[:5] == ["sample", "converged", "exit_code", "status", "reason"]
+    for col in ("auv1.cross_track_error_final_m", "auv1.cross_track_error_rms_m", "gamma_error_final", "m", "Xuu"):
+        assert col in header
+    assert all(r["status"] == "completed" for r in rows)
+    for r in rows:
+        final = float(r["auv1.cross_track_error_final_m"])
+        assert r["converged"] == ("1" if final < 0.5 else "0")
+        assert math.isfinite(float(r["auv1.cross_track_error_rms_m"]))
+    assert float(rows[0]["m"]) == MARES.m and float(rows[1]["m"]) == 16.0 and float(rows[2]["Xuu"]) == -2.0
+
+    # the overrides reached the world: in each run's resolved scenario, and in the trajectories
+    def scenario(row: dict[str, str]) -> dict:
+        return tomllib.loads((out / row["folder"] / "scenario.toml").read_text())
+
+    assert not scenario(rows[0])["vehicles"][0].get("plant_overrides")
+    for row, plant in zip(rows[1:], plants, strict=True):
+        assert scenario(row)["vehicles"][0]["plant_overrides"] == {SAMPLE_COLUMNS[c]: v for c, v in plant.items()}
+    nominal, a, b = (positions(out / r["folder"]) for r in rows)
+    assert len(nominal) == len(a) == len(b) == 50
+    assert nominal[0] == a[0] == b[0]  # same start, same seed …
+    assert max(math.dist(p, q) for p, q in zip(nominal, a, strict=True)) > 0.05  # … another plant
+    assert max(math.dist(p, q) for p, q in zip(nominal, b, strict=True)) > 0.05
+    assert max(math.dist(p, q) for p, q in zip(a, b, strict=True)) > 0.05
+    assert (out / "sensitivity.png").is_file() == HAVE_MPL
+
+
+def test_sensitivity_needs_a_mares(tmp_path: Path) -> None:
+    res = fleet("sensitivity", "1b", "--out", str(tmp_path / "s"), timeout=60)
+    assert res.returncode == 2 and "no Mares vehicle" in res.stderr
+    assert not (tmp_path / "s").exists()
