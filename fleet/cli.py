@@ -1,4 +1,4 @@
-"""``fleet``: the command line (docs/cli.md).
+"""``fleet``: the command line (README.md, docs/scenarios.md for the scenario keys).
 
     fleet list                                  bundled scenarios, one line each
     fleet run SCENARIO [--out DIR] [--seed N] [--controller NAME] [--duration S]

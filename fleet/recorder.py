@@ -255,7 +255,12 @@ class RunRecorder:
                 val = wstats.get(f"{key}.{v.id}")
                 if val is not None and (key != "min_clearance_m" or self.sc.obstacles):
                     vm["min_obstacle_clearance_m" if key == "min_clearance_m" else key] = val
-            vm.update(estimation_metrics(self.rows[v.id], self.sc.current.velocity_mps))
+            est = estimation_metrics(self.rows[v.id], self.sc.current.velocity_mps)
+            if not v.mhe.enabled:  # the outer loop used the measurement itself: nothing to compare
+                est = {k2: x for k2, x in est.items() if not k2.startswith("estimate_")}
+            if not v.observer.enabled:
+                est = {k2: x for k2, x in est.items() if not k2.startswith("current_")}
+            vm.update(est)
             ages = [r[key] for r in self.rows[v.id] for key in r if key.startswith("info_age_")
                     and math.isfinite(r[key])]
             if ages:

@@ -693,6 +693,11 @@ def _is_number(text: str) -> bool:
     return text == "" or math.isfinite(_float(text)) or text.lower() in ("nan", "inf", "-inf")
 
 
+# the metrics a sweep figure shows first, where present (formation quality against the channel)
+SWEEP_METRICS = ("gamma_error_final", "formation_error_rms", "messages_sent", "messages_delivered",
+                 "message_rate_last_20pct_hz", "min_separation_m")
+
+
 def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None = None) -> Path | None:
     """Every numeric metric column of a sweep's ``summary.csv`` against its first parameter column.
 
@@ -717,7 +722,11 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
     groups_by = [g for g in groups_by if len({r.get(g, "") for r in rows}) > 1]  # a constant says nothing
     numeric = [h for h in header if all(_is_number(r.get(h) or "") for r in rows)
                and any((r.get(h) or "") != "" for r in rows)]
-    metrics = [h for h in numeric if h not in params and h not in groups_by and h not in ("seed", "k")]
+    skip = {"seed", "k", "run", "index", "exit_code", "ticks", "sim_time_s"}
+    metrics = [h for h in numeric if h not in params and h not in groups_by and h not in skip
+               and len({r.get(h) for r in rows}) > 1]  # bookkeeping and constants say nothing
+    preferred = [m for m in SWEEP_METRICS if m in metrics]
+    metrics = preferred or metrics[:12]
     if xname not in numeric or not metrics:
         return None
     keys = sorted({tuple(r.get(g, "") for g in groups_by) for r in rows})
@@ -725,7 +734,7 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
     ncols = min(3, len(metrics))
     nrows = math.ceil(len(metrics) / ncols)
     with _style():
-        fig = Figure(figsize=(3.6 * ncols + 0.8, 2.8 * nrows + 0.6), layout="constrained")
+        fig = Figure(figsize=(max(3.6 * ncols + 0.8, 6.0), 2.8 * nrows + 0.6), layout="constrained")
         axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
         for ax, m in zip(axes, metrics, strict=False):
             for gi, key in enumerate(keys):
