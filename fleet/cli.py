@@ -95,6 +95,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError("--out", str(out), "folder exists and is not empty")
     print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
           f"simulated) → {out}", flush=True)
+    if args.view:
+        from fleet.viewer import announce
+
+        announce(out)  # prints the live viewer's address once the recorder has written out/viewer.json
     res = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
                 view=args.view, web_port=args.web_port).run()
     m = res.metrics

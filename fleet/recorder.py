@@ -100,7 +100,8 @@ class RunRecorder:
         if rrd or view:
             from fleet.rrlog import RunLog  # rerun costs ~1 s to import: only where it is used
 
-            self.rr = RunLog(sc, run_id=run_id, path=out / "run.rrd" if rrd else None, view=view, web_port=web_port)
+            self.rr = RunLog(sc, run_id=run_id, path=out / "run.rrd" if rrd else None, view=view, web_port=web_port,
+                             run_dir=out)
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, msg: Message) -> None:
