@@ -35,8 +35,11 @@ def run(args: list[str], out: Path) -> Path:
 
 def lmpc_case(scenario: str, out: Path) -> dict:
     run([scenario, "--controller", "lmpc", "--set", 'vehicles.*.mpc.shadow_solver="ipopt"'], out)
-    with open(out / "timing.csv") as f:
-        rows = list(csv.DictReader(f))
+    with open(out / "timing.csv") as f:  # long format: t, k, vehicle, key, value
+        steps: dict[tuple[str, str], dict[str, str]] = {}
+        for r in csv.DictReader(f):
+            steps.setdefault((r["k"], r["vehicle"]), {})[r["key"]] = r["value"]
+    rows = [steps[key] for key in sorted(steps, key=lambda kv: (int(kv[0]), kv[1]))]
     fast = np.array([float(r["solve_ms"]) for r in rows])
     ipopt = np.array([float(r["shadow_solve_ms"]) for r in rows])
     both = [r for r in rows if float(r["shadow_status"]) == 0.0]
