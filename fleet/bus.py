@@ -87,7 +87,6 @@ class Mailbox:
         self.cond = threading.Condition()
         self.slots: dict[Any, Message] = {}
         self.malformed = 0
-        self.late = 0
         self.present: set[tuple[str, str]] = set()
         self.lost: list[tuple[str, str]] = []
         self.stopped = False
@@ -109,8 +108,7 @@ class Mailbox:
                 return
             slot = file(msg)
             with self.cond:
-                if slot is None:
-                    self.late += 1
+                if slot is None:  # not for this process, or too late for its tick
                     return
                 self.slots[slot] = msg
                 self.cond.notify_all()

@@ -19,7 +19,6 @@ it, never crashes (DESIGN §Messages).
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
@@ -149,10 +148,6 @@ def decode(data: bytes, expect: type[Message] | None = None) -> Message:
     if expect is not None and cls is not expect:
         raise MessageError(f"expected {expect.TYPE}, got {cls.TYPE}")
     return cls.from_wire(body)
-
-
-def _finite(*values: float) -> bool:
-    return all(math.isfinite(x) for x in values)
 
 
 # -- world → everyone ---------------------------------------------------------------------------

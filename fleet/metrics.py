@@ -89,20 +89,14 @@ def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[f
     """Estimator quality against the truth: position and heading RMSE of the estimate the outer loop
     used and of the raw measurement, and the current observer's error (SPEC §2.4–2.5)."""
     out: dict[str, float] = {}
-    est = [r for r in rows if "x_hat" in r and "x" in r]
-    if est:
-        dx = np.array([r["x_hat"] - r["x"] for r in est])
-        dy = np.array([r["y_hat"] - r["y"] for r in est])
-        dpsi = _wrap(np.array([r["psi_hat"] - r["psi"] for r in est]))
-        out["estimate_rmse_xy_m"] = float(np.sqrt(np.mean(dx**2 + dy**2)))
-        out["estimate_rmse_psi_rad"] = float(np.sqrt(np.mean(dpsi**2)))
-    meas = [r for r in rows if "x_meas" in r and "x" in r]
-    if meas:
-        mx = np.array([r["x_meas"] - r["x"] for r in meas])
-        my = np.array([r["y_meas"] - r["y"] for r in meas])
-        mpsi = _wrap(np.array([r["psi_meas"] - r["psi"] for r in meas]))
-        out["measurement_rmse_xy_m"] = float(np.sqrt(np.mean(mx**2 + my**2)))
-        out["measurement_rmse_psi_rad"] = float(np.sqrt(np.mean(mpsi**2)))
+    for suffix, name in (("hat", "estimate"), ("meas", "measurement")):
+        sel = [r for r in rows if f"x_{suffix}" in r and "x" in r]
+        if sel:
+            dx = np.array([r[f"x_{suffix}"] - r["x"] for r in sel])
+            dy = np.array([r[f"y_{suffix}"] - r["y"] for r in sel])
+            dpsi = _wrap(np.array([r[f"psi_{suffix}"] - r["psi"] for r in sel]))
+            out[f"{name}_rmse_xy_m"] = float(np.sqrt(np.mean(dx**2 + dy**2)))
+            out[f"{name}_rmse_psi_rad"] = float(np.sqrt(np.mean(dpsi**2)))
     cur = [r for r in rows if "cx_hat" in r]
     if cur:
         err = [math.hypot(r["cx_hat"] - current_mps[0], r["cy_hat"] - current_mps[1]) for r in cur]

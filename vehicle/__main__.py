@@ -104,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             break
         stats = {"telemetry_sent": float(sent["telemetry"]), "packets_sent": float(sent["packets"]),
                  "malformed": float(mb.malformed), "ticks": float(k)}
-        stats.update(getattr(core, "stats", dict)())
+        stats.update(core.stats())
         pub_fin.put(Finished(role="vehicle", pid=vid, stats=stats).encode())
         token.undeclare()
         linger_until_gone(mb, ("recorder", "recorder"))

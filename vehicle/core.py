@@ -22,12 +22,8 @@ from fleet.config import Controller, Scenario
 from fleet.config_estimation import PositionInput, SwayEstimate, VelocityInput
 from fleet.messages import Delivered, Meas, Packet
 from vehicle.coop import Cooperation
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput, OuterOutput
+from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
 from vehicle.inner import InnerLoop
-
-
-def wrap_pi(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 def build_outer_loop(sc: Scenario, vid: str):
@@ -38,10 +34,10 @@ def build_outer_loop(sc: Scenario, vid: str):
     inputs = InputSet(u_min=v.inputs.u_min_mps, u_max=v.inputs.u_max_mps, r_max=v.inputs.r_max_radps)
     if v.controller is Controller.FLC:
         return FLC(path=path, speed=speed, gains=gains, inputs=inputs)
-    from vehicle.mpc import build_mpc  # CasADi is loaded only by vehicles that need it
+    from vehicle.mpc import MPC  # CasADi is loaded only by vehicles that need it
 
     obstacles = [(o.center[0], o.center[1], o.radius) for o in sc.obstacles]
-    return build_mpc(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
+    return MPC(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
                      control_step_s=sc.time.control_step_s, variant=v.controller,
                      shadow_solver=v.mpc.shadow_solver)
 
@@ -69,7 +65,6 @@ class VehicleCore:
         self.v_gamma = 0.0  # L-MPC-VT: the optimised change of the target's speed, held over t_s
         self.u_d, self.r_d = 0.0, 0.0
         self.current_hat = (0.0, 0.0)
-        self.last_out: OuterOutput | None = None
         self._build_estimators(sc, v)
         self.coop: Cooperation | None = None
         self.inbox: list[Delivered] = []  # γ packets delivered since the last outer-loop step
@@ -185,7 +180,6 @@ class VehicleCore:
             out = self.outer.step(x, u_c_stages) if u_c_stages is not None else self.outer.step(x)
             self.u_d, self.r_d = out.u_d, out.r_d
             self.v_gamma = float(out.telemetry.get("v_gamma", 0.0))
-            self.last_out = out
             plan = out.plan
             px, py = self.path.p(self.gamma)
             telemetry = {

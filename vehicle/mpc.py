@@ -835,21 +835,3 @@ class MPC:
         if self.shadow is not None:
             self.shadow.prev = None
 
-
-def build_mpc(
-    *,
-    path: Path,
-    speed: SpeedProfile,
-    gains: FLCGains,
-    inputs: InputSet,
-    cfg: MPCConfig,
-    obstacles: Sequence[tuple[float, float, float]] = (),
-    control_step_s: float,
-    variant: Controller = Controller.LMPC,
-    shadow_solver: str | None = None,
-) -> MPC:
-    """Build the outer loop of ``variant`` once (the OCP and its solver); see :class:`MPC`."""
-    return MPC(
-        path=path, speed=speed, gains=gains, inputs=inputs, cfg=cfg, obstacles=obstacles,
-        control_step_s=control_step_s, variant=variant, shadow_solver=shadow_solver,
-    )  # fmt: skip
