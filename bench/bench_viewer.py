@@ -1,13 +1,14 @@
 """What the live viewer costs the fleet: whole runs with and without ``--view web``.
 
-    python bench/bench_viewer.py [--scenario 3a] [--duration 60] [--repeats 5] [--browser]
+    python bench/bench_viewer.py [--scenario 3a] [--duration 60] [--repeats 5] [--browser] [--native]
 
 Each repeat runs ``fleet run SCENARIO --duration S`` twice, interleaved: as-is (the recorder writes
 run.rrd) and with ``--view web`` (the recorder also streams to a rerun web viewer on 127.0.0.1).
 With ``--browser`` a third run opens the viewer's page in headless Chromium for the whole run (the
-web viewer then renders on the same cores, in software). The measure is the world's lockstep wall
-time per tick, ``wall_per_tick_ms`` in metrics.json; the report gives medians and the ratio
-view / no view (the acceptance bound is < 1.20). Because wall time on a shared machine moves with
+web viewer then renders on the same cores, in software); with ``--native`` another runs the desktop
+viewer (on $DISPLAY, else on an Xvfb started here; lavapipe renders it on the CPU). The measure is
+the world's lockstep wall time per tick, ``wall_per_tick_ms`` in metrics.json; the report gives
+medians and the ratio view / no view (the acceptance bound is < 1.20). Because wall time on a shared machine moves with
 whatever else runs there, it also samples the CPU seconds of the recorder, the viewer and the rest
 of the fleet from /proc (a measure other load does not change). Writes bench/results/viewer.json.
 """
@@ -82,12 +83,14 @@ class CpuSampler:
         return cpu
 
 
-def fleet_run(scenario: str, duration: float, out: Path, *, view: bool, browser: str | None = None,
-              web_port: int = 9090) -> dict:
+def fleet_run(scenario: str, duration: float, out: Path, *, view: str | None, browser: str | None = None,
+              web_port: int = 9090, env: dict[str, str] | None = None) -> dict:
     cmd = [sys.executable, "-m", "fleet.cli", "run", scenario, "--duration", str(duration), "--out", str(out)]
-    if view:
-        cmd += ["--view", "web", "--web-port", str(web_port)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if view == "web":
+        cmd += ["--view", "web", "--web-port", str(web_port), "--close-viewer"]
+    elif view == "native":
+        cmd += ["--view", "native", "--close-viewer"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     sampler = CpuSampler(out)
     chrome = None
     profile = None
@@ -127,20 +130,30 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--web-port", type=int, default=9090)
     ap.add_argument("--browser", action="store_true", help="also: the web viewer open in headless Chromium")
+    ap.add_argument("--native", action="store_true", help="also: the native viewer (on $DISPLAY, else an Xvfb)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "viewer.json"))
     args = ap.parse_args()
     browser = shutil.which("chromium") if args.browser else None
     if args.browser and browser is None:
         raise SystemExit("--browser needs chromium (apt-get update && apt-get install -y chromium)")
     modes = ["no_view", "view_web"] + (["view_web_browser"] if browser else [])
+    modes += ["view_native"] if args.native else []
+    env, xvfb = dict(os.environ), None
+    if args.native and not env.get("DISPLAY"):
+        xvfb = subprocess.Popen(["Xvfb", ":96", "-screen", "0", "1600x1000x24", "-nolisten", "tcp"],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        env["DISPLAY"] = ":96"
+        time.sleep(1.0)
     per_tick: dict[str, list[float]] = {m: [] for m in modes}
     rtf: dict[str, list[float]] = {m: [] for m in modes}
     cpu: dict[str, dict[str, list[float]]] = {m: {"recorder": [], "viewer": [], "fleet": []} for m in modes}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
             for mode in modes:
-                m = fleet_run(args.scenario, args.duration, Path(tmp) / f"{mode}-{i}", view=mode != "no_view",
-                              browser=browser if mode == "view_web_browser" else None, web_port=args.web_port)
+                view = None if mode == "no_view" else ("native" if mode == "view_native" else "web")
+                m = fleet_run(args.scenario, args.duration, Path(tmp) / f"{mode}-{i}", view=view,
+                              browser=browser if mode == "view_web_browser" else None, web_port=args.web_port,
+                              env=env)
                 per_tick[mode].append(m["wall_per_tick_ms"])
                 rtf[mode].append(m["realtime_factor"])
                 for role, sec in m["cpu_s"].items():
@@ -148,6 +161,9 @@ def main() -> int:
                 print(f"repeat {i + 1}/{args.repeats} {mode:>17}: wall_per_tick_ms={m['wall_per_tick_ms']:.3f} "
                       f"realtime_factor={m['realtime_factor']:.2f} cpu_s recorder={m['cpu_s']['recorder']:.2f} "
                       f"viewer={m['cpu_s']['viewer']:.2f} rest={m['cpu_s']['fleet']:.2f}", flush=True)
+    if xvfb is not None:
+        xvfb.terminate()
+        xvfb.wait(timeout=10)
     med = statistics.median
     base = med(per_tick["no_view"])
     result = {

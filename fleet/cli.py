@@ -3,6 +3,7 @@
     fleet list                                  bundled scenarios, one line each
     fleet run SCENARIO [--out DIR] [--seed N] [--controller NAME] [--duration S]
                        [--set KEY=VALUE]… [--realtime F] [--no-rrd]
+                       [--view [native|web]] [--web-port P] [--close-viewer]
     fleet compare SCENARIO [--controllers flc,mpc,lmpc] [--out DIR] [--set …]
                                                 the same case with each outer loop, as a table
     fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run or compare folder
@@ -18,6 +19,7 @@ import datetime
 import importlib
 import math
 import os
+import shutil
 import sys
 from pathlib import Path
 
@@ -93,24 +95,41 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-s{sc.scenario.seed}")
     if out.exists() and any(out.iterdir()):
         raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    viewer = None
+    if args.view:  # before the fleet: a viewer that cannot start starts nothing
+        from fleet import viewer as viewers
+
+        made = not out.exists()
+        try:
+            viewer = viewers.start_live(args.view, web_port=args.web_port, run_dir=out)
+        except viewers.ViewerError as exc:
+            if made:
+                shutil.rmtree(out, ignore_errors=True)
+            raise ScenarioError("--view", args.view, str(exc)) from None
     print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
           f"simulated) → {out}", flush=True)
-    if args.view:
-        from fleet.viewer import announce
-
-        announce(out)  # prints the live viewer's address once the recorder has written out/viewer.json
-    res = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
-                view=args.view, web_port=args.web_port).run()
-    m = res.metrics
-    for vid, vm in (m.get("vehicles") or {}).items():
-        keys = ("controller", "converge_time_s", "cross_track_error_final_m", "position_error_final_m")
-        print(f"  {vid}: " + ", ".join(f"{k}={_fmt_metric(vm.get(k))}" for k in keys))
-    rtf = m.get("realtime_factor")
-    print(f"  status={m.get('status')} ticks={m.get('ticks')} realtime_factor={_fmt_metric(rtf)} "
-          f"wall_per_tick_ms={_fmt_metric(m.get('wall_per_tick_ms'))}")
-    if res.exit_code != 0:
-        print(f"fleet: run failed: {res.reason or m.get('reason')}", file=sys.stderr)
-    return res.exit_code
+    try:
+        fleet = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
+                      viewer_url=viewer.grpc_url if viewer is not None else None)
+        res = fleet.run()
+        m = res.metrics
+        for vid, vm in (m.get("vehicles") or {}).items():
+            keys = ("controller", "converge_time_s", "cross_track_error_final_m", "position_error_final_m")
+            print(f"  {vid}: " + ", ".join(f"{k}={_fmt_metric(vm.get(k))}" for k in keys))
+        rtf = m.get("realtime_factor")
+        print(f"  status={m.get('status')} ticks={m.get('ticks')} realtime_factor={_fmt_metric(rtf)} "
+              f"wall_per_tick_ms={_fmt_metric(m.get('wall_per_tick_ms'))}", flush=True)
+        if res.exit_code != 0:
+            print(f"fleet: run failed: {res.reason or m.get('reason')}", file=sys.stderr)
+        if viewer is not None and not viewer.alive():
+            hint = "" if args.no_rrd else f"; replay the run with: fleet view {out}"
+            print(f"fleet: the viewer went away during the run{hint}", flush=True)
+        elif viewer is not None and not args.close_viewer and not fleet.stop_requested:
+            viewers.hold_open(viewer)  # the user looks at the finished run until closing it or Ctrl-C
+        return res.exit_code
+    finally:
+        if viewer is not None:
+            viewer.stop()
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -169,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
                        help="live viewer while the fleet runs: native where a display exists, else web")
     p_run.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
+    p_run.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
+                       "(default: it stays open until its window is closed or Ctrl-C)")
     p_run.add_argument("--log-level", default="WARNING")
     p_run.set_defaults(func=cmd_run)
 

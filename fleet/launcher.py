@@ -82,13 +82,13 @@ class RunResult:
 class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
-                 view: str | None = None, web_port: int = 9090) -> None:
+                 viewer_url: str | None = None) -> None:
         self.sc, self.out = sc, out
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.log_level = log_level
         self.rrd = rrd
-        self.view, self.web_port = view, web_port
+        self.viewer_url = viewer_url  # a live viewer the recorder feeds (its owner is the caller)
         self.start_timeout_s = start_timeout_s
         self.children: list[Child] = []
         self.stop_requested: str | None = None
@@ -157,8 +157,8 @@ class Fleet:
             rec_args = ["-m", "fleet.recorder", *common, *connect, "--out", str(self.out)]
             if not self.rrd:
                 rec_args.append("--no-rrd")
-            if self.view:
-                rec_args += ["--view", self.view, "--web-port", str(self.web_port)]
+            if self.viewer_url:
+                rec_args += ["--viewer-url", self.viewer_url]
             recorder = self._spawn("recorder", rec_args)
             self._spawn("channel", ["-m", "channel", *common, *connect])
             for v in self.sc.vehicles:

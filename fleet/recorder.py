@@ -62,8 +62,8 @@ def _is_timing(key: str) -> bool:
 class RunRecorder:
     """The recorder's pure part: messages in, files out (no Zenoh; tests drive it directly)."""
 
-    def __init__(self, sc: Scenario, out: Path, *, run_id: str, rrd: bool = True, view: str | None = None,
-                 web_port: int = 9090) -> None:
+    def __init__(self, sc: Scenario, out: Path, *, run_id: str, rrd: bool = True,
+                 viewer_url: str | None = None) -> None:
         self.sc, self.out, self.run_id = sc, out, run_id
         self.ids = list(sc.vehicle_ids)
         self.paths = {v.id: v.path.build() for v in sc.vehicles}
@@ -97,11 +97,11 @@ class RunRecorder:
         self.own_malformed = 0
         self._last_flush = time.monotonic()
         self.rr = None
-        if rrd or view:
+        if rrd or viewer_url:
             from fleet.rrlog import RunLog  # rerun costs ~1 s to import: only where it is used
 
-            self.rr = RunLog(sc, run_id=run_id, path=out / "run.rrd" if rrd else None, view=view, web_port=web_port,
-                             run_dir=out)
+            self.rr = RunLog(sc, run_id=run_id, path=out / "run.rrd" if rrd else None,
+                             viewer_url=viewer_url)
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, msg: Message) -> None:
@@ -300,15 +300,15 @@ def main(argv: list[str] | None = None) -> int:
     add_bus_arguments(ap)
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
-    ap.add_argument("--view", choices=("native", "web"), default=None, help="also stream to a live viewer")
-    ap.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (--view web)")
+    ap.add_argument("--viewer-url", default=None, metavar="URL",
+                    help="also stream to the rerun viewer listening at URL (rerun+http://HOST:PORT/proxy)")
     ap.add_argument("--grace", type=float, default=15.0, help="seconds to wait for goodbyes after the end")
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     sc = read_scenario_arg(args.scenario)
     keys = Keys(args.run_id)
-    rec = RunRecorder(sc, Path(args.out), run_id=args.run_id, rrd=not args.no_rrd, view=args.view,
-                      web_port=args.web_port)
+    rec = RunRecorder(sc, Path(args.out), run_id=args.run_id, rrd=not args.no_rrd,
+                      viewer_url=args.viewer_url)
     inbox: deque[Message] = deque()
     mb = Mailbox()
     install_stop_handlers(mb)

@@ -28,10 +28,10 @@ a live viewer, FLUSH_FILE_S without; styles (colours, radii, labels, series name
 logged once per entity. On a 60 s run of 3a this costs ~0.2 s of CPU, against ~0.8 s for logging
 each sample with ``rr.log`` as before (bench/bench_viewer.py measures whole runs).
 
-Sinks: ``run.rrd`` (FileSink) and, with ``view``, a viewer started by :mod:`fleet.viewer`
-(GrpcSink to it), both fed by the one stream; the default blueprint goes to both. The viewer's
-address is printed (the recorder's stdout: RUN/logs/recorder.log) and written to RUN/viewer.json;
-the viewer is stopped by :meth:`RunLog.close`, and dies with the recorder otherwise.
+Sinks: ``run.rrd`` (FileSink) and, with ``viewer_url``, a live viewer (GrpcSink to it), both fed by
+the one stream; the default blueprint goes to both. The viewer itself belongs to whoever started
+it (``fleet run --view``: the CLI process, fleet/viewer.py); the recorder only feeds it, so it
+stays up after the run and a viewer on another host can be fed as well (docs/multi-host.md).
 """
 
 from __future__ import annotations
@@ -62,7 +62,6 @@ TRAIL_DT_S = 0.5  # spacing of the trail's points [s]
 TRAIL_EVERY_S = 1.0  # how often the trail is logged [s of sim time]
 LINK_HOLD_S = 1.5  # how long a packet's link stays lit [s of sim time]
 ARROW_M = 3.0  # length of the heading arrows [m]
-VIEWER_LINGER_S = 0.5  # after the last flush, before the viewer is stopped
 
 
 def vehicle_colour(index: int) -> tuple[int, int, int]:
@@ -88,19 +87,20 @@ class _Rows:
 class RunLog:
     def __init__(
         self, sc: Scenario, *, run_id: str, path: Path | None = None, stream: rr.RecordingStream | None = None,
-        view: str | None = None, web_port: int = 9090, run_dir: Path | None = None,
+        viewer_url: str | None = None,
     ) -> None:
+        """``path``: write run.rrd there; ``viewer_url``: also stream to the viewer listening there
+        (``rerun+http://HOST:PORT/proxy``: a viewer started by ``fleet run --view``, or any rerun
+        viewer, on this host or another)."""
         self.rec = stream or rr.RecordingStream(viewers.APP_ID, recording_id=run_id)
         self.rec.set_log_time_enabled(False)  # the timelines are tick and sim_time
-        self.view, self.web_port = view, web_port
-        self.run_dir = run_dir if run_dir is not None else (Path(path).parent if path is not None else None)
+        self.viewer_url = viewer_url
         self.tick_s = sc.time.tick_s
         self.ids = list(sc.vehicle_ids)
         self.colour = {v.id: vehicle_colour(i) for i, v in enumerate(sc.vehicles)}
-        self.viewer: viewers.Viewer | None = None
         self._rows: dict[str, _Rows] = {}
         self._styled: set[str] = set()
-        self._flush_s = FLUSH_LIVE_S if view else FLUSH_FILE_S
+        self._flush_s = FLUSH_LIVE_S if viewer_url else FLUSH_FILE_S
         self._last_flush = time.monotonic()
         self._pos: dict[str, tuple[float, float]] = {}  # latest true positions
         self._recent: deque[tuple[int, dict[str, tuple[float, float]]]] = deque(maxlen=int(30.0 / self.tick_s))
@@ -112,40 +112,14 @@ class RunLog:
         sinks: list[Any] = []
         if path is not None:
             sinks.append(rr.FileSink(str(path)))
-        if view:
-            self.viewer = self._start_viewer(view)
-            if self.viewer is not None:
-                sinks.append(rr.GrpcSink(self.viewer.grpc_url))
+        if viewer_url:
+            sinks.append(rr.GrpcSink(viewer_url))
         if sinks:
             self.rec.set_sinks(*sinks, default_blueprint=viewers.blueprint_for(sc))
         elif stream is None:  # no file, no viewer: no sink at all (a stream without sinks buffers everything)
             self.rec.set_sinks()
         self.rec.send_recording_name(f"{sc.scenario.name} {run_id}")
         self._static(sc)
-        if self.viewer is not None:
-            self._announce()
-
-    # -- live viewer ------------------------------------------------------------------------------
-    def _start_viewer(self, view: str) -> viewers.Viewer | None:
-        logs = self.run_dir / "logs" if self.run_dir is not None else None
-        log_path = logs / "viewer.log" if logs is not None and logs.is_dir() else None
-        try:
-            return viewers.start_viewer(view, web_port=self.web_port, log_path=log_path)
-        except viewers.ViewerError as exc:  # the run goes on, recorded to the file
-            print(f"recorder: no live viewer: {exc}", flush=True)
-            return None
-
-    def _announce(self) -> None:
-        v = self.viewer
-        assert v is not None
-        if v.kind == "web":
-            if v.web_port != self.web_port:
-                print(f"recorder: web port {self.web_port} is taken; the web viewer is on {v.web_port}", flush=True)
-            print(f"recorder: web viewer at {v.url}", flush=True)
-        else:
-            print(f"recorder: native viewer (pid {v.proc.pid}) fed at {v.grpc_url}", flush=True)
-        if self.run_dir is not None:
-            viewers.write_viewer_json(self.run_dir, v)
 
     # -- statics and styles --------------------------------------------------------------------------
     def _static(self, sc: Scenario) -> None:
@@ -321,14 +295,10 @@ class RunLog:
 
     # -- end ------------------------------------------------------------------------------------------
     def close(self) -> None:
-        """Send what is buffered, finish run.rrd, stop the viewer (if any)."""
+        """Send what is buffered and finish run.rrd (and the stream to the viewer, which stays up)."""
         self.flush_rows()
         try:
             self.rec.flush(timeout_sec=10.0)
         except RuntimeError as exc:  # the live viewer went away (closed by the user): the file is whole
             print(f"recorder: live viewer: {exc}", flush=True)
         self.rec.disconnect()
-        if self.viewer is not None:
-            if self.viewer.alive():
-                time.sleep(VIEWER_LINGER_S)  # let the viewer take the last chunks from its proxy
-            self.viewer.stop()

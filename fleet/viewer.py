@@ -1,7 +1,10 @@
 """Rerun viewers of a run: the default blueprint, the viewer processes, and ``fleet view DIR``.
 
-Where it sits: the recorder's :class:`fleet.rrlog.RunLog` streams a run to ``run.rrd`` and, with
-``fleet run --view``, to a live viewer started here; ``fleet view DIR`` replays a recorded run.
+Where it sits: ``fleet run --view`` starts a viewer here (:func:`start_live`, in the CLI process,
+before the fleet) and hands its gRPC address to the recorder, whose :class:`fleet.rrlog.RunLog`
+streams the run to it and to ``run.rrd``; when the run is over the viewer stays open
+(:func:`hold_open`) until it is closed or Ctrl-C (``--close-viewer``: stopped at once).
+``fleet view DIR`` replays a recorded run.
 
     fleet view DIR [--web] [--web-port N]    open DIR/run.rrd (native where a display exists, else web)
 
@@ -34,7 +37,6 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 import urllib.parse
 from dataclasses import dataclass, field
@@ -292,29 +294,40 @@ def write_viewer_json(run_dir: Path, viewer: Viewer) -> Path:
     return path
 
 
-def announce(run_dir: Path, *, timeout_s: float = 120.0, out: Any = None) -> threading.Thread:
-    """Print the live viewer's address as soon as the recorder has written RUN/viewer.json
-    (a daemon thread; ``fleet run --view`` calls this before the run blocks)."""
+def start_live(kind: str, *, web_port: int, run_dir: Path, out: Any = None) -> Viewer:
+    """The live viewer of ``fleet run --view``, started by the CLI process before the fleet (it
+    owns the viewer, so the viewer outlives the recorder): log in RUN/logs/viewer.log, address
+    printed and written to RUN/viewer.json. Raises :class:`ViewerError` (nothing left running)."""
     stream = out or sys.stdout
+    logs = Path(run_dir) / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    viewer = start_viewer(kind, web_port=web_port, log_path=logs / "viewer.log")
+    if kind == "web" and web_port and viewer.web_port != web_port:
+        print(f"fleet: port {web_port} is taken; the web viewer is on {viewer.web_port}", file=stream)
+    what = "open in a browser" if kind == "web" else "native viewer fed at"
+    print(f"fleet: live viewer ({what}): {viewer.url}", file=stream, flush=True)
+    write_viewer_json(Path(run_dir), viewer)
+    return viewer
 
-    def watch() -> None:
-        path = Path(run_dir) / VIEWER_JSON
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if path.is_file():
-                try:
-                    info = json.loads(path.read_text(encoding="utf-8"))
-                except ValueError:
-                    info = None
-                if info:
-                    what = "open in a browser" if info.get("kind") == "web" else "native viewer on"
-                    print(f"fleet: live viewer ({what}): {info.get('url')}", file=stream, flush=True)
-                    return
-            time.sleep(0.1)
 
-    t = threading.Thread(target=watch, name="viewer-announce", daemon=True)
-    t.start()
-    return t
+def hold_open(viewer: Viewer, out: Any = None) -> None:
+    """After the run: keep the viewer up until it is closed (the native window) or the user
+    presses Ctrl-C (or the process gets SIGTERM); then stop it."""
+    stream = out or sys.stdout
+    how = "close its window or press Ctrl-C" if viewer.kind == "native" else "press Ctrl-C"
+    print(f"fleet: the run is over; the viewer stays open ({how} to exit)", file=stream, flush=True)
+    old = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        while viewer.alive():
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for s in old:  # a second Ctrl-C while the viewer stops changes nothing
+            signal.signal(s, signal.SIG_IGN)
+        viewer.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 # -- fleet view DIR -------------------------------------------------------------------------------------
@@ -404,7 +417,8 @@ def cmd_view(args: argparse.Namespace) -> int:
         if kind == "web":
             print(f"fleet: replaying {rrd}: open {viewer.url}  (Ctrl-C to stop)", flush=True)
         else:
-            print(f"fleet: replaying {rrd} in the native viewer (close it or Ctrl-C to stop)", flush=True)
+            print(f"fleet: replaying {rrd} in the native viewer at {viewer.grpc_url} (close it or Ctrl-C to stop)",
+                  flush=True)
         while viewer.alive():
             time.sleep(0.2)
         return 0

@@ -2,6 +2,7 @@
 """Screenshot of the live web viewer during a run, taken with headless Chromium (docs/img/).
 
     python scripts/screenshot_viewer.py [--scenario 4b] [--realtime 1] [--wait 45] [--out docs/img/viewer-4b.png]
+    python scripts/screenshot_viewer.py --native [...]     the desktop viewer instead (see below)
 
 It starts ``fleet run SCENARIO --view web --web-port PORT --realtime F`` in a scratch folder, reads
 the viewer's address from RUN/viewer.json, opens it in Chromium (Debian's ``chromium`` package:
@@ -10,6 +11,10 @@ wall time while the fleet runs, and saves the page as PNG. Chromium is driven ov
 protocol on a pipe (``--remote-debugging-pipe``: file descriptors 3 and 4, NUL-terminated JSON),
 so nothing but the standard library is needed and no debugging port is opened. Everything it
 started is stopped at the end (the fleet by SIGINT, Chromium by its process group).
+
+With ``--native`` the run uses ``--view native`` on $DISPLAY (or on an Xvfb started here when
+there is none) and the viewer renders the shot itself (rerun's ``ViewerClient.take_screenshot``
+over its gRPC port): no browser needed.
 """
 
 from __future__ import annotations
@@ -130,7 +135,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", default=None, metavar="DIR", help="run in DIR and keep it (default: a scratch folder)")
     ap.add_argument("--url", default=None, help="shoot this viewer address instead of starting a run")
     ap.add_argument("--chromium", default=shutil.which("chromium") or shutil.which("chromium-browser") or "chromium")
+    ap.add_argument("--native", action="store_true", help="the desktop viewer (on $DISPLAY or an Xvfb), no browser")
     args = ap.parse_args(argv)
+    if args.native:
+        return native(args)
     if shutil.which(args.chromium) is None and not Path(args.chromium).is_file():
         print("screenshot: no chromium (apt-get update && apt-get install -y chromium)", file=sys.stderr)
         return 2
@@ -170,6 +178,55 @@ def main(argv: list[str] | None = None) -> int:
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+
+
+def native(args: argparse.Namespace) -> int:
+    from rerun.experimental import ViewerClient
+
+    env, xvfb = dict(os.environ), None
+    scratch = None if args.keep else Path(tempfile.mkdtemp(prefix="cpf-shot-"))
+    run_dir = Path(args.keep) if args.keep else scratch / "run"
+    proc = None
+    try:
+        if not env.get("DISPLAY"):
+            if shutil.which("Xvfb") is None:
+                print("screenshot: no display and no Xvfb (apt-get install -y xvfb)", file=sys.stderr)
+                return 2
+            w, h = args.size.lower().split("x")
+            xvfb = subprocess.Popen(["Xvfb", ":97", "-screen", "0", f"{w}x{h}x24", "-nolisten", "tcp"],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+            env["DISPLAY"] = ":97"
+            time.sleep(1.0)
+        cmd = [sys.executable, "-m", "fleet.cli", "run", args.scenario, "--out", str(run_dir), "--view", "native",
+               "--realtime", str(args.realtime)]
+        if args.duration is not None:
+            cmd += ["--duration", str(args.duration)]
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+        deadline = time.monotonic() + 120.0
+        while not (run_dir / "viewer.json").is_file():
+            if proc.poll() is not None or time.monotonic() > deadline:
+                print(f"screenshot: the run gave no viewer address: {proc.stderr.read()}", file=sys.stderr)
+                return 1
+            time.sleep(0.1)
+        info = json.loads((run_dir / "viewer.json").read_text())
+        print(f"screenshot: native viewer at {info['grpc_url']} (waiting {args.wait:g} s)", flush=True)
+        time.sleep(args.wait)
+        png = ViewerClient.connect(info["grpc_url"]).take_screenshot()
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_bytes(png)
+        print(f"screenshot: wrote {args.out}")
+        return 0
+    finally:
+        if proc is not None and proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGINT)
+            proc.wait(timeout=60)
+        if xvfb is not None:
+            xvfb.terminate()
+            xvfb.wait(timeout=10)
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
 

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from procs import processes_mentioning, wait_for
 
 from fleet.bus import zenoh_config
 
@@ -52,30 +53,6 @@ def scenario(tmp_path: Path, *, duration: float = 20.0, seed: int = 1, noise: fl
     p = tmp_path / f"near-{duration}-{seed}-{noise}.toml"
     p.write_text(NEAR_CIRCLE.format(duration=duration, seed=seed, noise=noise))
     return str(p)
-
-
-def processes_mentioning(text: str) -> list[int]:
-    """PIDs whose command line mentions ``text`` (the run folder is in every child's arguments)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            if text in cmd and int(d.name) != os.getpid():
-                out.append(int(d.name))
-    return out
-
-
-def wait_for(cond, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = cond()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.mark.parametrize("controller", ["flc", "lmpc"])

@@ -18,12 +18,11 @@ import os
 import signal
 import socket
 import subprocess
-import sys
-import time
 import urllib.request
 from pathlib import Path
 
 import pytest
+from procs import alive, fleet_cmd, wait_for
 
 from fleet.rrlog import PALETTE
 from fleet.viewer import free_port, rerun_binary
@@ -36,10 +35,6 @@ PER_VEHICLE = ("world/paths", "world/truth", "world/estimate", "world/trail", "w
 
 
 # -- helpers ----------------------------------------------------------------------------------------
-def fleet_cmd(*args: str) -> list[str]:
-    return [sys.executable, "-m", "fleet.cli", *args]
-
-
 def rows_per_entity(rrd: Path) -> tuple[dict[str, int], set[str]]:
     """(temporal rows per entity path, entity paths with static data) of a recording."""
     from rerun.chunk import RrdReader
@@ -82,15 +77,6 @@ def listeners(port: int) -> list[str]:
     return found
 
 
-def alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    stat = Path(f"/proc/{pid}/stat")
-    return not (stat.is_file() and stat.read_text().split(")")[-1].split()[0] == "Z")
-
-
 def rerun_pids_with(text: str) -> list[int]:
     out = []
     exe = rerun_binary()[0]
@@ -103,14 +89,6 @@ def rerun_pids_with(text: str) -> list[int]:
             if exe in cmd and text in cmd and alive(int(d.name)):
                 out.append(int(d.name))
     return out
-
-
-def wait_for(cond, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 def trace_rows(run: Path) -> list[dict[str, str]]:
@@ -146,7 +124,7 @@ def web_run(tmp_path_factory) -> dict:
     out, port = tmp / "run", free_port()
     env = clean_env(tmp)
     proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", DURATION, "--out", str(out), "--view", "web",
-                                      "--web-port", str(port), "--realtime", "2"),
+                                      "--web-port", str(port), "--realtime", "2", "--close-viewer"),
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     found: dict = {"out": out, "port": port, "home": tmp / "home"}
     saver = None
@@ -259,8 +237,8 @@ def test_live_web_viewer_answers_on_its_port_bound_to_localhost(web_run: dict) -
     assert web_run["status"] == 200 and "<html" in web_run["page"].lower()
     assert web_run["viewer_alive_during_run"]
     assert web_run["listeners"] and set(web_run["listeners"]) == {"0100007F"}, web_run["listeners"]  # 127.0.0.1
-    log = (web_run["out"] / "logs" / "recorder.log").read_text()
-    assert f"recorder: web viewer at {info['url']}" in log
+    assert f"fleet: live viewer (open in a browser): {info['url']}\n" in web_run["stdout"]
+    assert (web_run["out"] / "logs" / "viewer.log").is_file()
 
 
 def test_live_web_viewer_streams_the_whole_run_and_leaves_nothing_behind(web_run: dict) -> None:
@@ -275,23 +253,65 @@ def test_live_web_viewer_streams_the_whole_run_and_leaves_nothing_behind(web_run
     assert not (web_run["home"] / ".local" / "share" / "rerun").exists()
 
 
-def test_native_viewer_without_display_records_the_file_anyway(tmp_path: Path) -> None:
-    code = (
-        "import sys\n"
-        "from pathlib import Path\n"
-        "from fleet.config import load_scenario\n"
-        "from fleet.rrlog import RunLog\n"
-        "out = Path(sys.argv[1])\n"
-        "log = RunLog(load_scenario('4b'), run_id='nodisplay', path=out / 'run.rrd', view='native')\n"
-        "assert log.viewer is None\n"
-        "log.close()\n"
-    )
-    res = subprocess.run([sys.executable, "-c", code, str(tmp_path)], env=clean_env(tmp_path), cwd=ROOT,
-                         capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-    assert "recorder: no live viewer: the native viewer needs a display" in res.stdout
-    _, static = rows_per_entity(tmp_path / "run.rrd")
-    assert "world/obstacles" in static
+def test_native_viewer_without_display_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    res = subprocess.run(fleet_cmd("run", SCENARIO, "--duration", DURATION, "--out", str(out), "--view", "native"),
+                         env=clean_env(tmp_path), cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == ["fleet: error: --view: native: the native viewer needs a display "
+                                       "(DISPLAY/WAYLAND_DISPLAY unset): use --view web"]
+    assert "Traceback" not in res.stdout + res.stderr
+    assert not out.exists()  # nothing started, nothing written
+
+
+def test_the_viewer_stays_open_after_the_run_until_ctrl_c(tmp_path: Path) -> None:
+    out, port = tmp_path / "run", free_port()
+    proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", "2", "--out", str(out), "--view", "web",
+                                      "--web-port", str(port)),
+                            cwd=ROOT, env=clean_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        lines = []
+        while not lines or "the viewer stays open" not in lines[-1]:
+            line = proc.stdout.readline()
+            assert line, (lines, proc.stderr.read())
+            lines.append(line)
+        assert (out / "metrics.json").is_file()  # the run is over …
+        info = json.loads((out / "viewer.json").read_text())
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:  # … the viewer is not
+            assert r.status == 200
+        assert alive(info["pid"])
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(timeout=30) == 0  # the run's own exit code
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    wait_for(lambda: not alive(info["pid"]), 10, "the viewer to stop")
+    assert not listeners(port)
+    assert "Traceback" not in proc.stderr.read()
+
+
+def test_a_viewer_that_dies_mid_run_costs_the_run_nothing(plain_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", DURATION, "--out", str(out), "--view", "web",
+                                      "--web-port", str(free_port()), "--realtime", "1"),
+                            cwd=ROOT, env=clean_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        wait_for(lambda: (out / "viewer.json").is_file() or proc.poll() is not None, 120, "viewer.json")
+        pid = json.loads((out / "viewer.json").read_text())["pid"]
+        wait_for(lambda: len(trace_rows(out)) > 0 if (out / "trace.csv").is_file() else False, 60, "the run to go")
+        os.kill(pid, signal.SIGKILL)  # as a user closing the viewer, or a viewer crash
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert "the viewer went away during the run" in stdout and "stays open" not in stdout
+    assert trace_rows(out) == trace_rows(plain_run)  # the same run as without a viewer
+    assert rows_per_entity(out / "run.rrd") == rows_per_entity(plain_run / "run.rrd")  # the file is whole
 
 
 def test_web_viewer_takes_a_free_port_when_its_own_is_taken(tmp_path: Path) -> None:
@@ -358,18 +378,6 @@ def test_blueprint_lays_out_map_and_plots(tmp_path: Path) -> None:
     for name in ("map (x right, y up) [m]", "γ − s", "correction speed ũ_c", "error norms", "dV/dt and its bound",
                  "messages src→dst"):
         assert name.encode() in text, name
-
-
-def test_announce_prints_the_address_from_viewer_json(tmp_path: Path) -> None:
-    import io
-
-    from fleet.viewer import announce
-
-    buf = io.StringIO()
-    t = announce(tmp_path, timeout_s=10.0, out=buf)
-    (tmp_path / "viewer.json").write_text(json.dumps({"kind": "web", "url": "http://127.0.0.1:1/?url=x"}))
-    t.join(timeout=10.0)
-    assert buf.getvalue() == "fleet: live viewer (open in a browser): http://127.0.0.1:1/?url=x\n"
 
 
 def test_links_light_up_and_go_dark(tmp_path: Path) -> None:

@@ -1,0 +1,47 @@
+"""Helpers of the process-level tests: the CLI as a subprocess, and what is left running."""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+
+def fleet_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fleet.cli", *args]
+
+
+def alive(pid: int) -> bool:
+    """Is ``pid`` a live process (a zombie is not)?"""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.is_file() and stat.read_text().split(")")[-1].split()[0] == "Z")
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """PIDs whose command line mentions ``text`` (the run folder is in every child's arguments)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmd and int(d.name) != os.getpid():
+                out.append(int(d.name))
+    return out
+
+
+def wait_for(cond, timeout_s: float, what: str):
+    """Poll ``cond`` until it returns something true (returned), or fail after ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        v = cond()
+        if v:
+            return v
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
