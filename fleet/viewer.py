@@ -66,9 +66,16 @@ def build_blueprint(*, cooperative: bool = True, bounds: tuple[float, float, flo
         # the map is drawn with y up (a static flip on world/, see fleet.rrlog): the view's y is −y
         map_kw["visual_bounds"] = rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-y1, -y0])
     the_map = rrb.Spatial2DView(origin="/", contents=["world/**"], name="map (x right, y up) [m]", **map_kw)
-    quiet = {"plot_legend": rrb.PlotLegend(visible=False)}  # colours as on the map; γ − s names them
+    # every plot shows the run from t = 0 up to the time cursor (rerun's default is a window of
+    # ±30 s around the cursor, which hides the start of the run from a live view)
+    since_start = rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
+                                end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0))
+    whole = {"axis_x": rrb.TimeAxis(view_range=since_start),
+             "time_ranges": [rrb.VisibleTimeRange("sim_time", start=rrb.TimeRangeBoundary.infinite(),
+                                                  end=rrb.TimeRangeBoundary.cursor_relative(seconds=0.0))]}
+    quiet = {"plot_legend": rrb.PlotLegend(visible=False), **whole}  # colours as on the map; γ − s names them
     plots = [rrb.TimeSeriesView(origin="plots/gamma", name="γ − s: path parameter less formation offset",
-                                plot_legend=rrb.PlotLegend(corner="LeftTop"))]
+                                plot_legend=rrb.PlotLegend(corner="LeftTop"), **whole)]
     if cooperative:
         plots.append(rrb.TimeSeriesView(origin="plots/u_c", name="correction speed ũ_c", **quiet))
     plots += [
@@ -79,9 +86,10 @@ def build_blueprint(*, cooperative: bool = True, bounds: tuple[float, float, flo
                            name="dV/dt and its bound (lighter)", **quiet),
     ]
     if cooperative:
-        plots.append(rrb.TimeSeriesView(origin="comms", name="messages src→dst: 1 delivered, 0 lost",
-                                        axis_y=rrb.ScalarAxis(range=(-0.25, 1.25)),
-                                        plot_legend=rrb.PlotLegend(corner="LeftBottom")))
+        # one series per link, coloured by its sender; no legend (it would cover the two bands of
+        # points); hovering a point names its link src→dst
+        plots.append(rrb.TimeSeriesView(origin="comms", name="messages, coloured by sender: 1 delivered, 0 lost",
+                                        axis_y=rrb.ScalarAxis(range=(-0.25, 1.25)), **quiet))
     return rrb.Blueprint(
         rrb.Horizontal(the_map, rrb.Vertical(*plots), column_shares=[3, 2]),
         rrb.TimePanel(timeline="sim_time", play_state="following", state="collapsed"),

@@ -376,7 +376,7 @@ def test_blueprint_lays_out_map_and_plots(tmp_path: Path) -> None:
     assert entry.application_id == "cpf_fleet"
     text = (tmp_path / "fleet.rbl").read_bytes()
     for name in ("map (x right, y up) [m]", "γ − s", "correction speed ũ_c", "error norms", "dV/dt and its bound",
-                 "messages src→dst"):
+                 "messages, coloured by sender"):
         assert name.encode() in text, name
 
 

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "4b"
 VIEWS = {"map (x right, y up) [m]", "γ − s: path parameter less formation offset", "correction speed ũ_c",
          "error norms |p − p_ref(γ)|, cross-track [m]", "dV/dt and its bound (lighter)",
-         "messages src→dst: 1 delivered, 0 lost"}
+         "messages, coloured by sender: 1 delivered, 0 lost"}
 
 
 class Lines:
