@@ -6,7 +6,8 @@ streams the run to it and to ``run.rrd``; when the run is over the viewer stays 
 (:func:`hold_open`) until it is closed or Ctrl-C (``--close-viewer``: stopped at once).
 ``fleet view DIR`` replays a recorded run.
 
-    fleet view DIR [--web] [--web-port N]    open DIR/run.rrd (native where a display exists, else web)
+    fleet view DIR [--web] [--web-port N]    open DIR/run.rrd (native where a display exists, else web);
+                                             a compare or sweep folder: every run in it
 
 A viewer is the ``rerun`` binary of the installed rerun-sdk, started directly (not through the
 ``rerun`` Python wrapper, whose death would leave the binary running) in its own process group
@@ -339,15 +340,19 @@ def hold_open(viewer: Viewer, out: Any = None) -> None:
 
 
 # -- fleet view DIR -------------------------------------------------------------------------------------
-def _recording(target: Path) -> tuple[Path, Path | None]:
-    """(run.rrd, its run folder or None) from a run folder or an .rrd path."""
+def _recordings(target: Path) -> list[tuple[Path, Path | None]]:
+    """[(run.rrd, its run folder)] of a run folder, of an .rrd file, or of a folder of runs: every
+    ``*/run.rrd`` of a ``fleet compare`` folder, ``runs/*/run.rrd`` of a sweep, by name."""
     if target.is_dir():
         rrd = target / "run.rrd"
-        if not rrd.is_file():
-            raise ViewerError(f"{target}: no run.rrd here (was the run made with --no-rrd?)")
-        return rrd, target
+        if rrd.is_file():
+            return [(rrd, target)]
+        runs = sorted(target.glob("*/run.rrd")) or sorted(target.glob("runs/*/run.rrd"))
+        if runs:
+            return [(r, r.parent) for r in runs]
+        raise ViewerError(f"{target}: no run.rrd here, nor in its sub-folders (was the run made with --no-rrd?)")
     if target.is_file() and target.suffix == ".rrd":
-        return target, target.parent
+        return [(target, target.parent)]
     raise ViewerError(f"{target}: not a run folder or an .rrd file")
 
 
@@ -373,7 +378,7 @@ def replay(viewer: Viewer, rrd: Path, blueprint: Any, workdir: Path) -> Any:
     import rerun as rr
     from rerun.chunk import RrdReader
 
-    reader = RrdReader(_compacted(rrd, workdir))
+    reader = RrdReader(_compacted(rrd, Path(tempfile.mkdtemp(dir=workdir))))
     entries = reader.recordings()
     if not entries:
         raise ViewerError(f"{rrd}: no recording in this file")
@@ -409,23 +414,26 @@ def _interrupt(_signum: int, _frame: object) -> None:
 
 def cmd_view(args: argparse.Namespace) -> int:
     try:
-        rrd, run_dir = _recording(Path(args.dir))
+        runs = _recordings(Path(args.dir))
     except ViewerError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
     kind = "web" if args.web or not has_display() else "native"
-    viewer = rec = None
+    viewer = None
+    recs: list[Any] = []
     workdir = Path(tempfile.mkdtemp(prefix="cpf-view-"))
     old = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         viewer = start_viewer(kind, web_port=args.web_port)
         if kind == "web" and args.web_port and viewer.web_port != args.web_port:
             print(f"fleet: port {args.web_port} is taken; serving on {viewer.web_port}", file=sys.stderr)
-        rec = replay(viewer, rrd, blueprint_for(_load_scenario(run_dir)), workdir)
+        for rrd, run_dir in runs:  # one recording each (its run id); the viewer lists them to switch between
+            recs.append(replay(viewer, rrd, blueprint_for(_load_scenario(run_dir)), workdir))
+        what = str(runs[0][0]) if len(runs) == 1 else f"{len(runs)} runs of {args.dir}"
         if kind == "web":
-            print(f"fleet: replaying {rrd}: open {viewer.url}  (Ctrl-C to stop)", flush=True)
+            print(f"fleet: replaying {what}: open {viewer.url}  (Ctrl-C to stop)", flush=True)
         else:
-            print(f"fleet: replaying {rrd} in the native viewer at {viewer.grpc_url} (close it or Ctrl-C to stop)",
+            print(f"fleet: replaying {what} in the native viewer at {viewer.grpc_url} (close it or Ctrl-C to stop)",
                   flush=True)
         while viewer.alive():
             time.sleep(0.2)
@@ -438,7 +446,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        if rec is not None:  # before the viewer goes, or the stream reports a severed connection
+        for rec in recs:  # before the viewer goes, or the stream reports a severed connection
             if viewer is not None and viewer.alive():
                 with contextlib.suppress(RuntimeError):
                     rec.flush(timeout_sec=2.0)
@@ -449,10 +457,11 @@ def cmd_view(args: argparse.Namespace) -> int:
 
 
 def add_commands(sub: Any, scenario_args: Any) -> None:  # (sub, scenario_args): the interface of fleet.cli
-    p = sub.add_parser("view", help="replay a recorded run (run.rrd) in the rerun viewer",
+    p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
                        description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
-                       "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed.")
-    p.add_argument("dir", help="a run folder (fleet run) or an .rrd file")
+                       "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed. A "
+                       "folder of runs (fleet compare, fleet sweep) opens every run in it, one recording each.")
+    p.add_argument("dir", help="a run folder (fleet run), a folder of runs (fleet compare/sweep) or an .rrd file")
     p.add_argument("--web", action="store_true", help="serve the web viewer on localhost even where a display exists")
     p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090; a free one if "
                    "taken)")

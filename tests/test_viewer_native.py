@@ -241,3 +241,32 @@ def test_fleet_view_replays_a_run_in_the_native_viewer(native_run: dict, display
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+def test_fleet_view_opens_every_run_of_a_compare_folder(native_run: dict, display: str, tmp_path: Path) -> None:
+    from rerun.experimental import ViewerClient
+
+    other = tmp_path / "cmp" / "flc"  # a folder of runs, as fleet compare writes it
+    res = subprocess.run(fleet_cmd("run", SCENARIO, "--duration", "2", "--controller", "flc", "--out", str(other)),
+                         cwd=ROOT, capture_output=True, text=True, timeout=200)
+    assert res.returncode == 0, res.stderr
+    (tmp_path / "cmp" / "lmpc").symlink_to(native_run["out"])
+    ids = {json.loads((d / "bus.json").read_text())["run_id"] for d in (other, native_run["out"])}
+    proc = subprocess.Popen(fleet_cmd("view", str(tmp_path / "cmp")), cwd=ROOT, env=env_with(display, tmp_path),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        line = proc.stdout.readline()
+        assert "replaying 2 runs of" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
+        client = ViewerClient.connect(line.split(" at ", 1)[1].split()[0])
+
+        def shown() -> set[str]:
+            return {r.store_id.rsplit(":", 1)[1] for r in client.get_state().recordings
+                    if r.store_id.startswith("Recording:cpf_fleet:") and r.timelines}
+
+        wait_for(lambda: shown() == ids, 60, "both runs in the viewer")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
