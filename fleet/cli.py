@@ -186,7 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
     p_run.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
-                       help="live viewer while the fleet runs: native where a display exists, else web")
+                       help="live viewer while the fleet runs: native where a display exists, else web "
+                       "(with --realtime 1 to watch it at the speed of the sea)")
     p_run.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
     p_run.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
                        "(default: it stays open until its window is closed or Ctrl-C)")
