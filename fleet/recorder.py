@@ -17,13 +17,22 @@ import csv
 import json
 import logging
 import math
+import re
 import sys
 import time
 from collections import deque
 from pathlib import Path
 from typing import Any
 
-from fleet.bus import Mailbox, add_bus_arguments, install_stop_handlers, open_session, read_scenario_arg, setup_logging
+from fleet.bus import (
+    Mailbox,
+    add_bus_arguments,
+    die,
+    install_stop_handlers,
+    open_session,
+    read_scenario_arg,
+    setup_logging,
+)
 from fleet.config import Scenario
 from fleet.keys import Keys
 from fleet.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
@@ -52,6 +61,9 @@ def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dic
     for d in links.values():
         del d["_run"]
     return links
+
+
+VIEWER_URL = re.compile(r"rerun(\+https?)?://[^/\s]+/proxy")  # what rerun's GrpcSink accepts
 
 
 def _is_timing(key: str) -> bool:
@@ -305,6 +317,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--grace", type=float, default=15.0, help="seconds to wait for goodbyes after the end")
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
+    if args.viewer_url is not None and not VIEWER_URL.fullmatch(args.viewer_url):
+        die(f"--viewer-url: {args.viewer_url}: expected rerun+http://HOST:PORT/proxy (or rerun://, rerun+https://)")
     sc = read_scenario_arg(args.scenario)
     keys = Keys(args.run_id)
     rec = RunRecorder(sc, Path(args.out), run_id=args.run_id, rrd=not args.no_rrd,

@@ -18,6 +18,7 @@ import os
 import signal
 import socket
 import subprocess
+import sys
 import urllib.request
 from pathlib import Path
 
@@ -312,6 +313,16 @@ def test_a_viewer_that_dies_mid_run_costs_the_run_nothing(plain_run: Path, tmp_p
     assert "the viewer went away during the run" in stdout and "stays open" not in stdout
     assert trace_rows(out) == trace_rows(plain_run)  # the same run as without a viewer
     assert rows_per_entity(out / "run.rrd") == rows_per_entity(plain_run / "run.rrd")  # the file is whole
+
+
+def test_recorder_refuses_a_malformed_viewer_url(tmp_path: Path) -> None:
+    res = subprocess.run([sys.executable, "-m", "fleet.recorder", "--run-id", "r1", "--scenario", SCENARIO,
+                          "--connect", "tcp/127.0.0.1:1", "--out", str(tmp_path / "run"), "--viewer-url",
+                          "http://127.0.0.1:9876"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == ["error: --viewer-url: http://127.0.0.1:9876: expected "
+                                       "rerun+http://HOST:PORT/proxy (or rerun://, rerun+https://)"]
+    assert not (tmp_path / "run").exists()
 
 
 def test_web_viewer_takes_a_free_port_when_its_own_is_taken(tmp_path: Path) -> None:
