@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     model = ChannelModel(sc.channel, seed=sc.scenario.seed, nodes=ids, tick_s=sc.time.tick_s)
     mb = Mailbox()
     install_stop_handlers(mb)
-    counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0}
+    counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0, "fates_sent": 0}
     in_flight: dict[tuple[str, int], Packet] = {}  # what each frame on the medium stands for
 
     def file_truth(m: Message) -> object:
@@ -156,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                     pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(per_dst[vid])).encode())
                 if fates:
                     pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in fates)).encode())
+                    counts["fates_sent"] += len(fates)
                 k += 1
                 continue
             ctl = mb.control
@@ -170,6 +171,7 @@ def main(argv: list[str] | None = None) -> int:
         rest = model.flush()
         if rest:
             pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in rest)).encode())
+            counts["fates_sent"] += len(rest)
         stats = {key: float(v) for key, v in counts.items()}
         stats["malformed"] = float(mb.malformed)
         pub_fin.put(Finished(role="channel", pid="channel", stats=stats).encode())

@@ -218,15 +218,29 @@ class RunRecorder:
         self._last_flush = time.monotonic()
 
     # -- end -------------------------------------------------------------------------------------
-    def complete(self, expected: set[tuple[str, str]]) -> bool:
-        """Every process said goodbye and every telemetry message it sent is here."""
-        if not expected <= set(self.finished):
-            return False
+    def missing(self, expected: set[tuple[str, str]]) -> list[str]:
+        """What the recorder still waits for: goodbyes, and what the goodbyes say was sent — every
+        vehicle's telemetry, the channel's packet fates and, after a completed run, the world's
+        last Truth (the world publishes them in order, on one reliable publisher; Finished and
+        Control come on other keys and may overtake them)."""
+        out = [f"{r}/{i} goodbye" for r, i in sorted(expected - set(self.finished))]
         for vid in self.ids:
             fin = self.finished.get(("vehicle", vid))
             if fin is not None and self.telemetry_received[vid] < fin.stats.get("telemetry_sent", 0):
-                return False
-        return True
+                out.append(f"{vid} telemetry ({self.telemetry_received[vid]} of "
+                           f"{fin.stats['telemetry_sent']:.0f})")
+        fin = self.finished.get(("channel", "channel"))
+        if fin is not None and len(self.fates) < fin.stats.get("fates_sent", 0):
+            out.append(f"packet fates ({len(self.fates)} of {fin.stats['fates_sent']:.0f})")
+        if self.control is not None and self.control.kind == "done":
+            last = self.final_truth.k if self.final_truth is not None else -1
+            if last < self.control.k:
+                out.append(f"world truth (up to tick {last} of {self.control.k})")
+        return out
+
+    def complete(self, expected: set[tuple[str, str]]) -> bool:
+        """Every process said goodbye and everything it sent is here."""
+        return not self.missing(expected)
 
     def finalize(self, *, status: str, reason: str, wall_time_s: float) -> dict[str, Any]:
         # ticks that never completed (a crash mid-tick) are still written, in order, for every
@@ -356,8 +370,7 @@ def main(argv: list[str] | None = None) -> int:
                 break
             if end_deadline is not None and (rec.complete(expected) or time.monotonic() > end_deadline):
                 if not rec.complete(expected) and status == "completed":
-                    missing = sorted(f"{r}/{i}" for r, i in expected - set(rec.finished))
-                    reason = f"incomplete goodbyes: {', '.join(missing) or 'telemetry short'}"
+                    reason = f"incomplete at the end: {', '.join(rec.missing(expected))}"
                 break
             if started and ("world", "world") in mb.lost and rec.control is None:
                 if world_lost_at is None:

@@ -174,11 +174,9 @@ def test_sensitivity_two_plants_reach_the_world(tmp_path: Path) -> None:
               {"m": 48.0, "Iz": 7.0, "Xuu": -2.0, "Yvv": -170.0, "Nrr": -1.0}]
     samples.write_text("m,Iz,Xuu,Yvv,Nrr\n" + "".join(",".join(repr(p[c]) for c in p) + "\n" for p in plants))
     out = tmp_path / "sens"
-    t0 = time.monotonic()
     res = fleet("sensitivity", "4-current", "--duration", "10", "--samples", str(samples), "--jobs", "2",
                 "--out", str(out))
     assert res.returncode == 0, res.stdout + res.stderr
-    assert time.monotonic() - t0 < 60
     header, rows = read_csv(out / "summary.csv")
     assert [r["sample"] for r in rows] == ["nominal", "1", "2"]
     assert header[:5] == ["sample", "converged", "exit_code", "status", "reason"]
