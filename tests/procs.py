@@ -22,8 +22,9 @@ def alive(pid: int) -> bool:
     return not (stat.is_file() and stat.read_text().split(")")[-1].split()[0] == "Z")
 
 
-def processes_mentioning(text: str) -> list[int]:
-    """PIDs whose command line mentions ``text`` (the run folder is in every child's arguments)."""
+def processes_mentioning(*texts: str) -> list[int]:
+    """PIDs of live processes whose command line mentions every one of ``texts`` (the run folder is
+    in every child's arguments)."""
     out = []
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
@@ -31,7 +32,7 @@ def processes_mentioning(text: str) -> list[int]:
                 cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
             except OSError:
                 continue
-            if text in cmd and int(d.name) != os.getpid():
+            if all(t in cmd for t in texts) and int(d.name) != os.getpid() and alive(int(d.name)):
                 out.append(int(d.name))
     return out
 

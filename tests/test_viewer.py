@@ -23,7 +23,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
-from procs import alive, fleet_cmd, wait_for
+from procs import alive, fleet_cmd, processes_mentioning, wait_for
 
 from fleet.rrlog import PALETTE
 from fleet.viewer import free_port, rerun_binary
@@ -79,17 +79,7 @@ def listeners(port: int) -> list[str]:
 
 
 def rerun_pids_with(text: str) -> list[int]:
-    out = []
-    exe = rerun_binary()[0]
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            if exe in cmd and text in cmd and alive(int(d.name)):
-                out.append(int(d.name))
-    return out
+    return processes_mentioning(rerun_binary()[0], text)
 
 
 def trace_rows(run: Path) -> list[dict[str, str]]:

@@ -13,6 +13,7 @@ sets CPF_REQUIRE_DISPLAY_TESTS=1, which turns a missing one into a failure inste
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import glob
 import io
@@ -214,18 +215,31 @@ def test_native_viewer_stays_open_after_the_run_and_stops_on_ctrl_c(native_run: 
     assert "Traceback" not in native_run["stderr"]
 
 
-def test_fleet_view_replays_a_run_in_the_native_viewer(native_run: dict, display: str, tmp_path: Path) -> None:
+@contextlib.contextmanager
+def replaying(target: Path, display: str, tmp: Path):
+    """``fleet view TARGET`` in the native viewer: (its first line, a ViewerClient on it); on the
+    way out SIGTERM, which must end it with exit 0."""
     from rerun.experimental import ViewerClient
 
-    out = native_run["out"]
-    proc = subprocess.Popen(fleet_cmd("view", str(out)), cwd=ROOT, env=env_with(display, tmp_path),
+    proc = subprocess.Popen(fleet_cmd("view", str(target)), cwd=ROOT, env=env_with(display, tmp),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         line = proc.stdout.readline()
-        assert "in the native viewer at rerun+http://127.0.0.1:" in line, (line, proc.stderr.read()
-                                                                           if proc.poll() is not None else "")
-        client = ViewerClient.connect(line.split(" at ", 1)[1].split()[0])
-        k_last = last_tick(out)
+        assert " in the native viewer at rerun+http://127.0.0.1:" in line, (
+            line, proc.stderr.read() if proc.poll() is not None else "")
+        yield line, ViewerClient.connect(line.split(" at ", 1)[1].split()[0])
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def test_fleet_view_replays_a_run_in_the_native_viewer(native_run: dict, display: str, tmp_path: Path) -> None:
+    out = native_run["out"]
+    k_last = last_tick(out)
+    with replaying(out, display, tmp_path) as (_, client):
 
         def whole() -> bool:
             rec = recording_of(client.get_state(), native_run["run_id"])
@@ -235,38 +249,20 @@ def test_fleet_view_replays_a_run_in_the_native_viewer(native_run: dict, display
         views = client.get_state().views
         assert {v.name for v in views} == VIEWS
         assert [(v.name, r.summary) for v in views for r in v.reports] == []
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 0
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
 
 
 def test_fleet_view_opens_every_run_of_a_compare_folder(native_run: dict, display: str, tmp_path: Path) -> None:
-    from rerun.experimental import ViewerClient
-
     other = tmp_path / "cmp" / "flc"  # a folder of runs, as fleet compare writes it
     res = subprocess.run(fleet_cmd("run", SCENARIO, "--duration", "2", "--controller", "flc", "--out", str(other)),
                          cwd=ROOT, capture_output=True, text=True, timeout=200)
     assert res.returncode == 0, res.stderr
     (tmp_path / "cmp" / "lmpc").symlink_to(native_run["out"])
     ids = {json.loads((d / "bus.json").read_text())["run_id"] for d in (other, native_run["out"])}
-    proc = subprocess.Popen(fleet_cmd("view", str(tmp_path / "cmp")), cwd=ROOT, env=env_with(display, tmp_path),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-    try:
-        line = proc.stdout.readline()
-        assert "replaying 2 runs of" in line, (line, proc.stderr.read() if proc.poll() is not None else "")
-        client = ViewerClient.connect(line.split(" at ", 1)[1].split()[0])
+    with replaying(tmp_path / "cmp", display, tmp_path) as (line, client):
+        assert "replaying 2 runs of" in line
 
         def shown() -> set[str]:
             return {r.store_id.rsplit(":", 1)[1] for r in client.get_state().recordings
                     if r.store_id.startswith("Recording:cpf_fleet:") and r.timelines}
 
         wait_for(lambda: shown() == ids, 60, "both runs in the viewer")
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 0
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
