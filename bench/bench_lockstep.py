@@ -20,8 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from fleet.config import load_scenario
-from fleet.messages import RxBatch
+from fleet.bus.messages import RxBatch
+from fleet.scenario.config import load_scenario
 from vehicle.core import VehicleCore
 from world.sim import World
 

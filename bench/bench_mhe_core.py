@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from fleet.config_estimation import MHEConfig, MHESolver, ObserverConfig, VelocityInput
-from fleet.paths import Circle, SpeedProfile
-from fleet.vehicles import MARES
+from fleet.model.paths import Circle, SpeedProfile
+from fleet.model.vehicles import MARES
+from fleet.scenario.estimation import MHEConfig, MHESolver, ObserverConfig, VelocityInput
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
 from vehicle.inner import InnerLoop
 from vehicle.mhe import MHE, select_velocity

@@ -56,7 +56,7 @@ class CpuSampler:
             with contextlib.suppress(OSError):
                 cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
                 if str(self.out) in cmd and " -m " in cmd:
-                    found[int(d.name)] = "recorder" if "fleet.recorder" in cmd else "fleet"
+                    found[int(d.name)] = "recorder" if "fleet.run.recorder" in cmd else "fleet"
         with contextlib.suppress(OSError, ValueError, KeyError):
             found[json.loads((self.out / "viewer.json").read_text())["pid"]] = "viewer"
         return found

@@ -51,9 +51,9 @@ class RunClock:
     def __init__(self, run_dir: Path, tick_s: float) -> None:
         import zenoh
 
-        from fleet.bus import zenoh_config
-        from fleet.keys import Keys
-        from fleet.messages import Truth, decode
+        from fleet.bus.keys import Keys
+        from fleet.bus.messages import Truth, decode
+        from fleet.bus.session import zenoh_config
 
         bus = json.loads((run_dir / "bus.json").read_text())
         self.tick_s, self.k, self.first_wall = tick_s, -1, None
@@ -137,7 +137,7 @@ def summarise(samples: list[tuple[float, float]]) -> dict[str, float]:
 
 
 def one_run(kind: str, scenario: str, duration: float, work: Path, env: dict[str, str]) -> dict:
-    from fleet.config import load_scenario
+    from fleet.scenario.config import load_scenario
 
     tick_s = load_scenario(scenario).time.tick_s
     out = work / f"{kind}-run"

@@ -19,9 +19,9 @@ import argparse
 import math
 from dataclasses import dataclass, replace
 
-from fleet.config_coop import CooperationConfig, CoopMode, FormationPattern
-from fleet.messages import Delivered, Packet
-from fleet.paths import Circle, SpeedProfile
+from fleet.bus.messages import Delivered, Packet
+from fleet.model.paths import Circle, SpeedProfile
+from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
 from vehicle.coop import Cooperation, NominalFlow
 
 IDS_3A = ("auv1", "asc1", "auv2")

@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet.config import Controller
-from fleet.config_mpc import MPCConfig
-from fleet.paths import Circle, Line, Path, SpeedProfile
-from fleet.vehicles import MEDUSA
+from fleet.model.paths import Circle, Line, Path, SpeedProfile
+from fleet.model.vehicles import MEDUSA
+from fleet.scenario.config import Controller
+from fleet.scenario.mpc import MPCConfig
 from vehicle.flc import FLCGains, InputSet, OuterInput
 from vehicle.mpc import MPC, SolveResult, SolverRunner, SolveStatus
 

@@ -23,19 +23,8 @@ import struct
 import sys
 
 from channel.model import ChannelModel
-from fleet.bus import (
-    Mailbox,
-    add_bus_arguments,
-    install_stop_handlers,
-    linger_until_gone,
-    open_session,
-    publisher,
-    read_scenario_arg,
-    setup_logging,
-    wait_matching,
-)
-from fleet.keys import Keys
-from fleet.messages import (
+from fleet.bus.keys import Keys
+from fleet.bus.messages import (
     ChannelEvents,
     Control,
     Delivered,
@@ -46,6 +35,17 @@ from fleet.messages import (
     RxBatch,
     Truth,
     TxBatch,
+)
+from fleet.bus.session import (
+    Mailbox,
+    add_bus_arguments,
+    install_stop_handlers,
+    linger_until_gone,
+    open_session,
+    publisher,
+    read_scenario_arg,
+    setup_logging,
+    wait_matching,
 )
 
 log = logging.getLogger("channel")

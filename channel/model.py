@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from fleet.config_channel import (
+from fleet.scenario.channel import (
     WILDCARD,
     ChannelConfig,
     GilbertElliottConfig,

@@ -23,7 +23,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from fleet.schema import ScenarioError
+from fleet.scenario.schema import ScenarioError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -33,7 +33,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
-    from fleet.config import parse_value
+    from fleet.scenario.config import parse_value
 
     out = []
     for item in items:
@@ -45,7 +45,7 @@ def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
 
 
 def _load(args: argparse.Namespace):
-    from fleet.config import load_scenario
+    from fleet.scenario.config import load_scenario
 
     overrides = _overrides(args.set)
     if getattr(args, "solver", None):
@@ -55,7 +55,7 @@ def _load(args: argparse.Namespace):
 
 
 def cmd_list(_args: argparse.Namespace) -> int:
-    from fleet.config import bundled_description, bundled_names
+    from fleet.scenario.config import bundled_description, bundled_names
 
     names = bundled_names()
     width = max(len(n) for n in names)
@@ -65,7 +65,7 @@ def cmd_list(_args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from fleet.config import dump_scenario
+    from fleet.scenario.config import dump_scenario
 
     print(dump_scenario(_load(args)), end="")
     return 0
@@ -85,7 +85,7 @@ def resolve_view(view: str | None) -> str | None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from fleet.launcher import Fleet
+    from fleet.run.launcher import Fleet
 
     sc = _load(args)
     args.view = resolve_view(args.view)
@@ -97,7 +97,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ScenarioError("--out", str(out), "folder exists and is not empty")
     viewer = None
     if args.view:  # before the fleet: a viewer that cannot start starts nothing
-        from fleet import viewer as viewers
+        from fleet.run import viewer as viewers
 
         made = not out.exists()
         try:
@@ -133,8 +133,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from fleet.compare import compare
-    from fleet.config import Controller
+    from fleet.analysis.compare import compare
+    from fleet.scenario.config import Controller
 
     sc = _load(args)
     names = [n.strip() for n in args.controllers.split(",") if n.strip()]
@@ -152,7 +152,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from fleet.report import make_report
+    from fleet.analysis.report import make_report
 
     try:
         written = make_report(Path(args.dir), Path(args.out) if args.out else None)
@@ -221,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-EXTENSIONS = ("fleet.experiments", "fleet.viewer")
+EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
 
 
 def main(argv: list[str] | None = None) -> int:

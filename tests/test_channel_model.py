@@ -1,5 +1,5 @@
 """Tests of the acoustic-channel core (channel/model.py) and its configuration
-(fleet/config_channel.py) against answers from the literature and from independent calculation:
+(fleet/scenario/channel.py) against answers from the literature and from independent calculation:
 1500 m ⇒ 1.000 s, 32 B at 80 bps ⇒ 3.2 s on air, d0 / (c − v) for a receding receiver, Thorp's
 6.1 dB/km at 25 kHz, Gilbert–Elliott stationary bad-state probability p_gb / (p_gb + p_bg) and
 mean burst 1 / p_bg (statistically, seeded), plus collisions, half-duplex, outages, range, the
@@ -32,8 +32,7 @@ from channel.model import (
     snr_db,
     thorp_absorption_db_per_km,
 )
-from fleet.config import apply_override, parse_value
-from fleet.config_channel import (
+from fleet.scenario.channel import (
     ChannelConfig,
     GilbertElliottConfig,
     JitterDistribution,
@@ -41,7 +40,8 @@ from fleet.config_channel import (
     LinkOverride,
     OutageConfig,
 )
-from fleet.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
+from fleet.scenario.config import apply_override, parse_value
+from fleet.scenario.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -651,7 +651,7 @@ def test_check_ids_names_the_unknown_vehicle():
 
 
 def test_config_from_toml_errors_name_the_key():
-    # an optional sub-table: fleet.schema reports the table's key and the known keys
+    # an optional sub-table: fleet.scenario.schema reports the table's key and the known keys
     with pytest.raises(ScenarioError, match=r"s.toml: channel.gilbert_elliott: unknown key \(known here: .*p_bg"):
         build(ChannelConfig, {"gilbert_elliott": {"p_bad": 0.1}}, key="channel", file="s.toml")
     with pytest.raises(ScenarioError, match=r"channel.links.a->b.loss_probability: must be within"):
@@ -706,7 +706,7 @@ def test_per_link_keys_can_be_set_from_the_command_line():
 def test_tdma_slots_separate_simultaneous_broadcasts():
     """Three nodes broadcasting at the same instant: without TDMA every frame is lost to half-duplex
     (each node is on air while the others' frames arrive); with TDMA slots every frame arrives."""
-    from fleet.config_channel import ChannelConfig
+    from fleet.scenario.channel import ChannelConfig
 
     def run(cfg: ChannelConfig) -> list[str]:
         nodes = ["a", "b", "c"]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from fleet.config import Controller, apply_override, bundled_names, dump_scenario, load_scenario, parse_value
-from fleet.schema import ScenarioError
+from fleet.scenario.config import Controller, apply_override, bundled_names, dump_scenario, load_scenario, parse_value
+from fleet.scenario.schema import ScenarioError
 
 GOOD = """
 [scenario]

@@ -1,4 +1,4 @@
-"""``fleet sweep`` and ``fleet sensitivity`` (fleet/experiments.py) on real fleets of processes.
+"""``fleet sweep`` and ``fleet sensitivity`` (fleet/analysis/experiments.py) on real fleets of processes.
 
 Whole file: ~25 s on 2 cores (two 1b runs of 5 s, three 4-current runs of 10 s, one interrupted run).
 """
@@ -17,10 +17,10 @@ from pathlib import Path
 
 import pytest
 
-from fleet import experiments
-from fleet.experiments import flatten_metrics, parse_grid, read_samples, split_values
-from fleet.schema import ScenarioError
-from fleet.vehicles import MARES, SAMPLE_COLUMNS
+from fleet.analysis import experiments
+from fleet.analysis.experiments import flatten_metrics, parse_grid, read_samples, split_values
+from fleet.model.vehicles import MARES, SAMPLE_COLUMNS
+from fleet.scenario.schema import ScenarioError
 
 try:
     import tomllib

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from fleet.paths import Circle, Line, SpeedProfile
-from fleet.vehicles import MARES, MEDUSA
+from fleet.model.paths import Circle, Line, SpeedProfile
+from fleet.model.vehicles import MARES, MEDUSA
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput, PathPoint, lyapunov, reference_law, vdot, vdot_ref
 from vehicle.inner import InnerLoop
 

@@ -14,7 +14,7 @@ import pytest
 import zenoh
 from procs import processes_mentioning, wait_for
 
-from fleet.bus import zenoh_config
+from fleet.bus.session import zenoh_config
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -7,8 +7,8 @@ import math
 import msgpack
 import pytest
 
-from fleet.keys import Keys
-from fleet.messages import (
+from fleet.bus.keys import Keys
+from fleet.bus.messages import (
     Cmd,
     Control,
     Delivered,

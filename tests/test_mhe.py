@@ -12,8 +12,8 @@ import math
 import numpy as np
 import pytest
 
-from fleet.config_estimation import MHEConfig, MHESolver, VelocityInput
-from fleet.schema import FieldError, ScenarioError, build
+from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
+from fleet.scenario.schema import FieldError, ScenarioError, build
 from vehicle.mhe import MHE, euler_step, mhe_weights, select_velocity, unwrap_near, wrap_to_pi
 
 SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 (SPEC §1) [m², m², rad²]

@@ -10,10 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from fleet.config import Controller
-from fleet.config_mpc import MPCConfig
-from fleet.paths import Circle, Line, Sinusoid, SpeedProfile
-from fleet.schema import FieldError, ScenarioError, build
+from fleet.model.paths import Circle, Line, Sinusoid, SpeedProfile
+from fleet.scenario.config import Controller
+from fleet.scenario.mpc import MPCConfig
+from fleet.scenario.schema import FieldError, ScenarioError, build
 from vehicle.flc import FLCGains, InputSet, OuterInput, PathPoint, reference_law, vdot, vdot_ref
 from vehicle.mpc import MPC, SolveStatus
 
@@ -44,7 +44,7 @@ def inp(eta, gamma, current=(0.0, 0.0), v_r=0.0) -> OuterInput:
 
 
 def point(path, speed, gamma) -> PathPoint:
-    """The undetoured path point, computed here from fleet.paths alone."""
+    """The undetoured path point, computed here from fleet.model.paths alone."""
     px, py = path.p(gamma)
     dx, dy = path.dp(gamma)
     return PathPoint(p_ref=(float(px), float(py)), dp=(float(dx), float(dy)),

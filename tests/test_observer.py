@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from fleet.config_estimation import MHEConfig, ObserverConfig, VelocityInput
-from fleet.schema import ScenarioError, build
+from fleet.scenario.estimation import MHEConfig, ObserverConfig, VelocityInput
+from fleet.scenario.schema import ScenarioError, build
 from vehicle.mhe import MHE, select_velocity
 from vehicle.observer import CurrentObserver, transition
 

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fleet.paths import Circle, Line, Sinusoid, SpeedProfile, UTurn
+from fleet.model.paths import Circle, Line, Sinusoid, SpeedProfile, UTurn
 
 PATHS = [
     Line((30.0, 30.0), (0.7, 0.7)),

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fleet.vehicles import MARES, MEDUSA, HydroParams
+from fleet.model.vehicles import MARES, MEDUSA, HydroParams
 from world.plant import (
     ActuatorLimits,
     Plant,

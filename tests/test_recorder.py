@@ -1,4 +1,4 @@
-"""The recorder's pure part (fleet/recorder.py ``RunRecorder``), driven with messages directly.
+"""The recorder's pure part (fleet/run/recorder.py ``RunRecorder``), driven with messages directly.
 
 The end of a run: the goodbyes (``Finished``) and ``Control(done)`` travel on other keys than the
 world's ``Truth`` stream and the channel's packet fates, and may overtake them (seen: a sensitivity
@@ -11,9 +11,9 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
-from fleet.config import load_scenario
-from fleet.messages import ChannelEvents, Control, Finished, PacketFate, Telemetry, Truth, VehicleTruth
-from fleet.recorder import RunRecorder
+from fleet.bus.messages import ChannelEvents, Control, Finished, PacketFate, Telemetry, Truth, VehicleTruth
+from fleet.run.recorder import RunRecorder
+from fleet.scenario.config import load_scenario
 
 EXPECTED = {("world", "world"), ("channel", "channel"), ("vehicle", "asc1")}
 

@@ -1,4 +1,4 @@
-"""``fleet report``'s engine (fleet/report.py): the figures drawn from a real run folder's files."""
+"""``fleet report``'s engine (fleet/analysis/report.py): the figures drawn from a real run folder's files."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from fleet import report
-from fleet.config import dump_scenario, load_scenario
-from fleet.report import ReportError, make_report, sweep_figure
+from fleet.analysis import report
+from fleet.analysis.report import ReportError, make_report, sweep_figure
+from fleet.scenario.config import dump_scenario, load_scenario
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -138,7 +138,7 @@ def test_missing_matplotlib_says_how_to_install(run_dir: Path, tmp_path: Path,
 
 
 def test_importing_the_module_does_not_import_matplotlib() -> None:
-    code = "import sys, fleet.report; assert 'matplotlib' not in sys.modules, 'imported eagerly'"
+    code = "import sys, fleet.analysis.report; assert 'matplotlib' not in sys.modules, 'imported eagerly'"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
 
@@ -194,7 +194,7 @@ def test_fleet_figure_contents(fleet_of_two: Path) -> None:
 
     run = report.load_run(fleet_of_two)
     assert run.ids == ["asc1", "asc2"]
-    from fleet.rrlog import PALETTE
+    from fleet.run.rrlog import PALETTE
 
     pal = ["#{:02x}{:02x}{:02x}".format(*c) for c in PALETTE]
     assert report._colours(run) == {"asc1": pal[0], "asc2": pal[1]}

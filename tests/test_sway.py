@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from fleet.vehicles import MARES, MEDUSA
+from fleet.model.vehicles import MARES, MEDUSA
 from vehicle.sway import SwayModel
 from world.plant import ActuatorLimits, Plant
 

@@ -1,4 +1,4 @@
-"""The rerun recording and viewers of a run (fleet/rrlog.py, fleet/viewer.py).
+"""The rerun recording and viewers of a run (fleet/run/rrlog.py, fleet/run/viewer.py).
 
 Real runs (``fleet run 4b`` for a few seconds: three vehicles, consensus, an MHE, an obstacle) are
 read back with rerun's own API (``rerun.chunk.RrdReader``) and checked against the run's own
@@ -25,8 +25,8 @@ from pathlib import Path
 import pytest
 from procs import alive, fleet_cmd, processes_mentioning, wait_for
 
-from fleet.rrlog import PALETTE
-from fleet.viewer import free_port, rerun_binary
+from fleet.run.rrlog import PALETTE
+from fleet.run.viewer import free_port, rerun_binary
 
 pytestmark = pytest.mark.timeout(240)
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,7 +146,7 @@ def web_run(tmp_path_factory) -> dict:
 
 # -- the recording -------------------------------------------------------------------------------------
 def test_rrd_has_the_documented_entity_paths_and_samples(plain_run: Path) -> None:
-    from fleet.config import load_scenario
+    from fleet.scenario.config import load_scenario
 
     sc = load_scenario(str(plain_run / "scenario.toml"))
     metrics = json.loads((plain_run / "metrics.json").read_text())
@@ -180,7 +180,7 @@ def test_rrd_has_the_documented_entity_paths_and_samples(plain_run: Path) -> Non
 def test_rrd_recording_id_timelines_blueprint_and_colours(plain_run: Path) -> None:
     from rerun.chunk import RrdReader
 
-    from fleet.config import load_scenario
+    from fleet.scenario.config import load_scenario
 
     sc = load_scenario(str(plain_run / "scenario.toml"))
     reader = RrdReader(plain_run / "run.rrd")
@@ -306,7 +306,7 @@ def test_a_viewer_that_dies_mid_run_costs_the_run_nothing(plain_run: Path, tmp_p
 
 
 def test_recorder_refuses_a_malformed_viewer_url(tmp_path: Path) -> None:
-    res = subprocess.run([sys.executable, "-m", "fleet.recorder", "--run-id", "r1", "--scenario", SCENARIO,
+    res = subprocess.run([sys.executable, "-m", "fleet.run.recorder", "--run-id", "r1", "--scenario", SCENARIO,
                           "--connect", "tcp/127.0.0.1:1", "--out", str(tmp_path / "run"), "--viewer-url",
                           "http://127.0.0.1:9876"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert res.returncode == 2
@@ -316,7 +316,7 @@ def test_recorder_refuses_a_malformed_viewer_url(tmp_path: Path) -> None:
 
 
 def test_web_viewer_takes_a_free_port_when_its_own_is_taken(tmp_path: Path) -> None:
-    from fleet.viewer import start_viewer
+    from fleet.run.viewer import start_viewer
 
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
@@ -365,8 +365,8 @@ def test_fleet_view_rejects_a_folder_without_a_recording(tmp_path: Path) -> None
 def test_blueprint_lays_out_map_and_plots(tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
-    from fleet.config import load_scenario
-    from fleet.viewer import blueprint_for, scenario_bounds
+    from fleet.run.viewer import blueprint_for, scenario_bounds
+    from fleet.scenario.config import load_scenario
 
     sc = load_scenario("4b")
     x0, x1, y0, y1 = scenario_bounds(sc)
@@ -382,9 +382,9 @@ def test_blueprint_lays_out_map_and_plots(tmp_path: Path) -> None:
 
 
 def test_links_light_up_and_go_dark(tmp_path: Path) -> None:
-    from fleet.config import load_scenario
-    from fleet.messages import PacketFate, Truth, VehicleTruth
-    from fleet.rrlog import LINK_HOLD_S, RunLog
+    from fleet.bus.messages import PacketFate, Truth, VehicleTruth
+    from fleet.run.rrlog import LINK_HOLD_S, RunLog
+    from fleet.scenario.config import load_scenario
 
     sc = load_scenario("4b")
     log = RunLog(sc, run_id="links", path=tmp_path / "run.rrd")

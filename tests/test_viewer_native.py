@@ -30,7 +30,7 @@ from pathlib import Path
 import pytest
 from procs import alive, fleet_cmd, wait_for
 
-from fleet.rrlog import PALETTE
+from fleet.run.rrlog import PALETTE
 
 pytestmark = pytest.mark.timeout(300)
 ROOT = Path(__file__).resolve().parents[1]

@@ -15,7 +15,9 @@ import logging
 import math
 import sys
 
-from fleet.bus import (
+from fleet.bus.keys import Keys
+from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
+from fleet.bus.session import (
     Mailbox,
     add_bus_arguments,
     die,
@@ -27,8 +29,6 @@ from fleet.bus import (
     setup_logging,
     wait_matching,
 )
-from fleet.keys import Keys
-from fleet.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
 from vehicle.core import VehicleCore
 
 log = logging.getLogger("vehicle")

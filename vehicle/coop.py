@@ -24,7 +24,7 @@ Per step, in order (Table 5-1 as decided in SPEC §3):
    ``max_silence_s`` without a broadcast; on a broadcast the self-estimate restarts from
    (t, γ_i, ũ_c^i(t)).
 
-Decisions (see also ``fleet/config_coop.py``):
+Decisions (see also ``fleet/scenario/coop.py``):
 
 - ũ_c^i is recomputed at every step from the neighbour estimates (SPEC §3: Table 5-1 taken
   literally would hold it between events and never reach consensus); what a packet carries, and
@@ -57,14 +57,14 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
-from fleet.config_coop import CooperationConfig, CoopMode
-from fleet.paths import Path, SpeedProfile
+from fleet.model.paths import Path, SpeedProfile
+from fleet.scenario.coop import CooperationConfig, CoopMode
 
 _TIME_TOL_S = 1e-9  # float slack on "period / silence elapsed" comparisons
 
 
 class PacketLike(Protocol):
-    """What the layer reads from a packet (``fleet.messages.Packet`` is one)."""
+    """What the layer reads from a packet (``fleet.bus.messages.Packet`` is one)."""
 
     @property
     def src(self) -> str: ...
@@ -79,7 +79,7 @@ class PacketLike(Protocol):
 
 
 class DeliveredLike(Protocol):
-    """A packet with its arrival time (``fleet.messages.Delivered`` is one)."""
+    """A packet with its arrival time (``fleet.bus.messages.Delivered`` is one)."""
 
     @property
     def packet(self) -> PacketLike: ...

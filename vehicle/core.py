@@ -18,9 +18,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet.config import Controller, Scenario
-from fleet.config_estimation import PositionInput, SwayEstimate, VelocityInput
-from fleet.messages import Delivered, Meas, Packet
+from fleet.bus.messages import Delivered, Meas, Packet
+from fleet.scenario.config import Controller, Scenario
+from fleet.scenario.estimation import PositionInput, SwayEstimate, VelocityInput
 from vehicle.coop import Cooperation
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
 from vehicle.inner import InnerLoop

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fleet.vehicles import HydroParams
+from fleet.model.vehicles import HydroParams
 
 
 @dataclass(frozen=True)

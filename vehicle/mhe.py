@@ -93,7 +93,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from fleet.config_estimation import MHEConfig, MHESolver, VelocityInput
+from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from vehicle.flc import InputSet
 
 _NX = 3  # η = (x, y, ψ)

@@ -74,10 +74,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from fleet.config import Controller
-from fleet.config_mpc import SOLVER_NAMES, MPCConfig
-from fleet.paths import Path, SpeedProfile
-from fleet.schema import FieldError
+from fleet.model.paths import Path, SpeedProfile
+from fleet.scenario.config import Controller
+from fleet.scenario.mpc import SOLVER_NAMES, MPCConfig
+from fleet.scenario.schema import FieldError
 from vehicle.flc import (
     FLCGains,
     InputSet,

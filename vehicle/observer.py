@@ -67,7 +67,7 @@ import math
 
 import numpy as np
 
-from fleet.config_estimation import ObserverConfig
+from fleet.scenario.estimation import ObserverConfig
 
 
 def _expm(m: np.ndarray) -> np.ndarray:

@@ -14,7 +14,7 @@ tick. At steady turning it gives the sideslip exactly for the nominal plant.
 
 from __future__ import annotations
 
-from fleet.vehicles import HydroParams
+from fleet.model.vehicles import HydroParams
 
 
 class SwayModel:

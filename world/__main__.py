@@ -15,7 +15,9 @@ import logging
 import sys
 import time
 
-from fleet.bus import (
+from fleet.bus.keys import Keys
+from fleet.bus.messages import Cmd, Control, Finished, Message
+from fleet.bus.session import (
     Mailbox,
     add_bus_arguments,
     install_stop_handlers,
@@ -26,8 +28,6 @@ from fleet.bus import (
     setup_logging,
     wait_matching,
 )
-from fleet.keys import Keys
-from fleet.messages import Cmd, Control, Finished, Message
 from world.sim import World
 
 log = logging.getLogger("world")

@@ -37,7 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from fleet.vehicles import HydroParams
+from fleet.model.vehicles import HydroParams
 
 _State = tuple[float, float, float, float, float, float]
 

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from fleet.config import Scenario, VehicleConfig
-from fleet.messages import Meas, Truth, VehicleTruth
+from fleet.bus.messages import Meas, Truth, VehicleTruth
+from fleet.scenario.config import Scenario, VehicleConfig
 from world.plant import ActuatorLimits, Plant
 from world.sensors import SensorNoise, Sensors, rng_for
 

@@ -1,7 +1,7 @@
 """Rerun viewers of a run: the default blueprint, the viewer processes, and ``fleet view DIR``.
 
 Where it sits: ``fleet run --view`` starts a viewer here (:func:`start_live`, in the CLI process,
-before the fleet) and hands its gRPC address to the recorder, whose :class:`fleet.rrlog.RunLog`
+before the fleet) and hands its gRPC address to the recorder, whose :class:`fleet.run.rrlog.RunLog`
 streams the run to it and to ``run.rrd``; when the run is over the viewer stays open
 (:func:`hold_open`) until it is closed or Ctrl-C (``--close-viewer``: stopped at once).
 ``fleet view DIR`` replays a recorded run.
@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-APP_ID = "cpf_fleet"  # the application id of every recording of a run (fleet.rrlog)
+APP_ID = "cpf_fleet"  # the application id of every recording of a run (fleet.run.rrlog)
 VIEWER_JSON = "viewer.json"  # written into the run folder once a live viewer is up
 PR_SET_PDEATHSIG = 1
 READY_TIMEOUT_S = 20.0
@@ -64,7 +64,7 @@ def build_blueprint(*, cooperative: bool = True, bounds: tuple[float, float, flo
     map_kw: dict[str, Any] = {}
     if bounds is not None:
         x0, x1, y0, y1 = bounds
-        # the map is drawn with y up (a static flip on world/, see fleet.rrlog): the view's y is −y
+        # the map is drawn with y up (a static flip on world/, see fleet.run.rrlog): the view's y is −y
         map_kw["visual_bounds"] = rrb.VisualBounds2D(x_range=[x0, x1], y_range=[-y1, -y0])
     the_map = rrb.Spatial2DView(origin="/", contents=["world/**"], name="map (x right, y up) [m]", **map_kw)
     # every plot shows the run from t = 0 up to the time cursor (rerun's default is a window of
@@ -359,7 +359,7 @@ def _recordings(target: Path) -> list[tuple[Path, Path | None]]:
 def _load_scenario(run_dir: Path | None) -> Any:
     if run_dir is None or not (run_dir / "scenario.toml").is_file():
         return None
-    from fleet.config import load_scenario
+    from fleet.scenario.config import load_scenario
 
     try:
         return load_scenario(str(run_dir / "scenario.toml"))

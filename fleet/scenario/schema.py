@@ -3,8 +3,8 @@
 ``build(cls, table, key=..., file=...)`` turns a TOML table into the frozen dataclass ``cls``,
 checking every value against the field's type hint and rejecting unknown keys, so a bad scenario
 fails before anything starts with one line: ``FILE: KEY: REASON`` (DESIGN §Faults). Sections of
-the scenario declare themselves as plain frozen dataclasses (``fleet/config.py`` and the
-``fleet/config_*.py`` modules); a ``validate()`` method on a section may raise
+the scenario declare themselves as plain frozen dataclasses (``fleet/scenario/config.py`` and the
+other modules of ``fleet/scenario/``); a ``validate()`` method on a section may raise
 :class:`FieldError` for checks that span fields.
 """
 

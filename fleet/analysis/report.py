@@ -19,7 +19,7 @@ sweep.png       a folder with ``summary.csv``: every metric against the first pa
 A figure with no data is skipped. Matplotlib (the optional extra ``report``) is imported inside
 :func:`make_report`, never at module import, and draws off-screen (Agg canvas, no pyplot state),
 so the report is safe to call from tests and notebooks. Vehicle colours follow
-:data:`fleet.rrlog.PALETTE` by scenario order, as in the rerun recording.
+:data:`fleet.run.rrlog.PALETTE` by scenario order, as in the rerun recording.
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ class RunData:
     ids: list[str]
     series: dict[str, dict[str, np.ndarray]]
     events: list[dict[str, str]] = field(default_factory=list)
-    scenario: Any = None  # fleet.config.Scenario, or None when scenario.toml could not be read
+    scenario: Any = None  # fleet.scenario.config.Scenario, or None when scenario.toml could not be read
     metrics: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -161,7 +161,7 @@ def load_run(run_dir: Path) -> RunData:
     scenario = None
     sc_path = run_dir / "scenario.toml"
     if sc_path.is_file():
-        from fleet.config import load_scenario
+        from fleet.scenario.config import load_scenario
 
         try:
             scenario = load_scenario(str(sc_path))
@@ -182,7 +182,7 @@ def load_run(run_dir: Path) -> RunData:
 
 # -- helpers ---------------------------------------------------------------------------------------
 def _palette() -> list[str]:
-    from fleet.rrlog import PALETTE
+    from fleet.run.rrlog import PALETTE
 
     return ["#{:02x}{:02x}{:02x}".format(*c) for c in PALETTE]
 
@@ -396,7 +396,7 @@ def fig_controls(run: RunData, Figure: Any) -> Any | None:
 
 
 def _vdot_exceeds(vdot: np.ndarray, bound: np.ndarray) -> np.ndarray:
-    from fleet.metrics import VDOT_TOL
+    from fleet.run.metrics import VDOT_TOL
 
     with np.errstate(invalid="ignore"):
         return vdot > bound + VDOT_TOL * np.maximum(1.0, np.abs(bound))

@@ -31,7 +31,7 @@ from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from fleet.schema import FieldError
+from fleet.scenario.schema import FieldError
 
 
 class CoopMode(enum.Enum):

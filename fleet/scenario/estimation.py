@@ -12,7 +12,7 @@ import enum
 import math
 from dataclasses import dataclass
 
-from fleet.schema import FieldError
+from fleet.scenario.schema import FieldError
 
 
 class VelocityInput(enum.Enum):

@@ -25,8 +25,8 @@ from typing import Any
 
 import zenoh
 
-from fleet.keys import Keys
-from fleet.messages import Message, MessageError, decode
+from fleet.bus.keys import Keys
+from fleet.bus.messages import Message, MessageError, decode
 
 log = logging.getLogger("fleet.bus")
 
@@ -196,8 +196,8 @@ def setup_logging(level: str) -> None:
 
 def read_scenario_arg(path: str):
     """Load the ``--scenario`` file of a process; a bad one is a one-line error and exit 2."""
-    from fleet.config import load_scenario  # local: keeps bus importable without the schema
-    from fleet.schema import ScenarioError
+    from fleet.scenario.config import load_scenario  # local: keeps bus importable without the schema
+    from fleet.scenario.schema import ScenarioError
 
     try:
         return load_scenario(str(Path(path)))

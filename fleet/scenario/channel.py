@@ -24,7 +24,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field, fields
 
-from fleet.schema import FieldError
+from fleet.scenario.schema import FieldError
 
 WILDCARD = "*"  # matches any node at either end of a link key
 

@@ -24,7 +24,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fleet.config import Scenario, dump_scenario
+from fleet.scenario.config import Scenario, dump_scenario
 
 PR_SET_PDEATHSIG = 1
 
@@ -154,7 +154,7 @@ class Fleet:
             if not wait_port(port, time.monotonic() + 30.0):
                 raise RuntimeError(f"the world process did not open {endpoint} (see {world.log})")
             connect = ["--connect", endpoint]
-            rec_args = ["-m", "fleet.recorder", *common, *connect, "--out", str(self.out)]
+            rec_args = ["-m", "fleet.run.recorder", *common, *connect, "--out", str(self.out)]
             if not self.rrd:
                 rec_args.append("--no-rrd")
             if self.viewer_url:

@@ -1,6 +1,6 @@
 """Rerun logging of a run (``run.rrd``, and a live viewer with ``fleet run --view``).
 
-Used by the recorder (fleet/recorder.py): messages in, rerun entities out. Entity paths mirror the
+Used by the recorder (fleet/run/recorder.py): messages in, rerun entities out. Entity paths mirror the
 fleet (DESIGN §Recording); statics are logged once, everything else on the timelines ``tick``
 (sequence) and ``sim_time`` (duration k · tick_s); one recording per run, its id the run id, its
 application id ``cpf_fleet``; every entity of vehicle i has the colour ``PALETTE[i]`` (scenario
@@ -30,7 +30,7 @@ each sample with ``rr.log`` as before (bench/bench_viewer.py measures whole runs
 
 Sinks: ``run.rrd`` (FileSink) and, with ``viewer_url``, a live viewer (GrpcSink to it), both fed by
 the one stream; the default blueprint goes to both. The viewer itself belongs to whoever started
-it (``fleet run --view``: the CLI process, fleet/viewer.py); the recorder only feeds it, so it
+it (``fleet run --view``: the CLI process, fleet/run/viewer.py); the recorder only feeds it, so it
 stays up after the run and a viewer on another host can be fed as well (docs/multi-host.md).
 """
 
@@ -45,9 +45,9 @@ from typing import Any
 import numpy as np
 import rerun as rr
 
-from fleet import viewer as viewers
-from fleet.config import Scenario
-from fleet.messages import PacketFate, Telemetry, Truth
+from fleet.bus.messages import PacketFate, Telemetry, Truth
+from fleet.run import viewer as viewers
+from fleet.scenario.config import Scenario
 
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127)]

@@ -17,13 +17,13 @@ from dataclasses import dataclass, field
 from pathlib import Path as FsPath
 from typing import Any, ClassVar
 
-from fleet.config_channel import ChannelConfig
-from fleet.config_coop import CooperationConfig
-from fleet.config_estimation import MHEConfig, ObserverConfig
-from fleet.config_mpc import MPCConfig
-from fleet.paths import Circle, Line, Path, Sinusoid, SpeedProfile, UTurn
-from fleet.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
-from fleet.vehicles import VehicleModel
+from fleet.model.paths import Circle, Line, Path, Sinusoid, SpeedProfile, UTurn
+from fleet.model.vehicles import VehicleModel
+from fleet.scenario.channel import ChannelConfig
+from fleet.scenario.coop import CooperationConfig
+from fleet.scenario.estimation import MHEConfig, ObserverConfig
+from fleet.scenario.mpc import MPCConfig
+from fleet.scenario.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -113,7 +113,7 @@ class PathType(enum.Enum):
 class PathConfig:
     """p_ref(γ): ``line`` (origin, direction), ``circle`` (center, radius), ``sinusoid``
     (amplitude, wavenumber: p = (γ, A sin(ω γ))), ``u_turn`` (center, radius, ref_radius, leg_length:
-    one U of a lawn-mower survey, fleet.paths.UTurn)."""
+    one U of a lawn-mower survey, fleet.model.paths.UTurn)."""
 
     type: PathType
     origin: tuple[float, float] | None = None

@@ -1,6 +1,6 @@
 """Recorder process: hears everything of a run and writes the run folder (docs/outputs.md).
 
-``python -m fleet.recorder --run-id ID --scenario FILE --out DIR [--connect …]``
+``python -m fleet.run.recorder --run-id ID --scenario FILE --out DIR [--connect …]``
 
 It joins the world's Truth(k) with each vehicle's Telemetry(k) into ``trace.csv`` rows, written
 in (tick, vehicle) order as soon as a tick is complete, ``timing.csv`` for wall-clock columns,
@@ -24,7 +24,9 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from fleet.bus import (
+from fleet.bus.keys import Keys
+from fleet.bus.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
+from fleet.bus.session import (
     Mailbox,
     add_bus_arguments,
     die,
@@ -33,11 +35,9 @@ from fleet.bus import (
     read_scenario_arg,
     setup_logging,
 )
-from fleet.config import Scenario
-from fleet.keys import Keys
-from fleet.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
-from fleet.metrics import estimation_metrics, formation_metrics, json_safe, percentile, vehicle_metrics
-from fleet.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
+from fleet.run.metrics import estimation_metrics, formation_metrics, json_safe, percentile, vehicle_metrics
+from fleet.run.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
+from fleet.scenario.config import Scenario
 
 log = logging.getLogger("recorder")
 
@@ -110,7 +110,7 @@ class RunRecorder:
         self._last_flush = time.monotonic()
         self.rr = None
         if rrd or viewer_url:
-            from fleet.rrlog import RunLog  # rerun costs ~1 s to import: only where it is used
+            from fleet.run.rrlog import RunLog  # rerun costs ~1 s to import: only where it is used
 
             self.rr = RunLog(sc, run_id=run_id, path=out / "run.rrd" if rrd else None,
                              viewer_url=viewer_url)
@@ -322,7 +322,7 @@ class RunRecorder:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m fleet.recorder", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m fleet.run.recorder", description=__doc__.splitlines()[0])
     add_bus_arguments(ap)
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")

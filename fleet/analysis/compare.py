@@ -13,8 +13,8 @@ import math
 from dataclasses import replace
 from pathlib import Path
 
-from fleet.config import Controller, Scenario
-from fleet.launcher import Fleet
+from fleet.run.launcher import Fleet
+from fleet.scenario.config import Controller, Scenario
 
 COLUMNS = (
     ("controller", "controller"),

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from fleet.schema import FieldError
+from fleet.scenario.schema import FieldError
 
 # NLP solvers the builder knows (``vehicle.mpc.SOLVERS`` maps them to CasADi plugins and options).
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TextIO
 
-from fleet.schema import ScenarioError
+from fleet.scenario.schema import ScenarioError
 
 CONVERGED_M = 0.5  # the thesis's convergence threshold on the final cross-track error (CONVERGE_THRESHOLD_M)
 STOP_GRACE_S = 45.0  # after SIGINT, how long a run may take to abort before it gets SIGKILL
@@ -109,7 +109,7 @@ def split_values(text: str) -> list[str]:
 
 
 def parse_settings(items: Iterable[str], option: str = "--set") -> tuple[Setting, ...]:
-    from fleet.config import parse_value
+    from fleet.scenario.config import parse_value
 
     out = []
     for item in items:
@@ -121,7 +121,7 @@ def parse_settings(items: Iterable[str], option: str = "--set") -> tuple[Setting
 
 
 def parse_grid(item: str) -> Grid:
-    from fleet.config import parse_value
+    from fleet.scenario.config import parse_value
 
     key, sep, rest = item.partition("=")
     key = key.strip()
@@ -139,7 +139,7 @@ def _solver_settings(args: argparse.Namespace) -> tuple[Setting, ...]:
 
 def _load(args: argparse.Namespace, settings: Sequence[Setting]):
     """The scenario as ``fleet run`` would resolve it with these ``--set``s (validated)."""
-    from fleet.config import load_scenario
+    from fleet.scenario.config import load_scenario
 
     overrides = tuple((s.key, s.value) for s in (*settings, *_solver_settings(args)))
     return load_scenario(args.scenario, overrides=overrides, seed=args.seed, duration_s=args.duration,
@@ -614,7 +614,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if missing:
         print(f"fleet sweep: no sweep.png: {missing}")
     else:
-        from fleet.report import sweep_figure
+        from fleet.analysis.report import sweep_figure
 
         try:
             png = sweep_figure(out / "summary.csv", out / "sweep.png", params=params or ["seed"])
@@ -630,7 +630,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 # -- fleet sensitivity ---------------------------------------------------------------------------
 def _plant_fields() -> set[str]:
-    from fleet.vehicles import HydroParams
+    from fleet.model.vehicles import HydroParams
 
     return {f.name for f in fields(HydroParams)}
 
@@ -638,10 +638,10 @@ def _plant_fields() -> set[str]:
 def read_samples(path: Path | None) -> tuple[str, dict[str, str], list[dict[str, float]]]:
     """(label, {CSV column: HydroParams field}, one {field: value} per row) of a samples file.
 
-    Columns are those of ``fleet.vehicles.SAMPLE_COLUMNS`` (Table 6-6: ``Xup`` = X_u̇, …) or
+    Columns are those of ``fleet.model.vehicles.SAMPLE_COLUMNS`` (Table 6-6: ``Xup`` = X_u̇, …) or
     HydroParams field names (``Xu_dot``). Without ``path``: the thesis's 30 plants (package data).
     """
-    from fleet.vehicles import SAMPLE_COLUMNS
+    from fleet.model.vehicles import SAMPLE_COLUMNS
 
     if path is None:
         res = importlib.resources.files("fleet").joinpath(SAMPLES_RESOURCE)
@@ -691,7 +691,7 @@ def _inline_table(values: dict[str, float]) -> str:
 
 def plan_sensitivity(args: argparse.Namespace) -> tuple[Any, list[str], list[RunSpec]]:
     """(scenario, Mares vehicle ids, run specs: the nominal plant, then each sample)."""
-    from fleet.vehicles import VehicleModel
+    from fleet.model.vehicles import VehicleModel
 
     label, col_field, samples = read_samples(Path(args.samples) if args.samples else None)
     columns = list(col_field)
