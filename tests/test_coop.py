@@ -21,7 +21,7 @@ from fleet.bus.messages import Delivered, Packet
 from fleet.model.paths import Circle, Line, SpeedProfile
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
 from fleet.scenario.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
-from vehicle.coop import Cooperation, CoopOutput, NominalFlow
+from vehicle.coop import Cooperation, CoopOutput, NominalFlow, gamma_rate_bounds
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -59,6 +59,7 @@ def simulate(
     gamma0: dict[str, float],
     steps: int | None = None,
     until_gamma: tuple[str, float] | None = None,
+    until_gamma_below: tuple[str, float] | None = None,
     step_s: float = STEP_S,
     delay_s: float | Callable[[int], float] = 0.0,
     u_max: float = U_MAX,
@@ -77,6 +78,8 @@ def simulate(
         if steps is not None and k >= steps:
             break
         if until_gamma is not None and gamma[until_gamma[0]] >= until_gamma[1]:
+            break
+        if until_gamma_below is not None and gamma[until_gamma_below[0]] <= until_gamma_below[1]:
             break
         t = k * step_s
         outs = {}
@@ -532,3 +535,136 @@ def test_deterministic_and_independent_of_packet_order():
     b = run_3a_lap(cfg_3a(mode=CoopMode.EVENT), delay_s=0.5, reverse_batches=True)
     assert a.tx == b.tx
     assert [o["auv2"].u_c for o in a.out] == [o["auv2"].u_c for o in b.out]
+
+
+# -- speed assignments of either sign: ū_r < 0 runs the path in decreasing γ ------------------------
+# 3a mirrored about the x axis (scenarios/3a-cw.toml): (x, y) → (x, −y) maps the circle's p(γ) onto
+# p(−γ), so the mirrored mission has γ' = −γ, ū_r'(γ') = −ū_r(−γ'), s'_i(γ') = −s_i(−γ').
+SPEED_3A_CW = SpeedProfile(unit="gamma_rate", breakpoints=(-math.pi,), values=(-0.033, -0.020))
+FORMATION_3A_CW = (
+    FormationPattern(from_gamma=-2.0 * math.pi, offsets={"auv1": -0.2, "asc1": -0.2, "auv2": -0.2}),
+    FormationPattern(from_gamma=-math.pi, offsets={"auv1": 0.0, "asc1": -0.2, "auv2": 0.0}),
+)
+
+
+def run_3a_cw_lap(cfg: CooperationConfig, **kw) -> Run:
+    """One clockwise lap: until the middle vehicle's γ reaches −2π (at most 400 s: frozen targets)."""
+    return simulate(
+        replace(cfg, formation=FORMATION_3A_CW), ids=IDS_3A, paths=circles_3a(), speed=SPEED_3A_CW,
+        gamma0=dict.fromkeys(IDS_3A, 0.0), until_gamma_below=("asc1", -2.0 * math.pi), steps=2000, **kw,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("mode", [CoopMode.EVENT, CoopMode.CONTINUOUS])
+def test_decreasing_gamma_mirrors_increasing_gamma(mode):
+    """The trajectory of γ with ū_r < 0 is the mirror image (γ → −γ) of the one with ū_r > 0 on the
+    mirrored path, step by step: the law, the bounds, the estimates and the events."""
+    cfg = cfg_3a(mode=mode, deadband=0.005, compensate_delay=True)
+    ccw = run_3a_lap(cfg, delay_s=0.6)
+    cw = run_3a_cw_lap(cfg, delay_s=0.6)
+    assert len(cw.t) == len(ccw.t) > 500  # the lap takes as long
+    assert cw.tx == ccw.tx  # the same broadcasts at the same times
+    for g_ccw, g_cw, o_ccw, o_cw in zip(ccw.gamma, cw.gamma, ccw.out, cw.out, strict=True):
+        for v in IDS_3A:
+            assert g_cw[v] == pytest.approx(-g_ccw[v], abs=1e-12)
+            assert o_cw[v].u_c == pytest.approx(-o_ccw[v].u_c, abs=1e-12)
+            assert o_cw[v].xi == pytest.approx(-o_ccw[v].xi, abs=1e-12)
+            assert o_cw[v].offset == pytest.approx(-o_ccw[v].offset, abs=1e-12)
+    # and it reaches agreement on γ − s (the consensus works in decreasing γ)
+    final = cw.out[-1]
+    assert spread(cw.gamma[-1][v] - final[v].offset for v in IDS_3A) < 2 * cfg.epsilon
+
+
+def test_correction_speed_bound_holds_in_decreasing_gamma():
+    """|∂p/∂γ|·|ū_r + ũ_c| ≤ u_max and the target never reverses (γ̇ ≤ 0), both bounds active."""
+    run = run_3a_cw_lap(cfg_3a(mode=CoopMode.EVENT))
+    at_top = at_bottom = 0
+    for outs, g in zip(run.out, run.gamma, strict=True):
+        for v in IDS_3A:
+            u_r = -0.020 if g[v] >= -math.pi else -0.033
+            gamma_dot = u_r + outs[v].u_c
+            assert RADII_3A[v] * abs(gamma_dot) <= U_MAX + 1e-12
+            assert gamma_dot <= 1e-15  # never reversed: γ only decreases
+            lo, hi = -U_MAX / RADII_3A[v] - u_r, -u_r  # independent clip of the law
+            assert outs[v].u_c == pytest.approx(min(max(outs[v].u_c_unbounded, lo), hi), abs=1e-15)
+            at_top += RADII_3A[v] * abs(gamma_dot) > U_MAX - 1e-9
+            at_bottom += abs(gamma_dot) < 1e-12
+    assert at_top > 10 and at_bottom > 10
+    # the lap was completed (γ is recorded before the step that crosses −2π): the targets never froze
+    assert run.gamma[-1]["asc1"] < -2.0 * math.pi + 0.033 * STEP_S
+    assert run.t[-1] < 1.2 * (math.pi / 0.020 + math.pi / 0.033)
+    # min_speed_ratio and target_speed_max_mps bound the magnitude: 0.5·0.020 ≤ |γ̇| ≤ 1.0/40
+    c = Cooperation(
+        cfg_3a(target_speed_max_mps=1.0, min_speed_ratio=0.5), vid="auv2", ids=IDS_3A,
+        path=Circle((0.0, 0.0), 40.0), speed=SpeedProfile(unit="gamma_rate", values=(-0.020,)), u_max_mps=U_MAX,
+    )  # fmt: skip
+    assert c.u_c_bounds(-1.0) == pytest.approx((-1.0 / 40.0 + 0.020, 0.010))
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.3, 1.0])
+def test_gamma_rate_bounds_are_mirror_symmetric_and_keep_the_direction(ratio):
+    rng = np.random.default_rng(7)
+    for u_r, norm, u_max in zip(rng.uniform(-0.2, 0.2, 200), rng.uniform(0.5, 50.0, 200), rng.uniform(0.1, 2.0, 200),
+                                strict=True):
+        lo, hi = gamma_rate_bounds(u_r, norm, u_max, ratio)
+        assert lo <= hi
+        m_lo, m_hi = gamma_rate_bounds(-u_r, norm, u_max, ratio)
+        assert (m_lo, m_hi) == pytest.approx((-hi, -lo), abs=1e-15)
+        sigma = math.copysign(1.0, u_r)
+        for u_c in (lo, hi):  # the extremes of γ̇ = ū_r + ũ_c
+            gd = u_r + u_c
+            if abs(u_r) * norm <= u_max:  # ū_r reachable: both bounds hold
+                assert sigma * gd >= ratio * abs(u_r) - 1e-15
+            assert abs(gd) * norm <= u_max + 1e-12
+            assert sigma * gd >= -1e-15  # never reversed
+    assert gamma_rate_bounds(0.0, 10.0, 1.0, 0.5) == (-0.1, 0.1)  # no direction to keep at ū_r = 0
+
+
+def test_a_path_speed_profile_in_decreasing_gamma_is_followed():
+    """A negative path speed (``mps`` < 0: γ decreasing at 1 m/s on a line) through the RK4 flow:
+    two targets agree and run backwards along the line at |∂p/∂γ| |γ̇| ≤ u_max."""
+    speed = SpeedProfile(unit="mps", base=-1.0)
+    line = Line((0.0, 0.0), (0.6, 0.8))  # |∂p/∂γ| = 1
+    ids = ["a", "b"]
+    cfg = CooperationConfig(enabled=True, mode=CoopMode.EVENT, epsilon=0.05)
+    coops = {v: Cooperation(cfg, vid=v, ids=ids, path=line, speed=speed, u_max_mps=1.5) for v in ids}
+    flow = NominalFlow(line, speed)
+    gamma = {"a": 0.0, "b": -3.0}
+    inbox: dict[str, list] = {v: [] for v in ids}
+    for k in range(600):
+        t = k * STEP_S
+        outs = {v: coops[v].step(t, gamma[v], inbox[v]) for v in ids}
+        inbox = {v: [] for v in ids}
+        for v in ids:
+            b = outs[v].broadcast
+            if b is not None:
+                w = "b" if v == "a" else "a"
+                inbox[w].append(Delivered(packet=Packet(src=v, seq=int(b["seq"]), t_s=t, gamma=b["gamma"],
+                                                        u_c=b["u_c"]), t_arrival_s=t))
+            gd = -1.0 + outs[v].u_c
+            assert -1.5 - 1e-12 <= gd <= 1e-15
+            gamma[v] = flow.advance(gamma[v], outs[v].u_c, STEP_S)
+    assert abs(gamma["a"] - gamma["b"]) < 2 * cfg.epsilon
+    assert gamma["a"] < -0.8 * 600 * STEP_S  # moved on, in decreasing γ
+
+
+def test_bundled_3a_cw_is_3a_mirrored():
+    """scenarios/3a-cw.toml is 3a under (x, y, ψ) → (x, −y, −ψ): ū_r'(γ) = −ū_r(−γ), s'_i(γ) = −s_i(−γ)."""
+    from fleet.scenario.config import load_scenario
+
+    ccw, cw = load_scenario("3a"), load_scenario("3a-cw")
+    probe = [g for g in np.linspace(-9.0, 9.0, 181) if abs(abs(g) - math.pi) > 1e-6]  # off the breakpoints
+    for a, b in zip(ccw.vehicles, cw.vehicles, strict=True):
+        assert (a.id, a.model, a.controller, a.gamma0) == (b.id, b.model, b.controller, b.gamma0)
+        assert (b.start[0], b.start[1], b.start[2]) == pytest.approx((a.start[0], -a.start[1], -a.start[2]))
+        pa, pb = a.path.build(), b.path.build()
+        sa, sb = a.speed.build(), b.speed.build()
+        for g in probe:
+            xa, ya = pa.p(-g)
+            xb, yb = pb.p(g)
+            assert (float(xb), float(yb)) == pytest.approx((float(xa), -float(ya)), abs=1e-12)
+            assert float(sb.gamma_dot(pb, g)) == pytest.approx(-float(sa.gamma_dot(pa, -g)))
+            assert cw.cooperation.offset(b.id, g) == pytest.approx(-ccw.cooperation.offset(a.id, -g))
+    same = ("enabled", "mode", "k_xi", "epsilon", "deadband", "edges")
+    assert [getattr(cw.cooperation, k) for k in same] == [getattr(ccw.cooperation, k) for k in same]
+    assert (cw.time, cw.scenario.duration_s) == (ccw.time, ccw.scenario.duration_s)

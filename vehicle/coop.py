@@ -18,7 +18,8 @@ Per step, in order (Table 5-1 as decided in SPEC §3):
 3. ũ_c^i = −K_ξ tanh(ξ̂_i), ξ̂_i = (γ_i − s_i) − mean_{j∈N_i}(γ̂_j − s_j) (5.4), (5.10) — the
    continuous law (5.7) is the same row of −K_ξ tanh(L_D (γ − s)) with the latest values —
    (optionally through a dead zone of half-width ``deadband`` on ξ̂_i), then bounded so that
-   min_speed_ratio·ū_r ≤ γ̇_i ≤ u_max / |∂p_i/∂γ| (SPEC §3, magnitudes);
+   min_speed_ratio·|ū_r| ≤ σγ̇_i ≤ u_max / |∂p_i/∂γ|, σ = sign(ū_r(γ_i)) (SPEC §3, magnitudes;
+   a path run in decreasing γ, ū_r < 0, is bounded as its mirror image);
 4. advance the self-estimate γ̂_i by (5.8); broadcast when |γ_i − γ̂_i| ≥ ε (5.9) (``event``),
    every step (``continuous``), every ``period_s`` (``periodic``), at the first step, or after
    ``max_silence_s`` without a broadcast; on a broadcast the self-estimate restarts from
@@ -38,8 +39,10 @@ Decisions (see also ``fleet/scenario/coop.py``):
 - The mean in ξ̂_i runs over the neighbours heard from at least once; before any packet, ξ̂_i = 0
   and ũ_c^i = 0 (Table 5-1, line 2).
 - Formation offsets are evaluated on each vehicle's own γ (s_j(γ̂_j) for a neighbour).
-- The speed bound keeps the target reachable and never running backwards; if the lower bound
-  exceeds the upper one (ū_r itself unreachable), the upper one wins. The bound acts on the
+- The speed bound keeps the target reachable and never running backwards — "backwards" is
+  against the sign of ū_r(γ_i), so ū_r < 0 (clockwise circles) works as its mirror image; if
+  the lower magnitude exceeds the upper one (ū_r itself unreachable), the speed limit wins;
+  where ū_r = 0 there is no direction to keep and only |γ̇_i| ≤ u_max/|∂p_i/∂γ| holds. The bound acts on the
   vehicle's own ũ_c^i only; a neighbour's ũ_c^j(t_k) is used as transmitted.
 - ū_r^j of a neighbour (5.15): the (path, speed profile) of vehicle j when given in ``profiles``,
   else the vehicle's own (the thesis's common profile ū_r(γ)).
@@ -152,6 +155,23 @@ class NominalFlow:
         return g
 
 
+def gamma_rate_bounds(u_r: float, tangent_norm: float, u_max_mps: float, min_speed_ratio: float) -> tuple[float, float]:
+    """[lo, hi] of ũ_c such that min_speed_ratio·|ū_r| ≤ σ(ū_r + ũ_c) ≤ u_max/|∂p/∂γ|, σ = sign(ū_r).
+
+    Mirror-symmetric: the bounds for −ū_r are the negated, swapped bounds for ū_r. When the
+    lower magnitude exceeds the upper one (ū_r itself unreachable) the speed limit wins."""
+    v_max = u_max_mps / tangent_norm if tangent_norm > 1e-12 else math.inf  # |γ̇| limit [γ-units/s]
+    if u_r > 0.0:
+        fast = v_max
+        slow = min(min_speed_ratio * u_r, fast)
+        return slow - u_r, fast - u_r
+    if u_r < 0.0:
+        fast = -v_max
+        slow = max(min_speed_ratio * u_r, fast)
+        return fast - u_r, slow - u_r
+    return -v_max, v_max
+
+
 @dataclass
 class _Estimate:
     """γ̂ of one vehicle from its last information pack (5.8): anchor and current value."""
@@ -261,12 +281,12 @@ class Cooperation:
 
     # -- the law ---------------------------------------------------------------------------------
     def u_c_bounds(self, gamma: float) -> tuple[float, float]:
-        """[lo, hi] of ũ_c^i at γ_i: min_speed_ratio·ū_r ≤ ū_r + ũ_c ≤ u_max / |∂p_i/∂γ|."""
-        u_r = self._flows[self.vid].u_r(gamma)
-        norm = float(self.path.tangent_norm(gamma))
-        hi = self.u_max_mps / norm - u_r if norm > 1e-12 else math.inf
-        lo = min(self.cfg.min_speed_ratio * u_r - u_r, hi)
-        return lo, hi
+        """[lo, hi] of ũ_c^i at γ_i, for a speed assignment ū_r of either sign σ = sign(ū_r):
+        min_speed_ratio·|ū_r| ≤ σ(ū_r + ũ_c) ≤ u_max / |∂p_i/∂γ| — the target never reverses and
+        never outruns u_max; if ū_r itself is unreachable the speed limit wins. ū_r = 0 gives no
+        direction to keep: |ū_r + ũ_c| ≤ u_max / |∂p_i/∂γ|."""
+        return gamma_rate_bounds(self._flows[self.vid].u_r(gamma), float(self.path.tangent_norm(gamma)),
+                                 self.u_max_mps, self.cfg.min_speed_ratio)
 
     def _law(self, gamma: float) -> tuple[float, float, float]:
         """(ξ̂_i, unbounded ũ_c, bounded ũ_c) from the current estimates (5.4), (5.10)."""

@@ -18,10 +18,12 @@ Decisions recorded here (also in ``vehicle/coop.py``):
   holds below its ``from_gamma``. The pattern of vehicle i is evaluated on **its own** γ_i (by
   itself on γ_i, by its neighbours on their estimate γ̂_i): memoryless, so every vehicle computes
   the same s_j from the same γ̂_j with no extra state and no extra packet field; with the speed
-  bound γ̇_i ≥ 0 below it cannot chatter at a switch. Offsets must name every vehicle.
+  bound σγ̇_i ≥ 0 below it cannot chatter at a switch. Offsets must name every vehicle.
 - Speed bound (SPEC §3 decision on magnitudes): ũ_c is clipped so that the virtual target stays
-  reachable and never runs backwards, ``min_speed_ratio``·ū_r(γ_i) ≤ γ̇_i ≤ u_max / |∂p_i/∂γ|,
-  with u_max = ``target_speed_max_mps`` or, when absent, the vehicle's ``inputs.u_max_mps``.
+  reachable and never runs backwards, ``min_speed_ratio``·|ū_r(γ_i)| ≤ σγ̇_i ≤ u_max / |∂p_i/∂γ|
+  with σ = sign(ū_r(γ_i)) (a speed assignment may have either sign: ū_r < 0 runs the path in
+  decreasing γ, e.g. a circle clockwise), u_max = ``target_speed_max_mps`` or, when absent, the
+  vehicle's ``inputs.u_max_mps``.
 """
 
 from __future__ import annotations
@@ -137,7 +139,7 @@ class CooperationConfig:
         if not self.deadband >= 0:
             raise FieldError("deadband", "cannot be negative (0 = the SPEC law, no dead zone)")
         if not 0.0 <= self.min_speed_ratio <= 1.0:
-            raise FieldError("min_speed_ratio", "must be within [0, 1] (γ̇_i ≥ ratio·ū_r(γ_i))")
+            raise FieldError("min_speed_ratio", "must be within [0, 1] (σγ̇_i ≥ ratio·|ū_r(γ_i)|)")
         seen: dict[tuple[str, str], int] = {}
         for k, (a, b) in enumerate(self.edges):
             if a == b:
