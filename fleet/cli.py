@@ -2,25 +2,35 @@
 
     fleet list                                  bundled scenarios, one line each
     fleet run SCENARIO [--out DIR] [--seed N] [--controller NAME] [--duration S]
-                       [--set KEY=VALUE]… [--realtime F] [--no-rrd]
+                       [--set KEY=VALUE]… [--realtime F] [--no-rrd] [--strict] [-q | -v]
                        [--view [native|web]] [--web-port P] [--close-viewer]
     fleet compare SCENARIO [--controllers flc,mpc,lmpc] [--out DIR] [--set …]
                                                 the same case with each outer loop, as a table
     fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run or compare folder
     fleet show SCENARIO [--set …]               print the resolved scenario
 
-Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started).
+Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started),
+3 the mission verdict failed (``fleet run --strict`` only; without it a failed verdict exits 0).
+
+``fleet run`` shows its progress while the fleet runs (read from the files the recorder is writing,
+so the run itself is untouched): one line redrawn in place on a terminal, a line every 10 % on a
+pipe, nothing with ``-q``. It ends with a summary per vehicle, the files written, the next commands
+and, on its last line, the mission verdict (``verdict`` in metrics.json, docs/outputs.md).
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import datetime
 import importlib
+import io
 import math
 import os
 import shutil
 import sys
+import threading
+import time
 from pathlib import Path
 
 from fleet.scenario.schema import ScenarioError
@@ -84,6 +94,212 @@ def resolve_view(view: str | None) -> str | None:
     return view
 
 
+EXIT_STRICT_VERDICT = 3  # fleet run --strict: the run completed but its mission verdict failed
+
+
+class RunProgress:
+    """Progress of a running fleet, read from the run folder the recorder is writing (trace.csv is
+    flushed every second): simulated time / duration, realtime factor, ETA, broadcasts so far.
+    Reads files only, so the run (and its determinism) is untouched.
+
+    ``mode`` "tty": one line redrawn in place (``\r``); "pipe": one line at every 10 %; "off": none.
+    """
+
+    def __init__(self, out: Path, duration_s: float, *, mode: str, stream=None, poll_s: float = 0.25) -> None:
+        self.out, self.duration_s, self.mode, self.poll_s = out, duration_s, mode, poll_s
+        self.stream = stream if stream is not None else sys.stdout
+        self.t_sim = 0.0
+        self.messages = 0
+        self._offset = 0
+        self._header: list[str] | None = None
+        self._i_t, self._i_b = 0, None  # columns of t and of broadcast (cooperative runs) in trace.csv
+        self._partial = ""
+        self._first: tuple[float, float] | None = None  # (wall, sim) of the first row seen
+        self._decile = 0
+        self._drawn = False
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> RunProgress:
+        if self.mode != "off":
+            self._thread = threading.Thread(target=self._loop, name="fleet-progress", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self, sim_time_s: float | None = None) -> None:
+        """Stop polling; read what is left (``sim_time_s``: how far the run got, from its metrics:
+        the last trace row may be a control step short of it), print the 10 % lines still due,
+        clear the in-place line."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if self.mode == "off":
+            return
+        self.poll()
+        if sim_time_s is not None and math.isfinite(sim_time_s):
+            self.t_sim = max(self.t_sim, sim_time_s)
+        if self.mode == "pipe":
+            self._pipe_lines()
+        elif self._drawn:
+            self.stream.write("\r\x1b[K")
+            self.stream.flush()
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            self.poll()
+            if self.mode == "tty":
+                self.stream.write("\r  " + self.line() + "\x1b[K")
+                self.stream.flush()
+                self._drawn = True
+            else:
+                self._pipe_lines()
+
+    def _pipe_lines(self) -> None:
+        reached = int(10 * self.fraction() + 1e-9)
+        while self._decile < min(reached, 10):
+            self._decile += 1
+            self.stream.write(f"  {self.line(at_s=self.duration_s * self._decile / 10)}\n")
+            self.stream.flush()
+
+    def fraction(self) -> float:
+        return min(1.0, self.t_sim / self.duration_s) if self.duration_s > 0 else 1.0
+
+    def poll(self) -> None:
+        """Read the rows appended to trace.csv since the last poll."""
+        try:
+            with open(self.out / "trace.csv", encoding="utf-8", newline="") as f:
+                f.seek(self._offset)
+                chunk = f.read()
+                self._offset = f.tell()
+        except OSError:
+            return
+        text = self._partial + chunk
+        lines = text.split("\n")
+        self._partial = lines.pop()  # an incomplete last line waits for the next poll
+        if not lines:
+            return
+        reader = csv.reader(io.StringIO("\n".join(lines)))
+        for row in reader:
+            if self._header is None:
+                self._header = row
+                self._i_t = row.index("t") if "t" in row else 0
+                self._i_b = row.index("broadcast") if "broadcast" in row else None
+                continue
+            try:
+                self.t_sim = max(self.t_sim, float(row[self._i_t]))
+                if self._i_b is not None and row[self._i_b] not in ("", "0", "0.0"):
+                    self.messages += round(float(row[self._i_b]))
+            except (ValueError, IndexError):
+                continue
+        if self._first is None and self.t_sim > 0:
+            self._first = (time.monotonic(), self.t_sim)
+
+    def line(self, at_s: float | None = None) -> str:
+        """``P % t/T s simulated, ×F realtime, ETA …, N messages`` (messages: cooperative runs); ``at_s``
+        labels the line with that simulated time (a 10 % mark passed since the last poll)."""
+        t = self.t_sim if at_s is None else at_s
+        rtf, eta = "starting", "ETA –"
+        if self._first is not None and self.t_sim > self._first[1]:  # the rate since the first row seen
+            rate = (self.t_sim - self._first[1]) / max(time.monotonic() - self._first[0], 1e-9)
+            rtf = f"×{rate:.2g} realtime"
+            eta = f"ETA {max(0.0, self.duration_s - self.t_sim) / rate:.0f} s"
+        msgs = f", {self.messages} messages" if self._i_b is not None else ""
+        pct = 100 * min(1.0, t / self.duration_s) if self.duration_s > 0 else 100.0
+        return (f"{pct:3.0f} % {_secs(t)}/{self.duration_s:g} s simulated, {rtf}, "
+                f"{eta}{msgs}")
+
+
+def _secs(t: float) -> str:
+    return f"{t:.0f}" if abs(t) >= 10 else f"{t:.2g}"
+
+
+def progress_mode(args: argparse.Namespace, stream=None) -> str:
+    stream = stream if stream is not None else sys.stdout
+    if _quiet(args):
+        return "off"
+    try:
+        return "tty" if stream.isatty() else "pipe"
+    except (AttributeError, ValueError):
+        return "pipe"
+
+
+def _quiet(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "run_quiet", False) or getattr(args, "quiet", False))
+
+
+def _verbose(args: argparse.Namespace) -> bool:
+    return bool(getattr(args, "run_verbose", False) or getattr(args, "verbose", False)) and not _quiet(args)
+
+
+def _finite(v: object) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def vehicle_summary(vid: str, vm: dict, sim_time_s: float) -> str:
+    """One line per vehicle, every number explained (no ``None``: a missing metric says why)."""
+    parts = [f"{vid} ({vm.get('controller', '?')}):"]
+    reach, conv = vm.get("reach_time_s"), vm.get("converge_time_s")
+    thr = "cross-track < 0.5 m"
+    if not _finite(reach):
+        parts.append(f"never reached its path ({thr})")
+    else:
+        parts.append(f"on its path ({thr}) from {reach:.3g} s")
+        n = vm.get("path_excursions") or 0
+        if n and _finite(conv):
+            worst = vm.get("path_excursion_max_m")
+            parts[-1] += (f", left it {n:.0f}× (up to {worst:.2g} m), the last from "
+                          f"{vm.get('last_excursion_start_s'):.4g} s; stays on it from {conv:.4g} s")
+        elif n:
+            parts[-1] += (f", but off it at the end of the {sim_time_s:g} s run (left it {n:.0f}×, "
+                          f"the last from {vm.get('last_excursion_start_s'):.4g} s)")
+    xt, ep = vm.get("cross_track_error_final_m"), vm.get("position_error_final_m")
+    if _finite(xt):
+        parts.append(f"cross-track {xt:.2g} m, |p − p_ref| {ep:.2g} m (means over the last 10 %)"
+                     if _finite(ep) else f"cross-track {xt:.2g} m (mean over the last 10 %)")
+    ratio = vm.get("progress_ratio")
+    if _finite(ratio):
+        parts.append(f"target at {100 * ratio:.0f} % of its assigned progress")
+    return " ".join(parts[:2]) + ("; " + "; ".join(parts[2:]) if parts[2:] else "")
+
+
+def verdict_line(m: dict) -> str:
+    """The last line of ``fleet run``: ``verdict: ok`` or ``verdict: FAIL — reason; reason``."""
+    v = m.get("verdict")
+    failures = list(v.get("failures", [])) if isinstance(v, dict) else ["no verdict: the recorder wrote none"]
+    status = m.get("status")
+    if status != "completed" and not any(f.startswith("run ") for f in failures):
+        failures.insert(0, f"run {status}" + (f": {m.get('reason')}" if m.get("reason") else ""))
+    return "verdict: ok" if not failures else "verdict: FAIL — " + "; ".join(failures)
+
+
+def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
+    """The summary, the files written and the next commands (the verdict line comes after)."""
+    lines = []
+    sim = m.get("sim_time_s") or 0.0
+    for vid, vm in (m.get("vehicles") or {}).items():
+        lines.append("  " + vehicle_summary(vid, vm, sim))
+        if verbose:
+            for k in sorted(vm):
+                if k != "controller":
+                    lines.append(f"      {k} = {_fmt_metric(vm[k])}")
+    if "gamma_error_final" in m:
+        g, n = m.get("gamma_error_final"), m.get("messages_sent")
+        agree = f"γ disagreement {g:.2g} at the end (mean over the last 10 %)" if _finite(g) else \
+            "γ disagreement unknown (no tick with every vehicle's γ)"
+        lines.append(f"  fleet: {agree}, {_fmt_metric(n)} messages sent")
+    rtf, wpt = m.get("realtime_factor"), m.get("wall_per_tick_ms")
+    speed = f", ×{rtf:.3g} realtime" if _finite(rtf) else ""
+    per_tick = f", {wpt:.3g} ms per tick" if _finite(wpt) else ""
+    reason = f" ({m.get('reason')})" if m.get("reason") else ""
+    ticks = m.get("ticks", 0)
+    lines.append(f"  run: {m.get('status')}{reason}, {ticks} tick(s) = {sim:g} s simulated{speed}{per_tick}")
+    names = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir()) if out.is_dir() else []
+    lines.append(f"  files: {out}/ " + " ".join(names))
+    nxt = [f"fleet report {out}"] + ([f"fleet view {out}"] if (out / "run.rrd").is_file() else [])
+    lines.append("  next: " + "   ".join(nxt))
+    return lines
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from fleet.run.launcher import Fleet
 
@@ -95,6 +311,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         f"{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-s{sc.scenario.seed}")
     if out.exists() and any(out.iterdir()):
         raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    quiet, verbose = _quiet(args), _verbose(args)
     viewer = None
     if args.view:  # before the fleet: a viewer that cannot start starts nothing
         from fleet.run import viewer as viewers
@@ -106,27 +323,36 @@ def cmd_run(args: argparse.Namespace) -> int:
             if made:
                 shutil.rmtree(out, ignore_errors=True)
             raise ScenarioError("--view", args.view, str(exc)) from None
-    print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
-          f"simulated) → {out}", flush=True)
+    if not quiet:
+        print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
+              f"simulated) → {out}", flush=True)
+    progress = RunProgress(out, sc.ticks * sc.time.tick_s, mode=progress_mode(args))
     try:
         fleet = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
                       viewer_url=viewer.grpc_url if viewer is not None else None)
-        res = fleet.run()
+        progress.start()
+        res = None
+        try:
+            res = fleet.run()
+        finally:
+            progress.stop(res.metrics.get("sim_time_s") if res is not None else None)
         m = res.metrics
-        for vid, vm in (m.get("vehicles") or {}).items():
-            keys = ("controller", "converge_time_s", "cross_track_error_final_m", "position_error_final_m")
-            print(f"  {vid}: " + ", ".join(f"{k}={_fmt_metric(vm.get(k))}" for k in keys))
-        rtf = m.get("realtime_factor")
-        print(f"  status={m.get('status')} ticks={m.get('ticks')} realtime_factor={_fmt_metric(rtf)} "
-              f"wall_per_tick_ms={_fmt_metric(m.get('wall_per_tick_ms'))}", flush=True)
         if res.exit_code != 0:
             print(f"fleet: run failed: {res.reason or m.get('reason')}", file=sys.stderr)
+        if quiet:
+            print(f"fleet: {out}")
+        else:
+            print("\n".join(run_ending(out, m, verbose=verbose)))
+        print(verdict_line(m), flush=True)
         if viewer is not None and not viewer.alive():
             hint = "" if args.no_rrd else f"; replay the run with: fleet view {out}"
             print(f"fleet: the viewer went away during the run{hint}", flush=True)
         elif viewer is not None and not args.close_viewer and not fleet.stop_requested:
             viewers.hold_open(viewer)  # the user looks at the finished run until closing it or Ctrl-C
-        return res.exit_code
+        if res.exit_code != 0:
+            return res.exit_code
+        ok = isinstance(m.get("verdict"), dict) and m["verdict"].get("ok") and m.get("status") == "completed"
+        return EXIT_STRICT_VERDICT if args.strict and not ok else 0
     finally:
         if viewer is not None:
             viewer.stop()
@@ -164,6 +390,16 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+RUN_EPILOG = """\
+progress: one line redrawn in place on a terminal, a line every 10 % on a pipe, none with -q.
+The last line printed is the mission verdict ("verdict: ok" or "verdict: FAIL — reasons"; metrics.json
+"verdict", docs/outputs.md).
+
+exit codes: 0 the run completed (whatever its verdict, unless --strict), 1 the run failed,
+2 bad input (one line: file, key, reason; nothing is started), 3 the run completed but its mission
+verdict failed and --strict was given."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -180,7 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--solver", default=None, help="NLP solver of the receding-horizon loops: fatrop, ipopt, "
                        "sqpmethod")
 
-    p_run = sub.add_parser("run", help="run a scenario as a fleet of processes")
+    p_run = sub.add_parser("run", help="run a scenario as a fleet of processes", epilog=RUN_EPILOG,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
     scenario_args(p_run)
     p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
@@ -191,6 +428,13 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
     p_run.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
                        "(default: it stays open until its window is closed or Ctrl-C)")
+    p_run.add_argument("--strict", action="store_true", help="exit 3 when the mission verdict fails (see the "
+                       "exit codes below; without --strict a failed verdict is printed and exits 0)")
+    loud = p_run.add_mutually_exclusive_group()
+    loud.add_argument("-q", "--quiet", dest="run_quiet", action="store_true",
+                      help="no progress and no summary: only the run folder and the verdict")
+    loud.add_argument("-v", "--verbose", dest="run_verbose", action="store_true",
+                      help="every per-vehicle metric in the summary")
     p_run.add_argument("--log-level", default="WARNING")
     p_run.set_defaults(func=cmd_run)
 

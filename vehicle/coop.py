@@ -55,12 +55,11 @@ Decisions (see also ``fleet/scenario/coop.py``):
 from __future__ import annotations
 
 import math
-from bisect import bisect_right
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
-from fleet.model.paths import Path, SpeedProfile
+from fleet.model.paths import NominalFlow, Path, SpeedProfile
 from fleet.scenario.coop import CooperationConfig, CoopMode
 
 _TIME_TOL_S = 1e-9  # float slack on "period / silence elapsed" comparisons
@@ -88,71 +87,6 @@ class DeliveredLike(Protocol):
     def packet(self) -> PacketLike: ...
     @property
     def t_arrival_s(self) -> float: ...
-
-
-# -- the nominal flow γ̇ = ū_r(γ) + c, c constant -------------------------------------------------
-class NominalFlow:
-    """Flow of γ̇ = ū_r(γ) + c with c held constant, as in the estimates (5.8).
-
-    Exact for a piecewise-constant γ-rate profile (``SpeedProfile.unit == "gamma_rate"``): the
-    motion is piecewise linear between breakpoints; a breakpoint where the rate changes sign is
-    an equilibrium (Filippov sliding). Otherwise classical RK4 with equal substeps ≤ ``rk4_step_s``.
-    """
-
-    def __init__(self, path: Path, speed: SpeedProfile, *, rk4_step_s: float = 0.05) -> None:
-        if not rk4_step_s > 0:
-            raise ValueError("rk4_step_s must be positive")
-        self.path, self.speed, self.rk4_step_s = path, speed, rk4_step_s
-        self.exact = speed.unit == "gamma_rate"
-        self._bps = tuple(float(b) for b in speed.breakpoints)
-        self._vals = tuple(float(v) for v in speed.values)
-
-    def u_r(self, gamma: float) -> float:
-        """ū_r(γ) [γ-units/s]."""
-        if self.exact:
-            return self._vals[bisect_right(self._bps, gamma)]
-        return float(self.speed.gamma_dot(self.path, gamma))
-
-    def advance(self, gamma: float, c: float, dt: float) -> float:
-        """γ(t + dt) from γ(t) under γ̇ = ū_r(γ) + c; dt ≤ 0 returns γ unchanged."""
-        if not dt > 0:
-            return gamma
-        if self.exact:
-            return self._advance_exact(gamma, c, dt)
-        n = max(1, math.ceil(dt / self.rk4_step_s - 1e-9))
-        h = dt / n
-        g = gamma
-        for _ in range(n):
-            k1 = self.u_r(g) + c
-            k2 = self.u_r(g + 0.5 * h * k1) + c
-            k3 = self.u_r(g + 0.5 * h * k2) + c
-            k4 = self.u_r(g + h * k3) + c
-            g = g + h / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return g
-
-    def _advance_exact(self, gamma: float, c: float, dt: float) -> float:
-        bps, vals = self._bps, self._vals
-        r = bisect_right(bps, gamma)  # region r: bps[r-1] ≤ γ < bps[r] (as SpeedProfile: γ ≥ b)
-        g, t_left = gamma, dt
-        for _ in range(2 * len(bps) + 2):  # each pass crosses one breakpoint or ends
-            rate = vals[r] + c
-            if rate > 0.0 and r < len(bps):
-                tau = (bps[r] - g) / rate
-                if tau > t_left:
-                    return g + rate * t_left
-                g, t_left, r = bps[r], t_left - tau, r + 1
-                if vals[r] + c <= 0.0:
-                    return g  # the rate above points back: γ stays on the breakpoint
-            elif rate < 0.0 and r > 0:
-                tau = (g - bps[r - 1]) / -rate
-                if tau > t_left:
-                    return g + rate * t_left
-                g, t_left, r = bps[r - 1], t_left - tau, r - 1
-                if vals[r] + c >= 0.0:
-                    return g
-            else:
-                return g + rate * t_left
-        return g
 
 
 def gamma_rate_bounds(u_r: float, tangent_norm: float, u_max_mps: float, min_speed_ratio: float) -> tuple[float, float]:

@@ -1,18 +1,27 @@
-"""Run metrics from the recorded rows (``metrics.json``; docs/outputs.md documents every key).
+"""Run metrics and the mission verdict from the recorded rows (``metrics.json``; docs/outputs.md
+documents every key).
 
-Pure functions of the trace rows, so ``fleet report`` and tests can recompute them from
+Where it sits: the recorder (``fleet/run/recorder.py``) calls these at the end of a run with the
+rows it wrote to ``trace.csv``; ``fleet run`` prints the verdict. Pure functions of the trace rows
+(and of the scenario's speed assignments), so ``fleet report`` and tests can recompute them from
 ``trace.csv`` alone.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from fleet.model.paths import NominalFlow, Path, SpeedProfile
+
 CONVERGE_THRESHOLD_M = 0.5  # cross-track distance below which a vehicle counts as on the path
 VDOT_TOL = 1e-4  # relative tolerance on V̇ ≤ bound (the NLP solves to 1e-6)
+# the mission verdict (docs/decisions.md, "A mission verdict")
+VERDICT_TAIL_FRACTION = 0.1  # "reached its path": cross-track < CONVERGE_THRESHOLD_M over the last 10 % of its rows
+VERDICT_PROGRESS_RATIO = 0.8  # every target advances ≥ 80 % of its assigned progress
+VERDICT_AGREEMENT_EPSILONS = 2.0  # cooperative runs: final γ disagreement ≤ 2 ε
 
 
 def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
@@ -21,6 +30,14 @@ def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
         return math.nan
     n = max(1, math.ceil(len(values) * fraction))
     return float(np.mean(values[-n:]))
+
+
+def tail_max(values: Sequence[float], fraction: float = 0.1) -> float:
+    """Largest value over the last ``fraction`` of the samples (at least one; NaN if none)."""
+    if not values:
+        return math.nan
+    n = max(1, math.ceil(len(values) * fraction))
+    return float(np.max(values[-n:]))
 
 
 def reach_time(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> float:
@@ -37,6 +54,24 @@ def converge_time(t: Sequence[float], err: Sequence[float], threshold: float = C
         return float(t[0])
     last = above[-1]
     return float(t[last + 1]) if last + 1 < len(t) else math.nan
+
+
+def excursions(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> dict[str, float]:
+    """The times ``err`` rose back above ``threshold`` after first being below it: how many, when
+    the last one began and the largest ``err`` among them (explains a converge_time_s much later
+    than reach_time_s: it is the end of the last excursion, e.g. an obstacle detour or noise)."""
+    first = next((i for i, e in enumerate(err) if e < threshold), None)
+    count, last_start, worst, above = 0, math.nan, 0.0, False
+    if first is not None:
+        for i in range(first, len(err)):
+            if not err[i] < threshold:
+                if not above:
+                    count, last_start = count + 1, float(t[i])
+                worst, above = max(worst, float(err[i])), True
+            else:
+                above = False
+    return {"path_excursions": float(count), "last_excursion_start_s": last_start,
+            "path_excursion_max_m": worst if count else math.nan}
 
 
 def percentile(values: Sequence[float], q: float) -> float:
@@ -56,7 +91,9 @@ def vehicle_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
         "converge_time_s": converge_time(t, xt),
         "reach_time_s": reach_time(t, xt),
         "samples": float(len(rows)),
+        "cross_track_max_last_10pct_m": tail_max(xt, VERDICT_TAIL_FRACTION),
     }
+    out.update(excursions(t, xt))
     sat = [r.get("saturated") for r in rows if r.get("saturated") is not None]
     if sat:
         out["saturated_steps"] = float(sum(1 for s in sat if s > 0.5))
@@ -126,6 +163,88 @@ def formation_metrics(ticks: Sequence[tuple[float, float, float, float]], sim_ti
         "message_rate_first_20pct_hz": float(sent[first].sum() / (0.2 * span)),
         "message_rate_last_20pct_hz": float(sent[last].sum() / (0.2 * span)),
     }
+
+
+def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tuple[float, float]]:
+    """(t, max_ij |(γ_i − s_i) − (γ_j − s_j)|) at every control tick where every vehicle has a row
+    with γ (s_i = ``gamma_offset``, 0 when absent): the recorder's per-tick γ error, from rows."""
+    by_k: dict[int, list[float]] = {}
+    t_of: dict[int, float] = {}
+    for vrows in rows.values():
+        for r in vrows:
+            if "gamma" in r:
+                k = int(r["k"])
+                by_k.setdefault(k, []).append(r["gamma"] - (r.get("gamma_offset") or 0.0))
+                t_of[k] = r["t"]
+    return [(t_of[k], max(th) - min(th)) for k, th in sorted(by_k.items()) if len(th) == len(rows)]
+
+
+def mission_verdict(
+    rows: Mapping[str, Sequence[Mapping[str, float]]],
+    *,
+    gamma0: Mapping[str, float],
+    assigned: Mapping[str, float],
+    epsilon: float | None = None,
+    status: str = "completed",
+    reason: str = "",
+    penetration_ticks: Mapping[str, float] | None = None,
+) -> dict[str, object]:
+    """Did the mission succeed? ``{"ok": bool, "failures": [one line per reason]}`` from the trace rows.
+
+    ``rows`` per vehicle (t, k, gamma, cross_track and, where known, clearance, gamma_offset);
+    ``gamma0`` the start γ and ``assigned`` the assigned progress Δγ_i of every vehicle — the
+    integral of the nominal speed assignment over the run's duration T from γ_i(0),
+    Δγ_i = ∫_0^T ū_r(γ_nom(t)) dt with γ̇_nom = ū_r(γ_nom), γ_nom(0) = γ_i(0) (:func:`assigned_progress`);
+    ``epsilon`` the ETC threshold ε of a cooperative run (None: not cooperative). ok when
+
+    1. the run completed (``status``);
+    2. every vehicle reached its path: cross-track < 0.5 m on every row of its last 10 %;
+    3. every virtual target advanced ≥ 80 % of its assigned progress, in its direction:
+       sign(Δγ_i)·(γ_i(end) − γ_i(0)) ≥ 0.8·|Δγ_i| (a frozen or reversed target fails);
+    4. no obstacle was entered: no row with clearance < 0 and no world tick inside one
+       (``penetration_ticks``, counted by the world at every tick);
+    5. in a cooperative run the final γ disagreement (mean over the last 10 % of the ticks of
+       max_ij |(γ_i − s_i) − (γ_j − s_j)|, the metric gamma_error_final) is ≤ 2ε.
+    """
+    failures: list[str] = []
+    if status != "completed":
+        failures.append(f"run {status}" + (f": {reason}" if reason else ""))
+    for vid, vrows in rows.items():
+        if not vrows:
+            failures.append(f"{vid}: no trace rows")
+            continue
+        xt = tail_max([r["cross_track"] for r in vrows if "cross_track" in r], VERDICT_TAIL_FRACTION)
+        if not xt < CONVERGE_THRESHOLD_M:
+            failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
+                            f"limit {CONVERGE_THRESHOLD_M:g} m)")
+        want = assigned.get(vid, math.nan)
+        g_end = next((r["gamma"] for r in reversed(vrows) if "gamma" in r), math.nan)
+        done = g_end - gamma0.get(vid, math.nan)
+        if math.isfinite(want) and abs(want) > 1e-12:
+            ratio = math.copysign(1.0, want) * done / abs(want)
+            if not ratio >= VERDICT_PROGRESS_RATIO:
+                failures.append(f"{vid}: virtual target advanced {100 * ratio:.0f} % of its assigned progress "
+                                f"(Δγ {done:.4g} of {want:.4g}, at least {100 * VERDICT_PROGRESS_RATIO:.0f} %)")
+        clear = [r["clearance"] for r in vrows if "clearance" in r]
+        inside = (penetration_ticks or {}).get(vid, 0.0)
+        deepest = -min(clear) if clear else 0.0
+        if deepest > 0.0 or inside > 0:
+            what = [f"{deepest:.3g} m deep"] if deepest > 0.0 else []
+            what += [f"{inside:.0f} world ticks inside"] if inside > 0 else []
+            failures.append(f"{vid}: entered an obstacle ({', '.join(what)})")
+    if epsilon is not None and len(rows) > 1:
+        err = [e for _, e in disagreement(rows)]
+        final = tail_mean(err, VERDICT_TAIL_FRACTION) if err else math.nan
+        if not final <= VERDICT_AGREEMENT_EPSILONS * epsilon:
+            failures.append(f"no agreement: final γ disagreement {final:.3g} > 2ε = "
+                            f"{VERDICT_AGREEMENT_EPSILONS * epsilon:.3g}")
+    return {"ok": not failures, "failures": failures}
+
+
+def assigned_progress(path: Path, speed: SpeedProfile, gamma0: float, duration_s: float) -> float:
+    """Δγ = γ_nom(T) − γ(0) under the nominal speed assignment γ̇ = ū_r(γ) alone (no ũ_c), T the
+    run's duration: exact for a γ-rate profile, RK4 for a path speed (:class:`NominalFlow`)."""
+    return NominalFlow(path, speed).advance(gamma0, 0.0, duration_s) - gamma0
 
 
 def json_safe(obj: object) -> object:

@@ -35,7 +35,15 @@ from fleet.bus.session import (
     read_scenario_arg,
     setup_logging,
 )
-from fleet.run.metrics import estimation_metrics, formation_metrics, json_safe, percentile, vehicle_metrics
+from fleet.run.metrics import (
+    assigned_progress,
+    estimation_metrics,
+    formation_metrics,
+    json_safe,
+    mission_verdict,
+    percentile,
+    vehicle_metrics,
+)
 from fleet.run.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
 from fleet.scenario.config import Scenario
 
@@ -268,9 +276,17 @@ class RunRecorder:
         if "lockstep_wall_s" in wstats and ticks:
             metrics["lockstep_wall_s"] = wstats["lockstep_wall_s"]
             metrics["wall_per_tick_ms"] = 1e3 * wstats["lockstep_wall_s"] / ticks
+        run_s = self.sc.ticks * self.tick_s  # the run's duration T, as planned (an aborted run falls short)
+        assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0, run_s)
+                    for v in self.sc.vehicles}
         for v in self.sc.vehicles:
             vm = vehicle_metrics(self.rows[v.id])
             vm["controller"] = v.controller.value
+            g_end = next((r["gamma"] for r in reversed(self.rows[v.id]) if "gamma" in r), math.nan)
+            vm["progress_gamma"] = g_end - v.gamma0
+            vm["assigned_progress_gamma"] = assigned[v.id]
+            if abs(assigned[v.id]) > 1e-12:
+                vm["progress_ratio"] = vm["progress_gamma"] / assigned[v.id]
             fin = self.finished.get(("vehicle", v.id))
             if fin is not None:
                 for key in ("fallbacks", "slack_steps", "failures", "packets_sent", "mhe_ms_p50", "mhe_ms_p95",
@@ -312,6 +328,12 @@ class RunRecorder:
         if self.sc.cooperation.enabled:
             metrics.update(formation_metrics(self.fleet_ticks, sim_time))
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
+        metrics["verdict"] = mission_verdict(
+            self.rows, gamma0={v.id: v.gamma0 for v in self.sc.vehicles}, assigned=assigned,
+            epsilon=self.sc.cooperation.epsilon if self.sc.cooperation.enabled else None, status=status,
+            reason=reason, penetration_ticks={vid: wstats[f"penetration_ticks.{vid}"] for vid in self.ids
+                                              if f"penetration_ticks.{vid}" in wstats},
+        )  # fmt: skip
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
             f.close()

@@ -317,6 +317,9 @@ class Scenario:
                 raise FieldError(f"vehicles[{i}].mhe.step_s", "must be an integer multiple of time.tick_s")
         self.channel.check_ids(ids)
         self.cooperation.check_ids(ids)
+        if self.scenario.duration_s < self.time.tick_s * (1.0 - 1e-9):  # a 0-tick run: nothing would happen
+            raise FieldError("scenario.duration_s", f"{self.scenario.duration_s:g} s is shorter than one tick "
+                             f"(time.tick_s = {self.time.tick_s:g} s): the run would have no step")
 
     # -- conveniences ------------------------------------------------------------------------
     @property
