@@ -281,7 +281,8 @@ def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
         if verbose:
             for k in sorted(vm):
                 if k != "controller":
-                    lines.append(f"      {k} = {_fmt_metric(vm[k])}")
+                    val = vm[k] if _finite(vm[k]) or isinstance(vm[k], str) else "– (did not occur in this run)"
+                    lines.append(f"      {k} = {_fmt_metric(val)}")
     if "gamma_error_final" in m:
         g, n = m.get("gamma_error_final"), m.get("messages_sent")
         agree = f"γ disagreement {g:.2g} at the end (mean over the last 10 %)" if _finite(g) else \

@@ -119,3 +119,14 @@ def test_resolved_scenario_round_trips(tmp_path):
         p = tmp_path / f"{name}.toml"
         p.write_text(dump_scenario(sc))
         assert load_scenario(str(p)) == sc
+
+
+@pytest.mark.parametrize(("duration", "reason"), [
+    (0.0, "scenario.duration_s: must be positive"),
+    (0.02, "scenario.duration_s: 0.02 s is shorter than one tick (time.tick_s = 0.05 s): the run would have no step"),
+])
+def test_a_run_of_no_tick_is_refused(tmp_path, duration, reason):
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(write(tmp_path, GOOD), duration_s=duration)
+    assert str(exc.value).endswith(reason) and "\n" not in str(exc.value)
+    assert load_scenario(write(tmp_path, GOOD), duration_s=0.05).ticks == 1  # one tick is a run

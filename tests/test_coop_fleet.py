@@ -59,3 +59,35 @@ def test_cooperative_run_is_reproducible(tmp_path):
         run(tmp_path, name, *lossy)
         outs.append(((tmp_path / name / "trace.csv").read_bytes(), (tmp_path / name / "events.csv").read_bytes()))
     assert outs[0] == outs[1]
+
+
+def test_clockwise_3a_agrees_follows_its_paths_and_mirrors_3a(tmp_path):
+    """3a-cw (3a mirrored about the x axis: every target runs in decreasing γ, ū_r < 0) with FLC for
+    a minute: the fleet agrees on γ, follows its paths, passes its verdict, and its trace is the
+    mirror image of 3a's — (x, y, ψ, γ) → (x, −y, −ψ, −γ), the same broadcasts at the same times."""
+    short = ("--duration", "60", "--controller", "flc", "--no-rrd")
+    traces = {}
+    for name in ("3a", "3a-cw"):
+        out = tmp_path / name
+        res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", name, "--out", str(out), *short],
+                             capture_output=True, text=True, timeout=250)
+        assert res.returncode == 0, res.stderr
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["status"] == "completed"
+        assert m["verdict"] == {"ok": True, "failures": []}, m["verdict"]
+        assert res.stdout.splitlines()[-1] == "verdict: ok"
+        assert m["gamma_error_final"] < 2 * 0.01  # agreement on γ − s within 2ε [rad]
+        for vid, vm in m["vehicles"].items():
+            assert vm["cross_track_max_last_10pct_m"] < 0.5, vid  # on its path
+            assert vm["progress_ratio"] > 0.8, vid  # the targets move (on main they froze: −14 %, 0 %)
+        with open(out / "trace.csv") as f:
+            traces[name] = list(csv.DictReader(f))
+        traces[name + " events"] = (out / "events.csv").read_text()
+    ccw, cw = traces["3a"], traces["3a-cw"]
+    assert len(cw) == len(ccw) == 3 * 300  # t = 0 … 59.8 s
+    assert all(float(r["gamma"]) < -0.5 for r in cw[-3:])  # decreasing γ: a quarter-lap clockwise
+    for a, b in zip(ccw, cw, strict=True):
+        assert (a["k"], a["vehicle"], a["broadcast"]) == (b["k"], b["vehicle"], b["broadcast"])
+        for key, sign in (("x", 1), ("y", -1), ("psi", -1), ("gamma", -1), ("u_c", -1), ("u_d", 1), ("r_d", -1)):
+            assert float(b[key]) == pytest.approx(sign * float(a[key]), abs=1e-9), (key, a["t"], a["vehicle"])
+    assert traces["3a events"] == traces["3a-cw events"]  # the same packets, delays and fates

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -74,6 +75,20 @@ def test_short_run_converges_and_writes_every_file(tmp_path, controller):
     assert len(rows) == 101 and rows[0].startswith("t,k,vehicle,x,y,psi,u,v,r,gamma,x_ref,y_ref,u_d,r_d,tau_u,tau_r")
     assert m["malformed_messages"] == 0
     assert not processes_mentioning(str(out))
+    # the mission verdict: on its path, its target at full speed, nothing to agree on alone
+    assert m["verdict"] == {"ok": True, "failures": []}
+    assert v["progress_ratio"] == pytest.approx(1.0, abs=1e-9)  # alone, the target runs at ū_r exactly
+    # through a pipe: a progress line every 10 %, then the ending, the verdict on the last line
+    lines = res.stdout.splitlines()
+    marks = [ln.split("%")[0].strip() for ln in lines if re.match(r"^ +\d+ % [\d.]+/20 s simulated, ", ln)]
+    assert marks == [str(10 * k) for k in range(1, 11)], res.stdout
+    assert "\r" not in res.stdout
+    assert any(ln.startswith("  asc1 (") and "on its path (cross-track < 0.5 m) from" in ln for ln in lines)
+    files = next(ln for ln in lines if ln.startswith("  files: "))
+    assert all(name in files for name in ("trace.csv", "metrics.json", "events.csv", "run.rrd", "logs/"))
+    assert f"  next: fleet report {out}   fleet view {out}" in lines
+    assert lines[-1] == "verdict: ok"
+    assert "None" not in res.stdout
 
 
 def test_determinism_same_seed_same_bytes(tmp_path):
@@ -101,6 +116,10 @@ def test_bad_input_exits_2_with_one_line_and_starts_nothing(tmp_path):
     assert res.returncode == 2 and "channel.loss_probability: must be within [0, 1]" in res.stderr
     res = fleet("run", "no-such-scenario")
     assert res.returncode == 2 and "not a bundled scenario" in res.stderr
+    for duration in ("0", "0.02"):  # a run of no tick (tick_s = 0.05 s) is bad input
+        res = fleet("run", scenario(tmp_path), "--duration", duration, "--out", str(out))
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert "scenario.duration_s: " in res.stderr and not out.exists() and res.stdout == ""
 
 
 def test_killed_vehicle_ends_run_with_reason_and_no_orphans(tmp_path):
@@ -181,3 +200,50 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"
     assert m["malformed_messages"] == 8  # world (cmd), vehicle (meas), channel and recorder (truth): 2 each
+
+
+def test_verdict_exit_codes_quiet_and_a_terminal(tmp_path):
+    """Too short for the vehicle to reach its path (it starts 3 m off): the verdict fails. Without
+    --strict the run exits 0 and says so on its last line; with --strict it exits 3; -q prints only
+    the run folder and the verdict; on a terminal the progress is one line redrawn in place."""
+    short = scenario(tmp_path, duration=3.0)
+    res = fleet("run", short, "--out", str(tmp_path / "plain"), "--no-rrd")
+    assert res.returncode == 0, res.stderr
+    last = res.stdout.splitlines()[-1]
+    assert last.startswith("verdict: FAIL — asc1: not on its path (cross-track up to "), res.stdout
+    m = json.loads((tmp_path / "plain" / "metrics.json").read_text())
+    assert m["verdict"]["ok"] is False and m["verdict"]["failures"][0] in last
+    assert "run.rrd" not in res.stdout and "fleet view" not in res.stdout  # --no-rrd: nothing to view
+
+    res = fleet("run", short, "--out", str(tmp_path / "strict"), "--no-rrd", "--strict", "-q")
+    assert res.returncode == 3, res.stderr
+    assert res.stdout.splitlines() == [f"fleet: {tmp_path / 'strict'}", last]  # the essentials only
+    assert res.stderr == ""
+
+    import pty
+
+    master, slave = pty.openpty()
+    out = tmp_path / "tty"
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", scenario(tmp_path, duration=20.0),
+                             "--out", str(out), "--no-rrd", "--strict"], stdout=slave, stderr=subprocess.PIPE)
+    os.close(slave)
+    seen = b""
+    try:
+        while True:
+            try:
+                chunk = os.read(master, 4096)
+            except OSError:  # the child closed the terminal
+                break
+            if not chunk:
+                break
+            seen += chunk
+        proc.wait(timeout=120)
+    finally:
+        os.close(master)
+        if proc.poll() is None:
+            proc.kill()
+    text = seen.decode(errors="replace")
+    assert proc.returncode == 0, proc.stderr.read()
+    assert "\r  " in text and "s simulated," in text  # redrawn in place …
+    assert "\n   10 %" not in text.replace("\r\n", "\n")  # … not a line every 10 %
+    assert text.replace("\r\n", "\n").rstrip("\n").splitlines()[-1] == "verdict: ok"

@@ -188,16 +188,20 @@ def mission_verdict(
     status: str = "completed",
     reason: str = "",
     penetration_ticks: Mapping[str, float] | None = None,
+    duration_s: float | None = None,
+    control_step_s: float = 0.0,
 ) -> dict[str, object]:
     """Did the mission succeed? ``{"ok": bool, "failures": [one line per reason]}`` from the trace rows.
 
     ``rows`` per vehicle (t, k, gamma, cross_track and, where known, clearance, gamma_offset);
     ``gamma0`` the start γ and ``assigned`` the assigned progress Δγ_i of every vehicle — the
-    integral of the nominal speed assignment over the run's duration T from γ_i(0),
-    Δγ_i = ∫_0^T ū_r(γ_nom(t)) dt with γ̇_nom = ū_r(γ_nom), γ_nom(0) = γ_i(0) (:func:`assigned_progress`);
-    ``epsilon`` the ETC threshold ε of a cooperative run (None: not cooperative). ok when
+    integral of the nominal speed assignment from γ_i(0) over the time its trace covers, t_end its
+    last row, Δγ_i = ∫_0^t_end ū_r(γ_nom(t)) dt with γ̇_nom = ū_r(γ_nom), γ_nom(0) = γ_i(0)
+    (:func:`assigned_progress`); ``epsilon`` the ETC threshold ε of a cooperative run (None: not
+    cooperative); ``duration_s`` the run's duration T (the trace must cover it to one control step
+    ``control_step_s``). ok when
 
-    1. the run completed (``status``);
+    1. the run completed (``status``) and every vehicle's trace reaches T − t_s;
     2. every vehicle reached its path: cross-track < 0.5 m on every row of its last 10 %;
     3. every virtual target advanced ≥ 80 % of its assigned progress, in its direction:
        sign(Δγ_i)·(γ_i(end) − γ_i(0)) ≥ 0.8·|Δγ_i| (a frozen or reversed target fails);
@@ -213,6 +217,9 @@ def mission_verdict(
         if not vrows:
             failures.append(f"{vid}: no trace rows")
             continue
+        t_end = vrows[-1]["t"]
+        if duration_s is not None and t_end < duration_s - control_step_s - 1e-9:
+            failures.append(f"{vid}: trace ends at {t_end:.4g} s of a {duration_s:g} s run")
         xt = tail_max([r["cross_track"] for r in vrows if "cross_track" in r], VERDICT_TAIL_FRACTION)
         if not xt < CONVERGE_THRESHOLD_M:
             failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
@@ -242,8 +249,8 @@ def mission_verdict(
 
 
 def assigned_progress(path: Path, speed: SpeedProfile, gamma0: float, duration_s: float) -> float:
-    """Δγ = γ_nom(T) − γ(0) under the nominal speed assignment γ̇ = ū_r(γ) alone (no ũ_c), T the
-    run's duration: exact for a γ-rate profile, RK4 for a path speed (:class:`NominalFlow`)."""
+    """Δγ = γ_nom(T) − γ(0) under the nominal speed assignment γ̇ = ū_r(γ) alone (no ũ_c) over
+    ``duration_s`` T: exact for a γ-rate profile, RK4 for a path speed (:class:`NominalFlow`)."""
     return NominalFlow(path, speed).advance(gamma0, 0.0, duration_s) - gamma0
 
 

@@ -276,8 +276,10 @@ class RunRecorder:
         if "lockstep_wall_s" in wstats and ticks:
             metrics["lockstep_wall_s"] = wstats["lockstep_wall_s"]
             metrics["wall_per_tick_ms"] = 1e3 * wstats["lockstep_wall_s"] / ticks
-        run_s = self.sc.ticks * self.tick_s  # the run's duration T, as planned (an aborted run falls short)
-        assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0, run_s)
+        # assigned progress over the time each vehicle's trace covers (0 … its last row; the verdict
+        # checks that this is the run's duration, to one control step)
+        assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0,
+                                            self.rows[v.id][-1]["t"] if self.rows[v.id] else 0.0)
                     for v in self.sc.vehicles}
         for v in self.sc.vehicles:
             vm = vehicle_metrics(self.rows[v.id])
@@ -333,6 +335,7 @@ class RunRecorder:
             epsilon=self.sc.cooperation.epsilon if self.sc.cooperation.enabled else None, status=status,
             reason=reason, penetration_ticks={vid: wstats[f"penetration_ticks.{vid}"] for vid in self.ids
                                               if f"penetration_ticks.{vid}" in wstats},
+            duration_s=self.sc.ticks * self.tick_s, control_step_s=self.sc.time.control_step_s,
         )  # fmt: skip
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):

@@ -1,0 +1,62 @@
+"""The outer loops with a virtual target running in decreasing γ (γ̇ < 0, e.g. clockwise circles).
+
+Mirror symmetry is the independent answer: (x, y, ψ) → (x, −y, −ψ) maps a circle's p(γ) onto p(−γ),
+so the vehicle at the mirrored pose, following the mirrored target (γ' = −γ, ū_r' = −ū_r), must be
+commanded the same surge u and the opposite yaw rate r. The FLC (4.15) meets it exactly. The MPC and
+L-MPC of ``vehicle/mpc.py`` do not (issue 11, reported to the lead, not fixed here: not this
+branch's file): their stage cost (4.32) takes the speed reference u_ref = |∂p/∂γ|·γ̇ — negative for
+γ̇ < 0, so it pulls the surge towards u_min — and the heading reference ψ_ref = atan2(∂y/∂γ, ∂x/∂γ),
+the tangent of increasing γ, which points backwards. Measured: on the circle at the target
+(30, 0, π/2), 1 m/s, the MPC commands u = 1.00 m/s anticlockwise and 0.78 m/s clockwise. With
+u_ref = |∂p/∂γ|·|γ̇| and the heading term's cos(ψ − ψ_ref) multiplied by sign(ū_r) both agree to
+the solver's tolerance (checked by hand on a copy).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fleet.model.paths import Circle, SpeedProfile
+from fleet.scenario.config import Controller
+from fleet.scenario.mpc import MPCConfig
+from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
+
+CIRCLE = Circle((0.0, 0.0), 30.0)
+GAINS = FLCGains(delta=-0.2)
+POSES = [((31.0, 1.0, math.pi / 2 + 0.1), 0.03), ((29.0, 3.0, math.pi / 2), 0.1), ((30.0, 0.0, math.pi / 2), 0.0)]
+
+
+def outer(kind: str, speed: SpeedProfile):
+    if kind == "flc":
+        return FLC(path=CIRCLE, speed=speed, gains=GAINS, inputs=InputSet())
+    from vehicle.mpc import MPC
+
+    return MPC(path=CIRCLE, speed=speed, gains=GAINS, inputs=InputSet(), cfg=MPCConfig(), obstacles=(),
+               control_step_s=0.2, variant=Controller(kind))  # fmt: skip
+
+
+def mirrored_commands(kind: str) -> list[tuple[float, float, float, float]]:
+    """(u, r) anticlockwise and (u', −r') clockwise at mirrored poses, every pose of POSES."""
+    ccw, cw = outer(kind, SpeedProfile(unit="mps", base=1.0)), outer(kind, SpeedProfile(unit="mps", base=-1.0))
+    out = []
+    for (x, y, psi), g in POSES:
+        a = ccw.step(OuterInput(eta=np.array([x, y, psi]), v_r=0.0, current=(0.0, 0.0), gamma=g, u_c=0.0))
+        b = cw.step(OuterInput(eta=np.array([x, -y, -psi]), v_r=0.0, current=(0.0, 0.0), gamma=-g, u_c=0.0))
+        out.append((a.u_d, a.r_d, b.u_d, -b.r_d))
+    return out
+
+
+def test_flc_commands_mirror_for_a_target_in_decreasing_gamma():
+    for u, r, u_m, r_m in mirrored_commands("flc"):
+        assert (u_m, r_m) == pytest.approx((u, r), abs=1e-12)
+
+
+@pytest.mark.xfail(strict=True, reason="vehicle/mpc.py: u_ref = |∂p/∂γ|·γ̇ and ψ_ref = tangent of increasing γ "
+                   "assume γ̇ > 0 (issue 11, reported to the lead); remove this mark once fixed")
+@pytest.mark.parametrize("kind", ["mpc", "lmpc"])
+def test_mpc_commands_mirror_for_a_target_in_decreasing_gamma(kind):
+    for u, r, u_m, r_m in mirrored_commands(kind):
+        assert (u_m, r_m) == pytest.approx((u, r), abs=1e-4)
