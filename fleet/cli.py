@@ -344,11 +344,11 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"fleet: {out}")
         else:
             print("\n".join(run_ending(out, m, verbose=verbose)))
-        print(verdict_line(m), flush=True)
         if viewer is not None and not viewer.alive():
             hint = "" if args.no_rrd else f"; replay the run with: fleet view {out}"
             print(f"fleet: the viewer went away during the run{hint}", flush=True)
-        elif viewer is not None and not args.close_viewer and not fleet.stop_requested:
+        print(verdict_line(m), flush=True)
+        if viewer is not None and viewer.alive() and not args.close_viewer and not fleet.stop_requested:
             viewers.hold_open(viewer)  # the user looks at the finished run until closing it or Ctrl-C
         if res.exit_code != 0:
             return res.exit_code
