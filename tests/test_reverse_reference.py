@@ -7,9 +7,13 @@ L-MPC of ``vehicle/mpc.py`` do not (issue 11, reported to the lead, not fixed he
 branch's file): their stage cost (4.32) takes the speed reference u_ref = |∂p/∂γ|·γ̇ — negative for
 γ̇ < 0, so it pulls the surge towards u_min — and the heading reference ψ_ref = atan2(∂y/∂γ, ∂x/∂γ),
 the tangent of increasing γ, which points backwards. Measured: on the circle at the target
-(30, 0, π/2), 1 m/s, the MPC commands u = 1.00 m/s anticlockwise and 0.78 m/s clockwise. With
+(30, 0, π/2), 1 m/s, the MPC commands u = 1.00 m/s anticlockwise and 0.78 m/s clockwise, the
+L-MPC-VT 0.80 and 0.08 m/s (and u = 0 at the other two probes). With
 u_ref = |∂p/∂γ|·|γ̇| and the heading term's cos(ψ − ψ_ref) multiplied by sign(ū_r) both agree to
-the solver's tolerance (checked by hand on a copy).
+the solver's tolerance, L-MPC-VT included (checked by hand on a copy). L-MPC-VT's v_k [m/s] then
+changes the target's speed *against* its direction of travel for γ̇ < 0 (γ̇ + v/|∂p/∂γ|); its
+cost is even in v, so the commands are symmetric, but the sign of the logged ``v_target_mps`` is
+not.
 """
 
 from __future__ import annotations
@@ -56,7 +60,7 @@ def test_flc_commands_mirror_for_a_target_in_decreasing_gamma():
 
 @pytest.mark.xfail(strict=True, reason="vehicle/mpc.py: u_ref = |∂p/∂γ|·γ̇ and ψ_ref = tangent of increasing γ "
                    "assume γ̇ > 0 (issue 11, reported to the lead); remove this mark once fixed")
-@pytest.mark.parametrize("kind", ["mpc", "lmpc"])
+@pytest.mark.parametrize("kind", ["mpc", "lmpc", "lmpc-vt"])
 def test_mpc_commands_mirror_for_a_target_in_decreasing_gamma(kind):
     for u, r, u_m, r_m in mirrored_commands(kind):
         assert (u_m, r_m) == pytest.approx((u, r), abs=1e-4)
