@@ -82,7 +82,7 @@ def test_prediction_model_matches_numpy_euler(variant, path, speed):
         w = rng.uniform([0, -0.5, -1], [1.5, 0.5, 1])[: 3 if vt else 2]
         vc = rng.uniform(-0.3, 0.3, 2)
         uc = float(rng.uniform(-0.05, 0.05))
-        got = np.asarray(mpc.ocp.model(z, w, vc, uc)).ravel()
+        got = np.asarray(mpc.ocp.model(z, w, vc, uc, 0.3)).ravel()  # v̂_r is ignored by the kinematic model
         np.testing.assert_allclose(got, _euler_numpy(path, speed, z, w, vc, uc, vt), rtol=1e-12, atol=1e-12)
 
 

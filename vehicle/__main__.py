@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import signal
 import sys
 
 from fleet.bus.keys import Keys
@@ -32,6 +33,25 @@ from fleet.bus.session import (
 from vehicle.core import VehicleCore
 
 log = logging.getLogger("vehicle")
+
+
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+def solving(fn, *args):
+    """``fn(*args)`` with SIGINT/SIGTERM at their default action (terminate the process).
+
+    A step runs the MHE and MPC solvers in C code; a Python signal handler runs only when the
+    interpreter gets the thread back, so a solve that never returns would make the process deaf to
+    SIGTERM. During the step the kernel acts on the signal at once instead; outside it (waiting for
+    messages) the clean stop handlers of ``install_stop_handlers`` are in force, and a normal end still
+    publishes Finished."""
+    old = [signal.signal(s, signal.SIG_DFL) for s in _STOP_SIGNALS]
+    try:
+        return fn(*args)
+    finally:
+        for s, h in zip(_STOP_SIGNALS, old, strict=True):
+            signal.signal(s, h)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -82,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             if ("meas", k) in mb.slots and ("rx", k) in mb.slots:
                 meas = mb.pop(("meas", k))
                 rx = mb.pop(("rx", k))
-                res = core.step(k, meas, rx.packets)
+                res = solving(core.step, k, meas, rx.packets)
                 tau_u, tau_r = res.tau
                 if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
                     log.error("non-finite thrust at tick %d; holding zero thrust", k)

@@ -64,8 +64,12 @@ the budget allows (``retry_cold``; telemetry ``retried``). Status codes are :cla
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import math
+import os
+import queue
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -112,6 +116,8 @@ class SolveStatus(enum.IntEnum):
     NOT_FINITE = 4  # NaN or inf in the returned point
     OVER_BUDGET = 5  # converged, but the solve took longer than ``budget_ms`` of CPU time
     VIOLATION = 6  # "success", but the returned point violates bounds/constraints by > 1e-4
+    BAD_INPUT = 7  # NaN or inf in the step's numbers: not given to the solver
+    CAPPED = 8  # the solve ran past ``solve_cap_ms`` of CPU time and was abandoned (solver retired)
 
 
 # --------------------------------------------------------------------------------------------
@@ -152,7 +158,7 @@ class OCP:
     idx_obs: list[np.ndarray] = field(default_factory=list)  # rows of the obstacles at z_k, k = 1 … N
     idx_init: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     idx_contr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
-    # parameter vector p = [ẑ_0 (4), v̂_c (2), ũ_c (N), contractive (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs)]
+    # parameter vector p = [ẑ_0 (4), v̂_c (2), v̂_r (1), ũ_c (N), contractive (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs)]
     n_contr_coef: int = 0
 
     @property
@@ -167,8 +173,9 @@ class OCP:
         contr: np.ndarray,
         r2_obs: np.ndarray,
         sigma: np.ndarray,
+        v_r: float = 0.0,
     ) -> np.ndarray:
-        return np.concatenate([z0, np.asarray(current, float), u_c, contr, r2_obs, sigma])
+        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma])
 
 
 def _bump(x: ca.SX) -> ca.SX:
@@ -236,20 +243,23 @@ def build_ocp(
     w = ca.SX.sym("w", nu)
     vc = ca.SX.sym("vc", 2)
     uc = ca.SX.sym("uc")
+    vr = ca.SX.sym("vr")  # v̂_r [m/s], the estimated relative sway (used by model = "sway" only)
     x_, y_, psi, gam = z[0], z[1], z[2], z[3]
     u_, r_ = w[0], w[1]
     tn = path.tangent_norm(gam, ca)  # |∂p/∂γ|
     gamma_dot = speed.gamma_dot(path, gam, ca) + uc  # (4.28) (+ ũ_c, (5.6))
     if vt:
         gamma_dot = gamma_dot + w[2] / tn  # decision (3): the target's speed changes by v [m/s]
-    # (4.24) Euler kinematics, no sway, current estimate added; γ by (4.28)
+    # (4.24) Euler kinematics, current estimate added; γ by (4.28). model = "sway": R(ψ)(u, v̂_r) in
+    # place of R(ψ)(u, 0), v̂_r held over the horizon
+    v_sway = vr if cfg.model == "sway" else 0.0
     z_next = ca.vertcat(
-        x_ + ts * (u_ * ca.cos(psi) + vc[0]),
-        y_ + ts * (u_ * ca.sin(psi) + vc[1]),
+        x_ + ts * (u_ * ca.cos(psi) - v_sway * ca.sin(psi) + vc[0]),
+        y_ + ts * (u_ * ca.sin(psi) + v_sway * ca.cos(psi) + vc[1]),
         psi + ts * r_,
         gam + ts * gamma_dot,
     )
-    model = ca.Function("F", [z, w, vc, uc], [z_next], ["z", "w", "vc", "uc"], ["z_next"])
+    model = ca.Function("F", [z, w, vc, uc, vr], [z_next], ["z", "w", "vc", "uc", "vr"], ["z_next"])
 
     # (4.32) state part at the state's own γ; heading wrapped as 2(1 − cos(ψ − ψ_ref))
     sigma = ca.SX.sym("sigma", n_obs)
@@ -258,7 +268,11 @@ def build_ocp(
     px, py = detour_reference(path, gam, sigma, detours)
     dx, dy = path.dp(gam, ca)
     cos_err = (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn  # cos(ψ − ψ_ref), ψ_ref = atan2(dy, dx)
-    l_eta = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2 + qpsi * 2.0 * (1.0 - cos_err)
+    e_q = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2  # |p − p_ref|²_Q
+    s_q = max(qx, qy) * cfg.error_bound_m**2
+    if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
+        e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
+    l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
     state_cost = ca.Function("l_eta", [z, sigma], [l_eta], ["z", "sigma"], ["l"])
     p_mod = ca.vertcat(px, py)
     reference = ca.Function("p_ref", [gam, sigma], [p_mod, ca.jacobian(p_mod, gam)], ["gamma", "sigma"], ["p", "dp"])
@@ -274,11 +288,12 @@ def build_ocp(
     n_contr = (4 if vt else 3) if contractive else 0  # (a, b, [d], rhs)
     P_z0 = ca.SX.sym("z0hat", NX)
     P_vc = ca.SX.sym("vc", 2)
+    P_vr = ca.SX.sym("vr", 1)
     P_uc = ca.SX.sym("uc", N)
     P_contr = ca.SX.sym("contr", n_contr)
     P_r2 = ca.SX.sym("r2", n_obs)
     P_sigma = ca.SX.sym("sigma", n_obs)
-    p = ca.vertcat(P_z0, P_vc, P_uc, P_contr, P_r2, P_sigma)
+    p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma)
 
     # -- decision variables, stage-wise: [z0, w0, (s), z1, w1, …, z_N] --------------------------
     Z = [ca.SX.sym(f"z_{k}", NX) for k in range(N + 1)]
@@ -334,7 +349,7 @@ def build_ocp(
                 ocp.idx_s = add_var(S, [0.0], [inf])
                 nu_k += 1
             ocp.nu_stage.append(nu_k)
-            ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k]), [0.0] * NX, [0.0] * NX, True))
+            ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * NX, [0.0] * NX, True))
             cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost(Z[k + 1], P_sigma)
         else:
             ocp.nu_stage.append(0)
@@ -425,8 +440,53 @@ class SolveResult:
     retried: bool = False  # a failed warm-started solve was repeated from the cold guess
 
 
+class _CappedWorker:
+    """One daemon thread that runs solver calls for the caller, who waits for the result and abandons a
+    call once the worker thread has burnt more than ``cap_ms`` of CPU time (its own CPU clock, so a
+    loaded machine does not trip it). Nothing inside fatrop can be trusted to stop a solve (measured:
+    it loops in its search-direction computation at ~1e4 m from the target, ``max_iter`` notwithstanding),
+    so the cap is outside it. An abandoned call keeps its thread; the caller must not use the solver
+    instance again (:attr:`SolverRunner.dead`). The thread is lowered to nice 19 so that its spinning
+    takes only idle CPU."""
+
+    _POLL_S = 0.02
+
+    def __init__(self, cap_ms: float) -> None:
+        self.cap_s = cap_ms / 1e3
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._loop, name="mpc-solve", daemon=True)
+        self._thread.start()
+        self._clock = time.pthread_getcpuclockid(self._thread.ident)
+
+    def _loop(self) -> None:
+        while True:
+            fn, box, done = self._jobs.get()
+            try:
+                box.append((True, fn()))
+            except BaseException as exc:  # handed to the caller
+                box.append((False, exc))
+            done.set()
+
+    def call(self, fn: Any) -> tuple[bool, Any]:
+        """(True, fn()) or (False, exception); raises TimeoutError past the cap."""
+        box: list[tuple[bool, Any]] = []
+        done = threading.Event()
+        c0 = time.clock_gettime(self._clock)
+        self._jobs.put((fn, box, done))
+        while not done.wait(self._POLL_S):
+            if time.clock_gettime(self._clock) - c0 > self.cap_s:
+                with contextlib.suppress(OSError):
+                    os.setpriority(os.PRIO_PROCESS, self._thread.native_id, 19)
+                raise TimeoutError
+        return box[0]
+
+
 class SolverRunner:
-    """A CasADi ``nlpsol`` over an :class:`OCP` with its own warm start (shifted previous solution)."""
+    """A CasADi ``nlpsol`` over an :class:`OCP` with its own warm start (shifted previous solution).
+
+    With ``cfg.solve_cap_ms`` > 0 every solve runs in a :class:`_CappedWorker`; a solve past the
+    cap returns ``CAPPED`` and retires the instance (``dead``: every later call returns ``CAPPED``
+    at once, the outer loop falls back to the FLC law)."""
 
     def __init__(self, name: str, ocp: OCP, cfg: MPCConfig) -> None:
         opts = _solver_options(name, ocp, cfg)
@@ -438,6 +498,13 @@ class SolverRunner:
             k: ca.DM(v) for k, v in (("lbx", ocp.lbx), ("ubx", ocp.ubx), ("lbg", ocp.lbg), ("ubg", ocp.ubg))
         }
         self.prev: SolveResult | None = None  # last successful result (the warm start source)
+        self.dead = False  # a solve overran the cap: this instance is never called again
+        self._worker = _CappedWorker(cfg.solve_cap_ms) if cfg.solve_cap_ms > 0 else None
+
+    def _failed(self, status: SolveStatus, ms: float, detail: str) -> SolveResult:
+        ocp = self.ocp
+        nan, ng = np.full(ocp.n_var, np.nan), np.full(ocp.lbg.size, np.nan)
+        return SolveResult(nan, nan.copy(), ng, ng.copy(), math.nan, status, 0, ms, detail)
 
     def solve(
         self,
@@ -448,19 +515,35 @@ class SolverRunner:
     ) -> SolveResult:
         """Solve with parameters ``p`` from ``x_guess``; time it in thread CPU time; classify."""
         ocp = self.ocp
+        if self.dead:
+            return self._failed(SolveStatus.CAPPED, 0.0, "solver retired after a capped solve")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(x_guess))):  # NaN/inf never reach the solver
+            return self._failed(SolveStatus.BAD_INPUT, 0.0, "non-finite parameters or guess")
         args: dict[str, Any] = {"x0": ca.DM(x_guess), "p": ca.DM(p), **self._bounds}
         if self.warm_duals and lam_x is not None and lam_g is not None:
             args["lam_x0"], args["lam_g0"] = ca.DM(lam_x), ca.DM(lam_g)
-        t0 = time.thread_time()
-        try:
-            sol = self.solver(**args)
-        except RuntimeError as exc:  # CasADi raises RuntimeError for evaluation errors
-            ms = 1e3 * (time.thread_time() - t0)
-            nan = np.full(ocp.n_var, np.nan)
-            return SolveResult(nan, nan, np.full(ocp.lbg.size, np.nan), np.full(ocp.lbg.size, np.nan), math.nan,
-                               SolveStatus.SOLVER_ERROR, 0, ms, str(exc).splitlines()[0])  # fmt: skip
-        ms = 1e3 * (time.thread_time() - t0)
-        stats = self.solver.stats()
+
+        def timed() -> tuple[Any, float, dict[str, Any]]:  # runs in the thread that solves
+            t0 = time.thread_time()
+            try:
+                out = self.solver(**args)
+            except RuntimeError as exc:  # CasADi raises RuntimeError for evaluation errors
+                return exc, 1e3 * (time.thread_time() - t0), {}
+            return out, 1e3 * (time.thread_time() - t0), self.solver.stats()
+
+        if self._worker is None:
+            sol, ms, stats = timed()
+        else:
+            try:
+                ok, val = self._worker.call(timed)
+            except TimeoutError:
+                self.dead = True
+                return self._failed(SolveStatus.CAPPED, self.cfg.solve_cap_ms, "solve abandoned at the CPU cap")
+            if not ok:
+                raise val
+            sol, ms, stats = val
+        if isinstance(sol, RuntimeError):
+            return self._failed(SolveStatus.SOLVER_ERROR, ms, str(sol).splitlines()[0])
         x = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         res = SolveResult(
@@ -524,6 +607,7 @@ class StepProblem:
     vdot_ref: float  # (4.21)
     lyapunov: float
     relaxed: int  # obstacles whose radius was relaxed to the current distance
+    v_r: float = 0.0  # v̂_r [m/s] (the "sway" prediction model holds it over the horizon)
 
 
 class MPC:
@@ -566,6 +650,7 @@ class MPC:
             control_step_s=control_step_s, variant=variant,
         )  # fmt: skip
         self.solver = SolverRunner(cfg.solver, self.ocp, cfg)
+        self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
         self.shadow = SolverRunner(shadow_solver, self.ocp, cfg) if shadow_solver else None
         self._sigma = np.full(len(self.obstacles), np.nan)  # detour side per obstacle, latched when near
         self._sigma_last = np.full(len(self.obstacles), -1.0)
@@ -656,6 +741,11 @@ class MPC:
             bound = vd(*sat)  # decision (1): V̇ at sat_U(ū_d)
             contr = np.array([a, b, bound - c]) if self.variant is Controller.LMPC else np.zeros(0)
             coefs = np.array([a, b, c])
+        # the row's coefficients grow like |ε|: beyond the error bound D it is divided by |ε|/D (the same
+        # constraint; its slack is then in units of (D/|ε|)·V̇), so the NLP stays as well scaled as at D
+        eps_norm = math.sqrt(2.0 * lyapunov(eta, pt, self.gains))
+        if 0 < self.cfg.error_bound_m < eps_norm:
+            contr = contr * (self.cfg.error_bound_m / eps_norm)
         # obstacles: relax a circle the vehicle is already inside to the current distance
         r_obs = self._r_obs.copy()
         relaxed = 0
@@ -665,10 +755,10 @@ class MPC:
                 r_obs[j] = d0
                 relaxed += 1
         z0 = np.array([eta[0], eta[1], eta[2], g0])
-        p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma)
+        p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma, x.v_r)
         return StepProblem(
             p=p, z0=z0, u_c=u_c, fallback=sat, u_bar=u_bar, contr=coefs, vdot_bound=bound, vdot_ref=v_ref,
-            lyapunov=lyapunov(eta, pt, self.gains), relaxed=relaxed,
+            lyapunov=lyapunov(eta, pt, self.gains), relaxed=relaxed, v_r=float(x.v_r),
         )  # fmt: skip
 
     # -- warm start ----------------------------------------------------------------------------
@@ -681,7 +771,34 @@ class MPC:
         xg[ocp.idx_z[0]] = zk
         for k in range(ocp.n_stages):
             xg[ocp.idx_w[k]] = w
-            zk = np.asarray(ocp.model(zk, w, vc, prob.u_c[k])).ravel()
+            zk = np.asarray(ocp.model(zk, w, vc, prob.u_c[k], prob.v_r)).ravel()
+            xg[ocp.idx_z[k + 1]] = zk
+        return xg
+
+    def pursuit_guess(self, prob: StepProblem, vc: tuple[float, float]) -> np.ndarray:
+        """A second initial guess from the other basin of the plain MPC's OCP: the model (4.24) rolled
+        out under a saturated pursuit law of the target's point, re-evaluated at every predicted state:
+        r = sat(2 (β − ψ)), u = sat(cos(β − ψ)·(|∂p/∂γ| γ̇ + k₁ d)), β the bearing and d the distance to
+        p(γ_k) (k₁ = K_k[0]). Inside U and exactly on the prediction model, so the guess is feasible for
+        the dynamics and the bounds (obstacles may be violated: the solver restores them)."""
+        ocp, inp, ts = self.ocp, self.inputs, self.control_step_s
+        xg = np.zeros(ocp.n_var)
+        zk = prob.z0.copy()
+        xg[ocp.idx_z[0]] = zk
+        sway = self.cfg.model == "sway"
+        for k in range(ocp.n_stages):
+            x, y, psi, g = (float(v) for v in zk)
+            px, py = (float(v) for v in self.path.p(g))
+            gd = float(self.speed.gamma_dot(self.path, g)) + float(prob.u_c[k])
+            err = math.remainder(math.atan2(py - y, px - x) - psi, _TWO_PI)
+            u_along = float(self.path.tangent_norm(g)) * gd + self.gains.kk[0] * math.hypot(px - x, py - y)
+            u, r = inp.saturate(math.cos(err) * u_along, 2.0 * err)
+            w = [u, r] + ([0.0] if ocp.nu == 3 else [])
+            xg[ocp.idx_w[k]] = w
+            v = prob.v_r if sway else 0.0
+            c, s_ = math.cos(psi), math.sin(psi)  # (4.24), the same Euler step as ocp.model
+            zk = np.array([x + ts * (u * c - v * s_ + vc[0]), y + ts * (u * s_ + v * c + vc[1]), psi + ts * r,
+                           g + ts * gd])  # fmt: skip
             xg[ocp.idx_z[k + 1]] = zk
         return xg
 
@@ -698,7 +815,7 @@ class MPC:
         for k in range(N - 1):
             xg[ocp.idx_w[k]] = xs[ocp.idx_w[k + 1]]
         w_last = xs[ocp.idx_w[N - 1]]
-        xg[ocp.idx_z[N]] = np.asarray(ocp.model(xs[ocp.idx_z[N]], w_last, vc, prob.u_c[N - 1])).ravel()
+        xg[ocp.idx_z[N]] = np.asarray(ocp.model(xs[ocp.idx_z[N]], w_last, vc, prob.u_c[N - 1], prob.v_r)).ravel()
         # keep the predicted headings on the branch of the measured one (ψ may be wrapped outside)
         turn = _TWO_PI * round((prob.z0[2] - xg[ocp.idx_z[0][2]]) / _TWO_PI)
         if turn:
@@ -730,13 +847,22 @@ class MPC:
         else:
             xg, lx, lg = self.cold_guess(prob, vc), None, None
         res = runner.solve(prob.p, xg, lx, lg)
-        if res.status is not SolveStatus.SUCCESS and runner.prev is not None and self.cfg.retry_cold:
+        if res.status is not SolveStatus.SUCCESS and runner.prev is not None and self.cfg.retry_cold \
+                and not runner.dead:
             # a warm start can lead an interior-point method astray: once more from the cold guess
             spent = res.solve_ms
             if self.cfg.budget_ms is None or spent < self.cfg.budget_ms:
                 res = runner.solve(prob.p, self.cold_guess(prob, vc))
                 res.solve_ms += spent
                 res.retried = True
+        if self.multistart and not runner.dead:
+            # the plain MPC's idle basin (docs/decisions.md "MPC ranking"): also solve from the pursuit
+            # rollout and keep the lower cost (the thesis's OCP either way; only the search differs)
+            alt = runner.solve(prob.p, self.pursuit_guess(prob, vc))
+            spent = res.solve_ms + alt.solve_ms
+            if alt.status is SolveStatus.SUCCESS and (res.status is not SolveStatus.SUCCESS or alt.f < res.f - 1e-9):
+                alt.retried, res = res.retried, alt
+            res.solve_ms = spent
         if res.status is SolveStatus.SUCCESS and self.cfg.budget_ms is not None and res.solve_ms > self.cfg.budget_ms:
             res.status = SolveStatus.OVER_BUDGET
         # warm start of the next step: the last good solution (a converged but late one is good)
@@ -770,6 +896,9 @@ class MPC:
         ``u_c_stages`` (optional, N values) replaces the constant ũ_c = ``x.u_c`` over the horizon.
         """
         t_step = time.thread_time()
+        numbers = [*np.ravel(x.eta), x.v_r, *x.current, x.gamma, x.u_c, *(u_c_stages or ())]
+        if not all(math.isfinite(float(v)) for v in numbers):
+            return self._bad_input_step(t_step)
         prob = self.problem(x, u_c_stages)
         self.last_problem = prob
         res = self.run_solver(self.solver, prob, x.current)
@@ -828,6 +957,21 @@ class MPC:
             tel["shadow_dcost"] = sh.f - res.f if both else math.nan  # > 0: the primary found the lower cost
         tel["step_ms"] = 1e3 * (time.thread_time() - t_step)
         return OuterOutput(u_d=float(w0[0]), r_d=float(w0[1]), telemetry=tel, plan=plan)
+
+    def _bad_input_step(self, t_step: float) -> OuterOutput:
+        """A step whose inputs hold NaN or inf: nothing reaches the solver or the FLC formulas; the
+        command is u = u_min, r = 0 (stop, for the inner loop's sake), counted as a fallback."""
+        self.steps += 1
+        self.failures += 1
+        self.fallbacks += 1
+        self.last_problem, self.last_result = None, None
+        nan = math.nan
+        tel = {k: nan for k in ("vdot", "vdot_bound", "vdot_ref", "slack", "u_bar", "r_bar", "lyapunov", "cost")}
+        tel.update(contractive_active=0.0, solver_status=float(int(SolveStatus.BAD_INPUT)), iterations=0.0,
+                   solve_ms=0.0, retried=0.0, fallback=1.0, fallbacks=float(self.fallbacks), saturated=0.0,
+                   variant=VARIANT_CODE[self.variant], obstacle_relaxed=0.0, v_gamma=0.0, v_target_mps=0.0,
+                   gamma_dot=nan, step_ms=1e3 * (time.thread_time() - t_step))  # fmt: skip
+        return OuterOutput(u_d=self.inputs.u_min, r_d=0.0, telemetry=tel, plan=None)
 
     def reset(self) -> None:
         """Forget the warm starts (e.g. after a jump of the estimate); the detour sides are kept."""

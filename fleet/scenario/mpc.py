@@ -13,6 +13,11 @@ from fleet.scenario.schema import FieldError
 
 # NLP solvers the builder knows (``vehicle.mpc.SOLVERS`` maps them to CasADi plugins and options).
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
+# prediction models: the thesis's (4.24) without sway, or with the estimated sway v̂_r held
+MODEL_NAMES: tuple[str, ...] = ("kinematic", "sway")
+# initial guesses: "warm" the shifted previous solution only (the cold guess on the first step);
+# "multistart" also a pursuit rollout, the lower-cost solution wins; "auto" multistart for plain MPC
+GUESS_NAMES: tuple[str, ...] = ("auto", "warm", "multistart")
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,19 @@ class MPCConfig:
     detour: bool = True  # push the reference path around obstacles (see vehicle.mpc.detour_reference)
     shadow_solver: str | None = None  # benchmarking: also solve every step with this solver (not applied)
     detour_clearance_m: float = 0.5  # the detour keeps this much beyond the inflated obstacle [m]
+    # prediction model: "kinematic" (4.24), or "sway": the estimated relative sway v̂_r (OuterInput.v_r)
+    # rotated into {I} and added to the kinematics, held over the horizon
+    model: str = "kinematic"
+    # initial guess of each solve (docs/decisions.md, "MPC ranking"): the plain MPC's 2 s horizon has
+    # a second, idle basin (wait for the target) that the shifted warm start never leaves
+    guess: str = "auto"
+    # the position cost q|e|² becomes the pseudo-Huber 2qD²(√(1 + |e|²/D²) − 1) with D this [m]:
+    # equal to q|e|² within 0.4 % for |e| < D/8, linear beyond D, so that the NLP's conditioning does not
+    # grow with the distance to the target (fatrop never returns at ~1e4 m otherwise); 0 = (4.32) as is
+    error_bound_m: float = 250.0
+    # hard cap on one solve's CPU time [ms]: the solve runs in a worker thread and is abandoned beyond
+    # it (the FLC law is applied, the solver instance is not used again); 0 = no cap, solve in the caller
+    solve_cap_ms: float = 2000.0
 
     def validate(self) -> None:
         if self.horizon < 1:
@@ -76,3 +94,11 @@ class MPCConfig:
                              f"{', '.join(SOLVER_NAMES)})")
         if self.detour_clearance_m < 0:
             raise FieldError("detour_clearance_m", "cannot be negative")
+        if self.model not in MODEL_NAMES:
+            raise FieldError("model", f"unknown prediction model {self.model!r} (choose from {', '.join(MODEL_NAMES)})")
+        if self.guess not in GUESS_NAMES:
+            raise FieldError("guess", f"unknown initial guess {self.guess!r} (choose from {', '.join(GUESS_NAMES)})")
+        if not (self.error_bound_m >= 0 and math.isfinite(self.error_bound_m)):
+            raise FieldError("error_bound_m", "must be a length ≥ 0 [m] (0: the plain quadratic cost)")
+        if not (self.solve_cap_ms >= 0 and math.isfinite(self.solve_cap_ms)):
+            raise FieldError("solve_cap_ms", "must be a number of milliseconds ≥ 0 (0: no cap)")
