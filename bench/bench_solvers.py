@@ -1,6 +1,6 @@
 """Solver benchmark over whole closed-loop runs of the real fleet (processes over Zenoh).
 
-    python bench/bench_solvers.py [--repeats 3] [--scenarios 1b,2a] [--mhe-scenario 4a-ii]
+    python bench/bench_solvers.py [--repeats 3] [--scenarios 1b,2a] [--mhe-scenario 4a-ii|none] [--set KEY=VALUE]
 
 L-MPC: each repeat runs the scenario with the fast solver (the scenario's, fatrop by default)
 applied and warm-started IPOPT solving the same problem at every step as a shadow
@@ -33,8 +33,8 @@ def run(args: list[str], out: Path) -> Path:
     return out
 
 
-def lmpc_case(scenario: str, out: Path) -> dict:
-    run([scenario, "--controller", "lmpc", "--set", 'vehicles.*.mpc.shadow_solver="ipopt"'], out)
+def lmpc_case(scenario: str, out: Path, extra: list[str] = ()) -> dict:
+    run([scenario, "--controller", "lmpc", "--set", 'vehicles.*.mpc.shadow_solver="ipopt"', *extra], out)
     with open(out / "timing.csv") as f:  # long format: t, k, vehicle, key, value
         steps: dict[tuple[str, str], dict[str, str]] = {}
         for r in csv.DictReader(f):
@@ -68,22 +68,27 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--scenarios", default="1b,2a")
-    ap.add_argument("--mhe-scenario", default="4a-ii")
+    ap.add_argument("--mhe-scenario", default="4a-ii", help="'none' skips the MHE cases")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="passed to every L-MPC run (e.g. vehicles.*.mpc.model=\"sway\")")
+    ap.add_argument("--output", default="solvers.json", help="file name under bench/results/")
     args = ap.parse_args()
+    extra = [a for kv in args.set for a in ("--set", kv)]
     med = statistics.median
     result: dict = {"repeats": args.repeats, "lmpc": {}, "mhe": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for sc in args.scenarios.split(","):
-            runs = [lmpc_case(sc, Path(tmp) / f"{sc}-{i}") for i in range(args.repeats)]
+            runs = [lmpc_case(sc, Path(tmp) / f"{sc}-{i}", extra) for i in range(args.repeats)]
             result["lmpc"][sc] = {k: (med(r[k] for r in runs) if k != "max_first_control_diff"
                                       else max(r[k] for r in runs)) for k in runs[0]}
-        for solver in ("fatrop", "ipopt"):
+        for solver in ("fatrop", "ipopt") if args.mhe_scenario != "none" else ():
             runs = [mhe_case(args.mhe_scenario, solver, Path(tmp) / f"mhe-{solver}-{i}") for i in range(args.repeats)]
             result["mhe"][solver] = {k: med(r[k] for r in runs) for k in runs[0]}
-    result["mhe"]["speedup_p50"] = result["mhe"]["ipopt"]["mhe_ms_p50"] / result["mhe"]["fatrop"]["mhe_ms_p50"]
+    if result["mhe"]:
+        result["mhe"]["speedup_p50"] = result["mhe"]["ipopt"]["mhe_ms_p50"] / result["mhe"]["fatrop"]["mhe_ms_p50"]
     out = Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
-    (out / "solvers.json").write_text(json.dumps(result, indent=2) + "\n")
+    (out / args.output).write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     return 0
 

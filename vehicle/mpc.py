@@ -14,7 +14,9 @@ state and control of the horizon is a decision variable, the model an equality c
 - state z_k = (x, y, ψ, γ) — the pose and the virtual target; control w_k = (u, r) [m/s, rad/s]
   (+ v_k [m/s], the target's speed change, in the L-MPC-VT variant);
 - prediction model (4.24), Euler, no sway, current estimate v̂_c a parameter:
-  x⁺ = x + t_s (u cos ψ + v̂_cx), y⁺ = y + t_s (u sin ψ + v̂_cy), ψ⁺ = ψ + t_s r,
+  x⁺ = x + t_s (u cos ψ + v̂_cx), y⁺ = y + t_s (u sin ψ + v̂_cy), ψ⁺ = ψ + t_s r
+  (``MPCConfig.model = "sway"``: R(ψ)(u, v̂_r) in place of R(ψ)(u, 0), the estimated sway v̂_r of
+  ``OuterInput.v_r`` held over the horizon),
   γ⁺ = γ + t_s γ̇_k with γ̇_k = u_ref(γ_k) + ũ_c,k (+ v_k/|∂p/∂γ(γ_k)| for L-MPC-VT) (4.28), ũ_c,k a
   parameter per stage (constant over the horizon unless the caller passes ``u_c_stages``);
 - stage cost (4.32): |η_{k+1} − η_ref(γ_{k+1})|²_Q + |w_k − u_ref,k|²_R, Q = diag(2, 2, 0.1),
@@ -22,6 +24,12 @@ state and control of the horizon is a decision variable, the model an equality c
   is fixed and cannot be costed); η_ref = (p_ref(γ), ψ_ref(γ)) with ψ_ref the path tangent heading;
   u_ref,k = (|∂p/∂γ| γ̇_k, κ_γ(γ_k) γ̇_k), the target's speed along the path and the path yaw rate
   (κ_γ = dψ_ref/dγ). No terminal cost, no terminal set (thesis);
+- **bounded position error** (``MPCConfig.error_bound_m`` D = 250 m; 0 for (4.32) as is): the
+  position term e_q = |p − p_ref|²_Q enters as the pseudo-Huber 2s(√(1 + e_q/s) − 1), s = max(q)·D²,
+  equal to e_q within 0.4 % for |e| < D/8 and linear beyond D, and for |ε| > D the contractive row
+  is divided by |ε|/D; so the NLP of a vehicle 1e4 or 1e6 m off is conditioned like one at D
+  (fatrop never returns from the plain quadratic at ~1e4 m; shifting the coordinates does not
+  matter, measured: the same run offset by 1e6 m gives the same iterates);
 - **heading wrap** (SPEC decision): the heading term is q_ψ·2(1 − cos(ψ − ψ_ref)), written as
   q_ψ·2(1 − (cos ψ, sin ψ)·t̂(γ)) with t̂ the unit tangent — smooth, 2π-periodic, equal to
   q_ψ (ψ − ψ_ref)² to fourth order, and free of the atan2 branch cut;
@@ -52,10 +60,18 @@ variables laid out stage-wise [z_0, w_0, s, z_1, w_1, …, z_N] and each stage's
 starting with its gap-closing rows, as its ``structure_detection='auto'`` needs), ``"ipopt"``
 (the thesis's reference, MUMPS, warm-started in primal and dual variables) and ``"sqpmethod"``
 (SQP with qrqp and eigen-clip convexification; listed for comparison, it fails more often).
-Every solve is warm-started from the shifted previous solution.
+Every solve is warm-started from the shifted previous solution. **Second start** (``MPCConfig.guess``,
+``"auto"``: plain MPC only): the plain MPC's OCP at a start far ahead of the target has an idle basin
+(turn slowly toward the path's heading and wait for the target) that the shifted warm start, and the
+cold guess (the FLC law, which idles there too), never leave; each step is also solved from
+:meth:`MPC.pursuit_guess` (a rollout of a saturated pursuit law of the target point) and the lower-cost
+solution is applied (docs/decisions.md, "MPC ranking").
 
 Failure policy (SPEC decision): a solve that does not return success, that returns a non-finite
-or infeasible point, or that overruns ``budget_ms`` of thread CPU time is not applied; the FLC
+or infeasible point, that overruns ``budget_ms`` of thread CPU time, or that the hard cap
+``solve_cap_ms`` abandons (the solve runs in a worker thread whose CPU clock the caller watches;
+the instance is retired), and a step whose inputs hold NaN or inf (never given to the solver) are
+not applied; the FLC
 law ū_d saturated to U is applied instead and counted (``fallback`` = 1, attribute
 ``fallbacks``). Before that, a failed warm-started solve is repeated once from the cold guess if
 the budget allows (``retry_cold``; telemetry ``retried``). Status codes are :class:`SolveStatus`.
