@@ -264,8 +264,55 @@ def summarise(log: RunLog) -> dict[str, float]:
     return out
 
 
+def ab_bounded_capped(case_name: str = "1b", variant: str = "lmpc", duration_s: float | None = None) -> dict:
+    """The default L-MPC (bounded position cost, every solve in the capped worker thread) against the
+    formulation on main (plain quadratic (4.32), solve in the caller's thread) on the same step
+    problems, alternately in one process (so machine load hits both alike): solver CPU ms (thread time
+    of the thread that solves) and wall ms of the whole ``runner.solve`` call (the hand-over to the
+    worker and back included). The closed loop is driven by the default; each side warm-starts from
+    its own previous solution."""
+    import time
+
+    case = CASES[case_name]
+    mpc = make_mpc(case, Controller(variant), solver="fatrop", shadow=None, delta_m=-0.2)
+    plain_cfg = dataclasses.replace(mpc.cfg, error_bound_m=0.0, solve_cap_ms=0.0)
+    plain = MPC(path=mpc.path, speed=mpc.speed, gains=mpc.gains, inputs=mpc.inputs, cfg=plain_cfg,
+                obstacles=mpc.obstacles, control_step_s=mpc.control_step_s, variant=mpc.variant)  # fmt: skip
+    cpu = {"default": [], "main": []}
+    wall = {"default": [], "main": []}
+    orig = {"default": mpc.solver.solve, "main": plain.solver.solve}
+
+    def timed(name):
+        def f(*a, **k):
+            t0 = time.perf_counter()
+            res = orig[name](*a, **k)
+            wall[name].append(1e3 * (time.perf_counter() - t0))
+            cpu[name].append(res.solve_ms)
+            return res
+        return f
+
+    mpc.solver.solve, plain.solver.solve = timed("default"), timed("main")
+
+    class Twin:  # drives the closed loop with the default and re-solves every step's input with main's
+        def __getattr__(self, name):
+            return getattr(mpc, name)
+
+        def step(self, x, *a, **k):
+            out = mpc.step(x, *a, **k)
+            plain.step(x, *a, **k)
+            return out
+
+    closed_loop(case, Twin(), plant="kinematic", duration_s=duration_s)  # type: ignore[arg-type]
+    med = {k: float(np.median(v)) for k, v in cpu.items()}
+    medw = {k: float(np.median(v)) for k, v in wall.items()}
+    return {"solves": len(cpu["default"]), "cpu_p50_ms": med, "wall_p50_ms": medw,
+            "cpu_ratio": med["default"] / med["main"], "wall_overhead_ms": medw["default"] - medw["main"]}
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--ab", action="store_true", help="only: the bounded, capped L-MPC against main's (see "
+                    "ab_bounded_capped)")
     ap.add_argument("--cases", nargs="+", default=["1b", "2a"], choices=sorted(CASES))
     ap.add_argument("--variants", nargs="+", default=["lmpc", "mpc"], choices=[c.value for c in Controller][1:])
     ap.add_argument("--plants", nargs="+", default=["kinematic", "plant"], choices=["kinematic", "plant"])
@@ -275,6 +322,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--duration", type=float, default=None, help="override the case's duration [s]")
     ap.add_argument("--obstacle-gamma", type=float, default=None, help="2a: put the obstacle at p(γ) instead")
     args = ap.parse_args(argv)
+    if args.ab:
+        for case_name in args.cases:
+            for variant in args.variants:
+                print(case_name, variant, ab_bounded_capped(case_name, variant, args.duration), flush=True)
+        return
     keys = ["steps", "median_ms", "p95_ms", "max_ms", "failures", "shadow_median_ms", "shadow_p95_ms",
             "shadow_max_ms", "shadow_failures", "speedup_median", "du_max", "du_p99", "du_gt_1e-3",
             "dcost_min_there", "slack_steps",
