@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from fleet.model.paths import Circle, Line, SpeedProfile
+from fleet.model.vehicles import MEDUSA
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
@@ -28,9 +29,9 @@ ONE_MPS = SpeedProfile(unit="mps", base=1.0)
 START_1B = (35.0, 35.0, 0.0)
 
 
-def make(variant=Controller.MPC, path=CIRCLE, **cfg) -> MPC:
+def make(variant=Controller.MPC, path=CIRCLE, hydro=None, **cfg) -> MPC:
     return MPC(path=path, speed=ONE_MPS, gains=GAINS, inputs=U, cfg=MPCConfig(**cfg), control_step_s=TS,
-               variant=variant)  # fmt: skip
+               variant=variant, hydro=hydro)  # fmt: skip
 
 
 def inp(eta, gamma=0.0, v_r=0.0, current=(0.0, 0.0)) -> OuterInput:
@@ -65,9 +66,9 @@ def test_1b_start_the_ocp_does_not_return_u_zero_and_its_cost_is_lower_than_idli
 
 
 @pytest.mark.parametrize("variant", [Controller.MPC, Controller.LMPC, Controller.LMPC_VT])
-@pytest.mark.parametrize("model,v_r", [("kinematic", 0.0), ("sway", 0.2)])
+@pytest.mark.parametrize("model,v_r", [("kinematic", 0.0), ("sway", 0.2), ("sway-model", 0.2)])
 def test_pursuit_guess_is_feasible_for_the_dynamics_and_the_input_set(variant, model, v_r):
-    mpc = make(variant, model=model)
+    mpc = make(variant, model=model, hydro=MEDUSA)
     ocp = mpc.ocp
     g_fun = ca.Function("g", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["g"]])
     rng = np.random.default_rng(3)
@@ -151,3 +152,28 @@ def test_unknown_model_and_guess_are_rejected():
         MPCConfig(model="dynamic").validate()
     with pytest.raises(FieldError, match="unknown initial guess"):
         MPCConfig(guess="random").validate()
+
+
+def test_sway_model_propagates_the_nominal_sway_row():
+    from vehicle.mpc import sway_rate
+
+    mpc = MPC(path=CIRCLE, speed=ONE_MPS, gains=GAINS, inputs=U, cfg=MPCConfig(model="sway-model"),
+              control_step_s=TS, variant=Controller.LMPC, hydro=MEDUSA)  # fmt: skip
+    rng = np.random.default_rng(9)
+    for _ in range(20):
+        z = rng.uniform([-50, -50, -7, -3, -0.5], [50, 50, 7, 3, 0.5])
+        w = rng.uniform([0.0, -0.5], [1.5, 0.5])
+        got = np.asarray(mpc.ocp.model(z, w, (0.1, 0.0), 0.0, 0.7)).ravel()  # v̂_r param unused: v is z[4]
+        x, y, psi, _, v = z
+        assert got[0] == pytest.approx(x + TS * (w[0] * math.cos(psi) - v * math.sin(psi) + 0.1), abs=1e-12)
+        assert got[1] == pytest.approx(y + TS * (w[0] * math.sin(psi) + v * math.cos(psi)), abs=1e-12)
+        # the sway row of vehicle/sway.py (|·| unsmoothed) over one Euler step, to the smoothing's 1e-3
+        p = MEDUSA
+        vdot = (-(p.m - p.Xu_dot) * w[0] * w[1] - (-p.Yv - p.Yvv * abs(v)) * v - (-p.Yr - p.Yrr * abs(w[1])) * w[1]) \
+            / (p.m - p.Yv_dot)  # fmt: skip
+        assert got[4] == pytest.approx(v + TS * vdot, abs=1e-3 * TS)
+        assert got[4] == pytest.approx(v + TS * sway_rate(p, v, w[0], w[1]), abs=1e-12)
+    out = mpc.step(inp((40.0, -5.0, 2.0), gamma=0.1, v_r=0.2))
+    assert out.telemetry["solver_status"] == SolveStatus.SUCCESS
+    with pytest.raises(FieldError, match="hydrodynamic"):
+        make(model="sway-model")

@@ -39,7 +39,7 @@ def build_outer_loop(sc: Scenario, vid: str):
     obstacles = [(o.center[0], o.center[1], o.radius) for o in sc.obstacles]
     return MPC(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
                      control_step_s=sc.time.control_step_s, variant=v.controller,
-                     shadow_solver=v.mpc.shadow_solver)
+                     shadow_solver=v.mpc.shadow_solver, hydro=v.model.params)
 
 
 @dataclass

@@ -95,6 +95,7 @@ import casadi as ca
 import numpy as np
 
 from fleet.model.paths import Path, SpeedProfile
+from fleet.model.vehicles import HydroParams
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import SOLVER_NAMES, MPCConfig
 from fleet.scenario.schema import FieldError
@@ -110,7 +111,7 @@ from vehicle.flc import (
     vdot_ref,
 )
 
-NX = 4  # z = (x, y, ψ, γ)
+NX = 4  # z = (x, y, ψ, γ); model = "sway-model" appends the sway v (nx = 5)
 _FEAS_TOL = 1e-4  # largest constraint violation accepted from a "successful" solve
 _TWO_PI = 2.0 * math.pi
 
@@ -194,6 +195,12 @@ class OCP:
         return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma])
 
 
+def sway_rate(p: HydroParams, v: Any, u: Any, r: Any, lib: Any = math) -> Any:
+    """v̇ of the nominal sway row (vehicle/sway.py), |·| smoothed as √(·² + 1e-4) (CasADi or math)."""
+    av, ar = lib.sqrt(v * v + 1e-4), lib.sqrt(r * r + 1e-4)
+    return (-(p.m - p.Xu_dot) * u * r - (-p.Yv - p.Yvv * av) * v - (-p.Yr - p.Yrr * ar) * r) / (p.m - p.Yv_dot)
+
+
 def _bump(x: ca.SX) -> ca.SX:
     """C² bump (1 − x²)³ on |x| < 1, 0 outside."""
     return ca.if_else(x * x < 1.0, (1.0 - x * x) ** 3, 0.0)
@@ -241,8 +248,11 @@ def build_ocp(
     obstacles: Sequence[tuple[float, float, float]],
     control_step_s: float,
     variant: Controller,
+    hydro: HydroParams | None = None,
 ) -> OCP:
-    """Construct the multiple-shooting NLP (4.30)–(4.37) of ``variant`` once (CasADi SX)."""
+    """Construct the multiple-shooting NLP (4.30)–(4.37) of ``variant`` once (CasADi SX).
+
+    ``hydro``: the nominal 3-DOF coefficients, needed by ``cfg.model = "sway-model"`` only."""
     if variant not in (Controller.MPC, Controller.LMPC, Controller.LMPC_VT):
         raise ValueError(f"variant must be mpc, lmpc or lmpc-vt, got {variant.value!r}")
     N = cfg.horizon
@@ -255,7 +265,11 @@ def build_ocp(
     ru, rr = cfg.r
 
     # -- symbols -------------------------------------------------------------------------------
-    z = ca.SX.sym("z", NX)
+    sway_model = cfg.model == "sway-model"
+    if sway_model and hydro is None:
+        raise FieldError("model", '"sway-model" needs the vehicle\'s hydrodynamic parameters')
+    nx = NX + 1 if sway_model else NX
+    z = ca.SX.sym("z", nx)
     w = ca.SX.sym("w", nu)
     vc = ca.SX.sym("vc", 2)
     uc = ca.SX.sym("uc")
@@ -268,13 +282,18 @@ def build_ocp(
         gamma_dot = gamma_dot + w[2] / tn  # decision (3): the target's speed changes by v [m/s]
     # (4.24) Euler kinematics, current estimate added; γ by (4.28). model = "sway": R(ψ)(u, v̂_r) in
     # place of R(ψ)(u, 0), v̂_r held over the horizon
-    v_sway = vr if cfg.model == "sway" else 0.0
-    z_next = ca.vertcat(
+    # place of R(ψ)(u, 0), v̂_r held over the horizon; "sway-model": v a state from v̂_r, propagated by
+    # the nominal sway row (vehicle/sway.py, |·| smoothed)
+    v_sway = vr if cfg.model == "sway" else (z[4] if sway_model else 0.0)
+    rows = [
         x_ + ts * (u_ * ca.cos(psi) - v_sway * ca.sin(psi) + vc[0]),
         y_ + ts * (u_ * ca.sin(psi) + v_sway * ca.cos(psi) + vc[1]),
         psi + ts * r_,
         gam + ts * gamma_dot,
-    )
+    ]
+    if sway_model:
+        rows.append(z[4] + ts * sway_rate(hydro, z[4], u_, r_, ca))
+    z_next = ca.vertcat(*rows)
     model = ca.Function("F", [z, w, vc, uc, vr], [z_next], ["z", "w", "vc", "uc", "vr"], ["z_next"])
 
     # (4.32) state part at the state's own γ; heading wrapped as 2(1 − cos(ψ − ψ_ref))
@@ -302,7 +321,7 @@ def build_ocp(
 
     # -- parameters ------------------------------------------------------------------------------
     n_contr = (4 if vt else 3) if contractive else 0  # (a, b, [d], rhs)
-    P_z0 = ca.SX.sym("z0hat", NX)
+    P_z0 = ca.SX.sym("z0hat", nx)
     P_vc = ca.SX.sym("vc", 2)
     P_vr = ca.SX.sym("vr", 1)
     P_uc = ca.SX.sym("uc", N)
@@ -312,7 +331,7 @@ def build_ocp(
     p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma)
 
     # -- decision variables, stage-wise: [z0, w0, (s), z1, w1, …, z_N] --------------------------
-    Z = [ca.SX.sym(f"z_{k}", NX) for k in range(N + 1)]
+    Z = [ca.SX.sym(f"z_{k}", nx) for k in range(N + 1)]
     W = [ca.SX.sym(f"w_{k}", nu) for k in range(N)]
     S = ca.SX.sym("s", 1 if contractive else 0)
     xs: list[ca.SX] = []
@@ -323,7 +342,7 @@ def build_ocp(
     ocp = OCP(
         n_stages=N, nu=nu, has_slack=contractive, n_obs=n_obs, nlp={}, lbx=np.zeros(0), ubx=np.zeros(0),
         lbg=np.zeros(0), ubg=np.zeros(0), equality=[], model=model, state_cost=state_cost, reference=reference,
-        nx_stage=[NX] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr,
+        nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr,
     )  # fmt: skip
     nvar = 0
 
@@ -357,7 +376,7 @@ def build_ocp(
     cost = 0
     obs_rows: list[np.ndarray] = []
     for k in range(N + 1):
-        ocp.idx_z.append(add_var(Z[k], [-inf] * NX, [inf] * NX))
+        ocp.idx_z.append(add_var(Z[k], [-inf] * nx, [inf] * nx))
         if k < N:
             ocp.idx_w.append(add_var(W[k], w_lb, w_ub))
             nu_k = nu
@@ -365,13 +384,13 @@ def build_ocp(
                 ocp.idx_s = add_var(S, [0.0], [inf])
                 nu_k += 1
             ocp.nu_stage.append(nu_k)
-            ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * NX, [0.0] * NX, True))
+            ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * nx, [0.0] * nx, True))
             cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost(Z[k + 1], P_sigma)
         else:
             ocp.nu_stage.append(0)
         row0 = nrow
         if k == 0:
-            ocp.idx_init = add_con(Z[0] - P_z0, [0.0] * NX, [0.0] * NX, True)
+            ocp.idx_init = add_con(Z[0] - P_z0, [0.0] * nx, [0.0] * nx, True)
             if contractive:
                 # (4.31) linearised exactly at the current state: a u0 + b r0 (+ d v0) − s ≤ bound − c
                 vdot_w = P_contr[0] * W[0][0] + P_contr[1] * W[0][1]
@@ -647,6 +666,7 @@ class MPC:
         control_step_s: float,
         variant: Controller = Controller.LMPC,
         shadow_solver: str | None = None,
+        hydro: HydroParams | None = None,
     ) -> None:
         cfg.validate()
         if not control_step_s > 0:
@@ -663,8 +683,9 @@ class MPC:
         self._r_obs = np.array([r + inflate for _, _, r in self.obstacles])
         self.ocp = build_ocp(
             path=path, speed=speed, gains=gains, inputs=inputs, cfg=cfg, obstacles=self.obstacles,
-            control_step_s=control_step_s, variant=variant,
+            control_step_s=control_step_s, variant=variant, hydro=hydro,
         )  # fmt: skip
+        self.hydro = hydro
         self.solver = SolverRunner(cfg.solver, self.ocp, cfg)
         self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
         self.shadow = SolverRunner(shadow_solver, self.ocp, cfg) if shadow_solver else None
@@ -770,7 +791,7 @@ class MPC:
             if d0 < r_obs[j]:
                 r_obs[j] = d0
                 relaxed += 1
-        z0 = np.array([eta[0], eta[1], eta[2], g0])
+        z0 = np.array([eta[0], eta[1], eta[2], g0] + ([float(x.v_r)] if self.cfg.model == "sway-model" else []))
         p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma, x.v_r)
         return StepProblem(
             p=p, z0=z0, u_c=u_c, fallback=sat, u_bar=u_bar, contr=coefs, vdot_bound=bound, vdot_ref=v_ref,
@@ -801,9 +822,10 @@ class MPC:
         xg = np.zeros(ocp.n_var)
         zk = prob.z0.copy()
         xg[ocp.idx_z[0]] = zk
-        sway = self.cfg.model == "sway"
+        sway = self.cfg.model in ("sway", "sway-model")
+        v = prob.v_r if sway else 0.0
         for k in range(ocp.n_stages):
-            x, y, psi, g = (float(v) for v in zk)
+            x, y, psi, g = (float(c) for c in zk[:4])
             px, py = (float(v) for v in self.path.p(g))
             gd = float(self.speed.gamma_dot(self.path, g)) + float(prob.u_c[k])
             err = math.remainder(math.atan2(py - y, px - x) - psi, _TWO_PI)
@@ -811,10 +833,12 @@ class MPC:
             u, r = inp.saturate(math.cos(err) * u_along, 2.0 * err)
             w = [u, r] + ([0.0] if ocp.nu == 3 else [])
             xg[ocp.idx_w[k]] = w
-            v = prob.v_r if sway else 0.0
             c, s_ = math.cos(psi), math.sin(psi)  # (4.24), the same Euler step as ocp.model
             zk = np.array([x + ts * (u * c - v * s_ + vc[0]), y + ts * (u * s_ + v * c + vc[1]), psi + ts * r,
                            g + ts * gd])  # fmt: skip
+            if self.cfg.model == "sway-model":
+                v = v + ts * sway_rate(self.hydro, v, u, r)
+                zk = np.append(zk, v)
             xg[ocp.idx_z[k + 1]] = zk
         return xg
 

@@ -13,8 +13,9 @@ from fleet.scenario.schema import FieldError
 
 # NLP solvers the builder knows (``vehicle.mpc.SOLVERS`` maps them to CasADi plugins and options).
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
-# prediction models: the thesis's (4.24) without sway, or with the estimated sway v̂_r held
-MODEL_NAMES: tuple[str, ...] = ("kinematic", "sway")
+# prediction models: the thesis's (4.24) without sway, with the estimated sway v̂_r held, or with v
+# a fifth state from v̂_r, propagated by the nominal sway row of the 3-DOF model
+MODEL_NAMES: tuple[str, ...] = ("kinematic", "sway", "sway-model")
 # initial guesses: "warm" the shifted previous solution only (the cold guess on the first step);
 # "multistart" also a pursuit rollout, the lower-cost solution wins; "auto" multistart for plain MPC
 GUESS_NAMES: tuple[str, ...] = ("auto", "warm", "multistart")
@@ -52,7 +53,8 @@ class MPCConfig:
     shadow_solver: str | None = None  # benchmarking: also solve every step with this solver (not applied)
     detour_clearance_m: float = 0.5  # the detour keeps this much beyond the inflated obstacle [m]
     # prediction model: "kinematic" (4.24), or "sway": the estimated relative sway v̂_r (OuterInput.v_r)
-    # rotated into {I} and added to the kinematics, held over the horizon
+    # rotated into {I} and added to the kinematics, held over the horizon; "sway-model": propagated over
+    # the horizon by the nominal sway row (v a fifth state)
     model: str = "kinematic"
     # initial guess of each solve (docs/decisions.md, "MPC ranking"): the plain MPC's 2 s horizon has
     # a second, idle basin (wait for the target) that the shifted warm start never leaves
