@@ -175,7 +175,8 @@ class OCP:
     idx_obs: list[np.ndarray] = field(default_factory=list)  # rows of the obstacles at z_k, k = 1 … N
     idx_init: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     idx_contr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
-    # parameter vector p = [ẑ_0 (4), v̂_c (2), v̂_r (1), ũ_c (N), contractive (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs)]
+    # parameter vector p = [ẑ_0 (4; 5 with the sway state), v̂_c (2), v̂_r (1), ũ_c (N), contractive
+    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs)]
     n_contr_coef: int = 0
 
     @property
@@ -281,7 +282,6 @@ def build_ocp(
     if vt:
         gamma_dot = gamma_dot + w[2] / tn  # decision (3): the target's speed changes by v [m/s]
     # (4.24) Euler kinematics, current estimate added; γ by (4.28). model = "sway": R(ψ)(u, v̂_r) in
-    # place of R(ψ)(u, 0), v̂_r held over the horizon
     # place of R(ψ)(u, 0), v̂_r held over the horizon; "sway-model": v a state from v̂_r, propagated by
     # the nominal sway row (vehicle/sway.py, |·| smoothed)
     v_sway = vr if cfg.model == "sway" else (z[4] if sway_model else 0.0)
