@@ -56,7 +56,8 @@ def resolve(mpc: MPC, solver: str, *, cold: bool = False) -> SolveResult:
     if prob is None:
         raise RuntimeError("the MPC has not solved a step yet")
     runner = runner_for(mpc, solver)
-    current = (float(prob.p[4]), float(prob.p[5]))
+    nz = len(prob.z0)  # p = [ẑ_0, v̂_c, …] (ẑ_0 has 5 entries with the sway state)
+    current = (float(prob.p[nz]), float(prob.p[nz + 1]))
     if cold:
         runner.prev = None
     return mpc.run_solver(runner, prob, current)
