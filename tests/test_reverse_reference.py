@@ -2,18 +2,13 @@
 
 Mirror symmetry is the independent answer: (x, y, ψ) → (x, −y, −ψ) maps a circle's p(γ) onto p(−γ),
 so the vehicle at the mirrored pose, following the mirrored target (γ' = −γ, ū_r' = −ū_r), must be
-commanded the same surge u and the opposite yaw rate r. The FLC (4.15) meets it exactly. The MPC and
-L-MPC of ``vehicle/mpc.py`` do not (issue 11, reported to the lead, not fixed here: not this
-branch's file): their stage cost (4.32) takes the speed reference u_ref = |∂p/∂γ|·γ̇ — negative for
-γ̇ < 0, so it pulls the surge towards u_min — and the heading reference ψ_ref = atan2(∂y/∂γ, ∂x/∂γ),
-the tangent of increasing γ, which points backwards. Measured: on the circle at the target
-(30, 0, π/2), 1 m/s, the MPC commands u = 1.00 m/s anticlockwise and 0.78 m/s clockwise, the
-L-MPC-VT 0.80 and 0.08 m/s (and u = 0 at the other two probes). With
-u_ref = |∂p/∂γ|·|γ̇| and the heading term's cos(ψ − ψ_ref) multiplied by sign(ū_r) both agree to
-the solver's tolerance, L-MPC-VT included (checked by hand on a copy). L-MPC-VT's v_k [m/s] then
-changes the target's speed *against* its direction of travel for γ̇ < 0 (γ̇ + v/|∂p/∂γ|); its
-cost is even in v, so the commands are symmetric, but the sign of the logged ``v_target_mps`` is
-not.
+commanded the same surge u and the opposite yaw rate r. The FLC (4.15) meets it exactly. The MPC,
+L-MPC and L-MPC-VT of ``vehicle/mpc.py`` met it only after their stage cost (4.32) took the target's
+direction of travel σ = sign ū_r into account: the speed reference σ|∂p/∂γ|γ̇ (it was |∂p/∂γ|γ̇,
+negative for γ̇ < 0, pulling the surge to u_min) and the heading reference the tangent of travel (it
+was the tangent of increasing γ, pointing backwards). Before that, on the circle at the target
+(30, 0, π/2), 1 m/s, the MPC commanded u = 1.00 m/s anticlockwise and 0.78 m/s clockwise, the
+L-MPC-VT 0.80 and 0.08 m/s. L-MPC-VT's v_k [m/s] now changes the target's speed along its travel.
 """
 
 from __future__ import annotations
@@ -58,9 +53,19 @@ def test_flc_commands_mirror_for_a_target_in_decreasing_gamma():
         assert (u_m, r_m) == pytest.approx((u, r), abs=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="vehicle/mpc.py: u_ref = |∂p/∂γ|·γ̇ and ψ_ref = tangent of increasing γ "
-                   "assume γ̇ > 0 (issue 11, reported to the lead); remove this mark once fixed")
 @pytest.mark.parametrize("kind", ["mpc", "lmpc", "lmpc-vt"])
 def test_mpc_commands_mirror_for_a_target_in_decreasing_gamma(kind):
     for u, r, u_m, r_m in mirrored_commands(kind):
         assert (u_m, r_m) == pytest.approx((u, r), abs=1e-4)
+
+
+def test_lmpc_vt_target_speed_change_is_along_travel():
+    """v_target_mps > 0 speeds the target up in its own direction, whichever sign γ̇ has."""
+    ccw = outer("lmpc-vt", SpeedProfile(unit="mps", base=1.0))
+    cw = outer("lmpc-vt", SpeedProfile(unit="mps", base=-1.0))
+    (x, y, psi), g = POSES[0]
+    a = ccw.step(OuterInput(eta=np.array([x, y, psi]), v_r=0.0, current=(0.0, 0.0), gamma=g, u_c=0.0))
+    b = cw.step(OuterInput(eta=np.array([x, -y, -psi]), v_r=0.0, current=(0.0, 0.0), gamma=-g, u_c=0.0))
+    va, vb = a.telemetry["v_target_mps"], b.telemetry["v_target_mps"]
+    assert vb == pytest.approx(va, abs=1e-4)
+    assert b.telemetry["gamma_dot"] == pytest.approx(-a.telemetry["gamma_dot"], abs=1e-4)

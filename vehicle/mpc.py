@@ -278,9 +278,11 @@ def build_ocp(
     x_, y_, psi, gam = z[0], z[1], z[2], z[3]
     u_, r_ = w[0], w[1]
     tn = path.tangent_norm(gam, ca)  # |∂p/∂γ|
-    gamma_dot = speed.gamma_dot(path, gam, ca) + uc  # (4.28) (+ ũ_c, (5.6))
+    u_bar_r = speed.gamma_dot(path, gam, ca)
+    dirn = ca.sign(u_bar_r)  # the direction of travel along the path: +1 for increasing γ, −1 decreasing
+    gamma_dot = u_bar_r + uc  # (4.28) (+ ũ_c, (5.6))
     if vt:
-        gamma_dot = gamma_dot + w[2] / tn  # decision (3): the target's speed changes by v [m/s]
+        gamma_dot = gamma_dot + dirn * w[2] / tn  # decision (3): the target's speed changes by v [m/s]
     # (4.24) Euler kinematics, current estimate added; γ by (4.28). model = "sway": R(ψ)(u, v̂_r) in
     # place of R(ψ)(u, 0), v̂_r held over the horizon; "sway-model": v a state from v̂_r, propagated by
     # the nominal sway row (vehicle/sway.py, |·| smoothed)
@@ -302,7 +304,8 @@ def build_ocp(
                for cx, cy, r in obstacles] if cfg.detour else []  # fmt: skip
     px, py = detour_reference(path, gam, sigma, detours)
     dx, dy = path.dp(gam, ca)
-    cos_err = (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn  # cos(ψ − ψ_ref), ψ_ref = atan2(dy, dx)
+    # cos(ψ − ψ_ref), ψ_ref the heading of travel: atan2(dy, dx) for increasing γ, opposite for decreasing
+    cos_err = dirn * (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn
     e_q = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2  # |p − p_ref|²_Q
     s_q = max(qx, qy) * cfg.error_bound_m**2
     if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
@@ -312,7 +315,7 @@ def build_ocp(
     p_mod = ca.vertcat(px, py)
     reference = ca.Function("p_ref", [gam, sigma], [p_mod, ca.jacobian(p_mod, gam)], ["gamma", "sigma"], ["p", "dp"])
     # (4.32) control part against u_ref = (speed along the path, path yaw rate) of the target
-    u_ref = tn * gamma_dot
+    u_ref = dirn * tn * gamma_dot  # the target's speed in its direction of travel
     r_ref = path.curvature_per_gamma(gam, ca) * gamma_dot
     l_w = ru * (u_ - u_ref) ** 2 + rr * (r_ - r_ref) ** 2
     if vt:
@@ -703,6 +706,10 @@ class MPC:
         self.last_result: SolveResult | None = None
 
     # -- numbers of one step (numpy) ---------------------------------------------------------------
+    def _direction(self, gamma: float) -> float:
+        """sign ū_r(γ): +1 where the target runs in increasing γ, −1 in decreasing (1 where ū_r = 0)."""
+        return -1.0 if float(self.speed.gamma_dot(self.path, gamma)) < 0 else 1.0
+
     def path_point(self, gamma: float, gamma_dot: float, sigma: np.ndarray | None = None) -> PathPoint:
         """The (detoured) reference at γ: p_ref, ∂p_ref/∂γ and γ̇, as the FLC formulas take it.
 
@@ -770,7 +777,8 @@ class MPC:
         v_ref = vdot_ref(eta, pt, self.gains)  # (4.21)
         if self.variant is Controller.LMPC_VT:
             tn = float(self.path.tangent_norm(g0))
-            d = vd(0.0, 0.0, self.path_point(g0, gd0 + 1.0 / tn, sigma)) - c  # ∂V̇/∂v, v in m/s along the path
+            dirn = self._direction(g0)
+            d = vd(0.0, 0.0, self.path_point(g0, gd0 + dirn / tn, sigma)) - c  # ∂V̇/∂v, v in m/s along travel
             bound = v_ref  # decision (3): the unsaturated (4.21)
             contr = np.array([a, b, d, bound - c])
             coefs = np.array([a, b, d, c])
@@ -829,7 +837,7 @@ class MPC:
             px, py = (float(v) for v in self.path.p(g))
             gd = float(self.speed.gamma_dot(self.path, g)) + float(prob.u_c[k])
             err = math.remainder(math.atan2(py - y, px - x) - psi, _TWO_PI)
-            u_along = float(self.path.tangent_norm(g)) * gd + self.gains.kk[0] * math.hypot(px - x, py - y)
+            u_along = float(self.path.tangent_norm(g)) * abs(gd) + self.gains.kk[0] * math.hypot(px - x, py - y)
             u, r = inp.saturate(math.cos(err) * u_along, 2.0 * err)
             w = [u, r] + ([0.0] if ocp.nu == 3 else [])
             xg[ocp.idx_w[k]] = w
@@ -960,7 +968,7 @@ class MPC:
         v_mps = float(w0[2]) if vt else 0.0
         if slack > 1e-6:
             self.slack_steps += 1
-        tn = float(self.path.tangent_norm(prob.z0[3]))
+        tn = float(self.path.tangent_norm(prob.z0[3])) / self._direction(prob.z0[3])  # signed: v is along travel
         gd_nominal = float(self.speed.gamma_dot(self.path, prob.z0[3])) + float(prob.u_c[0])
         vd = self._vdot_of(prob, w0)
         contractive = self.variant is not Controller.MPC
