@@ -408,3 +408,20 @@ def test_links_light_up_and_go_dark(tmp_path: Path) -> None:
     assert dark * tick == pytest.approx(LINK_HOLD_S, abs=tick)
     cols = columns(tmp_path / "run.rrd", "comms/auv1/auv2", "tick", "Scalars:scalars")
     assert cols == {"tick": [0], "Scalars:scalars": [[0.0]]}
+
+
+def test_a_line_path_is_drawn_ahead_in_the_targets_direction_of_travel() -> None:
+    import numpy as np
+
+    from fleet.run.viewer import path_polyline
+    from fleet.scenario.config import load_scenario
+
+    for mps, ahead_sign in ((1.0, 1.0), (-1.0, -1.0)):
+        sc = load_scenario("1a", overrides=(("vehicles.asc1.speed.mps", mps),))
+        v = sc.vehicles[0]
+        path = v.path.build()
+        pts = path_polyline(sc, v)
+        p0 = np.asarray(path.p(v.gamma0), float)
+        # the far end lies ahead along the travel direction σ·∂p/∂γ, the near end 10 m of γ behind it
+        far = pts[-1] if ahead_sign > 0 else pts[0]
+        assert float(np.dot(far - p0, ahead_sign * np.asarray(path.dp(v.gamma0), float))) > 50.0

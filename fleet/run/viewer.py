@@ -118,13 +118,16 @@ def scenario_bounds(sc: Any, margin_m: float = 5.0) -> tuple[float, float, float
 
 def path_polyline(sc: Any, v: Any, n: int = 600) -> Any:
     """p_ref(γ) over what the run can reach: a lap of a circle, else 10 m behind the start to
-    1.6 × the run's duration (in metres of γ) ahead of it."""
+    1.6 × the run's duration (in metres of γ) ahead of it, in the target's direction of travel."""
     import math
 
     path = v.path.build()
     if v.path.type.value == "circle":
         return path.polyline(v.gamma0, v.gamma0 + 2 * math.pi, n)
-    return path.polyline(v.gamma0 - 10.0, v.gamma0 + max(60.0, sc.scenario.duration_s * 1.6), n)
+    ahead = max(60.0, sc.scenario.duration_s * 1.6)
+    if float(v.speed.build().gamma_dot(path, v.gamma0)) < 0:  # a target in decreasing γ: ahead is below γ₀
+        return path.polyline(v.gamma0 - ahead, v.gamma0 + 10.0, n)
+    return path.polyline(v.gamma0 - 10.0, v.gamma0 + ahead, n)
 
 
 def blueprint_for(sc: Any | None) -> Any:
