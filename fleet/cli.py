@@ -8,6 +8,8 @@
                                                 the same case with each outer loop, as a table
     fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run or compare folder
     fleet show SCENARIO [--set …]               print the resolved scenario
+    fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
+                                                run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
 Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started).
 """
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import importlib
+import logging
 import math
 import os
 import shutil
@@ -24,6 +27,9 @@ import sys
 from pathlib import Path
 
 from fleet.scenario.schema import ScenarioError
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+DEFAULT_LOG_LEVEL = "WARNING"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -166,6 +172,11 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
+    ap.add_argument("--version", action="version", version=f"fleet (cpf-fleet) {version()}")
+    ap.add_argument("--log-level", dest="global_log_level", default=None, type=str.upper, choices=LOG_LEVELS,
+                    help="log level of every process (default WARNING)")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v INFO, -vv DEBUG)")
+    ap.add_argument("-q", "--quiet", action="count", default=0, help="less log output (-q ERROR, -qq CRITICAL)")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sub.add_parser("list", help="list the bundled scenarios").set_defaults(func=cmd_list)
 
@@ -191,14 +202,16 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
     p_run.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
                        "(default: it stays open until its window is closed or Ctrl-C)")
-    p_run.add_argument("--log-level", default="WARNING")
+    p_run.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                       help="log level of the run's processes (default WARNING, or as -v/-q say)")
     p_run.set_defaults(func=cmd_run)
 
     p_cmp = sub.add_parser("compare", help="run a scenario with each outer loop and tabulate the metrics")
     scenario_args(p_cmp)
     p_cmp.add_argument("--controllers", default="flc,mpc,lmpc", help="comma-separated (default flc,mpc,lmpc)")
     p_cmp.add_argument("--out", default=None, metavar="DIR")
-    p_cmp.add_argument("--log-level", default="WARNING")
+    p_cmp.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                       help="log level of the runs' processes (default WARNING, or as -v/-q say)")
     p_cmp.set_defaults(func=cmd_compare)
 
     p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run or compare folder")
@@ -218,7 +231,33 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.add_commands(sub, scenario_args)
+    for p in sub.choices.values():  # -v/-q after the command too (`fleet run 1b -v`); SUPPRESS keeps the global one
+        p.add_argument("-v", "--verbose", dest="sub_verbose", action="count", default=argparse.SUPPRESS,
+                       help="more log output (-v INFO, -vv DEBUG)")
+        p.add_argument("-q", "--quiet", dest="sub_quiet", action="count", default=argparse.SUPPRESS,
+                       help="less log output (-q ERROR, -qq CRITICAL)")
     return ap
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("cpf-fleet")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown"
+
+
+def resolve_log_level(args: argparse.Namespace) -> str:
+    """The command's ``--log-level``, else the global one, else WARNING moved by -v/-q."""
+    given = getattr(args, "log_level", None) or getattr(args, "global_log_level", None)
+    if given:
+        return given
+    steps = (getattr(args, "verbose", 0) + getattr(args, "sub_verbose", 0)
+             - getattr(args, "quiet", 0) - getattr(args, "sub_quiet", 0))
+    i = LOG_LEVELS.index(DEFAULT_LOG_LEVEL) - steps
+    return LOG_LEVELS[min(max(i, 0), len(LOG_LEVELS) - 1)]
 
 
 EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
@@ -226,6 +265,10 @@ EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.log_level = resolve_log_level(args)
+    if args.log_level != DEFAULT_LOG_LEVEL:  # asked for: this process logs at that level too
+        logging.basicConfig(level=getattr(logging, args.log_level), format="fleet: %(name)s: %(levelname)s: "
+                            "%(message)s")
     try:
         return args.func(args)
     except ScenarioError as exc:

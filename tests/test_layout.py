@@ -3,8 +3,10 @@
 Between the top-level packages: world, vehicle and channel import fleet, never each other; fleet
 imports none of them. Inside fleet, its subpackages are layers, each importing only those below it:
 model (paths, vehicle parameters) < scenario (schema and sections) < bus (keys, messages, session)
-< run (launcher, recorder, metrics, viewer) < analysis (report, compare, batches) < cli.py. The
-processes (world, vehicle, channel) use only fleet's lower three layers."""
+< run (launcher, recorder, metrics, viewer) < analysis (report, compare, batches) < cli.py and
+api.py (the two entries on top, beside each other: the command line and the Python API for
+notebooks; neither imports the other). The processes (world, vehicle, channel) use only fleet's
+lower three layers."""
 
 from __future__ import annotations
 
@@ -15,7 +17,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("fleet", "world", "vehicle", "channel")
-LAYERS = ("model", "scenario", "bus", "run", "analysis", "cli")
+LAYERS = ("model", "scenario", "bus", "run", "analysis", "cli", "api")
+RANK = {"model": 0, "scenario": 1, "bus": 2, "run": 3, "analysis": 4, "cli": 5, "api": 5}  # cli and api: the top
+TOP_MODULES = {"cli.py": "cli", "api.py": "api"}
 PROCESS_LAYERS = {"model", "scenario", "bus"}
 
 
@@ -43,7 +47,7 @@ def imported_packages(pkg: str) -> set[tuple[str, str]]:
 def layer_of_file(f: Path) -> str | None:
     parts = f.relative_to(ROOT / "fleet").parts
     if len(parts) == 1:
-        return {"cli.py": "cli"}.get(parts[0])  # fleet/__init__.py sits outside the layers
+        return TOP_MODULES.get(parts[0])  # fleet/__init__.py and __main__.py sit outside the layers
     return parts[0]
 
 
@@ -61,8 +65,9 @@ def test_dependency_rule(pkg):
 
 def test_every_fleet_module_is_in_a_layer():
     subdirs = {p.name for p in (ROOT / "fleet").iterdir() if p.is_dir() and (p / "__init__.py").exists()}
-    assert subdirs == set(LAYERS) - {"cli"}
-    stray = [f.name for f in (ROOT / "fleet").glob("*.py") if f.name not in ("__init__.py", "cli.py", "__main__.py")]
+    assert subdirs == set(LAYERS) - set(TOP_MODULES.values())
+    top = {"__init__.py", "__main__.py", *TOP_MODULES}
+    stray = [f.name for f in (ROOT / "fleet").glob("*.py") if f.name not in top]
     assert not stray, f"modules outside fleet's subpackages: {stray}"
 
 
@@ -74,7 +79,7 @@ def test_fleet_layers_import_only_downwards():
             continue
         for n in imports_of(f):
             dep = fleet_layer(n)
-            if dep in LAYERS and LAYERS.index(dep) > LAYERS.index(own):
+            if dep in RANK and (RANK[dep] > RANK[own] or (RANK[dep] == RANK[own] and dep != own)):
                 bad.append((str(f.relative_to(ROOT)), n))
     assert not bad, f"imports from a higher layer: {sorted(bad)}"
 
@@ -92,3 +97,4 @@ def test_rule_checker_sees_imports():
     layers = {fleet_layer(n) for f in (ROOT / "fleet" / "analysis").rglob("*.py") for n in imports_of(f)}
     assert {"run", "scenario"} <= layers
     assert fleet_layer("fleet.run.rrlog") == "run" and layer_of_file(ROOT / "fleet" / "cli.py") == "cli"
+    assert layer_of_file(ROOT / "fleet" / "api.py") == "api" and fleet_layer("fleet.api") == "api"

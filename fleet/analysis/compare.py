@@ -8,11 +8,10 @@ its bound, the obstacle clearance and the solver's cost.
 
 from __future__ import annotations
 
-import csv
-import math
 from dataclasses import replace
 from pathlib import Path
 
+from fleet.analysis.tables import markdown_table, write_csv
 from fleet.run.launcher import Fleet
 from fleet.scenario.config import Controller, Scenario
 
@@ -39,16 +38,6 @@ def with_controller(sc: Scenario, controller: Controller) -> Scenario:
     return replace(sc, vehicles=tuple(replace(v, controller=controller) for v in sc.vehicles))
 
 
-def _cell(v: object) -> str:
-    if v is None:
-        return "–"
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            return "–"
-        return f"{v:.0f}" if v == int(v) and abs(v) >= 1 else f"{v:.3g}"
-    return str(v)
-
-
 def compare(sc: Scenario, controllers: list[Controller], out: Path, *, log_level: str = "WARNING",
             echo=print) -> list[dict]:
     rows = []
@@ -62,11 +51,8 @@ def compare(sc: Scenario, controllers: list[Controller], out: Path, *, log_level
         vehicles = res.metrics.get("vehicles") or {v.id: {} for v in sc.vehicles}
         for vid, vm in vehicles.items():
             rows.append({"vehicle": vid, **vm, "status": status, "controller": c.value})
-    with open(out / "compare.csv", "w", newline="") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(["vehicle", "status", *(k for k, _ in COLUMNS)])
-        for r in rows:
-            w.writerow([r["vehicle"], r["status"], *(r.get(k) for k, _ in COLUMNS)])
+    write_csv(out / "compare.csv", ["vehicle", "status", *(k for k, _ in COLUMNS)],
+              [[r["vehicle"], r["status"], *(r.get(k) for k, _ in COLUMNS)] for r in rows])
     table = markdown(rows)
     (out / "compare.md").write_text(f"# {sc.scenario.name}: {sc.scenario.description}\n\n{table}\n")
     echo(table)
@@ -74,10 +60,7 @@ def compare(sc: Scenario, controllers: list[Controller], out: Path, *, log_level
 
 
 def markdown(rows: list[dict]) -> str:
+    """The compare table (a vehicle column when there is more than one vehicle), cells escaped."""
     multi = len({r["vehicle"] for r in rows}) > 1
     head = (["vehicle"] if multi else []) + [title for _, title in COLUMNS]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for r in rows:
-        cells = ([r["vehicle"]] if multi else []) + [_cell(r.get(k)) for k, _ in COLUMNS]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return markdown_table(head, [([r["vehicle"]] if multi else []) + [r.get(k) for k, _ in COLUMNS] for r in rows])

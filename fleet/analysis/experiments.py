@@ -30,6 +30,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -41,8 +42,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, TextIO
 
+from fleet.analysis.tables import csv_value, markdown_table, write_dict_csv
 from fleet.scenario.schema import ScenarioError
 
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what `fleet run --log-level` takes
 CONVERGED_M = 0.5  # the thesis's convergence threshold on the final cross-track error (CONVERGE_THRESHOLD_M)
 STOP_GRACE_S = 45.0  # after SIGINT, how long a run may take to abort before it gets SIGKILL
 NOT_STARTED = "not_started"
@@ -163,18 +166,46 @@ def _run_argv(args: argparse.Namespace, settings: Sequence[Setting], seed: int) 
         argv += ["--solver", args.solver]
     for s in settings:
         argv += ["--set", s.arg]
-    argv += ["--log-level", args.log_level]
+    argv += ["--log-level", args.log_level or "WARNING"]
     if not args.rrd:
         argv.append("--no-rrd")
     return tuple(argv)
 
 
 def _out_dir(args: argparse.Namespace, kind: str, name: str) -> Path:
+    """The batch folder: new or empty, or with ``--resume`` the folder of the same batch to complete."""
+    if args.resume and not args.out:
+        raise ScenarioError("--resume", "", "needs --out DIR, the batch folder to complete")
     out = Path(args.out) if args.out else Path("runs") / (
         f"{kind}-{name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    if out.exists() and not out.is_dir():
+        raise ScenarioError("--out", str(out), "is a file")
+    if out.exists() and any(out.iterdir()) and not args.resume:
+        raise ScenarioError("--out", str(out), "folder exists and is not empty (--resume completes a batch there)")
     return out
+
+
+def _write_plan(out: Path, name: str, plan: dict[str, Any], *, resume: bool) -> None:
+    """``DIR/<name>`` (sweep.json, sensitivity.json): the batch's plan. With ``--resume`` in a
+    folder that has one, every run of both plans must have the same ``fleet run`` arguments (a
+    resumed batch may add runs, e.g. more ``--samples-only``, never change one)."""
+    path = out / name
+    text = json.dumps(plan, indent=2) + "\n"
+    if resume and path.is_file():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except ValueError:
+            old = None
+        old = old if isinstance(old, dict) else None
+        before = {r.get("folder"): r.get("fleet_run") for r in (old or {}).get("runs") or [] if isinstance(r, dict)}
+        clash = [r["folder"] for r in plan["runs"] if r["folder"] in before and before[r["folder"]] != r["fleet_run"]]
+        if not isinstance(old, dict) or not before or clash:
+            raise ScenarioError("--resume", str(path), "this folder holds another batch (" + (
+                f"{clash[0]} was run with other arguments)" if clash else "no runs in it)"))
+    elif resume and out.exists() and any(out.iterdir()):
+        raise ScenarioError("--resume", str(out), f"not a batch folder of this kind (no {name})")
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
 
 
 def _jobs(args: argparse.Namespace) -> int:
@@ -207,6 +238,7 @@ class RunOutcome:
     metrics: dict
     run_dir: Path
     wall_s: float = 0.0
+    resumed: bool = False  # kept from an earlier pass of the batch (--resume), not run again
 
     @property
     def ok(self) -> bool:
@@ -303,8 +335,9 @@ class BatchRunner:
     """
 
     def __init__(self, out: Path, *, jobs: int, run_timeout_s: float | None = None,
-                 stream: TextIO | None = None, label: str = "fleet") -> None:
+                 stream: TextIO | None = None, label: str = "fleet", resume: bool = False) -> None:
         self.out = out
+        self.resume = resume
         self.jobs = max(1, jobs)
         self.run_timeout_s = run_timeout_s if run_timeout_s and run_timeout_s > 0 else None
         self.stream = stream if stream is not None else sys.stderr
@@ -313,11 +346,29 @@ class BatchRunner:
         self._stop = threading.Event()
         self._running: dict[int, subprocess.Popen] = {}
 
+    def completed(self, spec: RunSpec) -> RunOutcome | None:
+        """The outcome of a run whose folder already completed (``metrics.json`` status
+        ``completed``), or None: what ``--resume`` keeps instead of running it again."""
+        run_dir = self.out / "runs" / spec.name
+        try:
+            metrics = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return None
+        if not isinstance(metrics, dict) or metrics.get("status") != "completed":
+            return None
+        return RunOutcome(spec, 0, "completed", str(metrics.get("reason") or ""), metrics, run_dir, resumed=True)
+
     # worker side -------------------------------------------------------------------------------
     def _execute(self, spec: RunSpec) -> RunOutcome:
         run_dir = self.out / "runs" / spec.name
         log_path = self.out / "logs" / f"{spec.name}.log"
         t0 = time.monotonic()
+        if self.resume:
+            kept = self.completed(spec)
+            if kept is not None:
+                return kept
+            if run_dir.exists():  # an unfinished or failed run: `fleet run --out` needs an empty folder
+                shutil.rmtree(run_dir)
         cmd = [sys.executable, "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
         try:
             with self._lock:  # so that an interrupt either sees this run in _running or stops it here
@@ -448,35 +499,10 @@ def flatten_metrics(metrics: dict) -> dict[str, Any]:
     return out
 
 
-def _csv_value(v: Any) -> str:
-    if v is None:
-        return ""
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
-    return str(v)
-
-
 def write_csv(path: Path, rows: Sequence[dict[str, Any]], first: Sequence[str]) -> list[str]:
     """``first`` columns, then every other key of the rows in order of first appearance
     (run keys before vehicle keys). Returns the header."""
-    header = list(first)
-    seen = set(header)
-    rest_run: list[str] = []
-    rest_vehicle: list[str] = []
-    for r in rows:
-        for k in r:
-            if k not in seen:
-                seen.add(k)
-                (rest_vehicle if "." in k else rest_run).append(k)
-    header += rest_run + rest_vehicle
-    with open(path, "w", newline="", encoding="utf-8") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(header)
-        for r in rows:
-            w.writerow([_csv_value(r.get(k)) for k in header])
-    return header
+    return write_dict_csv(path, rows, first)
 
 
 def _finite(values: Iterable[Any]) -> list[float]:
@@ -487,20 +513,6 @@ def _finite(values: Iterable[Any]) -> list[float]:
 def _mean(values: Iterable[Any]) -> float | None:
     xs = _finite(values)
     return sum(xs) / len(xs) if xs else None
-
-
-def _cell(v: Any) -> str:
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "–"
-    if isinstance(v, float):
-        return f"{v:.0f}" if v == int(v) and abs(v) >= 1 else f"{v:.3g}"
-    return str(v)
-
-
-def markdown_table(head: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    lines += ["| " + " | ".join(_cell(c) for c in r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def _figure_note(exc: Exception) -> str:
@@ -580,7 +592,7 @@ def sweep_means(grids: Sequence[Grid], outcomes: Sequence[RunOutcome]) -> tuple[
     keys = [g.key for g in grids]
     groups: dict[tuple[str, ...], list[RunOutcome]] = {}
     for o in outcomes:
-        groups.setdefault(tuple(_csv_value(o.spec.columns.get(k)) for k in keys), []).append(o)
+        groups.setdefault(tuple(csv_value(o.spec.columns.get(k)) for k in keys), []).append(o)
     head = [*keys, "completed", *(t for t, _ in SWEEP_MEANS)]
     rows = []
     for point, runs in groups.items():
@@ -593,17 +605,19 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     grids, seeds, specs = plan_sweep(args)
     out = _out_dir(args, "sweep", Path(args.scenario).stem)
     jobs = _jobs(args)
-    print(f"fleet sweep: {args.scenario}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
-          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time → {out}", flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep.json").write_text(json.dumps({
+    _write_plan(out, "sweep.json", {
         "scenario": _scenario_spec(args.scenario),
         "grid": {g.key: [s.raw for s in g.values] for g in grids},
         "seeds": seeds,
         "set": list(args.set),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
-    }, indent=2) + "\n")
-    outcomes, interrupted = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sweep").run(specs)
+    }, resume=args.resume)
+    runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sweep", resume=args.resume)
+    kept = sum(1 for s in specs if runner.completed(s) is not None) if args.resume else 0
+    print(f"fleet sweep: {args.scenario}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
+          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time → {out}"
+          + (f" (resumed: {kept} completed run(s) kept)" if args.resume else ""), flush=True)
+    outcomes, interrupted = runner.run(specs)
     params = [g.key for g in grids]
     write_csv(out / "summary.csv", sweep_rows(outcomes), ["run", *params, "seed", "exit_code", "status", "reason"])
     head, rows = sweep_means(grids, outcomes)
@@ -701,12 +715,15 @@ def plan_sensitivity(args: argparse.Namespace) -> tuple[Any, list[str], list[Run
     if not mares:
         raise ScenarioError(args.scenario, "vehicles", "no Mares vehicle (the §6.3 samples are Mares plants)")
     ids = [v.id for v in mares]
+    chosen = parse_sample_list(args.samples_only, len(samples)) if args.samples_only else None
     nominal = mares[0].model.params.with_overrides(**mares[0].plant_overrides)
     seed = sc.scenario.seed  # the same noise and channel draws for every plant: only the plant differs
     width = len(str(len(samples)))
     specs = [RunSpec(0, "nominal", _run_argv(args, base, seed),
                      {"sample": "nominal", **{c: getattr(nominal, col_field[c]) for c in columns}})]
     for i, sample in enumerate(samples, start=1):
+        if chosen is not None and i not in chosen:
+            continue
         settings = tuple(
             Setting(f"vehicles.{v.id}.plant_overrides", _inline_table({**v.plant_overrides, **sample}),
                     {**v.plant_overrides, **sample})
@@ -719,6 +736,22 @@ def plan_sensitivity(args: argparse.Namespace) -> tuple[Any, list[str], list[Run
         specs.append(RunSpec(i, f"sample-{i:0{width}d}", _run_argv(args, (*base, *settings), seed),
                              {"sample": i, **cols}))
     return sc, ids, specs
+
+
+def parse_sample_list(text: str, n: int) -> set[int]:
+    """``--samples-only``: ``1-5,19`` → {1, 2, 3, 4, 5, 19}; every number within 1 … n."""
+    chosen: set[int] = set()
+    for part in (p.strip() for p in text.split(",")):
+        m = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", part)
+        if not m:
+            raise ScenarioError("--samples-only", text, f"expected numbers and ranges such as 1-5,19, got {part!r}")
+        lo, hi = int(m[1]), int(m[2] or m[1])
+        if lo > hi:
+            raise ScenarioError("--samples-only", text, f"empty range {part!r}")
+        if lo < 1 or hi > n:
+            raise ScenarioError("--samples-only", text, f"{part!r} is outside the samples 1 … {n}")
+        chosen.update(range(lo, hi + 1))
+    return chosen
 
 
 SENSITIVITY_VEHICLE_KEYS = ("cross_track_error_final_m", "cross_track_error_rms_m", "position_error_final_m",
@@ -815,11 +848,22 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     out = _out_dir(args, "sensitivity", sc.scenario.name)
     jobs = _jobs(args)
     n = len(specs) - 1
+    _write_plan(out, "sensitivity.json", {
+        "scenario": _scenario_spec(args.scenario),
+        "samples": args.samples or f"fleet/{SAMPLES_RESOURCE}",
+        "samples_only": args.samples_only,
+        "vehicles": mares,
+        "set": list(args.set),
+        "runs": [{"sample": s.columns["sample"], "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]}
+                 for s in specs],
+    }, resume=args.resume)
+    runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sensitivity",
+                         resume=args.resume)
+    kept = sum(1 for s in specs if runner.completed(s) is not None) if args.resume else 0
     print(f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on "
-          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time → {out}", flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-    outcomes, interrupted = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout,
-                                        label="fleet sensitivity").run(specs)
+          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time → {out}"
+          + (f" (resumed: {kept} completed run(s) kept)" if args.resume else ""), flush=True)
+    outcomes, interrupted = runner.run(specs)
     rows = sensitivity_rows(sc, outcomes)
     write_csv(out / "summary.csv", rows, list(rows[0]))  # the order of sensitivity_rows
     ids = list(sc.vehicle_ids)
@@ -858,7 +902,10 @@ def _batch_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run-timeout", type=float, default=None, metavar="S",
                    help="stop a run after S s of wall time (its row gets status timeout)")
     p.add_argument("--rrd", action="store_true", help="write each run's run.rrd (off by default in a batch)")
-    p.add_argument("--log-level", default="WARNING", help="log level of every run's processes")
+    p.add_argument("--resume", action="store_true",
+                   help="complete the batch in --out DIR: keep the runs whose folder completed, run the others")
+    p.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                   help="log level of every run's processes (default WARNING, or as -v/-q say)")
 
 
 def add_commands(sub: Any, scenario_args: Callable[[argparse.ArgumentParser], None]) -> None:
@@ -875,5 +922,7 @@ def add_commands(sub: Any, scenario_args: Callable[[argparse.ArgumentParser], No
     scenario_args(p)
     p.add_argument("--samples", default=None, metavar="FILE",
                    help="CSV of plants, one per line (default: the thesis's 30, Table 6-6)")
+    p.add_argument("--samples-only", default=None, metavar="LIST",
+                   help="run only these samples (1-based, e.g. 1-5,19), besides the nominal plant")
     _batch_args(p)
     p.set_defaults(func=cmd_sensitivity)

@@ -350,6 +350,9 @@ def _recordings(target: Path) -> list[tuple[Path, Path | None]]:
         runs = sorted(target.glob("*/run.rrd")) or sorted(target.glob("runs/*/run.rrd"))
         if runs:
             return [(r, r.parent) for r in runs]
+        if (target / "runs").is_dir():  # a batch (fleet sweep/sensitivity) writes no run.rrd unless asked to
+            raise ViewerError(f"{target}: no run.rrd in its runs (a batch records them only with --rrd: "
+                              "run it again with --rrd)")
         raise ViewerError(f"{target}: no run.rrd here, nor in its sub-folders (was the run made with --no-rrd?)")
     if target.is_file() and target.suffix == ".rrd":
         return [(target, target.parent)]

@@ -23,7 +23,7 @@ from fleet.scenario.channel import ChannelConfig
 from fleet.scenario.coop import CooperationConfig
 from fleet.scenario.estimation import MHEConfig, ObserverConfig
 from fleet.scenario.mpc import MPCConfig
-from fleet.scenario.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
+from fleet.scenario.schema import FieldError, ScenarioError, build, check_safe_name, dumps_toml, to_plain
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -48,6 +48,7 @@ class ScenarioMeta:
     seed: int = 0
 
     def validate(self) -> None:
+        check_safe_name("name", self.name)  # run folders are named after it
         if self.duration_s <= 0:
             raise FieldError("duration_s", "must be positive")
         if self.seed < 0:
@@ -286,8 +287,7 @@ class VehicleConfig:
     plant_overrides: dict[str, float] = field(default_factory=dict)  # true-plant coefficients (§6.3)
 
     def validate(self) -> None:
-        if not self.id or not self.id.replace("_", "").replace("-", "").isalnum():
-            raise FieldError("id", f"must be a non-empty name of letters, digits, '-' or '_', got {self.id!r}")
+        check_safe_name("id", self.id)  # a Zenoh key chunk, a TOML key, a file name: ASCII only
         try:
             self.model.params.with_overrides(**self.plant_overrides)
         except KeyError as exc:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 import types
 import typing
 from typing import Any, TypeVar, get_args, get_origin, get_type_hints
@@ -168,46 +169,23 @@ def to_plain(obj: Any) -> Any:
     return obj
 
 
-# -- a small TOML writer (the resolved scenario is written with it) ------------------------------
-def _toml_key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else '"' + k.replace('"', '\\"') + '"'
+# -- the TOML writer (the resolved scenario is written with it) -----------------------------------
+def dumps_toml(data: dict[str, Any]) -> str:
+    """Nested plain values (see :func:`to_plain`) as TOML, by tomli-w: keys quoted where a bare key
+    would not be valid TOML, strings escaped, arrays of tables as ``[[…]]``. Parses back to ``data``."""
+    import tomli_w
+
+    return tomli_w.dumps(data)
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf") if not math.isnan(v) else "nan"
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {v!r} as TOML")
+SAFE_NAME = re.compile(r"[A-Za-z0-9_-]+")
+SAFE_NAME_RULE = "ASCII letters, digits, '-' and '_'"
 
 
-def _is_table_array(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def dumps_toml(data: dict[str, Any], _prefix: str = "") -> str:
-    """Serialise nested plain values as TOML (tables after scalars, arrays of tables as [[..]])."""
-    lines: list[str] = []
-    for k, v in data.items():
-        if not isinstance(v, dict) and not _is_table_array(v):
-            lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-    for k, v in data.items():
-        name = _join(_prefix, _toml_key(k))
-        if isinstance(v, dict):
-            lines.append("")
-            lines.append(f"[{name}]")
-            lines.append(dumps_toml(v, name).strip("\n"))
-        elif _is_table_array(v):
-            for item in v:
-                lines.append("")
-                lines.append(f"[[{name}]]")
-                lines.append(dumps_toml(item, name).strip("\n"))
-    return "\n".join(line for line in lines if line is not None) + "\n"
+def check_safe_name(key: str, value: str) -> None:
+    """An id or name that becomes a file name, a Zenoh key chunk and a TOML key: non-empty ASCII
+    ``[A-Za-z0-9_-]`` only (raises :class:`FieldError` for ``key`` naming the characters refused)."""
+    if not SAFE_NAME.fullmatch(value or ""):
+        bad = sorted({c for c in value if not SAFE_NAME.fullmatch(c)})
+        detail = f" ({', '.join(repr(c) for c in bad)} not allowed)" if bad else ""
+        raise FieldError(key, f"must be a non-empty name of {SAFE_NAME_RULE}, got {value!r}{detail}")
