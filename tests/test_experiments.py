@@ -209,3 +209,64 @@ def test_sensitivity_needs_a_mares(tmp_path: Path) -> None:
     res = fleet("sensitivity", "1b", "--out", str(tmp_path / "s"), timeout=60)
     assert res.returncode == 2 and "no Mares vehicle" in res.stderr
     assert not (tmp_path / "s").exists()
+
+
+# -- resuming a batch, and a subset of the plants -------------------------------------------------
+def test_sweep_resume_keeps_completed_runs_and_redoes_the_rest(tmp_path: Path) -> None:
+    out = tmp_path / "sweep"
+    args = ("sweep", "1b", "--duration", "3", "--grid", "channel.extra_delay_s=0,1", "--jobs", "2", "--out", str(out))
+    res = fleet(*args)
+    assert res.returncode == 0, res.stdout + res.stderr
+    _, rows = read_csv(out / "summary.csv")
+    kept, redo = (out / r["folder"] for r in rows)
+    # the second run did not finish (as after a crash or Ctrl-C); the first did
+    m = json.loads((redo / "metrics.json").read_text())
+    (redo / "metrics.json").write_text(json.dumps({**m, "status": "aborted"}))
+    (kept / "marker").write_text("kept")
+    kept_trace = (kept / "trace.csv").read_bytes()
+    again = fleet(*args)  # without --resume: the folder is not empty
+    assert again.returncode == 2 and "--resume" in again.stderr, again.stderr
+    res = fleet(*args, "--resume")
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "(resumed: 1 completed run(s) kept)" in res.stdout
+    assert (kept / "marker").is_file() and (kept / "trace.csv").read_bytes() == kept_trace  # not run again
+    assert json.loads((redo / "metrics.json").read_text())["status"] == "completed"  # run again, in full
+    assert not (redo / "marker").exists()
+    _, rows2 = read_csv(out / "summary.csv")
+    assert [r["status"] for r in rows2] == ["completed", "completed"]
+    assert rows2[0]["run_id"] == rows[0]["run_id"] and rows2[1]["run_id"] != rows[1]["run_id"]
+    # another batch in the same folder is refused, nothing started
+    res = fleet("sweep", "1b", "--duration", "4", "--grid", "channel.extra_delay_s=0,1", "--out", str(out),
+                "--resume", timeout=60)
+    assert res.returncode == 2 and "holds another batch" in res.stderr, res.stderr
+    res = fleet("sweep", "1b", "--grid", "channel.extra_delay_s=0", "--resume", timeout=60)
+    assert res.returncode == 2 and "--resume: needs --out DIR" in res.stderr
+
+
+def test_parse_sample_list() -> None:
+    assert experiments.parse_sample_list("1-5,19", 30) == {1, 2, 3, 4, 5, 19}
+    assert experiments.parse_sample_list(" 7 , 7-8 ", 30) == {7, 8}
+    for bad, message in (("0", "outside the samples 1 … 30"), ("29-31", "outside"), ("a", "expected numbers"),
+                         ("5-3", "empty range"), ("1,,2", "expected numbers")):
+        with pytest.raises(ScenarioError, match=message):
+            experiments.parse_sample_list(bad, 30)
+
+
+def test_sensitivity_samples_only_runs_those_bundled_plants(tmp_path: Path) -> None:
+    out = tmp_path / "sens"
+    res = fleet("sensitivity", "4-current", "--duration", "2", "--samples-only", "2,4-5", "--jobs", "2",
+                "--out", str(out))
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "the nominal plant and 3 sampled plant(s)" in res.stdout
+    _, rows = read_csv(out / "summary.csv")
+    assert [r["sample"] for r in rows] == ["nominal", "2", "4", "5"]
+    assert [Path(r["folder"]).name for r in rows] == ["nominal", "sample-02", "sample-04", "sample-05"]
+    _, _, samples = read_samples(None)
+    for r in rows[1:]:
+        sc = tomllib.loads((out / r["folder"] / "scenario.toml").read_text())
+        assert sc["vehicles"][0]["plant_overrides"] == samples[int(r["sample"]) - 1]
+    plan = json.loads((out / "sensitivity.json").read_text())
+    assert plan["samples_only"] == "2,4-5" and [r["sample"] for r in plan["runs"]] == ["nominal", 2, 4, 5]
+    res = fleet("sensitivity", "4-current", "--samples-only", "31", "--out", str(tmp_path / "x"), timeout=60)
+    assert res.returncode == 2 and "'31' is outside the samples 1 … 30" in res.stderr, res.stderr
+    assert not (tmp_path / "x").exists()

@@ -284,9 +284,18 @@ def test_the_viewer_stays_open_after_the_run_until_ctrl_c(tmp_path: Path) -> Non
 
 
 def test_a_viewer_that_dies_mid_run_costs_the_run_nothing(plain_run: Path, tmp_path: Path) -> None:
+    """Killed at the run's first rows, the viewer costs the run nothing: its trace is the plain run's.
+
+    The run is in lockstep, not paced: under ``--realtime`` a command that misses its tick's
+    deadline is replaced by the previous one (docs/outputs.md), so a paced run is not reproducible
+    on a loaded machine (this test once failed so, with ``--realtime 1``: one deadline miss of auv2
+    at t = 0.9 s, reproduced in 1 of 2 plain ``fleet run 4b --realtime 1`` runs). A lockstep run of
+    twice the plain run's duration lasts long enough to outlive the viewer, and its rows up to the
+    plain run's last one are the plain run's (a scenario's duration changes nothing before its end)."""
     out = tmp_path / "run"
-    proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", DURATION, "--out", str(out), "--view", "web",
-                                      "--web-port", str(free_port()), "--realtime", "1"),
+    duration = str(2 * float(DURATION))
+    proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", duration, "--out", str(out), "--view", "web",
+                                      "--web-port", str(free_port())),
                             cwd=ROOT, env=clean_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
@@ -301,8 +310,16 @@ def test_a_viewer_that_dies_mid_run_costs_the_run_nothing(plain_run: Path, tmp_p
             proc.wait()
     assert proc.returncode == 0, stderr
     assert "the viewer went away during the run" in stdout and "stays open" not in stdout
-    assert trace_rows(out) == trace_rows(plain_run)  # the same run as without a viewer
-    assert rows_per_entity(out / "run.rrd") == rows_per_entity(plain_run / "run.rrd")  # the file is whole
+    plain = trace_rows(plain_run)
+    t_end = max(float(r["t"]) for r in plain)
+    rows = trace_rows(out)
+    assert [r for r in rows if float(r["t"]) <= t_end] == plain  # the same run as without a viewer
+    assert json.loads((out / "metrics.json").read_text())["status"] == "completed"
+    per_vehicle = collections.Counter(r["vehicle"] for r in rows)
+    recorded, _ = rows_per_entity(out / "run.rrd")  # the file is whole: one sample per trace row
+    for vid, n in per_vehicle.items():
+        for entity in ("plots/gamma", "plots/error", "plots/vdot", "world/estimate"):
+            assert recorded.get(f"{entity}/{vid}") == n, (entity, vid)
 
 
 def test_recorder_refuses_a_malformed_viewer_url(tmp_path: Path) -> None:
