@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 import struct
 import subprocess
 import sys
+import warnings
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("matplotlib")
@@ -53,6 +57,68 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@contextmanager
+def no_warnings():
+    """Every warning an error (matplotlib's "constrained_layout not applied" among them)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        yield
+
+
+UNIT = re.compile(r"\[[^\]]+\]")
+
+
+def drawn(fig):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    with no_warnings():
+        fig.canvas.draw()
+    return fig.canvas.get_renderer()
+
+
+def data_points(ax) -> np.ndarray:
+    """Display coordinates of every vertex of the axes' lines and scatter points (NaN-free)."""
+    pts = []
+    for line in ax.get_lines():
+        xy = np.column_stack([np.asarray(line.get_xdata(), float), np.asarray(line.get_ydata(), float)])
+        if xy.size:
+            pts.append(line.get_transform().transform(xy))
+    for coll in ax.collections:
+        off = coll.get_offsets()
+        if len(off):
+            pts.append(coll.get_offset_transform().transform(off))
+    a = np.vstack(pts) if pts else np.zeros((0, 2))
+    return a[np.isfinite(a).all(axis=1)]
+
+
+def check_figure(fig, *, units: bool = True) -> None:
+    """The structure every report figure must have: each visible panel has axis labels (with a
+    unit in brackets on the numeric axes), a legend inside a panel covers none of its data, a
+    figure legend covers no panel, and drawing raises no warning."""
+    renderer = drawn(fig)
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert axes
+    for ax in axes:
+        if ax.get_xlabel():
+            assert not units or UNIT.search(ax.get_xlabel()) or "." in ax.get_xlabel(), ax.get_xlabel()
+        assert ax.get_ylabel() or ax.get_title(), "a panel with neither a y label nor a title"
+        if units and ax.get_ylabel() and not ax.get_ylabel().startswith("link"):
+            assert UNIT.search(ax.get_ylabel()), ax.get_ylabel()
+        leg = ax.get_legend()
+        if leg is not None:
+            box = leg.get_window_extent(renderer)
+            if box.overlaps(ax.get_window_extent(renderer)):
+                pts = data_points(ax)
+                inside = ((pts[:, 0] > box.x0) & (pts[:, 0] < box.x1) & (pts[:, 1] > box.y0) & (pts[:, 1] < box.y1))
+                assert not inside.any(), f"the legend of {ax.get_title()!r} covers {int(inside.sum())} data points"
+    # the sweep's x label is the --grid key; every other panel shares the bottom row's t [s]
+    for leg in fig.legends:
+        box = leg.get_window_extent(renderer)
+        for ax in axes:
+            assert not box.overlaps(ax.get_window_extent(renderer)), f"a figure legend covers {ax.get_title()!r}"
+
+
 def copy_run(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("report", "run.rrd", "logs"))
     return dst
@@ -77,7 +143,7 @@ def test_single_run_figures(run_dir: Path, tmp_path: Path) -> None:
     assert all(p.parent == tmp_path / "fig" for p in written)
     for p in written:
         w, h = assert_png(p)
-        if p.name != "vdot.png":  # one vehicle: every figure is the standard 8 × 5 in at 120 dpi
+        if p.name not in ("vdot.png", "controls.png"):  # one vehicle: the standard 8 × 5 in at 120 dpi
             assert (w, h) == (960, 600), p.name
     assert sorted(p.name for p in (tmp_path / "fig").iterdir()) == sorted(SINGLE_FIGURES)
 
@@ -96,9 +162,10 @@ def test_vdot_counts_match_the_metrics(run_dir: Path) -> None:
     fig = report.fig_vdot(run, Figure)
     metrics = json.loads((run_dir / "metrics.json").read_text())["vehicles"]["asc1"]
     title = fig.axes[0].get_title(loc="left")
-    assert title.startswith("asc1 (lmpc)")
-    assert f"V̇ > vdot_bound at {int(metrics['vdot_above_bound_steps'])} steps" in title
-    assert f"V̇ > (4.21) at {int(metrics['vdot_above_ref_steps'])} steps" in title
+    assert title.startswith("asc1 (lmpc): V̇ ")
+    assert f"above the enforced bound at {int(metrics['vdot_above_bound_steps'])} steps" in title
+    assert f"above (4.21) at {int(metrics['vdot_above_ref_steps'])} steps" in title
+    assert "vdot_bound" not in title + " ".join(t.get_text() for t in fig.legends[0].get_texts())
 
 
 def test_run_data_reads_empty_cells_as_nan(run_dir: Path) -> None:
@@ -200,8 +267,8 @@ def test_fleet_figure_contents(fleet_of_two: Path) -> None:
     assert report._colours(run) == {"asc1": pal[0], "asc2": pal[1]}
     # γ − s: s is taken off, and the disagreement panel shows the 0.05 lead of asc2 as ±0.025
     fig = report.fig_gamma(run, Figure)
-    assert len(fig.axes) == 2
-    lines = {ln.get_label(): ln for ln in fig.axes[1].get_lines() if not ln.get_label().startswith("_")}
+    assert len(fig.axes) == 3
+    lines = {ln.get_label(): ln for ln in fig.axes[2].get_lines() if not ln.get_label().startswith("_")}
     assert lines["asc2"].get_ydata() == pytest.approx([0.025] * len(lines["asc2"].get_ydata()), abs=1e-9)
     assert lines["asc1"].get_ydata() == pytest.approx([-0.025] * len(lines["asc1"].get_ydata()), abs=1e-9)
     # comms: one row per directed link, a legend entry per fate with its count
@@ -215,7 +282,7 @@ def test_fleet_figure_contents(fleet_of_two: Path) -> None:
     assert [ln.get_label() for ln in fig.axes[0].get_lines() if not ln.get_label().startswith("_")] == ["asc2 x"]
     # paths: both references, trajectories, and the formation joined at a few instants
     fig = report.fig_paths(run, Figure, Circle)
-    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
     assert labels[:2] == ["asc1 (lmpc)", "asc2 (lmpc)"]
     assert "formation (positions joined)" in labels
 
@@ -265,3 +332,164 @@ def test_sweep_figure(tmp_path: Path) -> None:
     # nothing numeric to plot: no figure
     (tmp_path / "bare.csv").write_text("name,status\na,ok\n")
     assert sweep_figure(tmp_path / "bare.csv", tmp_path / "bare.png") is None
+
+
+# -- the structure of every figure kind -------------------------------------------------------------
+def figures_of(run) -> dict:
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    with no_warnings(), report._style():
+        figs = {"paths": report.fig_paths(run, Figure, Circle), "error": report.fig_error(run, Figure),
+                "controls": report.fig_controls(run, Figure), "vdot": report.fig_vdot(run, Figure),
+                "gamma": report.fig_gamma(run, Figure), "u_c": report.fig_u_c(run, Figure),
+                "comms": report.fig_comms(run, Figure), "estimates": report.fig_estimates(run, Figure)}
+    return {k: f for k, f in figs.items() if f is not None}
+
+
+def test_single_run_figure_structure(run_dir: Path) -> None:
+    figs = figures_of(report.load_run(run_dir))
+    assert set(figs) == {n[:-4] for n in SINGLE_FIGURES}
+    for name, fig in figs.items():
+        check_figure(fig)
+        assert fig.axes[0].get_title() or fig.get_suptitle(), name
+
+
+def test_fleet_figure_structure(fleet_of_two: Path) -> None:
+    run = report.load_run(fleet_of_two)
+    figs = figures_of(run)
+    assert set(figs) == {n[:-4] for n in SINGLE_FIGURES | {"u_c.png", "comms.png", "estimates.png"}}
+    for fig in figs.values():
+        check_figure(fig)
+    colours = report._colours(run)
+    # controls: one row per vehicle (u, r); a panel shows one vehicle's command and its actual speed
+    axes = figs["controls"].axes
+    assert len(axes) == 4 and [ax.get_ylabel() for ax in axes] == ["u [m/s]", "r [rad/s]"] * 2
+    for row, vid in enumerate(run.ids):
+        for ax in axes[2 * row: 2 * row + 2]:
+            coloured = {ln.get_color() for ln in ax.get_lines() if ln.get_color() in colours.values()}
+            assert coloured == {colours[vid]}, (vid, coloured)
+    assert axes[0].get_title(loc="left") == "asc1 (lmpc)"
+    # V̇: at most a handful of labelled ticks per panel, the legend below the panels, no code names
+    for ax in figs["vdot"].axes:
+        labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+        assert len(labels) <= 11, labels
+    assert len(figs["vdot"].legends) == 1
+    # γ of a fleet: common progress, offsets s_i, coordination error; never the γ_i on top of each other
+    g = figs["gamma"].axes
+    assert len(g) == 3
+    assert [ln.get_label() for ln in g[0].get_lines() if not ln.get_label().startswith("_")] == ["mean of γ_i − s_i"]
+    offsets = {ln.get_label(): ln.get_ydata() for ln in g[1].get_lines() if not ln.get_label().startswith("_")}
+    assert set(offsets) == {"asc1", "asc2"} and offsets["asc2"] == pytest.approx([0.2] * len(offsets["asc2"]))
+    styles = {ln.get_linestyle() for ln in g[2].get_lines() if not ln.get_label().startswith("_")}
+    assert len(styles) == 2  # equal errors of two vehicles stay apart
+    # paths: no formation snapshot at t = 0, whose label would sit on the start markers
+    texts = [t.get_text() for t in figs["paths"].axes[0].texts]
+    assert texts and "0 s" not in texts
+
+
+def test_every_report_kind_draws_without_warnings(run_dir: Path, fleet_of_two: Path, tmp_path: Path) -> None:
+    with no_warnings():
+        assert make_report(run_dir, tmp_path / "one")
+        assert make_report(fleet_of_two, tmp_path / "two")
+
+
+def sweep_folder(run_dir: Path, root: Path) -> Path:
+    """A sweep folder as `fleet sweep` writes it: summary.csv (per-vehicle columns with dots), sweep.json."""
+    root.mkdir()
+    copy_run(run_dir, root / "runs" / "000-a")
+    header = ["run", "channel.loss_probability", "seed", "exit_code", "status", "reason", "folder",
+              "gamma_error_final", "messages_sent", "ticks", "auv1.cross_track_error_final_m",
+              "auv2.cross_track_error_final_m", "auv1.converge_time_s", "auv2.converge_time_s", "auv1.samples"]
+    rows, i = [], 0
+    for p in (0.0, 0.3, 0.6):
+        for seed in (1, 2):
+            rows.append([i, p, seed, 0, "completed", "", f"runs/{i:03d}", 0.01 + p * seed, 20 + 30 * p, 100,
+                         0.02 + 0.01 * p, 0.03 + 0.02 * p * seed, 10 + 5 * p, 12 + seed, 50])
+            i += 1
+    with open(root / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(header)
+        w.writerows(rows)
+    (root / "sweep.json").write_text(json.dumps({"grid": {"channel.loss_probability": ["0", "0.3", "0.6"]},
+                                                 "runs": []}))
+    return root
+
+
+def test_sweep_folder_figure(run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The per-vehicle columns (auv1.…) are metrics, not parameters: one line through the three
+    loss probabilities per panel, titles with units, the worst vehicle's cross-track error."""
+    folder = sweep_folder(run_dir, tmp_path / "sw")
+    with no_warnings():
+        written = make_report(folder, tmp_path / "fig")  # the parameter from sweep.json
+    assert [p.name for p in written] == ["sweep.png"]
+    assert_png(written[0], min_bytes=10_000)
+    captured = {}
+    save = report._save
+
+    def keep(fig, path, written):
+        captured["fig"] = fig
+        save(fig, path, written)
+
+    monkeypatch.setattr(report, "_save", keep)
+    (folder / "sweep.json").unlink()
+    with no_warnings():
+        report.sweep_figure(folder / "summary.csv", tmp_path / "again.png")  # found in summary.csv's layout
+    fig = captured["fig"]
+    check_figure(fig)
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    titles = [ax.get_title() for ax in axes]
+    assert titles == ["γ disagreement at the end [γ-units]", "broadcasts [packets]",
+                      "worst vehicle: cross-track error, final [m]", "worst vehicle: time to converge [s]"]
+    for ax in axes:
+        assert ax.get_xlabel() == "channel.loss_probability"
+        means = [ln for ln in ax.get_lines() if ln.get_label() == "mean over seeds"]
+        assert len(means) == 1 and list(means[0].get_xdata()) == [0.0, 0.3, 0.6]
+    worst = next(ax for ax in axes if ax.get_title().startswith("worst vehicle: cross-track"))
+    mean_line = next(ln for ln in worst.get_lines() if ln.get_label() == "mean over seeds")
+    expected = [np.mean([max(0.02 + 0.01 * p, 0.03 + 0.02 * p * s) for s in (1, 2)]) for p in (0.0, 0.3, 0.6)]
+    assert list(mean_line.get_ydata()) == pytest.approx(expected)
+
+
+def sensitivity_folder(run_dir: Path, root: Path) -> Path:
+    """A sensitivity folder: the nominal run, a sample like it and one whose cross-track is 3× larger."""
+    root.mkdir()
+    for name in ("nominal", "sample-1", "sample-2"):
+        copy_run(run_dir, root / "runs" / name)
+    rewrite_trace(root / "runs" / "sample-2", lambda r: [dict(r, cross_track=repr(3 * float(r["cross_track"]) + 1))])
+    with open(root / "summary.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["sample", "converged", "exit_code", "status", "reason", "asc1.cross_track_error_final_m", "folder"])
+        w.writerow(["nominal", 1, 0, "completed", "", 0.01, "runs/nominal"])
+        w.writerow([1, 1, 0, "completed", "", 0.01, "runs/sample-1"])
+        w.writerow([2, 0, 0, "completed", "", 1.2, "runs/sample-2"])
+    return root
+
+
+def test_sensitivity_folder_figure(run_dir: Path, tmp_path: Path) -> None:
+    """sensitivity.png draws the quantity of its verdict (the cross-track distance) against the
+    verdict's 0.5 m, and marks the plant that did not converge."""
+    from matplotlib.figure import Figure
+
+    folder = sensitivity_folder(run_dir, tmp_path / "sens")
+    with no_warnings():
+        written = make_report(folder, tmp_path / "fig")
+    assert [p.name for p in written] == ["sensitivity.png"]
+    assert_png(written[0])
+    runs = [report.SensitivityRun(s, folder / "runs" / n, c) for s, n, c in
+            (("nominal", "nominal", True), ("1", "sample-1", True), ("2", "sample-2", False))]
+    with no_warnings(), report._style():
+        fig = report.fig_sensitivity(runs, ["asc1"], Figure, title="t", threshold_m=0.5)
+    check_figure(fig)
+    ax = fig.axes[0]
+    assert "cross-track" in ax.get_ylabel() and ax.get_yscale() == "log"
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert "verdict: final cross-track < 0.5 m" in labels and "sampled plant, not converged" in labels
+    threshold = next(ln for ln in ax.get_lines() if ln.get_label().startswith("verdict"))
+    assert list(threshold.get_ydata()) == [0.5, 0.5]
+    assert [t.get_text() for t in ax.texts] == ["sample 2"]
+    # the nominal line is the run's |cross-track|, read independently of the report's reader
+    with open(folder / "runs" / "nominal" / "trace.csv", newline="") as f:
+        ct = [abs(float(r["cross_track"])) for r in csv.DictReader(f)]
+    nominal = next(ln for ln in ax.get_lines() if ln.get_label() == "nominal plant")
+    assert list(nominal.get_ydata()) == pytest.approx(ct)

@@ -628,10 +628,11 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if missing:
         print(f"fleet sweep: no sweep.png: {missing}")
     else:
-        from fleet.analysis.report import sweep_figure
+        from fleet.analysis.report import batch_gamma_unit, sweep_figure
 
         try:
-            png = sweep_figure(out / "summary.csv", out / "sweep.png", params=params or ["seed"])
+            png = sweep_figure(out / "summary.csv", out / "sweep.png", params=params or ["seed"],
+                               gamma_unit=batch_gamma_unit(out))
             print(f"fleet sweep: {png}" if png else "fleet sweep: no sweep.png (nothing numeric to plot)")
         except (RuntimeError, ValueError, OSError) as exc:
             print(f"fleet sweep: {_figure_note(exc)}")
@@ -787,62 +788,6 @@ def sensitivity_rows(sc: Any, outcomes: Sequence[RunOutcome]) -> list[dict[str, 
     return rows
 
 
-def read_error_norms(run_dir: Path) -> dict[str, tuple[list[float], list[float]]]:
-    """vehicle → (t, e_pos) from a run's trace.csv (rows without e_pos left out)."""
-    out: dict[str, tuple[list[float], list[float]]] = {}
-    try:
-        with open(run_dir / "trace.csv", newline="", encoding="utf-8") as f:
-            for r in csv.DictReader(f):
-                if r.get("e_pos"):
-                    t, e = out.setdefault(r["vehicle"], ([], []))
-                    t.append(float(r["t"]))
-                    e.append(float(r["e_pos"]))
-    except OSError:
-        return {}
-    return out
-
-
-def sensitivity_figure(outcomes: Sequence[RunOutcome], vehicle_ids: Sequence[str], out: Path,
-                       title: str) -> Path | None:
-    """‖p − p_ref‖ against t per Mares vehicle: the nominal plant bold, each sampled plant thin
-    (as the thesis's Figure 6-65). Returns the PNG, or None without any trace to draw."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    traces = [(o, read_error_norms(o.run_dir)) for o in outcomes]
-    if not any(tr for _, tr in traces):
-        return None
-    n = len(vehicle_ids)
-    fig = Figure(figsize=(8.0, 2.6 * n + 1.0), layout="constrained")
-    axes = fig.subplots(n, 1, squeeze=False, sharex=True).ravel()
-    samples = [(o, tr) for o, tr in traces if o.spec.columns.get("sample") != "nominal"]
-    nominal = [(o, tr) for o, tr in traces if o.spec.columns.get("sample") == "nominal"]
-    cmap = None
-    with contextlib.suppress(ImportError, KeyError, ValueError):
-        import matplotlib
-
-        cmap = matplotlib.colormaps["viridis"]
-    for ax, vid in zip(axes, vehicle_ids, strict=True):
-        for j, (_o, tr) in enumerate(samples):
-            if vid in tr:
-                colour = cmap(j / max(1, len(samples) - 1)) if cmap is not None else "tab:blue"
-                ax.plot(*tr[vid], lw=0.7, alpha=0.75, color=colour,
-                        label=f"sampled plants ({len(samples)})" if j == 0 else None)
-        for _o, tr in nominal:
-            if vid in tr:
-                ax.plot(*tr[vid], lw=2.4, color="black", label="nominal plant")
-        ax.axhline(CONVERGED_M, color="grey", ls="--", lw=0.8, label=f"{CONVERGED_M:g} m")
-        ax.set_ylabel(f"{vid}: ‖p − p_ref‖ [m]")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(title, fontsize=10)
-    FigureCanvasAgg(fig)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    return out
-
-
 def cmd_sensitivity(args: argparse.Namespace) -> int:
     sc, mares, specs = plan_sensitivity(args)
     out = _out_dir(args, "sensitivity", sc.scenario.name)
@@ -881,10 +826,14 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     if missing:
         print(f"fleet sensitivity: no sensitivity.png: {missing}")
     else:
+        from fleet.analysis.report import SensitivityRun, sensitivity_figure
+
+        runs = [SensitivityRun(str(r["sample"]), o.run_dir, bool(r["converged"])) for r, o in zip(rows, outcomes,
+                                                                                                 strict=True)]
         try:
-            png = sensitivity_figure(outcomes, mares, out / "sensitivity.png",
-                                     f"{sc.scenario.name}: error norm, nominal plant (bold) and {n} sampled "
-                                     "plants (thin), controllers on the nominal model")
+            png = sensitivity_figure(runs, mares, out / "sensitivity.png", threshold_m=CONVERGED_M,
+                                     title=f"{sc.scenario.name}: nominal plant and {n} sampled plants, controllers "
+                                     f"on the nominal model ({n_conv}/{n} converged)")
             print(f"fleet sensitivity: {png}" if png else "fleet sensitivity: no sensitivity.png (no trace)")
         except (RuntimeError, ValueError, OSError) as exc:
             print(f"fleet sensitivity: {_figure_note(exc)}")

@@ -13,7 +13,8 @@ u_c.png         cooperative correction speed ũ_c (only when some ũ_c ≠ 0)
 comms.png       packet events per directed link, coloured by fate (only with events.csv rows)
 estimates.png   estimation errors x̂ − x, … (only where an estimate differs from the truth)
 compare.png     a ``fleet compare`` folder: the controllers' paths and error norms overlaid
-sweep.png       a folder with ``summary.csv``: every metric against the first parameter
+sweep.png       a ``fleet sweep`` folder: its metrics against the first ``--grid`` key, with units
+sensitivity.png a ``fleet sensitivity`` folder: each plant's cross-track distance, the verdict's threshold
 =============== =====================================================================================
 
 A figure with no data is skipped. Matplotlib (the optional extra ``report``) is imported inside
@@ -55,6 +56,7 @@ FATE_COLOURS = {
     "too_large": "#e377c2",
     "in_flight": "#17becf",
 }
+LINE_STYLES = ("-", "--", "-.", ":")
 CONTROLLER_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
 
 STYLE = {
@@ -319,20 +321,29 @@ def fig_paths(run: RunData, Figure: Any, Circle: Any) -> Any:
     if multi:
         ks = _common_ticks(run)
         if ks.size >= 2:
-            picks = ks[np.unique(np.linspace(0, ks.size - 1, FORMATION_SNAPSHOTS).round().astype(int))]
+            # the start poses are drawn already: the snapshots begin a fifth of the way in, so no
+            # "0 s" label sits on the start markers
+            picks = ks[np.unique(np.linspace(0, ks.size - 1, FORMATION_SNAPSHOTS + 1).round().astype(int))[1:]]
             ts = _at_ticks(run, run.ids[0], "t", picks)
             xs = np.vstack([_at_ticks(run, vid, "x", picks) for vid in run.ids])  # (vehicle, snapshot)
             ys = np.vstack([_at_ticks(run, vid, "y", picks) for vid in run.ids])
             for j, t in enumerate(ts):
                 ax.plot(xs[:, j], ys[:, j], color="k", lw=0.9, alpha=0.7, marker="o", ms=3.5, zorder=4,
                         label="formation (positions joined)" if j == 0 else None)
-                ax.annotate(f"{t:.3g} s", (xs[-1, j], ys[-1, j]), textcoords="offset points", xytext=(5, -3),
-                            fontsize=7, color="0.2", zorder=6)
+                # the time beside the last vehicle, on the side away from the rest of the formation
+                dx, dy = xs[-1, j] - xs[:, j].mean(), ys[-1, j] - ys[:, j].mean()
+                norm = math.hypot(dx, dy)
+                dx, dy = (dx / norm, dy / norm) if norm > 1e-9 else (1.0, 0.0)
+                ax.annotate(f"{t:.3g} s", (xs[-1, j], ys[-1, j]), textcoords="offset points",
+                            xytext=(7 * dx, 7 * dy), ha="left" if dx >= 0 else "right",
+                            va="center" if abs(dx) >= abs(dy) else ("bottom" if dy > 0 else "top"),
+                            fontsize=7, color="0.15", zorder=6,
+                            bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8})
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(_title(run, "paths and trajectories"))
-    ax.legend(loc="best")
+    fig.legend(*ax.get_legend_handles_labels(), loc="outside right upper")
     return fig
 
 
@@ -347,13 +358,19 @@ def fig_error(run: RunData, Figure: Any) -> Any | None:
         s = run.series[vid]
         ax1.plot(s["t"], s["e_pos"], color=colours[vid], label=vid)
         ax2.plot(s["t"], s["cross_track"], color=colours[vid], label=vid)
-    ax1.set_ylabel("|p − p_ref(γ)| [m]")
+    from fleet.run.metrics import CONVERGE_THRESHOLD_M
+
+    ax2.axhline(CONVERGE_THRESHOLD_M, color="0.3", ls="--", lw=0.9,
+                label=f"{CONVERGE_THRESHOLD_M:g} m (converged: stays below)")
+    ax1.set_ylabel("‖p − p_ref(γ)‖ [m]")
     ax1.set_title(_title(run, "position error norm and cross-track distance"))
-    ax2.set_ylabel("cross-track [m]")
+    ax2.set_ylabel("cross-track distance [m]")
     ax2.set_xlabel("t [s]")
     for ax in (ax1, ax2):
         ax.set_ylim(bottom=0.0)
-    _legend(ax1, loc="upper right")
+    handles, labels = ax1.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    fig.legend(handles + h2[-1:], labels + l2[-1:], loc="outside right upper")
     return fig
 
 
@@ -365,33 +382,38 @@ def _bounds(run: RunData, vid: str) -> tuple[float, float, float]:
 
 
 def fig_controls(run: RunData, Figure: Any) -> Any | None:
+    """One row per vehicle: surge (left) and yaw rate (right), command and actual in one panel, the
+    input set U dashed (so command and actual of one vehicle are never confused with another's)."""
     colours = _colours(run)
     have = [vid for vid in run.ids if run.col(vid, "u_d") is not None or run.col(vid, "r_d") is not None]
     if not have:
         return None
-    fig = _figure(Figure)
-    axu, axr = fig.subplots(2, 1, sharex=True)
-    for vid in have:
+    n = len(have)
+    fig = _figure(Figure, size=(SIZE_IN[0] + 1.6, max(SIZE_IN[1], 0.9 + 2.0 * n)))
+    axes = fig.subplots(n, 2, sharex=True, squeeze=False)
+    for (axu, axr), vid in zip(axes, have, strict=True):
         s, c = run.series[vid], colours[vid]
-        axu.plot(s["t"], s["u_d"], color=c, label=vid)
-        axu.plot(s["t"], s["u"], color=c, lw=0.9, ls=":")
-        axr.plot(s["t"], s["r_d"], color=c)
-        axr.plot(s["t"], s["r"], color=c, lw=0.9, ls=":")
-    for u_min, u_max, r_max in sorted({_bounds(run, vid) for vid in have}):
-        axu.axhline(u_max, color="k", ls="--", lw=1.0)
+        u_min, u_max, r_max = _bounds(run, vid)
+        axu.plot(s["t"], s["u_d"], color=c, lw=1.6, label="command (u_d, r_d)")
+        axu.plot(s["t"], s["u"], color="k", lw=0.9, ls="--", label="actual (u over ground, r)")
+        axr.plot(s["t"], s["r_d"], color=c, lw=1.6)
+        axr.plot(s["t"], s["r"], color="k", lw=0.9, ls="--")
+        axu.axhline(u_max, color="0.4", ls=":", lw=1.1, label="input set U (Table 6-2)")
         if u_min != 0.0:
-            axu.axhline(u_min, color="k", ls="--", lw=1.0)
-        axr.axhline(r_max, color="k", ls="--", lw=1.0)
-        axr.axhline(-r_max, color="k", ls="--", lw=1.0)
-    axu.plot([], [], color="0.3", label="command u_d, r_d")
-    axu.plot([], [], color="0.3", lw=0.9, ls=":", label="actual u (over ground), r")
-    axu.plot([], [], color="k", ls="--", lw=1.0, label="input set U")
-    axu.set_ylabel("surge u [m/s]")
-    axr.set_ylabel("yaw rate r [rad/s]")
-    axr.set_xlabel("t [s]")
-    axu.set_title(_title(run, "outer-loop commands and actual speeds"))
-    handles, labels = axu.get_legend_handles_labels()
-    fig.legend(handles, labels, loc="outside right upper")
+            axu.axhline(u_min, color="0.4", ls=":", lw=1.1)
+        for b in (r_max, -r_max):
+            axr.axhline(b, color="0.4", ls=":", lw=1.1)
+        ctrl = run.controller(vid)
+        axu.set_title(f"{vid} ({ctrl})" if ctrl else vid, fontsize=9, loc="left")
+        axu.set_ylabel("u [m/s]")
+        axr.set_ylabel("r [rad/s]")
+        axu.set_ylim(min(u_min, float(np.nanmin(s["u"]))) - 0.1, u_max * 1.12)
+        r_lim = max(1.15 * r_max, 1.05 * float(np.nanmax(np.abs(np.concatenate([s["r"], s["r_d"]])))))
+        axr.set_ylim(-r_lim, r_lim)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(_title(run, "outer-loop commands and actual speeds"))
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="outside lower center", ncol=3)
     return fig
 
 
@@ -402,49 +424,82 @@ def _vdot_exceeds(vdot: np.ndarray, bound: np.ndarray) -> np.ndarray:
         return vdot > bound + VDOT_TOL * np.maximum(1.0, np.abs(bound))
 
 
+def _symlog_axis(ax: Any, values: np.ndarray) -> None:
+    """A symmetric-log y axis where the decades matter (V̇ and its bounds shrink to 0 with the
+    error): linear within ±linthresh (about the 5th percentile of |V̇|), at most four labelled
+    decades a side, 0 labelled."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
+
+    a = np.abs(values)
+    a = a[np.isfinite(a) & (a > 0)]
+    if not a.size or a.max() / max(float(np.percentile(a, 50)), 1e-12) <= 100:
+        return
+    k_lo = math.floor(math.log10(max(float(np.percentile(a, 5)), 1e-9)))
+    k_hi = math.ceil(math.log10(float(a.max())))
+    ax.set_yscale("symlog", linthresh=10.0**k_lo, linscale=0.5)
+    step = max(1, math.ceil((k_hi - k_lo - 1) / 4))
+    ks = list(range(k_hi, k_lo, -step))  # not ±linthresh itself: its label would sit on the 0
+    signs = [sg for sg in (1, -1) if (np.sign(values[np.isfinite(values)]) == sg).any()]
+    ticks = sorted({0.0, *(sg * 10.0**k for sg in signs for k in ks)})
+    ax.yaxis.set_major_locator(FixedLocator(ticks))
+    ax.yaxis.set_minor_locator(NullLocator())
+
+    def label(v: float, _pos: int) -> str:
+        if v == 0:
+            return "0"
+        k = round(math.log10(abs(v)))
+        return f"$-10^{{{k}}}$" if v < 0 else f"$10^{{{k}}}$"
+
+    ax.yaxis.set_major_formatter(FuncFormatter(label))
+
+
 def fig_vdot(run: RunData, Figure: Any) -> Any | None:
+    """V̇ of the applied control against the contractive bound the OCP enforced (4.31) (at the
+    saturated reference control, SPEC §2.2 decision (1)) and the FLC's own bound (4.21); one panel
+    per vehicle, the legend below the panels (it is the same for each)."""
     colours = _colours(run)
     have = [vid for vid in run.ids if run.col(vid, "vdot") is not None]
     if not have:
         return None
     n = len(have)
-    fig = _figure(Figure, size=(SIZE_IN[0], max(SIZE_IN[1], 1.0 + 2.0 * n)))
+    fig = _figure(Figure, size=(SIZE_IN[0], max(SIZE_IN[1], 1.3 + 2.0 * n)))
     axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    entries: dict[str, Any] = {}
     for ax, vid in zip(axes, have, strict=True):
         s = run.series[vid]
         t, vdot = s["t"], s["vdot"]
         bound, ref = run.col(vid, "vdot_bound"), run.col(vid, "vdot_ref")
         # V̇ wide underneath, the bounds thin on top: where they coincide both stay visible
-        ax.plot(t, vdot, color=colours[vid], lw=2.2, alpha=0.85, label="V̇ of the applied control", zorder=2)
+        ax.plot(t, vdot, color=colours[vid], lw=2.2, alpha=0.85, label=f"V̇ of the applied control ({vid})", zorder=2)
         vals = [vdot]
         if ref is not None:
-            ax.plot(t, ref, color="0.3", ls=":", lw=1.3, label="FLC bound −εᵀK_k tanh ε (4.21)", zorder=3)
+            ax.plot(t, ref, color="0.3", ls=":", lw=1.3, label="FLC bound −(e − δ)ᵀK_k tanh(e − δ) (4.21)", zorder=3)
             vals.append(ref)
         notes = []
         if bound is not None and _differs(bound, vdot, tol=1e-12):  # the FLC records its own V̇ as the bound
-            ax.plot(t, bound, color="k", ls="--", lw=1.0, label="contractive bound vdot_bound", zorder=4)
+            ax.plot(t, bound, color="k", ls="--", lw=1.0, label="contractive bound enforced (4.31)", zorder=4)
             vals.append(bound)
             slack = s.get("slack")
             free = ~(slack > 0.0) if slack is not None else np.ones(vdot.shape, dtype=bool)
             over = _vdot_exceeds(vdot, bound) & free
             if over.any():
                 ax.plot(t[over], vdot[over], ls="none", marker="x", ms=3.5, mew=0.9, color="#d62728", zorder=5,
-                        label="V̇ > vdot_bound (no slack)")
-            notes.append(f"V̇ > vdot_bound at {int(over.sum())} steps")
+                        label="V̇ above the enforced bound (no slack)")
+            notes.append(f"above the enforced bound at {int(over.sum())} steps")
         if ref is not None:
-            notes.append(f"V̇ > (4.21) at {int(_vdot_exceeds(vdot, ref).sum())} steps")
+            notes.append(f"above (4.21) at {int(_vdot_exceeds(vdot, ref).sum())} steps")
         ctrl = run.controller(vid)
-        ax.set_title(f"{vid} ({ctrl})" + (": " + ", ".join(notes) if notes else ""), fontsize=9, loc="left")
-        allv = np.abs(np.concatenate(vals))
-        allv = allv[np.isfinite(allv) & (allv > 0)]
-        if allv.size and allv.max() / max(float(np.percentile(allv, 50)), 1e-12) > 100:
-            # decades matter (the bound shrinks to 0 with the error): logarithmic beyond ~the 5th percentile
-            lin = 10 ** math.floor(math.log10(max(float(np.percentile(allv, 5)), 1e-9)))
-            ax.set_yscale("symlog", linthresh=lin)
+        ax.set_title(f"{vid} ({ctrl})" + (": V̇ " + ", ".join(notes) if notes else ""), fontsize=9, loc="left")
+        _symlog_axis(ax, np.concatenate(vals))
         ax.set_ylabel("V̇ [m²/s]")
-        _legend(ax, loc="lower right")
-    fig.suptitle(_title(run, "Lyapunov derivative V̇ vs its bounds"), fontsize=11)
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            entries.setdefault(lab if not lab.startswith("V̇ of the applied") else "V̇", (h, lab))
+    fig.suptitle(_title(run, "Lyapunov derivative V̇ against its bounds"), fontsize=11)
     axes[-1].set_xlabel("t [s]")
+    handles = [h for h, _ in entries.values()]
+    labels = ["V̇ of the applied control (colour: vehicle)" if k == "V̇" and n > 1 else lab
+              for k, (_, lab) in entries.items()]
+    fig.legend(handles, labels, loc="outside lower center", ncol=2)
     return fig
 
 
@@ -457,39 +512,62 @@ def _gamma_minus_s(run: RunData, vid: str) -> np.ndarray | None:
 
 
 def fig_gamma(run: RunData, Figure: Any) -> Any | None:
+    """One vehicle: γ against t. A fleet: the common progress (the mean of γ_i − s_i), the
+    formation offsets s_i commanded (the pattern), and each vehicle's coordination error
+    (γ_i − s_i) − mean, which is what consensus drives to zero (5.7)–(5.10). The γ_i − s_i
+    themselves are not drawn: at the scale of a lap they lie on top of each other."""
     colours = _colours(run)
     have = [vid for vid in run.ids if run.col(vid, "gamma") is not None]
     if not have:
         return None
     unit = _gamma_unit(run)
-    multi = len(have) > 1
-    fig = _figure(Figure)
-    axes = fig.subplots(2, 1, sharex=True) if multi else [fig.add_subplot()]
+    if len(have) == 1:
+        fig = _figure(Figure)
+        ax = fig.add_subplot()
+        vid = have[0]
+        ax.plot(run.series[vid]["t"], _gamma_minus_s(run, vid), color=colours[vid], label=vid)
+        ax.set_ylabel(f"γ [{unit}]")
+        ax.set_xlabel("t [s]")
+        ax.set_title(_title(run, "path parameter γ of the virtual target"))
+        _legend(ax, loc="upper left")
+        return fig
+    fig = _figure(Figure, size=(SIZE_IN[0], 6.4))
+    axm, axs, axe = fig.subplots(3, 1, sharex=True, height_ratios=[1.0, 1.0, 1.6])
+    ks = _common_ticks(run)
+    t = _at_ticks(run, have[0], "t", ks) if ks.size else np.zeros(0)
+    vals, offs = {}, {}
     for vid in have:
-        axes[0].plot(run.series[vid]["t"], _gamma_minus_s(run, vid), color=colours[vid], label=vid)
-    axes[0].set_ylabel(f"γ − s [{unit}]")
-    axes[0].set_title(_title(run, "path parameters γ_i − s_i (formation offset removed)"))
-    _legend(axes[0], loc="upper left")
-    if multi:
-        ks = _common_ticks(run)
-        if ks.size:
-            vals = {}
-            for vid in have:
-                off = run.col(vid, "gamma_offset")
-                g = _at_ticks(run, vid, "gamma", ks)
-                if off is not None:
-                    g = g - np.nan_to_num(_at_ticks(run, vid, "gamma_offset", ks), nan=0.0)
-                vals[vid] = g
-            mean = np.mean(np.vstack(list(vals.values())), axis=0)
-            t = _at_ticks(run, have[0], "t", ks)
-            for vid in have:
-                d = vals[vid] - mean
-                d[np.abs(d) < 1e-12] = 0.0  # round-off of the mean, not disagreement
-                axes[1].plot(t, d, color=colours[vid], label=vid)
-        axes[1].axhline(0.0, color="k", lw=0.8)
-        axes[1].set_ylabel(f"(γ_i − s_i) − mean [{unit}]")
-        axes[1].set_title("coordination error: distance to the fleet mean", fontsize=9, loc="left")
-    axes[-1].set_xlabel("t [s]")
+        g = _at_ticks(run, vid, "gamma", ks)
+        off = np.zeros(g.shape)
+        if run.col(vid, "gamma_offset") is not None:
+            off = np.nan_to_num(_at_ticks(run, vid, "gamma_offset", ks), nan=0.0)
+        vals[vid], offs[vid] = g - off, off
+    if ks.size:
+        mean = np.mean(np.vstack(list(vals.values())), axis=0)
+        axm.plot(t, mean, color="k", lw=1.4, label="mean of γ_i − s_i")
+        for i, vid in enumerate(have):  # a line style per vehicle too: equal offsets or errors stay apart
+            ls = LINE_STYLES[i % len(LINE_STYLES)]
+            axs.step(t, offs[vid], where="post", color=colours[vid], ls=ls, lw=1.5, label=vid)
+            d = vals[vid] - mean
+            d[np.abs(d) < 1e-12] = 0.0  # round-off of the mean, not disagreement
+            axe.plot(t, d, color=colours[vid], ls=ls, lw=1.5, label=vid)
+        # the pattern switches (any offset changes): dotted lines through every panel
+        change = np.zeros(t.shape, dtype=bool)
+        for o in offs.values():
+            change[1:] |= np.abs(np.diff(o)) > 1e-12
+        for tc in t[change]:
+            for ax in (axm, axs, axe):
+                ax.axvline(tc, color="0.5", ls=":", lw=0.9)
+    axe.axhline(0.0, color="k", lw=0.8)
+    axm.set_ylabel(f"γ̄ [{unit}]")
+    axm.set_title("common progress: mean of γ_i − s_i", fontsize=9, loc="left")
+    axs.set_ylabel(f"s_i [{unit}]")
+    axs.set_title("formation offsets s_i (the pattern commanded; dotted: a switch)", fontsize=9, loc="left")
+    axe.set_ylabel(f"(γ_i − s_i) − mean [{unit}]")
+    axe.set_title("coordination error: distance to the fleet mean", fontsize=9, loc="left")
+    axe.set_xlabel("t [s]")
+    fig.suptitle(_title(run, "path parameters γ_i, formation offsets s_i"))
+    fig.legend(*axe.get_legend_handles_labels(), loc="outside right upper")
     return fig
 
 
@@ -506,7 +584,7 @@ def fig_u_c(run: RunData, Figure: Any) -> Any | None:
     ax.set_xlabel("t [s]")
     ax.set_ylabel(f"ũ_c [{_gamma_unit(run)}/s]")
     ax.set_title(_title(run, "cooperative correction speeds ũ_c"))
-    _legend(ax, loc="upper right")
+    _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig
 
 
@@ -622,7 +700,7 @@ def fig_estimates(run: RunData, Figure: Any) -> Any | None:
             ax.plot(t, e, ls=ls, color=colours[vid], lw=1.2, label=f"{vid} {lab}", zorder=2)
         ax.axhline(0.0, color="k", lw=0.8)
         ax.set_ylabel(ylabel)
-        _legend(ax, loc="upper right", ncol=min(3, len(lines)))
+        _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the panel, never on the data
     note = "; dots: measurement − truth" if any_meas else ""
     axes[0].set_title(_title(run, f"estimation errors, estimate − truth{note}"))
     axes[-1].set_xlabel("t [s]")
@@ -674,38 +752,104 @@ def fig_compare(runs: list[tuple[str, RunData]], Figure: Any, Circle: Any) -> An
     axp.set_xlabel("x [m]")
     axp.set_ylabel("y [m]")
     axp.set_title("paths")
-    axp.legend(loc="best")
     for ax in (axe, axx):
         ax.set_yscale("log")
-    axe.set_ylabel("|p − p_ref(γ)| [m]")
+    axe.set_ylabel("‖p − p_ref(γ)‖ [m]")
     axe.set_title("position error norm (log)")
     axx.set_ylabel("cross-track [m]")
     axx.set_title("cross-track distance (log)")
     axx.set_xlabel("t [s]")
     axe.tick_params(labelbottom=False)
-    _legend(axe, loc="upper right")
+    fig.legend(*axp.get_legend_handles_labels(), loc="outside right upper")
     fig.suptitle(f"{first.name}: controllers compared ({', '.join(n for n, _ in runs)})")
     return fig
 
 
-# -- sweep -----------------------------------------------------------------------------------------
-def _is_number(text: str) -> bool:
-    return text == "" or math.isfinite(_float(text)) or text.lower() in ("nan", "inf", "-inf")
-
-
-# the metrics a sweep figure shows first, where present (formation quality against the channel)
+# -- batches: sweep and sensitivity -------------------------------------------------------------
+# metric key → (what it is, unit; "γ" is the paths' γ-unit), for the titles of sweep.png
+METRIC_LABELS = {
+    "gamma_error_final": ("γ disagreement at the end", "γ"),
+    "formation_error_rms": ("formation error, RMS", "γ"),
+    "gamma_error_max_last_20pct": ("γ disagreement, max over the last 20 %", "γ"),
+    "messages_sent": ("broadcasts", "packets"),
+    "messages_sent_to_receivers": ("packets × receivers", "pairs"),
+    "messages_delivered": ("packets delivered", "pairs"),
+    "message_rate_first_20pct_hz": ("broadcast rate, first 20 %", "1/s"),
+    "message_rate_last_20pct_hz": ("broadcast rate, last 20 %", "1/s"),
+    "min_separation_m": ("closest approach of two vehicles", "m"),
+    "cross_track_error_final_m": ("cross-track error, final", "m"),
+    "cross_track_error_rms_m": ("cross-track error, RMS", "m"),
+    "position_error_final_m": ("‖p − p_ref‖, final", "m"),
+    "converge_time_s": ("time to converge", "s"),
+    "reach_time_s": ("time to reach the path", "s"),
+    "min_obstacle_clearance_m": ("obstacle clearance, min", "m"),
+    "solve_ms_p50": ("solve time, median", "ms"),
+    "solve_ms_p95": ("solve time, 95th percentile", "ms"),
+    "estimate_rmse_xy_m": ("position estimate error, RMS", "m"),
+    "realtime_factor": ("simulated / wall time", "×"),
+}
+_SUFFIX_UNITS = (("_mps2", "m/s²"), ("_radps2", "rad/s²"), ("_mps", "m/s"), ("_radps", "rad/s"), ("_ms", "ms"),
+                 ("_hz", "1/s"), ("_rad", "rad"), ("_steps", "steps"), ("_m", "m"), ("_s", "s"))
+# the sweep's panels: run metrics first (formation quality against the channel), then per-vehicle
+# metrics as their worst value over the vehicles
 SWEEP_METRICS = ("gamma_error_final", "formation_error_rms", "messages_sent", "messages_delivered",
                  "message_rate_last_20pct_hz", "min_separation_m")
+SWEEP_VEHICLE_METRICS = ("cross_track_error_final_m", "converge_time_s")
 
 
-def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None = None) -> Path | None:
-    """Every numeric metric column of a sweep's ``summary.csv`` against its first parameter column.
+def metric_label(key: str, *, gamma_unit: str = "γ-units") -> str:
+    """A metric key of metrics.json or a summary column as a title with its unit:
+    ``auv1.cross_track_error_final_m`` → ``auv1: cross-track error, final [m]``."""
+    vid, _, base = key.rpartition(".")
+    what, unit = METRIC_LABELS.get(base, (None, None))
+    if what is None:
+        unit = next((u for suf, u in _SUFFIX_UNITS if base.endswith(suf)), "")
+        stem = base[: -len(next(suf for suf, u in _SUFFIX_UNITS if u == unit))] if unit else base
+        what = stem.replace("_", " ")
+    unit = gamma_unit if unit == "γ" else unit
+    return (f"{vid}: " if vid else "") + what + (f" [{unit}]" if unit else "")
 
-    ``params`` names the parameter columns; by default the columns with a dot in their name (the
-    scenario keys as given to ``--set``, e.g. ``channel.loss_probability``), or else the first
-    column. Rows are grouped by the other parameter columns (and ``vehicle``/``controller`` where
-    present): one line per group through the mean at each x, the single rows as dots. Returns the
-    PNG written, or None when there is nothing numeric to plot.
+
+def _batch_plan(batch_dir: Path, name: str) -> dict[str, Any]:
+    try:
+        plan = json.loads((batch_dir / name).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return plan if isinstance(plan, dict) else {}
+
+
+def batch_gamma_unit(batch_dir: Path) -> str:
+    """The γ-unit of a batch's paths, from the first run folder's scenario (rad for circles)."""
+    for sc_path in sorted(batch_dir.glob("runs/*/scenario.toml"))[:1]:
+        from fleet.scenario.config import load_scenario
+
+        try:
+            sc = load_scenario(str(sc_path))
+        except Exception:  # an old folder: the generic unit
+            break
+        if all(v.path.type.value == "circle" for v in sc.vehicles):
+            return "rad"
+    return "γ-units"
+
+
+def _sweep_params(header: Sequence[str]) -> list[str]:
+    """The parameter columns of a sweep's summary.csv when sweep.json does not say: those
+    between ``run`` and ``seed`` (the order ``fleet sweep`` writes), else the first column."""
+    if header and header[0] == "run" and "seed" in header:
+        return list(header[1:header.index("seed")]) or ["seed"]
+    return list(header[:1])
+
+
+def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None = None,
+                 gamma_unit: str = "γ-units") -> Path | None:
+    """The sweep's metrics against its first parameter, one panel each, titled with units.
+
+    ``params`` are the parameter columns (the ``--grid`` keys; by default as
+    :func:`_sweep_params` finds them). Panels: the run metrics of :data:`SWEEP_METRICS` that vary,
+    then the worst vehicle's :data:`SWEEP_VEHICLE_METRICS` (or, for a summary of another shape,
+    up to nine of its numeric columns). Rows are grouped by the other parameters: one line per
+    group through the mean over its repeats (seeds), each single run a dot; a parameter of
+    strings is a categorical axis. Returns the PNG written, or None when there is nothing to plot.
     """
     _require_matplotlib()
     from matplotlib.figure import Figure
@@ -716,51 +860,199 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
         rows = list(reader)
     if not rows or not header:
         return None
-    params = list(params) if params is not None else [h for h in header if "." in h] or header[:1]
+    params = [p for p in (list(params) if params else _sweep_params(header)) if p in header] or header[:1]
     xname = params[0]
-    groups_by = [p for p in params[1:] if p in header] + [h for h in ("vehicle", "controller") if h in header]
-    groups_by = [g for g in groups_by if len({r.get(g, "") for r in rows}) > 1]  # a constant says nothing
-    numeric = [h for h in header if all(_is_number(r.get(h) or "") for r in rows)
-               and any((r.get(h) or "") != "" for r in rows)]
-    skip = {"seed", "k", "run", "index", "exit_code", "ticks", "sim_time_s"}
-    metrics = [h for h in numeric if h not in params and h not in groups_by and h not in skip
-               and len({r.get(h) for r in rows}) > 1]  # bookkeeping and constants say nothing
-    preferred = [m for m in SWEEP_METRICS if m in metrics]
-    metrics = preferred or metrics[:12]
-    if xname not in numeric or not metrics:
+    groups_by = [p for p in params[1:] if len({r.get(p, "") for r in rows}) > 1]  # a constant says nothing
+
+    def number(r: dict[str, str], k: str) -> float:
+        return _float(r.get(k) or "")
+
+    series: dict[str, list[float]] = {}  # panel title → one value per row
+    for m in SWEEP_METRICS:
+        if m in header:
+            series[metric_label(m, gamma_unit=gamma_unit)] = [number(r, m) for r in rows]
+    vehicles = sorted({h.rpartition(".")[0] for h in header if "." in h and h.rpartition(".")[2] in
+                       SWEEP_VEHICLE_METRICS} - set(params))
+    for m in SWEEP_VEHICLE_METRICS:
+        cols = [f"{vid}.{m}" for vid in vehicles if f"{vid}.{m}" in header]
+        if cols:
+            vals = [max((number(r, c) for c in cols), key=lambda v: -math.inf if math.isnan(v) else v) for r in rows]
+            who = "worst vehicle: " if len(cols) > 1 else f"{vehicles[0]}: "
+            series[who + metric_label(m, gamma_unit=gamma_unit)] = vals
+    if not series:  # another summary: its numeric columns
+        skip = {"seed", "k", "run", "index", "exit_code", "ticks", "sim_time_s", *params}
+        for h in header:
+            vals = [number(r, h) for r in rows]
+            if h not in skip and all(_is_number(r.get(h) or "") for r in rows) and any(np.isfinite(vals)):
+                series[metric_label(h, gamma_unit=gamma_unit)] = vals
+            if len(series) == 9:
+                break
+    series = {k: v for k, v in series.items() if len({x for x in v if math.isfinite(x)}) > 1 or
+              (any(math.isfinite(x) for x in v) and len(rows) == 1)}
+    if not series:
         return None
+    raw_x = [r.get(xname, "") for r in rows]
+    numeric_x = all(_is_number(x) and x != "" for x in raw_x)
+    cats = list(dict.fromkeys(raw_x))
+    xs_all = np.array([_float(x) for x in raw_x]) if numeric_x else np.array([cats.index(x) for x in raw_x], float)
     keys = sorted({tuple(r.get(g, "") for g in groups_by) for r in rows})
     pal = _palette()
-    ncols = min(3, len(metrics))
-    nrows = math.ceil(len(metrics) / ncols)
+    ncols = min(3, len(series))
+    nrows = math.ceil(len(series) / ncols)
     with _style():
-        fig = Figure(figsize=(max(3.6 * ncols + 0.8, 6.0), 2.8 * nrows + 0.6), layout="constrained")
+        fig = Figure(figsize=(max(6.4, 3.7 * ncols + 0.6), 2.7 * nrows + 1.2), layout="constrained")
         axes = fig.subplots(nrows, ncols, squeeze=False).ravel()
-        for ax, m in zip(axes, metrics, strict=False):
+        for ax, (title, ys_all) in zip(axes, series.items(), strict=False):
+            y_all = np.array(ys_all)
             for gi, key in enumerate(keys):
-                sel = [r for r in rows if tuple(r.get(g, "") for g in groups_by) == key]
-                x = np.array([_float(r[xname]) for r in sel])
-                y = np.array([_float(r[m]) for r in sel])
+                sel = np.array([tuple(r.get(g, "") for g in groups_by) == key for r in rows])
+                x, y = xs_all[sel], y_all[sel]
                 ok = np.isfinite(x) & np.isfinite(y)
                 if not ok.any():
                     continue
                 c = pal[gi % len(pal)]
-                lab = ", ".join(f"{g}={v}" for g, v in zip(groups_by, key, strict=True)) or None
-                ax.plot(x[ok], y[ok], ls="none", marker=".", color=c, alpha=0.5)
-                xs = np.unique(x[ok])
-                ax.plot(xs, [float(np.mean(y[ok][x[ok] == xv])) for xv in xs], color=c, marker="o", ms=3, label=lab)
-            ax.set_title(m, fontsize=9)
+                lab = ", ".join(f"{g} = {v}" for g, v in zip(groups_by, key, strict=True)) or "mean over seeds"
+                ax.plot(x[ok], y[ok], ls="none", marker=".", color=c, alpha=0.45)
+                xu = np.unique(x[ok])
+                ax.plot(xu, [float(np.mean(y[ok][x[ok] == xv])) for xv in xu], color=c, marker="o", ms=3.5, label=lab)
+            ax.set_title(title, fontsize=9)
             ax.set_xlabel(xname)
-        for ax in axes[len(metrics):]:
+            if not numeric_x:
+                ax.set_xticks(range(len(cats)), cats)
+        for ax in axes[len(series):]:
             ax.set_visible(False)
-        if groups_by:
-            _legend(axes[0], loc="best")
-        fig.suptitle(f"sweep: metrics vs {xname} (lines: mean over repeats; dots: single runs)")
+        handles, labels = axes[0].get_legend_handles_labels()
+        handles.append(axes[0].plot([], [], ls="none", marker=".", color="0.4")[0])
+        labels.append("single runs")
+        fig.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)))
+        fig.suptitle(f"sweep: metrics against {xname}")
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         written: list[Path] = []
         _save(fig, out, written)
     return out
+
+
+@dataclass(frozen=True)
+class SensitivityRun:
+    """One run of a sensitivity batch: its sample (``"nominal"`` or 1, 2, …), folder and verdict."""
+
+    sample: str
+    run_dir: Path
+    converged: bool
+
+
+def read_cross_track(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """vehicle → (t, |cross-track|) from a run's trace.csv (empty when there is none)."""
+    try:
+        _, series = read_trace(run_dir / "trace.csv")
+    except (OSError, ReportError):
+        return {}
+    out = {}
+    for vid, s in series.items():
+        ok = np.isfinite(s["cross_track"])
+        if ok.any():
+            out[vid] = (s["t"][ok], np.abs(s["cross_track"][ok]))
+    return out
+
+
+def fig_sensitivity(runs: Sequence[SensitivityRun], vehicle_ids: Sequence[str], Figure: Any, *, title: str,
+                    threshold_m: float) -> Any | None:
+    """The cross-track distance of each Mares vehicle against t (as the thesis's Figure 6-65,
+    but in the quantity of the verdict): the nominal plant bold, each sampled plant thin, a sample
+    that did not converge in red; the verdict's threshold dashed and its window (the final 10 %
+    of the rows, whose mean must stay below it) shaded."""
+    traces = [(r, read_cross_track(r.run_dir)) for r in runs]
+    if not any(tr for _, tr in traces):
+        return None
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    n = len(vehicle_ids)
+    fig = _figure(Figure, size=(SIZE_IN[0] + 1.0, 1.6 + 2.4 * n))
+    axes = fig.subplots(n, 1, squeeze=False, sharex=True)[:, 0]
+    samples = [(r, tr) for r, tr in traces if r.sample != "nominal"]
+    nominal = [(r, tr) for r, tr in traces if r.sample == "nominal"]
+    t_end = max(float(tr[vid][0][-1]) for _, tr in traces for vid in tr)
+    for ax, vid in zip(axes, vehicle_ids, strict=True):
+        bad_label = True
+        for j, (r, tr) in enumerate(samples):
+            if vid not in tr:
+                continue
+            if r.converged:
+                ax.plot(*tr[vid], lw=0.7, alpha=0.7, color=cmap(j / max(1, len(samples) - 1)),
+                        label=f"sampled plants, converged ({sum(x.converged for x, _ in samples)})" if j == 0 else None)
+            else:
+                ax.plot(*tr[vid], lw=1.1, color="#d62728",
+                        label="sampled plant, not converged" if bad_label else None)
+                bad_label = False
+                t, d = tr[vid]
+                ax.annotate(f"sample {r.sample}", (t[-1], d[-1]), textcoords="offset points", xytext=(-4, 4),
+                            fontsize=7, color="#d62728", ha="right")
+        for _r, tr in nominal:
+            if vid in tr:
+                ax.plot(*tr[vid], lw=2.4, color="black", label="nominal plant")
+        ax.axhline(threshold_m, color="0.3", ls="--", lw=1.0, label=f"verdict: final cross-track < {threshold_m:g} m")
+        ax.axvspan(0.9 * t_end, t_end, color="0.85", zorder=0, label="final 10 % (the verdict's mean)")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{vid}: |cross-track| [m]")
+    axes[-1].set_xlabel("t [s]")
+    handles, labels = {}, {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+            labels.setdefault(lab, lab)
+    fig.legend(list(handles.values()), list(labels.values()), loc="outside lower center", ncol=2)
+    fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def sensitivity_figure(runs: Sequence[SensitivityRun], vehicle_ids: Sequence[str], out: Path, *, title: str,
+                       threshold_m: float) -> Path | None:
+    """``sensitivity.png`` (see :func:`fig_sensitivity`); None without any trace to draw."""
+    _require_matplotlib()
+    from matplotlib.figure import Figure
+
+    with _style():
+        fig = fig_sensitivity(runs, vehicle_ids, Figure, title=title, threshold_m=threshold_m)
+        if fig is None:
+            return None
+        out = Path(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        _save(fig, out, [])
+    return out
+
+
+def _is_number(text: str) -> bool:
+    return text == "" or math.isfinite(_float(text)) or text.lower() in ("nan", "inf", "-inf")
+
+
+def _is_sensitivity(batch_dir: Path) -> bool:
+    if (batch_dir / "sensitivity.json").is_file():
+        return True
+    with open(batch_dir / "summary.csv", newline="", encoding="utf-8") as f:
+        return (next(csv.reader(f), None) or [""])[0] == "sample"
+
+
+def report_sensitivity(batch_dir: Path, out_dir: Path) -> list[Path]:
+    """``sensitivity.png`` of a ``fleet sensitivity`` folder, from its summary.csv and run folders."""
+    from fleet.analysis.experiments import CONVERGED_M
+
+    with open(batch_dir / "summary.csv", newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    plan = _batch_plan(batch_dir, "sensitivity.json")
+    ids = list(plan.get("vehicles") or [])
+    if not ids and rows:
+        ids = sorted({k.rpartition(".")[0] for k in rows[0] if k.endswith(".cross_track_error_final_m")})
+    runs = [SensitivityRun(r["sample"], batch_dir / r["folder"], r.get("converged") == "1") for r in rows
+            if r.get("folder")]
+    n = sum(1 for r in runs if r.sample != "nominal")
+    ok = sum(1 for r in runs if r.sample != "nominal" and r.converged)
+    name = plan.get("scenario") or batch_dir.name
+    title = (f"{Path(str(name)).stem}: nominal plant and {n} sampled plants, controllers on the nominal model "
+             f"({ok}/{n} converged)")
+    png = sensitivity_figure(runs, ids, out_dir / "sensitivity.png", title=title, threshold_m=CONVERGED_M)
+    return [png] if png is not None else []
 
 
 # -- entry -----------------------------------------------------------------------------------------
@@ -846,10 +1138,17 @@ def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
         for name, run in runs:
             written += report_run(run, out_dir / name)
     elif not (run_dir / "summary.csv").is_file():
-        raise ReportError(f"{run_dir}: no trace.csv here (a run folder of 'fleet run' or 'fleet compare' is needed)")
+        raise ReportError(f"{run_dir}: no trace.csv here (a run folder of 'fleet run', 'fleet compare', "
+                          "'fleet sweep' or 'fleet sensitivity' is needed)")
     if (run_dir / "summary.csv").is_file():
         out_dir.mkdir(parents=True, exist_ok=True)
-        png = sweep_figure(run_dir / "summary.csv", out_dir / "sweep.png")
-        if png is not None:
-            written.append(png)
+        if _is_sensitivity(run_dir):
+            written += report_sensitivity(run_dir, out_dir)
+        else:
+            grid = _batch_plan(run_dir, "sweep.json").get("grid")
+            params = list(grid) if isinstance(grid, dict) and grid else None
+            png = sweep_figure(run_dir / "summary.csv", out_dir / "sweep.png", params=params,
+                               gamma_unit=batch_gamma_unit(run_dir))
+            if png is not None:
+                written.append(png)
     return written
