@@ -270,3 +270,13 @@ def test_sensitivity_samples_only_runs_those_bundled_plants(tmp_path: Path) -> N
     res = fleet("sensitivity", "4-current", "--samples-only", "31", "--out", str(tmp_path / "x"), timeout=60)
     assert res.returncode == 2 and "'31' is outside the samples 1 … 30" in res.stderr, res.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_fleet_view_of_a_batch_without_recordings_hints_at_rrd(tmp_path: Path) -> None:
+    (tmp_path / "runs" / "000-a").mkdir(parents=True)
+    (tmp_path / "runs" / "000-a" / "trace.csv").write_text("t,k,vehicle\n")
+    res = fleet("view", str(tmp_path), timeout=60)
+    assert res.returncode == 2
+    assert res.stderr.strip().splitlines() == [f"fleet: error: {tmp_path}: no run.rrd in its runs (a batch records "
+                                               "them only with --rrd: run it again with --rrd)"]
+    assert "--no-rrd" not in res.stderr
