@@ -141,10 +141,13 @@ def test_sweep_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
                              "--grid", "channel.extra_delay_s=0,1", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while not list(out.glob("runs/000-*/trace.csv")) and time.monotonic() < deadline:
+        def ticking() -> bool:  # a row, not just the header: the recorder writes that before the world's tick 0
+            return any(len(p.read_text().splitlines()) > 1 for p in out.glob("runs/000-*/trace.csv"))
+
+        deadline = time.monotonic() + 90
+        while not ticking() and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert list(out.glob("runs/000-*/trace.csv")), "the first run never started"
+        assert ticking(), "the first run never started ticking"
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=60)

@@ -1,9 +1,12 @@
 """``fleet sweep`` and ``fleet sensitivity``: batches of isolated fleet runs, in parallel (docs/experiments.md).
 
-    fleet sweep SCENARIO --grid KEY=V1,V2,… [--grid …] [--seeds K] [--jobs J] [--out DIR] [--set …]
+    fleet sweep SCENARIO --grid KEY=V1,V2,… [--grid …] [--seeds K] [--jobs J] [--out DIR [--resume]] [--set …]
                                     the product of the grids × K seeds, one full fleet per point
-    fleet sensitivity SCENARIO [--samples FILE] [--jobs J] [--out DIR] [--set …]
+    fleet sensitivity SCENARIO [--samples FILE] [--samples-only 1-5,19] [--jobs J] [--out DIR [--resume]] [--set …]
                                     the thesis's §6.3: the nominal plant and 30 sampled Mares plants
+
+``--resume`` completes a batch in its folder: runs whose ``metrics.json`` says completed are
+kept, the others run again (the plan in ``sweep.json``/``sensitivity.json`` must agree).
 
 Where it sits: above the launcher. Each run of a batch is a complete ``fleet run … --out DIR``
 in a child process of its own (``python -m fleet.cli run``), so every run has its own run id,

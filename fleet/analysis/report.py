@@ -845,11 +845,12 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
     """The sweep's metrics against its first parameter, one panel each, titled with units.
 
     ``params`` are the parameter columns (the ``--grid`` keys; by default as
-    :func:`_sweep_params` finds them). Panels: the run metrics of :data:`SWEEP_METRICS` that vary,
-    then the worst vehicle's :data:`SWEEP_VEHICLE_METRICS` (or, for a summary of another shape,
-    up to nine of its numeric columns). Rows are grouped by the other parameters: one line per
-    group through the mean over its repeats (seeds), each single run a dot; a parameter of
-    strings is a categorical axis. Returns the PNG written, or None when there is nothing to plot.
+    :func:`_sweep_params` finds them). Panels: the run metrics of :data:`SWEEP_METRICS`, then the
+    worst vehicle's :data:`SWEEP_VEHICLE_METRICS` (or, for a summary of another shape, up to nine
+    of its numeric columns), each unless all its values are zero or missing. Rows are grouped by
+    the other parameters: one line per group through the mean over its repeats (seeds), each
+    single run a dot; a parameter of strings is a categorical axis. Returns the PNG written, or
+    None when there is nothing to plot.
     """
     _require_matplotlib()
     from matplotlib.figure import Figure
@@ -887,8 +888,9 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
                 series[metric_label(h, gamma_unit=gamma_unit)] = vals
             if len(series) == 9:
                 break
-    series = {k: v for k, v in series.items() if len({x for x in v if math.isfinite(x)}) > 1 or
-              (any(math.isfinite(x) for x in v) and len(rows) == 1)}
+    # a flat line is a result (the parameter changes nothing); all zero or missing is no data
+    # (e.g. the message counts of a vehicle alone)
+    series = {k: v for k, v in series.items() if any(math.isfinite(x) and x != 0 for x in v)}
     if not series:
         return None
     raw_x = [r.get(xname, "") for r in rows]
