@@ -6,7 +6,8 @@
                        [--view [native|web]] [--web-port P] [--close-viewer]
     fleet compare SCENARIO [--controllers flc,mpc,lmpc] [--out DIR] [--set …]
                                                 the same case with each outer loop, as a table
-    fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run or compare folder
+    fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run, compare, sweep or
+                                                sensitivity folder
     fleet show SCENARIO [--set …]               print the resolved scenario
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
@@ -214,8 +215,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="log level of the runs' processes (default WARNING, or as -v/-q say)")
     p_cmp.set_defaults(func=cmd_compare)
 
-    p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run or compare folder")
-    p_rep.add_argument("dir", help="a run folder (fleet run) or a compare folder (fleet compare)")
+    p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run, compare, sweep or "
+                           "sensitivity folder")
+    p_rep.add_argument("dir", help="a run folder (fleet run), a compare folder (fleet compare) or a batch folder "
+                       "(fleet sweep, fleet sensitivity)")
     p_rep.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR/report)")
     p_rep.set_defaults(func=cmd_report)
 
