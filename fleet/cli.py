@@ -6,8 +6,11 @@
                        [--view [native|web]] [--web-port P] [--close-viewer]
     fleet compare SCENARIO [--controllers flc,mpc,lmpc] [--out DIR] [--set …]
                                                 the same case with each outer loop, as a table
-    fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run or compare folder
+    fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run, compare, sweep or
+                                                sensitivity folder
     fleet show SCENARIO [--set …]               print the resolved scenario
+    fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
+                                                run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
 Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started),
 3 the mission verdict failed (``fleet run --strict`` only; without it a failed verdict exits 0).
@@ -25,6 +28,7 @@ import csv
 import datetime
 import importlib
 import io
+import logging
 import math
 import os
 import shutil
@@ -34,6 +38,9 @@ import time
 from pathlib import Path
 
 from fleet.scenario.schema import ScenarioError
+
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+DEFAULT_LOG_LEVEL = "WARNING"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -224,11 +231,13 @@ def progress_mode(args: argparse.Namespace, stream=None) -> str:
 
 
 def _quiet(args: argparse.Namespace) -> bool:
-    return bool(getattr(args, "run_quiet", False) or getattr(args, "quiet", False))
+    """-q (before or after the command): no progress, no summary, and the processes' log one level down."""
+    return bool(getattr(args, "quiet", 0) or getattr(args, "sub_quiet", 0))
 
 
 def _verbose(args: argparse.Namespace) -> bool:
-    return bool(getattr(args, "run_verbose", False) or getattr(args, "verbose", False)) and not _quiet(args)
+    """-v: every per-vehicle metric in the summary, and the processes' log one level up."""
+    return bool(getattr(args, "verbose", 0) or getattr(args, "sub_verbose", 0)) and not _quiet(args)
 
 
 def _finite(v: object) -> bool:
@@ -403,6 +412,11 @@ verdict failed and --strict was given."""
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
+    ap.add_argument("--version", action="version", version=f"fleet (cpf-fleet) {version()}")
+    ap.add_argument("--log-level", dest="global_log_level", default=None, type=str.upper, choices=LOG_LEVELS,
+                    help="log level of every process (default WARNING)")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v INFO, -vv DEBUG)")
+    ap.add_argument("-q", "--quiet", action="count", default=0, help="less log output (-q ERROR, -qq CRITICAL)")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     sub.add_parser("list", help="list the bundled scenarios").set_defaults(func=cmd_list)
 
@@ -431,23 +445,22 @@ def build_parser() -> argparse.ArgumentParser:
                        "(default: it stays open until its window is closed or Ctrl-C)")
     p_run.add_argument("--strict", action="store_true", help="exit 3 when the mission verdict fails (see the "
                        "exit codes below; without --strict a failed verdict is printed and exits 0)")
-    loud = p_run.add_mutually_exclusive_group()
-    loud.add_argument("-q", "--quiet", dest="run_quiet", action="store_true",
-                      help="no progress and no summary: only the run folder and the verdict")
-    loud.add_argument("-v", "--verbose", dest="run_verbose", action="store_true",
-                      help="every per-vehicle metric in the summary")
-    p_run.add_argument("--log-level", default="WARNING")
+    p_run.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                       help="log level of the run's processes (default WARNING, or as -v/-q say)")
     p_run.set_defaults(func=cmd_run)
 
     p_cmp = sub.add_parser("compare", help="run a scenario with each outer loop and tabulate the metrics")
     scenario_args(p_cmp)
     p_cmp.add_argument("--controllers", default="flc,mpc,lmpc", help="comma-separated (default flc,mpc,lmpc)")
     p_cmp.add_argument("--out", default=None, metavar="DIR")
-    p_cmp.add_argument("--log-level", default="WARNING")
+    p_cmp.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                       help="log level of the runs' processes (default WARNING, or as -v/-q say)")
     p_cmp.set_defaults(func=cmd_compare)
 
-    p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run or compare folder")
-    p_rep.add_argument("dir", help="a run folder (fleet run) or a compare folder (fleet compare)")
+    p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run, compare, sweep or "
+                           "sensitivity folder")
+    p_rep.add_argument("dir", help="a run folder (fleet run), a compare folder (fleet compare) or a batch folder "
+                       "(fleet sweep, fleet sensitivity)")
     p_rep.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR/report)")
     p_rep.set_defaults(func=cmd_report)
 
@@ -463,7 +476,35 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.add_commands(sub, scenario_args)
+    for p in sub.choices.values():  # -v/-q after the command too (`fleet run 1b -v`); SUPPRESS keeps the global one
+        p.add_argument("-v", "--verbose", dest="sub_verbose", action="count", default=argparse.SUPPRESS,
+                       help="more log output (-v INFO, -vv DEBUG)")
+        p.add_argument("-q", "--quiet", dest="sub_quiet", action="count", default=argparse.SUPPRESS,
+                       help="less log output (-q ERROR, -qq CRITICAL)" + (
+                           "; fleet run: no progress and no summary, only the run folder and the verdict"
+                           if p.prog.endswith(" run") else ""))
     return ap
+
+
+def version() -> str:
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("cpf-fleet")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "unknown"
+
+
+def resolve_log_level(args: argparse.Namespace) -> str:
+    """The command's ``--log-level``, else the global one, else WARNING moved by -v/-q."""
+    given = getattr(args, "log_level", None) or getattr(args, "global_log_level", None)
+    if given:
+        return given
+    steps = (getattr(args, "verbose", 0) + getattr(args, "sub_verbose", 0)
+             - getattr(args, "quiet", 0) - getattr(args, "sub_quiet", 0))
+    i = LOG_LEVELS.index(DEFAULT_LOG_LEVEL) - steps
+    return LOG_LEVELS[min(max(i, 0), len(LOG_LEVELS) - 1)]
 
 
 EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
@@ -471,6 +512,10 @@ EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.log_level = resolve_log_level(args)
+    if args.log_level != DEFAULT_LOG_LEVEL:  # asked for: this process logs at that level too
+        logging.basicConfig(level=getattr(logging, args.log_level), format="fleet: %(name)s: %(levelname)s: "
+                            "%(message)s")
     try:
         return args.func(args)
     except ScenarioError as exc:
