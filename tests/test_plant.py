@@ -393,3 +393,39 @@ def test_rng_for_streams() -> None:
 def test_negative_variance_is_rejected() -> None:
     with pytest.raises(ValueError, match="sigma2_psi_rad2 must be a finite variance"):
         SensorNoise(sigma2_psi_rad2=-0.1)
+
+
+# ---- plant.sway_kinematics (SPEC §6 "Plant sway") ------------------------------------------------
+
+
+@VEHICLES
+def test_thesis_kinematics_drop_the_sway_only(p):
+    """sway_kinematics = False is (3.26) as printed: η̇ = J(ψ)(u_r, 0, r) + v_c; ν̇ unchanged."""
+    x = np.array([3.0, -2.0, 0.7, 1.1, -0.3, 0.2])
+    c = (-0.2, 0.1)
+    real = derivatives(p, x, 10.0, 1.0, c)
+    thesis = derivatives(p, x, 10.0, 1.0, c, sway_kinematics=False)
+    np.testing.assert_allclose(thesis[:3], _J(x[2]) @ np.array([x[3], 0.0, x[5]]) + np.array([*c, 0.0]))
+    np.testing.assert_allclose(real[:3], _J(x[2]) @ x[3:] + np.array([*c, 0.0]))
+    np.testing.assert_array_equal(thesis[3:], real[3:])
+
+
+def test_thesis_plant_moves_along_its_heading_while_turning():
+    """In still water a turning Mares slips sideways by v_r (realistic plant) or not at all (thesis's)."""
+    for sway_kinematics in (True, False):
+        plant = Plant(MARES, eta0=(0.0, 0.0, 0.0), nu_r0=(1.0, 0.0, 0.0), limits=FREE,
+                      sway_kinematics=sway_kinematics)
+        assert plant.sway_kinematics is sway_kinematics
+        slips = []
+        for _ in range(300):  # 15 s of a hard turn
+            p0, psi0, v0 = plant.eta[:2], plant.eta[2], plant.nu_r[1]
+            plant.step(5.0, 3.0, 0.05)
+            psi_mid = 0.5 * (psi0 + plant.eta[2])
+            d = plant.eta[:2] - p0
+            slips.append(math.cos(psi_mid) * d[1] - math.sin(psi_mid) * d[0])  # displacement across the heading
+            v_r = 0.5 * (v0 + plant.nu_r[1])  # mean sway over the tick
+        assert abs(v_r) > 0.05  # the vehicle does develop sway in the dynamics
+        if sway_kinematics:
+            assert slips[-1] == pytest.approx(0.05 * v_r, rel=0.01)
+        else:
+            assert max(abs(s) for s in slips) < 1e-4  # only the chord of the turn, O((r h)² h u)

@@ -8,6 +8,10 @@ Per tick, in order (thesis Fig. 4-2):
     measurements ─▶ estimator (MHE, §2.4) ─▶ current observer (§2.5) ─▶ outer loop (FLC / MPC /
     L-MPC, every t_s) ─▶ inner loop (every tick, (4.43)) ─▶ τ;      γ̇ = u_ref(γ) + ũ_c (4.28)
 
+With ``mhe.model = "dynamic"`` the first two stages are one: the sway-aware MHE
+(``vehicle/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ this core
+applied (through its own actuator model), and no observer runs.
+
 Each stage is an object with one ``step`` method, built once here from the scenario.
 """
 
@@ -20,7 +24,7 @@ import numpy as np
 
 from fleet.bus.messages import Delivered, Meas, Packet
 from fleet.scenario.config import Controller, Scenario
-from fleet.scenario.estimation import PositionInput, SwayEstimate, VelocityInput
+from fleet.scenario.estimation import MHEModel, PositionInput, SwayEstimate, VelocityInput
 from vehicle.coop import Cooperation
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
 from vehicle.inner import InnerLoop
@@ -83,6 +87,30 @@ class VehicleCore:
         self.nu_hat: np.ndarray | None = None
         self.eta_mhe: np.ndarray | None = None  # the newest MHE estimate and the tick it belongs to
         self.k_mhe = 0
+        self.nav = None  # the sway-aware MHE (mhe.model = "dynamic")
+        self.nav_shadow = None
+        self._shadow_tel: dict[str, float] = {}
+        self._tau_applied: list[np.ndarray] = []  # mean τ of each tick since the last MHE sample
+        if v.mhe.enabled and v.mhe.model is MHEModel.DYNAMIC:
+            from vehicle.mhe_nav import ActuatorModel, NavMHE
+
+            s = v.sensors
+            kw = dict(params=v.model.params, sigma2_eta=(s.sigma2_x_m2, s.sigma2_y_m2, s.sigma2_psi_rad2),
+                      sigma2_nu=(s.sigma2_u_m2ps2, s.sigma2_r_rad2ps2), sway_kinematics=sc.plant.sway_kinematics,
+                      nu0=(v.start_speed_mps, 0.0, 0.0), c0=v.observer.c0_mps)
+            self.nav = NavMHE(v.mhe, **kw)
+            if v.mhe.shadow_solver is not None:
+                self.nav_shadow = NavMHE(v.mhe, solver=v.mhe.shadow_solver, **kw)
+            a = v.actuator
+            self.actuator = ActuatorModel(tau_u_min_n=a.tau_u_min_n, tau_u_max_n=a.tau_u_max_n,
+                                          tau_r_max_nm=a.tau_r_max_nm, tau_u_rate_n_per_s=a.tau_u_rate_n_per_s,
+                                          tau_r_rate_nm_per_s=a.tau_r_rate_nm_per_s,
+                                          substep_s=sc.time.plant_step_s)
+            self.mhe_ticks = round(v.mhe.step_s / sc.time.tick_s)
+            self.current_hat = tuple(float(c) for c in v.observer.c0_mps)
+            self.sway = self.observer = None
+            self.v_hat = 0.0
+            return
         if v.mhe.enabled:
             from vehicle.mhe import MHE  # CasADi only where it is needed
 
@@ -111,6 +139,8 @@ class VehicleCore:
         z_nu = np.array([meas.u_mps, meas.r_radps])
         u_cmd = np.array([self.u_d, self.r_d])  # the command in force over the interval now ending
         tel: dict[str, float] = {}
+        if self.nav is not None:
+            return self._navigate_dynamic(k, z_eta, z_nu, u_cmd, tel)
         if self.mhe is not None:
             if k % self.mhe_ticks == 0:
                 u_m = z_nu if self.cfg.mhe.velocity_input is VelocityInput.MEASUREMENT else u_cmd
@@ -134,6 +164,37 @@ class VehicleCore:
                 psi, u_r = psi + math.atan2(self.v_hat, u_r), math.hypot(u_r, self.v_hat)
             self.current_hat = tuple(float(c) for c in self.observer.step(p, psi, float(u_r), self.tick_s))
         return eta_hat, tel
+
+    def _navigate_dynamic(self, k: int, z_eta: np.ndarray, z_nu: np.ndarray, u_cmd: np.ndarray,
+                          tel: dict[str, float]) -> tuple[np.ndarray, dict[str, float]]:
+        """The sway-aware MHE: η̂, v̂_r and ĉ for the outer loop (no observer)."""
+        nav = self.nav
+        if k % self.mhe_ticks == 0:
+            u_m = z_nu if self.cfg.mhe.velocity_input is VelocityInput.MEASUREMENT else u_cmd
+            tau = np.mean(self._tau_applied, axis=0) if self._tau_applied else np.zeros(2)
+            self._tau_applied = []
+            est = nav.step(z_eta, u_m, tau)
+            self.eta_mhe, self.k_mhe = est.eta.copy(), k
+            self.nu_hat = np.array([est.nu_r[0], est.nu_r[2]])
+            self.v_hat = float(est.nu_r[1])
+            self.current_hat = (float(est.current[0]), float(est.current[1]))
+            self.mhe_times_ms.append(float(nav.last_solve_ms))
+            if self.nav_shadow is not None:
+                sh = self.nav_shadow.step(z_eta, u_m, tau)
+                self._shadow_tel = {"mhe_shadow_ms": float(self.nav_shadow.last_solve_ms),
+                                    "shadow_mhe_ok": float(self.nav_shadow.last_ok),
+                                    "shadow_mhe_dx": float(np.max(np.abs(sh.state - est.state)))}
+        tel["mhe_ms"] = self.mhe_times_ms[-1]
+        tel["mhe_failed"] = float(not nav.last_ok)
+        if self.nav_shadow is not None:
+            tel.update(self._shadow_tel)
+        dt = (k - self.k_mhe) * self.tick_s
+        eta = self.eta_mhe
+        if dt > 0:  # carried forward by (3.26) with the estimated sway and current
+            c, s = math.cos(eta[2]), math.sin(eta[2])
+            u, r, v = self.nu_hat[0], self.nu_hat[1], self.v_hat * (1.0 if self.sc.plant.sway_kinematics else 0.0)
+            eta = eta + dt * np.array([u * c - v * s + self.current_hat[0], u * s + v * c + self.current_hat[1], r])
+        return eta.copy(), tel
 
     def _propagate(self, eta: np.ndarray, nu: np.ndarray, dt: float) -> np.ndarray:
         """The MHE estimate carried forward by the kinematics between its samples (4.49)."""
@@ -203,6 +264,8 @@ class VehicleCore:
             telemetry["cx_hat"], telemetry["cy_hat"] = self.current_hat
             if self.nu_hat is not None:
                 telemetry["u_hat"], telemetry["r_hat"] = float(self.nu_hat[0]), float(self.nu_hat[1])
+            if self.nav is not None or self.sway is not None:
+                telemetry["v_hat"] = self.v_hat
             telemetry["gamma_dot"] = self.gamma_dot(self.gamma)
             if self.coop_out is not None:
                 co = self.coop_out
@@ -213,6 +276,8 @@ class VehicleCore:
                     telemetry[f"gamma_hat_{j}"] = g
                     telemetry[f"info_age_{j}"] = co.ages[j]
         tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas)
+        if self.nav is not None:  # what the actuators will apply over this tick, for the MHE's model
+            self._tau_applied.append(self.actuator.apply(tau[0], tau[1], self.tick_s))
         if telemetry is not None:
             telemetry["tau_u"], telemetry["tau_r"] = tau
         self._advance_gamma()
@@ -227,8 +292,9 @@ class VehicleCore:
         if self.coop is not None:
             out.update(messages_sent=float(self.coop.broadcasts), packets_received=float(self.coop.received),
                        packets_discarded=float(self.coop.discarded))
-        if self.mhe is not None and self.mhe_times_ms:
+        est = self.mhe if self.mhe is not None else self.nav
+        if est is not None and self.mhe_times_ms:
             t = np.asarray(self.mhe_times_ms)
             out.update(mhe_ms_p50=float(np.percentile(t, 50)), mhe_ms_p95=float(np.percentile(t, 95)),
-                       mhe_ms_max=float(t.max()), mhe_solves=float(t.size), mhe_failures=float(self.mhe.failures))
+                       mhe_ms_max=float(t.max()), mhe_solves=float(t.size), mhe_failures=float(est.failures))
         return out

@@ -9,6 +9,9 @@ sensors (``world.sensors``) and the logs. Pure numpy/float code: no I/O, no rand
 Thesis equations (3.18)–(3.26), written in velocities relative to the water ν_r = ν − ν_c:
 
 - kinematics (3.26): η̇ = J(ψ) ν_r + (v_cx, v_cy, 0), J(ψ) = [[c, −s, 0], [s, c, 0], [0, 0, 1]];
+  with ``sway_kinematics = False`` (scenario key ``plant.sway_kinematics``, SPEC §6 "Plant sway")
+  (3.26) is read as the thesis prints it, "0 + v_c": η̇ = J(ψ) (u_r, 0, r) + (v_cx, v_cy, 0) — the
+  sway v_r still evolves in the dynamics (and couples into surge and yaw) but moves nothing;
 - kinetics (3.18)–(3.23): M ν̇_r + C(ν_r) ν_r + D(ν_r) ν_r = τ, τ = (τ_u, 0, τ_r)
   (underactuated: no sway force). M, C and D are given by :func:`mass_matrix`, :func:`coriolis`
   and :func:`damping`.
@@ -114,6 +117,7 @@ class _Coefs(NamedTuple):
     inv12: float
     inv21: float
     inv22: float
+    kv: float = 1.0  # 1: relative sway in the kinematics (3.26) (default); 0: the thesis's "0 + v_c"
 
 
 def _coefs_from(p: HydroParams, m_inv: np.ndarray) -> _Coefs:
@@ -137,8 +141,9 @@ def _coefs(p: HydroParams) -> _Coefs:
     return _coefs_from(p, np.linalg.inv(M))
 
 
-def _coefs_for(p: HydroParams, m_inv: np.ndarray | None) -> _Coefs:
-    return _coefs(p) if m_inv is None else _coefs_from(p, m_inv)
+def _coefs_for(p: HydroParams, m_inv: np.ndarray | None, sway_kinematics: bool = True) -> _Coefs:
+    k = _coefs(p) if m_inv is None else _coefs_from(p, m_inv)
+    return k if sway_kinematics else k._replace(kv=0.0)
 
 
 def _f(k: _Coefs, s: _State, tau_u: float, tau_r: float, vcx: float, vcy: float) -> _State:
@@ -147,8 +152,9 @@ def _f(k: _Coefs, s: _State, tau_u: float, tau_r: float, vcx: float, vcy: float)
     c = math.cos(psi)
     sn = math.sin(psi)
     # η̇ = J(ψ) ν_r + v_c (3.26)
-    xd = c * u - sn * v + vcx
-    yd = sn * u + c * v + vcy
+    vk = k.kv * v  # the sway that moves the vehicle: v_r, or 0 with plant.sway_kinematics = false
+    xd = c * u - sn * vk + vcx
+    yd = sn * u + c * vk + vcy
     # f = τ − C(ν_r)ν_r − D(ν_r)ν_r (3.18), τ = (τ_u, 0, τ_r)
     au = abs(u)
     av = abs(v)
@@ -218,14 +224,16 @@ def derivatives(
     current_xy: Sequence[float] | np.ndarray = (0.0, 0.0),
     *,
     m_inv: np.ndarray | None = None,
+    sway_kinematics: bool = True,
 ) -> np.ndarray:
     """ẋ of the plant (3.18)–(3.26) at state x = (x, y, ψ, u_r, v_r, r).
 
     ``tau_u`` [N], ``tau_r`` [N m]; ``current_xy`` = (v_cx, v_cy) [m/s] in {I}. ``m_inv`` overrides
-    the (cached) inverse of :func:`mass_matrix`.
+    the (cached) inverse of :func:`mass_matrix`. ``sway_kinematics = False``: (3.26) without v_r.
     """
     vcx, vcy = _pair("current_xy", current_xy)
-    return np.array(_f(_coefs_for(p, m_inv), _as_state(x), float(tau_u), float(tau_r), vcx, vcy))
+    k = _coefs_for(p, m_inv, sway_kinematics)
+    return np.array(_f(k, _as_state(x), float(tau_u), float(tau_r), vcx, vcy))
 
 
 def rk4_step(
@@ -236,11 +244,13 @@ def rk4_step(
     h: float,
     *,
     m_inv: np.ndarray | None = None,
+    sway_kinematics: bool = True,
 ) -> np.ndarray:
     """One classical RK4 step of length ``h`` [s] with τ = (τ_u, τ_r) held (zero-order hold)."""
     tau_u, tau_r = _pair("tau", tau)
     vcx, vcy = _pair("current", current)
-    return np.array(_rk4(_coefs_for(p, m_inv), _as_state(x), tau_u, tau_r, vcx, vcy, float(h)))
+    k = _coefs_for(p, m_inv, sway_kinematics)
+    return np.array(_rk4(k, _as_state(x), tau_u, tau_r, vcx, vcy, float(h)))
 
 
 # --------------------------------------------------------------------------------------------
@@ -299,6 +309,8 @@ class Plant:
     """One vehicle's true dynamics, integrated with RK4 at a fixed step (SPEC §1).
 
     Deterministic. Time is kept as an integer number of substeps (:attr:`substeps`).
+    ``sway_kinematics = False`` integrates (3.26) as the thesis prints it (no v_r in η̇; module
+    docstring); the default keeps the relative sway (SPEC §1, §6).
     """
 
     def __init__(
@@ -311,6 +323,7 @@ class Plant:
         current_xy: Sequence[float] | np.ndarray = (0.0, 0.0),
         step_s: float = 0.01,
         tau0: Sequence[float] | np.ndarray = (0.0, 0.0),
+        sway_kinematics: bool = True,
     ) -> None:
         eta = np.asarray(eta0, dtype=float)
         nu = np.asarray(nu_r0, dtype=float)
@@ -324,7 +337,8 @@ class Plant:
         if not all(math.isfinite(c) for c in state):
             raise ValueError(f"initial state must be finite, got {state}")
         self._params = params
-        self._coefs = _coefs(params)  # M⁻¹ cached once
+        self._coefs = _coefs_for(params, None, sway_kinematics)  # M⁻¹ cached once
+        self._sway_kinematics = bool(sway_kinematics)
         self._limits = limits
         self._current = _pair("current_xy", current_xy)
         self._h = float(step_s)
@@ -370,6 +384,11 @@ class Plant:
     @property
     def params(self) -> HydroParams:
         return self._params
+
+    @property
+    def sway_kinematics(self) -> bool:
+        """True: η̇ = J(ψ) ν_r + v_c (3.26) with the sway; False: the thesis's "0 + v_c"."""
+        return self._sway_kinematics
 
     @property
     def limits(self) -> ActuatorLimits:

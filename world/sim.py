@@ -47,6 +47,7 @@ class World:
             self.plants[v.id] = Plant(
                 params, eta0=v.start, nu_r0=(v.start_speed_mps, 0.0, 0.0), limits=_limits(v),
                 current_xy=sc.current.velocity_mps, step_s=sc.time.plant_step_s,
+                sway_kinematics=sc.plant.sway_kinematics,
             )  # fmt: skip
             self.sensors[v.id] = Sensors(_noise(v), rng_for(sc.scenario.seed, "sensors", v.id))
         self.min_clearance = {vid: math.inf for vid in self.plants}

@@ -93,6 +93,18 @@ class CurrentConfig:
 
 
 @dataclass(frozen=True)
+class PlantConfig:
+    """The true plant's model options (SPEC §1, §6 "Plant sway"); read by the world (``world/plant.py``)
+    and by the vehicles' model-based estimator (``vehicle/mhe_nav.py``), which models its own physics.
+
+    ``sway_kinematics``: true (default, realistic) keeps the relative sway in the kinematics,
+    η̇ = J(ψ) ν_r + v_c; false reads the thesis's (3.26) literally, η̇ = J(ψ)(u_r, 0, r) + v_c ("0 + v_c";
+    the dynamics, sway included, unchanged)."""
+
+    sway_kinematics: bool = True
+
+
+@dataclass(frozen=True)
 class ObstacleConfig:
     center: tuple[float, float]  # [m] in {I}
     radius: float  # [m]
@@ -300,6 +312,7 @@ class Scenario:
     vehicles: tuple[VehicleConfig, ...]
     time: TimeConfig = field(default_factory=TimeConfig)
     current: CurrentConfig = field(default_factory=CurrentConfig)
+    plant: PlantConfig = field(default_factory=PlantConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     cooperation: CooperationConfig = field(default_factory=CooperationConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()

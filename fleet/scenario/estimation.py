@@ -34,6 +34,13 @@ class SwayEstimate(enum.Enum):
     MODEL = "model"  # v̂ from the nominal model's sway equation driven by the measured (u, r)
 
 
+class MHEModel(enum.Enum):
+    """Which MHE a vehicle runs (``vehicles.<id>.mhe.model``; docs/decisions.md "A sway-aware MHE")."""
+
+    KINEMATIC = "kinematic"  # the thesis's MHE (4.44)–(4.51) + the separate observer (4.52)–(4.58)
+    DYNAMIC = "dynamic"  # η, ν_r = (u_r, v_r, r) and the current in one MHE on the 3-DOF model (vehicle/mhe_nav.py)
+
+
 class MHESolver(enum.Enum):
     """NLP solver of the MHE. All are CasADi plugins built once at construction."""
 
@@ -60,9 +67,18 @@ class MHEConfig:
     ``arrival_process_sigma2`` [m², m², rad²] per MHE step is the model-error covariance added in
     that propagation (sway, inner-loop lag, current error, Euler). ``position_box_m`` =
     (x_min, x_max, y_min, y_max) is an optional state set X (4.50); none by default.
+
+    ``model = "dynamic"`` (``vehicle/mhe_nav.py``) estimates η, ν_r = (u_r, v_r, r) and the current
+    on the nominal 3-DOF model with τ as input, and replaces the observer (``[vehicles.observer]``
+    is then not used). Its own keys: ``process_sigma2_nu`` [(m/s)², (m/s)², (rad/s)²] per MHE step,
+    the variance of the model error on (u_r, v_r, r); ``current_sigma2`` [(m/s)²] per step, the
+    current's random walk; the arrival cost is ``arrival_cost`` as above (an EKF on all 8 states).
+    ``shadow_solver`` (benchmarks): also solve every window with this solver, not applied, its CPU
+    time in ``mhe_shadow_ms`` (timing.csv).
     """
 
     enabled: bool = False
+    model: MHEModel = MHEModel.KINEMATIC
     step_s: float = 0.1  # MHE sampling time (Table 6-3)
     window: int = 10  # N_MHE (Table 6-3)
     velocity_input: VelocityInput = VelocityInput.MEASUREMENT
@@ -74,8 +90,15 @@ class MHEConfig:
     arrival_cost: bool = False
     arrival_process_sigma2: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
     position_box_m: tuple[float, float, float, float] | None = None
+    process_sigma2_nu: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # dynamic model: w on (u_r, v_r, r)
+    current_sigma2: tuple[float, float] = (1e-6, 1e-6)  # dynamic model: random walk of (v_cx, v_cy)
+    shadow_solver: MHESolver | None = None
 
     def validate(self) -> None:
+        if not all(_positive(v) for v in self.process_sigma2_nu):
+            raise FieldError("process_sigma2_nu", "variances must be positive")
+        if not all(_positive(v) for v in self.current_sigma2):
+            raise FieldError("current_sigma2", "variances must be positive")
         if self.window < 1:
             raise FieldError("window", "must be at least 1")
         if not _positive(self.step_s):

@@ -1,0 +1,428 @@
+"""Sway-aware moving horizon estimator: pose, relative velocities and the current in one MHE.
+
+Where it sits: in the vehicle process, in place of the thesis's MHE (``vehicle/mhe.py``) *and* its
+current observer (``vehicle/observer.py``) when ``vehicles.<id>.mhe.model = "dynamic"``. Every
+``step_s`` it takes the noisy pose z_η, the velocity sample u_M = (u, r) (speed sensors, or the outer
+loop's command when the speed sensors are suppressed) and the thrust τ = (τ_u, τ_r) the vehicle's own
+inner loop applied over the interval that just ended, and returns η̂, ν̂_r = (û_r, v̂_r, r̂) and
+ĉ = (v̂_cx, v̂_cy), which the core hands to the outer loop (``OuterInput.eta``, ``.v_r``, ``.current``).
+This is the thesis's future work (§7.2: "an ocean current state observer fully integrated in the
+MHE framework", "arrival cost approximations in the MHE") as SPEC §6 "Estimation with sway and
+current" words it. Pure CasADi/numpy: no I/O.
+
+State and model (nominal Table B2/B3 parameters; the plant's (3.18)–(3.26))::
+
+    x = (x, y, ψ, u_r, v_r, r, v_cx, v_cy) ∈ R⁸
+    η̇ = J(ψ) (u_r, κ v_r, r) + (v_cx, v_cy, 0)         (3.26); κ = 1, or 0 with plant.sway_kinematics = false
+    M ν̇_r + C(ν_r) ν_r + D(ν_r) ν_r = (τ_u, 0, τ_r)     (3.18)–(3.23)
+    v̇_c = 0                                            constant current, driven by a random walk
+
+discretised by one explicit Euler step per MHE interval (as the thesis's (4.49); RK4 is an option of
+:func:`discrete_model`, measured no more accurate at t_s = 0.1 s and 1.7× the solve time) with τ held
+at its interval mean (F below), plus an additive process noise w = (w_u, w_v, w_r, w_cx, w_cy) on
+the velocities and the current::
+
+    x(i+1) = F(x(i), τ(i)) + G w(i),   G = [0₃ₓ₅; I₅]
+
+Problem over the window i = k−n … k (n = min(k, N_MHE)), direct multiple shooting::
+
+    min |x(k−n) − x̄|²_{P⁻¹} + Σ_i |z(i) − h(x(i))|²_{R⁻¹} + Σ_i |w(i)|²_{Q_w⁻¹}
+    s.t. x(i+1) = F(x(i), τ(i)) + G w(i),    h(x) = (x, y, ψ, u_r, r),  z = (z_η, u_M)
+
+Decisions (docs/decisions.md, "A sway-aware MHE"):
+
+- **Inputs.** τ is known exactly to the vehicle: its inner loop computes it. Where the scenario
+  gives the actuator slew/saturation limits the core passes τ through the same limiter before
+  averaging it (the vehicle's own actuator, not the true plant's coefficients). With τ the 3-DOF
+  model predicts (u_r, v_r, r); no sway measurement exists, so v_r comes from the sway row of the
+  dynamics (driven by the predicted u_r and r) corrected by the positions, through w_v. Measured
+  speeds (``velocity_input = "measurement"``, scenario 5) are measurements of (u_r, r) with the
+  sensors' variances (floored). With ``velocity_input = "command"`` (scenario 4, speed sensors
+  suppressed) the commands are **not** used: τ = K_d (u_d − u) + D(u) u_d already carries the
+  command into the model, and u_d is a biased "measurement" of the speed — the Munk moment
+  (m − Y_v̇ − m + X_u̇) u v of a turning Mares (~4 N m) holds r about 0.07 rad/s off r_d against the
+  inner loop's K_d = 50. Measured on the simulated circle of ``tests/test_mhe_nav.py`` (after a hard
+  turn): mean current error 0.023 m/s with the commands weighted as in ``vehicle/mhe.py``, 0.010
+  without; sway bias 0.018 against 0.002 m/s.
+- **Current in the state**, a random walk with a small ``current_sigma2`` per step: the current
+  changes only slowly, so a transient sideslip (an approach turn at r = 0.5 rad/s) goes to v_r
+  (fast, through w_v), not to ĉ — the mechanism that made the thesis's observer lose AUV2.
+- **Arrival cost** (``arrival_cost = true``): an extended Kalman filter running N_MHE samples
+  behind the window keeps (x̄, P) of the window's first state: measurement update with the sample
+  that leaves the window, prediction through F with its τ, P ← A P Aᵀ + G Q_w Gᵀ. Before the window
+  is full the prior is the initial one (pose from the first measurement, speeds from the start, the
+  current from ``observer.c0_mps``) with wide variances. Without the arrival cost the current rests
+  on one window of data (1 s): ``tests/test_mhe_nav.py`` shows the difference.
+- **Heading branch**, **variance floor** and the timing of u_M are those of ``vehicle/mhe.py``.
+- **Solver**: fatrop (default) on the structure above (gap rows first); IPOPT as the reference.
+  Status checked at every solve; on failure the output is the model's one-step prediction of the
+  previous estimate, corrected by nothing (counted in :attr:`failures`), and the next warm start
+  restarts from that prediction.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from fleet.model.vehicles import HydroParams
+from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
+
+NX = 8  # (x, y, ψ, u_r, v_r, r, v_cx, v_cy)
+NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
+NZ = 5  # measured (x, y, ψ, u_r, r)
+NT = 2  # τ = (τ_u, τ_r)
+_H_ROWS = (0, 1, 2, 3, 5)  # h(x) = (x, y, ψ, u_r, r)
+
+
+def wrap_to_pi(angle: float) -> float:
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+# --------------------------------------------------------------------------------------------
+# The nominal model in CasADi
+# --------------------------------------------------------------------------------------------
+
+
+def model_rhs(params: HydroParams, *, sway_kinematics: bool = True) -> ca.Function:
+    """ẋ = f(x, τ) of the 8-state model (module docstring): (3.18)–(3.26) and v̇_c = 0."""
+    p = params
+    x = ca.SX.sym("x", NX)
+    tau = ca.SX.sym("tau", NT)
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    kv = 1.0 if sway_kinematics else 0.0
+    c, s = ca.cos(psi), ca.sin(psi)
+    a, b = p.m - p.Yv_dot, p.m - p.Xu_dot
+    # f = τ − C(ν_r) ν_r − D(ν_r) ν_r (3.18), τ = (τ_u, 0, τ_r)
+    f0 = tau[0] + a * v * r + (p.Xu + p.Xuu * ca.fabs(u)) * u
+    f1 = -b * u * r + (p.Yv + p.Yvv * ca.fabs(v)) * v + (p.Yr + p.Yrr * ca.fabs(r)) * r
+    f2 = tau[1] - (a - b) * u * v + (p.Nv + p.Nvv * ca.fabs(v)) * v + (p.Nr + p.Nrr * ca.fabs(r)) * r
+    m_mat = np.array([[p.m - p.Xu_dot, 0.0, 0.0], [0.0, p.m - p.Yv_dot, -p.Yr_dot], [0.0, -p.Nv_dot, p.Iz - p.Nr_dot]])
+    nu_dot = ca.mtimes(ca.DM(np.linalg.inv(m_mat)), ca.vertcat(f0, f1, f2))
+    xdot = ca.vertcat(
+        c * u - s * kv * v + x[6],  # η̇ = J(ψ)(u_r, κ v_r, r) + v_c (3.26)
+        s * u + c * kv * v + x[7],
+        r,
+        nu_dot,
+        0.0,
+        0.0,
+    )
+    return ca.Function("f_nav", [x, tau], [xdot])
+
+
+def discrete_model(params: HydroParams, step_s: float, *, sway_kinematics: bool = True,
+                   method: str = "euler") -> ca.Function:
+    """F(x, τ): one RK4 (or explicit Euler) step of :func:`model_rhs` over ``step_s`` with τ held."""
+    f = model_rhs(params, sway_kinematics=sway_kinematics)
+    x = ca.SX.sym("x", NX)
+    tau = ca.SX.sym("tau", NT)
+    h = step_s
+    if method == "euler":
+        return ca.Function("F_nav", [x, tau], [x + h * f(x, tau)])
+    if method == "rk2":
+        k1 = f(x, tau)
+        return ca.Function("F_nav", [x, tau], [x + h * f(x + 0.5 * h * k1, tau)])
+    k1 = f(x, tau)
+    k2 = f(x + 0.5 * h * k1, tau)
+    k3 = f(x + 0.5 * h * k2, tau)
+    k4 = f(x + h * k3, tau)
+    return ca.Function("F_nav", [x, tau], [x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)])
+
+
+class ActuatorModel:
+    """The vehicle's own model of its actuators: the slew limit then saturation of ``world/plant.py``
+    (SPEC §1), per plant substep, from the scenario's ``[vehicles.actuator]``. Gives the mean τ
+    applied over a tick, the τ the MHE's model is driven by. (A copy of the world's limiter: the
+    vehicle may not import the world; ``tests/test_mhe_nav.py`` checks the two agree.)"""
+
+    def __init__(self, *, tau_u_min_n: float, tau_u_max_n: float, tau_r_max_nm: float,
+                 tau_u_rate_n_per_s: float | None, tau_r_rate_nm_per_s: float | None, substep_s: float) -> None:
+        self.lo_u, self.hi_u, self.hi_r = tau_u_min_n, tau_u_max_n, tau_r_max_nm
+        self.rate_u, self.rate_r, self.h = tau_u_rate_n_per_s, tau_r_rate_nm_per_s, substep_s
+        self.tau = (0.0, 0.0)
+
+    @staticmethod
+    def _slew(prev: float, cmd: float, rate: float | None, h: float) -> float:
+        if rate is None:
+            return cmd
+        d = rate * h
+        return prev + min(max(cmd - prev, -d), d)
+
+    def apply(self, tau_u: float, tau_r: float, duration_s: float) -> np.ndarray:
+        """Hold the command for ``duration_s``; the mean applied (τ_u, τ_r) over it."""
+        n = max(1, round(duration_s / self.h))
+        tu, tr = self.tau
+        su = sr = 0.0
+        for _ in range(n):
+            tu = min(max(self._slew(tu, tau_u, self.rate_u, self.h), self.lo_u), self.hi_u)
+            tr = min(max(self._slew(tr, tau_r, self.rate_r, self.h), -self.hi_r), self.hi_r)
+            su += tu
+            sr += tr
+        self.tau = (tu, tr)
+        return np.array([su / n, sr / n])
+
+
+# --------------------------------------------------------------------------------------------
+# Window solvers
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Window:
+    n: int
+    solver: ca.Function
+    lbg: np.ndarray
+    ubg: np.ndarray
+
+
+def _options(kind: MHESolver, n: int, tol: float, max_iter: int) -> tuple[str, dict[str, Any]]:
+    common: dict[str, Any] = {"expand": True, "print_time": False}
+    if kind is MHESolver.FATROP:
+        # no inequalities: the barrier is idle, and a small initial μ saves fatrop ~35 % (measured)
+        return "fatrop", {**common, "structure_detection": "auto", "equality": [True] * (NX * n),
+                          "fatrop": {"print_level": 0, "tol": tol, "max_iter": max_iter, "mu_init": 1e-6}}
+    if kind is MHESolver.IPOPT:
+        return "ipopt", {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter}}
+    if kind is MHESolver.SQP_QRQP:
+        return "sqpmethod", {**common, "qpsol": "qrqp", "convexify_strategy": "eigen-clip",
+                             "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
+                                               "error_on_fail": False},
+                             "print_header": False, "print_iteration": False, "print_status": False,
+                             "tol_pr": tol, "tol_du": tol, "max_iter": max_iter}
+    raise ValueError(f"unknown MHE solver {kind!r}")  # pragma: no cover
+
+
+def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray, kind: MHESolver, tol: float,
+                 max_iter: int) -> _Window:
+    """The NLP for n ≥ 1 intervals. x = [x_0, w_0, x_1, w_1, …, x_n]; p = [z (5×(n+1)), τ (2×n), x̄, P⁻¹]."""
+    xs = [ca.SX.sym(f"x_{i}", NX) for i in range(n + 1)]
+    ws = [ca.SX.sym(f"w_{i}", NW) for i in range(n)]
+    z = ca.SX.sym("z", NZ, n + 1)
+    tau = ca.SX.sym("tau", NT, n)
+    x_bar = ca.SX.sym("x_bar", NX)
+    p_inv = ca.SX.sym("P_inv", NX, NX)
+    g_mat = ca.DM(np.vstack([np.zeros((3, NW)), np.eye(NW)]))
+    e0 = xs[0] - x_bar
+    cost = ca.dot(e0, ca.mtimes(p_inv, e0))  # arrival cost
+    dec, gap = [], []
+    for i in range(n + 1):
+        dec.append(xs[i])
+        h = ca.vertcat(*[xs[i][j] for j in _H_ROWS])
+        cost += ca.sum1(ca.DM(w_z) * (z[:, i] - h) ** 2)
+        if i < n:
+            dec.append(ws[i])
+            cost += ca.sum1(ca.DM(w_w) * ws[i] ** 2)
+            gap.append(xs[i + 1] - f_disc(xs[i], tau[:, i]) - ca.mtimes(g_mat, ws[i]))
+    nlp = {"x": ca.vertcat(*dec), "p": ca.vertcat(ca.vec(z), ca.vec(tau), x_bar, ca.vec(p_inv)),
+           "f": cost, "g": ca.vertcat(*gap)}
+    plugin, opts = _options(kind, n, tol, max_iter)
+    solver = ca.nlpsol(f"mhe_nav_{kind.name.lower()}_{n}", plugin, nlp, opts)
+    zeros = np.zeros(NX * n)
+    return _Window(n=n, solver=solver, lbg=zeros, ubg=zeros)
+
+
+def _pack(states: np.ndarray, noises: np.ndarray) -> np.ndarray:
+    n = noises.shape[0]
+    body = np.hstack([states[:n], noises]).reshape(-1)
+    return np.concatenate([body, states[n]])
+
+
+def _unpack(xv: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    stride = NX + NW
+    body = xv[: stride * n].reshape(n, stride)
+    return np.vstack([body[:, :NX], xv[stride * n:][None, :]]), body[:, NX:].copy()
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class NavEstimate:
+    """One output: η̂ = (x, y, ψ) [m, m, rad], ν̂_r = (u_r, v_r, r) [m/s, m/s, rad/s], ĉ [m/s] in {I}."""
+
+    eta: np.ndarray
+    nu_r: np.ndarray
+    current: np.ndarray
+
+    @property
+    def state(self) -> np.ndarray:
+        return np.concatenate([self.eta, self.nu_r, self.current])
+
+
+def nav_weights(cfg: MHEConfig, sigma2_eta, sigma2_nu) -> tuple[np.ndarray, np.ndarray]:
+    """(weights of z = (x, y, ψ, u, r), weights of w = (u, v, r, c_x, c_y)), every variance floored;
+    the speed rows weigh 0 when u_M is the command."""
+    s_z = np.concatenate([np.asarray(sigma2_eta, float), np.asarray(sigma2_nu, float)])
+    if s_z.shape != (NZ,) or not np.all(np.isfinite(s_z)) or np.any(s_z < 0):
+        raise ValueError(f"measurement variances must be 5 finite numbers >= 0, got {s_z!r}")
+    s_w = np.concatenate([np.asarray(cfg.process_sigma2_nu, float), np.asarray(cfg.current_sigma2, float)])
+    w_z = 1.0 / np.maximum(s_z, cfg.min_sigma2)
+    if cfg.velocity_input is VelocityInput.COMMAND:
+        w_z[3:] = 0.0  # commands are not speed measurements here (module docstring)
+    return w_z, 1.0 / np.maximum(s_w, cfg.min_sigma2)
+
+
+class NavMHE:
+    """``step(z_η, u_M, τ) -> NavEstimate``: the sway-aware MHE of the module docstring.
+
+    Args:
+        cfg: the vehicle's ``[vehicles.mhe]`` (``model = "dynamic"``).
+        params: the *nominal* hydrodynamic parameters (never the sampled true plant's).
+        sigma2_eta, sigma2_nu: sensor variances as for :class:`vehicle.mhe.MHE`.
+        sway_kinematics: the plant key ``plant.sway_kinematics`` (the vehicle models its own physics).
+        nu0: (u_r, v_r, r) at the start [m/s, m/s, rad/s]; c0: the prior current [m/s].
+        solver: overrides ``cfg.solver`` (e.g. IPOPT as a shadow in a benchmark).
+    Telemetry: :attr:`last_solve_ms` (thread CPU time), :attr:`last_ok`, :attr:`last_status`,
+    :attr:`failures`, :attr:`solves`.
+    """
+
+    def __init__(self, cfg: MHEConfig, *, params: HydroParams, sigma2_eta, sigma2_nu, sway_kinematics: bool = True,
+                 nu0=(0.0, 0.0, 0.0), c0=(0.0, 0.0), solver: MHESolver | None = None,
+                 method: str = "euler") -> None:
+        cfg.validate()
+        self.cfg = cfg
+        self.dt_s = cfg.step_s
+        self.n_max = cfg.window
+        self.kind = solver if solver is not None else cfg.solver
+        self.w_z, self.w_w = nav_weights(cfg, sigma2_eta, sigma2_nu)
+        rows = np.flatnonzero(self.w_z > 0)  # the measured rows of h (the EKF's update)
+        self._r = np.diag(1.0 / self.w_z[rows])
+        self._q = np.diag(1.0 / self.w_w)
+        self._g = np.vstack([np.zeros((3, NW)), np.eye(NW)])
+        self._rows = rows
+        self._hsel = np.eye(NX)[list(_H_ROWS)][rows]
+        self.F = discrete_model(params, self.dt_s, sway_kinematics=sway_kinematics, method=method)
+        xs, ts = ca.SX.sym("x", NX), ca.SX.sym("t", NT)
+        self._jac = ca.Function("A_nav", [xs, ts], [ca.jacobian(self.F(xs, ts), xs)])
+        self._windows = {n: build_window(n, self.F, w_z=self.w_z, w_w=self.w_w, kind=self.kind, tol=cfg.tol,
+                                         max_iter=cfg.max_iter) for n in range(1, self.n_max + 1)}
+        self._nu0 = np.asarray(nu0, float).reshape(3)
+        self._c0 = np.asarray(c0, float).reshape(2)
+        self.failures = 0
+        self.solves = 0
+        self.reset()
+
+    def reset(self) -> None:
+        self._z: deque[np.ndarray] = deque(maxlen=self.n_max + 1)
+        self._tau: deque[np.ndarray] = deque(maxlen=self.n_max)
+        self._guess_x: np.ndarray | None = None
+        self._guess_w: np.ndarray | None = None
+        self._estimate: np.ndarray | None = None
+        self._prior_mean: np.ndarray | None = None
+        self._prior_cov: np.ndarray | None = None
+        self.last_solve_ms, self.last_status, self.last_ok = 0.0, "", True
+
+    @property
+    def estimate(self) -> NavEstimate | None:
+        e = self._estimate
+        return None if e is None else NavEstimate(e[0:3].copy(), e[3:6].copy(), e[6:8].copy())
+
+    @property
+    def arrival_prior(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(x̄, P) on the window's first state."""
+        if self._prior_mean is None or self._prior_cov is None:
+            return None
+        return self._prior_mean.copy(), self._prior_cov.copy()
+
+    def predict(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """F(x, τ) in numpy."""
+        return np.asarray(self.F(x, tau), dtype=float).reshape(-1)
+
+    # -- arrival cost -------------------------------------------------------------------------
+    def _initial_prior(self, z: np.ndarray) -> None:
+        mean = np.concatenate([z[:3], self._nu0, self._c0])
+        # pose: from z_0 itself, which also enters the cost (wide, so it is not counted twice);
+        # speeds known at the start to ~0.1; the current unknown (0.3 m/s)
+        var = np.array([100.0, 100.0, 10.0, 0.01, 0.01, 0.01, 0.09, 0.09])
+        self._prior_mean, self._prior_cov = mean, np.diag(var)
+
+    def _absorb(self, z_old: np.ndarray, tau_old: np.ndarray) -> None:
+        """EKF: update the prior of the leaving state with its z, predict it to the new first state."""
+        assert self._prior_mean is not None and self._prior_cov is not None
+        m, p = self._prior_mean, self._prior_cov
+        h = self._hsel
+        s = h @ p @ h.T + self._r
+        k = np.linalg.solve(s, h @ p).T
+        innov = z_old[self._rows] - h @ m
+        m = m + k @ innov
+        p = (np.eye(NX) - k @ h) @ p
+        a = np.asarray(self._jac(m, tau_old), dtype=float)
+        m = self.predict(m, tau_old)
+        p = a @ p @ a.T + self._g @ self._q @ self._g.T
+        self._prior_mean, self._prior_cov = m, 0.5 * (p + p.T)
+
+    # -- one sample ---------------------------------------------------------------------------
+    def step(self, z_eta, u_M, tau) -> NavEstimate:
+        """One sample: z_η = (x, y, ψ) now, u_M = (u, r) (see ``vehicle/mhe.py`` for its timing), τ =
+        (τ_u [N], τ_r [N m]) applied over the interval that ended now (its mean)."""
+        z_eta = np.asarray(z_eta, float).reshape(-1)
+        u_m = np.asarray(u_M, float).reshape(-1)
+        tau = np.asarray(tau, float).reshape(-1)
+        if z_eta.shape != (3,) or u_m.shape != (2,) or tau.shape != (NT,):
+            raise ValueError(f"need z_eta (3,), u_M (2,), tau (2,); got {z_eta.shape}, {u_m.shape}, {tau.shape}")
+        if not (np.all(np.isfinite(z_eta)) and np.all(np.isfinite(u_m)) and np.all(np.isfinite(tau))):
+            raise ValueError("z_eta, u_M and tau must be finite")
+        z = np.concatenate([z_eta, u_m])
+        if self._estimate is None:
+            self._initial_prior(z)
+            self._z.append(z)
+            self._estimate = self._prior_mean.copy()
+            self._estimate[3], self._estimate[5] = u_m[0], u_m[1]
+            self._guess_x, self._guess_w = self._estimate[None, :].copy(), np.zeros((0, NW))
+            self.last_solve_ms, self.last_status, self.last_ok = 0.0, "first-sample", True
+            return self.estimate  # type: ignore[return-value]
+
+        x_pred = self.predict(self._estimate, tau)
+        z[2] = x_pred[2] + wrap_to_pi(z[2] - x_pred[2])  # heading branch nearest the prediction
+        if len(self._z) == self.n_max + 1:
+            if self.cfg.arrival_cost:
+                self._absorb(self._z[0], self._tau[0])
+            else:
+                self._prior_cov = None  # no prior once the window slides (the thesis's MHE has none)
+        self._z.append(z)
+        self._tau.append(tau)
+        n = len(self._tau)
+
+        assert self._guess_x is not None and self._guess_w is not None
+        states = np.vstack([self._guess_x, self.predict(self._guess_x[-1], tau)[None, :]])[-(n + 1):]
+        noises = np.vstack([self._guess_w, np.zeros((1, NW))])[-n:]
+        if self._prior_cov is not None:
+            x_bar, p_inv = self._prior_mean, np.linalg.inv(self._prior_cov)
+        else:
+            x_bar, p_inv = np.zeros(NX), np.zeros((NX, NX))
+        params = np.concatenate([np.concatenate(self._z), np.concatenate(self._tau), x_bar,
+                                 p_inv.reshape(-1, order="F")])
+        ok, status, xv = self._solve(self._windows[n], _pack(states, noises), params)
+        self.solves += 1
+        if ok:
+            s_opt, w_opt = _unpack(xv, n)
+            self._guess_x, self._guess_w = s_opt, w_opt
+            self._estimate = s_opt[-1].copy()
+        else:  # documented fallback: the model's prediction, and a warm start from it
+            self.failures += 1
+            self._estimate = x_pred
+            self._guess_x = np.vstack([states[:-1], x_pred[None, :]])
+            self._guess_w = np.zeros((n, NW))
+        self.last_ok, self.last_status = ok, status
+        return self.estimate  # type: ignore[return-value]
+
+    def _solve(self, w: _Window, x0: np.ndarray, params: np.ndarray) -> tuple[bool, str, np.ndarray]:
+        t0 = time.thread_time()
+        try:
+            sol = w.solver(x0=x0, p=params, lbg=w.lbg, ubg=w.ubg)
+        except RuntimeError as exc:
+            self.last_solve_ms = (time.thread_time() - t0) * 1e3
+            return False, f"error: {exc}", x0
+        self.last_solve_ms = (time.thread_time() - t0) * 1e3
+        st = w.solver.stats()
+        xv = np.asarray(sol["x"], dtype=float).reshape(-1)
+        ok = bool(st.get("success", False)) and bool(np.all(np.isfinite(xv)))
+        return ok, str(st.get("return_status", "")), xv
