@@ -34,3 +34,17 @@ def test_current_observer_converges(tmp_path):
     assert v["current_error_final_mps"] < 0.02  # < 10 % of the 0.2 m/s current
     assert v["current_converge_time_s"] < 15.0
     assert v["cross_track_error_final_m"] < 0.3
+
+
+def test_sway_aware_mhe_in_the_fleet(tmp_path):
+    """4b's AUV2 runs the sway-aware MHE (mhe.model = "dynamic"): it filters the pose and finds the
+    0.2 m/s current by itself (no observer), every window solved."""
+    out = tmp_path / "4b"
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "4b", "--out", str(out), "--no-rrd",
+                          "--duration", "40"], capture_output=True, text=True, timeout=170)
+    assert res.returncode == 0, res.stderr
+    v = json.loads((out / "metrics.json").read_text())["vehicles"]["auv2"]
+    assert v["mhe_failures"] == 0 and v["mhe_solves"] == 400
+    assert v["estimate_rmse_xy_m"] < 0.5 * v["measurement_rmse_xy_m"]
+    assert v["current_error_final_mps"] < 0.05  # 40 s in, including the approach
+    assert v["cross_track_error_final_m"] < 0.3

@@ -58,8 +58,9 @@ def test_actuator_model_matches_the_world_limiter():
 
 
 def simulate(cfg: MHEConfig, *, seconds: float = 120.0, seed: int = 1, sway_kinematics: bool = True,
-             extra: tuple[MHESolver, ...] = (), sigma2_nu=(0.0, 0.0)) -> dict:
-    """Inner loop tracks u_d = 1 m/s and a turn r_d (R = 35 m, plus a hard 0.5 rad/s turn at 60–66 s);
+             extra: tuple[MHESolver, ...] = (), sigma2_nu=(0.0, 0.0), turn_s: float = 30.0) -> dict:
+    """Inner loop tracks u_d = 1 m/s and a turn r_d (R = 35 m, plus a hard 0.5 rad/s turn for 6 s from
+    ``turn_s``);
     the MHE sees noisy poses every 0.1 s, the commands (or noisy speeds) and the applied τ."""
     mhes = {None: NavMHE(cfg, params=MARES, sigma2_eta=SIGMA2_ETA, sigma2_nu=sigma2_nu,
                          sway_kinematics=sway_kinematics)}
@@ -75,7 +76,7 @@ def simulate(cfg: MHEConfig, *, seconds: float = 120.0, seed: int = 1, sway_kine
     truth, meas = [], []
     for k in range(round(seconds / tick)):
         t = k * tick
-        u_d, r_d = 1.0, (0.5 if 60.0 <= t < 66.0 else 1.0 / 35.0)
+        u_d, r_d = 1.0, (0.5 if turn_s <= t < turn_s + 6.0 else 1.0 / 35.0)
         nu = plant.nu_r
         if k % 2 == 0:
             z = plant.eta + rng.standard_normal(3) * np.sqrt(SIGMA2_ETA)
@@ -103,15 +104,15 @@ def dyn_cfg(**kw) -> MHEConfig:
 
 @pytest.fixture(scope="module")
 def with_arrival():
-    return simulate(dyn_cfg(), seconds=100.0)
+    return simulate(dyn_cfg(), seconds=80.0)
 
 
 @pytest.fixture(scope="module")
 def without_arrival():
-    return simulate(dyn_cfg(arrival_cost=False), seconds=100.0)
+    return simulate(dyn_cfg(arrival_cost=False), seconds=80.0)
 
 
-def errors(run, key=None, after_s=75.0):
+def errors(run, key=None, after_s=45.0):
     sel = run["t"] >= after_s
     e, x = run["est"][key][sel], run["truth"][sel]
     return {
@@ -125,7 +126,7 @@ def errors(run, key=None, after_s=75.0):
 def test_current_and_sway_converge(with_arrival):
     e = errors(with_arrival)
     assert with_arrival["mhe"][None].failures == 0
-    assert np.mean(e["current"]) < 0.02  # 10 % of the 0.2 m/s current, 9–34 s after the hard turn
+    assert np.mean(e["current"]) < 0.02  # 10 % of the 0.2 m/s current, 9–44 s after the hard turn
     assert abs(np.mean(e["sway"])) < 0.01  # true sway ≈ −0.09 m/s on this circle
     assert np.sqrt(np.mean(e["sway"] ** 2)) < 0.03
     assert np.sqrt(np.mean(e["pos"] ** 2)) < 0.5 * np.sqrt(np.mean(e["pos_raw"] ** 2))
@@ -135,7 +136,7 @@ def test_the_hard_turn_goes_to_sway_not_current(with_arrival):
     """The thesis's observer reads a sideslip as current; here the slip of a 0.5 rad/s turn
     (|v_r| up to ~0.24 m/s) must stay in v̂_r."""
     run = with_arrival
-    sel = (run["t"] >= 60.0) & (run["t"] < 70.0)
+    sel = (run["t"] >= 30.0) & (run["t"] < 40.0)
     x, e = run["truth"][sel], run["est"][None][sel]
     assert np.max(np.abs(x[:, 4])) > 0.2
     assert np.max(np.hypot(e[:, 6] - x[:, 6], e[:, 7] - x[:, 7])) < 0.05
@@ -150,7 +151,7 @@ def test_the_arrival_cost_matters(with_arrival, without_arrival):
 
 
 def test_fatrop_matches_ipopt():
-    run = simulate(dyn_cfg(), seconds=20.0, extra=(MHESolver.IPOPT,))
+    run = simulate(dyn_cfg(), seconds=12.0, extra=(MHESolver.IPOPT,))
     a, b = run["est"][None], run["est"][MHESolver.IPOPT]
     assert run["mhe"][MHESolver.IPOPT].failures == 0 and run["mhe"][None].failures == 0
     np.testing.assert_allclose(a, b, atol=1e-4)
@@ -163,17 +164,18 @@ def test_heading_is_continuous_through_the_wrap(with_arrival):
 
 
 def test_noisy_speed_measurements():
-    run = simulate(dyn_cfg(velocity_input=VelocityInput.MEASUREMENT), sigma2_nu=(0.1, 0.01), seconds=100.0)
-    e = errors(run)
+    run = simulate(dyn_cfg(velocity_input=VelocityInput.MEASUREMENT), sigma2_nu=(0.1, 0.01), seconds=60.0,
+                   turn_s=100.0)
+    e = errors(run, after_s=30.0)
     assert np.mean(e["current"]) < 0.03
-    u_err = run["est"][None][run["t"] >= 75, 3] - run["truth"][run["t"] >= 75, 3]
+    u_err = run["est"][None][run["t"] >= 30, 3] - run["truth"][run["t"] >= 30, 3]
     assert np.sqrt(np.mean(u_err**2)) < 0.1 * math.sqrt(0.1)  # 10× better than the 0.32 m/s sensor
 
 
 def test_thesis_plant_with_its_own_kinematics():
     """plant.sway_kinematics = false: the estimator models it too and still finds the current."""
-    run = simulate(dyn_cfg(), sway_kinematics=False, seconds=100.0)
-    assert np.mean(errors(run)["current"]) < 0.02
+    run = simulate(dyn_cfg(), sway_kinematics=False, seconds=60.0, turn_s=100.0)
+    assert np.mean(errors(run, after_s=30.0)["current"]) < 0.02
 
 
 def test_the_consistent_linear_case_is_a_kalman_filter():

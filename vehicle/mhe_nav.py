@@ -267,7 +267,7 @@ def nav_weights(cfg: MHEConfig, sigma2_eta, sigma2_nu) -> tuple[np.ndarray, np.n
     w_z = 1.0 / np.maximum(s_z, cfg.min_sigma2)
     if cfg.velocity_input is VelocityInput.COMMAND:
         w_z[3:] = 0.0  # commands are not speed measurements here (module docstring)
-    return w_z, 1.0 / np.maximum(s_w, cfg.min_sigma2)
+    return w_z, 1.0 / s_w  # process variances are validated positive, not floored
 
 
 class NavMHE:

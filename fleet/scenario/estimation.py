@@ -91,7 +91,7 @@ class MHEConfig:
     arrival_process_sigma2: tuple[float, float, float] = (1e-3, 1e-3, 1e-4)
     position_box_m: tuple[float, float, float, float] | None = None
     process_sigma2_nu: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # dynamic model: w on (u_r, v_r, r)
-    current_sigma2: tuple[float, float] = (1e-6, 1e-6)  # dynamic model: random walk of (v_cx, v_cy)
+    current_sigma2: tuple[float, float] = (1e-7, 1e-7)  # dynamic model: random walk of (v_cx, v_cy)
     shadow_solver: MHESolver | None = None
 
     def validate(self) -> None:

@@ -1,0 +1,67 @@
+"""The sway-aware MHE's solve time in a whole fleet run, against warm IPOPT on the same problems.
+
+Runs ``fleet run 5`` (real processes) with ``vehicles.auv2.mhe.shadow_solver = "ipopt"``: AUV2's
+vehicle process solves every MHE window with its solver (fatrop, applied) and again with IPOPT
+(warm-started from its own previous solution, not applied), and logs both CPU times (thread time
+of the solver call) to ``timing.csv`` (``mhe_ms``, ``mhe_shadow_ms``) with the largest state
+difference between the two (``shadow_mhe_dx``). Prints medians, p95, the ratio and the agreement.
+Not a timed test (FIELD-NOTES: wall and CPU time on the shared VM vary 3–10×; the ratio in one run
+is the meaningful number).
+
+Usage: ``python -m bench.bench_mhe_fleet [--scenario 5] [--duration S] [--out DIR] [--reuse]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def read_timing(run: Path, vid: str = "auv2") -> dict[str, np.ndarray]:
+    out: dict[str, list[float]] = {"mhe_ms": [], "mhe_shadow_ms": [], "shadow_mhe_dx": [], "shadow_mhe_ok": []}
+    with (run / "timing.csv").open() as f:
+        for r in csv.DictReader(f):
+            if r["vehicle"] == vid and r["key"] in out and float(r["t"]) > 1.0:  # after the growing window
+                out[r["key"]].append(float(r["value"]))
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def summary(t: dict[str, np.ndarray]) -> dict[str, float]:
+    a, b = t["mhe_ms"], t["mhe_shadow_ms"]
+    return {"samples": float(a.size), "fatrop_median_ms": float(np.median(a)),
+            "fatrop_p95_ms": float(np.percentile(a, 95)),
+            "ipopt_median_ms": float(np.median(b)), "ipopt_p95_ms": float(np.percentile(b, 95)),
+            "ratio_median": float(np.median(b) / np.median(a)),
+            "ipopt_failures": float(np.sum(t["shadow_mhe_ok"] < 0.5)),
+            "max_state_difference": float(np.max(t["shadow_mhe_dx"])) if t["shadow_mhe_dx"].size else float("nan")}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="5")
+    ap.add_argument("--duration", type=float)
+    ap.add_argument("--out", type=Path, default=Path("runs/bench-mhe-fleet"))
+    ap.add_argument("--reuse", action="store_true")
+    args = ap.parse_args(argv)
+    if not args.reuse:
+        cmd = [sys.executable, "-m", "fleet.cli", "run", args.scenario, "--no-rrd", "--out", str(args.out),
+               "--set", 'vehicles.auv2.mhe.shadow_solver="ipopt"']
+        if args.duration:
+            cmd += ["--duration", str(args.duration)]
+        subprocess.run(cmd, check=True)
+    s = summary(read_timing(args.out))
+    metrics = json.loads((args.out / "metrics.json").read_text())["vehicles"]["auv2"]
+    s["fatrop_failures"] = float(metrics.get("mhe_failures", float("nan")))
+    for k, v in s.items():
+        print(f"{k:>22}: {v:.4g}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
