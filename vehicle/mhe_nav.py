@@ -42,8 +42,8 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   command into the model, and u_d is a biased "measurement" of the speed — the Munk moment
   (m − Y_v̇ − m + X_u̇) u v of a turning Mares (~4 N m) holds r about 0.07 rad/s off r_d against the
   inner loop's K_d = 50. Measured on the simulated circle of ``tests/test_mhe_nav.py`` (after a hard
-  turn): mean current error 0.023 m/s with the commands weighted as in ``vehicle/mhe.py``, 0.010
-  without; sway bias 0.018 against 0.002 m/s.
+  turn, current walk 1e-6 per step): mean current error 0.023 m/s with the commands weighted as in
+  ``vehicle/mhe.py``, 0.010 without; sway bias 0.018 against 0.002 m/s.
 - **Current in the state**, a random walk with a small ``current_sigma2`` per step: the current
   changes only slowly, so a transient sideslip (an approach turn at r = 0.5 rad/s) goes to v_r
   (fast, through w_v), not to ĉ — the mechanism that made the thesis's observer lose AUV2.
@@ -53,7 +53,8 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   is full the prior is the initial one (pose from the first measurement, speeds from the start, the
   current from ``observer.c0_mps``) with wide variances. Without the arrival cost the current rests
   on one window of data (1 s): ``tests/test_mhe_nav.py`` shows the difference.
-- **Heading branch**, **variance floor** and the timing of u_M are those of ``vehicle/mhe.py``.
+- **Heading branch**, **variance floor** (of the measurement variances; the process variances are
+  used as given) and the timing of u_M are those of ``vehicle/mhe.py``.
 - **Solver**: fatrop (default) on the structure above (gap rows first); IPOPT as the reference.
   Status checked at every solve; on failure the output is the model's one-step prediction of the
   previous estimate, corrected by nothing (counted in :attr:`failures`), and the next warm start
