@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     tag = f"{args.estimator}-{args.plant}"
     print(f"# seed checks: estimator={args.estimator}, plant={args.plant} ({' '.join(sets) or 'as bundled'})")
     print("| scenario | seed | auv1 xt10 / max20 [m] | auv2 xt10 / max20 [m] | auv3 xt10 / max20 [m] | "
-          "auv2 |ĉ−c| last 20 % [m/s] | misses |")
+          "auv2 current error, last 20 % [m/s] | misses |")
     print("|---|---|---|---|---|---|---|")
     result: dict = {}
     failures = 0

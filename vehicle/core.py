@@ -275,6 +275,8 @@ class VehicleCore:
                 for j, g in co.estimates.items():
                     telemetry[f"gamma_hat_{j}"] = g
                     telemetry[f"info_age_{j}"] = co.ages[j]
+        if self.nav is not None and self.cfg.mhe.inner_loop_estimate and self.nu_hat is not None:
+            u_meas, r_meas = float(self.nu_hat[0]), float(self.nu_hat[1])  # the MHE's speeds (estimator wiring)
         tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas)
         if self.nav is not None:  # what the actuators will apply over this tick, for the MHE's model
             self._tau_applied.append(self.actuator.apply(tau[0], tau[1], self.tick_s))

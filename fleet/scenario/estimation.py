@@ -74,7 +74,10 @@ class MHEConfig:
     the variance of the model error on (u_r, v_r, r); ``current_sigma2`` [(m/s)²] per step, the
     current's random walk; the arrival cost is ``arrival_cost`` as above (an EKF on all 8 states).
     ``shadow_solver`` (benchmarks): also solve every window with this solver, not applied, its CPU
-    time in ``mhe_shadow_ms`` (timing.csv).
+    time in ``mhe_shadow_ms`` (timing.csv). ``inner_loop_estimate`` (dynamic model only): the inner
+    loop (4.43) uses the MHE's (û_r, r̂) (the newest sample's, held until the next) instead of the
+    speed sensors — with scenario 5's σ_u = 0.32 m/s sensors the raw feedback K_d (u_d − z_u) puts
+    ~16 N of noise on τ_u.
     """
 
     enabled: bool = False
@@ -93,6 +96,7 @@ class MHEConfig:
     process_sigma2_nu: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)  # dynamic model: w on (u_r, v_r, r)
     current_sigma2: tuple[float, float] = (1e-7, 1e-7)  # dynamic model: random walk of (v_cx, v_cy)
     shadow_solver: MHESolver | None = None
+    inner_loop_estimate: bool = False  # dynamic model: the inner loop tracks on (û_r, r̂) instead of z_ν
 
     def validate(self) -> None:
         if not all(_positive(v) for v in self.process_sigma2_nu):
