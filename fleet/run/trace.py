@@ -45,6 +45,7 @@ TRACE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("psi_hat", "rad, estimate used by the outer loop"),
     ("u_hat", "m/s, estimated surge speed (MHE)"),
     ("r_hat", "rad/s, estimated yaw rate (MHE)"),
+    ("v_hat", "m/s, estimated relative sway v̂_r used by the outer loop (empty where none exists)"),
     ("cx_hat", "m/s, estimated current x (observer)"),
     ("cy_hat", "m/s, estimated current y (observer)"),
     ("lyapunov", "m², V = ½|e − δ_vec|²"),
