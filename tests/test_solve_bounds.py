@@ -175,10 +175,12 @@ def test_vehicle_in_a_never_ending_solve_dies_on_sigterm(tmp_path):
                                 if marker in Path(f"/proc/{p}/cmdline").read_bytes()], 60, "the vehicle")[0]
 
         def stuck() -> bool:  # the trace stops growing while the vehicle burns CPU: it is in the solve
+            # (past its start-up, ~3 s of CPU: the trace may still be empty if the very first solve hangs)
             n0, c0 = (out / "trace.csv").stat().st_size if (out / "trace.csv").exists() else -1, vehicle_cpu_s(pid)
             time.sleep(1.0)
             n1 = (out / "trace.csv").stat().st_size if (out / "trace.csv").exists() else -1
-            return n1 == n0 and n1 > 0 and vehicle_cpu_s(pid) - c0 > 0.2
+            c1 = vehicle_cpu_s(pid)
+            return n1 == n0 and c1 - c0 > 0.2 and (n1 > 0 or c1 > 12.0)
 
         wait_for(stuck, 90, "the vehicle to be stuck in a solve")
         t0 = time.monotonic()
