@@ -14,7 +14,7 @@ pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 @pytest.mark.parametrize("scenario", [
     "4b",
-    pytest.param("5", marks=pytest.mark.xfail(strict=False, reason="AUV2 misses on seeds 2, 5, 7, 9, 10 of 5 "
+    pytest.param("5", marks=pytest.mark.xfail(strict=True, reason="AUV2 misses on seeds 2, 5, 7, 9, 10 of 5 "
                                               "(docs/experiments.md 'Estimation with sway'): open")),
 ])
 def test_thresholds_hold_on_two_seeds(tmp_path, scenario):
