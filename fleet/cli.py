@@ -24,6 +24,7 @@ and, on its last line, the mission verdict (``verdict`` in metrics.json, docs/ou
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import datetime
 import importlib
@@ -523,6 +524,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         print("fleet: interrupted", file=sys.stderr)
+        return 1
+    except BrokenPipeError:  # `fleet list | head`: the reader left; say nothing more, no traceback
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
 
 

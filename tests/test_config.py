@@ -130,3 +130,11 @@ def test_a_run_of_no_tick_is_refused(tmp_path, duration, reason):
         load_scenario(write(tmp_path, GOOD), duration_s=duration)
     assert str(exc.value).endswith(reason) and "\n" not in str(exc.value)
     assert load_scenario(write(tmp_path, GOOD), duration_s=0.05).ticks == 1  # one tick is a run
+
+
+def test_a_folder_named_like_a_bundled_scenario_does_not_hide_it(tmp_path, monkeypatch):
+    (tmp_path / "1b").mkdir()  # e.g. a run folder called 1b/ in the working directory
+    monkeypatch.chdir(tmp_path)
+    assert load_scenario("1b").scenario.name == "1b"
+    with pytest.raises(ScenarioError, match="no such scenario file"):
+        load_scenario(str(tmp_path / "nothing.toml"))

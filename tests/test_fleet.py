@@ -247,3 +247,15 @@ def test_verdict_exit_codes_quiet_and_a_terminal(tmp_path):
     assert "\r  " in text and "s simulated," in text  # redrawn in place …
     assert "\n   10 %" not in text.replace("\r\n", "\n")  # … not a line every 10 %
     assert text.replace("\r\n", "\n").rstrip("\n").splitlines()[-1] == "verdict: ok"
+
+
+def test_a_closed_pipe_ends_fleet_list_without_a_traceback():
+    # `fleet list | head -1`: the reader has gone before fleet writes (its end of the pipe closed first)
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        p = subprocess.run([sys.executable, "-m", "fleet.cli", "list"], stdout=w, stderr=subprocess.PIPE, text=True,
+                           timeout=60)
+    finally:
+        os.close(w)
+    assert p.returncode == 1 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr

@@ -365,7 +365,8 @@ def bundled_description(name: str) -> str:
 def read_raw(spec: str) -> tuple[dict[str, Any], str]:
     """The raw TOML tables of a bundled scenario name or a file path, and a name for errors."""
     p = FsPath(spec)
-    if spec.endswith(".toml") or p.exists():
+    # a file path; a folder that happens to share a bundled scenario's name (a run folder "1b/") is not one
+    if spec.endswith(".toml") or p.is_file() or (p.exists() and not (p.is_dir() and spec in bundled_names())):
         if not p.is_file():
             raise ScenarioError(spec, "", "no such scenario file")
         text, label = p.read_text(encoding="utf-8"), str(p)
