@@ -311,28 +311,67 @@ def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
     return lines
 
 
+def check_run_options(args: argparse.Namespace) -> None:
+    """The options of ``fleet run`` that the scenario does not check (exit 2 before anything starts)."""
+    if args.realtime is not None and not (math.isfinite(args.realtime) and args.realtime > 0):
+        raise ScenarioError("--realtime", str(args.realtime), "must be a finite positive factor of wall-clock time")
+    if not 0 <= args.web_port <= 65535:
+        raise ScenarioError("--web-port", str(args.web_port), "must be a TCP port, 0 … 65535 (0: any free port)")
+    if args.out is not None:
+        check_out(args.out, "--out")
+
+
+def check_out(text: str, option: str) -> None:
+    """An ``--out`` value that cannot be a folder: empty, a NUL byte, too long a name."""
+    if not text.strip():
+        raise ScenarioError(option, repr(text), "must name a folder")
+    if "\0" in text:
+        raise ScenarioError(option, repr(text), "must not contain a NUL byte")
+    if any(len(part.encode(errors="surrogateescape")) > 255 for part in Path(text).parts):
+        raise ScenarioError(option, text[:40] + "…", "a path component is longer than 255 bytes")
+
+
+def claim_out(args: argparse.Namespace, sc) -> tuple[Path, bool]:
+    """The run folder, claimed atomically (fleet.run.launcher.claim_run_folder); (folder, created).
+
+    An explicit ``--out`` that is a file, lies under a file, cannot be created or is another run's
+    is bad input (exit 2); the default ``runs/<name>-<time>-s<seed>`` gets a ``-2``, ``-3`` … suffix
+    when a run started in the same second already holds it."""
+    from fleet.run.launcher import RunFolderError, claim_run_folder
+
+    if args.out:
+        out = Path(args.out)
+        try:
+            return out, claim_run_folder(out)
+        except RunFolderError as exc:
+            raise ScenarioError("--out", str(out), str(exc).removeprefix(f"{out}: ")) from None
+    stem = f"{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-s{sc.scenario.seed}"
+    for i in range(1, 1000):
+        out = Path("runs") / (stem if i == 1 else f"{stem}-{i}")
+        try:
+            return out, claim_run_folder(out)
+        except RunFolderError as exc:
+            if not out.is_dir():  # not a collision: runs/ itself is unusable
+                raise ScenarioError("--out", str(out), str(exc).removeprefix(f"{out}: ")) from None
+    raise ScenarioError("--out", str(Path("runs") / stem), "999 runs already started in this second")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from fleet.run.launcher import Fleet
 
+    check_run_options(args)
     sc = _load(args)
     args.view = resolve_view(args.view)
-    if args.realtime is not None and args.realtime <= 0:
-        raise ScenarioError("--realtime", "", "must be positive")
-    out = Path(args.out) if args.out else Path("runs") / (
-        f"{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}-s{sc.scenario.seed}")
-    if out.exists() and any(out.iterdir()):
-        raise ScenarioError("--out", str(out), "folder exists and is not empty")
+    out, made = claim_out(args, sc)
     quiet, verbose = _quiet(args), _verbose(args)
     viewer = None
     if args.view:  # before the fleet: a viewer that cannot start starts nothing
         from fleet.run import viewer as viewers
 
-        made = not out.exists()
         try:
             viewer = viewers.start_live(args.view, web_port=args.web_port, run_dir=out)
         except viewers.ViewerError as exc:
-            if made:
-                shutil.rmtree(out, ignore_errors=True)
+            _unclaim(out, made)
             raise ScenarioError("--view", args.view, str(exc)) from None
     if not quiet:
         print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
@@ -340,7 +379,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = RunProgress(out, sc.ticks * sc.time.tick_s, mode=progress_mode(args))
     try:
         fleet = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
-                      viewer_url=viewer.grpc_url if viewer is not None else None)
+                      viewer_url=viewer.grpc_url if viewer is not None else None, claimed=True)
         progress.start()
         res = None
         try:
@@ -369,6 +408,15 @@ def cmd_run(args: argparse.Namespace) -> int:
             viewer.stop()
 
 
+def _unclaim(out: Path, made: bool) -> None:
+    """Give back a claimed run folder nothing ran in (bad input found after the claim)."""
+    if made:
+        shutil.rmtree(out, ignore_errors=True)
+    else:
+        with contextlib.suppress(OSError):
+            (out / "scenario.toml").unlink()
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from fleet.analysis.compare import compare
     from fleet.scenario.config import Controller
@@ -379,11 +427,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
     for n in names:
         if n not in valid:
             raise ScenarioError("--controllers", n, f"unknown controller (choose from {', '.join(valid)})")
+    if args.out is not None:
+        check_out(args.out, "--out")
     out = Path(args.out) if args.out else Path("runs") / (
         f"compare-{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
-    if out.exists() and any(out.iterdir()):
-        raise ScenarioError("--out", str(out), "folder exists and is not empty")
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if out.exists() and not out.is_dir():
+            raise ScenarioError("--out", str(out), "is a file, not a folder")
+        if out.exists() and any(out.iterdir()):
+            raise ScenarioError("--out", str(out), "folder exists and is not empty")
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ScenarioError("--out", str(out), f"cannot create the folder ({exc.strerror or exc})") from None
     rows = compare(sc, [valid[n] for n in names], out, log_level=args.log_level)
     return 0 if all(r.get("status") == "completed" for r in rows) and rows else 1
 

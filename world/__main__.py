@@ -127,6 +127,11 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     held[vid] = (msg.tau_u_n, msg.tau_r_nm)
             world.step(held)
+            blown = world.non_finite()  # a NaN/inf plant state ends the run, naming vehicle and tick
+            if blown is not None:
+                vid, what = blown
+                return abort(f"non-finite plant state of vehicle {vid} at tick {k + 1} ({what}; τ = "
+                             f"{held[vid][0]:.4g} N, {held[vid][1]:.4g} N m held over tick {k})", k + 1)
         current["k"] = n_ticks
         pub_truth.put(world.truth().encode())
         wall = time.perf_counter() - t_start

@@ -99,5 +99,15 @@ class World:
         self.k += 1
         self._record_clearance()
 
+    def non_finite(self) -> tuple[str, str] | None:
+        """The first vehicle (scenario order) whose true state η, ν_r holds a NaN or inf, and the
+        bad components (``x=nan, u_r=inf``); None when every state is finite."""
+        for vid, p in self.plants.items():
+            state = dict(zip(("x", "y", "psi", "u_r", "v_r", "r"), (*p.eta, *p.nu_r), strict=True))
+            bad = {k: float(v) for k, v in state.items() if not math.isfinite(v)}
+            if bad:
+                return vid, ", ".join(f"{k}={v}" for k, v in bad.items())
+        return None
+
     def positions(self) -> dict[str, np.ndarray]:
         return {vid: p.eta[:2].copy() for vid, p in self.plants.items()}

@@ -4,9 +4,11 @@ Called by ``fleet run``. It writes the resolved scenario to the run folder, star
 (listening on a free loopback port), then the recorder, the channel and one process per vehicle
 (connecting to the world), each a real OS process in its own session with its log in
 ``logs/``. The run ends when the world is done; a child that dies early, Ctrl-C or SIGTERM ends
-it with a reason. Children get SIGTERM first (the world then publishes an abort so the recorder
-flushes), SIGKILL after a grace period; children also carry PR_SET_PDEATHSIG so none outlives a
-killed launcher.
+it with a reason: that of the first failure in time (:func:`first_failure`), with its process,
+tick and cause. Children get SIGTERM first (the world then publishes an abort so the recorder
+flushes), SIGKILL after a grace period; children also carry PR_SET_PDEATHSIG = SIGKILL (a solve
+in C code does not act on SIGTERM) so none outlives a killed launcher, even mid-solve. The run
+folder is created atomically (``mkdir`` without ``exist_ok``): a second run into it fails.
 """
 
 from __future__ import annotations
@@ -14,11 +16,14 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import json
+import math
 import os
+import re
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from dataclasses import dataclass, field
@@ -29,9 +34,50 @@ from fleet.scenario.config import Scenario, dump_scenario
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+class RunFolderError(Exception):
+    """The run folder cannot be had: it holds files, is being used by another run, or cannot be made."""
+
+
+def claim_run_folder(out: Path) -> bool:
+    """Make ``out`` this run's, atomically; True if the folder was created here.
+
+    ``out`` may be missing (created, parents as needed) or an empty folder; the claim itself is the
+    exclusive creation (``O_CREAT | O_EXCL``) of ``out/scenario.toml``, so of two runs started into
+    one folder exactly one gets it, whatever their timing (no check-then-create race)."""
+    made = False
+    try:
+        if out.exists() and not out.is_dir():
+            raise RunFolderError(f"{out} is a file, not a folder")
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.mkdir()
+            made = True
+        except FileExistsError:
+            if not out.is_dir():
+                raise RunFolderError(f"{out} is a file, not a folder") from None
+            if any(out.iterdir()):
+                raise RunFolderError(f"{out}: folder exists and is not empty") from None
+        try:
+            os.close(os.open(out / "scenario.toml", os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        except FileExistsError:
+            raise RunFolderError(f"{out}: another run is using this folder") from None
+    except NotADirectoryError:
+        raise RunFolderError(f"{out}: a parent is a file, not a folder") from None
+    except OSError as exc:
+        if made:
+            with contextlib.suppress(OSError):
+                out.rmdir()
+        raise RunFolderError(f"{out}: cannot create the run folder ({exc.strerror or exc})") from None
+    return made
+
+
+def _die_with_parent(parent_pid: int) -> None:  # runs in the child between fork and exec
+    # SIGKILL, not SIGTERM: a vehicle in a long solve runs C code with SIG_DFL for SIGTERM only
+    # during a step, and anything else may ignore or delay a catchable signal
     with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent_pid:  # the launcher died before prctl took effect
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def free_port() -> int:
@@ -40,8 +86,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_port(port: int, deadline: float) -> bool:
-    while time.monotonic() < deadline:
+def wait_port(port: int, deadline: float, alive=lambda: True) -> bool:
+    """Is ``port`` open before ``deadline``? False as soon as ``alive()`` says the opener is gone."""
+    while time.monotonic() < deadline and alive():
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.settimeout(0.2)
             if s.connect_ex(("127.0.0.1", port)) == 0:
@@ -66,9 +113,14 @@ class Child:
     name: str
     proc: subprocess.Popen
     log: Path
+    exit_t: float | None = None  # time.monotonic() of its exit, seen by its waiter thread
 
     def exited(self) -> int | None:
-        return self.proc.poll()
+        return self.proc.returncode if self.exit_t is not None else None
+
+    def wait_exit(self) -> None:  # the waiter thread: the exit time to a few ms, whatever the poll rate
+        self.proc.wait()
+        self.exit_t = time.monotonic()
 
 
 @dataclass
@@ -82,8 +134,9 @@ class RunResult:
 class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
-                 viewer_url: str | None = None) -> None:
+                 viewer_url: str | None = None, claimed: bool = False) -> None:
         self.sc, self.out = sc, out
+        self.claimed = claimed  # the caller already holds the run folder (claim_run_folder)
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
         self.log_level = log_level
@@ -92,32 +145,37 @@ class Fleet:
         self.start_timeout_s = start_timeout_s
         self.children: list[Child] = []
         self.stop_requested: str | None = None
+        self.stop_t: float | None = None  # when the launcher was asked to stop (SIGINT/SIGTERM)
+        self.signalled: dict[str, float] = {}  # child name → when the launcher first signalled it
 
     def _spawn(self, name: str, args: list[str]) -> Child:
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
+        parent = os.getpid()
         with open(log_path, "wb") as log_f:
             proc = subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
-                                    preexec_fn=_die_with_parent)
+                                    preexec_fn=lambda: _die_with_parent(parent))
         child = Child(name, proc, log_path)
+        threading.Thread(target=child.wait_exit, name=f"wait-{name}", daemon=True).start()
         self.children.append(child)
         return child
 
     def _signal_all(self, sig: int, only: list[Child] | None = None) -> None:
         for c in only or self.children:
-            if c.proc.poll() is None:
+            self.signalled.setdefault(c.name, time.monotonic())
+            if c.exited() is None:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(c.proc.pid, sig)
 
     def _wait_all(self, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if all(c.proc.poll() is not None for c in self.children):
+            if all(c.exited() is not None for c in self.children):
                 return True
             time.sleep(0.05)
-        return all(c.proc.poll() is not None for c in self.children)
+        return all(c.exited() is not None for c in self.children)
 
     def _reap(self) -> None:
         """Nothing survives a run: TERM, then KILL, then wait on every pid (and its group)."""
@@ -133,9 +191,13 @@ class Fleet:
 
     def _request_stop(self, signum: int, _frame: object) -> None:
         self.stop_requested = signal.Signals(signum).name
+        self.stop_t = self.stop_t or time.monotonic()
 
     def run(self) -> RunResult:
-        self.out.mkdir(parents=True, exist_ok=True)
+        """Run the fleet (:class:`RunFolderError` if the run folder is not this run's to take)."""
+        if not self.claimed:
+            claim_run_folder(self.out)
+            self.claimed = True
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(dump_scenario(self.sc), encoding="utf-8")
         port = free_port()
@@ -151,7 +213,10 @@ class Fleet:
             if self.realtime > 0:
                 world_args += ["--realtime", str(self.realtime)]
             world = self._spawn("world", world_args)
-            if not wait_port(port, time.monotonic() + 30.0):
+            if not wait_port(port, time.monotonic() + 30.0, alive=lambda: world.exited() is None):
+                if world.exited() is not None:  # it died during start-up: say so at once, with why
+                    raise RuntimeError(f"world {_exit_text(world.exited())} during start-up: "
+                                       f"{_last_line(world.log)} (log: {world.log})")
                 raise RuntimeError(f"the world process did not open {endpoint} (see {world.log})")
             connect = ["--connect", endpoint]
             rec_args = ["-m", "fleet.run.recorder", *common, *connect, "--out", str(self.out)]
@@ -181,11 +246,12 @@ class Fleet:
         while True:
             if self.stop_requested and not stop_sent:
                 stop_sent = True
+                self.stop_t = self.stop_t or time.monotonic()
                 failure = failure or f"interrupted ({self.stop_requested})"
                 self._signal_all(signal.SIGTERM, [world])  # the world aborts the run for everyone
             for c in self.children:
                 rc = c.exited()
-                if rc not in (None, 0) and not failure and c is not world and c is not recorder:
+                if rc not in (None, 0) and not failure and c is not world:
                     failure = f"{c.name} exited with code {rc} (log: {c.log})"
                     self._signal_all(signal.SIGTERM, [world])
             if world.exited() is not None:
@@ -206,14 +272,9 @@ class Fleet:
         deadline = time.monotonic() + 10.0
         while any(c.exited() is None for c in others) and time.monotonic() < deadline:
             time.sleep(0.05)
-        if failure:
-            return failure, 1
-        if wrc != 0:
-            return f"world exited with code {wrc}: {_last_line(world.log)}", 1
-        for c in [*others, recorder]:
-            rc = c.exited()
-            if rc not in (0, None):
-                return f"{c.name} exited with code {rc}: {_last_line(c.log)}", 1
+        if failure or wrc != 0 or any(c.exited() not in (0, None) for c in self.children):
+            return first_failure(self.children, world, signalled=self.signalled, stop_t=self.stop_t,
+                                 stop_reason=f"interrupted ({self.stop_requested})") or failure, 1
         return "", 0
 
     def _annotate(self, code: int, reason: str, wall: float) -> dict:
@@ -235,6 +296,100 @@ class Fleet:
             metrics["reason"] = reason
         path.write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
         return metrics
+
+
+WORLD_ABORT = re.compile(r"world: run aborted at tick (\d+): (.*)")  # world/__main__.py's last words
+LOST = re.compile(r"(world|recorder|channel|vehicle) (\S+) disappeared")
+ROLE_CHILD = {"world": "world", "recorder": "recorder", "channel": "channel"}  # role → child name (vehicle-ID)
+
+
+def _exit_text(rc: int | None) -> str:
+    if rc is not None and rc < 0:
+        with contextlib.suppress(ValueError):
+            return f"was killed by {signal.Signals(-rc).name}"
+    return f"exited with code {rc}"
+
+
+def _proc_state(pid: int) -> str:
+    """What a live child is doing, from /proc/PID/stat: stopped, or running but silent."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "gone"
+    return {"T": "stopped (SIGSTOP)", "t": "stopped by a tracer", "D": "in uninterruptible I/O",
+            "Z": "exited"}.get(state, "alive but silent")
+
+
+def first_failure(children: list[Child], world: Child, *, signalled: dict[str, float] | None = None,
+                  stop_t: float | None = None, stop_reason: str = "interrupted") -> str:
+    """The reason of a failed run: the first failure in time, with its process, tick and cause.
+
+    A child's exit is a *cause* when it was not the launcher's doing and not a consequence of the
+    world's abort: killed by a signal the launcher did not send, a traceback, or any code but 1 (a
+    vehicle or the channel exits with 1, silently, when the world aborts or vanishes). The world's
+    own abort reason (its last log line, ``run aborted at tick K: …``) is a cause unless it only
+    names a lost process: then that process's own failure is the cause, or, if it is still alive,
+    that it stopped responding (a paused process, a livelock). The launcher's own stop (Ctrl-C,
+    SIGTERM) is a cause at the time it was asked. Consequences are reported only when no cause is
+    known. Empty if no child failed."""
+    signalled = signalled or {}
+    by_name = {c.name: c for c in children}
+    abort_k, abort_reason = None, ""
+    if world.exited() not in (None, 0):
+        for line in reversed(_lines(world.log)):
+            m = WORLD_ABORT.search(line)
+            if m:
+                abort_k, abort_reason = int(m.group(1)), m.group(2)
+                break
+    causes: list[tuple[float, str]] = []
+    effects: list[tuple[float, str]] = []
+    if stop_t is not None:
+        causes.append((stop_t, stop_reason))
+    for c in children:
+        rc = c.exited()
+        if rc in (None, 0):
+            continue
+        t = c.exit_t if c.exit_t is not None else math.inf
+        ours = c.name in signalled and signalled[c.name] <= t
+        if c is world and abort_k is not None:
+            lost = LOST.search(abort_reason)
+            if abort_reason.startswith("interrupted"):
+                effects.append((t, f"world at tick {abort_k}: {abort_reason}"))
+            elif lost is not None:
+                name = ROLE_CHILD.get(lost.group(1), f"vehicle-{lost.group(2)}")
+                who = by_name.get(name)
+                if who is None or who.exited() is None:  # alive: it stopped answering
+                    state = _proc_state(who.proc.pid) if who is not None else "unknown"
+                    causes.append((t, f"{name} stopped responding: the world lost it at tick {abort_k} "
+                                      f"({state}; log: {who.log if who else '?'})"))
+                else:
+                    effects.append((t, f"world at tick {abort_k}: {abort_reason}"))
+            else:
+                causes.append((t, f"world at tick {abort_k}: {abort_reason} (log: {c.log})"))
+            continue
+        lines = _lines(c.log)
+        last = lines[-1] if lines else ""
+        traceback = any(ln.startswith("Traceback") for ln in lines)
+        text = f"{c.name} {_exit_text(rc)}" + (f": {last}" if last else "") + f" (log: {c.log})"
+        if ours or (rc == 1 and not traceback):
+            effects.append((t, text))
+        else:
+            causes.append((t, text))
+    pick = min(causes or effects, default=None, key=lambda e: e[0])
+    if pick is None:
+        return ""
+    reason = pick[1]
+    if abort_k is not None and not reason.startswith(("world at tick", "interrupted")) \
+            and "the world lost it" not in reason:
+        reason += f"; the world aborted at tick {abort_k}: {abort_reason}"
+    return reason
+
+
+def _lines(path: Path) -> list[str]:
+    try:
+        return [ln for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return []
 
 
 def _last_line(path: Path) -> str:

@@ -8,6 +8,11 @@ in (tick, vehicle) order as soon as a tick is complete, ``timing.csv`` for wall-
 flushed every second and on every exit path (done, abort, lost world, SIGINT/SIGTERM), so what
 happened is on disk whatever ends the run. It ends after every process's Finished message (with
 its sent counters) has arrived, or after a grace period.
+
+Its memory does not grow with the run's duration: what the end-of-run metrics need of every row
+(the metric columns, the timers, the packet fates, the per-tick formation quantities) is spilled to
+anonymous temporary files (``fleet.run.trace.Spill``) and read back, one vehicle at a time, by
+``finalize`` — the same floats in the same order, so metrics.json is what lists in memory gave.
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ from fleet.run.metrics import (
     percentile,
     vehicle_metrics,
 )
-from fleet.run.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
+from fleet.run.trace import EVENT_NAMES, METRIC_COLUMNS, TIMING_COLUMNS, Spill, SpilledRows, fmt, trace_names
 from fleet.scenario.config import Scenario
 
 log = logging.getLogger("recorder")
@@ -70,6 +75,10 @@ def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dic
         del d["_run"]
     return links
 
+
+FATE_NAMES = ("delivered", "in_flight", "lost")  # what link_metrics tells apart (every other fate is a loss)
+FATE_CODES = {name: i for i, name in enumerate(FATE_NAMES)}
+VERDICT_COLUMNS = ("t", "k", "gamma", "cross_track", "clearance", "gamma_offset")  # what mission_verdict reads
 
 VIEWER_URL = re.compile(r"rerun(\+https?)?://[^/\s]+/proxy")  # what rerun's GrpcSink accepts
 
@@ -97,7 +106,7 @@ class RunRecorder:
         self.names = trace_names(sc.vehicle_ids, sc.cooperation.enabled)
         self.known = set(self.names)
         self.trace.writerow(self.names)
-        self.fleet_ticks: list[tuple[float, float, float, float]] = []  # (t, γ error, separation, messages)
+        self.fleet_ticks = Spill(4)  # per control tick: (t, γ error, separation, messages)
         self.events = csv.writer(self._events_f, lineterminator="\n")
         self.events.writerow(EVENT_NAMES)
         self.timing = csv.writer(self._timing_f, lineterminator="\n")
@@ -105,10 +114,13 @@ class RunRecorder:
         self.truth: dict[int, Truth] = {}
         self.tel: dict[tuple[int, str], Telemetry] = {}
         self.next_k = 0  # next control tick to write
-        self.rows: dict[str, list[dict[str, float]]] = {vid: [] for vid in self.ids}
-        self.timings: dict[str, dict[str, list[float]]] = {vid: {} for vid in self.ids}
+        metric_cols = METRIC_COLUMNS + tuple(n for n in self.names if n.startswith("info_age_"))
+        self.rows: dict[str, SpilledRows] = {vid: SpilledRows(metric_cols) for vid in self.ids}
+        self.timings: dict[str, dict[str, Spill]] = {vid: {} for vid in self.ids}
         self.gamma_track = {v.id: v.gamma0 for v in sc.vehicles}
-        self.fates: list[tuple[str, str, str, float, int]] = []  # (src, dst, fate, t_sent, seq)
+        self.links: dict[tuple[str, str], Spill] = {}  # per directed link: (t_sent, seq, fate code)
+        self.fates_count = 0
+        self.delivered_count = 0
         self.telemetry_received = {vid: 0 for vid in self.ids}
         self.finished: dict[tuple[str, str], Finished] = {}
         self.control: Control | None = None
@@ -144,7 +156,13 @@ class RunRecorder:
                 delivered = f.fate == "delivered"
                 self.events.writerow([fmt(f.t_sent_s), fmt(f.t_delivered_s) if delivered else "", f.src, f.dst,
                                       f.seq, f.fate, fmt(f.delay_s) if delivered else "", f.detail])
-                self.fates.append((f.src, f.dst, f.fate, f.t_sent_s, f.seq))
+                code = FATE_CODES.get(f.fate, FATE_CODES["lost"])
+                link = self.links.get((f.src, f.dst))
+                if link is None:
+                    link = self.links[(f.src, f.dst)] = Spill(3)
+                link.append((f.t_sent_s, f.seq, code))
+                self.fates_count += 1
+                self.delivered_count += f.fate == "delivered"
                 if self.rr is not None:
                     self.rr.fate(f)
         elif isinstance(msg, Finished):
@@ -181,7 +199,10 @@ class RunRecorder:
             if tel is not None:
                 for key, val in tel.values.items():
                     if _is_timing(key):
-                        self.timings[vid].setdefault(key, []).append(val)
+                        spill = self.timings[vid].get(key)
+                        if spill is None:
+                            spill = self.timings[vid][key] = Spill(1)
+                        spill.append((val,))
                     elif key in self.known:
                         row[key] = val
                     elif key not in self.unknown_keys:
@@ -212,7 +233,7 @@ class RunRecorder:
         pos = [(rows[v]["x"], rows[v]["y"]) for v in self.ids if "x" in rows[v]]
         sep = min((math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]), default=math.nan)
         sent = sum(rows[v].get("broadcast") or 0.0 for v in self.ids)
-        self.fleet_ticks.append((k * self.tick_s, err, sep, sent))
+        self.fleet_ticks.append((k * self.tick_s, err, sep, sent))  # a Spill: float() of each
 
     def _write_timing(self, k: int, vid: str, tel: Telemetry) -> None:
         """Long format (t, k, vehicle, key, value): vehicles may carry different timers."""
@@ -238,8 +259,8 @@ class RunRecorder:
                 out.append(f"{vid} telemetry ({self.telemetry_received[vid]} of "
                            f"{fin.stats['telemetry_sent']:.0f})")
         fin = self.finished.get(("channel", "channel"))
-        if fin is not None and len(self.fates) < fin.stats.get("fates_sent", 0):
-            out.append(f"packet fates ({len(self.fates)} of {fin.stats['fates_sent']:.0f})")
+        if fin is not None and self.fates_count < fin.stats.get("fates_sent", 0):
+            out.append(f"packet fates ({self.fates_count} of {fin.stats['fates_sent']:.0f})")
         if self.control is not None and self.control.kind == "done":
             last = self.final_truth.k if self.final_truth is not None else -1
             if last < self.control.k:
@@ -279,9 +300,10 @@ class RunRecorder:
         # assigned progress over the time each vehicle's trace covers (0 … its last row; the verdict
         # checks that this is the run's duration, to one control step)
         assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0,
-                                            self.rows[v.id][-1]["t"] if self.rows[v.id] else 0.0)
+                                            self.rows[v.id].load(("t",))[-1]["t"] if self.rows[v.id] else 0.0)
                     for v in self.sc.vehicles}
         for v in self.sc.vehicles:
+            self.rows[v.id].load()  # one vehicle's metric columns in memory at a time
             vm = vehicle_metrics(self.rows[v.id])
             vm["controller"] = v.controller.value
             g_end = next((r["gamma"] for r in reversed(self.rows[v.id]) if "gamma" in r), math.nan)
@@ -310,9 +332,11 @@ class RunRecorder:
                     and math.isfinite(r[key])]
             if ages:
                 vm["info_age_mean_s"] = float(sum(ages) / len(ages))  # age of the neighbour information used
-            for key, vals in sorted(self.timings[v.id].items()):
+            self.rows[v.id].unload()
+            for key, spill in sorted(self.timings[v.id].items()):
                 if key == "mhe_ms":
                     continue  # the vehicle reports every MHE solve in its goodbye (above)
+                vals = [float(x) for x in spill.load()[:, 0]]
                 if key.endswith("_ms"):
                     vm[f"{key}_p50"] = percentile(vals, 50)
                     vm[f"{key}_p95"] = percentile(vals, 95)
@@ -323,13 +347,20 @@ class RunRecorder:
                 elif key == "shadow_status":
                     vm["shadow_failures"] = float(sum(1 for s in vals if s != 0))
             metrics["vehicles"][v.id] = vm
-        if self.fates:
-            metrics["messages_sent_to_receivers"] = len(self.fates)
-            metrics["messages_delivered"] = sum(1 for f in self.fates if f[2] == "delivered")
-            metrics["links"] = link_metrics(self.fates)
+        if self.fates_count:
+            metrics["messages_sent_to_receivers"] = self.fates_count
+            metrics["messages_delivered"] = self.delivered_count
+            metrics["links"] = {}
+            for (src, dst), spill in self.links.items():  # one link's fates in memory at a time
+                metrics["links"].update(link_metrics([(src, dst, FATE_NAMES[round(c)], float(t), round(q))
+                                                      for t, q, c in spill.load()]))
         if self.sc.cooperation.enabled:
-            metrics.update(formation_metrics(self.fleet_ticks, sim_time))
+            ticks = [tuple(float(x) for x in row) for row in self.fleet_ticks.load()]
+            metrics.update(formation_metrics(ticks, sim_time))
+            del ticks
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
+        for rows in self.rows.values():  # the verdict reads every vehicle: only its columns
+            rows.load(VERDICT_COLUMNS)
         metrics["verdict"] = mission_verdict(
             self.rows, gamma0={v.id: v.gamma0 for v in self.sc.vehicles}, assigned=assigned,
             epsilon=self.sc.cooperation.epsilon if self.sc.cooperation.enabled else None, status=status,
@@ -340,6 +371,9 @@ class RunRecorder:
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
             f.close()
+        for spill in [*self.rows.values(), *(s for t in self.timings.values() for s in t.values()),
+                      *self.links.values(), self.fleet_ticks]:
+            spill.close()
         if self.rr is not None:
             self.rr.close()
         (self.out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, sort_keys=True) + "\n")

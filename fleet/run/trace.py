@@ -105,3 +105,145 @@ def fmt(value: object) -> str:
             return "inf" if value > 0 else "-inf"
         return repr(value)
     return str(value)
+
+
+# -- bounded memory: what the recorder keeps of a run is on disk, not in lists (docs/outputs.md) --
+# the trace columns the end-of-run metrics read (fleet/run/metrics.py, RunRecorder.finalize), plus
+# every neighbour's info_age_<j>; the recorder spills these per row and reads them back at the end
+METRIC_COLUMNS: tuple[str, ...] = (
+    "t", "k", "x", "y", "psi", "gamma", "e_pos", "cross_track", "clearance", "saturated", "vdot", "vdot_bound",
+    "vdot_ref", "slack", "u_d", "r_d", "x_hat", "y_hat", "psi_hat", "x_meas", "y_meas", "psi_meas", "cx_hat",
+    "cy_hat", "gamma_offset",
+)  # fmt: skip
+
+
+class Spill:
+    """Fixed-width records (float64, or uint8 flags), appended to an anonymous temporary file (gone
+    when closed or when the process dies) and read back whole as an (n, width) array. Python floats
+    round-trip exactly (NaN and inf included), so what is computed from them equals what lists gave."""
+
+    def __init__(self, width: int, typecode: str = "d") -> None:
+        import array
+        import tempfile
+
+        self.width, self.n, self.typecode = width, 0, typecode
+        self._f = tempfile.TemporaryFile(prefix="fleet-spill-")  # noqa: SIM115 (closed by close())
+        self._array = array.array
+
+    def append(self, values) -> None:
+        self._array(self.typecode, values).tofile(self._f)
+        self.n += 1
+
+    def load(self):
+        import numpy as np
+
+        self._f.flush()
+        self._f.seek(0)
+        dtype = np.float64 if self.typecode == "d" else np.uint8
+        data = np.fromfile(self._f, dtype=dtype, count=self.n * self.width)
+        self._f.seek(0, 2)
+        return data.reshape(self.n, self.width)
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class SpilledRows:
+    """A vehicle's trace rows as the metrics read them — a sequence of read-only mappings with a key
+    where the row has a value — backed by two :class:`Spill` files instead of one dict per row (a
+    dict of ~50 floats is ~3.6 KB; a spilled row is 9 bytes per metric column, on disk).
+
+    ``load(columns)`` reads the spill back, keeping only ``columns``; rows are then views on that
+    array: ``rows[i]["x"]`` is the very float that was appended (``k`` an int, as written)."""
+
+    def __init__(self, columns: tuple[str, ...]) -> None:
+        self.columns = columns
+        self.index = {c: i for i, c in enumerate(columns)}
+        self._values = Spill(len(columns))
+        self._present = Spill(len(columns), "B")  # 1 where the row has the key
+        self._vals = None
+        self._has = None
+        self._pos: dict[str, int] = {}
+
+    def append(self, row: dict) -> None:
+        self._values.append([float(row[c]) if c in row else 0.0 for c in self.columns])
+        self._present.append([c in row for c in self.columns])
+
+    def load(self, columns: tuple[str, ...] | None = None) -> SpilledRows:
+        """Read the rows back with only ``columns`` (default: all); returns self."""
+        cols = tuple(c for c in (columns or self.columns) if c in self.index)
+        vals, has = self._values.load(), self._present.load().astype(bool)
+        if cols != self.columns:
+            pick = [self.index[c] for c in cols]
+            vals, has = vals[:, pick].copy(), has[:, pick].copy()
+        self._vals, self._has = vals, has
+        self._pos = {c: j for j, c in enumerate(cols)}
+        return self
+
+    def unload(self) -> None:
+        self._vals = self._has = None
+        self._pos = {}
+
+    def close(self) -> None:
+        self.unload()
+        self._values.close()
+        self._present.close()
+
+    def __len__(self) -> int:
+        return self._values.n
+
+    def __getitem__(self, i: int) -> _SpilledRow:
+        n = self._values.n
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError(i)
+        return _SpilledRow(self, i)
+
+    def __iter__(self):
+        return (_SpilledRow(self, i) for i in range(self._values.n))
+
+    def __reversed__(self):
+        return (_SpilledRow(self, i) for i in range(self._values.n - 1, -1, -1))
+
+    def __bool__(self) -> bool:
+        return self._values.n > 0
+
+
+class _SpilledRow:
+    """One row of :class:`SpilledRows` as a read-only mapping."""
+
+    __slots__ = ("_i", "_rows")
+
+    def __init__(self, rows: SpilledRows, i: int) -> None:
+        self._rows, self._i = rows, i
+
+    def _col(self, key: object) -> int | None:
+        j = self._rows._pos.get(key)
+        return j if j is not None and self._rows._has[self._i, j] else None
+
+    def __contains__(self, key: object) -> bool:
+        return self._col(key) is not None
+
+    def __getitem__(self, key: str) -> float | int:
+        j = self._col(key)
+        if j is None:
+            raise KeyError(key)
+        v = float(self._rows._vals[self._i, j])
+        return int(v) if key == "k" else v
+
+    def get(self, key: str, default=None):
+        return self[key] if self._col(key) is not None else default
+
+    def __iter__(self):
+        has = self._rows._has[self._i]
+        return (c for c, j in self._rows._pos.items() if has[j])
+
+    def keys(self):
+        return list(iter(self))
+
+    def items(self):
+        return [(c, self[c]) for c in self]
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)

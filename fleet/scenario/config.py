@@ -67,10 +67,18 @@ class TimeConfig:
         for name in ("tick_s", "plant_step_s", "control_step_s"):
             if getattr(self, name) <= 0:
                 raise FieldError(name, "must be positive")
+        if self.tick_s < MIN_TICK_S:
+            raise FieldError("tick_s", f"{self.tick_s:g} s is below {MIN_TICK_S:g} s: every tick is a bus "
+                             "round trip of ~1 ms, the run would never progress")
         if not _is_multiple(self.tick_s, self.plant_step_s):
             raise FieldError("tick_s", f"must be an integer multiple of plant_step_s ({self.plant_step_s})")
+        if self.tick_s / self.plant_step_s > MAX_RATIO * (1 + 1e-9):
+            raise FieldError("plant_step_s", f"{self.plant_step_s:g} s makes {self.tick_s / self.plant_step_s:.3g} "
+                             f"RK4 steps per tick (at most {MAX_RATIO}): the run would never progress")
         if not _is_multiple(self.control_step_s, self.tick_s):
             raise FieldError("control_step_s", f"must be an integer multiple of tick_s ({self.tick_s})")
+        if self.control_step_s / self.tick_s > MAX_RATIO * (1 + 1e-9):
+            raise FieldError("control_step_s", f"at most {MAX_RATIO} ticks per control step")
 
     @property
     def substeps(self) -> int:
@@ -79,6 +87,13 @@ class TimeConfig:
     @property
     def ticks_per_control(self) -> int:
         return round(self.control_step_s / self.tick_s)
+
+
+# limits on sizes that would never progress (docs/reliability.md): a bus tick is a Zenoh round trip
+# of ~1 ms, so a tick below 1 ms or a million RK4 steps per tick would hang the run, not fail it
+MIN_TICK_S = 1e-3
+MAX_RATIO = 1000  # plant steps per tick, ticks per control step
+MAX_TICKS = 10_000_000  # ticks of a run (~3 h of wall clock at the fastest lockstep)
 
 
 def _is_multiple(a: float, b: float) -> bool:
@@ -301,9 +316,39 @@ class VehicleConfig:
     def validate(self) -> None:
         check_safe_name("id", self.id)  # a Zenoh key chunk, a TOML key, a file name: ASCII only
         try:
-            self.model.params.with_overrides(**self.plant_overrides)
+            params = self.model.params.with_overrides(**self.plant_overrides)
         except KeyError as exc:
             raise FieldError("plant_overrides", str(exc.args[0])) from None
+        check_physical(params, given=set(self.plant_overrides))
+
+
+def check_physical(p: Any, *, given: set[str] = frozenset(), key: str = "plant_overrides") -> None:
+    """A plant the world can integrate (3.19)–(3.21): m > 0, I_z > 0, the mass matrix M with added
+    mass positive definite (m − X_u̇ > 0, m − Y_v̇ > 0, I_z − N_ṙ > 0 and the sway–yaw block's
+    determinant (m − Y_v̇)(I_z − N_ṙ) − Y_ṙ N_v̇ > 0), and dissipative self-damping: X_u, Y_v, N_r,
+    X_|u|u, Y_|v|v, N_|r|r ≤ 0 (Fossen's sign convention, D(ν) = −diag(…) ⪰ 0). Cross terms (Y_r,
+    N_v, Y_|r|r, N_|v|v) may take any sign. Raises :class:`FieldError` naming the coefficient."""
+    def name(*coefs: str) -> str:  # the key to blame: an overridden one where there is one
+        picked = next((c for c in coefs if c in given), coefs[0])
+        return f"{key}.{picked}"
+
+    if not p.m > 0:
+        raise FieldError(name("m"), f"mass m = {p.m:g} kg must be positive")
+    if not p.Iz > 0:
+        raise FieldError(name("Iz"), f"inertia I_z = {p.Iz:g} kg m² must be positive")
+    for coefs, what in ((("Xu_dot", "m"), p.m - p.Xu_dot), (("Yv_dot", "m"), p.m - p.Yv_dot),
+                        (("Nr_dot", "Iz"), p.Iz - p.Nr_dot)):
+        if not what > 0:
+            label = "m − X_u̇" if coefs[0] == "Xu_dot" else "m − Y_v̇" if coefs[0] == "Yv_dot" else "I_z − N_ṙ"
+            raise FieldError(name(*coefs), f"{label} = {what:g} must be positive (mass with added mass, (3.19))")
+    det = (p.m - p.Yv_dot) * (p.Iz - p.Nr_dot) - p.Yr_dot * p.Nv_dot
+    if not det > 0:
+        raise FieldError(name("Yr_dot", "Nv_dot"), f"the mass matrix is singular or indefinite: "
+                         f"(m − Y_v̇)(I_z − N_ṙ) − Y_ṙ N_v̇ = {det:g} must be positive")
+    for coef in ("Xu", "Yv", "Nr", "Xuu", "Yvv", "Nrr"):
+        if getattr(p, coef) > 0:
+            raise FieldError(name(coef), f"{coef} = {getattr(p, coef):g} would feed energy in: self-damping "
+                             "coefficients must be ≤ 0 (D(ν) = −diag(X_u, Y_v, N_r) − … ⪰ 0)")
 
 
 @dataclass(frozen=True)
@@ -333,6 +378,12 @@ class Scenario:
         if self.scenario.duration_s < self.time.tick_s * (1.0 - 1e-9):  # a 0-tick run: nothing would happen
             raise FieldError("scenario.duration_s", f"{self.scenario.duration_s:g} s is shorter than one tick "
                              f"(time.tick_s = {self.time.tick_s:g} s): the run would have no step")
+        if self.scenario.duration_s / self.time.tick_s > MAX_TICKS:
+            raise FieldError("scenario.duration_s", f"{self.scenario.duration_s:g} s is more than {MAX_TICKS:.0e} "
+                             f"ticks of {self.time.tick_s:g} s")
+        for i, v in enumerate(self.vehicles):
+            if v.mhe.enabled and v.mhe.step_s / self.time.tick_s > MAX_RATIO * (1 + 1e-9):
+                raise FieldError(f"vehicles[{i}].mhe.step_s", f"at most {MAX_RATIO} ticks per MHE step")
 
     # -- conveniences ------------------------------------------------------------------------
     @property
@@ -366,10 +417,18 @@ def read_raw(spec: str) -> tuple[dict[str, Any], str]:
     """The raw TOML tables of a bundled scenario name or a file path, and a name for errors."""
     p = FsPath(spec)
     # a file path; a folder that happens to share a bundled scenario's name (a run folder "1b/") is not one
+    if "\0" in spec:
+        raise ScenarioError(repr(spec), "", "a scenario name or file cannot contain a NUL byte")
     if spec.endswith(".toml") or p.is_file() or (p.exists() and not (p.is_dir() and spec in bundled_names())):
         if not p.is_file():
             raise ScenarioError(spec, "", "no such scenario file")
-        text, label = p.read_text(encoding="utf-8"), str(p)
+        try:
+            text, label = p.read_text(encoding="utf-8"), str(p)
+        except UnicodeDecodeError as exc:
+            bad = exc.object[exc.start:exc.start + 1]
+            raise ScenarioError(str(p), "", f"not UTF-8 text (byte {exc.start}: {bad!r})") from None
+        except OSError as exc:
+            raise ScenarioError(str(p), "", f"cannot read the file ({exc.strerror or exc})") from None
     else:
         res = importlib.resources.files("scenarios").joinpath(f"{spec}.toml")
         if not res.is_file():

@@ -14,6 +14,9 @@ from dataclasses import dataclass
 
 from fleet.scenario.schema import FieldError
 
+MAX_WINDOW = 200  # N_MHE beyond which the NLP would never finish building (docs/reliability.md)
+MAX_ITER = 10_000  # an iteration cap beyond this is no cap
+
 
 class VelocityInput(enum.Enum):
     """Where an estimator takes the vehicle's speeds u_M = (u_r, r) from (SPEC §2.4, §2.5)."""
@@ -103,8 +106,8 @@ class MHEConfig:
             raise FieldError("process_sigma2_nu", "variances must be positive")
         if not all(_positive(v) for v in self.current_sigma2):
             raise FieldError("current_sigma2", "variances must be positive")
-        if self.window < 1:
-            raise FieldError("window", "must be at least 1")
+        if not 1 <= self.window <= MAX_WINDOW:
+            raise FieldError("window", f"must be 1 … {MAX_WINDOW} samples (the NLP grows with N_MHE)")
         if not _positive(self.step_s):
             raise FieldError("step_s", "must be positive")
         if not all(_positive(v) for v in self.command_sigma2_nu):
@@ -113,8 +116,8 @@ class MHEConfig:
             raise FieldError("min_sigma2", "must be positive")
         if not _positive(self.tol):
             raise FieldError("tol", "must be positive")
-        if self.max_iter < 1:
-            raise FieldError("max_iter", "must be at least 1")
+        if not 1 <= self.max_iter <= MAX_ITER:
+            raise FieldError("max_iter", f"must be 1 … {MAX_ITER}")
         if not all(math.isfinite(v) and v >= 0.0 for v in self.arrival_process_sigma2):
             raise FieldError("arrival_process_sigma2", "variances must be finite and >= 0")
         if self.position_box_m is not None:

@@ -16,6 +16,10 @@ SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
 # prediction models: the thesis's (4.24) without sway, with the estimated sway v̂_r held, or with v
 # a fifth state from v̂_r, propagated by the nominal sway row of the 3-DOF model
 MODEL_NAMES: tuple[str, ...] = ("kinematic", "sway", "sway-model")
+# sizes beyond which a run would never progress (docs/reliability.md): N = 200 is 40 s of look-ahead
+# at t_s = 0.2 s, 20× Table 6-3's; an iteration cap beyond 10 000 is no cap
+MAX_HORIZON = 200
+MAX_ITER = 10_000
 # initial guesses: "warm" the shifted previous solution only (the cold guess on the first step);
 # "multistart" also a pursuit rollout, the lower-cost solution wins; "auto" multistart for plain MPC
 GUESS_NAMES: tuple[str, ...] = ("auto", "warm", "multistart")
@@ -68,8 +72,9 @@ class MPCConfig:
     solve_cap_ms: float = 2000.0
 
     def validate(self) -> None:
-        if self.horizon < 1:
-            raise FieldError("horizon", "must be at least 1")
+        if not 1 <= self.horizon <= MAX_HORIZON:
+            raise FieldError("horizon", f"must be 1 … {MAX_HORIZON} steps (the NLP grows with N: a larger one "
+                             "would never finish building)")
         if len(self.q) != 3 or min(self.q) < 0:
             raise FieldError("q", "Q = diag(q_x, q_y, q_ψ) needs three non-negative weights")
         if len(self.r) != 2 or min(self.r) < 0:
@@ -85,8 +90,8 @@ class MPCConfig:
             raise FieldError("budget_ms", "must be a positive number of milliseconds")
         if not 0 < self.tol < 1:
             raise FieldError("tol", "must be in (0, 1)")
-        if self.max_iter < 1:
-            raise FieldError("max_iter", "must be at least 1")
+        if not 1 <= self.max_iter <= MAX_ITER:
+            raise FieldError("max_iter", f"must be 1 … {MAX_ITER}")
         if self.vt_max_mps < 0:
             raise FieldError("vt_max_mps", "cannot be negative")
         if self.vt_weight < 0:
