@@ -258,8 +258,9 @@ class Fleet:
                 break
             time.sleep(0.05)
         wrc = world.exited()
-        # the recorder finishes once it has every goodbye (or its grace period runs out)
-        deadline = time.monotonic() + 30.0
+        # the recorder finishes once it has every goodbye (or its grace period runs out); after a
+        # failure it has the world's abort (3 s of grace) or nothing to wait for (a start-up failure)
+        deadline = time.monotonic() + (8.0 if failure else 30.0)
         while recorder.exited() is None and time.monotonic() < deadline:
             if self.stop_requested and not stop_sent:
                 stop_sent = True
@@ -269,7 +270,7 @@ class Fleet:
             with contextlib.suppress(subprocess.TimeoutExpired):
                 recorder.proc.wait(timeout=10.0)
         others = [c for c in self.children if c not in (world, recorder)]
-        deadline = time.monotonic() + 10.0
+        deadline = time.monotonic() + (3.0 if failure else 10.0)
         while any(c.exited() is None for c in others) and time.monotonic() < deadline:
             time.sleep(0.05)
         if failure or wrc != 0 or any(c.exited() not in (0, None) for c in self.children):

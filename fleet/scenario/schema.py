@@ -27,7 +27,13 @@ class ScenarioError(Exception):
     def __init__(self, file: str, key: str, reason: str) -> None:
         self.file, self.key, self.reason = file, key, reason
         where = f"{file}: {key}" if key else file
-        super().__init__(f"{where}: {reason}")
+        super().__init__(printable(f"{where}: {reason}"))
+
+
+def printable(text: str) -> str:
+    """``text`` on one line: every non-printable character (a newline, a NUL, U+2028, a control
+    byte in a key) as its escape, so an error is always the one line the contract promises."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
 
 
 class FieldError(Exception):

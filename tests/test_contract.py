@@ -1,0 +1,522 @@
+"""Issue 12, items 5–8: failures name their cause, no orphan ever, bounded recorder memory, the
+bad-input contract (docs/reliability.md holds the table of every case; ``contract_cases.py`` is
+the one list both the table and these tests come from).
+
+Independent answers: the bad-input contract is checked on what the process did (exit code, lines
+on stderr, files and processes left), not on the message wording beyond the names it must carry;
+the recorder's spilled metrics against the metric functions applied to plain rows read back from
+the files it wrote; the failure reasons against the fault the test itself injected.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import json
+import math
+import multiprocessing
+import os
+import random
+import re
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from contract_cases import BAD_INPUTS, FAULTS, GOOD, BadInput, render_table
+from procs import alive, fleet_cmd, processes_mentioning, wait_for
+
+from fleet import cli
+from fleet.bus.messages import ChannelEvents, Control, Finished, PacketFate, Telemetry, Truth, VehicleTruth
+from fleet.run import launcher
+from fleet.run.launcher import Fleet, RunFolderError, claim_run_folder
+from fleet.run.metrics import (
+    estimation_metrics,
+    formation_metrics,
+    mission_verdict,
+    percentile,
+    vehicle_metrics,
+)
+from fleet.run.recorder import RunRecorder, link_metrics
+from fleet.scenario.config import load_scenario
+
+pytestmark = pytest.mark.timeout(300)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---- the bad-input contract ---------------------------------------------------------------------
+
+
+def _prepare(case: BadInput, root: Path) -> list[str]:
+    for name, data in case.files.items():
+        (root / name).parent.mkdir(parents=True, exist_ok=True)
+        (root / name).write_bytes(data)
+    for d in case.dirs:
+        (root / d).mkdir()
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS, ids=[c.id for c in BAD_INPUTS])
+def test_bad_input_exits_2_with_one_line_and_nothing_written(case, tmp_path, monkeypatch, capsys):
+    before = _prepare(case, tmp_path)
+    monkeypatch.chdir(tmp_path)
+    try:
+        rc = cli.main(list(case.args))
+    except SystemExit as exc:  # argparse's own errors
+        rc = exc.code
+    out, err = capsys.readouterr()
+    lines = err.strip().splitlines()
+    assert rc == 2, (rc, err)
+    assert len(lines) == 1, err
+    assert "Traceback" not in err
+    for text in case.where:
+        assert text in lines[0], (text, lines[0])
+    assert out == ""  # not even "running"
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before  # nothing written
+    assert not processes_mentioning(str(tmp_path))  # nothing started
+
+
+REAL_CLI = ("file-not-utf8", "opt-web-port", "opt-out-under-file", "plant-singular")
+
+
+@pytest.mark.parametrize("case_id", REAL_CLI)
+def test_bad_input_through_the_real_cli(case_id, tmp_path):
+    case = next(c for c in BAD_INPUTS if c.id == case_id)
+    before = _prepare(case, tmp_path)
+    res = subprocess.run(fleet_cmd(*case.args), cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert res.returncode == 2, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert all(t in res.stderr for t in case.where)
+    assert res.stdout == ""
+    assert sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*")) == before
+
+
+def test_the_reliability_table_is_the_list_the_tests_run():
+    doc = (ROOT / "docs" / "reliability.md").read_text(encoding="utf-8")
+    assert render_table() in doc, "docs/reliability.md: paste the output of `python tests/contract_cases.py`"
+    ids = [c.id for c in BAD_INPUTS] + [f.id for f in FAULTS]
+    assert len(ids) == len(set(ids))
+    for f in FAULTS:  # every fault row names a test that exists
+        file, name = f.test.split("::")
+        assert re.search(rf"^def {re.escape(name)}\(", (ROOT / "tests" / file).read_text(), re.M), f.test
+
+
+def test_every_bundled_scenario_passes_the_new_checks():
+    from fleet.scenario.config import bundled_names
+
+    for name in bundled_names():
+        load_scenario(name)
+
+
+def test_the_physical_check_agrees_with_the_mass_matrix():
+    """Whatever the overrides, a plant that passes has an invertible M (3.19) with a positive
+    diagonal, and the world can build it (an independent answer: numpy's determinant)."""
+    import numpy as np
+
+    from fleet.model.vehicles import MARES, MEDUSA
+    from fleet.scenario.config import check_physical
+    from fleet.scenario.schema import FieldError
+    from world.plant import mass_matrix
+
+    rng = random.Random(12)
+    for _ in range(400):
+        base = rng.choice([MEDUSA, MARES])
+        over = {k: rng.choice([-1.0, 1.0]) * 10 ** rng.uniform(-2, 2) for k in
+                rng.sample(["m", "Iz", "Xu_dot", "Yv_dot", "Nr_dot", "Nv_dot", "Yr_dot"], 3)}
+        p = base.with_overrides(**over)
+        m = mass_matrix(p)
+        try:
+            check_physical(p, given=set(over))
+        except FieldError:
+            continue
+        assert min(np.diag(m)) > 0 and np.linalg.det(m) > 0
+
+
+# ---- run folders: atomic --------------------------------------------------------------------------
+
+
+def _claim(path: str, barrier, results) -> None:
+    barrier.wait()
+    try:
+        claim_run_folder(Path(path))
+        results.put("ok")
+    except RunFolderError as exc:
+        results.put(str(exc))
+
+
+def test_of_many_claims_of_one_folder_at_once_exactly_one_wins(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    for i in range(5):
+        path = tmp_path / f"run{i}"
+        barrier, results = ctx.Barrier(6), ctx.Queue()
+        procs = [ctx.Process(target=_claim, args=(str(path), barrier, results)) for _ in range(6)]
+        for p in procs:
+            p.start()
+        for p in procs:
+            p.join(30)
+        got = [results.get(timeout=5) for _ in procs]
+        assert got.count("ok") == 1, got
+
+
+def test_two_runs_into_one_folder_one_fails_with_exit_2(tmp_path):
+    (tmp_path / "sc.toml").write_text(GOOD.replace("duration_s = 2.0", "duration_s = 6.0"))
+    out = tmp_path / "run"
+    first = subprocess.Popen(fleet_cmd("run", "sc.toml", "--out", str(out), "--no-rrd", "-q"), cwd=tmp_path,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: (out / "scenario.toml").exists(), 60, "the first run's folder")
+        second = subprocess.run(fleet_cmd("run", "sc.toml", "--out", str(out), "--no-rrd", "-q"), cwd=tmp_path,
+                                capture_output=True, text=True, timeout=60)
+        _, err = first.communicate(timeout=120)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert second.returncode == 2 and len(second.stderr.strip().splitlines()) == 1, second.stderr
+    assert "--out" in second.stderr and str(out) in second.stderr and second.stdout == ""
+    assert first.returncode == 0, err
+    assert json.loads((out / "metrics.json").read_text())["status"] == "completed"
+
+
+def test_default_folders_of_runs_in_one_second_differ(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sc.toml").write_text(GOOD)
+    sc = load_scenario("sc.toml")
+
+    class Args:
+        out = None
+
+    fixed = cli.datetime.datetime(2026, 1, 2, 3, 4, 5)
+
+    class Frozen:  # both "runs" start in the same second
+        @staticmethod
+        def now():
+            return fixed
+
+    monkeypatch.setattr(cli.datetime, "datetime", Frozen)
+    a, made_a = cli.claim_out(Args, sc)
+    b, made_b = cli.claim_out(Args, sc)
+    assert made_a and made_b and a != b
+    assert b.name == a.name + "-2" and a.parent == b.parent == Path("runs")
+
+
+# ---- the recorder: bounded memory, the same metrics -------------------------------------------------
+
+
+def _synthetic_run(tmp_path: Path, seed: int = 5) -> tuple[RunRecorder, dict]:
+    """Scenario 3a's three vehicles, fed random (seeded) messages in a shuffled order: telemetry
+    with every metric key (NaN now and then, keys missing now and then), timers, packet fates."""
+    sc = load_scenario("3a", duration_s=15.0)
+    rng = random.Random(seed)
+    rec = RunRecorder(sc, tmp_path / "run", run_id="r1", rrd=False)
+    ids = list(sc.vehicle_ids)
+    tpc = sc.time.ticks_per_control
+    msgs = []
+    for k in range(sc.ticks + 1):
+        msgs.append(Truth(k=k, vehicles=tuple(VehicleTruth(
+            vid=v, x_m=rng.gauss(30, 5), y_m=rng.gauss(0, 5), psi_rad=rng.uniform(-3, 3), u_mps=rng.random(),
+            v_mps=0.01, r_radps=0.1, tau_u_n=1.0, tau_r_nm=0.0,
+            clearance_m=rng.choice([math.inf, rng.uniform(-1, 5)])) for v in ids)))  # fmt: skip
+    seq = 0
+    for k in range(0, sc.ticks, tpc):
+        for v in ids:
+            vals = {key: rng.gauss(0, 1) for key in ("x_ref", "y_ref", "gamma", "u_d", "r_d", "x_hat", "y_hat",
+                                                     "psi_hat", "x_meas", "y_meas", "psi_meas", "cx_hat", "cy_hat",
+                                                     "vdot", "vdot_bound", "vdot_ref", "slack", "saturated", "xi",
+                                                     "broadcast", "gamma_offset")}  # fmt: skip
+            vals.update({f"info_age_{j}": rng.choice([rng.random(), math.inf]) for j in ids if j != v})
+            for key in rng.sample(sorted(vals), 3):  # a NaN now and then
+                if key not in ("x_ref", "y_ref"):
+                    vals[key] = math.nan
+            for key in rng.sample(["saturated", "slack", "vdot", "vdot_bound", "vdot_ref", "gamma_offset",
+                                   "broadcast", "xi"], 2):  # keys a vehicle may leave out
+                del vals[key]
+            vals.update({"mpc_ms": rng.expovariate(0.1), "inner_ms": rng.random(), "shadow_du": rng.random(),
+                         "shadow_status": float(rng.randint(0, 1))})
+            msgs.append(Telemetry(k=k, vid=v, values=vals))
+            for dst in ids:
+                if dst != v:
+                    fate = rng.choice(["delivered", "lost", "collision", "in_flight"])
+                    msgs.append(ChannelEvents(k=k, fates=(PacketFate(
+                        src=v, dst=dst, seq=seq, fate=fate, t_sent_s=k * sc.time.tick_s,
+                        t_delivered_s=k * sc.time.tick_s + 0.3 if fate == "delivered" else math.nan,
+                        delay_s=0.3 if fate == "delivered" else math.nan, detail=""),)))  # fmt: skip
+            seq += 1
+    tail = msgs[-40:]
+    rng.shuffle(tail)  # late messages overtake each other
+    for m in msgs[:-40] + tail:
+        rec.handle(m)
+    rec.handle(Control(kind="done", k=sc.ticks))
+    for role, pid in [("world", "world"), ("channel", "channel"), *(("vehicle", v) for v in ids)]:
+        rec.handle(Finished(role=role, pid=pid))
+    return rec, rec.finalize(status="completed", reason="", wall_time_s=1.0)
+
+
+def _plain_rows(path: Path) -> dict[str, list[dict]]:
+    """trace.csv back as the recorder's old in-memory rows: per vehicle, the numeric cells of every
+    row that has both the truth and the telemetry (e_pos is written exactly then)."""
+    out: dict[str, list[dict]] = {}
+    with open(path, newline="", encoding="utf-8") as f:
+        for r in csv.DictReader(f):
+            if r["e_pos"] == "":
+                continue
+            row = {k: (int(v) if k == "k" else float(v)) for k, v in r.items() if k != "vehicle" and v != ""}
+            out.setdefault(r["vehicle"], []).append(row)
+    return out
+
+
+def _same(a, b) -> bool:
+    """Equal, NaN equal to NaN (and to the None metrics.json writes for it)."""
+    def nan(v):
+        return v is None or (isinstance(v, float) and math.isnan(v))
+
+    return a == b or (nan(a) and nan(b))
+
+
+def test_spilled_metrics_equal_the_metrics_of_the_rows_read_back(tmp_path):
+    rec, m = _synthetic_run(tmp_path)
+    sc = rec.sc
+    rows = _plain_rows(rec.out / "trace.csv")
+    for v in sc.vehicles:
+        vm, want = m["vehicles"][v.id], vehicle_metrics(rows[v.id])
+        want.update(estimation_metrics(rows[v.id], sc.current.velocity_mps))
+        ages = [r[k] for r in rows[v.id] for k in r if k.startswith("info_age_") and math.isfinite(r[k])]
+        want["info_age_mean_s"] = sum(ages) / len(ages)
+        for key, x in want.items():
+            got = vm.get(key)
+            assert _same(got, x), (v.id, key, got, x)
+    with open(rec.out / "timing.csv", newline="") as f:
+        timing = list(csv.DictReader(f))
+    mpc = [float(r["value"]) for r in timing if r["vehicle"] == "auv1" and r["key"] == "mpc_ms"]
+    auv1 = m["vehicles"]["auv1"]
+    assert auv1["mpc_ms_p95"] == percentile(mpc, 95) and auv1["mpc_ms_max"] == max(mpc)
+    with open(rec.out / "events.csv", newline="") as f:
+        fates = [(r["src"], r["dst"], r["fate"], float(r["t_sent"]), int(r["seq"])) for r in csv.DictReader(f)]
+    assert m["links"] == json.loads(json.dumps(link_metrics(fates)))
+    assert m["messages_delivered"] == sum(1 for f in fates if f[2] == "delivered")
+    verdict = mission_verdict(rows, gamma0={v.id: v.gamma0 for v in sc.vehicles},
+                              assigned={vid: vm["assigned_progress_gamma"] for vid, vm in m["vehicles"].items()},
+                              epsilon=sc.cooperation.epsilon, status="completed",
+                              penetration_ticks={}, duration_s=sc.ticks * sc.time.tick_s,
+                              control_step_s=sc.time.control_step_s)
+    assert m["verdict"] == verdict
+    by_k: dict[int, dict[str, dict]] = {}
+    for vid, vr in rows.items():
+        for r in vr:
+            by_k.setdefault(r["k"], {})[vid] = r
+    ticks = []
+    for k, per in sorted(by_k.items()):
+        theta = [per[v]["gamma"] - (per[v].get("gamma_offset") or 0.0) for v in sc.vehicle_ids if "gamma" in per[v]]
+        pos = [(per[v]["x"], per[v]["y"]) for v in sc.vehicle_ids]
+        ticks.append((k * sc.time.tick_s, max(theta) - min(theta) if len(theta) == 3 else math.nan,
+                      min(math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]),
+                      sum(per[v].get("broadcast") or 0.0 for v in sc.vehicle_ids)))
+    for key, x in formation_metrics(ticks, m["sim_time_s"]).items():
+        assert _same(m[key], x), key
+
+
+def test_recorder_memory_does_not_hold_rows(tmp_path):
+    """What the recorder keeps per row in memory: nothing (the spill is on disk). tracemalloc's
+    net allocation over a second, longer feed stays at the first one's (a dict per row was ~3.6 KB)."""
+    import tracemalloc
+
+    def feed(n_ticks: int) -> int:
+        sc = load_scenario("1a", duration_s=n_ticks * 0.05)
+        rec = RunRecorder(sc, tmp_path / f"run{n_ticks}", run_id="r", rrd=False)
+        tracemalloc.start()
+        base = tracemalloc.get_traced_memory()[0]
+        for k in range(n_ticks + 1):
+            rec.handle(Truth(k=k, vehicles=(VehicleTruth(vid="asc1", x_m=0.1 * k, y_m=1.0, psi_rad=0.0, u_mps=1.0,
+                                                         v_mps=0.0, r_radps=0.0, tau_u_n=0.0, tau_r_nm=0.0,
+                                                         clearance_m=math.inf),)))  # fmt: skip
+            if k % sc.time.ticks_per_control == 0 and k < n_ticks:
+                rec.handle(Telemetry(k=k, vid="asc1", values={**{c: 0.5 for c in rec.names[9:45]},
+                                                              "x_ref": 0.1 * k, "y_ref": 0.0, "mpc_ms": 1.0}))
+        grown = tracemalloc.get_traced_memory()[0] - base
+        tracemalloc.stop()
+        rec.finalize(status="completed", reason="", wall_time_s=1.0)
+        return grown
+
+    small, large = feed(400), feed(4000)  # 100 and 1000 trace rows
+    assert large - small < 100 * 900, (small, large)  # < 0.1 KB per extra row (lists of dicts: ~3.6 KB)
+
+
+# ---- failures name their cause ------------------------------------------------------------------------
+
+
+def _marker(role: str) -> bytes:
+    return {"recorder": b"\0fleet.run.recorder\0", "channel": b"\0-m\0channel\0", "world": b"\0-m\0world\0"}.get(
+        role, b"\0--id\0" + role.encode() + b"\0")
+
+
+def _pid_of(out: Path, role: str) -> int:
+    return wait_for(lambda: [p for p in processes_mentioning(str(out))
+                             if _marker(role) in Path(f"/proc/{p}/cmdline").read_bytes()], 60, role)[0]
+
+
+def _run_and_inject(tmp_path: Path, role: str, sig: int, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_cmd("run", *args, "--out", str(out), "--no-rrd", "-q"), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        pid = _pid_of(out, role)
+        wait_for(lambda: (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 2000, 90,
+                 "the run to be under way")
+        os.kill(pid, sig)
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        with contextlib.suppress(ProcessLookupError, NameError):
+            os.kill(pid, signal.SIGKILL)
+    assert wait_for(lambda: not processes_mentioning(str(out)), 15, "no orphans") is True
+    metrics = json.loads((out / "metrics.json").read_text())
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), metrics
+
+
+def test_killed_recorder_is_the_reason(tmp_path):
+    res, m = _run_and_inject(tmp_path, "recorder", signal.SIGKILL, "1b", "--controller", "flc", "--duration", "60")
+    reason = m["launcher"]["reason"]
+    assert res.returncode == 1
+    assert reason.startswith("recorder was killed by SIGKILL"), reason
+    assert "the world aborted at tick" in reason and f"fleet: run failed: {reason}" in res.stderr
+
+
+def test_killed_channel_is_the_reason(tmp_path):
+    res, m = _run_and_inject(tmp_path, "channel", signal.SIGKILL, "1b", "--controller", "flc", "--duration", "60")
+    assert res.returncode == 1
+    assert m["launcher"]["reason"].startswith("channel was killed by SIGKILL"), m["launcher"]["reason"]
+    assert m["status"] == "aborted"
+
+
+@pytest.mark.slow  # the world declares a paused process lost after Zenoh's lease (10 s): ~30 s in all
+def test_paused_vehicle_is_the_reason(tmp_path):
+    res, m = _run_and_inject(tmp_path, "auv2", signal.SIGSTOP, "3a", "--controller", "flc", "--duration", "120")
+    reason = m["launcher"]["reason"]
+    assert res.returncode == 1
+    assert reason.startswith("vehicle-auv2 stopped responding: the world lost it at tick"), reason
+    assert "stopped (SIGSTOP)" in reason
+
+
+def test_nan_plant_names_vehicle_and_tick(tmp_path):
+    """X_|u|u = −10⁷ is physical (dissipative) but RK4 at 10 ms is unstable for it: the state blows
+    up to NaN within a few ticks. The world names the vehicle and the first tick with a bad state."""
+    out = tmp_path / "run"
+    res = subprocess.run(fleet_cmd("run", "1b", "--duration", "5", "--no-rrd", "-q", "--out",
+                                   str(out), "--set", "vehicles.asc1.plant_overrides={Xuu=-1e7}"),
+                         capture_output=True, text=True, timeout=120)
+    m = json.loads((out / "metrics.json").read_text())
+    reason = m["launcher"]["reason"]
+    assert res.returncode == 1
+    got = re.match(r"world at tick (\d+): non-finite plant state of vehicle asc1 at tick (\d+) \(", reason)
+    assert got and got.group(1) == got.group(2), reason
+    k = int(got.group(1))
+    # independent: the states the world published before tick K are finite, and the trace (control
+    # ticks with the truth and the telemetry) ends at the last control tick before K
+    with open(out / "trace.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    sc = load_scenario(str(out / "scenario.toml"))
+    tpc = sc.time.ticks_per_control
+    assert rows and all(math.isfinite(float(r["x"])) and math.isfinite(float(r["u"])) for r in rows)
+    assert int(rows[-1]["k"]) == (k - 1) // tpc * tpc
+
+
+class _FakeChild(Fleet):
+    """A fleet whose ``role`` process is a real process that exits with code 3 at once."""
+
+    def __init__(self, *a, role: str, **kw) -> None:
+        super().__init__(*a, **kw)
+        self.role = role
+
+    def _spawn(self, name, args):
+        if name == self.role:
+            args = ["-c", "import sys; print('error: injected start-up failure', file=sys.stderr); sys.exit(3)"]
+        return super()._spawn(name, args)
+
+
+def test_world_dying_at_start_up_is_reported_at_once(tmp_path):
+    (tmp_path / "sc.toml").write_text(GOOD)
+    t0 = time.monotonic()
+    res = _FakeChild(load_scenario(str(tmp_path / "sc.toml")), tmp_path / "run", role="world").run()
+    assert time.monotonic() - t0 < 10.0  # not the 30 s port wait
+    assert res.exit_code == 1
+    assert res.reason.startswith("world exited with code 3 during start-up: error: injected start-up failure")
+
+
+def test_vehicle_dying_at_start_up_is_reported_at_once(tmp_path):
+    (tmp_path / "sc.toml").write_text(GOOD)
+    t0 = time.monotonic()
+    res = _FakeChild(load_scenario(str(tmp_path / "sc.toml")), tmp_path / "run", role="vehicle-asc1",
+                     rrd=False).run()
+    assert time.monotonic() - t0 < 30.0  # not the world's 60 s start timeout
+    assert res.exit_code == 1
+    assert res.reason.startswith("vehicle-asc1 exited with code 3: error: injected start-up failure"), res.reason
+    assert not processes_mentioning(str(tmp_path / "run"))
+
+
+def test_first_failure_prefers_a_cause_to_its_consequences(tmp_path):
+    """The rules of first_failure on recorded exits (no processes): a channel exit 1 after the
+    world's abort is a consequence; the recorder's SIGKILL before it is the cause."""
+
+    class P:
+        def __init__(self, rc):
+            self.returncode, self.pid = rc, 0
+
+    def child(name, rc, t, log=""):
+        path = tmp_path / f"{name}.log"
+        path.write_text(log)
+        return launcher.Child(name, P(rc), path, exit_t=t)
+
+    world = child("world", 1, 5.0, "world: run aborted at tick 41: recorder recorder disappeared (process lost)\n")
+    kids = [world, child("channel", 1, 1.0), child("recorder", -9, 2.0), child("vehicle-a", 1, 1.5)]
+    reason = launcher.first_failure(kids, world)
+    assert reason.startswith("recorder was killed by SIGKILL") and "tick 41" in reason
+    tb = child("vehicle-b", 1, 3.0, "Traceback (most recent call last):\nValueError: boom\n")
+    assert launcher.first_failure([*kids[:2], tb, world], world).startswith("vehicle-b exited with code 1: ValueError")
+    # Ctrl-C before any of it: the user's stop is the reason; the exits it caused are consequences
+    stopped = launcher.first_failure(kids, world, signalled={c.name: 0.5 for c in kids}, stop_t=0.5,
+                                     stop_reason="interrupted (SIGINT)")
+    assert stopped == "interrupted (SIGINT)"
+
+
+# ---- no orphan, ever ------------------------------------------------------------------------------------
+
+
+def _cpu_s(pid: int) -> float:
+    f = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()
+    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_no_orphan_when_the_launcher_is_killed_mid_solve(tmp_path):
+    """A vehicle far off its path with no solve cap and the plain quadratic cost stays in its first
+    fatrop solve (tests/test_solve_bounds.py); the launcher is then killed with SIGKILL: every
+    child must go with it (PR_SET_PDEATHSIG = SIGKILL), not burn CPU under PID 1."""
+    out = tmp_path / "stuck"
+    proc = subprocess.Popen(fleet_cmd("run", "1b", "--duration", "60", "--out", str(out), "--no-rrd",
+                                      "--set", "vehicles.asc1.start=[1e4, 35.0, 0.0]",
+                                      "--set", "vehicles.asc1.mpc.error_bound_m=0",
+                                      "--set", "vehicles.asc1.mpc.solve_cap_ms=0"),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        pid = _pid_of(out, "asc1")
+        children = processes_mentioning(str(out))
+        assert len(children) >= 4  # world, recorder, channel, vehicle
+
+        def stuck() -> bool:  # as tests/test_solve_bounds.py: the trace stops, the vehicle burns CPU
+            size = lambda: (out / "trace.csv").stat().st_size if (out / "trace.csv").exists() else -1  # noqa: E731
+            n0, c0 = size(), _cpu_s(pid)
+            time.sleep(1.0)
+            n1, c1 = size(), _cpu_s(pid)
+            return n1 == n0 and c1 - c0 > 0.2 and (n1 > 0 or c1 > 12.0)
+
+        wait_for(stuck, 120, "the vehicle to be stuck in a solve")
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+        assert wait_for(lambda: not any(alive(p) for p in children), 5, "every child to die") is True
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in processes_mentioning(str(out)):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGKILL)
