@@ -12,11 +12,19 @@ The positions at t_k are the true positions at t_{k−1} advanced by the true gr
 one tick (error ≤ ½·a·tick², below a millimetre for these vehicles). That takes the channel off
 the lockstep's critical path: it computes RxBatch(k) while the world integrates to k, instead of
 waiting for Truth(k) (docs/decisions.md).
+
+Lost vehicles (``[faults]``, docs/decisions.md "Losing a vehicle"): the roster of tick k is every
+vehicle not lost in Truth(k−1), less those whose scheduled crash is at k (the channel reads the
+schedule itself: tick-exact), less one whose TxBatch(k−1) never came because it is gone (a later
+Truth says it is lost, or its liveliness token vanished: an unscheduled loss). Only the roster gets
+an RxBatch(k); a delivery due at k to or from a vehicle off the roster, or to one whose modem is
+silent (a ``modem_silent`` fault), is not made: its fate is "lost" with the reason as detail.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import struct
@@ -47,6 +55,7 @@ from fleet.bus.session import (
     setup_logging,
     wait_matching,
 )
+from fleet.scenario.faults import FaultKind
 
 log = logging.getLogger("channel")
 
@@ -84,6 +93,13 @@ def predicted_positions(truth: Truth, dt_s: float) -> dict[str, tuple[float, flo
     return out
 
 
+def _cut_detail(f, cut: dict[str, str]) -> str:
+    """Why a delivery was not made: the receiver's reason first (it is the one not listening)."""
+    if f.dst in cut or cut.get(f.src) != "lost":
+        return f"receiver {f.dst} {cut[f.dst]}"
+    return f"sender {f.src} {cut[f.src]}"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m channel", description=__doc__.splitlines()[0])
     add_bus_arguments(ap)
@@ -97,6 +113,18 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handlers(mb)
     counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0, "fates_sent": 0}
     in_flight: dict[tuple[str, int], Packet] = {}  # what each frame on the medium stands for
+    faults, tick_s = sc.faults, sc.time.tick_s
+    crash_tick = {vid: faults.crash_tick(vid, tick_s) for vid in ids}
+
+    def lost_in(truth: Truth) -> set[str]:
+        return {v.vid for v in truth.vehicles if v.lost}
+
+    def excused(vid: str, k: int) -> bool:
+        """May tick k go on without TxBatch(k−1) from ``vid``? Yes if a Truth from k−1 on says it is
+        lost, or (but not at its scheduled crash, which comes after its last batch) its token is gone."""
+        if any(key[0] == "truth" and key[1] >= k - 1 and vid in lost_in(m) for key, m in list(mb.slots.items())):
+            return True
+        return crash_tick[vid] != k and ("vehicle", vid) not in mb.present
 
     def file_truth(m: Message) -> object:
         return ("truth", m.k) if isinstance(m, Truth) else None
@@ -104,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     def file_tx(m: Message) -> object:
         return ("tx", m.k, m.vid) if isinstance(m, TxBatch) and m.vid in ids else None
 
-    with open_session(args) as session:
+    with open_session(args, lease_s=faults.lease_s) as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.truth, file_truth, Truth)
@@ -121,7 +149,10 @@ def main(argv: list[str] | None = None) -> int:
             def inputs_in(k: int = k) -> bool:
                 if k == 0:  # tick 0 starts when the world does
                     return ("truth", 0) in mb.slots
-                return (("truth", k - 1) in mb.slots and all(("tx", k - 1, v) in mb.slots for v in ids))
+                if ("truth", k - 1) not in mb.slots:
+                    return False
+                gone = lost_in(mb.slots[("truth", k - 1)])
+                return all(v in gone or ("tx", k - 1, v) in mb.slots or excused(v, k) for v in ids)
 
             def ready(k: int = k) -> bool:
                 return inputs_in(k) or mb.control is not None or ("world", "world") in mb.lost
@@ -133,8 +164,13 @@ def main(argv: list[str] | None = None) -> int:
                 if k > 0:
                     truth = mb.pop(("truth", k - 1))
                     positions = predicted_positions(truth, sc.time.tick_s)
+                    roster = [v for v in ids if v not in lost_in(truth) and crash_tick[v] != k]
                     for vid in ids:  # scenario order: deterministic whatever the arrival order
                         batch = mb.pop(("tx", k - 1, vid))
+                        if batch is None:  # lost: nothing from it at k − 1
+                            if vid in roster:
+                                roster.remove(vid)
+                            continue
                         for p in batch.packets:
                             dsts = p.dsts or tuple(d for d in ids if d != vid)
                             in_flight[(vid, p.seq)] = p
@@ -143,7 +179,16 @@ def main(argv: list[str] | None = None) -> int:
                 else:
                     truth = mb.slots[("truth", 0)]  # kept: tick 1 needs it too
                     positions = {v.vid: (v.x_m, v.y_m) for v in truth.vehicles}
+                    roster = [v for v in ids if v not in lost_in(truth) and crash_tick[v] != 0]
                 deliveries, fates = model.step(k, positions)
+                cut = {v: "lost" for v in ids if v not in roster}
+                cut.update({v: "modem silent" for v in roster if faults.active(v, FaultKind.MODEM_SILENT, k, tick_s)})
+                if cut:
+                    dropped = {(d.src, d.dst, d.seq) for d in deliveries
+                               if d.dst in cut or cut.get(d.src) == "lost"}  # a silent modem's sent frames fly on
+                    deliveries = [d for d in deliveries if (d.src, d.dst, d.seq) not in dropped]
+                    fates = [dataclasses.replace(f, fate="lost", delay_s=None, detail=_cut_detail(f, cut))
+                             if (f.src, f.dst, f.seq) in dropped and f.fate == "delivered" else f for f in fates]
                 per_dst: dict[str, list[Delivered]] = {vid: [] for vid in ids}
                 for d in deliveries:
                     pkt = in_flight.get((d.src, d.seq))
@@ -152,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
                     counts["deliveries"] += 1
-                for vid in ids:
+                for vid in roster:
                     pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(per_dst[vid])).encode())
                 if fates:
                     pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in fates)).encode())

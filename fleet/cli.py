@@ -279,7 +279,9 @@ def verdict_line(m: dict) -> str:
     status = m.get("status")
     if status != "completed" and not any(f.startswith("run ") for f in failures):
         failures.insert(0, f"run {status}" + (f": {m.get('reason')}" if m.get("reason") else ""))
-    return "verdict: ok" if not failures else "verdict: FAIL — " + "; ".join(failures)
+    lost = "; ".join(v.get("notes", [])) if isinstance(v, dict) and v.get("lost") else ""
+    line = "verdict: ok" if not failures else "verdict: FAIL — " + "; ".join(failures)
+    return line + (f" (degraded: {lost})" if lost else "")
 
 
 def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
@@ -340,7 +342,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     progress = RunProgress(out, sc.ticks * sc.time.tick_s, mode=progress_mode(args))
     try:
         fleet = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
-                      viewer_url=viewer.grpc_url if viewer is not None else None)
+                      viewer_url=viewer.grpc_url if viewer is not None else None, restart_lost=args.restart_lost)
         progress.start()
         res = None
         try:
@@ -438,6 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p_run.add_argument("--restart-lost", action="store_true",
+                       help="restart a lost vehicle once (python -m vehicle --rejoin): it rejoins at the next tick")
     p_run.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
                        help="live viewer while the fleet runs: native where a display exists, else web "
                        "(with --realtime 1 to watch it at the speed of the sea)")

@@ -6,15 +6,28 @@ Per tick k it waits for its Meas(k) from the world and its RxBatch(k) from the c
 :class:`vehicle.core.VehicleCore`, and publishes TxBatch(k) (possibly empty), Telemetry (at
 outer-loop steps) and Cmd(k). It never reads the true state and never hears another vehicle
 except through the channel.
+
+Scheduled faults of this vehicle (``[[faults.events]]``, fleet/scenario/faults.py), executed at
+their ticks: ``crash`` — at its tick the process leaves (no Cmd, no goodbye; exit code 3) once
+what it sent before has gone out; ``modem_silent`` — empty TxBatch and no packet handed to the
+cooperation (the channel drops deliveries to it too); ``freeze`` — Cmd(k) repeats the last command
+before the window; ``sensor_dropout`` — no position fix: (x, y) of Meas(k) are replaced by dead
+reckoning from the last estimate (:func:`dead_reckon`) and the trace's x_meas, y_meas are NaN.
+
+``--rejoin`` (a restarted vehicle, by hand or ``fleet run --restart-lost``): it starts at the first
+Meas the world sends it, re-initialising its estimators from it (``VehicleCore.rejoin``); the
+same happens to a vehicle that finds the world ahead of it (it was dropped and re-admitted).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import math
 import signal
 import sys
+import time
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
@@ -30,6 +43,7 @@ from fleet.bus.session import (
     setup_logging,
     wait_matching,
 )
+from fleet.scenario.faults import CRASH_EXIT_CODE, FaultKind
 from vehicle.core import VehicleCore
 
 log = logging.getLogger("vehicle")
@@ -54,11 +68,22 @@ def solving(fn, *args):
             signal.signal(s, h)
 
 
+def dead_reckon(eta_hat, psi_meas: float, u_mps: float, v_mps: float, current: tuple[float, float],
+                dt_s: float) -> tuple[float, float]:
+    """The position one tick on without a fix: p + dt·(R(ψ)(u, v) + v̂_c) (3.26) from the last
+    estimate, the measured heading ψ and surge u, the estimated sway v and current v̂_c."""
+    c, s = math.cos(psi_meas), math.sin(psi_meas)
+    return (float(eta_hat[0]) + dt_s * (c * u_mps - s * v_mps + current[0]),
+            float(eta_hat[1]) + dt_s * (s * u_mps + c * v_mps + current[1]))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m vehicle", description=__doc__.splitlines()[0])
     ap.add_argument("--id", required=True, help="vehicle id (as in the scenario's [[vehicles]] table)")
     add_bus_arguments(ap)
     ap.add_argument("--start-timeout", type=float, default=60.0)
+    ap.add_argument("--rejoin", action="store_true",
+                    help="a restarted vehicle: join the running lockstep at the first tick the world sends")
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     sc = read_scenario_arg(args.scenario)
@@ -77,7 +102,13 @@ def main(argv: list[str] | None = None) -> int:
     def file_rx(m: Message) -> object:
         return ("rx", m.k) if isinstance(m, RxBatch) and m.vid == vid else None
 
-    with open_session(args) as session:
+    faults, tick_s = sc.faults, sc.time.tick_s
+    crash_k = faults.crash_tick(vid, tick_s)
+
+    def fault(kind: FaultKind, k: int) -> bool:
+        return faults.active(vid, kind, k, tick_s)
+
+    with open_session(args, lease_s=faults.lease_s) as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.meas(vid), file_meas, Meas)
@@ -91,37 +122,79 @@ def main(argv: list[str] | None = None) -> int:
 
         status = 0
         k = 0
+        joining = args.rejoin  # start at the first Meas the world sends
+        last_tau = (0.0, 0.0)
+        held_tau: tuple[float, float] | None = None
         while True:
-            def ready(k: int = k) -> bool:
+            if crash_k is not None and k == crash_k and not joining:
+                log.warning("scheduled crash at tick %d: the process exits", k)
+                time.sleep(0.2)  # what was sent before the crash goes out first (the trace needs it)
+                return CRASH_EXIT_CODE
+
+            def ahead(k: int = k) -> list[int]:
+                return sorted(key[1] for key in list(mb.slots) if key[0] == "meas" and key[1] > k)
+
+            def ready(k: int = k, joining: bool = joining) -> bool:
+                if joining:
+                    return bool(ahead(-1)) or mb.control is not None or ("world", "world") in mb.lost
                 return (("meas", k) in mb.slots and ("rx", k) in mb.slots) or mb.control is not None \
-                    or ("world", "world") in mb.lost
+                    or ("world", "world") in mb.lost or bool(ahead())
 
             if not mb.wait(ready, None):
                 status = 1  # interrupted by a signal
                 break
-            if ("meas", k) in mb.slots and ("rx", k) in mb.slots:
+            if not joining and not (("meas", k) in mb.slots and ("rx", k) in mb.slots) and ahead():
+                joining = True  # dropped and re-admitted: the world is ahead of this process
+                log.warning("the world is at tick %d, this vehicle at %d: rejoining", ahead()[0], k)
+            if joining and ahead(-1):
+                k = ahead(-1)[0]
                 meas = mb.pop(("meas", k))
-                rx = mb.pop(("rx", k))
-                res = solving(core.step, k, meas, rx.packets)
-                tau_u, tau_r = res.tau
-                if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
-                    log.error("non-finite thrust at tick %d; holding zero thrust", k)
-                    tau_u, tau_r = 0.0, 0.0
-                # the two messages the next tick waits for first, the recorder's after them
-                pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
-                pub_tx.put(TxBatch(k=k, vid=vid, packets=tuple(res.packets)).encode())
-                sent["packets"] += len(res.packets)
-                if res.telemetry is not None:
-                    plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)
-                    pub_tel.put(Telemetry(k=k, vid=vid, values=res.telemetry, plan_xy=plan).encode())
-                    sent["telemetry"] += 1
-                k += 1
-                continue
-            ctl = mb.control
-            if isinstance(ctl, Control) and ctl.kind == "done":
+                with mb.cond:
+                    for key in [key for key in mb.slots if key[0] in ("meas", "rx") and key[1] < k]:
+                        del mb.slots[key]
+                core.rejoin(k, meas)
+                rx_packets: tuple = ()  # the channel adds this vehicle to its roster from the next tick
+                joining = False
+            elif ("meas", k) in mb.slots and ("rx", k) in mb.slots:
+                meas = mb.pop(("meas", k))
+                rx_packets = mb.pop(("rx", k)).packets
+            else:
+                ctl = mb.control
+                if not (isinstance(ctl, Control) and ctl.kind == "done"):
+                    status = 1  # aborted or the world vanished
                 break
-            status = 1  # aborted or the world vanished
-            break
+            if fault(FaultKind.MODEM_SILENT, k):
+                rx_packets = ()
+            dropout = fault(FaultKind.SENSOR_DROPOUT, k) and core.eta_hat is not None
+            if dropout:
+                nu_u = float(core.nu_hat[0]) if core.nu_hat is not None else meas.u_mps
+                x, y = dead_reckon(core.eta_hat, meas.psi_rad, nu_u, core.v_hat, core.current_hat, tick_s)
+                meas = dataclasses.replace(meas, x_m=x, y_m=y)
+            res = solving(core.step, k, meas, rx_packets)
+            tau_u, tau_r = res.tau
+            if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
+                log.error("non-finite thrust at tick %d; holding zero thrust", k)
+                tau_u, tau_r = 0.0, 0.0
+            if fault(FaultKind.FREEZE, k):
+                held_tau = last_tau if held_tau is None else held_tau
+                tau_u, tau_r = held_tau
+            else:
+                held_tau = None
+            last_tau = (tau_u, tau_r)
+            packets = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.packets)
+            # the two messages the next tick waits for first, the recorder's after them
+            pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
+            pub_tx.put(TxBatch(k=k, vid=vid, packets=packets).encode())
+            sent["packets"] += len(packets)
+            if res.telemetry is not None:
+                tel = dict(res.telemetry)
+                tel["tau_u"], tel["tau_r"] = tau_u, tau_r  # what was sent (a frozen command shows)
+                if dropout:
+                    tel["x_meas"] = tel["y_meas"] = math.nan  # no fix
+                plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)
+                pub_tel.put(Telemetry(k=k, vid=vid, values=tel, plan_xy=plan).encode())
+                sent["telemetry"] += 1
+            k += 1
         stats = {"telemetry_sent": float(sent["telemetry"]), "packets_sent": float(sent["packets"]),
                  "malformed": float(mb.malformed), "ticks": float(k)}
         stats.update(core.stats())

@@ -50,6 +50,16 @@ Decisions (see also ``fleet/scenario/coop.py``):
   ignored and counted; a packet time-stamped after t is anchored at t.
 - Determinism: no randomness; packets are filed in (arrival time, sender, seq) order, neighbours
   are iterated in sorted order.
+- Losing a neighbour (``neighbour_timeout_s``, docs/decisions.md "Losing a vehicle"): a neighbour
+  not heard from (no accepted packet arriving) for longer than the timeout, in simulated time, is
+  dropped: its estimate is forgotten, the mean in ξ̂_i runs over the others (with none left,
+  ũ_c^i = 0: the target runs at ū_r alone). Its next packet brings it back. The graph itself is
+  the scenario's: no edge is added, so a lost cut vertex splits the fleet into components that
+  each agree among themselves (the recorder reports the split).
+- Rejoining (a restarted vehicle): :meth:`Cooperation.restart_seq` starts its sequence numbers
+  above any it sent before (one broadcast per step at most, so the tick of the rejoin is above
+  them); :meth:`neighbour_gamma` is the γ_i its neighbours' estimates agree on, which
+  ``VehicleCore`` adopts at its first packets.
 """
 
 from __future__ import annotations
@@ -211,7 +221,9 @@ class Cooperation:
         self._self: _Estimate | None = None
         self._t_last_tx: float | None = None
         self._next_seq = 0
+        self._heard: dict[str, float] = {}  # arrival time of the last packet accepted from each neighbour [s]
         self.broadcasts = self.received = self.discarded = self.ignored = 0
+        self.dropped = 0  # neighbours dropped after neighbour_timeout_s of silence (counted per drop)
 
     # -- the law ---------------------------------------------------------------------------------
     def u_c_bounds(self, gamma: float) -> tuple[float, float]:
@@ -251,16 +263,52 @@ class Cooperation:
                 self.discarded += 1
                 continue
             self._last_seq[p.src] = p.seq if last is None else max(last, p.seq)
+            self._heard[p.src] = max(self._heard.get(p.src, -math.inf), min(d.t_arrival_s, t))
             t_anchor = p.t_s if self.cfg.compensate_delay else d.t_arrival_s
             self._est[p.src] = _Estimate.start(
                 t_k=min(p.t_s, t), t_anchor=min(t_anchor, t), gamma_k=p.gamma, u_c_k=p.u_c
             )
+
+    def _drop_silent(self, t: float) -> None:
+        """Forget a neighbour silent for longer than ``neighbour_timeout_s`` (simulated time)."""
+        timeout = self.cfg.neighbour_timeout_s
+        if timeout is None:
+            return
+        for j, _ in self._known():
+            if t - self._heard[j] > timeout + _TIME_TOL_S:
+                self._est[j] = None
+                self.dropped += 1
+
+    # -- rejoining -----------------------------------------------------------------------------
+    def restart_seq(self, seq0: int) -> None:
+        """A restarted vehicle numbers its packets from ``seq0`` (above all it sent before)."""
+        self._next_seq = max(self._next_seq, int(seq0))
+
+    def listen(self, t_s: float, received: Sequence[DeliveredLike]) -> None:
+        """File packets without stepping the law (a rejoining vehicle before it has a γ)."""
+        self._file(float(t_s), received)
+
+    def neighbour_gamma(self, t_s: float) -> float | None:
+        """γ_i such that γ_i − s_i = mean_j (γ̂_j(t) − s_j) over the neighbours heard (None if none):
+        where consensus (5.4) puts this vehicle, s_i evaluated at that mean."""
+        t = float(t_s)
+        known = self._known()
+        if not known:
+            return None
+        theta = math.fsum(e.advance(self._flows[j], t) - self.cfg.offset(j, e.value) for j, e in known) / len(known)
+        return theta + self.cfg.offset(self.vid, theta)
+
+    @property
+    def heard(self) -> tuple[str, ...]:
+        """The neighbours in the consensus now (heard from, not dropped), sorted."""
+        return tuple(j for j, _ in self._known())
 
     # -- one step ------------------------------------------------------------------------------
     def step(self, t_s: float, gamma: float, received: Sequence[DeliveredLike] = ()) -> CoopOutput:
         """One outer-loop step at simulation time ``t_s`` with this vehicle's γ_i (see module doc)."""
         t = float(t_s)
         self._file(t, received)  # 1.
+        self._drop_silent(t)
         for j, e in self._known():  # 2. (5.8)
             e.advance(self._flows[j], t)
         own = self._flows[self.vid]

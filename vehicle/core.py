@@ -78,6 +78,28 @@ class VehicleCore:
                                     u_max_mps=v.inputs.u_max_mps,
                                     profiles={w.id: (w.path.build(), w.speed.build()) for w in sc.vehicles})
         self._is_mpc = v.controller is not Controller.FLC
+        self.eta_hat: np.ndarray | None = None  # the pose estimate of the last step (dead reckoning)
+        self._adopt_until_s: float | None = None  # rejoining: take γ from the neighbours until then
+
+    def rejoin(self, k: int, meas: Meas) -> None:
+        """A restarted vehicle joining at tick k (``python -m vehicle --rejoin``): the estimators start
+        from this measurement (the MHE initialises itself from its first sample, the current observer
+        is rebuilt at the measured position), γ from the path point nearest to it; with cooperation,
+        γ is then taken from the neighbours' first packets (:meth:`Cooperation.neighbour_gamma`)
+        heard within ``neighbour_timeout_s`` (else ``max_silence_s``; else never) and the packets
+        are numbered from k, above every one sent before."""
+        p = (meas.x_m, meas.y_m)
+        self.gamma = float(self.path.closest_gamma(p, self.cfg.gamma0))
+        if self.observer is not None:
+            from vehicle.observer import CurrentObserver
+
+            self.observer = CurrentObserver(self.cfg.observer, p0=p, dt_s=self.tick_s)
+        if self.coop is not None:
+            self.coop.restart_seq(k)
+            c = self.sc.cooperation
+            window = c.neighbour_timeout_s if c.neighbour_timeout_s is not None else c.max_silence_s
+            if window is not None:
+                self._adopt_until_s = k * self.tick_s + window
 
     # -- navigation: MHE (§2.4) and current observer (§2.5) ------------------------------------------
     def _build_estimators(self, sc: Scenario, v) -> None:
@@ -218,6 +240,7 @@ class VehicleCore:
 
     def step(self, k: int, meas: Meas, rx: tuple[Delivered, ...] = ()) -> StepResult:
         eta_hat, nav_tel = self._navigate(k, meas)
+        self.eta_hat = eta_hat
         u_meas, r_meas = meas.u_mps, meas.r_radps
         telemetry = None
         plan = None
@@ -225,7 +248,14 @@ class VehicleCore:
         self.inbox.extend(rx)
         if k % self.ticks_per_control == 0:
             u_c_stages = None
-            if self.coop is not None:
+            if self.coop is not None and self._adopt_until_s is not None:
+                self.coop.listen(k * self.tick_s, self.inbox)  # rejoining: γ from the neighbours
+                self.inbox = []
+                g = self.coop.neighbour_gamma(k * self.tick_s)
+                if g is not None or k * self.tick_s >= self._adopt_until_s:
+                    self.gamma = self.gamma if g is None else g
+                    self._adopt_until_s = None
+            if self.coop is not None and self._adopt_until_s is None:
                 co = self.coop.step(k * self.tick_s, self.gamma, self.inbox)
                 self.inbox = []
                 self.coop_out = co

@@ -4,8 +4,16 @@
 
 Lockstep (DESIGN §Time): wait until every expected process holds its liveliness token; then per
 tick k publish Truth(k) and each vehicle's Meas(k), wait for every vehicle's Cmd(k), integrate to
-k+1. After the last tick publish the final Truth and Control(done). A lost token (a crashed
-process), a stall or a signal ends the run with Control(abort, reason).
+k+1. After the last tick publish the final Truth and Control(done). A lost token of the channel or
+the recorder, a stall or a signal ends the run with Control(abort, reason).
+
+A lost vehicle (``faults``, docs/decisions.md "Losing a vehicle"): with ``on_vehicle_loss =
+"abort"`` it ends the run as above. By default the world holds its plant at zero thrust and goes on
+with the others: from the tick of its scheduled crash (the world applies the scenario's schedule,
+whatever the timing of the process exit: deterministic), or from the tick after the one during
+which its liveliness token vanished (an unscheduled loss: consistent, not reproducible). A
+vehicle whose token appears again (``python -m vehicle --rejoin``) is waited for again from the
+next tick: it gets Meas(k) and the world waits for its Cmd(k).
 """
 
 from __future__ import annotations
@@ -14,6 +22,8 @@ import argparse
 import logging
 import sys
 import time
+
+import zenoh
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Message
@@ -50,6 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     current = {"k": 0}
     misses = {vid: 0 for vid in ids}
     stats: dict[str, float] = {}
+    faults = sc.faults
+    crash_tick = {vid: faults.crash_tick(vid, sc.time.tick_s) for vid in ids}
+    tokens = {vid: [0, 0] for vid in ids}  # liveliness PUTs and DELETEs seen per vehicle
 
     mb = Mailbox()
     install_stop_handlers(mb)
@@ -60,8 +73,17 @@ def main(argv: list[str] | None = None) -> int:
             return None  # unknown sender or a command that missed its deadline
         return ("cmd", m.k, m.vid)
 
-    with open_session(args) as session:
+    def on_vehicle_token(sample) -> None:  # counts a vehicle's process lives (a rejoin is a new PUT)
+        who = keys.parse_alive(str(sample.key_expr))
+        if who is None or who[0] != "vehicle" or who[1] not in tokens:
+            return
+        with mb.cond:
+            tokens[who[1]][0 if sample.kind == zenoh.SampleKind.PUT else 1] += 1
+            mb.cond.notify_all()
+
+    with open_session(args, lease_s=faults.lease_s) as session:
         mb.watch_liveliness(session, keys)
+        lives_sub = session.liveliness().declare_subscriber(keys.alive_all, on_vehicle_token, history=True)  # noqa: F841
         mb.subscribe(session, keys.cmd_all, file_cmd, Cmd)
         pub_truth = publisher(session, keys.truth)
         pub_meas = {vid: publisher(session, keys.meas(vid)) for vid in ids}
@@ -88,42 +110,95 @@ def main(argv: list[str] | None = None) -> int:
             return 1
 
         expected = {("channel", "channel"), ("recorder", "recorder")} | {("vehicle", vid) for vid in ids}
-        if not mb.wait(lambda: expected <= mb.present, args.start_timeout):
+        # (and the vehicles' tokens as counted here: that subscriber may hear them later)
+        started = mb.wait(lambda: expected <= mb.present and all(a > d for a, d in tokens.values()),
+                          args.start_timeout)
+        if not started:
             missing = sorted(f"{r}/{i}" for r, i in expected - mb.present)
             return abort(mb.stop_reason or f"processes never appeared: {', '.join(missing)}", 0)
 
         held = {vid: (0.0, 0.0) for vid in ids}
+        active = set(ids)  # vehicles the lockstep waits for at this tick
+        lives_at_loss: dict[str, int] = {}  # a lost vehicle's PUT count when it was lost
+        pending: set[str] = set()  # noticed lost during this tick: held from the next one
         pace = args.realtime > 0
         wall0 = time.monotonic()
         period = sc.time.tick_s / args.realtime if pace else 0.0
         t_start = time.perf_counter()
+
+        def alive(vid: str) -> bool:
+            return tokens[vid][0] > tokens[vid][1]
+
+        def lose(vid: str, k: int, why: str) -> None:
+            active.discard(vid)
+            world.lost.add(vid)
+            lives_at_loss[vid] = tokens[vid][0]
+            stats[f"lost_at_tick.{vid}"] = float(k)
+            log.warning("%s lost from tick %d (%s): its plant is held at zero thrust", vid, k, why)
+
+        def other_lost() -> list[tuple[str, str]]:
+            return [w for w in mb.lost if w[0] != "vehicle" or faults.abort_on_loss]
+
         for k in range(n_ticks):
             current["k"] = k
+            for vid in sorted(pending):
+                lose(vid, k, "its liveliness token vanished")
+            pending.clear()
+            for vid in ids:
+                if vid in active and crash_tick[vid] == k:
+                    if faults.abort_on_loss:
+                        return abort(f"vehicle {vid} crashed (scheduled fault at tick {k})", k)
+                    lose(vid, k, "scheduled crash")
+                elif vid not in active:
+                    with mb.cond:
+                        back = alive(vid) and tokens[vid][0] > lives_at_loss[vid]
+                    if back:
+                        active.add(vid)
+                        world.lost.discard(vid)
+                        stats[f"rejoined_at_tick.{vid}"] = float(k)
+                        log.warning("%s rejoins at tick %d", vid, k)
             if pace:
                 delay = wall0 + k * period - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
             for vid in ids:  # the vehicles wait for these; the channel needs Truth(k) only at k + 1
-                pub_meas[vid].put(world.measure(vid).encode())
+                if vid in active:
+                    pub_meas[vid].put(world.measure(vid).encode())
             pub_truth.put(world.truth().encode())
 
-            def ready(k: int = k) -> bool:
-                return all(("cmd", k, vid) in mb.slots for vid in ids) or bool(mb.lost)
+            def waited(k: int = k) -> list[str]:
+                return [vid for vid in ids if vid in active and vid not in pending and ("cmd", k, vid) not in mb.slots]
 
-            timeout = max(0.0, wall0 + (k + 1) * period - time.monotonic()) if pace else args.stall_timeout
-            ok = mb.wait(ready, timeout)
-            if mb.lost:
-                role, pid = mb.lost[0]
-                return abort(f"{role} {pid} disappeared (process lost)", k)
-            if mb.stopped:
-                return abort(f"interrupted ({mb.stop_reason})", k)
-            if not ok and not pace:
-                waiting = [vid for vid in ids if ("cmd", k, vid) not in mb.slots]
-                return abort(f"stalled: no command for tick {k} from {', '.join(waiting)}", k)
+            def ready() -> bool:
+                return not waited() or bool(other_lost()) or any(
+                    not alive(vid) for vid in active if vid not in pending)
+
+            deadline = wall0 + (k + 1) * period if pace else time.monotonic() + args.stall_timeout
+            while True:
+                ok = mb.wait(ready, max(0.0, deadline - time.monotonic()))
+                with mb.cond:
+                    gone = [vid for vid in ids if vid in active and vid not in pending and not alive(vid)]
+                if other_lost():
+                    role, pid = other_lost()[0]
+                    return abort(f"{role} {pid} disappeared (process lost)", k)
+                if mb.stopped:
+                    return abort(f"interrupted ({mb.stop_reason})", k)
+                if not gone:
+                    break
+                pending.update(gone)  # held from k + 1; its Cmd(k), if it came, is still applied
+                if not waited():
+                    break
+            if not ok and not pace and waited():
+                return abort(f"stalled: no command for tick {k} from {', '.join(waited())}", k)
             for vid in ids:
                 msg = mb.pop(("cmd", k, vid))
-                if msg is None:
-                    misses[vid] += 1  # realtime deadline missed: the previous command is held
+                if vid not in active:
+                    held[vid] = (0.0, 0.0)
+                elif msg is None:
+                    if vid in pending:
+                        held[vid] = (0.0, 0.0)
+                    else:
+                        misses[vid] += 1  # realtime deadline missed: the previous command is held
                 else:
                     held[vid] = (msg.tau_u_n, msg.tau_r_nm)
             world.step(held)

@@ -4,6 +4,10 @@ Where it sits: ``world/__main__.py`` drives it once per bus tick k — :meth:`Wo
 :meth:`World.measure` are published, the vehicles' thrust commands come back, and
 :meth:`World.step` integrates every plant over [t_k, t_{k+1}) with τ held (zero-order hold). The
 world owns the integer tick; t = k·tick_s is never accumulated. No I/O here.
+
+A lost vehicle (its process died, its liveliness is gone or its scheduled crash came: the lockstep in
+``world/__main__.py`` decides) is in :attr:`World.lost`: its plant is held at zero thrust — it drifts
+with the current and keeps its momentum — and its truth rows carry ``lost = True``.
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ class World:
                 sway_kinematics=sc.plant.sway_kinematics,
             )  # fmt: skip
             self.sensors[v.id] = Sensors(_noise(v), rng_for(sc.scenario.seed, "sensors", v.id))
+        self.lost: set[str] = set()  # vehicles held at zero thrust (no command from them)
         self.min_clearance = {vid: math.inf for vid in self.plants}
         self.penetration_ticks = {vid: 0 for vid in self.plants}
         self._record_clearance()
@@ -79,6 +84,7 @@ class World:
                 vid=vid, x_m=float(eta[0]), y_m=float(eta[1]), psi_rad=float(eta[2]),
                 u_mps=float(nu[0]), v_mps=float(nu[1]), r_radps=float(nu[2]),
                 tau_u_n=float(tau_u), tau_r_nm=float(tau_r), clearance_m=self.clearance(vid),
+                lost=vid in self.lost,
             ))  # fmt: skip
         return Truth(k=self.k, vehicles=tuple(rows))
 
@@ -92,9 +98,10 @@ class World:
         )  # fmt: skip
 
     def step(self, cmds: dict[str, tuple[float, float]]) -> None:
-        """Integrate every plant over one tick with its held command; k → k+1."""
+        """Integrate every plant over one tick with its held command (zero thrust for a lost
+        vehicle, whatever ``cmds`` holds for it); k → k+1."""
         for vid, p in self.plants.items():
-            tau_u, tau_r = cmds[vid]
+            tau_u, tau_r = (0.0, 0.0) if vid in self.lost else cmds[vid]
             p.step(tau_u, tau_r, self.tick_s)
         self.k += 1
         self._record_clearance()

@@ -166,6 +166,7 @@ class VehicleTruth(Message):
     tau_u_n: float
     tau_r_nm: float
     clearance_m: float  # distance to the nearest obstacle boundary (inf without obstacles)
+    lost: bool = False  # the vehicle is lost: no command from it, the world holds its plant at zero thrust
 
 
 @dataclass(frozen=True)

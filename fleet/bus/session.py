@@ -31,10 +31,17 @@ from fleet.bus.messages import Message, MessageError, decode
 log = logging.getLogger("fleet.bus")
 
 
-def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None) -> zenoh.Config:
-    """Peer mode, no multicast scouting, the given endpoints (JSON5 values, FIELD-NOTES)."""
+def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None,
+                 lease_s: float | None = None) -> zenoh.Config:
+    """Peer mode, no multicast scouting, the given endpoints (JSON5 values, FIELD-NOTES).
+
+    ``lease_s``: the transport lease (``transport/link/tx/lease``, ms in Zenoh; its default 10 s):
+    how long a silent peer stays alive. Zenoh sends ``keep_alive`` (4) keep-alives per lease, a
+    ratio, so it needs no adjustment (the scenario's ``faults.lease_s``)."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
+    if lease_s is not None:
+        cfg.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000.0)))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     if not listen and connect and all(_is_loopback(e) for e in connect):
         listen = ["tcp/127.0.0.1:0"]  # stay on loopback (Zenoh's default peer listens on every interface)
@@ -63,8 +70,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 @contextlib.contextmanager
-def open_session(args: argparse.Namespace) -> Iterator[zenoh.Session]:
-    cfg = zenoh_config(listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
+def open_session(args: argparse.Namespace, lease_s: float | None = None) -> Iterator[zenoh.Session]:
+    cfg = zenoh_config(listen=args.listen, connect=args.connect, config_file=args.zenoh_config, lease_s=lease_s)
     with zenoh.open(cfg) as session:
         yield session
 

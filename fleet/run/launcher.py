@@ -4,7 +4,9 @@ Called by ``fleet run``. It writes the resolved scenario to the run folder, star
 (listening on a free loopback port), then the recorder, the channel and one process per vehicle
 (connecting to the world), each a real OS process in its own session with its log in
 ``logs/``. The run ends when the world is done; a child that dies early, Ctrl-C or SIGTERM ends
-it with a reason. Children get SIGTERM first (the world then publishes an abort so the recorder
+it with a reason — except a vehicle under ``faults.on_vehicle_loss = "continue"`` (the default):
+the world holds its plant and the run goes on; with ``restart_lost`` (``fleet run --restart-lost``)
+it is restarted once with ``--rejoin``. Children get SIGTERM first (the world then publishes an abort so the recorder
 flushes), SIGKILL after a grace period; children also carry PR_SET_PDEATHSIG so none outlives a
 killed launcher.
 """
@@ -82,7 +84,7 @@ class RunResult:
 class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
-                 viewer_url: str | None = None) -> None:
+                 viewer_url: str | None = None, restart_lost: bool = False) -> None:
         self.sc, self.out = sc, out
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
@@ -92,6 +94,9 @@ class Fleet:
         self.start_timeout_s = start_timeout_s
         self.children: list[Child] = []
         self.stop_requested: str | None = None
+        self.restart_lost = restart_lost
+        self._vehicle_args: dict[str, tuple[str, list[str]]] = {}  # child name → (vehicle id, arguments)
+        self.lost: list[str] = []  # vehicle processes that died during the run (continue mode)
 
     def _spawn(self, name: str, args: list[str]) -> Child:
         logs = self.out / "logs"
@@ -162,7 +167,9 @@ class Fleet:
             recorder = self._spawn("recorder", rec_args)
             self._spawn("channel", ["-m", "channel", *common, *connect])
             for v in self.sc.vehicles:
-                self._spawn(f"vehicle-{v.id}", ["-m", "vehicle", "--id", v.id, *common, *connect])
+                v_args = ["-m", "vehicle", "--id", v.id, *common, *connect]
+                self._vehicle_args[f"vehicle-{v.id}"] = (v.id, v_args)
+                self._spawn(f"vehicle-{v.id}", v_args)
             reason, code = self._watch(world, recorder)
         except RuntimeError as exc:
             reason, code = str(exc), 1
@@ -178,14 +185,18 @@ class Fleet:
         """Wait for the end; return (reason, exit code)."""
         failure = ""
         stop_sent = False
+        survive = not self.sc.faults.abort_on_loss
         while True:
             if self.stop_requested and not stop_sent:
                 stop_sent = True
                 failure = failure or f"interrupted ({self.stop_requested})"
                 self._signal_all(signal.SIGTERM, [world])  # the world aborts the run for everyone
-            for c in self.children:
+            for c in list(self.children):
                 rc = c.exited()
                 if rc not in (None, 0) and not failure and c is not world and c is not recorder:
+                    if survive and c.name in self._vehicle_args:
+                        self._vehicle_lost(c, rc)
+                        continue
                     failure = f"{c.name} exited with code {rc} (log: {c.log})"
                     self._signal_all(signal.SIGTERM, [world])
             if world.exited() is not None:
@@ -212,9 +223,22 @@ class Fleet:
             return f"world exited with code {wrc}: {_last_line(world.log)}", 1
         for c in [*others, recorder]:
             rc = c.exited()
+            if survive and c.name in self._vehicle_args:
+                continue  # a lost vehicle: the world held it and the recorder reports it
             if rc not in (0, None):
                 return f"{c.name} exited with code {rc}: {_last_line(c.log)}", 1
         return "", 0
+
+    def _vehicle_lost(self, c: Child, rc: int) -> None:
+        """A vehicle process died mid-run (continue mode): note it once, restart it once if asked."""
+        if c.name in self.lost:
+            return
+        self.lost.append(c.name)
+        vid, v_args = self._vehicle_args[c.name]
+        if self.restart_lost and not c.name.endswith("-rejoin"):
+            name = f"vehicle-{vid}-rejoin"
+            self._vehicle_args[name] = (vid, [*v_args, "--rejoin"])
+            self._spawn(name, [*v_args, "--rejoin"])
 
     def _annotate(self, code: int, reason: str, wall: float) -> dict:
         """Add the launcher's view (exit codes, total wall time) to metrics.json."""
@@ -230,6 +254,8 @@ class Fleet:
             "wall_time_s": wall,
             "processes": {c.name: c.proc.returncode for c in self.children},
         }
+        if self.lost:
+            metrics["launcher"]["lost_processes"] = list(self.lost)
         if code != 0 and metrics.get("status") == "completed":
             metrics["status"] = "failed"
             metrics["reason"] = reason

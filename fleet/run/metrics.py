@@ -190,6 +190,9 @@ def mission_verdict(
     penetration_ticks: Mapping[str, float] | None = None,
     duration_s: float | None = None,
     control_step_s: float = 0.0,
+    lost: Mapping[str, float] | None = None,
+    lost_at_end: Sequence[str] = (),
+    groups: Sequence[Sequence[str]] | None = None,
 ) -> dict[str, object]:
     """Did the mission succeed? ``{"ok": bool, "failures": [one line per reason]}`` from the trace rows.
 
@@ -208,14 +211,36 @@ def mission_verdict(
     4. no obstacle was entered: no row with clearance < 0 and no world tick inside one
        (``penetration_ticks``, counted by the world at every tick);
     5. in a cooperative run the final γ disagreement (mean over the last 10 % of the ticks of
-       max_ij |(γ_i − s_i) − (γ_j − s_j)|, the metric gamma_error_final) is ≤ 2ε.
+       max_ij |(γ_i − s_i) − (γ_j − s_j)|, the metric gamma_error_final) is ≤ 2ε — within each of
+       ``groups`` (the connected components of the graph left after the losses) when given.
+
+    Lost vehicles (``lost``: vehicle → the time it was lost, docs/decisions.md "Losing a vehicle"):
+    one still lost at the end (``lost_at_end``) is judged on nothing; one that rejoined is judged
+    on 2 only (it was away: its coverage and its target's progress say nothing) and on 5. The verdict
+    names them (``lost``, and a line each in ``notes``).
     """
     failures: list[str] = []
+    lost = dict(lost or {})
+    notes: list[str] = []
+    for vid in sorted(lost):
+        back = "" if vid in lost_at_end else ", then rejoined"
+        notes.append(f"{vid} lost at {lost[vid]:g} s (its plant held at zero thrust{back})")
+    if groups is not None and len(groups) > 1:
+        notes.append("the losses disconnected the graph: components " + " | ".join(", ".join(g) for g in groups)
+                     + " (each agrees on its own)")
+    rows = {vid: vrows for vid, vrows in rows.items() if vid not in lost_at_end}
     if status != "completed":
         failures.append(f"run {status}" + (f": {reason}" if reason else ""))
     for vid, vrows in rows.items():
+        if vid in lost:  # rejoined: on its path again and clear of obstacles, nothing else
+            xt = tail_max([r["cross_track"] for r in vrows if "cross_track" in r], VERDICT_TAIL_FRACTION)
+            if not xt < CONVERGE_THRESHOLD_M:
+                failures.append(f"{vid}: not on its path after rejoining (cross-track up to {xt:.3g} m over the "
+                                f"last 10 % of its rows, limit {CONVERGE_THRESHOLD_M:g} m)")
         if not vrows:
             failures.append(f"{vid}: no trace rows")
+            continue
+        if vid in lost:
             continue
         t_end = vrows[-1]["t"]
         if duration_s is not None and t_end < duration_s - control_step_s - 1e-9:
@@ -239,13 +264,20 @@ def mission_verdict(
             what = [f"{deepest:.3g} m deep"] if deepest > 0.0 else []
             what += [f"{inside:.0f} world ticks inside"] if inside > 0 else []
             failures.append(f"{vid}: entered an obstacle ({', '.join(what)})")
-    if epsilon is not None and len(rows) > 1:
-        err = [e for _, e in disagreement(rows)]
+    for group in [list(rows)] if groups is None else [[v for v in g if v in rows] for g in groups]:
+        if epsilon is None or len(group) < 2:
+            continue
+        err = [e for _, e in disagreement({v: rows[v] for v in group})]
         final = tail_mean(err, VERDICT_TAIL_FRACTION) if err else math.nan
         if not final <= VERDICT_AGREEMENT_EPSILONS * epsilon:
-            failures.append(f"no agreement: final γ disagreement {final:.3g} > 2ε = "
+            among = "" if groups is None and not lost else f" among {', '.join(group)}"
+            failures.append(f"no agreement{among}: final γ disagreement {final:.3g} > 2ε = "
                             f"{VERDICT_AGREEMENT_EPSILONS * epsilon:.3g}")
-    return {"ok": not failures, "failures": failures}
+    out: dict[str, object] = {"ok": not failures, "failures": failures}
+    if lost:
+        out["lost"] = sorted(lost)
+        out["notes"] = notes
+    return out
 
 
 def assigned_progress(path: Path, speed: SpeedProfile, gamma0: float, duration_s: float) -> float:

@@ -8,6 +8,10 @@ in (tick, vehicle) order as soon as a tick is complete, ``timing.csv`` for wall-
 flushed every second and on every exit path (done, abort, lost world, SIGINT/SIGTERM), so what
 happened is on disk whatever ends the run. It ends after every process's Finished message (with
 its sent counters) has arrived, or after a grace period.
+
+A lost vehicle (docs/decisions.md "Losing a vehicle"): the world flags it in every Truth while it
+is held; its rows carry the truth only, with ``lost = 1``; a tick is complete without its
+telemetry, and the recorder does not wait for its goodbye if it is still lost at the end.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from fleet.run.metrics import (
 )
 from fleet.run.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
 from fleet.scenario.config import Scenario
+from fleet.scenario.coop import connected_components
 
 log = logging.getLogger("recorder")
 
@@ -114,6 +119,9 @@ class RunRecorder:
         self.control: Control | None = None
         self.final_truth: Truth | None = None
         self.unknown_keys: set[str] = set()
+        self.lost_now: set[str] = set()  # lost in the newest Truth
+        self.lost_at: dict[str, int] = {}  # first tick each vehicle was flagged lost
+        self.rejoined_at: dict[str, int] = {}  # first tick it was back after its (first) loss
         self.own_malformed = 0
         self._last_flush = time.monotonic()
         self.rr = None
@@ -126,6 +134,12 @@ class RunRecorder:
     # -- input ---------------------------------------------------------------------------------
     def handle(self, msg: Message) -> None:
         if isinstance(msg, Truth):
+            if self.final_truth is None or msg.k >= self.final_truth.k:
+                self.lost_now = {v.vid for v in msg.vehicles if v.lost}
+                for vid in self.lost_now:
+                    self.lost_at.setdefault(vid, msg.k)
+                for vid in set(self.lost_at) - self.lost_now:
+                    self.rejoined_at.setdefault(vid, msg.k)
             self.truth[msg.k] = msg
             if msg.k % self.tpc != 0:
                 self.truth.pop(msg.k)
@@ -158,7 +172,10 @@ class RunRecorder:
         while True:
             k = self.next_k
             tr = self.truth.get(k)
-            if tr is None or any((k, vid) not in self.tel for vid in self.ids):
+            if tr is None:
+                break
+            lost = {v.vid for v in tr.vehicles if v.lost}
+            if any((k, vid) not in self.tel for vid in self.ids if vid not in lost):
                 break
             self._write_tick(k, tr)
             self.next_k += self.tpc
@@ -177,7 +194,8 @@ class RunRecorder:
             if vt is not None:
                 row.update(x=vt.x_m, y=vt.y_m, psi=vt.psi_rad, u=vt.u_mps, v=vt.v_mps, r=vt.r_radps,
                            tau_u_applied=vt.tau_u_n, tau_r_applied=vt.tau_r_nm,
-                           clearance=vt.clearance_m if math.isfinite(vt.clearance_m) else None)
+                           clearance=vt.clearance_m if math.isfinite(vt.clearance_m) else None,
+                           lost=int(vt.lost))
             if tel is not None:
                 for key, val in tel.values.items():
                     if _is_timing(key):
@@ -207,8 +225,9 @@ class RunRecorder:
     def _fleet_row(self, k: int, rows: dict[str, dict[str, Any]]) -> None:
         """Formation quantities of one control tick: max pairwise |(γ_i − s_i) − (γ_j − s_j)|, the
         smallest distance between two vehicles, the broadcasts."""
+        held = [v for v in self.ids if rows[v].get("lost")]  # a lost vehicle has no γ: the others' error
         theta = [rows[v]["gamma"] - (rows[v].get("gamma_offset") or 0.0) for v in self.ids if "gamma" in rows[v]]
-        err = max(theta) - min(theta) if len(theta) == len(self.ids) else math.nan
+        err = max(theta) - min(theta) if len(theta) == len(self.ids) - len(held) and len(theta) > 1 else math.nan
         pos = [(rows[v]["x"], rows[v]["y"]) for v in self.ids if "x" in rows[v]]
         sep = min((math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]), default=math.nan)
         sent = sum(rows[v].get("broadcast") or 0.0 for v in self.ids)
@@ -231,7 +250,8 @@ class RunRecorder:
         vehicle's telemetry, the channel's packet fates and, after a completed run, the world's
         last Truth (the world publishes them in order, on one reliable publisher; Finished and
         Control come on other keys and may overtake them)."""
-        out = [f"{r}/{i} goodbye" for r, i in sorted(expected - set(self.finished))]
+        gone = {("vehicle", vid) for vid in self.lost_now}  # crashed: no goodbye will come
+        out = [f"{r}/{i} goodbye" for r, i in sorted(expected - set(self.finished) - gone)]
         for vid in self.ids:
             fin = self.finished.get(("vehicle", vid))
             if fin is not None and self.telemetry_received[vid] < fin.stats.get("telemetry_sent", 0):
@@ -322,6 +342,10 @@ class RunRecorder:
                     vm["shadow_du_max"] = max(finite) if finite else math.nan
                 elif key == "shadow_status":
                     vm["shadow_failures"] = float(sum(1 for s in vals if s != 0))
+            if v.id in self.lost_at:
+                vm["lost_at_s"] = self.lost_at[v.id] * self.tick_s
+                if v.id in self.rejoined_at:
+                    vm["rejoined_at_s"] = self.rejoined_at[v.id] * self.tick_s
             metrics["vehicles"][v.id] = vm
         if self.fates:
             metrics["messages_sent_to_receivers"] = len(self.fates)
@@ -330,12 +354,23 @@ class RunRecorder:
         if self.sc.cooperation.enabled:
             metrics.update(formation_metrics(self.fleet_ticks, sim_time))
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
+        groups = None
+        if self.lost_at:
+            metrics["degraded"] = sorted(self.lost_at)
+            if self.sc.cooperation.enabled:
+                alive = [vid for vid in self.ids if vid not in self.lost_now]
+                edges = self.sc.cooperation.edges or tuple(
+                    (a, b) for i, a in enumerate(self.ids) for b in self.ids[i + 1:])
+                groups = connected_components(alive, [e for e in edges if e[0] in alive and e[1] in alive])
+                metrics["components"] = groups  # of the graph left at the end (one: still connected)
         metrics["verdict"] = mission_verdict(
             self.rows, gamma0={v.id: v.gamma0 for v in self.sc.vehicles}, assigned=assigned,
             epsilon=self.sc.cooperation.epsilon if self.sc.cooperation.enabled else None, status=status,
             reason=reason, penetration_ticks={vid: wstats[f"penetration_ticks.{vid}"] for vid in self.ids
                                               if f"penetration_ticks.{vid}" in wstats},
             duration_s=self.sc.ticks * self.tick_s, control_step_s=self.sc.time.control_step_s,
+            lost={vid: k * self.tick_s for vid, k in self.lost_at.items()}, lost_at_end=sorted(self.lost_now),
+            groups=groups,
         )  # fmt: skip
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
@@ -368,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     expected = {("world", "world"), ("channel", "channel")} | {("vehicle", vid) for vid in sc.vehicle_ids}
     t0 = time.perf_counter()
     status, reason = "completed", ""
-    with open_session(args) as session:
+    with open_session(args, lease_s=sc.faults.lease_s) as session:
         mb.watch_liveliness(session, keys)
         for key in (keys.truth, keys.telemetry_all, keys.events, keys.control, keys.finished_all):
             mb.subscribe_stream(session, key, None, inbox.append)

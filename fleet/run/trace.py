@@ -61,6 +61,7 @@ TRACE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("fallback", "1 if the saturated FLC law was applied instead of the OCP solution"),
     ("v_gamma", "γ-units/s, virtual-target speed correction (lmpc-vt)"),
     ("gamma_offset", "formation offset s_i(γ)"),
+    ("lost", "1 if the vehicle is lost: no command from it, the world holds its plant at zero thrust; else 0"),
 )
 TRACE_NAMES = tuple(name for name, _ in TRACE_COLUMNS)
 

@@ -22,6 +22,7 @@ from fleet.model.vehicles import VehicleModel
 from fleet.scenario.channel import ChannelConfig
 from fleet.scenario.coop import CooperationConfig
 from fleet.scenario.estimation import MHEConfig, ObserverConfig
+from fleet.scenario.faults import FaultsConfig
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError, ScenarioError, build, check_safe_name, dumps_toml, to_plain
 
@@ -316,6 +317,7 @@ class Scenario:
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     cooperation: CooperationConfig = field(default_factory=CooperationConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
+    faults: FaultsConfig = field(default_factory=FaultsConfig)
 
     def validate(self) -> None:
         if not self.vehicles:
@@ -330,6 +332,11 @@ class Scenario:
                 raise FieldError(f"vehicles[{i}].mhe.step_s", "must be an integer multiple of time.tick_s")
         self.channel.check_ids(ids)
         self.cooperation.check_ids(ids)
+        timeout = self.cooperation.neighbour_timeout_s
+        if timeout is not None and not timeout > self.time.control_step_s:
+            raise FieldError("cooperation.neighbour_timeout_s",
+                             f"must exceed time.control_step_s ({self.time.control_step_s:g} s)")
+        self.faults.check(ids, self.time.tick_s, self.scenario.duration_s)
         if self.scenario.duration_s < self.time.tick_s * (1.0 - 1e-9):  # a 0-tick run: nothing would happen
             raise FieldError("scenario.duration_s", f"{self.scenario.duration_s:g} s is shorter than one tick "
                              f"(time.tick_s = {self.time.tick_s:g} s): the run would have no step")

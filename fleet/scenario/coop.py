@@ -106,6 +106,11 @@ class CooperationConfig:
     neighbour's estimate from the packet's time stamp t_k instead; ``discard_stale`` drops a
     packet whose sequence number is not newer than the last one from that sender;
     ``max_silence_s`` re-broadcasts after that long without a broadcast (absent: never).
+    ``neighbour_timeout_s`` drops a neighbour from the consensus after that long (simulated time)
+    without a packet from it (absent: never; a lost vehicle then stays in the mean with its
+    open-loop estimate (5.8)); it re-enters with its next packet. Silence is normal under ETC
+    after consensus, so it needs a heartbeat: in ``event`` mode ``max_silence_s`` must be set and
+    shorter, in ``periodic`` mode ``period_s`` shorter (docs/decisions.md "Losing a vehicle").
     """
 
     enabled: bool = False
@@ -121,6 +126,7 @@ class CooperationConfig:
     compensate_delay: bool = False
     discard_stale: bool = False
     max_silence_s: float | None = None
+    neighbour_timeout_s: float | None = None
 
     def validate(self) -> None:
         """Checks that need no vehicle ids (those are in :meth:`check_ids`)."""
@@ -134,6 +140,17 @@ class CooperationConfig:
             raise FieldError("period_s", 'required for mode = "periodic" (the broadcast period [s])')
         if self.max_silence_s is not None and not self.max_silence_s > 0:
             raise FieldError("max_silence_s", "must be positive (omit it for no re-broadcast)")
+        if self.neighbour_timeout_s is not None:
+            t = self.neighbour_timeout_s
+            if not t > 0:
+                raise FieldError("neighbour_timeout_s", "must be positive (omit it to never drop a neighbour)")
+            beat = {CoopMode.EVENT: ("max_silence_s", self.max_silence_s),
+                    CoopMode.PERIODIC: ("period_s", self.period_s)}.get(self.mode)
+            if beat is not None and beat[1] is None:
+                raise FieldError("neighbour_timeout_s", f"needs {beat[0]} in {self.mode.value!r} mode (a heartbeat: "
+                                 "under ETC a healthy neighbour may be silent for ever)")
+            if beat is not None and not t > beat[1]:
+                raise FieldError("neighbour_timeout_s", f"must exceed {beat[0]} ({beat[1]:g} s)")
         if self.target_speed_max_mps is not None and not self.target_speed_max_mps > 0:
             raise FieldError("target_speed_max_mps", "must be positive (omit it to use the vehicle's u_max_mps)")
         if not self.deadband >= 0:
