@@ -123,9 +123,11 @@ def test_bad_input_exits_2_with_one_line_and_starts_nothing(tmp_path):
 
 
 def test_killed_vehicle_ends_run_with_reason_and_no_orphans(tmp_path):
+    """With faults.on_vehicle_loss = "abort" (the default "continue" survives it: tests/test_faults_fleet.py)."""
     out = tmp_path / "crash"
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", scenario(tmp_path, duration=600.0),
-                             "--out", str(out), "--realtime", "5"], stdout=subprocess.PIPE,
+                             "--out", str(out), "--realtime", "5", "--set", 'faults.on_vehicle_loss="abort"'],
+                            stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
         wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 5,

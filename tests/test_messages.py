@@ -76,3 +76,21 @@ def test_keys_are_scoped_by_run():
         a.meas("a/b")
     with pytest.raises(ValueError, match="unknown role"):
         a.alive("submarine", "x")
+
+
+def test_the_lost_flag_is_backward_compatible():
+    """VehicleTruth.lost (faults): a Truth without it (an older sender) decodes as not lost, and one
+    with it decodes in a reader that knows only the older fields (extra fields are ignored)."""
+    from fleet.bus.messages import Truth, VehicleTruth, decode
+
+    vt = VehicleTruth(vid="a", x_m=1.0, y_m=2.0, psi_rad=0.0, u_mps=0.0, v_mps=0.0, r_radps=0.0, tau_u_n=0.0,
+                      tau_r_nm=0.0, clearance_m=math.inf, lost=True)
+    body = msgpack.unpackb(Truth(k=3, vehicles=(vt,)).encode(), raw=False)
+    assert body["vehicles"][0]["lost"] is True
+    del body["vehicles"][0]["lost"]
+    old = decode(msgpack.packb(body, use_bin_type=True), Truth)
+    assert old.vehicles[0].lost is False and old.vehicles[0].x_m == 1.0
+    assert decode(Truth(k=3, vehicles=(vt,)).encode(), Truth).vehicles[0].lost is True
+    fields = {f for f in VehicleTruth.__dataclass_fields__ if f != "lost"}
+    older = {k: v for k, v in body["vehicles"][0].items() if k in fields}
+    assert VehicleTruth.from_wire({**older, "lost": True, "future_field": 1}).lost is True

@@ -167,7 +167,8 @@ def test_vehicle_in_a_never_ending_solve_dies_on_sigterm(tmp_path):
     out = tmp_path / "stuck"
     args = [sys.executable, "-m", "fleet.cli", "run", "1b", "--duration", "60", "--out", str(out), "--no-rrd",
             "--set", "vehicles.asc1.start=[1e4, 35.0, 0.0]", "--set", "vehicles.asc1.mpc.error_bound_m=0",
-            "--set", "vehicles.asc1.mpc.solve_cap_ms=0"]  # fmt: skip
+            "--set", "vehicles.asc1.mpc.solve_cap_ms=0",
+            "--set", 'faults.on_vehicle_loss="abort"']  # fmt: skip (the default "continue" would hold it and go on)
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         marker = b"\0-m\0vehicle\0"

@@ -138,12 +138,12 @@ def main(argv: list[str] | None = None) -> int:
                 if joining:
                     return bool(ahead(-1)) or mb.control is not None or ("world", "world") in mb.lost
                 return (("meas", k) in mb.slots and ("rx", k) in mb.slots) or mb.control is not None \
-                    or ("world", "world") in mb.lost or bool(ahead())
+                    or ("world", "world") in mb.lost or (("meas", k) not in mb.slots and bool(ahead()))
 
             if not mb.wait(ready, None):
                 status = 1  # interrupted by a signal
                 break
-            if not joining and not (("meas", k) in mb.slots and ("rx", k) in mb.slots) and ahead():
+            if not joining and ("meas", k) not in mb.slots and ahead():  # Meas come in order: k was skipped
                 joining = True  # dropped and re-admitted: the world is ahead of this process
                 log.warning("the world is at tick %d, this vehicle at %d: rejoining", ahead()[0], k)
             if joining and ahead(-1):

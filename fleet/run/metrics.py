@@ -280,6 +280,35 @@ def mission_verdict(
     return out
 
 
+def surviving_components(ids: Sequence[str], edges: Sequence[tuple[str, str]], lost: Sequence[str]) -> list[list[str]]:
+    """The connected components of the communication graph without the ``lost`` vertices (and their
+    edges): each sorted, in the order of their first vehicle. ``edges`` empty is the complete graph
+    (``cooperation.edges``). No edge is added: the graph is the scenario's (docs/decisions.md)."""
+    alive = [v for v in ids if v not in lost]
+    if not edges:
+        return [sorted(alive)] if alive else []
+    nbrs: dict[str, set[str]] = {v: set() for v in alive}
+    for a, b in edges:
+        if a in nbrs and b in nbrs:
+            nbrs[a].add(b)
+            nbrs[b].add(a)
+    seen: set[str] = set()
+    out = []
+    for root in sorted(alive):
+        if root in seen:
+            continue
+        comp, stack = [], [root]
+        seen.add(root)
+        while stack:
+            v = stack.pop()
+            comp.append(v)
+            for w in sorted(nbrs[v] - seen):
+                seen.add(w)
+                stack.append(w)
+        out.append(sorted(comp))
+    return out
+
+
 def assigned_progress(path: Path, speed: SpeedProfile, gamma0: float, duration_s: float) -> float:
     """Δγ = γ_nom(T) − γ(0) under the nominal speed assignment γ̇ = ū_r(γ) alone (no ũ_c) over
     ``duration_s`` T: exact for a γ-rate profile, RK4 for a path speed (:class:`NominalFlow`)."""

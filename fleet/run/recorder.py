@@ -46,11 +46,11 @@ from fleet.run.metrics import (
     json_safe,
     mission_verdict,
     percentile,
+    surviving_components,
     vehicle_metrics,
 )
 from fleet.run.trace import EVENT_NAMES, TIMING_COLUMNS, fmt, trace_names
 from fleet.scenario.config import Scenario
-from fleet.scenario.coop import connected_components
 
 log = logging.getLogger("recorder")
 
@@ -358,10 +358,7 @@ class RunRecorder:
         if self.lost_at:
             metrics["degraded"] = sorted(self.lost_at)
             if self.sc.cooperation.enabled:
-                alive = [vid for vid in self.ids if vid not in self.lost_now]
-                edges = self.sc.cooperation.edges or tuple(
-                    (a, b) for i, a in enumerate(self.ids) for b in self.ids[i + 1:])
-                groups = connected_components(alive, [e for e in edges if e[0] in alive and e[1] in alive])
+                groups = surviving_components(self.ids, self.sc.cooperation.edges, sorted(self.lost_now))
                 metrics["components"] = groups  # of the graph left at the end (one: still connected)
         metrics["verdict"] = mission_verdict(
             self.rows, gamma0={v.id: v.gamma0 for v in self.sc.vehicles}, assigned=assigned,
