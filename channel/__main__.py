@@ -121,10 +121,11 @@ def main(argv: list[str] | None = None) -> int:
 
     def excused(vid: str, k: int) -> bool:
         """May tick k go on without TxBatch(k−1) from ``vid``? Yes if a Truth from k−1 on says it is
-        lost, or (but not at its scheduled crash, which comes after its last batch) its token is gone."""
+        lost, or (but not at its scheduled crash, which comes after its last batch) its token is gone —
+        seen and then deleted: this process may hear a token later than the world, at the start."""
         if any(key[0] == "truth" and key[1] >= k - 1 and vid in lost_in(m) for key, m in list(mb.slots.items())):
             return True
-        return crash_tick[vid] != k and ("vehicle", vid) not in mb.present
+        return crash_tick[vid] != k and ("vehicle", vid) in mb.lost and ("vehicle", vid) not in mb.present
 
     def file_truth(m: Message) -> object:
         return ("truth", m.k) if isinstance(m, Truth) else None

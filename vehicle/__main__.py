@@ -9,10 +9,11 @@ except through the channel.
 
 Scheduled faults of this vehicle (``[[faults.events]]``, fleet/scenario/faults.py), executed at
 their ticks: ``crash`` — at its tick the process leaves (no Cmd, no goodbye; exit code 3) once
-what it sent before has gone out; ``modem_silent`` — empty TxBatch and no packet handed to the
-cooperation (the channel drops deliveries to it too); ``freeze`` — Cmd(k) repeats the last command
-before the window; ``sensor_dropout`` — no position fix: (x, y) of Meas(k) are replaced by dead
-reckoning from the last estimate (:func:`dead_reckon`) and the trace's x_meas, y_meas are NaN.
+what it sent before has gone out (after a Control(abort) it exits with code 4); ``modem_silent`` —
+empty TxBatch and no packet handed to the cooperation (the channel drops deliveries to it too);
+``freeze`` — Cmd(k) repeats the last command before the window; ``sensor_dropout`` — no position
+fix: (x, y) of Meas(k) are replaced by dead reckoning from the last estimate (:func:`dead_reckon`)
+and the trace's x_meas, y_meas are NaN.
 
 ``--rejoin`` (a restarted vehicle, by hand or ``fleet run --restart-lost``): it starts at the first
 Meas the world sends it, re-initialising its estimators from it (``VehicleCore.rejoin``); the
@@ -43,7 +44,7 @@ from fleet.bus.session import (
     setup_logging,
     wait_matching,
 )
-from fleet.scenario.faults import CRASH_EXIT_CODE, FaultKind
+from fleet.scenario.faults import ABORTED_EXIT_CODE, CRASH_EXIT_CODE, FaultKind
 from vehicle.core import VehicleCore
 
 log = logging.getLogger("vehicle")
@@ -160,8 +161,10 @@ def main(argv: list[str] | None = None) -> int:
                 rx_packets = mb.pop(("rx", k)).packets
             else:
                 ctl = mb.control
-                if not (isinstance(ctl, Control) and ctl.kind == "done"):
-                    status = 1  # aborted or the world vanished
+                if isinstance(ctl, Control) and ctl.kind == "abort":
+                    status = ABORTED_EXIT_CODE  # the world ended the run: not this vehicle's failure
+                elif not (isinstance(ctl, Control) and ctl.kind == "done"):
+                    status = 1  # the world vanished
                 break
             if fault(FaultKind.MODEM_SILENT, k):
                 rx_packets = ()

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleet.scenario.config import Scenario, dump_scenario
+from fleet.scenario.faults import ABORTED_EXIT_CODE
 
 PR_SET_PDEATHSIG = 1
 
@@ -194,6 +195,8 @@ class Fleet:
             for c in list(self.children):
                 rc = c.exited()
                 if rc not in (None, 0) and not failure and c is not world and c is not recorder:
+                    if rc == ABORTED_EXIT_CODE and c.name in self._vehicle_args:
+                        continue  # it left because the world aborted the run: the world says why
                     if survive and c.name in self._vehicle_args:
                         self._vehicle_lost(c, rc)
                         continue
@@ -223,8 +226,8 @@ class Fleet:
             return f"world exited with code {wrc}: {_last_line(world.log)}", 1
         for c in [*others, recorder]:
             rc = c.exited()
-            if survive and c.name in self._vehicle_args:
-                continue  # a lost vehicle: the world held it and the recorder reports it
+            if c.name in self._vehicle_args and (survive or rc == ABORTED_EXIT_CODE):
+                continue  # a lost vehicle (the world held it, the recorder reports it), or an aborted run
             if rc not in (0, None):
                 return f"{c.name} exited with code {rc}: {_last_line(c.log)}", 1
         return "", 0

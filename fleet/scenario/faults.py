@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from fleet.scenario.schema import FieldError
 
 CRASH_EXIT_CODE = 3  # the exit code of a vehicle process that executes a scheduled crash
+ABORTED_EXIT_CODE = 4  # a vehicle process's exit code after the world aborted the run (not a loss)
 
 
 class OnVehicleLoss(enum.Enum):
