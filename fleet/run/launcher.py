@@ -5,10 +5,13 @@ Called by ``fleet run``. It writes the resolved scenario to the run folder, star
 (connecting to the world), each a real OS process in its own session with its log in
 ``logs/``. The run ends when the world is done; a child that dies early, Ctrl-C or SIGTERM ends
 it with a reason: that of the first failure in time (:func:`first_failure`), with its process,
-tick and cause. Children get SIGTERM first (the world then publishes an abort so the recorder
-flushes), SIGKILL after a grace period; children also carry PR_SET_PDEATHSIG = SIGKILL (a solve
-in C code does not act on SIGTERM) so none outlives a killed launcher, even mid-solve. The run
-folder is created atomically (``mkdir`` without ``exist_ok``): a second run into it fails.
+tick and cause — except a vehicle under ``faults.on_vehicle_loss = "continue"`` (the default): the
+world holds its plant and the run goes on; with ``restart_lost`` (``fleet run --restart-lost``) it
+is restarted once with ``--rejoin``. Children get SIGTERM first (the world then publishes an abort
+so the recorder flushes), SIGKILL after a grace period; children also carry PR_SET_PDEATHSIG =
+SIGKILL (a solve in C code does not act on SIGTERM) so none outlives a killed launcher, even
+mid-solve. The run folder is created atomically (``mkdir`` without ``exist_ok``): a second run
+into it fails.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fleet.scenario.config import Scenario, dump_scenario
+from fleet.scenario.faults import ABORTED_EXIT_CODE
 
 PR_SET_PDEATHSIG = 1
 
@@ -134,7 +138,7 @@ class RunResult:
 class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
-                 viewer_url: str | None = None, claimed: bool = False) -> None:
+                 viewer_url: str | None = None, claimed: bool = False, restart_lost: bool = False) -> None:
         self.sc, self.out = sc, out
         self.claimed = claimed  # the caller already holds the run folder (claim_run_folder)
         self.realtime = realtime
@@ -147,6 +151,9 @@ class Fleet:
         self.stop_requested: str | None = None
         self.stop_t: float | None = None  # when the launcher was asked to stop (SIGINT/SIGTERM)
         self.signalled: dict[str, float] = {}  # child name → when the launcher first signalled it
+        self.restart_lost = restart_lost
+        self._vehicle_args: dict[str, tuple[str, list[str]]] = {}  # child name → (vehicle id, arguments)
+        self.lost: list[str] = []  # vehicle processes that died during the run (continue mode)
 
     def _spawn(self, name: str, args: list[str]) -> Child:
         logs = self.out / "logs"
@@ -227,7 +234,9 @@ class Fleet:
             recorder = self._spawn("recorder", rec_args)
             self._spawn("channel", ["-m", "channel", *common, *connect])
             for v in self.sc.vehicles:
-                self._spawn(f"vehicle-{v.id}", ["-m", "vehicle", "--id", v.id, *common, *connect])
+                v_args = ["-m", "vehicle", "--id", v.id, *common, *connect]
+                self._vehicle_args[f"vehicle-{v.id}"] = (v.id, v_args)
+                self._spawn(f"vehicle-{v.id}", v_args)
             reason, code = self._watch(world, recorder)
         except RuntimeError as exc:
             reason, code = str(exc), 1
@@ -243,15 +252,21 @@ class Fleet:
         """Wait for the end; return (reason, exit code)."""
         failure = ""
         stop_sent = False
+        survive = not self.sc.faults.abort_on_loss
         while True:
             if self.stop_requested and not stop_sent:
                 stop_sent = True
                 self.stop_t = self.stop_t or time.monotonic()
                 failure = failure or f"interrupted ({self.stop_requested})"
                 self._signal_all(signal.SIGTERM, [world])  # the world aborts the run for everyone
-            for c in self.children:
+            for c in list(self.children):
                 rc = c.exited()
                 if rc not in (None, 0) and not failure and c is not world:
+                    if rc == ABORTED_EXIT_CODE and c.name in self._vehicle_args:
+                        continue  # it left because the world aborted the run: the world says why
+                    if survive and c.name in self._vehicle_args:
+                        self._vehicle_lost(c, rc)
+                        continue
                     failure = f"{c.name} exited with code {rc} (log: {c.log})"
                     self._signal_all(signal.SIGTERM, [world])
             if world.exited() is not None:
@@ -273,10 +288,23 @@ class Fleet:
         deadline = time.monotonic() + (3.0 if failure else 10.0)
         while any(c.exited() is None for c in others) and time.monotonic() < deadline:
             time.sleep(0.05)
-        if failure or wrc != 0 or any(c.exited() not in (0, None) for c in self.children):
-            return first_failure(self.children, world, signalled=self.signalled, stop_t=self.stop_t,
+        # a lost vehicle (continue mode: the world held it, the recorder reports it) is no failure
+        counted = [c for c in self.children if not (survive and c.name in self._vehicle_args)]
+        if failure or wrc != 0 or any(c.exited() not in (0, None) for c in counted):
+            return first_failure(counted, world, signalled=self.signalled, stop_t=self.stop_t,
                                  stop_reason=f"interrupted ({self.stop_requested})") or failure, 1
         return "", 0
+
+    def _vehicle_lost(self, c: Child, rc: int) -> None:
+        """A vehicle process died mid-run (continue mode): note it once, restart it once if asked."""
+        if c.name in self.lost:
+            return
+        self.lost.append(c.name)
+        vid, v_args = self._vehicle_args[c.name]
+        if self.restart_lost and not c.name.endswith("-rejoin"):
+            name = f"vehicle-{vid}-rejoin"
+            self._vehicle_args[name] = (vid, [*v_args, "--rejoin"])
+            self._spawn(name, [*v_args, "--rejoin"])
 
     def _annotate(self, code: int, reason: str, wall: float) -> dict:
         """Add the launcher's view (exit codes, total wall time) to metrics.json."""
@@ -292,6 +320,8 @@ class Fleet:
             "wall_time_s": wall,
             "processes": {c.name: c.proc.returncode for c in self.children},
         }
+        if self.lost:
+            metrics["launcher"]["lost_processes"] = list(self.lost)
         if code != 0 and metrics.get("status") == "completed":
             metrics["status"] = "failed"
             metrics["reason"] = reason
@@ -372,7 +402,7 @@ def first_failure(children: list[Child], world: Child, *, signalled: dict[str, f
         last = lines[-1] if lines else ""
         traceback = any(ln.startswith("Traceback") for ln in lines)
         text = f"{c.name} {_exit_text(rc)}" + (f": {last}" if last else "") + f" (log: {c.log})"
-        if ours or (rc == 1 and not traceback):
+        if ours or (rc in (1, ABORTED_EXIT_CODE) and not traceback):
             effects.append((t, text))
         else:
             causes.append((t, text))
