@@ -37,6 +37,7 @@ from fleet.bus.messages import (
     TxBatch,
 )
 from fleet.bus.session import (
+    FORGED,
     Mailbox,
     add_bus_arguments,
     install_stop_handlers,
@@ -93,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     keys = Keys(args.run_id)
     ids = list(sc.vehicle_ids)
     model = ChannelModel(sc.channel, seed=sc.scenario.seed, nodes=ids, tick_s=sc.time.tick_s)
-    mb = Mailbox()
+    mb = Mailbox(keys)
     install_stop_handlers(mb)
     counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0, "fates_sent": 0}
     in_flight: dict[tuple[str, int], Packet] = {}  # what each frame on the medium stands for
@@ -101,10 +102,16 @@ def main(argv: list[str] | None = None) -> int:
     def file_truth(m: Message) -> object:
         return ("truth", m.k) if isinstance(m, Truth) else None
 
-    def file_tx(m: Message) -> object:
-        return ("tx", m.k, m.vid) if isinstance(m, TxBatch) and m.vid in ids else None
+    current = {"k": 0}  # the tick the loop below is at
 
-    with open_session(args) as session:
+    def file_tx(m: Message) -> object:
+        # step k takes TxBatch(k−1); a vehicle may send TxBatch(k) before this loop reaches k + 1
+        if not (isinstance(m, TxBatch) and m.vid in ids) or not current["k"] - 1 <= m.k <= current["k"] \
+                or ("tx", m.k, m.vid) in mb.slots:
+            return FORGED  # no vehicle of this run, a tick it cannot be at, or a second batch
+        return ("tx", m.k, m.vid)
+
+    with open_session(args, "channel") as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.truth, file_truth, Truth)
@@ -158,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                     pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in fates)).encode())
                     counts["fates_sent"] += len(fates)
                 k += 1
+                current["k"] = k
                 continue
             ctl = mb.control
             if not (isinstance(ctl, Control) and ctl.kind == "done"):
@@ -174,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
             counts["fates_sent"] += len(rest)
         stats = {key: float(v) for key, v in counts.items()}
         stats["malformed"] = float(mb.malformed)
+        stats["forged"] = float(mb.forged)
         pub_fin.put(Finished(role="channel", pid="channel", stats=stats).encode())
         token.undeclare()
         linger_until_gone(mb, ("recorder", "recorder"))

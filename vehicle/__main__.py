@@ -19,6 +19,7 @@ import sys
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
 from fleet.bus.session import (
+    FORGED,
     Mailbox,
     add_bus_arguments,
     die,
@@ -67,17 +68,25 @@ def main(argv: list[str] | None = None) -> int:
     vid = args.id
     keys = Keys(args.run_id)
     core = VehicleCore(sc, vid)  # builds every solver once, before the run starts
-    mb = Mailbox()
+    mb = Mailbox(keys)
     install_stop_handlers(mb)
     sent = {"telemetry": 0, "packets": 0}
 
+    current = {"k": 0}  # the tick the loop below is at
+
+    def expected_tick(kind: str, m: Message) -> object:
+        # tick k's inputs, or tick k+1's (they may come before this loop has moved on); once each
+        if not current["k"] <= m.k <= current["k"] + 1 or (kind, m.k) in mb.slots:
+            return FORGED
+        return (kind, m.k)
+
     def file_meas(m: Message) -> object:
-        return ("meas", m.k) if isinstance(m, Meas) and m.vid == vid else None
+        return expected_tick("meas", m) if isinstance(m, Meas) and m.vid == vid else FORGED
 
     def file_rx(m: Message) -> object:
-        return ("rx", m.k) if isinstance(m, RxBatch) and m.vid == vid else None
+        return expected_tick("rx", m) if isinstance(m, RxBatch) and m.vid == vid else FORGED
 
-    with open_session(args) as session:
+    with open_session(args, "vehicle") as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.meas(vid), file_meas, Meas)
@@ -116,6 +125,7 @@ def main(argv: list[str] | None = None) -> int:
                     pub_tel.put(Telemetry(k=k, vid=vid, values=res.telemetry, plan_xy=plan).encode())
                     sent["telemetry"] += 1
                 k += 1
+                current["k"] = k
                 continue
             ctl = mb.control
             if isinstance(ctl, Control) and ctl.kind == "done":
@@ -123,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
             status = 1  # aborted or the world vanished
             break
         stats = {"telemetry_sent": float(sent["telemetry"]), "packets_sent": float(sent["packets"]),
-                 "malformed": float(mb.malformed), "ticks": float(k)}
+                 "malformed": float(mb.malformed), "forged": float(mb.forged), "ticks": float(k)}
         stats.update(core.stats())
         pub_fin.put(Finished(role="vehicle", pid=vid, stats=stats).encode())
         token.undeclare()

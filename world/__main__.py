@@ -18,6 +18,7 @@ import time
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Message
 from fleet.bus.session import (
+    FORGED,
     Mailbox,
     add_bus_arguments,
     install_stop_handlers,
@@ -51,17 +52,22 @@ def main(argv: list[str] | None = None) -> int:
     misses = {vid: 0 for vid in ids}
     stats: dict[str, float] = {}
 
-    mb = Mailbox()
+    mb = Mailbox(keys)
     install_stop_handlers(mb)
+    expected = {("channel", "channel"), ("recorder", "recorder")} | {("vehicle", vid) for vid in ids}
 
     def file_cmd(m: Message) -> object:
         assert isinstance(m, Cmd)
-        if m.vid not in misses or m.k < current["k"]:
-            return None  # unknown sender or a command that missed its deadline
+        if m.vid not in misses:
+            return FORGED  # no vehicle of this run
+        if m.k < current["k"] and args.realtime > 0:
+            return None  # a command that missed its realtime deadline (counted as a miss)
+        if m.k != current["k"] or ("cmd", m.k, m.vid) in mb.slots:
+            return FORGED  # lockstep: one Cmd(k) per vehicle, only after Meas(k) (docs/keys.md §Trust)
         return ("cmd", m.k, m.vid)
 
-    with open_session(args) as session:
-        mb.watch_liveliness(session, keys)
+    with open_session(args, "world", ids) as session:
+        mb.watch_liveliness(session, keys, expected | {("world", "world")})
         mb.subscribe(session, keys.cmd_all, file_cmd, Cmd)
         pub_truth = publisher(session, keys.truth)
         pub_meas = {vid: publisher(session, keys.meas(vid)) for vid in ids}
@@ -74,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
             stats.update({f"deadline_misses.{vid}": float(n) for vid, n in misses.items()})
             stats.update({f"min_clearance_m.{vid}": c for vid, c in world.min_clearance.items()})
             stats.update({f"penetration_ticks.{vid}": float(n) for vid, n in world.penetration_ticks.items()})
-            stats.update({"malformed": float(mb.malformed), "ticks": float(ticks), "lockstep_wall_s": wall})
+            stats.update({"malformed": float(mb.malformed), "forged": float(mb.forged), "ticks": float(ticks),
+                          "lockstep_wall_s": wall})
 
         t_start = time.perf_counter()
 
@@ -87,7 +94,6 @@ def main(argv: list[str] | None = None) -> int:
             linger_until_gone(mb, ("recorder", "recorder"), timeout_s=5.0)
             return 1
 
-        expected = {("channel", "channel"), ("recorder", "recorder")} | {("vehicle", vid) for vid in ids}
         if not mb.wait(lambda: expected <= mb.present, args.start_timeout):
             missing = sorted(f"{r}/{i}" for r, i in expected - mb.present)
             return abort(mb.stop_reason or f"processes never appeared: {', '.join(missing)}", 0)

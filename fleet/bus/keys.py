@@ -92,6 +92,22 @@ class Keys:
     def everything(self) -> str:
         return f"{self.base}/**"
 
+    def sender(self, key: str) -> tuple[str, str] | None:
+        """The (field, value) a message on ``key`` must carry to match the key it came on: the
+        vehicle id of a per-vehicle key (``vid``), the (role, id) of a goodbye (``role/pid``);
+        None for keys that name no sender (docs/keys.md §Trust)."""
+        prefix = f"{self.base}/"
+        if not key.startswith(prefix):
+            return None
+        parts = key[len(prefix):].split("/")
+        if len(parts) == 3 and parts[0] == "vehicle":
+            return ("vid", parts[1])
+        if len(parts) == 3 and parts[:2] in (["world", "meas"], ["channel", "rx"]):
+            return ("vid", parts[2])
+        if len(parts) == 3 and parts[0] == "finished":
+            return ("role/pid", f"{parts[1]}/{parts[2]}")
+        return None
+
     def parse_alive(self, key: str) -> tuple[str, str] | None:
         """(role, id) of a liveliness token key of this run, else None."""
         prefix = f"{self.base}/alive/"

@@ -7,14 +7,25 @@ decode and file messages by (kind, key); the main thread waits on a condition wi
 (DESIGN §Messages). Malformed payloads are counted and dropped. Publishers are reliable with
 congestion control BLOCK, so nothing a run records is dropped (FIELD-NOTES: DROP lost ~25% of a
 burst).
+
+Trust (docs/keys.md §Trust, docs/decisions.md): the world's session is a Zenoh *router* that
+accepts only clients proving a per-role password (``transport/auth/usrpwd``, the run's dictionary
+file) and lets each role publish only its own keys (``access_control``, :func:`acl_config`); every
+other process is a *client* of it, so every message between two processes crosses the world's
+access control. Receivers check what they can themselves: one message type per key, the sender's
+id against the key (:meth:`Keys.sender`), the tick they expect (``FORGED`` from a ``file``
+callback); what fails is dropped and counted (``forged``).
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
+import hmac
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -26,23 +37,129 @@ from typing import Any
 import zenoh
 
 from fleet.bus.keys import Keys
-from fleet.bus.messages import Message, MessageError, decode
+from fleet.bus.messages import Control, Message, MessageError, decode
 
 log = logging.getLogger("fleet.bus")
 
 
-def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None) -> zenoh.Config:
-    """Peer mode, no multicast scouting, the given endpoints (JSON5 values, FIELD-NOTES)."""
+def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None,
+                 role: str | None = None, credentials: dict[str, str] | None = None,
+                 acl: dict[str, Any] | None = None) -> zenoh.Config:
+    """The world (``role="world"``) is a router listening on ``listen``; every other session is a
+    client of it (``connect``). No multicast scouting (JSON5 values, FIELD-NOTES). ``credentials``:
+    a client's ``user``/``password``, or the router's ``dictionary_file``; ``acl``: the router's
+    access control (:func:`acl_config`)."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
-    cfg.insert_json5("mode", '"peer"')
+    router = role == "world"
+    cfg.insert_json5("mode", '"router"' if router else '"client"')
     cfg.insert_json5("scouting/multicast/enabled", "false")
-    if not listen and connect and all(_is_loopback(e) for e in connect):
-        listen = ["tcp/127.0.0.1:0"]  # stay on loopback (Zenoh's default peer listens on every interface)
-    if listen:
+    if router and not listen and connect and all(_is_loopback(e) for e in connect):
+        listen = ["tcp/127.0.0.1:0"]  # stay on loopback (Zenoh's default listens on every interface)
+    if listen and router:
         cfg.insert_json5("listen/endpoints", json.dumps(listen))
     if connect:
         cfg.insert_json5("connect/endpoints", json.dumps(connect))
+    if not router:  # a refused client (no or wrong credentials) fails instead of retrying forever
+        cfg.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+    for name in ("user", "password", "dictionary_file"):
+        if credentials and credentials.get(name):
+            cfg.insert_json5(f"transport/auth/usrpwd/{name}", json.dumps(credentials[name]))
+    if acl is not None:
+        cfg.insert_json5("access_control", json.dumps(acl))
     return cfg
+
+
+CONNECT_TIMEOUT_MS = 30000
+CLIENT_ROLES = ("channel", "vehicle", "recorder", "observer")  # "observer": a tool that only listens
+
+
+def role_user(role: str, pid: str) -> str:
+    """The Zenoh username of a process (one per role and id)."""
+    if ":" in pid or any(c.isspace() for c in pid):
+        raise ValueError(f"process id {pid!r} cannot be a Zenoh username (no ':' or spaces)")
+    return f"{role}/{pid}"
+
+
+def role_password(secret: bytes, role: str, pid: str) -> str:
+    """HMAC-SHA256(secret, role/id): each role's password, derived from the run's secret."""
+    return hmac.new(secret, role_user(role, pid).encode(), hashlib.sha256).hexdigest()
+
+
+def run_roles(vehicle_ids: list[str]) -> list[tuple[str, str]]:
+    """Every client (role, id) of a run: the channel, the recorder, each vehicle, an observer."""
+    return [("channel", "channel"), ("recorder", "recorder"), *(("vehicle", v) for v in vehicle_ids),
+            ("observer", "observer")]
+
+
+def _write_private(path: Path, text: str) -> None:
+    """Create ``path`` readable and writable by its owner only (0600), whatever the umask."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        os.fchmod(fd, 0o600)
+        f.write(text)
+
+
+def write_credentials(folder: Path, secret: bytes, vehicle_ids: list[str]) -> dict[tuple[str, str], Path]:
+    """The run's credentials: ``folder`` (0700) with the world's password dictionary ``users``
+    and one ``<role>-<id>.json`` per client role (0600 each). Returns the file of each process."""
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    users = folder / "users"
+    files: dict[tuple[str, str], Path] = {}
+    lines = []
+    for role, pid in run_roles(vehicle_ids):
+        user, password = role_user(role, pid), role_password(secret, role, pid)
+        lines.append(f"{user}:{password}")
+        files[(role, pid)] = folder / f"{role}-{pid}.json"
+        _write_private(files[(role, pid)], json.dumps({"user": user, "password": password}) + "\n")
+    _write_private(users, "\n".join(lines) + "\n")
+    files[("world", "world")] = folder / "world.json"
+    _write_private(files[("world", "world")], json.dumps({"dictionary_file": str(users)}) + "\n")
+    return files
+
+
+def read_credentials(path: str) -> dict[str, str]:
+    """A process's credential file (``--credentials``); a bad one is a one-line error and exit 2."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        die(f"{path}: credentials: {exc.__class__.__name__}: {exc}")
+    if not isinstance(data, dict) or not (("user" in data and "password" in data) or "dictionary_file" in data):
+        die(f"{path}: credentials: expected {{user, password}} or {{dictionary_file}}")
+    return {k: str(v) for k, v in data.items()}
+
+
+def acl_config(keys: Keys, vehicle_ids: list[str]) -> dict[str, Any]:
+    """The world's access control: default deny; every client may subscribe under the run's keys
+    and receive what the router forwards; each role may put only on its own keys and declare only
+    its own liveliness token (docs/keys.md §Trust)."""
+    b = keys.base
+    own: dict[tuple[str, str], list[str]] = {
+        ("channel", "channel"): [f"{b}/channel/rx/*", keys.events, keys.finished("channel", "channel"),
+                                 keys.alive("channel", "channel")],
+        ("recorder", "recorder"): [keys.finished("recorder", "recorder"), keys.alive("recorder", "recorder")],
+        **{("vehicle", v): [keys.cmd(v), keys.tx(v), keys.telemetry(v), keys.finished("vehicle", v),
+                            keys.alive("vehicle", v)] for v in vehicle_ids},
+    }
+    rules: list[dict[str, Any]] = [
+        {"id": "forward", "permission": "allow", "flows": ["egress"], "key_exprs": [f"{b}/**"],
+         "messages": ["put", "delete", "declare_subscriber", "liveliness_token",
+                      "declare_liveliness_subscriber", "liveliness_query", "query", "reply"]},
+        {"id": "listen", "permission": "allow", "flows": ["ingress"], "key_exprs": [f"{b}/**"],
+         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]},
+    ]
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for i, (role, pid) in enumerate(run_roles(vehicle_ids)):
+        rule_ids = ["forward", "listen"]
+        if (role, pid) in own:
+            rules.append({"id": f"own{i}", "permission": "allow", "flows": ["ingress"],
+                          "messages": ["put", "liveliness_token"], "key_exprs": own[(role, pid)]})
+            rule_ids.append(f"own{i}")
+        subjects.append({"id": f"s{i}", "usernames": [role_user(role, pid)]})
+        policies.append({"rules": rule_ids, "subjects": [f"s{i}"]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def _is_loopback(endpoint: str) -> bool:
@@ -59,13 +176,26 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file to start from")
+    parser.add_argument("--credentials", default=None, metavar="FILE",
+                        help="this process's bus credentials (0600 JSON written by fleet run: docs/keys.md §Trust); "
+                             "without it the bus is unauthenticated")
     parser.add_argument("--log-level", default="WARNING", help="Python log level (DEBUG, INFO, WARNING …)")
 
 
 @contextlib.contextmanager
-def open_session(args: argparse.Namespace) -> Iterator[zenoh.Session]:
-    cfg = zenoh_config(listen=args.listen, connect=args.connect, config_file=args.zenoh_config)
-    with zenoh.open(cfg) as session:
+def open_session(args: argparse.Namespace, role: str | None = None,
+                 vehicle_ids: list[str] | None = None) -> Iterator[zenoh.Session]:
+    """The process's session; the world's (``role="world"``) enforces the run's access control
+    when it has credentials (``vehicle_ids``: the scenario's)."""
+    creds = read_credentials(args.credentials) if getattr(args, "credentials", None) else None
+    acl = acl_config(Keys(args.run_id), list(vehicle_ids or ())) if creds and role == "world" else None
+    cfg = zenoh_config(listen=args.listen, connect=args.connect, config_file=args.zenoh_config, role=role,
+                       credentials=creds, acl=acl)
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as exc:  # refused credentials, an unreachable world: one line, exit 2
+        die(f"cannot open the bus ({', '.join(args.connect or args.listen)}): {str(exc).split(' at ')[0]}")
+    with session:
         yield session
 
 
@@ -76,17 +206,25 @@ def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+FORGED = object()  # what a ``file`` callback returns for a message that cannot be genuine (counted)
+
+
 class Mailbox:
     """Messages filed by (kind, key) for the main thread; liveliness of the run's processes.
 
-    ``file`` turns a message into a slot key (or None to ignore it); ``wait(pred, timeout)``
-    blocks until ``pred()`` holds, the deadline passes or :meth:`stop` is called.
+    ``file`` turns a message into a slot key (None to ignore it, ``FORGED`` to drop and count
+    it); ``wait(pred, timeout)`` blocks until ``pred()`` holds, the deadline passes or
+    :meth:`stop` is called. Before ``file`` sees a message, the mailbox drops and counts as
+    ``forged`` one of another type than the key carries, and one whose sender id differs from
+    the key's (``keys``: the run's keys, :meth:`Keys.sender`).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, keys: Keys | None = None) -> None:
         self.cond = threading.Condition()
+        self.keys = keys
         self.slots: dict[Any, Message] = {}
         self.malformed = 0
+        self.forged = 0
         self.present: set[tuple[str, str]] = set()
         self.lost: list[tuple[str, str]] = []
         self.stopped = False
@@ -94,20 +232,49 @@ class Mailbox:
         self.control: Message | None = None
         self._subs: list[Any] = []  # keep subscriber objects referenced
 
-    # -- callbacks (Zenoh threads): decode, file, notify; nothing else ------------------------------
+    # -- callbacks (Zenoh threads): decode, check, file, notify; nothing else ----------------------
+    def _receive(self, sample: zenoh.Sample, expect: type[Message] | None) -> Message | None:
+        """The sample's message, or None (counted) if it is malformed or forged."""
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except MessageError as exc:
+            with self.cond:
+                self.malformed += 1
+            log.warning("dropped malformed message on %s: %s", sample.key_expr, exc)
+            return None
+        why = ""
+        if expect is not None and type(msg) is not expect:
+            why = f"a {msg.TYPE} on a {expect.TYPE} key"
+        elif self.keys is not None:
+            sender = self.keys.sender(str(sample.key_expr))
+            if sender is not None:
+                field, value = sender
+                carried = f"{getattr(msg, 'role', '')}/{getattr(msg, 'pid', '')}" if field == "role/pid" \
+                    else getattr(msg, field, value)
+                if carried != value:
+                    why = f"{field} {carried!r} on the key of {value!r}"
+        if why:
+            self.count_forged(f"{why} ({sample.key_expr})")
+            return None
+        return msg
+
+    def count_forged(self, what: str) -> None:
+        with self.cond:
+            self.forged += 1
+        log.warning("dropped forged message: %s", what)
+
     def subscribe(
         self, session: zenoh.Session, key: str, file: Callable[[Message], Any], expect: type[Message]
     ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), expect)
-            except MessageError as exc:
-                with self.cond:
-                    self.malformed += 1
-                log.warning("dropped malformed message on %s: %s", sample.key_expr, exc)
+            msg = self._receive(sample, expect)
+            if msg is None:
                 return
-            slot = file(msg)
-            with self.cond:
+            with self.cond:  # file() runs under the lock: it may look at the slots
+                slot = file(msg)
+                if slot is FORGED:
+                    self.count_forged(f"{msg.TYPE} for tick {getattr(msg, 'k', '?')} ({sample.key_expr})")
+                    return
                 if slot is None:  # not for this process, or too late for its tick
                     return
                 self.slots[slot] = msg
@@ -120,12 +287,8 @@ class Mailbox:
         """Deliver every valid message to ``sink`` (called on Zenoh's thread: keep it trivial)."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            try:
-                msg = decode(sample.payload.to_bytes(), expect)
-            except MessageError as exc:
-                with self.cond:
-                    self.malformed += 1
-                log.warning("dropped malformed message on %s: %s", sample.key_expr, exc)
+            msg = self._receive(sample, expect)
+            if msg is None:
                 return
             with self.cond:
                 sink(msg)
@@ -133,10 +296,18 @@ class Mailbox:
 
         self._subs.append(session.declare_subscriber(key, on_sample))
 
-    def watch_liveliness(self, session: zenoh.Session, keys: Keys) -> None:
+    def watch_liveliness(self, session: zenoh.Session, keys: Keys,
+                         expected: set[tuple[str, str]] | None = None) -> None:
+        """Track the run's liveliness tokens; one of a (role, id) not in ``expected`` (when given)
+        is ignored and counted as forged."""
+
         def on_token(sample: zenoh.Sample) -> None:
             who = keys.parse_alive(str(sample.key_expr))
             if who is None:
+                return
+            if expected is not None and who not in expected:
+                if sample.kind == zenoh.SampleKind.PUT:
+                    self.count_forged(f"liveliness token of {who[0]}/{who[1]}, not of this run")
                 return
             with self.cond:
                 if sample.kind == zenoh.SampleKind.PUT:
@@ -152,7 +323,7 @@ class Mailbox:
         def on_control(msg: Message) -> None:
             self.control = msg
 
-        self.subscribe_stream(session, keys.control, None, on_control)
+        self.subscribe_stream(session, keys.control, Control, on_control)
 
     # -- main thread -------------------------------------------------------------------------------
     def stop(self, reason: str) -> None:

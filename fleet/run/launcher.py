@@ -7,6 +7,12 @@ Called by ``fleet run``. It writes the resolved scenario to the run folder, star
 it with a reason. Children get SIGTERM first (the world then publishes an abort so the recorder
 flushes), SIGKILL after a grace period; children also carry PR_SET_PDEATHSIG so none outlives a
 killed launcher.
+
+Every run gets a fresh secret (32 random bytes, never written, never on a command line): the
+launcher derives each process's password from it into ``credentials/`` (0700; one 0600 file per
+process, the world's password dictionary), passes each child only the path of its own file
+(``--credentials``), and removes the folder when the run ends. ``bus.json`` is 0600
+(docs/keys.md §Trust).
 """
 
 from __future__ import annotations
@@ -15,6 +21,8 @@ import contextlib
 import ctypes
 import json
 import os
+import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -24,6 +32,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fleet.bus.session import write_credentials
 from fleet.scenario.config import Scenario, dump_scenario
 
 PR_SET_PDEATHSIG = 1
@@ -82,7 +91,7 @@ class RunResult:
 class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
-                 viewer_url: str | None = None) -> None:
+                 viewer_url: str | None = None, auth: bool = True) -> None:
         self.sc, self.out = sc, out
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
@@ -90,6 +99,7 @@ class Fleet:
         self.rrd = rrd
         self.viewer_url = viewer_url  # a live viewer the recorder feeds (its owner is the caller)
         self.start_timeout_s = start_timeout_s
+        self.auth = auth  # False only for measuring what authentication costs (bench_lockstep.py)
         self.children: list[Child] = []
         self.stop_requested: str | None = None
 
@@ -140,13 +150,22 @@ class Fleet:
         scenario_file.write_text(dump_scenario(self.sc), encoding="utf-8")
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        (self.out / "bus.json").write_text(json.dumps({"run_id": self.run_id, "endpoint": endpoint}) + "\n")
+        bus_json = os.open(self.out / "bus.json", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.fchmod(bus_json, 0o600)  # the endpoint is the owner's business only
+        with os.fdopen(bus_json, "w") as f:
+            f.write(json.dumps({"run_id": self.run_id, "endpoint": endpoint}) + "\n")
+        creds = write_credentials(self.out / "credentials", secrets.token_bytes(32), list(self.sc.vehicle_ids)) \
+            if self.auth else {}
+
+        def own(role: str, pid: str) -> list[str]:  # a path on the command line, never the secret
+            return ["--credentials", str(creds[(role, pid)])] if creds else []
+
         common = ["--run-id", self.run_id, "--scenario", str(scenario_file), "--log-level", self.log_level]
         t0 = time.perf_counter()
         old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         reason, code = "", 0
         try:
-            world_args = ["-m", "world", *common, "--listen", endpoint,
+            world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
                           "--start-timeout", str(self.start_timeout_s)]
             if self.realtime > 0:
                 world_args += ["--realtime", str(self.realtime)]
@@ -154,20 +173,23 @@ class Fleet:
             if not wait_port(port, time.monotonic() + 30.0):
                 raise RuntimeError(f"the world process did not open {endpoint} (see {world.log})")
             connect = ["--connect", endpoint]
-            rec_args = ["-m", "fleet.run.recorder", *common, *connect, "--out", str(self.out)]
+            rec_args = ["-m", "fleet.run.recorder", *common, *connect, *own("recorder", "recorder"),
+                        "--out", str(self.out)]
             if not self.rrd:
                 rec_args.append("--no-rrd")
             if self.viewer_url:
                 rec_args += ["--viewer-url", self.viewer_url]
             recorder = self._spawn("recorder", rec_args)
-            self._spawn("channel", ["-m", "channel", *common, *connect])
+            self._spawn("channel", ["-m", "channel", *common, *connect, *own("channel", "channel")])
             for v in self.sc.vehicles:
-                self._spawn(f"vehicle-{v.id}", ["-m", "vehicle", "--id", v.id, *common, *connect])
+                self._spawn(f"vehicle-{v.id}", ["-m", "vehicle", "--id", v.id, *common, *connect,
+                                                *own("vehicle", v.id)])
             reason, code = self._watch(world, recorder)
         except RuntimeError as exc:
             reason, code = str(exc), 1
         finally:
             self._reap()
+            shutil.rmtree(self.out / "credentials", ignore_errors=True)  # the run's secret dies with it
             for s, h in old.items():
                 signal.signal(s, h)
         wall = time.perf_counter() - t0

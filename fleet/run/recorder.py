@@ -115,6 +115,7 @@ class RunRecorder:
         self.final_truth: Truth | None = None
         self.unknown_keys: set[str] = set()
         self.own_malformed = 0
+        self.own_forged = 0  # messages no process of this run can have sent (docs/keys.md §Trust)
         self._last_flush = time.monotonic()
         self.rr = None
         if rrd or viewer_url:
@@ -134,7 +135,9 @@ class RunRecorder:
             if self.rr is not None and msg.k % self.tpc == 0:  # poses at the outer-loop rate: cheap
                 self.rr.truth(msg, self.tick_s)
         elif isinstance(msg, Telemetry):
-            if msg.vid in self.telemetry_received:
+            if msg.vid in self.telemetry_received and not self._genuine_telemetry(msg):
+                self.own_forged += 1
+            elif msg.vid in self.telemetry_received:
                 self.telemetry_received[msg.vid] += 1
                 self.tel[(msg.k, msg.vid)] = msg
                 if self.rr is not None:
@@ -148,10 +151,22 @@ class RunRecorder:
                 if self.rr is not None:
                     self.rr.fate(f)
         elif isinstance(msg, Finished):
-            self.finished[(msg.role, msg.pid)] = msg
+            if (msg.role, msg.pid) in self.finished or not (
+                    (msg.role, msg.pid) in (("world", "world"), ("channel", "channel"))
+                    or (msg.role == "vehicle" and msg.pid in self.ids)):
+                self.own_forged += 1  # a second goodbye, or one of a process this run does not have
+            else:
+                self.finished[(msg.role, msg.pid)] = msg
         elif isinstance(msg, Control):
             self.control = msg
         self._drain()
+
+    def _genuine_telemetry(self, msg: Telemetry) -> bool:
+        """Telemetry a vehicle of this run can have sent: at an outer-loop step not yet written,
+        once per (tick, vehicle), with the reference point every outer-loop step reports."""
+        k = msg.k
+        return (k % self.tpc == 0 and k >= self.next_k and k < self.sc.ticks and (k, msg.vid) not in self.tel
+                and all(isinstance(msg.values.get(name), float) for name in ("x_ref", "y_ref")))
 
     def _drain(self) -> None:
         """Write every complete control tick, in order."""
@@ -270,6 +285,7 @@ class RunRecorder:
             "realtime_factor": sim_time / wall_time_s if wall_time_s > 0 else None,
             "malformed_messages": self.own_malformed + sum(f.stats.get("malformed", 0.0)
                                                            for f in self.finished.values()),
+            "forged_messages": self.own_forged + sum(f.stats.get("forged", 0.0) for f in self.finished.values()),
             "vehicles": {},
         }
         wstats = self.control.stats if self.control is not None else {}
@@ -363,15 +379,16 @@ def main(argv: list[str] | None = None) -> int:
     rec = RunRecorder(sc, Path(args.out), run_id=args.run_id, rrd=not args.no_rrd,
                       viewer_url=args.viewer_url)
     inbox: deque[Message] = deque()
-    mb = Mailbox()
+    mb = Mailbox(keys)
     install_stop_handlers(mb)
     expected = {("world", "world"), ("channel", "channel")} | {("vehicle", vid) for vid in sc.vehicle_ids}
     t0 = time.perf_counter()
     status, reason = "completed", ""
-    with open_session(args) as session:
-        mb.watch_liveliness(session, keys)
-        for key in (keys.truth, keys.telemetry_all, keys.events, keys.control, keys.finished_all):
-            mb.subscribe_stream(session, key, None, inbox.append)
+    with open_session(args, "recorder") as session:
+        mb.watch_liveliness(session, keys, expected | {("recorder", "recorder")})
+        for key, kind in ((keys.truth, Truth), (keys.telemetry_all, Telemetry), (keys.events, ChannelEvents),
+                          (keys.control, Control), (keys.finished_all, Finished)):  # one message type per key
+            mb.subscribe_stream(session, key, kind, inbox.append)
         token = session.liveliness().declare_token(keys.alive("recorder", "recorder"))
         end_deadline = None
         started = False
@@ -408,6 +425,7 @@ def main(argv: list[str] | None = None) -> int:
             for msg in [inbox.popleft() for _ in range(len(inbox))]:
                 rec.handle(msg)
         rec.own_malformed = mb.malformed
+        rec.own_forged += mb.forged
         rec.finalize(status=status, reason=reason, wall_time_s=wall)
         token.undeclare()
     return 0 if status == "completed" else 1

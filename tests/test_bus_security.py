@@ -1,0 +1,284 @@
+"""A bus that trusts no stranger (docs/keys.md §Trust, docs/reliability.md §Attacks).
+
+Zenoh's own mechanisms, measured on real sessions in this process: a client without the run's
+credentials (or with a wrong password) cannot join the world's router; the access control lets a
+role put only on its own keys and declare only its own liveliness token. The receivers' own checks
+(one message type per key, the sender id against the key, the tick they expect, unexpected
+liveliness tokens), on real Zenoh sessions. Then real fleets under attack: each attack replayed by
+a stranger leaves trace.csv byte-identical to a clean run; replayed by an insider holding one
+vehicle's credentials, the forged messages are dropped and counted (``forged_messages``); the
+secret and the passwords appear on no command line and in no environment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import stat
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from procs import wait_for
+from rogue import Rogue
+
+from fleet.bus.keys import Keys
+from fleet.bus.messages import Cmd, Control, Telemetry
+from fleet.bus.session import FORGED, Mailbox, acl_config, write_credentials, zenoh_config
+from fleet.run.recorder import RunRecorder
+from fleet.scenario.config import load_scenario
+
+IDS = ["a", "b"]
+
+
+def free_endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@pytest.fixture
+def bus(tmp_path: Path):
+    """A world-like router with the run's dictionary and access control, and a client factory."""
+    keys = Keys("t")
+    files = write_credentials(tmp_path / "credentials", b"0123456789abcdef" * 2, IDS)
+    endpoint = free_endpoint()
+    world_creds = json.loads(files[("world", "world")].read_text())
+    router = zenoh.open(zenoh_config(listen=[endpoint], connect=[], role="world", credentials=world_creds,
+                                     acl=acl_config(keys, IDS)))
+    opened: list[zenoh.Session] = [router]
+
+    def client(role: tuple[str, str] | None, password: str | None = None) -> zenoh.Session:
+        creds = json.loads(files[role].read_text()) if role else None
+        if password is not None:
+            creds = {"user": "vehicle/a", "password": password}
+        cfg = zenoh_config(listen=[], connect=[endpoint], credentials=creds)
+        cfg.insert_json5("connect/timeout_ms", "1500")
+        s = zenoh.open(cfg)
+        opened.append(s)
+        return s
+
+    yield keys, router, client, files
+    for s in reversed(opened):
+        s.close()
+
+
+KEEP: list[object] = []  # subscribers live as long as they are referenced
+
+
+def heard(session: zenoh.Session, key: str) -> list[str]:
+    got: list[str] = []
+    KEEP.append(session.declare_subscriber(key, lambda s: got.append(str(s.key_expr))))
+    return got
+
+
+def test_a_client_without_the_credentials_cannot_join(bus) -> None:
+    _, _, client, files = bus
+    with pytest.raises(zenoh.ZError):
+        client(None)
+    with pytest.raises(zenoh.ZError):
+        client(None, password="guess")
+    client(("vehicle", "a"))  # the right password opens
+    for f in files.values():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    assert stat.S_IMODE(next(iter(files.values())).parent.stat().st_mode) == 0o700
+
+
+def test_each_role_puts_only_on_its_own_keys(bus) -> None:
+    keys, router, client, _ = bus
+    got = heard(router, keys.everything)
+    alive: list[tuple[str, str]] = []
+    KEEP.append(router.liveliness().declare_subscriber(keys.alive_all, lambda s: alive.append(
+        (str(s.key_expr), str(s.kind)))))
+    a = client(("vehicle", "a"))
+    b = client(("vehicle", "b"))
+    b_hears = heard(b, keys.everything)
+    time.sleep(0.3)
+    a.put(keys.cmd("b"), b"forged")  # another vehicle's command
+    a.put(keys.rx("b"), b"forged")  # the channel's key
+    a.put(keys.truth, b"forged")  # the world's key
+    token = a.liveliness().declare_token(keys.alive("vehicle", "ghost"))
+    a.put(keys.cmd("a"), b"own")
+    a.put(keys.tx("a"), b"own")
+    own_token = a.liveliness().declare_token(keys.alive("vehicle", "a"))
+    client(("observer", "observer")).put(keys.cmd("a"), b"observer")  # an observer only listens
+    wait_for(lambda: len(got) >= 2 and alive, 10, "the allowed puts")
+    time.sleep(0.3)
+    assert sorted(got) == [keys.cmd("a"), keys.tx("a")]
+    assert sorted(b_hears) == [keys.cmd("a"), keys.tx("a")]  # the router forwards what it allows
+    assert alive == [(keys.alive("vehicle", "a"), "SampleKind.PUT")]
+    token.undeclare()
+    own_token.undeclare()
+
+
+def test_receivers_drop_and_count_what_cannot_be_genuine(bus) -> None:
+    """One message type per key, the sender's id against the key, the tick (a ``file`` callback's
+    FORGED), liveliness tokens of processes the run does not have — on an insider's own keys,
+    which the access control lets through."""
+    keys, router, client, _ = bus
+    mb = Mailbox(keys)
+    current = {"k": 3}
+    mb.subscribe(router, keys.cmd_all, lambda m: ("cmd", m.k, m.vid) if m.k == current["k"] else FORGED, Cmd)
+    mb.watch_liveliness(router, keys, {("vehicle", "a"), ("vehicle", "b")})
+    a = client(("vehicle", "a"))
+    time.sleep(0.3)
+    a.put(keys.cmd("a"), Control(kind="abort", k=0).encode())  # another type on a Cmd key
+    a.put(keys.cmd("a"), Cmd(k=3, vid="b", tau_u_n=1.0, tau_r_nm=0.0).encode())  # claims to be b
+    a.put(keys.cmd("a"), Cmd(k=9, vid="a", tau_u_n=1.0, tau_r_nm=0.0).encode())  # a future tick
+    a.put(keys.cmd("a"), b"\x00garbage")  # malformed, counted apart
+    a.put(keys.cmd("a"), Cmd(k=3, vid="a", tau_u_n=1.0, tau_r_nm=0.0).encode())  # the genuine one
+    wait_for(lambda: ("cmd", 3, "a") in mb.slots, 10, "the genuine command")
+    assert (mb.forged, mb.malformed, list(mb.slots)) == (3, 1, [("cmd", 3, "a")])
+    token = a.liveliness().declare_token(keys.alive("vehicle", "a"))
+    wait_for(lambda: ("vehicle", "a") in mb.present, 10, "a's token")
+    token.undeclare()
+    wait_for(lambda: mb.lost, 10, "a's token gone")
+    assert mb.lost == [("vehicle", "a")]
+
+    # without access control (an unauthenticated router), a stranger's ghost is ignored and counted
+    open_keys = Keys("u")
+    endpoint = free_endpoint()
+    with zenoh.open(zenoh_config(listen=[endpoint], connect=[], role="world")) as r2:
+        mb2 = Mailbox(open_keys)
+        mb2.watch_liveliness(r2, open_keys, {("vehicle", "a")})
+        with zenoh.open(zenoh_config(listen=[], connect=[endpoint])) as stranger:
+            ghost = stranger.liveliness().declare_token(open_keys.alive("vehicle", "ghost"))
+            wait_for(lambda: mb2.forged, 10, "the ghost's token")
+            ghost.undeclare()
+            time.sleep(0.3)
+        assert (mb2.forged, mb2.present, mb2.lost) == (1, set(), [])
+
+
+def test_the_recorder_drops_telemetry_no_vehicle_can_have_sent(tmp_path: Path) -> None:
+    """An empty Telemetry queued ahead crashed the recorder (KeyError 'x_ref'); now it is counted."""
+    sc = load_scenario("1a")
+    rec = RunRecorder(sc, tmp_path / "run", run_id="r1", rrd=False)
+    tpc = sc.time.ticks_per_control
+    rec.handle(Telemetry(k=3 * tpc, vid="asc1"))  # empty, ahead
+    rec.handle(Telemetry(k=3 * tpc + (1 if tpc > 1 else sc.ticks), vid="asc1",
+                         values={"x_ref": 0.0, "y_ref": 0.0}))  # not an outer-loop step of the run
+    genuine = Telemetry(k=0, vid="asc1", values={"x_ref": 0.0, "y_ref": 0.0, "gamma": 0.0})
+    rec.handle(genuine)
+    rec.handle(genuine)  # a second one for the same step
+    rec.handle(Telemetry(k=0, vid="nobody", values={"x_ref": 0.0, "y_ref": 0.0}))  # no vehicle of the run
+    assert rec.own_forged == 3 and rec.telemetry_received == {"asc1": 1}
+    m = rec.finalize(status="completed", reason="", wall_time_s=1.0)
+    assert m["forged_messages"] == 3
+
+
+# -- real fleets under attack ----------------------------------------------------------------------
+
+SCENARIO = ["3a", "--duration", "12", "--no-rrd"]  # three vehicles, consensus + ETC: every attack applies
+
+
+def start(out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", *SCENARIO, "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def started(out: Path) -> None:
+    wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 4,
+             90, "the run to start")
+
+
+def finish(proc: subprocess.Popen, out: Path) -> dict:
+    try:
+        _, err = proc.communicate(timeout=150)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    return json.loads((out / "metrics.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory) -> bytes:
+    out = tmp_path_factory.mktemp("clean") / "run"
+    m = finish(start(out), out)
+    assert m["status"] == "completed" and m["forged_messages"] == 0
+    return (out / "trace.csv").read_bytes()
+
+
+def secrets_seen(pids: list[int], texts: list[str]) -> list[str]:
+    """Which of ``texts`` occur in the command line or the environment of ``pids``."""
+    found = []
+    for pid in pids:
+        for what in ("cmdline", "environ"):
+            try:
+                data = Path(f"/proc/{pid}/{what}").read_bytes().decode(errors="replace")
+            except OSError:
+                continue
+            found += [f"{pid} {what}: {t[:8]}…" for t in texts if t in data]
+    return found
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                ppid = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == pid:
+                out.append(int(d.name))
+    return out
+
+
+@pytest.mark.slow
+def test_a_stranger_changes_nothing_and_no_secret_is_on_a_command_line(tmp_path: Path, clean: bytes) -> None:
+    out = tmp_path / "stranger"
+    proc = start(out)
+    try:
+        started(out)
+        assert stat.S_IMODE((out / "bus.json").stat().st_mode) == 0o600
+        creds = out / "credentials"
+        passwords = [json.loads(f.read_text()).get("password") for f in creds.glob("*.json")]
+        passwords = [p for p in passwords if p]  # the world's file names the dictionary
+        assert len(passwords) == 6  # channel, recorder, observer, 3a's three vehicles
+        launcher_children = children_of(proc.pid)
+        assert len(launcher_children) == 6  # world, recorder, channel, three vehicles
+        assert secrets_seen([proc.pid, *launcher_children], passwords) == []
+        results = []
+        for kwargs in ({}, {"password": "guess"}):  # no credentials; a real user with a guessed password
+            rogue = Rogue(out, **kwargs)
+            rogue.attack("asc1", 1)
+            results.append((rogue.refused != "", rogue.sent))
+            rogue.close()
+        assert results == [(True, 0), (True, 0)]
+    except BaseException:
+        proc.kill()
+        raise
+    m = finish(proc, out)
+    assert (m["status"], m["forged_messages"], m["malformed_messages"]) == ("completed", 0, 0)
+    assert not (out / "credentials").exists()  # the run's secret dies with the run
+    assert (out / "trace.csv").read_bytes() == clean
+
+
+@pytest.mark.slow
+def test_an_insider_playing_another_role_is_dropped_and_counted(tmp_path: Path, clean: bytes) -> None:
+    out = tmp_path / "insider"
+    proc = start(out)
+    try:
+        started(out)
+        tpc = load_scenario(str(out / "scenario.toml")).time.ticks_per_control
+        rogue = Rogue(out, role=("vehicle", "auv1"))  # holds auv1's credentials, attacks asc1
+        assert rogue.refused == ""
+        rogue.wait_tick(20)
+        attacker = threading.Thread(target=rogue.attack, args=("asc1", tpc))
+        attacker.start()
+        attacker.join(30)
+        rogue.close()
+    except BaseException:
+        proc.kill()
+        raise
+    m = finish(proc, out)
+    assert m["status"] == "completed", m["reason"]
+    assert m["forged_messages"] == rogue.reaching > 0
+    assert (out / "trace.csv").read_bytes() == clean
+    assert os.path.exists(out / "metrics.json")
