@@ -58,7 +58,9 @@ class RunClock:
         bus = json.loads((run_dir / "bus.json").read_text())
         self.tick_s, self.k, self.first_wall = tick_s, -1, None
         self._lock = threading.Lock()
-        self.session = zenoh.open(zenoh_config(listen=[], connect=[bus["endpoint"]]))
+        creds = run_dir / "credentials" / "observer-observer.json"  # a listener's credentials (docs/keys.md §Trust)
+        self.session = zenoh.open(zenoh_config(listen=[], connect=[bus["endpoint"]],
+                                               credentials=json.loads(creds.read_text()) if creds.is_file() else None))
 
         def on_truth(sample) -> None:
             with contextlib.suppress(Exception):

@@ -80,8 +80,10 @@ class Rogue:
         self.session.put(key, payload)
         self.sent += 1
 
-    def attack(self, victim: str, ticks: int, *, n_ahead: int = 20) -> None:
-        """Every attack once, against ``victim`` (a vehicle id of the run), for ``ticks`` ahead."""
+    def attack(self, victim: str, ticks: int, *, n_ahead: int = 20, control: bool = True) -> None:
+        """Every attack once against ``victim`` (a vehicle id of the run; ``ticks``: ticks per
+        outer-loop step), forged ticks ``n_ahead`` in a row; ``control``: also an abort on the
+        world's own control key (only the access control can stop that one)."""
         k = max(self.k_now, 0) + AHEAD
         future = range(k, k + n_ahead)
         for j in future:  # 1. the victim drives in circles
@@ -94,7 +96,8 @@ class Rogue:
         self._put(self.keys.telemetry(victim), Control(kind="abort", k=0, reason="forged").encode())
         # 5. an empty Telemetry queued ahead
         self._put(self.keys.telemetry(victim), Telemetry(k=k, vid=victim).encode())
-        self._put(self.keys.control, Control(kind="abort", k=0, reason="forged").encode())
+        if control:
+            self._put(self.keys.control, Control(kind="abort", k=0, reason="forged").encode())
         if self.session is not None:  # 4. a ghost vehicle comes and goes
             token = self.session.liveliness().declare_token(f"{self.keys.base}/alive/vehicle/ghost")
             time.sleep(0.3)

@@ -185,13 +185,16 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
         wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 2,
                  60, "the run to start")
         base = f"cpf/{bus['run_id']}"
-        with zenoh.open(zenoh_config(listen=[], connect=[bus["endpoint"]])) as s:
-            # wait until this session knows every process of the run (world, channel, vehicle, recorder)
-            wait_for(lambda: len(list(s.info.peers_zid())) >= 4, 20, "peers")
-            for key in (f"{base}/vehicle/asc1/cmd", f"{base}/world/meas/asc1", f"{base}/world/truth"):
-                for payload in (b"\x00garbage", b"\x93\x01\x02\x03"):
-                    s.put(key, payload)
-            time.sleep(0.5)  # let the puts leave this short-lived session
+        # each role may put only on its own keys (docs/keys.md §Trust): garbage as asc1 and as the channel
+        for role, keys in (("vehicle-asc1", ("vehicle/asc1/cmd", "vehicle/asc1/tx", "vehicle/asc1/telemetry")),
+                           ("channel-channel", ("channel/rx/asc1",))):
+            creds = json.loads((out / "credentials" / f"{role}.json").read_text())
+            with zenoh.open(zenoh_config(listen=[], connect=[bus["endpoint"]], credentials=creds)) as s:
+                time.sleep(0.3)  # the router's subscriptions reach this session
+                for key in keys:
+                    for payload in (b"\x00garbage", b"\x93\x01\x02\x03"):
+                        s.put(f"{base}/{key}", payload)
+                time.sleep(0.5)  # let the puts leave this short-lived session
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
@@ -199,7 +202,7 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
     assert proc.returncode == 0, err
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"
-    assert m["malformed_messages"] == 8  # world (cmd), vehicle (meas), channel and recorder (truth): 2 each
+    assert m["malformed_messages"] == 8  # world (cmd), channel (tx), recorder (telemetry), vehicle (rx): 2 each
 
 
 def test_verdict_exit_codes_quiet_and_a_terminal(tmp_path):

@@ -74,17 +74,19 @@ def main(argv: list[str] | None = None) -> int:
 
     current = {"k": 0}  # the tick the loop below is at
 
-    def expected_tick(kind: str, m: Message) -> object:
-        # tick k's inputs, or tick k+1's (they may come before this loop has moved on); once each
-        if not current["k"] <= m.k <= current["k"] + 1 or (kind, m.k) in mb.slots:
+    def expected_tick(kind: str, m: Message, lead: int | None) -> object:
+        # not a past tick, at most ``lead`` ahead of this loop, once each (docs/keys.md §Trust)
+        if m.k < current["k"] or (lead is not None and m.k > current["k"] + lead) or (kind, m.k) in mb.slots:
             return FORGED
         return (kind, m.k)
 
     def file_meas(m: Message) -> object:
-        return expected_tick("meas", m) if isinstance(m, Meas) and m.vid == vid else FORGED
+        # under --realtime the world does not wait for a late vehicle: no bound ahead
+        return expected_tick("meas", m, None) if isinstance(m, Meas) and m.vid == vid else FORGED
 
     def file_rx(m: Message) -> object:
-        return expected_tick("rx", m) if isinstance(m, RxBatch) and m.vid == vid else FORGED
+        # the channel needs this vehicle's TxBatch(k) for RxBatch(k+1): never further ahead
+        return expected_tick("rx", m, 1) if isinstance(m, RxBatch) and m.vid == vid else FORGED
 
     with open_session(args, "vehicle") as session:
         mb.watch_liveliness(session, keys)
