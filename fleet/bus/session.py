@@ -70,7 +70,6 @@ def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | No
 
 
 CONNECT_TIMEOUT_MS = 30000
-CLIENT_ROLES = ("channel", "vehicle", "recorder", "observer")  # "observer": a tool that only listens
 
 
 def role_user(role: str, pid: str) -> str:
