@@ -33,6 +33,7 @@ import time
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
 from fleet.bus.session import (
+    FORGED,
     Mailbox,
     add_bus_arguments,
     die,
@@ -93,15 +94,25 @@ def main(argv: list[str] | None = None) -> int:
     vid = args.id
     keys = Keys(args.run_id)
     core = VehicleCore(sc, vid)  # builds every solver once, before the run starts
-    mb = Mailbox()
+    mb = Mailbox(keys)
     install_stop_handlers(mb)
     sent = {"telemetry": 0, "packets": 0}
 
+    current = {"k": 0}  # the tick the loop below is at
+
+    def expected_tick(kind: str, m: Message, lead: int | None) -> object:
+        # not a past tick, at most ``lead`` ahead of this loop, once each (docs/keys.md §Trust)
+        if m.k < current["k"] or (lead is not None and m.k > current["k"] + lead) or (kind, m.k) in mb.slots:
+            return FORGED
+        return (kind, m.k)
+
     def file_meas(m: Message) -> object:
-        return ("meas", m.k) if isinstance(m, Meas) and m.vid == vid else None
+        # under --realtime the world does not wait for a late vehicle: no bound ahead
+        return expected_tick("meas", m, None) if isinstance(m, Meas) and m.vid == vid else FORGED
 
     def file_rx(m: Message) -> object:
-        return ("rx", m.k) if isinstance(m, RxBatch) and m.vid == vid else None
+        # the channel needs this vehicle's TxBatch(k) for RxBatch(k+1): never further ahead
+        return expected_tick("rx", m, 1) if isinstance(m, RxBatch) and m.vid == vid else FORGED
 
     faults, tick_s = sc.faults, sc.time.tick_s
     crash_k = faults.crash_tick(vid, tick_s)
@@ -109,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     def fault(kind: FaultKind, k: int) -> bool:
         return faults.active(vid, kind, k, tick_s)
 
-    with open_session(args, lease_s=faults.lease_s) as session:
+    with open_session(args, "vehicle", lease_s=faults.lease_s) as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.meas(vid), file_meas, Meas)
@@ -154,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
                     for key in [key for key in mb.slots if key[0] in ("meas", "rx") and key[1] < k]:
                         del mb.slots[key]
                 core.rejoin(k, meas)
+                current["k"] = k
                 rx_packets: tuple = ()  # the channel adds this vehicle to its roster from the next tick
                 joining = False
             elif ("meas", k) in mb.slots and ("rx", k) in mb.slots:
@@ -198,8 +210,9 @@ def main(argv: list[str] | None = None) -> int:
                 pub_tel.put(Telemetry(k=k, vid=vid, values=tel, plan_xy=plan).encode())
                 sent["telemetry"] += 1
             k += 1
+            current["k"] = k
         stats = {"telemetry_sent": float(sent["telemetry"]), "packets_sent": float(sent["packets"]),
-                 "malformed": float(mb.malformed), "ticks": float(k)}
+                 "malformed": float(mb.malformed), "forged": float(mb.forged), "ticks": float(k)}
         stats.update(core.stats())
         pub_fin.put(Finished(role="vehicle", pid=vid, stats=stats).encode())
         token.undeclare()

@@ -28,6 +28,7 @@ import zenoh
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Message
 from fleet.bus.session import (
+    FORGED,
     Mailbox,
     add_bus_arguments,
     install_stop_handlers,
@@ -64,13 +65,18 @@ def main(argv: list[str] | None = None) -> int:
     crash_tick = {vid: faults.crash_tick(vid, sc.time.tick_s) for vid in ids}
     tokens = {vid: [0, 0] for vid in ids}  # liveliness PUTs and DELETEs seen per vehicle
 
-    mb = Mailbox()
+    mb = Mailbox(keys)
     install_stop_handlers(mb)
+    expected = {("channel", "channel"), ("recorder", "recorder")} | {("vehicle", vid) for vid in ids}
 
     def file_cmd(m: Message) -> object:
         assert isinstance(m, Cmd)
-        if m.vid not in misses or m.k < current["k"]:
-            return None  # unknown sender or a command that missed its deadline
+        if m.vid not in misses:
+            return FORGED  # no vehicle of this run
+        if m.k < current["k"] and args.realtime > 0:
+            return None  # a command that missed its realtime deadline (counted as a miss)
+        if m.k != current["k"] or ("cmd", m.k, m.vid) in mb.slots:
+            return FORGED  # lockstep: one Cmd(k) per vehicle, only after Meas(k) (docs/keys.md §Trust)
         return ("cmd", m.k, m.vid)
 
     def on_vehicle_token(sample) -> None:  # counts a vehicle's process lives (a rejoin is a new PUT)
@@ -81,8 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             tokens[who[1]][0 if sample.kind == zenoh.SampleKind.PUT else 1] += 1
             mb.cond.notify_all()
 
-    with open_session(args, lease_s=faults.lease_s) as session:
-        mb.watch_liveliness(session, keys)
+    with open_session(args, "world", ids, lease_s=faults.lease_s) as session:
+        mb.watch_liveliness(session, keys, expected | {("world", "world")})
         lives_sub = session.liveliness().declare_subscriber(keys.alive_all, on_vehicle_token, history=True)  # noqa: F841
         mb.subscribe(session, keys.cmd_all, file_cmd, Cmd)
         pub_truth = publisher(session, keys.truth)
@@ -96,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             stats.update({f"deadline_misses.{vid}": float(n) for vid, n in misses.items()})
             stats.update({f"min_clearance_m.{vid}": c for vid, c in world.min_clearance.items()})
             stats.update({f"penetration_ticks.{vid}": float(n) for vid, n in world.penetration_ticks.items()})
-            stats.update({"malformed": float(mb.malformed), "ticks": float(ticks), "lockstep_wall_s": wall})
+            stats.update({"malformed": float(mb.malformed), "forged": float(mb.forged), "ticks": float(ticks),
+                          "lockstep_wall_s": wall})
 
         t_start = time.perf_counter()
 
@@ -109,7 +116,6 @@ def main(argv: list[str] | None = None) -> int:
             linger_until_gone(mb, ("recorder", "recorder"), timeout_s=5.0)
             return 1
 
-        expected = {("channel", "channel"), ("recorder", "recorder")} | {("vehicle", vid) for vid in ids}
         # (and the vehicles' tokens as counted here: that subscriber may hear them later)
         started = mb.wait(lambda: expected <= mb.present and all(a > d for a, d in tokens.values()),
                           args.start_timeout)
