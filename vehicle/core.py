@@ -63,7 +63,8 @@ class VehicleCore:
         self.ticks_per_control = sc.time.ticks_per_control
         self.path, self.speed = v.path.build(), v.speed.build()
         self.outer = build_outer_loop(sc, vid)
-        self.inner = InnerLoop(params=v.model.params, kd=v.inner.kd)  # nominal model, never the plant's
+        self.inner = InnerLoop(params=v.model.params, kd=v.inner.kd,  # nominal model, never the plant's
+                               coupling=v.inner.coupling)
         self.gamma = v.gamma0
         self.u_c = 0.0  # cooperative correction ũ_c (0 for a vehicle alone)
         self.v_gamma = 0.0  # L-MPC-VT: the optimised change of the target's speed, held over t_s
@@ -277,7 +278,7 @@ class VehicleCore:
                     telemetry[f"info_age_{j}"] = co.ages[j]
         if self.nav is not None and self.cfg.mhe.inner_loop_estimate and self.nu_hat is not None:
             u_meas, r_meas = float(self.nu_hat[0]), float(self.nu_hat[1])  # the MHE's speeds (estimator wiring)
-        tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas)
+        tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas, self.v_hat)
         if self.nav is not None:  # what the actuators will apply over this tick, for the MHE's model
             self._tau_applied.append(self.actuator.apply(tau[0], tau[1], self.tick_s))
         if telemetry is not None:

@@ -231,6 +231,8 @@ class InnerLoopConfig:
     """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (SPEC §2.3)."""
 
     kd: tuple[float, float] = (50.0, 50.0)
+    # true: keep (4.41)'s C(ν)ν and sway–yaw damping terms with the sway estimate v̂ (vehicle/inner.py)
+    coupling: bool = False
 
     def validate(self) -> None:
         if min(self.kd) <= 0:
