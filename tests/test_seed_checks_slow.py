@@ -12,11 +12,7 @@ from bench.seed_checks import check, collect, run_sweep
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1800)]
 
 
-@pytest.mark.parametrize("scenario", [
-    "4b",
-    pytest.param("5", marks=pytest.mark.xfail(strict=True, reason="AUV2 misses on seeds 2, 5, 7, 9, 10 of 5 "
-                                              "(docs/experiments.md 'Estimation with sway'): open")),
-])
+@pytest.mark.parametrize("scenario", ["4b", "5"])
 def test_thresholds_hold_on_two_seeds(tmp_path, scenario):
     run_sweep(scenario, 2, 1, [], tmp_path / scenario)
     runs = collect(tmp_path / scenario)
