@@ -8,7 +8,12 @@ difference between the two (``shadow_mhe_dx``). Prints medians, p95, the ratio a
 Not a timed test (FIELD-NOTES: wall and CPU time on the shared VM vary 3–10×; the ratio in one run
 is the meaningful number).
 
-Usage: ``python -m bench.bench_mhe_fleet [--scenario 5] [--duration S] [--out DIR] [--reuse]``.
+``--lmpc`` also sets ``vehicles.*.mpc.shadow_solver = "ipopt"``: every vehicle's L-MPC step is solved
+by fatrop (applied) and by warm IPOPT (shadow) in the same run (``solve_ms``, ``shadow_solve_ms``,
+``shadow_du`` the largest difference of the first control), so both targets (MHE ≤ 1 ms, L-MPC
+≤ 0.7 ms median) come from one fleet run.
+
+Usage: ``python -m bench.bench_mhe_fleet [--scenario 5] [--duration S] [--out DIR] [--lmpc] [--reuse]``.
 """
 
 from __future__ import annotations
@@ -42,22 +47,46 @@ def summary(t: dict[str, np.ndarray]) -> dict[str, float]:
             "max_state_difference": float(np.max(t["shadow_mhe_dx"])) if t["shadow_mhe_dx"].size else float("nan")}
 
 
+def read_lmpc(run: Path) -> dict[str, float]:
+    """Every vehicle's L-MPC steps: fatrop (applied) against warm IPOPT (shadow), CPU ms per solve."""
+    steps: dict[tuple[str, str], dict[str, float]] = {}
+    with (run / "timing.csv").open() as f:
+        for r in csv.DictReader(f):
+            if r["key"] in ("solve_ms", "shadow_solve_ms", "shadow_status", "shadow_du"):
+                steps.setdefault((r["k"], r["vehicle"]), {})[r["key"]] = float(r["value"])
+    rows = [v for v in steps.values() if "solve_ms" in v and "shadow_solve_ms" in v]
+    fast = np.array([v["solve_ms"] for v in rows])
+    ipopt = np.array([v["shadow_solve_ms"] for v in rows])
+    both = [v for v in rows if v.get("shadow_status", 1.0) == 0.0]
+    return {"lmpc_steps": float(fast.size), "lmpc_fatrop_median_ms": float(np.median(fast)),
+            "lmpc_fatrop_p95_ms": float(np.percentile(fast, 95)), "lmpc_ipopt_median_ms": float(np.median(ipopt)),
+            "lmpc_ipopt_p95_ms": float(np.percentile(ipopt, 95)),
+            "lmpc_ratio_median": float(np.median(ipopt) / np.median(fast)),
+            "lmpc_ipopt_failures": float(len(rows) - len(both)),
+            "lmpc_max_first_control_diff": max((v.get("shadow_du", 0.0) for v in both), default=float("nan"))}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="5")
     ap.add_argument("--duration", type=float)
     ap.add_argument("--out", type=Path, default=Path("runs/bench-mhe-fleet"))
     ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--lmpc", action="store_true", help="also shadow every L-MPC step with warm IPOPT")
     args = ap.parse_args(argv)
     if not args.reuse:
         cmd = [sys.executable, "-m", "fleet.cli", "run", args.scenario, "--no-rrd", "--out", str(args.out),
                "--set", 'vehicles.auv2.mhe.shadow_solver="ipopt"']
+        if args.lmpc:
+            cmd += ["--set", 'vehicles.*.mpc.shadow_solver="ipopt"']
         if args.duration:
             cmd += ["--duration", str(args.duration)]
         subprocess.run(cmd, check=True)
     s = summary(read_timing(args.out))
     metrics = json.loads((args.out / "metrics.json").read_text())["vehicles"]["auv2"]
     s["fatrop_failures"] = float(metrics.get("mhe_failures", float("nan")))
+    if args.lmpc:
+        s.update(read_lmpc(args.out))
     for k, v in s.items():
         print(f"{k:>22}: {v:.4g}")
     return 0
