@@ -520,3 +520,29 @@ def test_no_orphan_when_the_launcher_is_killed_mid_solve(tmp_path):
         for p in processes_mentioning(str(out)):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(p, signal.SIGKILL)
+
+
+def test_streamed_disagreement_equals_the_dict_of_every_tick():
+    """metrics.disagreement merges rows in tick order; a dict of every tick (its fallback, the old
+    code) is the independent answer, on random rows with gaps, offsets and duplicate ticks."""
+    from fleet.run import metrics
+
+    def by_dict(rows):
+        by_k, t_of = {}, {}
+        for vrows in rows.values():
+            for r in vrows:
+                if "gamma" in r:
+                    by_k.setdefault(int(r["k"]), []).append(r["gamma"] - (r.get("gamma_offset") or 0.0))
+                    t_of[int(r["k"])] = r["t"]
+        return [(t_of[k], max(th) - min(th)) for k, th in sorted(by_k.items()) if len(th) == len(rows)]
+
+    rng = random.Random(3)
+    for trial in range(200):
+        rows = {}
+        for v in range(rng.randint(1, 4)):
+            ks = sorted(rng.sample(range(60), rng.randint(0, 50)) + ([7, 7] if trial % 7 == 0 else []))
+            if trial % 5 == 0:
+                rng.shuffle(ks)  # out of order: the fallback
+            rows[f"v{v}"] = [{"k": k, "t": k * 0.1, **({"gamma": rng.random()} if rng.random() > 0.1 else {}),
+                              **({"gamma_offset": rng.random()} if rng.random() > 0.5 else {})} for k in ks]
+        assert metrics.disagreement(rows) == by_dict(rows)

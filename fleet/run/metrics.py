@@ -9,6 +9,7 @@ rows it wrote to ``trace.csv``; ``fleet run`` prints the verdict. Pure functions
 
 from __future__ import annotations
 
+import heapq
 import math
 from collections.abc import Mapping, Sequence
 
@@ -167,7 +168,36 @@ def formation_metrics(ticks: Sequence[tuple[float, float, float, float]], sim_ti
 
 def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tuple[float, float]]:
     """(t, max_ij |(γ_i − s_i) − (γ_j − s_j)|) at every control tick where every vehicle has a row
-    with γ (s_i = ``gamma_offset``, 0 when absent): the recorder's per-tick γ error, from rows."""
+    with γ (s_i = ``gamma_offset``, 0 when absent): the recorder's per-tick γ error, from rows.
+
+    Rows in tick order (a trace's) are merged as they stream, holding one tick at a time, not a
+    dict of every tick; any other order takes the dict. Both give the same list."""
+    streams = [((int(r["k"]), r["gamma"] - (r.get("gamma_offset") or 0.0), r["t"]) for r in vrows if "gamma" in r)
+               for vrows in rows.values()]
+    out: list[tuple[float, float]] = []
+    try:
+        group: list[float] = []
+        k_now, t_now, last = None, math.nan, [-math.inf] * len(streams)
+
+        def in_order(i: int, it):
+            for item in it:
+                if item[0] < last[i]:
+                    raise _UnorderedError
+                last[i] = item[0]
+                yield item
+
+        for k, th, t in heapq.merge(*(in_order(i, it) for i, it in enumerate(streams)), key=lambda x: x[0]):
+            if k != k_now:
+                if group and len(group) == len(rows):
+                    out.append((t_now, max(group) - min(group)))
+                group, k_now = [], k
+            group.append(th)
+            t_now = t
+        if group and len(group) == len(rows):
+            out.append((t_now, max(group) - min(group)))
+        return out
+    except _UnorderedError:
+        pass
     by_k: dict[int, list[float]] = {}
     t_of: dict[int, float] = {}
     for vrows in rows.values():
@@ -177,6 +207,10 @@ def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tupl
                 by_k.setdefault(k, []).append(r["gamma"] - (r.get("gamma_offset") or 0.0))
                 t_of[k] = r["t"]
     return [(t_of[k], max(th) - min(th)) for k, th in sorted(by_k.items()) if len(th) == len(rows)]
+
+
+class _UnorderedError(Exception):
+    """Rows not in tick order: :func:`disagreement` falls back to a dict of every tick."""
 
 
 def mission_verdict(
