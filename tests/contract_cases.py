@@ -215,7 +215,7 @@ FAULTS: tuple[Fault, ...] = (
           "a 30 s wait, “did not open tcp/…”"),
     Fault("vehicle-dies-at-start", "a vehicle dies during start-up",
           "test_contract.py::test_vehicle_dying_at_start_up_is_reported_at_once",
-          "exit 1 at once; reason “vehicle-asc1 exited with code 3: …”", "reported after the world's start timeout"),
+          "exit 1 at once (< 30 s); reason “vehicle-asc1 exited with code 3: …”", "~46 s (the recorder's 30 s and the others' 10 s waits)"),
     Fault("launcher-killed-mid-solve", "the launcher killed (SIGKILL) while a vehicle is in a never-ending solve",
           "test_contract.py::test_no_orphan_when_the_launcher_is_killed_mid_solve",
           "every child gone within 5 s (PR_SET_PDEATHSIG = SIGKILL)", "the vehicle left at 100 % CPU under PID 1"),
