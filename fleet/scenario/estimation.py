@@ -106,8 +106,10 @@ class MHEConfig:
             raise FieldError("process_sigma2_nu", "variances must be positive")
         if not all(_positive(v) for v in self.current_sigma2):
             raise FieldError("current_sigma2", "variances must be positive")
-        if not 1 <= self.window <= MAX_WINDOW:
-            raise FieldError("window", f"must be 1 … {MAX_WINDOW} samples (the NLP grows with N_MHE)")
+        if self.window < 1:
+            raise FieldError("window", "must be at least 1")
+        if self.window > MAX_WINDOW:
+            raise FieldError("window", f"must be at most {MAX_WINDOW} samples (the NLP grows with N_MHE)")
         if not _positive(self.step_s):
             raise FieldError("step_s", "must be positive")
         if not all(_positive(v) for v in self.command_sigma2_nu):
@@ -116,8 +118,10 @@ class MHEConfig:
             raise FieldError("min_sigma2", "must be positive")
         if not _positive(self.tol):
             raise FieldError("tol", "must be positive")
-        if not 1 <= self.max_iter <= MAX_ITER:
-            raise FieldError("max_iter", f"must be 1 … {MAX_ITER}")
+        if self.max_iter < 1:
+            raise FieldError("max_iter", "must be at least 1")
+        if self.max_iter > MAX_ITER:
+            raise FieldError("max_iter", f"must be at most {MAX_ITER}")
         if not all(math.isfinite(v) and v >= 0.0 for v in self.arrival_process_sigma2):
             raise FieldError("arrival_process_sigma2", "variances must be finite and >= 0")
         if self.position_box_m is not None:

@@ -72,8 +72,10 @@ class MPCConfig:
     solve_cap_ms: float = 2000.0
 
     def validate(self) -> None:
-        if not 1 <= self.horizon <= MAX_HORIZON:
-            raise FieldError("horizon", f"must be 1 … {MAX_HORIZON} steps (the NLP grows with N: a larger one "
+        if self.horizon < 1:
+            raise FieldError("horizon", "must be at least 1")
+        if self.horizon > MAX_HORIZON:
+            raise FieldError("horizon", f"must be at most {MAX_HORIZON} steps (the NLP grows with N: a larger one "
                              "would never finish building)")
         if len(self.q) != 3 or min(self.q) < 0:
             raise FieldError("q", "Q = diag(q_x, q_y, q_ψ) needs three non-negative weights")
@@ -90,8 +92,10 @@ class MPCConfig:
             raise FieldError("budget_ms", "must be a positive number of milliseconds")
         if not 0 < self.tol < 1:
             raise FieldError("tol", "must be in (0, 1)")
-        if not 1 <= self.max_iter <= MAX_ITER:
-            raise FieldError("max_iter", f"must be 1 … {MAX_ITER}")
+        if self.max_iter < 1:
+            raise FieldError("max_iter", "must be at least 1")
+        if self.max_iter > MAX_ITER:
+            raise FieldError("max_iter", f"must be at most {MAX_ITER}")
         if self.vt_max_mps < 0:
             raise FieldError("vt_max_mps", "cannot be negative")
         if self.vt_weight < 0:
