@@ -286,9 +286,9 @@ class Fleet:
                 if rc not in (None, 0) and not failure and c is not world:
                     if rc == ABORTED_EXIT_CODE and c.name in self._vehicle_args:
                         continue  # it left because the world aborted the run: the world says why
-                    if survive and c.name in self._vehicle_args:
+                    if survive and c.name in self._vehicle_args and self._lockstep_started():
                         self._vehicle_lost(c, rc)
-                        continue
+                        continue  # before the first tick is recorded a death is a start-up failure
                     failure = f"{c.name} exited with code {rc} (log: {c.log})"
                     self._signal_all(signal.SIGTERM, [world])
             if world.exited() is not None:
@@ -311,11 +311,19 @@ class Fleet:
         while any(c.exited() is None for c in others) and time.monotonic() < deadline:
             time.sleep(0.05)
         # a lost vehicle (continue mode: the world held it, the recorder reports it) is no failure
-        counted = [c for c in self.children if not (survive and c.name in self._vehicle_args)]
+        counted = [c for c in self.children if not (survive and c.name in self.lost)]
         if failure or wrc != 0 or any(c.exited() not in (0, None) for c in counted):
             return first_failure(counted, world, signalled=self.signalled, stop_t=self.stop_t,
                                  stop_reason=f"interrupted ({self.stop_requested})") or failure, 1
         return "", 0
+
+    def _lockstep_started(self) -> bool:
+        """Has the recorder written a first trace row (the header, then tick 0)?"""
+        try:
+            with open(self.out / "trace.csv", "rb") as f:
+                return f.read(1 << 16).count(b"\n") >= 2
+        except OSError:
+            return False
 
     def _vehicle_lost(self, c: Child, rc: int) -> None:
         """A vehicle process died mid-run (continue mode): note it once, restart it once if asked."""
