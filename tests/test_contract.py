@@ -392,7 +392,9 @@ def test_killed_channel_is_the_reason(tmp_path):
 
 @pytest.mark.slow  # the world declares a paused process lost after Zenoh's lease (10 s): ~30 s in all
 def test_paused_vehicle_is_the_reason(tmp_path):
-    res, m = _run_and_inject(tmp_path, "auv2", signal.SIGSTOP, "3a", "--controller", "flc", "--duration", "120")
+    # in abort mode (the default "continue" holds the paused vehicle's plant and goes on)
+    res, m = _run_and_inject(tmp_path, "auv2", signal.SIGSTOP, "3a", "--controller", "flc", "--duration", "120",
+                             "--set", 'faults.on_vehicle_loss="abort"')
     reason = m["launcher"]["reason"]
     assert res.returncode == 1
     assert reason.startswith("vehicle-auv2 stopped responding: the world lost it at tick"), reason

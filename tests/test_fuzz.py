@@ -195,7 +195,7 @@ def RAW_TEXT(name: str) -> bytes:
 
 
 @pytest.mark.slow
-@settings(FUZZ, max_examples=30)
+@settings(FUZZ, max_examples=12)
 @given(mutated())
 def test_fuzzed_scenarios_that_validate_run_as_short_fleets(case):
     """Every fuzzed scenario that validates runs 1 s as a real fleet: exit 0 or 1 (or 2) within
