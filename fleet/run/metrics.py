@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from fleet.model.paths import NominalFlow, Path, SpeedProfile
+from fleet.scenario.coop import connected_components
 
 CONVERGE_THRESHOLD_M = 0.5  # cross-track distance below which a vehicle counts as on the path
 VDOT_TOL = 1e-4  # relative tolerance on V̇ ≤ bound (the NLP solves to 1e-6)
@@ -321,26 +322,10 @@ def surviving_components(ids: Sequence[str], edges: Sequence[tuple[str, str]], l
     alive = [v for v in ids if v not in lost]
     if not edges:
         return [sorted(alive)] if alive else []
-    nbrs: dict[str, set[str]] = {v: set() for v in alive}
-    for a, b in edges:
-        if a in nbrs and b in nbrs:
-            nbrs[a].add(b)
-            nbrs[b].add(a)
-    seen: set[str] = set()
-    out = []
-    for root in sorted(alive):
-        if root in seen:
-            continue
-        comp, stack = [], [root]
-        seen.add(root)
-        while stack:
-            v = stack.pop()
-            comp.append(v)
-            for w in sorted(nbrs[v] - seen):
-                seen.add(w)
-                stack.append(w)
-        out.append(sorted(comp))
-    return out
+    kept = [(a, b) for a, b in edges if a in alive and b in alive]
+    if not kept:  # (connected_components reads no edges as the complete graph)
+        return [[v] for v in sorted(alive)]
+    return connected_components(alive, kept)
 
 
 def assigned_progress(path: Path, speed: SpeedProfile, gamma0: float, duration_s: float) -> float:
