@@ -80,11 +80,24 @@ def percentile(values: Sequence[float], q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else math.nan
 
 
-def vehicle_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
+def column(rows: Sequence[Mapping[str, float]], key: str) -> tuple[np.ndarray, np.ndarray]:
+    """One column of the rows: its values, NaN where a row lacks the key, and where it has it. A
+    recorder's spilled rows (fleet.run.trace.SpilledRows) give it without a Python object per row."""
+    if hasattr(rows, "column"):
+        return rows.column(key)  # type: ignore[attr-defined]
+    vals = [r.get(key) for r in rows]
+    has = np.array([v is not None for v in vals], dtype=bool)
+    return np.array([math.nan if v is None else v for v in vals], dtype=np.float64), has
+
+
+def vehicle_metrics(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
     """Per-vehicle metrics from its trace rows (dicts with at least t, e_pos, cross_track)."""
-    t = [r["t"] for r in rows]
-    e_pos = [r["e_pos"] for r in rows]
-    xt = [r["cross_track"] for r in rows]
+    cols = {k: column(rows, k) for k in ("t", "e_pos", "cross_track", "saturated", "vdot", "vdot_bound",
+                                          "vdot_ref", "slack", "u_d", "r_d")}
+    for k in ("t", "e_pos", "cross_track"):
+        if not cols[k][1].all():
+            raise KeyError(k)
+    t, e_pos, xt = (cols[k][0].tolist() for k in ("t", "e_pos", "cross_track"))
     out = {
         "position_error_final_m": tail_mean(e_pos),
         "position_error_last_m": e_pos[-1] if e_pos else math.nan,
@@ -96,19 +109,24 @@ def vehicle_metrics(rows: Sequence[dict[str, float]]) -> dict[str, float]:
         "cross_track_max_last_10pct_m": tail_max(xt, VERDICT_TAIL_FRACTION),
     }
     out.update(excursions(t, xt))
-    sat = [r.get("saturated") for r in rows if r.get("saturated") is not None]
-    if sat:
-        out["saturated_steps"] = float(sum(1 for s in sat if s > 0.5))
+    sat, has_sat = cols["saturated"]
+    if has_sat.any():
+        out["saturated_steps"] = float(np.count_nonzero(sat[has_sat] > 0.5))
     # along the contractive constraint: steps where V̇ exceeded the enforced bound with no slack used
-    def exceeds(r: dict[str, float], bound: str) -> bool:
-        return "vdot" in r and bound in r and r["vdot"] > r[bound] + VDOT_TOL * max(1.0, abs(r[bound]))
+    vdot, has_vdot = cols["vdot"]
 
-    if any("vdot_bound" in r for r in rows):
-        no_slack = [r for r in rows if not r.get("slack", 0.0) > 0.0]
-        out["vdot_above_bound_steps"] = float(sum(1 for r in no_slack if exceeds(r, "vdot_bound")))
-        out["vdot_above_ref_steps"] = float(sum(1 for r in rows if exceeds(r, "vdot_ref")))
-    u_d = [r.get("u_d") for r in rows if r.get("u_d") is not None]
-    r_d = [r.get("r_d") for r in rows if r.get("r_d") is not None]
+    def exceeds(bound: str) -> np.ndarray:
+        b, has_b = cols[bound]
+        with np.errstate(invalid="ignore"):
+            return has_vdot & has_b & (vdot > b + VDOT_TOL * np.maximum(1.0, np.abs(b)))
+
+    if cols["vdot_bound"][1].any():
+        with np.errstate(invalid="ignore"):
+            no_slack = ~(cols["slack"][0] > 0.0)  # a row without a slack counts as none used
+        out["vdot_above_bound_steps"] = float(np.count_nonzero(no_slack & exceeds("vdot_bound")))
+        out["vdot_above_ref_steps"] = float(np.count_nonzero(exceeds("vdot_ref")))
+    u_d = cols["u_d"][0][cols["u_d"][1]].tolist()
+    r_d = cols["r_d"][0][cols["r_d"][1]].tolist()
     if len(r_d) > 2 and len(t) == len(r_d):
         dt = float(t[1] - t[0])
         # smoothness of the outer loop's commands: RMS of their step-to-step rate of change
@@ -128,22 +146,26 @@ def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[f
     """Estimator quality against the truth: position and heading RMSE of the estimate the outer loop
     used and of the raw measurement, and the current observer's error (SPEC §2.4–2.5)."""
     out: dict[str, float] = {}
+    truth = {k: column(rows, k)[0] for k in ("x", "y", "psi")}
+    has_x = column(rows, "x")[1]
     for suffix, name in (("hat", "estimate"), ("meas", "measurement")):
-        sel = [r for r in rows if f"x_{suffix}" in r and "x" in r]
-        if sel:
-            dx = np.array([r[f"x_{suffix}"] - r["x"] for r in sel])
-            dy = np.array([r[f"y_{suffix}"] - r["y"] for r in sel])
-            dpsi = _wrap(np.array([r[f"psi_{suffix}"] - r["psi"] for r in sel]))
+        x_s, has_s = column(rows, f"x_{suffix}")
+        sel = has_s & has_x
+        if sel.any():
+            dx = x_s[sel] - truth["x"][sel]
+            dy = column(rows, f"y_{suffix}")[0][sel] - truth["y"][sel]
+            dpsi = _wrap(column(rows, f"psi_{suffix}")[0][sel] - truth["psi"][sel])
             out[f"{name}_rmse_xy_m"] = float(np.sqrt(np.mean(dx**2 + dy**2)))
             out[f"{name}_rmse_psi_rad"] = float(np.sqrt(np.mean(dpsi**2)))
-    cur = [r for r in rows if "cx_hat" in r]
-    if cur:
-        err = [math.hypot(r["cx_hat"] - current_mps[0], r["cy_hat"] - current_mps[1]) for r in cur]
+    cx, has_c = column(rows, "cx_hat")
+    if has_c.any():
+        cy = column(rows, "cy_hat")[0][has_c].tolist()
+        err = [math.hypot(a - current_mps[0], b - current_mps[1]) for a, b in zip(cx[has_c].tolist(), cy, strict=True)]
         out["current_error_final_mps"] = tail_mean(err)
         out["current_error_rms_mps"] = float(np.sqrt(np.mean(np.square(err))))
         speed = math.hypot(*current_mps)
         if speed > 0:
-            out["current_converge_time_s"] = converge_time([r["t"] for r in cur], err, 0.1 * speed)
+            out["current_converge_time_s"] = converge_time(column(rows, "t")[0][has_c].tolist(), err, 0.1 * speed)
     return out
 
 

@@ -33,6 +33,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from fleet.bus.keys import Keys
 from fleet.bus.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
 from fleet.bus.session import (
@@ -46,6 +48,7 @@ from fleet.bus.session import (
 )
 from fleet.run.metrics import (
     assigned_progress,
+    column,
     estimation_metrics,
     formation_metrics,
     json_safe,
@@ -364,8 +367,13 @@ class RunRecorder:
             if not v.observer.enabled:
                 est = {k2: x for k2, x in est.items() if not k2.startswith("current_")}
             vm.update(est)
-            ages = [r[key] for r in self.rows[v.id] for key in r if key.startswith("info_age_")
-                    and math.isfinite(r[key])]
+            rows = self.rows[v.id]
+            age_cols = [column(rows, c) for c in rows.columns if c.startswith("info_age_")]
+            if age_cols:  # row by row, in column order (the order of the sum)
+                a = np.column_stack([vals for vals, _ in age_cols])
+                ages = a[np.column_stack([has for _, has in age_cols]) & np.isfinite(a)].tolist()
+            else:
+                ages = []
             if ages:
                 vm["info_age_mean_s"] = float(sum(ages) / len(ages))  # age of the neighbour information used
             self.rows[v.id].unload()

@@ -22,11 +22,14 @@ order, as in ``fleet report``).
     plots/vdot/<vid>       Scalars V̇; plots/vdot_bound/<vid> the enforced bound
     comms/<src>/<dst>      Scalars 1 delivered / 0 lost, at the send time
 
-Cheap by construction: the recorder shares the fleet's cores. Samples are buffered and sent as
-columns (``send_columns``, ~150 µs a call whatever its length) every FLUSH_LIVE_S of wall time with
-a live viewer, FLUSH_FILE_S without; styles (colours, radii, labels, series names) are static,
-logged once per entity. On a 60 s run of 3a this costs ~0.2 s of CPU, against ~0.8 s for logging
-each sample with ``rr.log`` as before (bench/bench_viewer.py measures whole runs).
+Cheap by construction: the recorder shares the fleet's cores. Samples are buffered (typed arrays,
+~8 bytes a number) and sent as columns (``send_columns``, ~150 µs a call whatever its length) every
+FLUSH_LIVE_S of wall time with a live viewer; to the file only, an entity's samples go as one chunk
+once they fill CHUNK_BYTES, or after FLUSH_FILE_MAX_S of wall time (so run.rrd's chunk count, whose
+per-chunk index rerun's FileSink keeps in memory until the file's footer is written, grows with the
+data, ~1 chunk per entity per 2 700 scalar samples, not with the wall time); styles (colours, radii,
+labels, series names) are static, logged once per entity. On a 60 s run of 3a this costs ~0.2 s of
+CPU, against ~0.8 s for logging each sample with ``rr.log`` as before (bench/bench_viewer.py measures whole runs).
 
 Sinks: ``run.rrd`` (FileSink) and, with ``viewer_url``, a live viewer (GrpcSink to it), both fed by
 the one stream; the default blueprint goes to both. The viewer itself belongs to whoever started
@@ -38,6 +41,7 @@ from __future__ import annotations
 
 import math
 import time
+from array import array
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -56,7 +60,8 @@ DELIVERED_RGB, LOST_RGB = (0, 190, 80), (230, 30, 30)
 # and a viewer's cost goes with the number of chunks more than with their size (the web viewer in
 # headless Chromium on 2 shared vCPUs took in ~20 chunks/s); run.rrd is smaller with fewer chunks.
 FLUSH_LIVE_S = 1.0  # with a live viewer
-FLUSH_FILE_S = 5.0  # to the file only (every exit path of the recorder sends the rest)
+FLUSH_FILE_MAX_S = 60.0  # to the file only: the longest an entity's samples wait (every exit path sends the rest)
+CHUNK_BYTES = 64 * 1024  # to the file only: an entity's buffered samples go as one chunk at this size
 TRAIL_S = 60.0  # trail length [s of sim time]
 TRAIL_DT_S = 0.5  # spacing of the trail's points [s]
 TRAIL_EVERY_S = 1.0  # how often the trail is logged [s of sim time]
@@ -73,15 +78,38 @@ def _lighter(c: tuple[int, int, int], f: float = 0.5) -> tuple[int, int, int]:
 
 
 class _Rows:
-    """Samples of one entity waiting to be sent as columns."""
+    """Samples of one entity waiting to be sent as columns: ticks, times and the values in typed
+    arrays (a strip, a variable-length polyline, as one array per sample)."""
 
-    __slots__ = ("kind", "ticks", "times", "vals")
+    __slots__ = ("kind", "nbytes", "ticks", "times", "vals")
 
     def __init__(self, kind: str) -> None:
         self.kind = kind  # "scalar" | "point" | "pose" (x, y, ψ) | "strip"
-        self.ticks: list[int] = []
-        self.times: list[float] = []
-        self.vals: list[Any] = []
+        self.clear()
+
+    def clear(self) -> None:
+        self.ticks = array("q")
+        self.times = array("d")
+        self.vals: Any = [] if self.kind == "strip" else array("d")
+        self.nbytes = 0
+
+    def append(self, k: int, t: float, val: Any) -> None:
+        self.ticks.append(k)
+        self.times.append(t)
+        if self.kind == "strip":
+            self.vals.append(val)
+            self.nbytes += 16 + val.nbytes
+        elif self.kind == "scalar":
+            self.vals.append(val)
+            self.nbytes += 24
+        else:
+            self.vals.extend(val)
+            self.nbytes += 16 + 8 * len(val)
+
+    def values(self) -> np.ndarray:
+        """(n,) scalars or (n, width) points and poses."""
+        a = np.frombuffer(self.vals, dtype=np.float64) if len(self.vals) else np.zeros(0)
+        return a if self.kind == "scalar" else a.reshape(-1, 2 if self.kind == "point" else 3)
 
 
 class RunLog:
@@ -100,7 +128,8 @@ class RunLog:
         self.colour = {v.id: vehicle_colour(i) for i, v in enumerate(sc.vehicles)}
         self._rows: dict[str, _Rows] = {}
         self._styled: set[str] = set()
-        self._flush_s = FLUSH_LIVE_S if viewer_url else FLUSH_FILE_S
+        self._flush_s = FLUSH_LIVE_S if viewer_url else FLUSH_FILE_MAX_S
+        self._chunk_bytes = None if viewer_url else CHUNK_BYTES  # a live viewer gets every sample each second
         self._last_flush = time.monotonic()
         self._pos: dict[str, tuple[float, float]] = {}  # latest true positions
         self._recent: deque[tuple[int, dict[str, tuple[float, float]]]] = deque(maxlen=int(30.0 / self.tick_s))
@@ -177,21 +206,22 @@ class RunLog:
         elif rows.kind != kind:  # a change of shape (e.g. ψ̂ appears): send what is there first
             self._send(entity, rows)
             rows.kind = kind
-        rows.ticks.append(k)
-        rows.times.append(t)
-        rows.vals.append(val)
+            rows.clear()
+        rows.append(k, t, val)
+        if self._chunk_bytes is not None and rows.nbytes >= self._chunk_bytes:
+            self._send(entity, rows)
 
     def _send(self, entity: str, rows: _Rows) -> None:
         if not rows.ticks:
             return
-        idx = [rr.TimeColumn("tick", sequence=np.asarray(rows.ticks, dtype=np.int64)),
-               rr.TimeColumn("sim_time", duration=np.asarray(rows.times, dtype=np.float64))]
+        idx = [rr.TimeColumn("tick", sequence=np.frombuffer(rows.ticks, dtype=np.int64)),
+               rr.TimeColumn("sim_time", duration=np.frombuffer(rows.times, dtype=np.float64))]
         if rows.kind == "scalar":
-            cols: Any = rr.Scalars.columns(scalars=np.asarray(rows.vals, dtype=np.float64))
+            cols: Any = rr.Scalars.columns(scalars=rows.values())
         elif rows.kind == "point":
-            cols = rr.Points2D.columns(positions=np.asarray(rows.vals, dtype=np.float64))
+            cols = rr.Points2D.columns(positions=rows.values())
         elif rows.kind == "pose":
-            a = np.asarray(rows.vals, dtype=np.float64)
+            a = rows.values()
             xy = a[:, :2]
             vec = ARROW_M * np.column_stack([np.cos(a[:, 2]), np.sin(a[:, 2])])
             cols = [*rr.Points2D.columns(positions=xy), *rr.Arrows2D.columns(origins=xy, vectors=vec)]
@@ -200,7 +230,7 @@ class RunLog:
         else:
             raise ValueError(f"unknown row kind {rows.kind!r}")
         self.rec.send_columns(entity, indexes=idx, columns=cols)
-        rows.ticks, rows.times, rows.vals = [], [], []
+        rows.clear()
 
     def flush_rows(self) -> None:
         for entity, rows in self._rows.items():

@@ -9,6 +9,10 @@ results (``shadow_*``) go to ``timing.csv`` instead: they differ between runs by
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 # (column, unit/meaning) — the order is the file's.
 TRACE_COLUMNS: tuple[tuple[str, str], ...] = (
@@ -180,6 +184,16 @@ class SpilledRows:
         self._vals, self._has = vals, has
         self._pos = {c: j for j, c in enumerate(cols)}
         return self
+
+    def column(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """One loaded column: its values (n,), NaN where a row lacks the key, and where it has it (n,)."""
+        import numpy as np
+
+        j = self._pos.get(key)
+        if j is None:
+            return np.full(len(self), np.nan), np.zeros(len(self), dtype=bool)
+        has = self._has[:, j]
+        return np.where(has, self._vals[:, j], np.nan), has
 
     def unload(self) -> None:
         self._vals = self._has = None
