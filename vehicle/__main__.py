@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         joining = args.rejoin  # start at the first Meas the world sends
         last_tau = (0.0, 0.0)
         held_tau: tuple[float, float] | None = None
+        step_cpu_s = 0.0  # thread CPU time of core.step since the last telemetry
         while True:
             if crash_k is not None and k == crash_k and not joining:
                 log.warning("scheduled crash at tick %d: the process exits", k)
@@ -185,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
                 nu_u = float(core.nu_hat[0]) if core.nu_hat is not None else meas.u_mps
                 x, y = dead_reckon(core.eta_hat, meas.psi_rad, nu_u, core.v_hat, core.current_hat, tick_s)
                 meas = dataclasses.replace(meas, x_m=x, y_m=y)
+            c0 = time.thread_time()
             res = solving(core.step, k, meas, rx_packets)
+            step_cpu_s += time.thread_time() - c0
             tau_u, tau_r = res.tau
             if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
                 log.error("non-finite thrust at tick %d; holding zero thrust", k)
@@ -204,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             if res.telemetry is not None:
                 tel = dict(res.telemetry)
                 tel["tau_u"], tel["tau_r"] = tau_u, tau_r  # what was sent (a frozen command shows)
+                tel["step_ms"], step_cpu_s = step_cpu_s * 1e3, 0.0  # CPU of the steps since the last one (timing.csv)
                 if dropout:
                     tel["x_meas"] = tel["y_meas"] = math.nan  # no fix
                 plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)

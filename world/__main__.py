@@ -29,6 +29,7 @@ from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Message
 from fleet.bus.session import (
     FORGED,
+    TICK_MARK,
     Mailbox,
     add_bus_arguments,
     install_stop_handlers,
@@ -42,6 +43,7 @@ from fleet.bus.session import (
 from world.sim import World
 
 log = logging.getLogger("world")
+STEADY_FROM_TICK = 10  # bench/bench_scale.py: steady wall per tick from this tick to the last
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         period = sc.time.tick_s / args.realtime if pace else 0.0
         t_start = time.perf_counter()
 
+        def mark(k: int) -> None:  # metrics.json's startup_s (tick 0), bench_scale.py's steady window
+            print(f"{TICK_MARK.format(k=k)}{time.time():.6f}", file=sys.stderr, flush=True)
+
         def alive(vid: str) -> bool:
             return tokens[vid][0] > tokens[vid][1]
 
@@ -147,6 +152,8 @@ def main(argv: list[str] | None = None) -> int:
 
         for k in range(n_ticks):
             current["k"] = k
+            if k in (0, STEADY_FROM_TICK):
+                mark(k)
             for vid in sorted(pending):
                 lose(vid, k, "its liveliness token vanished")
             pending.clear()
@@ -214,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                 return abort(f"non-finite plant state of vehicle {vid} at tick {k + 1} ({what}; τ = "
                              f"{held[vid][0]:.4g} N, {held[vid][1]:.4g} N m held over tick {k})", k + 1)
         current["k"] = n_ticks
+        mark(n_ticks)
         pub_truth.put(world.truth().encode())
         wall = time.perf_counter() - t_start
         collect(n_ticks, wall)

@@ -211,6 +211,8 @@ def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+# the world logs this line at ticks 0, 10 and at the end (k = ticks); the launcher reads startup_s from tick 0's
+TICK_MARK = "world: tick {k} starts at unix time "
 FORGED = object()  # what a ``file`` callback returns for a message that cannot be genuine (counted)
 
 

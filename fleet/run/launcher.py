@@ -40,7 +40,7 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fleet.bus.session import write_credentials
+from fleet.bus.session import TICK_MARK, write_credentials
 from fleet.scenario.config import Scenario, dump_scenario
 from fleet.scenario.faults import ABORTED_EXIT_CODE
 
@@ -232,6 +232,7 @@ class Fleet:
 
         common = ["--run-id", self.run_id, "--scenario", str(scenario_file), "--log-level", self.log_level]
         t0 = time.perf_counter()
+        self.launch_unix_s = time.time()
         old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         reason, code = "", 0
         try:
@@ -336,6 +337,18 @@ class Fleet:
             self._vehicle_args[name] = (vid, [*v_args, "--rejoin"])
             self._spawn(name, [*v_args, "--rejoin"])
 
+    def _startup_s(self) -> float | None:
+        """Seconds from the launch to the world's tick 0 (the line it logs when the lockstep begins)."""
+        world = next((c for c in self.children if c.name == "world"), None)
+        if world is None:
+            return None
+        mark = TICK_MARK.format(k=0)
+        for line in _lines(world.log):
+            if line.startswith(mark):
+                with contextlib.suppress(ValueError):
+                    return max(0.0, float(line[len(mark):]) - self.launch_unix_s)
+        return None
+
     def _annotate(self, code: int, reason: str, wall: float) -> dict:
         """Add the launcher's view (exit codes, total wall time) to metrics.json."""
         path = self.out / "metrics.json"
@@ -350,6 +363,9 @@ class Fleet:
             "wall_time_s": wall,
             "processes": {c.name: c.proc.returncode for c in self.children},
         }
+        startup = self._startup_s()
+        if startup is not None:  # launch → tick 0 (issue 13); absent when the lockstep never began
+            metrics["startup_s"] = metrics["launcher"]["startup_s"] = startup
         if self.lost:
             metrics["launcher"]["lost_processes"] = list(self.lost)
         if code != 0 and metrics.get("status") == "completed":

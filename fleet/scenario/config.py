@@ -23,6 +23,7 @@ from fleet.scenario.channel import ChannelConfig
 from fleet.scenario.coop import CooperationConfig
 from fleet.scenario.estimation import MHEConfig, ObserverConfig
 from fleet.scenario.faults import FaultsConfig
+from fleet.scenario.groups import expand
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError, ScenarioError, build, check_safe_name, dumps_toml, to_plain
 
@@ -497,6 +498,7 @@ def load_scenario(
 ) -> Scenario:
     """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason."""
     raw, label = read_raw(spec)
+    expand(raw, label)  # [defaults.vehicle] and [[vehicle_groups]] into plain [[vehicles]]
     for key, value in overrides:
         apply_override(raw, key, value, label)
     meta = raw.setdefault("scenario", {})
