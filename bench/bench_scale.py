@@ -8,8 +8,9 @@ and per thread, RSS) every 0.2 s, and reports:
 
 - ``startup_s``: launch → tick 0 (metrics.json, written by the launcher);
 - ``wall_ms``: steady wall per tick, from the world's tick-10 mark to its last (world.log);
-- ``compute_ms``: the vehicles' own compute per tick, the sum over vehicles of the thread CPU time
-  of ``VehicleCore.step`` (``step_ms`` in timing.csv), steady ticks only;
+- ``compute_ms``: the vehicles' own compute per tick, the sum over vehicles of the CPU time of
+  ``VehicleCore.step`` (its solver worker thread included: ``step_ms`` in timing.csv), steady
+  ticks only;
 - ``cpu_ms`` per role (world, channel, recorder, vehicles): process CPU per tick in the same
   window (interpolated between samples), and ``fleet_cpu_ms`` their sum;
 - ``overhead``: wall × cores ÷ compute (1 would be every core busy with the vehicles' own work);
@@ -48,6 +49,8 @@ def scenario_text(n: int) -> str:
     text = TEMPLATE.read_text(encoding="utf-8")
     text, c1 = re.subn(r"(?m)^count = 64\b", f"count = {n}", text)
     text, c2 = re.subn(r'(?m)^name = "scale-64"', f'name = "scale-{n}"', text)
+    if n == 1:  # consensus needs two vehicles: one alone runs the same L-MPC without it
+        text = re.sub(r"(?m)^enabled = true", "enabled = false", text)
     if not (c1 == c2 == 1):
         raise SystemExit(f"{TEMPLATE}: expected one 'count = 64' and one 'name = \"scale-64\"'")
     return text
@@ -145,7 +148,7 @@ class Sampler(threading.Thread):
 def py_spy(pid: int, seconds: float, out: Path) -> subprocess.Popen:
     exe = Path(sys.executable).with_name("py-spy")
     return subprocess.Popen([str(exe), "record", "-p", str(pid), "-d", str(int(seconds)), "-r", "50", "--native",
-                             "-f", "raw", "-o", str(out), "--nonblocking"],
+                             "-f", "raw", "-o", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 

@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         joining = args.rejoin  # start at the first Meas the world sends
         last_tau = (0.0, 0.0)
         held_tau: tuple[float, float] | None = None
-        step_cpu_s = 0.0  # thread CPU time of core.step since the last telemetry
+        step_cpu_s = 0.0  # CPU time of core.step (its solver threads included) since the last telemetry
         while True:
             if crash_k is not None and k == crash_k and not joining:
                 log.warning("scheduled crash at tick %d: the process exits", k)
@@ -186,9 +186,9 @@ def main(argv: list[str] | None = None) -> int:
                 nu_u = float(core.nu_hat[0]) if core.nu_hat is not None else meas.u_mps
                 x, y = dead_reckon(core.eta_hat, meas.psi_rad, nu_u, core.v_hat, core.current_hat, tick_s)
                 meas = dataclasses.replace(meas, x_m=x, y_m=y)
-            c0 = time.thread_time()
+            c0 = time.process_time()  # every thread: the solves run in the MPC's capped worker thread
             res = solving(core.step, k, meas, rx_packets)
-            step_cpu_s += time.thread_time() - c0
+            step_cpu_s += time.process_time() - c0
             tau_u, tau_r = res.tau
             if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
                 log.error("non-finite thrust at tick %d; holding zero thrust", k)

@@ -39,8 +39,10 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from fleet.bus.session import TICK_MARK, write_credentials
+from fleet.run.forkserver import ForkServer
 from fleet.scenario.config import Scenario, dump_scenario
 from fleet.scenario.faults import ABORTED_EXIT_CODE
 
@@ -164,6 +166,7 @@ class Fleet:
         self.signalled: dict[str, float] = {}  # child name → when the launcher first signalled it
         self.restart_lost = restart_lost
         self._vehicle_args: dict[str, tuple[str, list[str]]] = {}  # child name → (vehicle id, arguments)
+        self._forks: ForkServer | None = None  # vehicles are forks of one pre-imported interpreter
         self.lost: list[str] = []  # vehicle processes that died during the run (continue mode)
 
     def _spawn(self, name: str, args: list[str]) -> Child:
@@ -171,10 +174,13 @@ class Fleet:
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
         parent = os.getpid()
-        with open(log_path, "wb") as log_f:
-            proc = subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
-                                    preexec_fn=lambda: _die_with_parent(parent))
+        if self._forks is not None and args[:2] == ["-m", "vehicle"]:
+            proc: Any = self._forks.spawn(name, args[2:], log_path)
+        else:
+            with open(log_path, "wb") as log_f:
+                proc = subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
+                                        preexec_fn=lambda: _die_with_parent(parent))
         child = Child(name, proc, log_path)
         threading.Thread(target=child.wait_exit, name=f"wait-{name}", daemon=True).start()
         self.children.append(child)
@@ -236,6 +242,11 @@ class Fleet:
         old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         reason, code = "", 0
         try:
+            if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
+                (self.out / "logs").mkdir(parents=True, exist_ok=True)
+                parent = os.getpid()
+                self._forks = ForkServer("vehicle", child_env(), self.out / "logs" / "forkserver.log",
+                                         preexec=lambda: _die_with_parent(parent))
             world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
                           "--start-timeout", str(self.start_timeout_s)]
             if self.realtime > 0:
@@ -264,6 +275,8 @@ class Fleet:
             reason, code = str(exc), 1
         finally:
             self._reap()
+            if self._forks is not None:
+                self._forks.close()
             shutil.rmtree(self.out / "credentials", ignore_errors=True)  # the run's secret dies with it
             for s, h in old.items():
                 signal.signal(s, h)
