@@ -14,7 +14,9 @@ and per thread, RSS) every 0.2 s, and reports:
 - ``cpu_ms`` per role (world, channel, recorder, vehicles): process CPU per tick in the same
   window (interpolated between samples), and ``fleet_cpu_ms`` their sum;
 - ``overhead``: wall × cores ÷ compute (1 would be every core busy with the vehicles' own work);
-- ``rss_mb``: the peak of the summed RSS of every process of the run;
+- ``rss_mb``: the peak of the summed RSS of every process of the run; ``pss_mb`` the same in PSS
+  (a page shared by several processes counted once: the forks of the vehicle fork server);
+- ``startup_cpu_s``: the CPU time every process of the run spent before tick 0 (load-independent);
 - ``threads``: the CPU per tick of each process kind's threads by name (``comm``), the bus's
   Rust threads included, which a Python profiler does not see.
 
@@ -83,18 +85,24 @@ class Sampler(threading.Thread):
         self.threads: list[tuple[float, dict[tuple[int, str], float]]] = []  # (pid, thread comm) → CPU s
         self.roles: dict[int, str] = {}
         self.peak_rss_mb = 0.0
+        self.peak_pss_mb = 0.0
         self.stop = threading.Event()
 
     def children(self) -> list[int]:
-        out = []
+        """Every descendant of the launcher (the vehicles may be children of its fork server)."""
+        parent: dict[int, int] = {}
         for d in os.listdir("/proc"):
             if d.isdigit():
                 try:
-                    fields = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+                    parent[int(d)] = int(Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()[1])
                 except OSError:
                     continue
-                if int(fields[1]) == self.launcher_pid:
-                    out.append(int(d))
+        out, todo = [], [self.launcher_pid]
+        while todo:
+            p = todo.pop()
+            kids = [c for c, pp in parent.items() if pp == p]
+            out += kids
+            todo += kids
         return out
 
     def run(self) -> None:
@@ -128,6 +136,8 @@ class Sampler(threading.Thread):
             self.samples.append((t, cpu))
             self.threads.append((t, dict(thr)))
             self.peak_rss_mb = max(self.peak_rss_mb, rss)
+            if len(self.samples) % 10 == 1:  # PSS: shared pages (a fork's) counted once over the fleet
+                self.peak_pss_mb = max(self.peak_pss_mb, sum(_pss_mb(p) for p in cpu))
             self.stop.wait(self.period_s)
 
     def cpu_at(self, pid: int, t: float, series: list[tuple[float, dict]] | None = None, key=None) -> float:
@@ -143,6 +153,16 @@ class Sampler(threading.Thread):
             if t0 <= t <= t1:
                 return c0 + (c1 - c0) * (t - t0) / (t1 - t0) if t1 > t0 else c1
         return pts[-1][1]
+
+
+def _pss_mb(pid: int) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return 0.0
 
 
 def py_spy(pid: int, seconds: float, out: Path) -> subprocess.Popen:
@@ -208,6 +228,8 @@ def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s
             compute_s[vid] += float(value) / 1e3
     covered = _covered_ticks(out, k0)
     compute_ms = 1e3 * sum(c / covered[v] for v, c in compute_s.items() if covered.get(v))
+    t0 = marks[0]
+    startup_cpu_s = sum(sampler.cpu_at(pid, t0) for pid in {p for _, d in sampler.samples for p in d})
     role_cpu: dict[str, float] = collections.defaultdict(float)
     for pid, role in sampler.roles.items():
         role_cpu[role] += sampler.cpu_at(pid, tend) - sampler.cpu_at(pid, t10)
@@ -223,10 +245,12 @@ def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s
     cpu_ms = {r: 1e3 * c / steady for r, c in sorted(role_cpu.items())}
     row = {
         "n": n, "duration_s": duration, "ticks": ticks, "tick_s": 0.05, "loadavg": load,
-        "startup_s": metrics.get("startup_s"), "wall_ms": wall_ms, "compute_ms": compute_ms,
+        "startup_s": metrics.get("startup_s"), "startup_cpu_s": startup_cpu_s, "wall_ms": wall_ms,
+        "compute_ms": compute_ms,
         "cpu_ms": cpu_ms, "fleet_cpu_ms": sum(cpu_ms.values()),
         "overhead": wall_ms * cores / compute_ms if compute_ms > 0 else float("nan"),
-        "realtime_factor": 50.0 / wall_ms, "rss_mb": sampler.peak_rss_mb,
+        "realtime_factor": 50.0 / wall_ms, "rss_mb": sampler.peak_rss_mb, "pss_mb": sampler.peak_pss_mb,
+        "fleet_cpu_over_compute": sum(cpu_ms.values()) / compute_ms if compute_ms > 0 else float("nan"),
         "threads": {r: dict(sorted(t.items(), key=lambda kv: -kv[1])) for r, t in threads.items()},
         "threads_per_process": _threads_per_process(sampler),
     }
@@ -254,15 +278,17 @@ def _covered_ticks(out: Path, from_tick: int) -> dict[str, int]:
 
 
 def _threads_per_process(sampler: Sampler) -> dict[str, float]:
+    """Mean over processes of each kind of the most threads seen at once."""
+    most: dict[int, int] = collections.defaultdict(int)
+    for _t, d in sampler.threads:
+        per: dict[int, int] = collections.Counter(pid for pid, _c in d)
+        for pid, c in per.items():
+            most[pid] = max(most[pid], c)
     counts: dict[str, list[int]] = collections.defaultdict(list)
-    if not sampler.threads:
-        return {}
-    mid = sampler.threads[len(sampler.threads) // 2][1]
-    for role in set(sampler.roles.values()):
-        pids = [p for p, r in sampler.roles.items() if r == role]
-        for p in pids:
-            counts[role].append(sum(1 for (pid, _c) in mid if pid == p))
-    return {r: sum(c) / len(c) for r, c in counts.items() if c}
+    for pid, c in most.items():
+        if pid in sampler.roles:
+            counts[sampler.roles[pid]].append(c)
+    return {r: round(sum(c) / len(c), 1) for r, c in sorted(counts.items())}
 
 
 def _lines(path: Path) -> list[str]:
@@ -286,10 +312,12 @@ def main() -> int:
             row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s)
             rows.append(row)
             cpu = " ".join(f"{r} {v:.2f}" for r, v in row["cpu_ms"].items())
-            print(f"N={n:3d} load {' '.join(row['loadavg'])}: startup {row['startup_s']:.1f} s, wall "
+            print(f"N={n:3d} load {' '.join(row['loadavg'])}: startup {row['startup_s']:.1f} s "
+                  f"({row['startup_cpu_s']:.1f} CPU s), wall "
                   f"{row['wall_ms']:.1f} ms/tick ({row['realtime_factor']:.2f}× real time), compute "
-                  f"{row['compute_ms']:.2f} ms, CPU/tick [{cpu}] ms, overhead {row['overhead']:.2f}, "
-                  f"peak RSS {row['rss_mb']:.0f} MB, threads/process {row['threads_per_process']}", flush=True)
+                  f"{row['compute_ms']:.2f} ms, CPU/tick [{cpu}] ms, overhead {row['overhead']:.2f}, fleet CPU/compute "
+                  f"{row['fleet_cpu_over_compute']:.2f}, peak RSS {row['rss_mb']:.0f} MB (PSS {row['pss_mb']:.0f} MB), "
+                  f"threads/process {row['threads_per_process']}", flush=True)
             for role, threads in row["threads"].items():
                 top = ", ".join(f"{c} {v:.2f}" for c, v in list(threads.items())[:6])
                 print(f"    {role} threads (CPU ms per tick): {top}")

@@ -101,10 +101,12 @@ def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
 MODULE = ""
 
 
-def serve(module: str) -> int:
+def serve(module: str, preload: tuple[str, ...] = ()) -> int:
     global MODULE
     MODULE = module
     entry = importlib.import_module(f"{module}.__main__").main
+    for name in preload:  # what the process imports lazily (vehicle.mpc: CasADi and the OCP code)
+        importlib.import_module(name)
     with contextlib.suppress(ImportError):  # load the solver plug-ins once, shared by every fork
         import casadi
 
@@ -184,9 +186,11 @@ class Adopted:
 class ForkServer:
     """The launcher's side: start the server, ask it for children, hear their exits."""
 
-    def __init__(self, module: str, env: dict[str, str], log: Path, preexec: Any = None) -> None:
+    def __init__(self, module: str, env: dict[str, str], log: Path, preexec: Any = None,
+                 preload: tuple[str, ...] = ()) -> None:
         self._log = open(log, "wb")  # noqa: SIM115  (the server's own errors)
-        cmd = [sys.executable, "-m", "fleet.run.forkserver", "--module", module, "--room", "." * ROOM]
+        cmd = [sys.executable, "-m", "fleet.run.forkserver", "--module", module, "--preload", ",".join(preload),
+               "--room", "." * ROOM]
         self.proc = subprocess.Popen(cmd,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env,
                                      start_new_session=True, preexec_fn=preexec, text=True, bufsize=1)
@@ -251,9 +255,10 @@ class ForkServer:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fleet.run.forkserver", description=__doc__.splitlines()[0])
     ap.add_argument("--module", required=True, help="the process kind whose __main__.main(argv) children run")
+    ap.add_argument("--preload", default="", help="comma-separated modules to import before forking")
     ap.add_argument("--room", default="", help="padding: room in the command line for the children's (set_cmdline)")
     args = ap.parse_args(argv)
-    return serve(args.module)
+    return serve(args.module, tuple(m for m in args.preload.split(",") if m))
 
 
 if __name__ == "__main__":

@@ -47,6 +47,8 @@ from fleet.scenario.config import Scenario, dump_scenario
 from fleet.scenario.faults import ABORTED_EXIT_CODE
 
 PR_SET_PDEATHSIG = 1
+# what a vehicle imports lazily: the fork server imports it once for all (CasADi, the solvers' code)
+VEHICLE_PRELOAD = ("vehicle.core", "vehicle.mpc", "vehicle.mhe", "vehicle.mhe_nav", "vehicle.observer")
 
 
 class RunFolderError(Exception):
@@ -246,7 +248,7 @@ class Fleet:
                 (self.out / "logs").mkdir(parents=True, exist_ok=True)
                 parent = os.getpid()
                 self._forks = ForkServer("vehicle", child_env(), self.out / "logs" / "forkserver.log",
-                                         preexec=lambda: _die_with_parent(parent))
+                                         preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD)
             world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
                           "--start-timeout", str(self.start_timeout_s)]
             if self.realtime > 0:
