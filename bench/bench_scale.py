@@ -230,6 +230,13 @@ def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s
     compute_ms = 1e3 * sum(c / covered[v] for v, c in compute_s.items() if covered.get(v))
     t0 = marks[0]
     startup_cpu_s = sum(sampler.cpu_at(pid, t0) for pid in {p for _, d in sampler.samples for p in d})
+    startup_by_role: dict[str, float] = collections.defaultdict(float)
+    for pid, role in sampler.roles.items():
+        startup_by_role[role] += sampler.cpu_at(pid, t0)
+    startup_threads: dict[str, float] = collections.defaultdict(float)
+    for key in {k for _, d in sampler.threads for k in d}:
+        if sampler.roles.get(key[0]) == "vehicle":
+            startup_threads[key[1]] += sampler.cpu_at(0, t0, sampler.threads, key)
     role_cpu: dict[str, float] = collections.defaultdict(float)
     for pid, role in sampler.roles.items():
         role_cpu[role] += sampler.cpu_at(pid, tend) - sampler.cpu_at(pid, t10)
@@ -245,7 +252,10 @@ def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s
     cpu_ms = {r: 1e3 * c / steady for r, c in sorted(role_cpu.items())}
     row = {
         "n": n, "duration_s": duration, "ticks": ticks, "tick_s": 0.05, "loadavg": load,
-        "startup_s": metrics.get("startup_s"), "startup_cpu_s": startup_cpu_s, "wall_ms": wall_ms,
+        "startup_s": metrics.get("startup_s"), "startup_cpu_s": startup_cpu_s,
+        "startup_cpu_s_by_role": dict(sorted(startup_by_role.items())),
+        "startup_vehicle_threads_cpu_s": dict(sorted(startup_threads.items(), key=lambda kv: -kv[1])),
+        "wall_ms": wall_ms,
         "compute_ms": compute_ms,
         "cpu_ms": cpu_ms, "fleet_cpu_ms": sum(cpu_ms.values()),
         "overhead": wall_ms * cores / compute_ms if compute_ms > 0 else float("nan"),
@@ -318,6 +328,9 @@ def main() -> int:
                   f"{row['compute_ms']:.2f} ms, CPU/tick [{cpu}] ms, overhead {row['overhead']:.2f}, fleet CPU/compute "
                   f"{row['fleet_cpu_over_compute']:.2f}, peak RSS {row['rss_mb']:.0f} MB (PSS {row['pss_mb']:.0f} MB), "
                   f"threads/process {row['threads_per_process']}", flush=True)
+            by_role = ", ".join(f"{r} {v:.1f}" for r, v in row["startup_cpu_s_by_role"].items())
+            print(f"    start-up CPU s by role: {by_role}; vehicles' threads: " + ", ".join(f"{c} {v:.1f}" for c, v in
+                                                        list(row["startup_vehicle_threads_cpu_s"].items())[:5]))
             for role, threads in row["threads"].items():
                 top = ", ".join(f"{c} {v:.2f}" for c, v in list(threads.items())[:6])
                 print(f"    {role} threads (CPU ms per tick): {top}")

@@ -83,3 +83,18 @@ def _state(pid: int) -> str:
         return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
     except OSError:
         return "gone"
+
+
+def test_a_scenario_loaded_before_the_fork_is_reused_only_while_the_file_is_unchanged(tmp_path):
+    """read_scenario_arg's cache (what the fork server fills): the same frozen Scenario for the same
+    unchanged file; a rewritten file is parsed again."""
+    from fleet.bus.session import read_scenario_arg
+    from fleet.scenario.config import dump_scenario, load_scenario
+
+    f = tmp_path / "scenario.toml"
+    f.write_text(dump_scenario(load_scenario("scale-16")), encoding="utf-8")
+    first = read_scenario_arg(str(f))
+    assert read_scenario_arg(str(f)) is first
+    f.write_text(dump_scenario(load_scenario("scale-16", duration_s=5.0)), encoding="utf-8")
+    again = read_scenario_arg(str(f))
+    assert again is not first and again.scenario.duration_s == 5.0 and first.scenario.duration_s == 60.0

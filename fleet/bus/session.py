@@ -372,15 +372,30 @@ def setup_logging(level: str) -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+_LOADED: dict[tuple[str, int, int], Any] = {}  # (path, mtime, size) → Scenario, filled by the fork server
+
+
 def read_scenario_arg(path: str):
-    """Load the ``--scenario`` file of a process; a bad one is a one-line error and exit 2."""
+    """Load the ``--scenario`` file of a process; a bad one is a one-line error and exit 2. A file
+    the vehicle fork server (fleet/run/forkserver.py) loaded before forking is not parsed again
+    (the same file, unchanged: its path, mtime and size; the Scenario is frozen)."""
     from fleet.scenario.config import load_scenario  # local: keeps bus importable without the schema
     from fleet.scenario.schema import ScenarioError
 
     try:
-        return load_scenario(str(Path(path)))
+        st = os.stat(path)
+        key = (str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None
+    if key is not None and key in _LOADED:
+        return _LOADED[key]
+    try:
+        sc = load_scenario(str(Path(path)))
     except ScenarioError as exc:
         die(str(exc))
+    if key is not None:
+        _LOADED[key] = sc
+    return sc
 
 
 def die(message: str, code: int = 2) -> None:

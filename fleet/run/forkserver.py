@@ -1,8 +1,9 @@
 """A fork server for the vehicle processes: one interpreter imports once, every vehicle is a fork.
 
 ``python -m fleet.run.forkserver --module vehicle`` (started by the launcher, :class:`ForkServer`)
-imports ``vehicle.__main__`` (numpy, CasADi and its solver plug-ins, Zenoh, the scenario schema:
-~1 s of CPU per process on a quiet 2-core machine, most of a vehicle's start-up) and then reads
+imports ``vehicle.__main__`` and what it imports lazily (``--preload``: numpy, CasADi and its solver
+plug-ins, Zenoh, the scenario schema: ~0.7 s of CPU per process, most of a vehicle's start-up),
+loads the run's scenario once (``--scenario``: 0.3 s of CPU at 64 vehicles), and then reads
 requests on stdin, one JSON line each: ``{"name", "args", "log"}``. For each it forks a child
 that starts a new session, sends its output to ``log``, and runs ``vehicle.__main__.main(args)``
 exactly as ``python -m vehicle ARGS`` would; the exit code is the process's. Every child is still
@@ -101,12 +102,16 @@ def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
 MODULE = ""
 
 
-def serve(module: str, preload: tuple[str, ...] = ()) -> int:
+def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "") -> int:
     global MODULE
     MODULE = module
     entry = importlib.import_module(f"{module}.__main__").main
     for name in preload:  # what the process imports lazily (vehicle.mpc: CasADi and the OCP code)
         importlib.import_module(name)
+    if scenario:  # the run's resolved scenario, parsed once for every vehicle (read_scenario_arg's cache)
+        from fleet.bus.session import read_scenario_arg
+
+        read_scenario_arg(scenario)
     with contextlib.suppress(ImportError):  # load the solver plug-ins once, shared by every fork
         import casadi
 
@@ -187,9 +192,10 @@ class ForkServer:
     """The launcher's side: start the server, ask it for children, hear their exits."""
 
     def __init__(self, module: str, env: dict[str, str], log: Path, preexec: Any = None,
-                 preload: tuple[str, ...] = ()) -> None:
+                 preload: tuple[str, ...] = (), scenario: Path | None = None) -> None:
         self._log = open(log, "wb")  # noqa: SIM115  (the server's own errors)
         cmd = [sys.executable, "-m", "fleet.run.forkserver", "--module", module, "--preload", ",".join(preload),
+               *(["--scenario", str(scenario)] if scenario is not None else []),
                "--room", "." * ROOM]
         self.proc = subprocess.Popen(cmd,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env,
@@ -255,10 +261,11 @@ class ForkServer:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fleet.run.forkserver", description=__doc__.splitlines()[0])
     ap.add_argument("--module", required=True, help="the process kind whose __main__.main(argv) children run")
+    ap.add_argument("--scenario", default="", help="the run's resolved scenario file, loaded before forking")
     ap.add_argument("--preload", default="", help="comma-separated modules to import before forking")
     ap.add_argument("--room", default="", help="padding: room in the command line for the children's (set_cmdline)")
     args = ap.parse_args(argv)
-    return serve(args.module, tuple(m for m in args.preload.split(",") if m))
+    return serve(args.module, tuple(m for m in args.preload.split(",") if m), args.scenario)
 
 
 if __name__ == "__main__":

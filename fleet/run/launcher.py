@@ -248,7 +248,8 @@ class Fleet:
                 (self.out / "logs").mkdir(parents=True, exist_ok=True)
                 parent = os.getpid()
                 self._forks = ForkServer("vehicle", child_env(), self.out / "logs" / "forkserver.log",
-                                         preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD)
+                                         preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD,
+                                         scenario=scenario_file)
             world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
                           "--start-timeout", str(self.start_timeout_s)]
             if self.realtime > 0:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import functools
 import math
 import re
 import types
@@ -128,9 +129,16 @@ def _convert(tp: Any, value: Any, key: str, file: str) -> Any:
     raise TypeError(f"unsupported field type {tp!r} at {key}")  # a bug in a schema, not in a file
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """``get_type_hints(cls)``, once per class: evaluating the string annotations was three
+    quarters of loading a 64-vehicle scenario, which every process of a run does (issue 13)."""
+    return get_type_hints(cls)
+
+
 def build(cls: type[T], table: dict[str, Any], *, key: str = "", file: str = "<scenario>") -> T:
     """Build the frozen dataclass ``cls`` from a TOML table, with unknown keys rejected."""
-    hints = get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(table) - set(fields))
     if unknown:
