@@ -418,8 +418,10 @@ def wait_matching(publishers: list[zenoh.Publisher], mailbox: Mailbox, timeout_s
     this session), so that the first message of the run cannot be published into the void. Every
     process declares its subscribers first, then waits here, then declares its liveliness token."""
     deadline = time.monotonic() + timeout_s
+    pause = 0.005  # growing to 50 ms: 64 vehicles polling every 5 ms through a slow start-up burnt a core
     while time.monotonic() < deadline and not mailbox.stopped:
         if all(p.matching_status.matching for p in publishers):
             return True
-        time.sleep(0.005)
+        time.sleep(pause)
+        pause = min(0.05, pause * 1.5)
     return all(p.matching_status.matching for p in publishers)
