@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import itertools
 import json
 import os
@@ -86,6 +87,7 @@ class Sampler(threading.Thread):
         self.roles: dict[int, str] = {}
         self.peak_rss_mb = 0.0
         self.peak_pss_mb = 0.0
+        self.nthreads: dict[int, int] = {}  # the most threads seen at once per process
         self.stop = threading.Event()
 
     def children(self) -> list[int]:
@@ -125,6 +127,8 @@ class Sampler(threading.Thread):
                 if st is None:
                     continue
                 cpu[pid] = st[1]
+                with contextlib.suppress(OSError):
+                    self.nthreads[pid] = max(self.nthreads.get(pid, 0), len(os.listdir(f"/proc/{pid}/task")))
                 try:
                     for tid in os.listdir(f"/proc/{pid}/task"):
                         ts = _stat_cpu(f"/proc/{pid}/task/{tid}/stat")
@@ -288,14 +292,9 @@ def _covered_ticks(out: Path, from_tick: int) -> dict[str, int]:
 
 
 def _threads_per_process(sampler: Sampler) -> dict[str, float]:
-    """Mean over processes of each kind of the most threads seen at once."""
-    most: dict[int, int] = collections.defaultdict(int)
-    for _t, d in sampler.threads:
-        per: dict[int, int] = collections.Counter(pid for pid, _c in d)
-        for pid, c in per.items():
-            most[pid] = max(most[pid], c)
+    """Mean over the processes of each kind of the most threads seen at once."""
     counts: dict[str, list[int]] = collections.defaultdict(list)
-    for pid, c in most.items():
+    for pid, c in sampler.nthreads.items():
         if pid in sampler.roles:
             counts[sampler.roles[pid]].append(c)
     return {r: round(sum(c) / len(c), 1) for r, c in sorted(counts.items())}
