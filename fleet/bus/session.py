@@ -211,6 +211,8 @@ def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+# the world logs this line at ticks 0, 10 and at the end (k = ticks); the launcher reads startup_s from tick 0's
+TICK_MARK = "world: tick {k} starts at unix time "
 FORGED = object()  # what a ``file`` callback returns for a message that cannot be genuine (counted)
 
 
@@ -370,15 +372,30 @@ def setup_logging(level: str) -> None:
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+_LOADED: dict[tuple[str, int, int], Any] = {}  # (path, mtime, size) → Scenario, filled by the fork server
+
+
 def read_scenario_arg(path: str):
-    """Load the ``--scenario`` file of a process; a bad one is a one-line error and exit 2."""
+    """Load the ``--scenario`` file of a process; a bad one is a one-line error and exit 2. A file
+    the vehicle fork server (fleet/run/forkserver.py) loaded before forking is not parsed again
+    (the same file, unchanged: its path, mtime and size; the Scenario is frozen)."""
     from fleet.scenario.config import load_scenario  # local: keeps bus importable without the schema
     from fleet.scenario.schema import ScenarioError
 
     try:
-        return load_scenario(str(Path(path)))
+        st = os.stat(path)
+        key = (str(Path(path).resolve()), st.st_mtime_ns, st.st_size)
+    except OSError:
+        key = None
+    if key is not None and key in _LOADED:
+        return _LOADED[key]
+    try:
+        sc = load_scenario(str(Path(path)))
     except ScenarioError as exc:
         die(str(exc))
+    if key is not None:
+        _LOADED[key] = sc
+    return sc
 
 
 def die(message: str, code: int = 2) -> None:
@@ -401,8 +418,10 @@ def wait_matching(publishers: list[zenoh.Publisher], mailbox: Mailbox, timeout_s
     this session), so that the first message of the run cannot be published into the void. Every
     process declares its subscribers first, then waits here, then declares its liveliness token."""
     deadline = time.monotonic() + timeout_s
+    pause = 0.005  # growing to 50 ms: 64 vehicles polling every 5 ms through a slow start-up burnt a core
     while time.monotonic() < deadline and not mailbox.stopped:
         if all(p.matching_status.matching for p in publishers):
             return True
-        time.sleep(0.005)
+        time.sleep(pause)
+        pause = min(0.05, pause * 1.5)
     return all(p.matching_status.matching for p in publishers)

@@ -39,12 +39,16 @@ import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-from fleet.bus.session import write_credentials
+from fleet.bus.session import TICK_MARK, write_credentials
+from fleet.run.forkserver import ForkServer
 from fleet.scenario.config import Scenario, dump_scenario
 from fleet.scenario.faults import ABORTED_EXIT_CODE
 
 PR_SET_PDEATHSIG = 1
+# what a vehicle imports lazily: the fork server imports it once for all (CasADi, the solvers' code)
+VEHICLE_PRELOAD = ("vehicle.core", "vehicle.mpc", "vehicle.mhe", "vehicle.mhe_nav", "vehicle.observer")
 
 
 class RunFolderError(Exception):
@@ -164,6 +168,7 @@ class Fleet:
         self.signalled: dict[str, float] = {}  # child name → when the launcher first signalled it
         self.restart_lost = restart_lost
         self._vehicle_args: dict[str, tuple[str, list[str]]] = {}  # child name → (vehicle id, arguments)
+        self._forks: ForkServer | None = None  # vehicles are forks of one pre-imported interpreter
         self.lost: list[str] = []  # vehicle processes that died during the run (continue mode)
 
     def _spawn(self, name: str, args: list[str]) -> Child:
@@ -171,10 +176,13 @@ class Fleet:
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
         parent = os.getpid()
-        with open(log_path, "wb") as log_f:
-            proc = subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
-                                    preexec_fn=lambda: _die_with_parent(parent))
+        if self._forks is not None and args[:2] == ["-m", "vehicle"]:
+            proc: Any = self._forks.spawn(name, args[2:], log_path)
+        else:
+            with open(log_path, "wb") as log_f:
+                proc = subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
+                                        preexec_fn=lambda: _die_with_parent(parent))
         child = Child(name, proc, log_path)
         threading.Thread(target=child.wait_exit, name=f"wait-{name}", daemon=True).start()
         self.children.append(child)
@@ -232,9 +240,16 @@ class Fleet:
 
         common = ["--run-id", self.run_id, "--scenario", str(scenario_file), "--log-level", self.log_level]
         t0 = time.perf_counter()
+        self.launch_unix_s = time.time()
         old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         reason, code = "", 0
         try:
+            if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
+                (self.out / "logs").mkdir(parents=True, exist_ok=True)
+                parent = os.getpid()
+                self._forks = ForkServer("vehicle", child_env(), self.out / "logs" / "forkserver.log",
+                                         preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD,
+                                         scenario=scenario_file)
             world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
                           "--start-timeout", str(self.start_timeout_s)]
             if self.realtime > 0:
@@ -263,6 +278,8 @@ class Fleet:
             reason, code = str(exc), 1
         finally:
             self._reap()
+            if self._forks is not None:
+                self._forks.close()
             shutil.rmtree(self.out / "credentials", ignore_errors=True)  # the run's secret dies with it
             for s, h in old.items():
                 signal.signal(s, h)
@@ -336,6 +353,18 @@ class Fleet:
             self._vehicle_args[name] = (vid, [*v_args, "--rejoin"])
             self._spawn(name, [*v_args, "--rejoin"])
 
+    def _startup_s(self) -> float | None:
+        """Seconds from the launch to the world's tick 0 (the line it logs when the lockstep begins)."""
+        world = next((c for c in self.children if c.name == "world"), None)
+        if world is None:
+            return None
+        mark = TICK_MARK.format(k=0)
+        for line in _lines(world.log):
+            if line.startswith(mark):
+                with contextlib.suppress(ValueError):
+                    return max(0.0, float(line[len(mark):]) - self.launch_unix_s)
+        return None
+
     def _annotate(self, code: int, reason: str, wall: float) -> dict:
         """Add the launcher's view (exit codes, total wall time) to metrics.json."""
         path = self.out / "metrics.json"
@@ -350,6 +379,9 @@ class Fleet:
             "wall_time_s": wall,
             "processes": {c.name: c.proc.returncode for c in self.children},
         }
+        startup = self._startup_s()
+        if startup is not None:  # launch → tick 0 (issue 13); absent when the lockstep never began
+            metrics["startup_s"] = metrics["launcher"]["startup_s"] = startup
         if self.lost:
             metrics["launcher"]["lost_processes"] = list(self.lost)
         if code != 0 and metrics.get("status") == "completed":
