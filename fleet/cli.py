@@ -363,6 +363,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     check_run_options(args)
     sc = _load(args)
+    hosts = None
+    if args.hosts:  # before the run folder: a bad hosts file writes nothing
+        from fleet.run.hosts import load_hosts
+
+        hosts = load_hosts(args.hosts, list(sc.vehicle_ids))
     args.view = resolve_view(args.view)
     out, made = claim_out(args, sc)
     quiet, verbose = _quiet(args), _verbose(args)
@@ -382,7 +387,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         fleet = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
                       viewer_url=viewer.grpc_url if viewer is not None else None, claimed=True,
-                      restart_lost=args.restart_lost)
+                      restart_lost=args.restart_lost, hosts=hosts)
         progress.start()
         res = None
         try:
@@ -496,6 +501,8 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p_run.add_argument("--hosts", default=None, metavar="FILE",
+                       help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
     p_run.add_argument("--restart-lost", action="store_true",
                        help="restart a lost vehicle once (python -m vehicle --rejoin): it rejoins at the next tick")
     p_run.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),

@@ -43,7 +43,7 @@ log = logging.getLogger("fleet.bus")
 
 
 def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None,
-                 role: str | None = None, credentials: dict[str, str] | None = None,
+                 role: str | None = None, credentials: dict[str, Any] | None = None,
                  acl: dict[str, Any] | None = None, lease_s: float | None = None) -> zenoh.Config:
     """The world (``role="world"``) is a router listening on ``listen``; every other session is a
     client of it (``connect``). No multicast scouting (JSON5 values, FIELD-NOTES). ``credentials``:
@@ -72,7 +72,88 @@ def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | No
             cfg.insert_json5(f"transport/auth/usrpwd/{name}", json.dumps(credentials[name]))
     if acl is not None:
         cfg.insert_json5("access_control", json.dumps(acl))
+    tls = (credentials or {}).get("tls")
+    if tls:
+        insert_tls(cfg, tls, router=router)
     return cfg
+
+
+# -- TLS across hosts (docs/multi-host.md §Secure) ------------------------------------------------
+TLS_FILES = ("ca.pem", "router.pem", "router-key.pem", "client.pem", "client-key.pem")
+
+
+def insert_tls(cfg: zenoh.Config, tls: dict[str, Any], *, router: bool) -> None:
+    """Zenoh's TLS with mutual authentication (``transport/link/tls``): the router presents
+    ``router.pem`` and accepts only clients whose certificate the run's CA signed; a client checks
+    the router's certificate (name included) against the same CA. ``tls``: the folder of
+    :data:`TLS_FILES` (``{"dir": …}``) or their paths by Zenoh's names."""
+    if "dir" in tls:
+        d = Path(tls["dir"])
+        tls = {"root_ca_certificate": d / "ca.pem",
+               **({"listen_certificate": d / "router.pem", "listen_private_key": d / "router-key.pem"} if router else
+                  {"connect_certificate": d / "client.pem", "connect_private_key": d / "client-key.pem"})}
+    for name, value in tls.items():
+        cfg.insert_json5(f"transport/link/tls/{name}", json.dumps(str(value)))
+    cfg.insert_json5("transport/link/tls/enable_mtls", "true")
+
+
+def write_tls(folder: Path, names: list[str], *, days: int = 2) -> Path:
+    """A run's certificates in ``folder`` (0700, :data:`TLS_FILES` 0600): a CA made for this run
+    alone, whose private key is never written (nobody can issue another certificate), the
+    router's certificate for ``names`` (IP addresses or DNS names the clients connect to; loopback
+    always) and one client certificate. ECDSA P-256, valid ``days``."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    now = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(minutes=5)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    def pem_key(key: ec.EllipticCurvePrivateKey) -> str:
+        return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                 serialization.NoEncryption()).decode()
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(name("cpf-fleet run CA")).issuer_name(name("cpf-fleet run CA"))
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(now).not_valid_after(now + datetime.timedelta(days=days))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+
+    def leaf(cn: str, usage, sans: list[str]) -> tuple[str, str]:
+        key = ec.generate_private_key(ec.SECP256R1())
+        b = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject).public_key(key.public_key())
+             .serial_number(x509.random_serial_number()).not_valid_before(now)
+             .not_valid_after(now + datetime.timedelta(days=days))
+             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+             .add_extension(x509.ExtendedKeyUsage([usage]), critical=False))
+        if sans:
+            alt: list[x509.GeneralName] = []
+            for s in dict.fromkeys(sans):
+                try:
+                    alt.append(x509.IPAddress(ipaddress.ip_address(s.strip("[]"))))
+                except ValueError:
+                    alt.append(x509.DNSName(s))
+            b = b.add_extension(x509.SubjectAlternativeName(alt), critical=False)
+        cert = b.sign(ca_key, hashes.SHA256())
+        return cert.public_bytes(serialization.Encoding.PEM).decode(), pem_key(key)
+
+    router_pem, router_key = leaf("cpf-fleet world", ExtendedKeyUsageOID.SERVER_AUTH,
+                                  [*names, "127.0.0.1", "localhost"])
+    client_pem, client_key = leaf("cpf-fleet client", ExtendedKeyUsageOID.CLIENT_AUTH, [])
+    texts = [ca.public_bytes(serialization.Encoding.PEM).decode(), router_pem, router_key, client_pem, client_key]
+    for file, text in zip(TLS_FILES, texts, strict=True):
+        _write_private(folder / file, text)
+    return folder
 
 
 CONNECT_TIMEOUT_MS = 30000
@@ -123,7 +204,7 @@ def write_credentials(folder: Path, secret: bytes, vehicle_ids: list[str]) -> di
     return files
 
 
-def read_credentials(path: str) -> dict[str, str]:
+def read_credentials(path: str) -> dict[str, Any]:
     """A process's credential file (``--credentials``); a bad one is a one-line error and exit 2."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
@@ -131,7 +212,7 @@ def read_credentials(path: str) -> dict[str, str]:
         die(f"{path}: credentials: {exc.__class__.__name__}: {exc}")
     if not isinstance(data, dict) or not (("user" in data and "password" in data) or "dictionary_file" in data):
         die(f"{path}: credentials: expected {{user, password}} or {{dictionary_file}}")
-    return {k: str(v) for k, v in data.items()}
+    return {k: v if k == "tls" and isinstance(v, dict) else str(v) for k, v in data.items()}
 
 
 def acl_config(keys: Keys, vehicle_ids: list[str]) -> dict[str, Any]:

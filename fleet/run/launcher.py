@@ -40,7 +40,8 @@ import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fleet.bus.session import write_credentials
+from fleet.bus.session import TLS_FILES, write_credentials, write_tls
+from fleet.run.hosts import Host, HostPlan
 from fleet.scenario.config import Scenario, dump_scenario
 from fleet.scenario.faults import ABORTED_EXIT_CODE
 
@@ -148,8 +149,10 @@ class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
                  viewer_url: str | None = None, claimed: bool = False, restart_lost: bool = False,
-                 auth: bool = True) -> None:
+                 auth: bool = True, hosts: HostPlan | None = None) -> None:
         self.sc, self.out = sc, out
+        self.hosts = hosts  # fleet run --hosts: where each process runs (fleet/run/hosts.py)
+        self._placed: dict[str, tuple[Host, dict[str, str]]] = {}  # child name → its host, its stdin files
         self.claimed = claimed  # the caller already holds the run folder (claim_run_folder)
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
@@ -167,6 +170,8 @@ class Fleet:
         self.lost: list[str] = []  # vehicle processes that died during the run (continue mode)
 
     def _spawn(self, name: str, args: list[str]) -> Child:
+        if name in self._placed or name.removesuffix("-rejoin") in self._placed:
+            return self._spawn_on_host(name, args)
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
@@ -218,6 +223,8 @@ class Fleet:
             self.claimed = True
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(dump_scenario(self.sc), encoding="utf-8")
+        if self.hosts is not None:
+            return self._run_on_hosts(scenario_file)
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
         bus_json = os.open(self.out / "bus.json", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
@@ -268,6 +275,104 @@ class Fleet:
                 signal.signal(s, h)
         wall = time.perf_counter() - t0
         metrics = self._annotate(code, reason, wall)
+        return RunResult(exit_code=code, reason=reason, out=self.out, metrics=metrics)
+
+    # -- fleet run --hosts: every process through its host's command prefix ------------------------
+    def _spawn_on_host(self, name: str, args: list[str]) -> Child:
+        """Start ``args`` (``-m MODULE …``) on its host: ``PREFIX… python -m fleet.run.remote
+        MODULE …``, its files on standard input (kept open: its end stops the process)."""
+        host, files = self._placed[name.removesuffix("-rejoin")]
+        logs = self.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        log_path = logs / f"{name}.log"
+        parent = os.getpid()
+        with open(log_path, "wb") as log_f:
+            proc = subprocess.Popen(host.command(args[1:]), stdout=log_f, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.PIPE, env=child_env(), start_new_session=True,
+                                    preexec_fn=lambda: _die_with_parent(parent))
+        assert proc.stdin is not None
+        with contextlib.suppress(OSError):
+            proc.stdin.write((json.dumps({"files": files}) + "\n").encode())
+            proc.stdin.flush()
+        child = Child(name, proc, log_path)
+        threading.Thread(target=child.wait_exit, name=f"wait-{name}", daemon=True).start()
+        self.children.append(child)
+        return child
+
+    def _run_on_hosts(self, scenario_file: Path) -> RunResult:
+        """The run across the hosts of ``self.hosts``: the world listens on loopback TCP (its
+        host's processes) and on TLS at each of its host's addresses; every other host's
+        processes connect over TLS with mutual authentication (certificates made for this run,
+        or the user's ``tls_dir``) and their per-role usrpwd credentials, shipped on stdin."""
+        plan = self.hosts
+        assert plan is not None
+        creds = write_credentials(self.out / "credentials", secrets.token_bytes(32), list(self.sc.vehicle_ids))
+        tls_dir = plan.tls_dir or write_tls(self.out / "credentials" / "tls", plan.tls_names())
+        tls = {f: (tls_dir / f).read_text() for f in TLS_FILES}
+        scenario_text = scenario_file.read_text(encoding="utf-8")
+        endpoint = plan.world_endpoint(plan.world)
+        with open(self.out / "bus.json", "w") as f:  # the recorder's host shares this folder
+            os.fchmod(f.fileno(), 0o600)
+            f.write(json.dumps({"run_id": self.run_id, "endpoint": endpoint,
+                                "listen": plan.listen_endpoints(), "hosts": plan.path}) + "\n")
+
+        def place(name: str, role: str, pid: str) -> list[str]:
+            host = plan.host_of(role, pid)
+            own = json.loads(creds[(role, pid)].read_text())
+            files = {"scenario.toml": scenario_text}
+            if role == "world":
+                files["users"] = (self.out / "credentials" / "users").read_text()
+                own["dictionary_file"] = "@DIR@/users"
+                keep = ("ca.pem", "router.pem", "router-key.pem")
+            else:
+                keep = ("ca.pem", "client.pem", "client-key.pem")
+            files.update({f: tls[f] for f in keep})
+            own["tls"] = {"dir": "@DIR@"}
+            files["credentials.json"] = json.dumps(own) + "\n"
+            self._placed[name] = (host, files)
+            connect = [] if role == "world" else ["--connect", plan.world_endpoint(host)]
+            return [*connect, "--credentials", "@DIR@/credentials.json"]
+
+        common = ["--run-id", self.run_id, "--scenario", "@DIR@/scenario.toml", "--log-level", self.log_level]
+        t0 = time.perf_counter()
+        old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        reason, code = "", 0
+        try:
+            world_args = ["-m", "world", *common, *place("world", "world", "world"),
+                          *(a for e in plan.listen_endpoints() for a in ("--listen", e)),
+                          "--start-timeout", str(self.start_timeout_s)]
+            if self.realtime > 0:
+                world_args += ["--realtime", str(self.realtime)]
+            world = self._spawn("world", world_args)
+            rec_args = ["-m", "fleet.run.recorder", *common, *place("recorder", "recorder", "recorder"),
+                        "--out", str(self.out.resolve())]
+            if not self.rrd:
+                rec_args.append("--no-rrd")
+            if self.viewer_url:
+                rec_args += ["--viewer-url", self.viewer_url]
+            recorder = self._spawn("recorder", rec_args)
+            self._spawn("channel", ["-m", "channel", *common, *place("channel", "channel", "channel")])
+            for v in self.sc.vehicles:
+                name = f"vehicle-{v.id}"
+                v_args = ["-m", "vehicle", "--id", v.id, *common, *place(name, "vehicle", v.id)]
+                self._vehicle_args[name] = (v.id, v_args)
+                self._spawn(name, v_args)
+            reason, code = self._watch(world, recorder)
+        except RuntimeError as exc:
+            reason, code = str(exc), 1
+        finally:
+            for c in self.children:  # the end of stdin stops a remote process whose prefix outlives it
+                with contextlib.suppress(OSError, ValueError):
+                    c.proc.stdin.close()
+            self._reap()
+            shutil.rmtree(self.out / "credentials", ignore_errors=True)
+            for s, h in old.items():
+                signal.signal(s, h)
+        wall = time.perf_counter() - t0
+        metrics = self._annotate(code, reason, wall)
+        metrics.setdefault("launcher", {})["hosts"] = {h.name: [*h.roles, *(f"vehicle-{v}" for v in h.vehicles)]
+                                                       for h in plan.hosts}
+        (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
         return RunResult(exit_code=code, reason=reason, out=self.out, metrics=metrics)
 
     def _watch(self, world: Child, recorder: Child) -> tuple[str, int]:
