@@ -23,9 +23,11 @@ from collections import deque
 
 stats_lock = threading.Lock()
 delays_s: list[float] = []
+first_bytes: list[int] = []  # each connection's first byte from the client: 0x16 opens a TLS handshake
 
 
-def pump(src: socket.socket, dst: socket.socket, rng: random.Random, delay_s: float, jitter_s: float) -> None:
+def pump(src: socket.socket, dst: socket.socket, rng: random.Random, delay_s: float, jitter_s: float,
+         from_client: bool) -> None:
     queue: deque[tuple[float, float, bytes]] = deque()
     cond = threading.Condition()
     done = [False]
@@ -54,6 +56,7 @@ def pump(src: socket.socket, dst: socket.socket, rng: random.Random, delay_s: fl
     t = threading.Thread(target=writer, daemon=True)
     t.start()
     last_due = 0.0
+    first_bytes_seen = [False]
     while True:
         try:
             data = src.recv(65536)
@@ -65,6 +68,10 @@ def pump(src: socket.socket, dst: socket.socket, rng: random.Random, delay_s: fl
                 done[0] = True
                 cond.notify()
                 break
+            if from_client and not first_bytes_seen[0]:
+                first_bytes_seen[0] = True
+                with stats_lock:
+                    first_bytes.append(data[0])
             last_due = max(last_due, now + delay_s + rng.uniform(-jitter_s, jitter_s))
             queue.append((now, last_due, data))
             cond.notify()
@@ -107,12 +114,12 @@ def main() -> int:
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         for k, (src, dst) in enumerate(((client, upstream), (upstream, client))):
             rng = random.Random(a.seed * 1000003 + n * 2 + k)
-            threading.Thread(target=pump, args=(src, dst, rng, a.delay_ms / 1e3, a.jitter_ms / 1e3),
+            threading.Thread(target=pump, args=(src, dst, rng, a.delay_ms / 1e3, a.jitter_ms / 1e3, k == 0),
                              daemon=True).start()
         n += 1
     with stats_lock:
         d = list(delays_s)
-    print(json.dumps({"connections": n, "chunks": len(d),
+    print(json.dumps({"connections": n, "chunks": len(d), "tls_handshakes": sum(b == 0x16 for b in first_bytes),
                       "mean_delay_ms": 1e3 * sum(d) / len(d) if d else None,
                       "min_delay_ms": 1e3 * min(d) if d else None,
                       "max_delay_ms": 1e3 * max(d) if d else None}), flush=True)

@@ -1,0 +1,276 @@
+"""A fleet across hosts, for real: three network namespaces of this machine (tests/netns.py).
+
+The world, the channel and the recorder run in ``w``, vehicles auv1 and asc1 in ``a``, auv2 in
+``b``, all started by one ``fleet run --hosts FILE`` through ``ip netns exec NS`` (the command
+prefix ssh would be on real hosts). What is checked, each against a plain single-host
+``fleet run`` of the same scenario and seed: trace.csv and events.csv byte-identical; the same
+with a delaying TCP relay (20 ms ± 5 ms, seeded: tests/netrelay.py) on both links; the same with
+one link cut for 2 s mid-run (``ip link set … down``, then up). Across the namespaces every link
+is TLS (the relay sees a TLS handshake open each connection) and a process without the run's
+certificate or password is refused; no secret is on any command line or in any environment;
+nothing is left running in any namespace after a run, after Ctrl-C too.
+
+Cost: ~3 min on 2 cores (five 10 s runs of scenario 3a); deselected by default, ``.ci/run``
+runs ``pytest -m netns``.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from netns import A_W, W_A, W_B, Hosts, require
+from procs import fleet_cmd, processes_mentioning, wait_for
+
+SCENARIO = ["3a", "--duration", "10", "--seed", "7", "--no-rrd"]
+RELAY = Path(__file__).with_name("netrelay.py")
+_n = itertools.count()
+
+
+@pytest.fixture
+def hosts():
+    require()
+    h = Hosts(f"cpf{os.getpid() % 100000}x{next(_n)}")
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+@pytest.fixture(scope="module")
+def single_host(tmp_path_factory) -> Path:
+    """The reference: the same scenario and seed, all on this host."""
+    require()
+    out = tmp_path_factory.mktemp("single") / "run"
+    r = subprocess.run(fleet_cmd("run", *SCENARIO, "--out", str(out), "-q"), capture_output=True, text=True,
+                       timeout=240)
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def hosts_file(path: Path, h: Hosts, port_a: int = 7447, port_b: int = 7447) -> Path:
+    """w: world, recorder, channel; a: auv1, asc1; b: auv2 (reaching the world on port_a/port_b)."""
+    path.write_text(textwrap.dedent(f"""\
+        python = {json.dumps(sys.executable)}
+        port = 7447
+
+        [hosts.w]
+        prefix = {json.dumps(h.prefix("w"))}
+        roles = ["world", "recorder", "channel"]
+        listen = ["{W_A}", "{W_B}"]
+        shared = true
+
+        [hosts.a]
+        prefix = {json.dumps(h.prefix("a"))}
+        vehicles = ["auv1", "asc1"]
+        connect = "{W_A}:{port_a}"
+
+        [hosts.b]
+        prefix = {json.dumps(h.prefix("b"))}
+        vehicles = ["auv2"]
+        connect = "{W_B}:{port_b}"
+        """))
+    return path
+
+
+def start_run(tmp_path: Path, hosts_toml: Path, *extra: str) -> tuple[subprocess.Popen, Path]:
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_cmd("run", *SCENARIO, *extra, "--hosts", str(hosts_toml), "--out", str(out), "-q"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    return proc, out
+
+
+def finish(proc: subprocess.Popen, h: Hosts, timeout_s: float = 300) -> str:
+    text, _ = proc.communicate(timeout=timeout_s)
+    assert not h.pids(), f"processes left in the namespaces: {h.pids()}"
+    return text
+
+
+def trace_rows(out: Path) -> int:
+    try:
+        return (out / "trace.csv").read_bytes().count(b"\n")
+    except OSError:
+        return 0
+
+
+def assert_same_run(out: Path, ref: Path) -> None:
+    for name in ("trace.csv", "events.csv"):
+        assert (out / name).read_bytes() == (ref / name).read_bytes(), f"{name} differs from the single-host run"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed", m.get("reason")
+    assert set(m["launcher"]["processes"].values()) == {0}
+
+
+@pytest.mark.netns
+def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_host: Path, tmp_path: Path):
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
+    try:
+        creds = wait_for(lambda: sorted((out / "credentials").glob("*.json")) if trace_rows(out) >= 2 else None,
+                         120, "the run's first ticks")
+        secrets_ = [json.loads(p.read_text()).get("password") for p in creds]
+        secrets_ = [s for s in secrets_ if s]
+        assert len(secrets_) == 6  # channel, recorder, three vehicles, observer
+        pids = hosts.pids()
+        assert len(pids) >= 6  # every process of the run lives in a namespace
+        for pid in pids:
+            for what in ("cmdline", "environ"):
+                with open(f"/proc/{pid}/{what}", "rb") as f:
+                    seen = f.read().decode(errors="replace")
+                assert not any(s in seen for s in secrets_), f"a password in /proc/{pid}/{what}"
+        # the vehicles' links to the world leave their namespace: each one is TLS to the world's address
+        ss = subprocess.run([*hosts.prefix("a"), "ss", "-tnH", "state", "established"], capture_output=True,
+                            text=True).stdout
+        assert f"{W_A}:7447" in ss and A_W in ss, ss
+    finally:
+        text = finish(proc, hosts)
+    assert proc.returncode == 0, text
+    assert_same_run(out, single_host)
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["launcher"]["hosts"] == {"w": ["world", "recorder", "channel"], "a": ["vehicle-auv1", "vehicle-asc1"],
+                                      "b": ["vehicle-auv2"]}
+    assert not (out / "credentials").exists()
+
+
+@pytest.mark.netns
+def test_delayed_links_same_trace(hosts: Hosts, single_host: Path, tmp_path: Path):
+    """A relay in w on each link (port 7448 → the world's 7447), 20 ms ± 5 ms each way."""
+    relays = [subprocess.Popen([*hosts.prefix("w"), sys.executable, str(RELAY), f"{addr}:7448", f"{addr}:7447",
+                                "--delay-ms", "20", "--jitter-ms", "5", "--seed", str(i)],
+                               stdout=subprocess.PIPE, text=True) for i, addr in enumerate((W_A, W_B))]
+    for r in relays:
+        assert r.stdout is not None and r.stdout.readline().startswith("relay")
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts, 7448, 7448))
+    text = finish_relays = None
+    try:
+        text = proc.communicate(timeout=400)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        finish_relays = []
+        for r in relays:
+            r.send_signal(signal.SIGTERM)
+            finish_relays.append(json.loads(r.communicate(timeout=30)[0].strip().splitlines()[-1]))
+    assert proc.returncode == 0, text
+    assert_same_run(out, single_host)
+    ref = json.loads((single_host / "metrics.json").read_text())["launcher"]["wall_time_s"]
+    wall = json.loads((out / "metrics.json").read_text())["launcher"]["wall_time_s"]
+    print(f"\nwall time: {wall:.1f} s with 20 ± 5 ms on both links, {ref:.1f} s on one host; relays: {finish_relays}")
+    for stats in finish_relays:
+        assert stats["connections"] >= 1 and stats["connections"] == stats["tls_handshakes"]  # all TLS
+        assert stats["min_delay_ms"] >= 15.0 and stats["mean_delay_ms"] >= 19.0
+
+
+@pytest.mark.netns
+def test_link_cut_for_two_seconds_same_trace(hosts: Hosts, single_host: Path, tmp_path: Path):
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
+    try:
+        wait_for(lambda: trace_rows(out) > 30, 120, "30 ticks")
+        before = trace_rows(out)
+        hosts.link("a", "down")
+        time.sleep(2.0)
+        during = trace_rows(out)
+        hosts.link("a", "up")
+    finally:
+        text = finish(proc, hosts)
+    assert proc.returncode == 0, text
+    assert during - before <= 3, "the lockstep went on without the cut-off vehicles"  # 3 rows: one tick
+    assert_same_run(out, single_host)
+
+
+@pytest.mark.netns
+def test_ctrl_c_reaps_every_host(hosts: Hosts, tmp_path: Path):
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
+    try:
+        wait_for(lambda: trace_rows(out) > 5, 120, "5 ticks")
+        proc.send_signal(signal.SIGINT)
+    finally:
+        text = finish(proc, hosts, 120)
+    assert proc.returncode == 1, text
+    assert "interrupted (SIGINT)" in text
+    assert not processes_mentioning(str(out))
+    assert not (out / "credentials").exists()
+
+
+PROBE = """
+import json, sys
+import zenoh
+import fleet.bus.session as s
+s.CONNECT_TIMEOUT_MS = 4000
+creds = json.loads(sys.argv[2])
+try:
+    zenoh.open(s.zenoh_config(listen=[], connect=[sys.argv[1]], credentials=creds)).close()
+    print("joined")
+except zenoh.ZError:
+    print("refused")
+"""
+
+ROUTER = """
+import json, sys, time
+import zenoh
+from fleet.bus.keys import Keys
+from fleet.bus.session import acl_config, zenoh_config
+creds = json.loads(sys.argv[2])
+with zenoh.open(zenoh_config(listen=[sys.argv[1]], connect=[], role="world", credentials=creds,
+                             acl=acl_config(Keys("t"), ["a"]))):
+    print("ready", flush=True)
+    sys.stdin.read()
+"""
+
+
+@pytest.mark.netns
+def test_refused_without_certificate_or_password(hosts: Hosts, tmp_path: Path):
+    """The world's router in w, TLS with mutual authentication; clients in a."""
+    from fleet.bus.session import write_credentials, write_tls
+
+    files = write_credentials(tmp_path / "creds", b"s" * 32, ["a"])
+    tls = write_tls(tmp_path / "tls", [W_A])
+    other = write_tls(tmp_path / "other-run", [W_A])  # the same layout, another run's CA
+    world = {**json.loads(files[("world", "world")].read_text()), "tls": {"dir": str(tls)}}
+    router = subprocess.Popen([*hosts.prefix("w"), sys.executable, "-c", ROUTER, f"tls/{W_A}:7447", json.dumps(world)],
+                              stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert router.stdout is not None and router.stdout.readline().strip() == "ready"
+        vehicle = json.loads(files[("vehicle", "a")].read_text())
+        cases = {
+            "everything": (f"tls/{W_A}:7447", {**vehicle, "tls": {"dir": str(tls)}}, "joined"),
+            "no TLS": (f"tcp/{W_A}:7447", vehicle, "refused"),
+            "no client certificate": (f"tls/{W_A}:7447", {**vehicle, "tls": {
+                "root_ca_certificate": str(tls / "ca.pem")}}, "refused"),
+            "another run's certificate": (f"tls/{W_A}:7447", {**vehicle, "tls": {
+                "root_ca_certificate": str(tls / "ca.pem"), "connect_certificate": str(other / "client.pem"),
+                "connect_private_key": str(other / "client-key.pem")}}, "refused"),
+            "wrong password": (f"tls/{W_A}:7447", {**vehicle, "password": "0" * 64, "tls": {"dir": str(tls)}},
+                               "refused"),
+            "no password": (f"tls/{W_A}:7447", {"tls": {"dir": str(tls)}}, "refused"),
+        }
+        probes = {what: subprocess.Popen([*hosts.prefix("a"), sys.executable, "-c", PROBE, endpoint, json.dumps(creds)],
+                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                  for what, (endpoint, creds, _) in cases.items()}  # at once: each refusal waits for its timeout
+        seen = {}
+        for what, p in probes.items():
+            o, e = p.communicate(timeout=120)
+            seen[what] = o.strip().splitlines()[-1] if o.strip() else e[-200:]
+        assert seen == {what: want for what, (_, _, want) in cases.items()}
+    finally:
+        router.stdin.close()
+        router.wait(timeout=30)
+
+
+def test_bad_hosts_file_is_one_line_and_exit_2(tmp_path: Path):
+    bad = tmp_path / "hosts.toml"
+    bad.write_text('[hosts.w]\nroles = ["world", "recorder", "channel"]\n')
+    out = tmp_path / "run"
+    r = subprocess.run(fleet_cmd("run", "3a", "--hosts", str(bad), "--out", str(out)), capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and f"{bad}: hosts: vehicle auv1 must run on exactly one host" \
+        in r.stderr, r.stderr
+    assert not out.exists()
