@@ -110,6 +110,7 @@ def assert_same_run(out: Path, ref: Path) -> None:
 
 
 @pytest.mark.netns
+@pytest.mark.timeout(600)
 def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_host: Path, tmp_path: Path):
     proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
     try:
@@ -140,6 +141,7 @@ def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_h
 
 
 @pytest.mark.netns
+@pytest.mark.timeout(600)
 def test_delayed_links_same_trace(hosts: Hosts, single_host: Path, tmp_path: Path):
     """A relay in w on each link (port 7448 → the world's 7447), 20 ms ± 5 ms each way."""
     relays = [subprocess.Popen([*hosts.prefix("w"), sys.executable, str(RELAY), f"{addr}:7448", f"{addr}:7447",
@@ -169,6 +171,7 @@ def test_delayed_links_same_trace(hosts: Hosts, single_host: Path, tmp_path: Pat
 
 
 @pytest.mark.netns
+@pytest.mark.timeout(600)
 def test_link_cut_for_two_seconds_same_trace(hosts: Hosts, single_host: Path, tmp_path: Path):
     proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
     try:
@@ -186,6 +189,7 @@ def test_link_cut_for_two_seconds_same_trace(hosts: Hosts, single_host: Path, tm
 
 
 @pytest.mark.netns
+@pytest.mark.timeout(600)
 def test_ctrl_c_reaps_every_host(hosts: Hosts, tmp_path: Path):
     proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
     try:
@@ -226,6 +230,7 @@ with zenoh.open(zenoh_config(listen=[sys.argv[1]], connect=[], role="world", cre
 
 
 @pytest.mark.netns
+@pytest.mark.timeout(600)
 def test_refused_without_certificate_or_password(hosts: Hosts, tmp_path: Path):
     """The world's router in w, TLS with mutual authentication; clients in a."""
     from fleet.bus.session import write_credentials, write_tls

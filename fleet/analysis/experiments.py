@@ -211,10 +211,24 @@ def _write_plan(out: Path, name: str, plan: dict[str, Any], *, resume: bool) -> 
     path.write_text(text)
 
 
-def _jobs(args: argparse.Namespace) -> int:
+def _jobs(args: argparse.Namespace, cluster: Any = None) -> int:
+    """``--jobs``; by default the cores here, or the cluster's worker threads."""
     if args.jobs is not None and args.jobs < 1:
         raise ScenarioError("--jobs", str(args.jobs), "must be at least 1")
-    return args.jobs or os.cpu_count() or 1
+    return args.jobs or (cluster.threads() if cluster is not None else os.cpu_count() or 1)
+
+
+def _cluster(args: argparse.Namespace) -> Any:
+    """The Dask cluster of ``--cluster ADDRESS`` (fleet/analysis/cluster.py), or None."""
+    if not getattr(args, "cluster", None):
+        return None
+    from fleet.analysis.cluster import ClusterBackend
+
+    return ClusterBackend(args.cluster)
+
+
+def _where(args: argparse.Namespace) -> str:
+    return f" on the cluster at {args.cluster}" if getattr(args, "cluster", None) else ""
 
 
 def _slug(text: str, limit: int = 80) -> str:
@@ -338,8 +352,10 @@ class BatchRunner:
     """
 
     def __init__(self, out: Path, *, jobs: int, run_timeout_s: float | None = None,
-                 stream: TextIO | None = None, label: str = "fleet", resume: bool = False) -> None:
+                 stream: TextIO | None = None, label: str = "fleet", resume: bool = False,
+                 cluster: Any = None) -> None:
         self.out = out
+        self.cluster = cluster  # a fleet.analysis.cluster.ClusterBackend: each run a task there (--cluster)
         self.resume = resume
         self.jobs = max(1, jobs)
         self.run_timeout_s = run_timeout_s if run_timeout_s and run_timeout_s > 0 else None
@@ -372,6 +388,8 @@ class BatchRunner:
                 return kept
             if run_dir.exists():  # an unfinished or failed run: `fleet run --out` needs an empty folder
                 shutil.rmtree(run_dir)
+        if self.cluster is not None:
+            return self._execute_on_cluster(spec, run_dir, log_path, t0)
         cmd = [sys.executable, "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
         try:
             with self._lock:  # so that an interrupt either sees this run in _running or stops it here
@@ -390,6 +408,24 @@ class BatchRunner:
         except OSError as exc:
             return RunOutcome(spec, None, "failed", f"could not start the run: {exc}", {}, run_dir,
                               time.monotonic() - t0)
+
+    def _execute_on_cluster(self, spec: RunSpec, run_dir: Path, log_path: Path, t0: float) -> RunOutcome:
+        """The run as a task on the cluster; its files come back into ``run_dir`` and ``log_path``
+        and the outcome is read from them as for a local run (fleet/analysis/cluster.py)."""
+        with self._lock:
+            if self._stop.is_set():
+                return RunOutcome(spec, None, NOT_STARTED, "the batch was interrupted first", {}, run_dir)
+            run = self.cluster.submit(spec.name, spec.argv, self.run_timeout_s, STOP_GRACE_S, _CHILD)
+            self._running[spec.index] = run
+        try:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            code, timed_out, failure = self.cluster.collect(run, run_dir, log_path)
+        finally:
+            with self._lock:
+                self._running.pop(spec.index, None)
+        if code is None:
+            return RunOutcome(spec, None, "failed", failure, {}, run_dir, time.monotonic() - t0)
+        return self._outcome(spec, code, run_dir, log_path, time.monotonic() - t0, timed_out)
 
     def _wait(self, proc: subprocess.Popen, t0: float) -> bool:
         timed_out, kill_at = False, math.inf
@@ -607,7 +643,8 @@ def sweep_means(grids: Sequence[Grid], outcomes: Sequence[RunOutcome]) -> tuple[
 def cmd_sweep(args: argparse.Namespace) -> int:
     grids, seeds, specs = plan_sweep(args)
     out = _out_dir(args, "sweep", Path(args.scenario).stem)
-    jobs = _jobs(args)
+    cluster = _cluster(args)
+    jobs = _jobs(args, cluster)
     _write_plan(out, "sweep.json", {
         "scenario": _scenario_spec(args.scenario),
         "grid": {g.key: [s.raw for s in g.values] for g in grids},
@@ -615,12 +652,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         "set": list(args.set),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
     }, resume=args.resume)
-    runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sweep", resume=args.resume)
+    runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sweep", resume=args.resume,
+                         cluster=cluster)
     kept = sum(1 for s in specs if runner.completed(s) is not None) if args.resume else 0
     print(f"fleet sweep: {args.scenario}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
-          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time → {out}"
+          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time{_where(args)} → {out}"
           + (f" (resumed: {kept} completed run(s) kept)" if args.resume else ""), flush=True)
-    outcomes, interrupted = runner.run(specs)
+    try:
+        outcomes, interrupted = runner.run(specs)
+    finally:
+        if cluster is not None:
+            cluster.close()
     params = [g.key for g in grids]
     write_csv(out / "summary.csv", sweep_rows(outcomes), ["run", *params, "seed", "exit_code", "status", "reason"])
     head, rows = sweep_means(grids, outcomes)
@@ -794,7 +836,8 @@ def sensitivity_rows(sc: Any, outcomes: Sequence[RunOutcome]) -> list[dict[str, 
 def cmd_sensitivity(args: argparse.Namespace) -> int:
     sc, mares, specs = plan_sensitivity(args)
     out = _out_dir(args, "sensitivity", sc.scenario.name)
-    jobs = _jobs(args)
+    cluster = _cluster(args)
+    jobs = _jobs(args, cluster)
     n = len(specs) - 1
     _write_plan(out, "sensitivity.json", {
         "scenario": _scenario_spec(args.scenario),
@@ -806,12 +849,16 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
                  for s in specs],
     }, resume=args.resume)
     runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sensitivity",
-                         resume=args.resume)
+                         resume=args.resume, cluster=cluster)
     kept = sum(1 for s in specs if runner.completed(s) is not None) if args.resume else 0
     print(f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on "
-          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time → {out}"
+          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time{_where(args)} → {out}"
           + (f" (resumed: {kept} completed run(s) kept)" if args.resume else ""), flush=True)
-    outcomes, interrupted = runner.run(specs)
+    try:
+        outcomes, interrupted = runner.run(specs)
+    finally:
+        if cluster is not None:
+            cluster.close()
     rows = sensitivity_rows(sc, outcomes)
     write_csv(out / "summary.csv", rows, list(rows[0]))  # the order of sensitivity_rows
     ids = list(sc.vehicle_ids)
@@ -858,6 +905,9 @@ def _batch_args(p: argparse.ArgumentParser) -> None:
                    help="complete the batch in --out DIR: keep the runs whose folder completed, run the others")
     p.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
                    help="log level of every run's processes (default WARNING, or as -v/-q say)")
+    p.add_argument("--cluster", default=None, metavar="ADDRESS",
+                   help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
+                        "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
 
 
 def add_commands(sub: Any, scenario_args: Callable[[argparse.ArgumentParser], None]) -> None:
