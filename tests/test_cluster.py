@@ -109,9 +109,11 @@ def test_cluster_batch_ctrl_c_stops_the_fleets_on_the_workers(local_cluster: str
     assert not set(tmp.glob("cpf-fleet-task-*")) - before  # the worker cleaned up its run folders
 
 
-def test_cluster_unreachable_is_one_line_and_exit_2(tmp_path: Path):
-    r = subprocess.run(fleet_cmd(*SWEEP, "--cluster", "tcp://127.0.0.1:9", "--out", str(tmp_path / "s")),
-                       capture_output=True, text=True, timeout=120)
+@pytest.mark.parametrize("batch", [SWEEP, ["sensitivity", "4-current", "--duration", "3"]], ids=["sweep", "sens"])
+def test_cluster_unreachable_is_one_line_and_exit_2(batch: list[str], tmp_path: Path):
+    env = {**os.environ, "DASK_DISTRIBUTED__COMM__TIMEOUTS__CONNECT": "2s"}
+    r = subprocess.run(fleet_cmd(*batch, "--cluster", "tcp://127.0.0.1:9", "--out", str(tmp_path / "s")),
+                       capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 2, r.stdout + r.stderr
     assert r.stderr.strip().count("\n") == 0 and "--cluster" in r.stderr and "cannot reach" in r.stderr, r.stderr
 

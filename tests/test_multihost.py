@@ -203,6 +203,28 @@ def test_ctrl_c_reaps_every_host(hosts: Hosts, tmp_path: Path):
     assert not (out / "credentials").exists()
 
 
+@pytest.mark.netns
+@pytest.mark.timeout(600)
+def test_launcher_killed_nothing_survives_behind_an_ssh_like_prefix(hosts: Hosts, tmp_path: Path):
+    """``setsid -w`` in the prefix forks the process into a session of its own, as sshd does: no
+    process group, no parent-death signal reaches it; only the end of its standard input can."""
+    hosts_toml = hosts_file(tmp_path / "hosts.toml", hosts)
+    text = hosts_toml.read_text()
+    for h in "wab":
+        text = text.replace(json.dumps(hosts.prefix(h)), json.dumps([*hosts.prefix(h), "setsid", "-w"]))
+    hosts_toml.write_text(text)
+    proc, out = start_run(tmp_path, hosts_toml)
+    try:
+        wait_for(lambda: trace_rows(out) > 5, 120, "5 ticks")
+        assert len(hosts.pids()) >= 6
+        proc.kill()  # SIGKILL: the launcher cleans nothing up itself
+        proc.wait(timeout=30)
+        wait_for(lambda: not hosts.pids(), 60, "every process in every namespace to stop")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
 PROBE = """
 import json, sys
 import zenoh

@@ -41,8 +41,10 @@ def connect(address: str) -> Any:
         from distributed import Client
     except ImportError:
         raise ScenarioError("--cluster", address, "needs Dask distributed: pip install 'cpf-fleet[cluster]'") from None
-    try:
-        return Client(address, timeout="20s", set_as_default=False)
+    import dask
+
+    try:  # Dask's own connect timeout (distributed.comm.timeouts.connect, 30 s unless configured)
+        return Client(address, timeout=dask.config.get("distributed.comm.timeouts.connect"), set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise ScenarioError("--cluster", address, f"cannot reach the scheduler ({exc.__class__.__name__}: "
                             f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
