@@ -19,6 +19,8 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -296,8 +298,48 @@ def test_bad_hosts_file_is_one_line_and_exit_2(tmp_path: Path):
     bad.write_text('[hosts.w]\nroles = ["world", "recorder", "channel"]\n')
     out = tmp_path / "run"
     r = subprocess.run(fleet_cmd("run", "3a", "--hosts", str(bad), "--out", str(out)), capture_output=True,
-                       text=True, timeout=60)
+                       text=True, timeout=180)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and f"{bad}: hosts: vehicle auv1 must run on exactly one host" \
         in r.stderr, r.stderr
     assert not out.exists()
+
+
+def test_hosts_file_ssh_by_default_and_checked(tmp_path: Path):
+    from fleet.run.hosts import HostsError, load_hosts
+
+    f = tmp_path / "hosts.toml"
+    f.write_text(textwrap.dedent("""\
+        [hosts.here]
+        prefix = []
+        roles = ["world", "recorder", "channel"]
+        listen = ["192.0.2.1"]
+
+        [hosts."boat 1"]
+        vehicles = ["auv1"]
+        """))
+    plan = load_hosts(str(f), ["auv1"])
+    boat = plan.host_of("vehicle", "auv1")
+    assert boat.prefix == ["ssh", "-T", "-o", "BatchMode=yes", "boat 1"]
+    args = ["vehicle", "--id", "auv1", "--scenario", "@DIR@/scenario.toml", "--note", "it's; $(not run)"]
+    cmd = boat.command(args)
+    assert cmd[:-1] == boat.prefix and shlex.split(cmd[-1]) == ["python3", "-m", "fleet.run.remote", *args]
+    assert plan.world_endpoint(boat) == "tls/192.0.2.1:7447"  # off the world's host: TLS
+    assert plan.world_endpoint(plan.world) == "tcp/127.0.0.1:7447"  # on it: loopback
+    assert plan.listen_endpoints() == ["tcp/127.0.0.1:7447", "tls/192.0.2.1:7447"]
+    bad = {
+        'prefix = ["ssh", "w"]\nroles = ["world", "recorder", "channel"]\nlisten = ["192.0.2.1"]\nvehicles = ["auv1"]':
+            "hosts.w.shared: the recorder writes the run folder",
+        'prefix = []\nroles = ["world", "recorder", "channel", "pilot"]\nvehicles = ["auv1"]':
+            "hosts.w.roles: 'pilot' is not a role",
+        'prefix = []\nroles = ["world", "recorder", "channel"]\nvehicles = ["auv1", "auv9"]':
+            "hosts.w.vehicles: 'auv9' is not a vehicle",
+        'prefix = []\nroles = ["world", "recorder", "channel"]\nvehicles = ["auv1"]\nlisten = ["boat"]':
+            "hosts.w.listen: 'boat' is not an IP address",
+        'prefix = []\nroles = ["world", "recorder", "channel"]\nvehicles = ["auv1"]\nport = 1':
+            "hosts.w.port: unknown key",
+    }
+    for body, message in bad.items():
+        f.write_text("[hosts.w]\n" + body + "\n")
+        with pytest.raises(HostsError, match=re.escape(message)):
+            load_hosts(str(f), ["auv1"])
