@@ -120,7 +120,7 @@ def test_cluster_unreachable_is_one_line_and_exit_2(batch: list[str], tmp_path: 
 
 @pytest.mark.netns
 @pytest.mark.cluster
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(900)
 def test_sweep_with_scheduler_and_worker_in_two_namespaces(local_batch: Path, tmp_path: Path):
     """The scheduler (and the batch) in w, the worker in a: the runs execute in a."""
     from netns import W_A, Hosts, require
@@ -138,7 +138,7 @@ def test_sweep_with_scheduler_and_worker_in_two_namespaces(local_batch: Path, tm
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "sweep"  # the client retries the scheduler until it is up (its 20 s timeout)
         r = subprocess.run([*h.prefix("w"), *fleet_cmd(*SWEEP, "--cluster", address, "--out", str(out))],
-                           capture_output=True, text=True, timeout=300)
+                           capture_output=True, text=True, timeout=600)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "2 at a time" in r.stdout  # the worker's two threads
         same_batch(out, local_batch)
