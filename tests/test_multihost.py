@@ -132,10 +132,19 @@ def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_h
         ss = subprocess.run([*hosts.prefix("a"), "ss", "-tnH", "state", "established"], capture_output=True,
                             text=True).stdout
         assert f"{W_A}:7447" in ss and A_W in ss, ss
+        # a stranger in b with auv2's real password, but without the run's client certificate: refused
+        auv2 = json.loads((out / "credentials" / "vehicle-auv2.json").read_text())
+        ca = str(out / "credentials" / "tls" / "ca.pem")
+        probes = [subprocess.Popen([*hosts.prefix("b"), sys.executable, "-c", PROBE, endpoint, json.dumps(creds)],
+                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                  for endpoint, creds in ((f"tcp/{W_B}:7447", auv2),
+                                          (f"tls/{W_B}:7447", {**auv2, "tls": {"root_ca_certificate": ca}}))]
+        assert [p.communicate(timeout=120)[0].strip() for p in probes] == ["refused", "refused"]
+        assert proc.poll() is None, "the run ended before the strangers tried: their refusal proves nothing"
     finally:
         text = finish(proc, hosts)
     assert proc.returncode == 0, text
-    assert_same_run(out, single_host)
+    assert_same_run(out, single_host)  # the strangers changed nothing
     m = json.loads((out / "metrics.json").read_text())
     assert m["launcher"]["hosts"] == {"w": ["world", "recorder", "channel"], "a": ["vehicle-auv1", "vehicle-asc1"],
                                       "b": ["vehicle-auv2"]}
