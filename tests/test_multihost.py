@@ -118,6 +118,17 @@ def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_h
     try:
         creds = wait_for(lambda: sorted((out / "credentials").glob("*.json")) if trace_rows(out) >= 2 else None,
                          120, "the run's first ticks")
+        # a stranger in b with auv2's real password, but without the run's client certificate: refused
+        auv2 = json.loads((out / "credentials" / "vehicle-auv2.json").read_text())
+        ca = str(out / "credentials" / "tls" / "ca.pem")
+        probes = []  # the credentials on stdin: the password must not show in /proc below
+        no_cert = {**auv2, "tls": {"root_ca_certificate": ca}}
+        for endpoint, c in ((f"tcp/{W_B}:7447", auv2), (f"tls/{W_B}:7447", no_cert)):
+            probes.append(subprocess.Popen([*hosts.prefix("b"), sys.executable, "-c", PROBE, endpoint],
+                                           stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                           text=True))
+            probes[-1].stdin.write(json.dumps(c) + "\n")
+            probes[-1].stdin.close()
         secrets_ = [json.loads(p.read_text()).get("password") for p in creds]
         secrets_ = [s for s in secrets_ if s]
         assert len(secrets_) == 6  # channel, recorder, three vehicles, observer
@@ -132,19 +143,13 @@ def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_h
         ss = subprocess.run([*hosts.prefix("a"), "ss", "-tnH", "state", "established"], capture_output=True,
                             text=True).stdout
         assert f"{W_A}:7447" in ss and A_W in ss, ss
-        # a stranger in b with auv2's real password, but without the run's client certificate: refused
-        auv2 = json.loads((out / "credentials" / "vehicle-auv2.json").read_text())
-        ca = str(out / "credentials" / "tls" / "ca.pem")
-        probes = [subprocess.Popen([*hosts.prefix("b"), sys.executable, "-c", PROBE, endpoint, json.dumps(creds)],
-                                   stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-                  for endpoint, creds in ((f"tcp/{W_B}:7447", auv2),
-                                          (f"tls/{W_B}:7447", {**auv2, "tls": {"root_ca_certificate": ca}}))]
-        assert [p.communicate(timeout=120)[0].strip() for p in probes] == ["refused", "refused"]
-        assert proc.poll() is None, "the run ended before the strangers tried: their refusal proves nothing"
+        assert [p.stdout.read().strip() for p in probes] == ["refused", "refused"]
+        rows_refused = trace_rows(out)
     finally:
         text = finish(proc, hosts)
     assert proc.returncode == 0, text
     assert_same_run(out, single_host)  # the strangers changed nothing
+    assert rows_refused < trace_rows(out), "the run had ended before the strangers gave up: proves nothing"
     m = json.loads((out / "metrics.json").read_text())
     assert m["launcher"]["hosts"] == {"w": ["world", "recorder", "channel"], "a": ["vehicle-auv1", "vehicle-asc1"],
                                       "b": ["vehicle-auv2"]}
@@ -241,7 +246,7 @@ import json, sys
 import zenoh
 import fleet.bus.session as s
 s.CONNECT_TIMEOUT_MS = 4000
-creds = json.loads(sys.argv[2])
+creds = json.loads(sys.stdin.readline())
 try:
     zenoh.open(s.zenoh_config(listen=[], connect=[sys.argv[1]], credentials=creds)).close()
     print("joined")
@@ -289,9 +294,13 @@ def test_refused_without_certificate_or_password(hosts: Hosts, tmp_path: Path):
                                "refused"),
             "no password": (f"tls/{W_A}:7447", {"tls": {"dir": str(tls)}}, "refused"),
         }
-        probes = {what: subprocess.Popen([*hosts.prefix("a"), sys.executable, "-c", PROBE, endpoint, json.dumps(creds)],
-                                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-                  for what, (endpoint, creds, _) in cases.items()}  # at once: each refusal waits for its timeout
+        probes = {}  # at once: each refusal waits for its timeout
+        for what, (endpoint, creds, _) in cases.items():
+            probes[what] = subprocess.Popen([*hosts.prefix("a"), sys.executable, "-c", PROBE, endpoint],
+                                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                            text=True)
+            probes[what].stdin.write(json.dumps(creds) + "\n")
+            probes[what].stdin.flush()
         seen = {}
         for what, p in probes.items():
             o, e = p.communicate(timeout=120)
