@@ -36,11 +36,13 @@ from fleet.bus.messages import (
     ChannelEvents,
     Control,
     Delivered,
+    DeliveredTrajectory,
     Finished,
     Message,
     Packet,
     PacketFate,
     RxBatch,
+    TrajectoryPacket,
     Truth,
     TxBatch,
 )
@@ -61,12 +63,14 @@ from fleet.scenario.faults import FaultKind
 log = logging.getLogger("channel")
 
 
-def to_fate(f) -> PacketFate:
+def to_fate(f, sent: Packet | TrajectoryPacket | None = None) -> PacketFate:
+    """The recorder's fate of a model fate; ``sent``: the packet it stands for (its own seq and kind)."""
     nan = float("nan")
     return PacketFate(
         src=f.src,
         dst=f.dst,
-        seq=f.seq,
+        seq=f.seq if sent is None else sent.seq,
+        kind="trajectory" if isinstance(sent, TrajectoryPacket) else "gamma",
         t_sent_s=f.t_sent,
         fate=f.fate,
         t_delivered_s=f.t_arrival if f.t_arrival is not None else nan,
@@ -78,10 +82,13 @@ def to_fate(f) -> PacketFate:
 FRAME = struct.Struct("<BHfff")  # sender index, seq mod 2¹⁶, t_k, γ, ũ_c: 15 bytes
 
 
-def frame(p: Packet, ids: list[str]) -> bytes:
+def frame(p: Packet | TrajectoryPacket, ids: list[str]) -> bytes:
     """The information pack C_i as a modem would send it: 15 bytes, plus the channel's
     ``header_bytes`` (so airtime and frame-size limits see a realistic frame, not our msgpack).
-    The delivered packet is the original, at full precision."""
+    The delivered packet is the original, at full precision. A trajectory packet (collision
+    avoidance) is its own quantised frame, 16 + 2N bytes (:meth:`TrajectoryPacket.frame`)."""
+    if isinstance(p, TrajectoryPacket):
+        return p.frame(ids.index(p.src))
     return FRAME.pack(ids.index(p.src), p.seq & 0xFFFF, p.t_s, p.gamma, p.u_c)
 
 
@@ -113,7 +120,20 @@ def main(argv: list[str] | None = None) -> int:
     mb = Mailbox(keys)
     install_stop_handlers(mb)
     counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0, "fates_sent": 0}
-    in_flight: dict[tuple[str, int], Packet] = {}  # what each frame on the medium stands for
+    in_flight: dict[tuple[str, int], Packet | TrajectoryPacket] = {}  # what each frame on the medium stands for
+    # the model's seq per source: a γ packet keeps its own (so a run without trajectory packets is as
+    # before), a trajectory packet takes the next one; fates go out with the packet's own seq and kind
+    wire_seq: dict[str, int] = {}
+
+    def offer(vid: str, p: Packet | TrajectoryPacket) -> int:
+        last = wire_seq.get(vid, -1)
+        w = max(p.seq, last + 1) if isinstance(p, Packet) else last + 1
+        wire_seq[vid] = w
+        in_flight[(vid, w)] = p
+        return w
+
+    def fate_out(f) -> PacketFate:
+        return to_fate(f, in_flight.get((f.src, f.seq)))
     faults, tick_s = sc.faults, sc.time.tick_s
     crash_tick = {vid: faults.crash_tick(vid, tick_s) for vid in ids}
 
@@ -179,10 +199,9 @@ def main(argv: list[str] | None = None) -> int:
                             if vid in roster:
                                 roster.remove(vid)
                             continue
-                        for p in batch.packets:
+                        for p in (*batch.packets, *batch.trajectories):
                             dsts = p.dsts or tuple(d for d in ids if d != vid)
-                            in_flight[(vid, p.seq)] = p
-                            model.transmit(k - 1, vid, p.seq, frame(p, ids), dsts)
+                            model.transmit(k - 1, vid, offer(vid, p), frame(p, ids), dsts)
                             counts["packets_in"] += 1
                 else:
                     truth = mb.slots[("truth", 0)]  # kept: tick 1 needs it too
@@ -198,17 +217,22 @@ def main(argv: list[str] | None = None) -> int:
                     fates = [dataclasses.replace(f, fate="lost", delay_s=None, detail=_cut_detail(f, cut))
                              if (f.src, f.dst, f.seq) in dropped and f.fate == "delivered" else f for f in fates]
                 per_dst: dict[str, list[Delivered]] = {vid: [] for vid in ids}
+                per_dst_traj: dict[str, list[DeliveredTrajectory]] = {vid: [] for vid in ids}
                 for d in deliveries:
                     pkt = in_flight.get((d.src, d.seq))
                     if pkt is None:  # cannot happen: every delivery is of a packet handed in
                         counts["bad_payloads"] += 1
                         continue
-                    per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
+                    if isinstance(pkt, TrajectoryPacket):
+                        per_dst_traj[d.dst].append(DeliveredTrajectory(packet=pkt, t_arrival_s=d.t_arrival))
+                    else:
+                        per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
                     counts["deliveries"] += 1
                 for vid in roster:
-                    pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(per_dst[vid])).encode())
+                    pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(per_dst[vid]),
+                                            trajectories=tuple(per_dst_traj[vid])).encode())
                 if fates:
-                    pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in fates)).encode())
+                    pub_events.put(ChannelEvents(k=k, fates=tuple(fate_out(f) for f in fates)).encode())
                     counts["fates_sent"] += len(fates)
                 k += 1
                 current["k"] = k
@@ -220,11 +244,11 @@ def main(argv: list[str] | None = None) -> int:
         # the vehicles' last batch (tick K−1) and whatever is still in flight get their fates
         for vid in ids:
             batch = mb.pop(("tx", k - 1, vid)) if k > 0 else None
-            for p in batch.packets if batch is not None else ():
-                model.transmit(k - 1, vid, p.seq, frame(p, ids), p.dsts or tuple(d for d in ids if d != vid))
+            for p in (*batch.packets, *batch.trajectories) if batch is not None else ():
+                model.transmit(k - 1, vid, offer(vid, p), frame(p, ids), p.dsts or tuple(d for d in ids if d != vid))
         rest = model.flush()
         if rest:
-            pub_events.put(ChannelEvents(k=k, fates=tuple(to_fate(f) for f in rest)).encode())
+            pub_events.put(ChannelEvents(k=k, fates=tuple(fate_out(f) for f in rest)).encode())
             counts["fates_sent"] += len(rest)
         stats = {key: float(v) for key, v in counts.items()}
         stats["malformed"] = float(mb.malformed)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import msgpack
+import numpy as np
 import pytest
 
 from fleet.bus.keys import Keys
@@ -94,3 +95,45 @@ def test_the_lost_flag_is_backward_compatible():
     fields = {f for f in VehicleTruth.__dataclass_fields__ if f != "lost"}
     older = {k: v for k, v in body["vehicles"][0].items() if k in fields}
     assert VehicleTruth.from_wire({**older, "lost": True, "future_field": 1}).lost is True
+
+
+def test_trajectory_packet_is_compact_quantised_and_backward_compatible():
+    """The trajectory packet (collision avoidance): its modem frame is 16 + 2N bytes, every decoded
+    point is within q/2 per axis of the plan (no drift along the horizon), a large step gets a coarser
+    quantum, and TxBatch/RxBatch/PacketFate/Telemetry without the new fields (an older sender) decode
+    with empty defaults while the new fields are ignored by a reader that knows only the older ones."""
+    from fleet.bus.messages import (
+        TRAJ_HEAD,
+        DeliveredTrajectory,
+        PacketFate,
+        TrajectoryPacket,
+    )
+
+    rng = np.random.default_rng(3)
+    for n, step_m in ((10, 0.3), (20, 0.2), (10, 3.0)):
+        plan = np.cumsum(rng.uniform(-step_m, step_m, (n + 1, 2)), axis=0) + np.array([1234.5, -987.6])
+        pkt = TrajectoryPacket.from_plan("asc1", 4, 12.2, plan, ("asc2",))
+        assert len(pkt.frame(0)) == TRAJ_HEAD.size + 2 * n == 16 + 2 * n
+        back = np.array(decode(pkt.encode(), TrajectoryPacket).positions())
+        f32 = np.float32(plan[0]).astype(float)
+        assert np.allclose(back[0], f32)
+        assert np.max(np.abs(back - plan)) <= pkt.quantum_m / 2 + 1e-3  # float32 reference: < 1e-3 m here
+        assert pkt.quantum_m == pytest.approx(0.01) if step_m < 1.0 else pkt.quantum_m > 0.01
+    tx = TxBatch(k=5, vid="asc1", trajectories=(pkt,))
+    rx = RxBatch(k=6, vid="asc2", trajectories=(DeliveredTrajectory(packet=pkt, t_arrival_s=12.3),))
+    for msg in (tx, rx):
+        assert decode(msg.encode()) == msg
+        body = msgpack.unpackb(msg.encode(), raw=False)
+        del body["trajectories"]
+        assert decode(msgpack.packb(body, use_bin_type=True)).trajectories == ()
+    fate = PacketFate(src="a", dst="b", seq=1, t_sent_s=0.0, fate="lost", t_delivered_s=math.nan,
+                      delay_s=math.nan, kind="trajectory")
+    body = msgpack.unpackb(fate.encode(), raw=False)
+    del body["kind"]
+    assert decode(msgpack.packb(body, use_bin_type=True)).kind == "gamma"
+    tel = Telemetry(k=1, vid="a", neighbour_plans={"b": ((1.0, 2.0),)})
+    body = msgpack.unpackb(tel.encode(), raw=False)
+    assert Telemetry.from_wire({k: v for k, v in body.items() if k != "neighbour_plans"}).neighbour_plans == {}
+    older = {f for f in TxBatch.__dataclass_fields__ if f != "trajectories"}
+    assert set(TxBatch.from_wire({k: v for k, v in msgpack.unpackb(tx.encode(), raw=False).items()
+                                  if k in older or k == "trajectories"}).trajectories) == {pkt}

@@ -167,10 +167,12 @@ def main(argv: list[str] | None = None) -> int:
                 core.rejoin(k, meas)
                 current["k"] = k
                 rx_packets: tuple = ()  # the channel adds this vehicle to its roster from the next tick
+                rx_traj: tuple = ()
                 joining = False
             elif ("meas", k) in mb.slots and ("rx", k) in mb.slots:
                 meas = mb.pop(("meas", k))
-                rx_packets = mb.pop(("rx", k)).packets
+                rx = mb.pop(("rx", k))
+                rx_packets, rx_traj = rx.packets, rx.trajectories
             else:
                 ctl = mb.control
                 if isinstance(ctl, Control) and ctl.kind == "abort":
@@ -179,13 +181,13 @@ def main(argv: list[str] | None = None) -> int:
                     status = 1  # the world vanished
                 break
             if fault(FaultKind.MODEM_SILENT, k):
-                rx_packets = ()
+                rx_packets = rx_traj = ()
             dropout = fault(FaultKind.SENSOR_DROPOUT, k) and core.eta_hat is not None
             if dropout:
                 nu_u = float(core.nu_hat[0]) if core.nu_hat is not None else meas.u_mps
                 x, y = dead_reckon(core.eta_hat, meas.psi_rad, nu_u, core.v_hat, core.current_hat, tick_s)
                 meas = dataclasses.replace(meas, x_m=x, y_m=y)
-            res = solving(core.step, k, meas, rx_packets)
+            res = solving(core.step, k, meas, rx_packets, rx_traj)
             tau_u, tau_r = res.tau
             if not (math.isfinite(tau_u) and math.isfinite(tau_r)):
                 log.error("non-finite thrust at tick %d; holding zero thrust", k)
@@ -197,9 +199,10 @@ def main(argv: list[str] | None = None) -> int:
                 held_tau = None
             last_tau = (tau_u, tau_r)
             packets = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.packets)
+            trajectories = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.trajectories)
             # the two messages the next tick waits for first, the recorder's after them
             pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
-            pub_tx.put(TxBatch(k=k, vid=vid, packets=packets).encode())
+            pub_tx.put(TxBatch(k=k, vid=vid, packets=packets, trajectories=trajectories).encode())
             sent["packets"] += len(packets)
             if res.telemetry is not None:
                 tel = dict(res.telemetry)
@@ -207,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
                 if dropout:
                     tel["x_meas"] = tel["y_meas"] = math.nan  # no fix
                 plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)
-                pub_tel.put(Telemetry(k=k, vid=vid, values=tel, plan_xy=plan).encode())
+                held = {src: tuple((float(a), float(b)) for a, b in c) for src, c in res.neighbour_plans.items()}
+                pub_tel.put(Telemetry(k=k, vid=vid, values=tel, plan_xy=plan, neighbour_plans=held).encode())
                 sent["telemetry"] += 1
             k += 1
             current["k"] = k

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet.bus.messages import Delivered, Meas, Packet
+from fleet.bus.messages import Delivered, DeliveredTrajectory, Meas, Packet, TrajectoryPacket
 from fleet.scenario.config import Controller, Scenario
 from fleet.scenario.estimation import MHEModel, PositionInput, SwayEstimate, VelocityInput
 from vehicle.coop import Cooperation
@@ -43,7 +43,7 @@ def build_outer_loop(sc: Scenario, vid: str):
     obstacles = [(o.center[0], o.center[1], o.radius) for o in sc.obstacles]
     return MPC(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
                      control_step_s=sc.time.control_step_s, variant=v.controller,
-                     shadow_solver=v.mpc.shadow_solver, hydro=v.model.params)
+                     shadow_solver=v.mpc.shadow_solver, hydro=v.model.params, separation=sc.collision)
 
 
 @dataclass
@@ -52,6 +52,8 @@ class StepResult:
     packets: list[Packet] = field(default_factory=list)
     telemetry: dict[str, float] | None = None
     plan: np.ndarray | None = None
+    trajectories: list[TrajectoryPacket] = field(default_factory=list)  # collision avoidance: the own plan
+    neighbour_plans: dict[str, np.ndarray] = field(default_factory=dict)  # … the neighbours' plans used
 
 
 class VehicleCore:
@@ -81,6 +83,14 @@ class VehicleCore:
         self._is_mpc = v.controller is not Controller.FLC
         self.eta_hat: np.ndarray | None = None  # the pose estimate of the last step (dead reckoning)
         self._adopt_until_s: float | None = None  # rejoining: take γ from the neighbours until then
+        self.neighbour_plans = self.plan_trigger = None  # collision avoidance (vehicle/collision.py)
+        if sc.collision.enabled and self._is_mpc:
+            from vehicle.collision import NeighbourPlans, PlanTrigger
+
+            ts = sc.time.control_step_s
+            self.neighbour_plans = NeighbourPlans(sc.collision, vid=vid, control_step_s=ts, horizon=v.mpc.horizon,
+                                                  ids=sc.vehicle_ids)
+            self.plan_trigger = PlanTrigger(sc.collision, control_step_s=ts)
 
     def rejoin(self, k: int, meas: Meas) -> None:
         """A restarted vehicle joining at tick k (``python -m vehicle --rejoin``): the estimators start
@@ -239,14 +249,37 @@ class VehicleCore:
         k4 = self.gamma_dot(g + h * k3)
         self.gamma = g + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
 
-    def step(self, k: int, meas: Meas, rx: tuple[Delivered, ...] = ()) -> StepResult:
+    def _avoid(self, t_s: float, eta_hat: np.ndarray) -> dict[str, np.ndarray]:
+        """Collision avoidance before the solve: the neighbour plans held, extrapolated over the horizon,
+        into the OCP's separation slots; returns the plans used (for the viewer)."""
+        centres, radii, used = self.neighbour_plans.slots(t_s, eta_hat[:2])
+        self.outer.set_neighbours(centres, radii)
+        return {src: centres[j] for j, src in enumerate(used)}
+
+    def _share_plan(self, t_s: float, eta_hat: np.ndarray, plan: np.ndarray | None) -> list[TrajectoryPacket]:
+        """Collision avoidance after the solve: the own plan as a trajectory packet if the trigger says so."""
+        if plan is None:
+            return []
+        near = self.neighbour_plans.nearest_m(t_s, eta_hat[:2])
+        if not self.plan_trigger.due(t_s, plan, near):
+            return []
+        ids = self.sc.vehicle_ids
+        dsts = tuple(d for d in ids if d != self.vid)
+        return [self.plan_trigger.make(self.vid, t_s, plan, dsts, ids.index(self.vid))]
+
+    def step(self, k: int, meas: Meas, rx: tuple[Delivered, ...] = (),
+             rx_trajectories: tuple[DeliveredTrajectory, ...] = ()) -> StepResult:
         eta_hat, nav_tel = self._navigate(k, meas)
         self.eta_hat = eta_hat
         u_meas, r_meas = meas.u_mps, meas.r_radps
         telemetry = None
         plan = None
         packets: list[Packet] = []
+        trajectories: list[TrajectoryPacket] = []
+        held: dict[str, np.ndarray] = {}
         self.inbox.extend(rx)
+        if self.neighbour_plans is not None:
+            self.neighbour_plans.receive(k * self.tick_s, rx_trajectories)
         if k % self.ticks_per_control == 0:
             u_c_stages = None
             if self.coop is not None and self._adopt_until_s is not None:
@@ -269,10 +302,14 @@ class VehicleCore:
                     n = self.cfg.mpc.horizon
                     u_c_stages = self.coop.horizon_u_c(self.gamma, self.u_c, n, self.sc.time.control_step_s)
             x = OuterInput(eta=eta_hat, v_r=self.v_hat, current=self.current_hat, gamma=self.gamma, u_c=self.u_c)
+            if self.neighbour_plans is not None:
+                held = self._avoid(k * self.tick_s, eta_hat)
             out = self.outer.step(x, u_c_stages) if u_c_stages is not None else self.outer.step(x)
             self.u_d, self.r_d = out.u_d, out.r_d
             self.v_gamma = float(out.telemetry.get("v_gamma", 0.0))
             plan = out.plan
+            if self.plan_trigger is not None:
+                trajectories = self._share_plan(k * self.tick_s, eta_hat, plan)
             px, py = self.path.p(self.gamma)
             telemetry = {
                 "gamma": self.gamma,
@@ -314,7 +351,8 @@ class VehicleCore:
         if telemetry is not None:
             telemetry["tau_u"], telemetry["tau_r"] = tau
         self._advance_gamma()
-        return StepResult(tau=tau, packets=packets, telemetry=telemetry, plan=plan)
+        return StepResult(tau=tau, packets=packets, telemetry=telemetry, plan=plan, trajectories=trajectories,
+                          neighbour_plans=held)
 
     def stats(self) -> dict[str, float]:
         """Counters for the vehicle's Finished message (fallbacks of a receding-horizon loop …)."""
@@ -325,6 +363,10 @@ class VehicleCore:
         if self.coop is not None:
             out.update(messages_sent=float(self.coop.broadcasts), packets_received=float(self.coop.received),
                        packets_discarded=float(self.coop.discarded))
+        if self.plan_trigger is not None:
+            out.update(trajectory_packets_sent=float(self.plan_trigger.sent),
+                       trajectory_bytes_sent=float(self.plan_trigger.bytes_sent),
+                       trajectory_packets_received=float(self.neighbour_plans.received))
         est = self.mhe if self.mhe is not None else self.nav
         if est is not None and self.mhe_times_ms:
             t = np.asarray(self.mhe_times_ms)

@@ -96,6 +96,7 @@ import numpy as np
 
 from fleet.model.paths import Path, SpeedProfile
 from fleet.model.vehicles import HydroParams
+from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import SOLVER_NAMES, MPCConfig
 from fleet.scenario.schema import FieldError
@@ -176,8 +177,11 @@ class OCP:
     idx_init: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     idx_contr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     # parameter vector p = [ẑ_0 (4; 5 with the sway state), v̂_c (2), v̂_r (1), ũ_c (N), contractive
-    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs)]
+    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs), separation (3·n_sep·N: c_x, c_y, R per stage and slot)]
     n_contr_coef: int = 0
+    n_sep: int = 0  # neighbour slots of the separation constraints (collision avoidance; 0: none)
+    idx_s_sep: list[np.ndarray] = field(default_factory=list)  # slack variables s_j,k, k = 0 … N−1
+    idx_sep: list[np.ndarray] = field(default_factory=list)  # rows of the separation at p_{k+1}, k = 0 … N−1
 
     @property
     def n_var(self) -> int:
@@ -192,8 +196,10 @@ class OCP:
         r2_obs: np.ndarray,
         sigma: np.ndarray,
         v_r: float = 0.0,
+        sep: np.ndarray | None = None,
     ) -> np.ndarray:
-        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma])
+        sep = np.zeros(3 * self.n_sep * self.n_stages) if sep is None else np.asarray(sep, float)
+        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma, sep])
 
 
 def sway_rate(p: HydroParams, v: Any, u: Any, r: Any, lib: Any = math) -> Any:
@@ -250,10 +256,13 @@ def build_ocp(
     control_step_s: float,
     variant: Controller,
     hydro: HydroParams | None = None,
+    separation: tuple[int, float] | None = None,
 ) -> OCP:
     """Construct the multiple-shooting NLP (4.30)–(4.37) of ``variant`` once (CasADi SX).
 
-    ``hydro``: the nominal 3-DOF coefficients, needed by ``cfg.model = "sway-model"`` only."""
+    ``hydro``: the nominal 3-DOF coefficients, needed by ``cfg.model = "sway-model"`` only.
+    ``separation``: (neighbour slots, slack weight ρ) of the collision-avoidance constraints
+    (:func:`separation_rows`); None: none (the thesis's OCP)."""
     if variant not in (Controller.MPC, Controller.LMPC, Controller.LMPC_VT):
         raise ValueError(f"variant must be mpc, lmpc or lmpc-vt, got {variant.value!r}")
     N = cfg.horizon
@@ -331,7 +340,9 @@ def build_ocp(
     P_contr = ca.SX.sym("contr", n_contr)
     P_r2 = ca.SX.sym("r2", n_obs)
     P_sigma = ca.SX.sym("sigma", n_obs)
-    p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma)
+    n_sep, rho_sep = separation if separation is not None else (0, 0.0)
+    P_sep = ca.SX.sym("sep", 3 * n_sep * N)  # stage k, slot j: (c_x, c_y, R) at 3 (k n_sep + j)
+    p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma, P_sep)
 
     # -- decision variables, stage-wise: [z0, w0, (s), z1, w1, …, z_N] --------------------------
     Z = [ca.SX.sym(f"z_{k}", nx) for k in range(N + 1)]
@@ -345,8 +356,9 @@ def build_ocp(
     ocp = OCP(
         n_stages=N, nu=nu, has_slack=contractive, n_obs=n_obs, nlp={}, lbx=np.zeros(0), ubx=np.zeros(0),
         lbg=np.zeros(0), ubg=np.zeros(0), equality=[], model=model, state_cost=state_cost, reference=reference,
-        nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr,
+        nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr, n_sep=n_sep,
     )  # fmt: skip
+    S_sep = [ca.SX.sym(f"s_sep_{k}", n_sep) for k in range(N)]
     nvar = 0
 
     def add_var(sym: ca.SX, lb: list[float], ub: list[float]) -> np.ndarray:
@@ -386,6 +398,9 @@ def build_ocp(
             if k == 0 and contractive:
                 ocp.idx_s = add_var(S, [0.0], [inf])
                 nu_k += 1
+            if n_sep:  # the separation slacks are controls of stage k (fatrop's stage-wise layout)
+                ocp.idx_s_sep.append(add_var(S_sep[k], [0.0] * n_sep, [inf] * n_sep))
+                nu_k += n_sep
             ocp.nu_stage.append(nu_k)
             ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * nx, [0.0] * nx, True))
             cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost(Z[k + 1], P_sigma)
@@ -406,6 +421,11 @@ def build_ocp(
             obs_rows.append(add_con(d2 - P_r2, [0.0] * n_obs, [inf] * n_obs, False))
         else:
             obs_rows.append(np.zeros(0, int))
+        if k < N and n_sep:
+            p_next = model(Z[k], W[k], P_vc, P_uc[k], P_vr)[:2]  # p_{k+1} as a function of stage k's (z_k, w_k)
+            g_sep, pen = separation_rows(p_next, S_sep[k], P_sep[3 * n_sep * k:3 * n_sep * (k + 1)], rho_sep)
+            ocp.idx_sep.append(add_con(g_sep, [0.0] * n_sep, [inf] * n_sep, False))
+            cost = cost + pen
         ocp.ng_stage.append(nrow - row0)  # path constraints of stage k (gap rows not counted)
     ocp.idx_obs = obs_rows
     ocp.nlp = {"x": ca.vertcat(*xs), "f": cost, "g": ca.vertcat(*gs), "p": p}
@@ -413,6 +433,48 @@ def build_ocp(
     ocp.lbg, ocp.ubg = np.array(lbg), np.array(ubg)
     ocp.equality = eq
     return ocp
+
+
+# --------------------------------------------------------------------------------------------
+# Separation from the neighbours (collision avoidance, issue 15; vehicle/collision.py)
+# --------------------------------------------------------------------------------------------
+
+
+def separation_rows(p_next: ca.SX, s: ca.SX, par: ca.SX, rho: float) -> tuple[ca.SX, ca.SX]:
+    """The soft separation of one predicted position p = p_{k+1} from the neighbour slots of its stage.
+
+    Per slot j, with the parameters (c_x, c_y, R) = ``par[3j:3j+3]`` (the neighbour's plan at the stage's
+    time and the separation to keep, R = 0 for an unused slot) and the slack s_j ≥ 0 (a control of stage
+    k, so the rows stay stage-wise for fatrop): the row √(|p − c|² + 10⁻⁴) + s_j − R ≥ 0 [m] and the exact
+    penalty ρ s_j + s_j² (the contractive slack's form, SPEC decision (2)), so the OCP stays feasible
+    when the neighbour cannot be cleared. p_{k+1} is taken as F(z_k, w_k), which the gap row makes equal.
+    Returns (rows, penalty)."""
+    rows, pen = [], 0
+    for j in range(s.numel()):
+        cx, cy, r = par[3 * j], par[3 * j + 1], par[3 * j + 2]
+        d = ca.sqrt((p_next[0] - cx) ** 2 + (p_next[1] - cy) ** 2 + 1e-4)
+        rows.append(d + s[j] - r)
+        pen = pen + rho * s[j] + s[j] ** 2
+    return ca.vertcat(*rows), pen
+
+
+def separation_params(centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """The OCP's separation parameters from centres (n_sep, N, 2) and radii (n_sep, N): stage-major."""
+    c = np.asarray(centres, float)
+    r = np.asarray(radii, float)
+    return np.concatenate([c, r[..., None]], axis=2).transpose(1, 0, 2).ravel()
+
+
+def separation_slack_guess(ocp: OCP, xg: np.ndarray, sep: np.ndarray) -> np.ndarray:
+    """``xg`` with every separation slack set to the least value its row needs at the guess."""
+    if not ocp.n_sep:
+        return xg
+    par = sep.reshape(ocp.n_stages, ocp.n_sep, 3)
+    for k in range(ocp.n_stages):
+        p = xg[ocp.idx_z[k + 1][:2]]
+        d = np.sqrt(np.sum((p - par[k, :, :2]) ** 2, axis=1) + 1e-4)
+        xg[ocp.idx_s_sep[k]] = np.maximum(par[k, :, 2] - d, 0.0)
+    return xg
 
 
 # --------------------------------------------------------------------------------------------
@@ -670,6 +732,7 @@ class MPC:
         variant: Controller = Controller.LMPC,
         shadow_solver: str | None = None,
         hydro: HydroParams | None = None,
+        separation: CollisionConfig | None = None,
     ) -> None:
         cfg.validate()
         if not control_step_s > 0:
@@ -687,7 +750,11 @@ class MPC:
         self.ocp = build_ocp(
             path=path, speed=speed, gains=gains, inputs=inputs, cfg=cfg, obstacles=self.obstacles,
             control_step_s=control_step_s, variant=variant, hydro=hydro,
+            separation=(separation.max_neighbours, separation.slack_weight)
+            if separation is not None and separation.enabled else None,
         )  # fmt: skip
+        # collision avoidance: the neighbour slots' parameters of the next step (all off until set_neighbours)
+        self.sep_params = np.zeros(3 * self.ocp.n_sep * cfg.horizon)
         self.hydro = hydro
         self.solver = SolverRunner(cfg.solver, self.ocp, cfg)
         self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
@@ -800,11 +867,24 @@ class MPC:
                 r_obs[j] = d0
                 relaxed += 1
         z0 = np.array([eta[0], eta[1], eta[2], g0] + ([float(x.v_r)] if self.cfg.model == "sway-model" else []))
-        p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma, x.v_r)
+        p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma, x.v_r, self.sep_params)
         return StepProblem(
             p=p, z0=z0, u_c=u_c, fallback=sat, u_bar=u_bar, contr=coefs, vdot_bound=bound, vdot_ref=v_ref,
             lyapunov=lyapunov(eta, pt, self.gains), relaxed=relaxed, v_r=float(x.v_r),
         )  # fmt: skip
+
+    def set_neighbours(self, centres: np.ndarray, radii: np.ndarray) -> None:
+        """The separation parameters of the next steps (``vehicle/collision.py``): centres (n_sep, N, 2) of
+        the neighbours' plans at t + k t_s, k = 1 … N, and radii (n_sep, N) [m] (0: slot off)."""
+        if not self.ocp.n_sep:
+            raise ValueError("this OCP has no separation constraints (collision.enabled = false)")
+        self.sep_params = separation_params(centres, radii)
+        if self.sep_params.size != 3 * self.ocp.n_sep * self.cfg.horizon:
+            raise ValueError(f"need {self.ocp.n_sep} slots × {self.cfg.horizon} stages")
+
+    def _sep_of(self, prob: StepProblem) -> np.ndarray:
+        n = 3 * self.ocp.n_sep * self.ocp.n_stages
+        return prob.p[prob.p.size - n:]
 
     # -- warm start ----------------------------------------------------------------------------
     def cold_guess(self, prob: StepProblem, vc: tuple[float, float]) -> np.ndarray:
@@ -818,7 +898,7 @@ class MPC:
             xg[ocp.idx_w[k]] = w
             zk = np.asarray(ocp.model(zk, w, vc, prob.u_c[k], prob.v_r)).ravel()
             xg[ocp.idx_z[k + 1]] = zk
-        return xg
+        return separation_slack_guess(ocp, xg, self._sep_of(prob))
 
     def pursuit_guess(self, prob: StepProblem, vc: tuple[float, float]) -> np.ndarray:
         """A second initial guess from the other basin of the plain MPC's OCP: the model (4.24) rolled
@@ -848,7 +928,7 @@ class MPC:
                 v = v + ts * sway_rate(self.hydro, v, u, r)
                 zk = np.append(zk, v)
             xg[ocp.idx_z[k + 1]] = zk
-        return xg
+        return separation_slack_guess(ocp, xg, self._sep_of(prob))
 
     def shifted_guess(
         self, prev: SolveResult, prob: StepProblem, vc: tuple[float, float], warm_duals: bool
@@ -872,6 +952,7 @@ class MPC:
         xg[ocp.idx_z[0]] = prob.z0
         if ocp.has_slack:
             xg[ocp.idx_s] = 0.0
+        xg = separation_slack_guess(ocp, xg, self._sep_of(prob))
         if not warm_duals:
             return xg, None, None
         lx, lg = prev.lam_x.copy(), prev.lam_g.copy()
@@ -995,6 +1076,9 @@ class MPC:
             "gamma_dot": gd_nominal + v_mps / tn,  # γ̇ the virtual target moves with over this step
             "cost": res.f if ok else math.nan,
         }
+        if self.ocp.n_sep:  # collision avoidance: the largest separation slack [m] and the slots in use
+            tel["sep_slack"] = max(float(np.max(res.x[np.concatenate(self.ocp.idx_s_sep)])), 0.0) if ok else 0.0
+            tel["sep_slots"] = float(np.count_nonzero(self.sep_params[2::3][: self.ocp.n_sep] > 0))
         if self.shadow is not None:
             sh = self.run_solver(self.shadow, prob, x.current)
             both = ok and sh.status is SolveStatus.SUCCESS

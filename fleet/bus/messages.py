@@ -19,6 +19,9 @@ it, never crashes (DESIGN §Messages).
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
+import struct
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
@@ -215,14 +218,84 @@ class Packet(Message):
     dsts: tuple[str, ...] = ()
 
 
+# The trajectory packet's modem frame (:meth:`TrajectoryPacket.frame`): sender index (uint8), seq mod 2¹⁶
+# (uint16), t_0 (float32), the reference point p_0 (2 × float32), the quantum q in cm (uint8), then per
+# predicted position p_1 … p_N its step from the previous one in quanta (2 × int8): 16 + 2N bytes (36 at N = 10).
+TRAJ_HEAD = struct.Struct("<BHfffB")
+TRAJ_STEP_QUANTUM_M = 0.01  # the finest quantum; coarser (a multiple) when a step exceeds 127 quanta
+
+
+@dataclass(frozen=True)
+class TrajectoryPacket(Message):
+    """A vehicle's predicted positions p_0 … p_N at t_0, t_0 + t_s, … (issue 15: collision avoidance),
+    as the modem sends them: quantised, relative to the reference point p_0 (float32), time-stamped.
+
+    ``steps`` holds the N steps p_k − p_{k−1} in quanta of ``quantum_m`` (int8 pairs), accumulated from
+    the *quantised* previous point, so the error of every point is ≤ q/2 per axis, no drift.
+    :meth:`from_plan` builds one, :meth:`positions` decodes it, :meth:`frame` is the modem frame
+    (``16 + 2N`` bytes) whose size the channel's airtime model counts."""
+
+    TYPE: ClassVar[str] = "trajectory"
+    src: str
+    seq: int
+    t_s: float  # t_0, the time of p_0 [s] (float32 on the modem)
+    ref_xy: tuple[float, float]  # p_0 [m] (float32)
+    quantum_m: float  # q [m], a multiple of 1 cm
+    steps: bytes  # 2N int8: (Δx, Δy) per step, in quanta
+    dsts: tuple[str, ...] = ()
+
+    @classmethod
+    def from_plan(cls, src: str, seq: int, t_s: float, plan_xy: object, dsts: tuple[str, ...] = ()) -> TrajectoryPacket:
+        """Quantise the plan ((N+1) × 2 positions [m], the first at t_s)."""
+        pts = [(float(x), float(y)) for x, y in plan_xy]  # type: ignore[union-attr]
+        if not pts or not all(math.isfinite(c) for p in pts for c in p):
+            raise ValueError("a plan needs at least one finite position")
+        f32 = struct.Struct("<ff")
+        ref = f32.unpack(f32.pack(*pts[0]))  # what the receiver gets
+        biggest = max((abs(b[i] - a[i]) for a, b in itertools.pairwise(pts) for i in (0, 1)), default=0.0)
+        n_cm = max(1, math.ceil(biggest / (126 * TRAJ_STEP_QUANTUM_M)))  # |step| ≤ 126 q + 1 rounding quantum
+        if n_cm > 255:
+            raise ValueError(f"a plan step of {biggest:.1f} m does not fit the packet")
+        q = n_cm * TRAJ_STEP_QUANTUM_M
+        out = bytearray()
+        qx, qy = 0, 0  # the previous point, in quanta from ref
+        for x, y in pts[1:]:
+            nx, ny = round((x - ref[0]) / q), round((y - ref[1]) / q)
+            dx, dy = max(-127, min(127, nx - qx)), max(-127, min(127, ny - qy))
+            out += struct.pack("<bb", dx, dy)
+            qx, qy = qx + dx, qy + dy
+        return cls(src=src, seq=seq, t_s=float(struct.unpack("<f", struct.pack("<f", t_s))[0]), ref_xy=ref,
+                   quantum_m=q, steps=bytes(out), dsts=tuple(dsts))
+
+    def positions(self) -> list[tuple[float, float]]:
+        """p_0 … p_N [m] as the receiver reconstructs them."""
+        if len(self.steps) % 2:
+            raise MessageError("TrajectoryPacket.steps: odd length")
+        x0, y0 = self.ref_xy
+        out = [(x0, y0)]
+        qx = qy = 0
+        for dx, dy in struct.iter_unpack("<bb", self.steps):
+            qx, qy = qx + dx, qy + dy
+            out.append((x0 + qx * self.quantum_m, y0 + qy * self.quantum_m))
+        return out
+
+    def frame(self, sender_index: int) -> bytes:
+        """The modem frame: ``TRAJ_HEAD.size + len(steps)`` = 16 + 2N bytes."""
+        head = TRAJ_HEAD.pack(sender_index, self.seq & 0xFFFF, self.t_s, self.ref_xy[0], self.ref_xy[1],
+                              round(self.quantum_m / TRAJ_STEP_QUANTUM_M))
+        return head + self.steps
+
+
 @dataclass(frozen=True)
 class TxBatch(Message):
-    """The packets vehicle ``vid`` hands its modem at tick k (often none: the barrier still needs it)."""
+    """The packets vehicle ``vid`` hands its modem at tick k (often none: the barrier still needs it).
+    ``trajectories``: its trajectory packets (collision avoidance), after the γ packets in the modem's FIFO."""
 
     TYPE: ClassVar[str] = "tx"
     k: int
     vid: str
     packets: tuple[Packet, ...] = ()
+    trajectories: tuple[TrajectoryPacket, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -234,6 +307,8 @@ class Telemetry(Message):
     vid: str
     values: dict[str, float] = field(default_factory=dict)
     plan_xy: tuple[tuple[float, float], ...] = ()
+    # collision avoidance: the neighbours' plans this step's OCP kept clear of, at t + k t_s, k = 1 … N
+    neighbour_plans: dict[str, tuple[tuple[float, float], ...]] = field(default_factory=dict)
 
 
 # -- channel → vehicles / recorder -------------------------------------------------------------
@@ -245,13 +320,22 @@ class Delivered(Message):
 
 
 @dataclass(frozen=True)
+class DeliveredTrajectory(Message):
+    TYPE: ClassVar[str] = "delivered_trajectory"
+    packet: TrajectoryPacket
+    t_arrival_s: float
+
+
+@dataclass(frozen=True)
 class RxBatch(Message):
-    """Packets delivered to vehicle ``vid`` at tick k, in a deterministic order."""
+    """Packets delivered to vehicle ``vid`` at tick k, in a deterministic order (γ packets and, apart,
+    trajectory packets)."""
 
     TYPE: ClassVar[str] = "rx"
     k: int
     vid: str
     packets: tuple[Delivered, ...] = ()
+    trajectories: tuple[DeliveredTrajectory, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -267,6 +351,7 @@ class PacketFate(Message):
     t_delivered_s: float  # NaN unless delivered
     delay_s: float  # NaN unless delivered
     detail: str = ""
+    kind: str = "gamma"  # "gamma" (a Packet) | "trajectory" (a TrajectoryPacket)
 
 
 @dataclass(frozen=True)

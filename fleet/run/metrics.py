@@ -167,6 +167,22 @@ def formation_metrics(ticks: Sequence[tuple[float, float, float, float]], sim_ti
     }
 
 
+def separation_metrics(closest: tuple[float, float, str, str] | None, traj_fates: Mapping[str, int],
+                       vehicles: Mapping[str, Mapping[str, float]]) -> dict[str, object]:
+    """The closest approach of two vehicles over the run (at the control ticks) with its pair and time,
+    and the trajectory packets of collision avoidance (sent, bytes, fates at the receivers)."""
+    out: dict[str, object] = {}
+    if closest is not None:
+        d, t, a, b = closest
+        out.update(min_separation_m=float(d), min_separation_pair=[a, b], min_separation_t_s=float(t))
+    sent = [vm["trajectory_packets_sent"] for vm in vehicles.values() if "trajectory_packets_sent" in vm]
+    if sent:
+        out["trajectory_packets_sent"] = float(sum(sent))
+        out["trajectory_bytes_sent"] = float(sum(vm.get("trajectory_bytes_sent", 0.0) for vm in vehicles.values()))
+        out["trajectory_fates"] = dict(sorted(traj_fates.items()))
+    return out
+
+
 def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tuple[float, float]]:
     """(t, max_ij |(γ_i − s_i) − (γ_j − s_j)|) at every control tick where every vehicle has a row
     with γ (s_i = ``gamma_offset``, 0 when absent): the recorder's per-tick γ error, from rows.

@@ -51,6 +51,7 @@ from fleet.run.metrics import (
     json_safe,
     mission_verdict,
     percentile,
+    separation_metrics,
     surviving_components,
     vehicle_metrics,
 )
@@ -126,6 +127,9 @@ class RunRecorder:
         self.links: dict[tuple[str, str], Spill] = {}  # per directed link: (t_sent, seq, fate code)
         self.fates_count = 0
         self.delivered_count = 0
+        self.traj_fates: dict[str, int] = {}  # fates of trajectory packets (collision avoidance), by fate
+        self.traj_fates_count = 0
+        self.sep_min: tuple[float, float, str, str] | None = None  # (distance, t, a, b) of the closest pair
         self.telemetry_received = {vid: 0 for vid in self.ids}
         self.finished: dict[tuple[str, str], Finished] = {}
         self.control: Control | None = None
@@ -172,7 +176,14 @@ class RunRecorder:
             for f in msg.fates:
                 delivered = f.fate == "delivered"
                 self.events.writerow([fmt(f.t_sent_s), fmt(f.t_delivered_s) if delivered else "", f.src, f.dst,
-                                      f.seq, f.fate, fmt(f.delay_s) if delivered else "", f.detail])
+                                      f.seq, f.fate, fmt(f.delay_s) if delivered else "", f.detail, f.kind])
+                if f.kind != "gamma":  # trajectory packets: counted apart (the links' numbers are the γ packets')
+                    self.traj_fates[f.fate] = self.traj_fates.get(f.fate, 0) + 1
+                    self.fates_count += 1  # what the channel's goodbye counts (every kind)
+                    self.traj_fates_count += 1
+                    if self.rr is not None:
+                        self.rr.fate(f)
+                    continue
                 code = FATE_CODES.get(f.fate, FATE_CODES["lost"])
                 link = self.links.get((f.src, f.dst))
                 if link is None:
@@ -266,8 +277,21 @@ class RunRecorder:
         err = max(theta) - min(theta) if len(theta) == len(self.ids) - len(held) and len(theta) > 1 else math.nan
         pos = [(rows[v]["x"], rows[v]["y"]) for v in self.ids if "x" in rows[v]]
         sep = min((math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]), default=math.nan)
+        self._closest_pair(k, rows)
         sent = sum(rows[v].get("broadcast") or 0.0 for v in self.ids)
         self.fleet_ticks.append((k * self.tick_s, err, sep, sent))  # a Spill: float() of each
+
+    def _closest_pair(self, k: int, rows: dict[str, dict[str, Any]]) -> None:
+        """Keep the smallest separation of the run with its pair and time (metrics.json), and log it."""
+        has = [v for v in self.ids if "x" in rows[v]]
+        best = min(((math.dist((rows[a]["x"], rows[a]["y"]), (rows[b]["x"], rows[b]["y"])), a, b)
+                    for i, a in enumerate(has) for b in has[i + 1:]), default=None)
+        if best is None:
+            return
+        if self.sep_min is None or best[0] < self.sep_min[0]:
+            self.sep_min = (best[0], k * self.tick_s, best[1], best[2])
+        if self.rr is not None and self.sc.collision.enabled and hasattr(self.rr, "separation"):
+            self.rr.separation(k, self.tick_s, best[0])
 
     def _write_timing(self, k: int, vid: str, tel: Telemetry) -> None:
         """Long format (t, k, vehicle, key, value): vehicles may carry different timers."""
@@ -351,7 +375,8 @@ class RunRecorder:
             if fin is not None:
                 for key in ("fallbacks", "slack_steps", "failures", "packets_sent", "mhe_ms_p50", "mhe_ms_p95",
                             "mhe_ms_max", "mhe_solves", "mhe_failures", "messages_sent", "packets_received",
-                            "packets_discarded"):
+                            "packets_discarded", "trajectory_packets_sent", "trajectory_bytes_sent",
+                            "trajectory_packets_received"):
                     if key in fin.stats:
                         vm[key] = fin.stats[key]
             for key in ("deadline_misses", "min_clearance_m", "penetration_ticks"):
@@ -387,8 +412,8 @@ class RunRecorder:
                 if v.id in self.rejoined_at:
                     vm["rejoined_at_s"] = self.rejoined_at[v.id] * self.tick_s
             metrics["vehicles"][v.id] = vm
-        if self.fates_count:
-            metrics["messages_sent_to_receivers"] = self.fates_count
+        if self.fates_count - self.traj_fates_count:
+            metrics["messages_sent_to_receivers"] = self.fates_count - self.traj_fates_count  # γ packets
             metrics["messages_delivered"] = self.delivered_count
             metrics["links"] = {}
             for (src, dst), spill in self.links.items():  # one link's fates in memory at a time
@@ -399,6 +424,7 @@ class RunRecorder:
             metrics.update(formation_metrics(ticks, sim_time))
             del ticks
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
+        metrics.update(separation_metrics(self.sep_min, self.traj_fates, metrics["vehicles"]))
         for rows in self.rows.values():  # the verdict reads every vehicle: only its columns
             rows.load(VERDICT_COLUMNS)
         groups = None

@@ -91,6 +91,7 @@ EVENT_COLUMNS: tuple[tuple[str, str], ...] = (
     ("fate", "delivered | lost | collision | half_duplex | out_of_range | outage | too_large | in_flight"),
     ("delay_s", "s, t_delivered − t_sent (empty unless delivered)"),
     ("detail", "free text (e.g. the SNR of a link-budget loss)"),
+    ("kind", "gamma (a γ packet of the cooperation) | trajectory (a predicted-trajectory packet, [collision])"),
 )
 EVENT_NAMES = tuple(name for name, _ in EVENT_COLUMNS)
 

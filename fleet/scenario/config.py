@@ -20,6 +20,7 @@ from typing import Any, ClassVar
 from fleet.model.paths import Circle, Line, Path, Sinusoid, SpeedProfile, UTurn
 from fleet.model.vehicles import VehicleModel
 from fleet.scenario.channel import ChannelConfig
+from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.coop import CooperationConfig
 from fleet.scenario.estimation import MHEConfig, ObserverConfig
 from fleet.scenario.faults import FaultsConfig
@@ -365,6 +366,7 @@ class Scenario:
     cooperation: CooperationConfig = field(default_factory=CooperationConfig)
     obstacles: tuple[ObstacleConfig, ...] = ()
     faults: FaultsConfig = field(default_factory=FaultsConfig)
+    collision: CollisionConfig = field(default_factory=CollisionConfig)
 
     def validate(self) -> None:
         if not self.vehicles:
@@ -384,6 +386,7 @@ class Scenario:
             raise FieldError("cooperation.neighbour_timeout_s",
                              f"must exceed time.control_step_s ({self.time.control_step_s:g} s)")
         self.faults.check(ids, self.time.tick_s, self.scenario.duration_s)
+        self._check_collision()
         if self.scenario.duration_s < self.time.tick_s * (1.0 - 1e-9):  # a 0-tick run: nothing would happen
             raise FieldError("scenario.duration_s", f"{self.scenario.duration_s:g} s is shorter than one tick "
                              f"(time.tick_s = {self.time.tick_s:g} s): the run would have no step")
@@ -393,6 +396,11 @@ class Scenario:
         for i, v in enumerate(self.vehicles):
             if v.mhe.enabled and v.mhe.step_s / self.time.tick_s > MAX_RATIO * (1 + 1e-9):
                 raise FieldError(f"vehicles[{i}].mhe.step_s", f"at most {MAX_RATIO} ticks per MHE step")
+
+    def _check_collision(self) -> None:
+        """``[collision]`` needs a receding-horizon controller (the constraints live in its OCP)."""
+        if self.collision.enabled and not any(v.controller is not Controller.FLC for v in self.vehicles):
+            raise FieldError("collision.enabled", "needs a vehicle with controller mpc, lmpc or lmpc-vt")
 
     # -- conveniences ------------------------------------------------------------------------
     @property
