@@ -11,6 +11,7 @@ vdot.png        V̇ of the applied control vs the enforced bound and the FLC bou
 gamma.png       γ_i − s_i vs t (and, for n > 1, its disagreement with the fleet mean)
 u_c.png         cooperative correction speed ũ_c (only when some ũ_c ≠ 0)
 comms.png       packet events per directed link, coloured by fate (only with events.csv rows)
+separation.png  distance of every pair of vehicles vs t, with collision.min_separation_m (n > 1)
 estimates.png   estimation errors x̂ − x, … (only where an estimate differs from the truth)
 compare.png     a ``fleet compare`` folder: the controllers' paths and error norms overlaid
 sweep.png       a ``fleet sweep`` folder: its metrics against the first ``--grid`` key, with units
@@ -588,6 +589,41 @@ def fig_u_c(run: RunData, Figure: Any) -> Any | None:
     return fig
 
 
+def fig_separation(run: RunData, Figure: Any) -> Any | None:
+    """|p_i − p_j| of every pair at the common outer-loop ticks, the closest approach marked, and the
+    separation ``[collision]`` keeps (min_separation_m, when the scenario has it on)."""
+    if len(run.ids) < 2:
+        return None
+    ks = _common_ticks(run)
+    if not ks.size:
+        return None
+    colours = _colours(run)
+    first = run.ids[0]
+    t = _at_ticks(run, first, "t", ks)
+    fig = _figure(Figure)
+    ax = fig.add_subplot()
+    best = (math.inf, 0.0, "")
+    for i, a in enumerate(run.ids):
+        for b in run.ids[i + 1:]:
+            d = np.hypot(_at_ticks(run, a, "x", ks) - _at_ticks(run, b, "x", ks),
+                         _at_ticks(run, a, "y", ks) - _at_ticks(run, b, "y", ks))
+            ax.plot(t, d, color=colours[a], ls="-" if i % 2 == 0 else "--", label=f"{a}–{b}")
+            j = int(np.nanargmin(d))
+            if d[j] < best[0]:
+                best = (float(d[j]), float(t[j]), f"{a}–{b}")
+    col = getattr(run.scenario, "collision", None) if run.scenario is not None else None
+    if col is not None and col.enabled:
+        ax.axhline(col.min_separation_m, color="r", lw=1.0, ls=":", label="min_separation_m")
+    if math.isfinite(best[0]):
+        ax.plot([best[1]], [best[0]], "kv", label=f"closest {best[0]:.2f} m ({best[2]}, t = {best[1]:g} s)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("separation [m]")
+    ax.set_ylim(bottom=0.0)
+    ax.set_title(_title(run, "distance between vehicles"))
+    _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return fig
+
+
 def fig_comms(run: RunData, Figure: Any) -> Any | None:
     ev = [e for e in run.events if math.isfinite(_float(e.get("t_sent", "")))]
     if not ev:
@@ -1097,6 +1133,7 @@ def report_run(run: RunData, out_dir: Path) -> list[Path]:
         ("gamma.png", lambda: fig_gamma(run, Figure)),
         ("u_c.png", lambda: fig_u_c(run, Figure)),
         ("comms.png", lambda: fig_comms(run, Figure)),
+        ("separation.png", lambda: fig_separation(run, Figure)),
         ("estimates.png", lambda: fig_estimates(run, Figure)),
     )
     with _style():

@@ -13,6 +13,8 @@ order, as in ``fleet report``).
     world/estimate/<vid>   Points2D (x̂, ŷ) and Arrows2D ψ̂ (the vehicle's estimate, every control step)
     world/trail/<vid>      LineStrips2D of the last TRAIL_S seconds of the true position
     world/plan/<vid>       LineStrips2D predicted horizon (receding-horizon laws)
+    world/neighbour_plans/<vid>/<src> LineStrips2D the plan of <src> that <vid>'s OCP kept clear of
+                           ([collision]: extrapolated to its horizon, in <vid>'s colour, thin)
     world/target/<vid>     Points2D p_ref(γ)
     world/links/<src>/<dst> LineStrips2D src → dst while a packet's fate is fresh (green delivered,
                            red lost), cleared LINK_HOLD_S later
@@ -20,6 +22,7 @@ order, as in ``fleet report``).
     plots/u_c/<vid>        Scalars ũ_c
     plots/error/<vid>      Scalars |p − p_ref(γ)|; plots/cross_track/<vid> the distance to the path
     plots/vdot/<vid>       Scalars V̇; plots/vdot_bound/<vid> the enforced bound
+    plots/separation/min   Scalars the smallest distance between two vehicles ([collision] on)
     comms/<src>/<dst>      Scalars 1 delivered / 0 lost, at the send time
 
 Cheap by construction: the recorder shares the fleet's cores. Samples are buffered and sent as
@@ -152,6 +155,7 @@ class RunLog:
                              rr.Arrows2D.from_fields(colors=[light], radii=[0.08], draw_order=[35.0])],
                 "trail": [rr.LineStrips2D.from_fields(colors=[c], radii=[0.05], draw_order=[20.0])],
                 "plan": [rr.LineStrips2D.from_fields(colors=[light], radii=[0.1], draw_order=[25.0])],
+                "neighbour_plans": [rr.LineStrips2D.from_fields(colors=[light], radii=[0.04], draw_order=[24.0])],
                 "target": [rr.Points2D.from_fields(colors=[c], radii=[0.3], draw_order=[30.0])],
             }.get(kind, [])
         elif group == "plots" and kind == "vdot_bound":
@@ -242,6 +246,9 @@ class RunLog:
         vid, val = msg.vid, msg.values
         if msg.plan_xy:
             self._add(f"world/plan/{vid}", "strip", k, t, np.asarray(msg.plan_xy, dtype=np.float32))
+        for src, plan in msg.neighbour_plans.items():
+            if plan:
+                self._add(f"world/neighbour_plans/{vid}/{src}", "strip", k, t, np.asarray(plan, dtype=np.float32))
         if "x_ref" in val and "y_ref" in val:
             self._add(f"world/target/{vid}", "point", k, t, (val["x_ref"], val["y_ref"]))
         xh, yh, ph = val.get("x_hat"), val.get("y_hat"), val.get("psi_hat")
@@ -260,6 +267,11 @@ class RunLog:
     def errors(self, vid: str, k: int, tick_s: float, e_pos: float, cross_track: float) -> None:
         self._scalar(f"plots/error/{vid}", k, e_pos)
         self._scalar(f"plots/cross_track/{vid}", k, cross_track)
+        self._maybe_flush()
+
+    def separation(self, k: int, tick_s: float, d_m: float) -> None:
+        """The smallest pairwise distance at tick k ([collision])."""
+        self._scalar("plots/separation/min", k, d_m)
         self._maybe_flush()
 
     def fate(self, f: PacketFate) -> None:

@@ -55,7 +55,8 @@ class ViewerError(RuntimeError):
 
 
 # -- the default blueprint ---------------------------------------------------------------------------
-def build_blueprint(*, cooperative: bool = True, bounds: tuple[float, float, float, float] | None = None) -> Any:
+def build_blueprint(*, cooperative: bool = True, bounds: tuple[float, float, float, float] | None = None,
+                    collision: bool = False) -> Any:
     """The default layout: the map on the left; γ − s, the correction speeds, the error norms,
     V̇ against its bound and the message events stacked on the right; time panel on ``sim_time``
     following the newest data. ``bounds`` = (x_min, x_max, y_min, y_max) frames the map."""
@@ -86,7 +87,9 @@ def build_blueprint(*, cooperative: bool = True, bounds: tuple[float, float, flo
         rrb.TimeSeriesView(contents=["plots/vdot/**", "plots/vdot_bound/**"],
                            name="dV/dt and its bound (lighter)", **quiet),
     ]
-    if cooperative:
+    if collision:  # [collision]: the closest approach of two vehicles (the neighbour plans are on the map)
+        plots.append(rrb.TimeSeriesView(origin="plots/separation", name="smallest separation [m]", **quiet))
+    if cooperative or collision:
         # one series per link, coloured by its sender; no legend (it would cover the two bands of
         # points); hovering a point names its link src→dst
         plots.append(rrb.TimeSeriesView(origin="comms", name="messages, coloured by sender: 1 delivered, 0 lost",
@@ -133,7 +136,8 @@ def path_polyline(sc: Any, v: Any, n: int = 600) -> Any:
 def blueprint_for(sc: Any | None) -> Any:
     if sc is None:
         return build_blueprint()
-    return build_blueprint(cooperative=bool(sc.cooperation.enabled), bounds=scenario_bounds(sc))
+    return build_blueprint(cooperative=bool(sc.cooperation.enabled), bounds=scenario_bounds(sc),
+                           collision=bool(getattr(sc, "collision", None) and sc.collision.enabled))
 
 
 # -- viewer processes ----------------------------------------------------------------------------------

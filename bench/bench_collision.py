@@ -1,0 +1,113 @@
+"""Cost of the separation constraints (issue 15, item 5): the L-MPC of scenario 6b with two neighbours'
+constraints against the same OCP without them, solved on identical inputs in the same run.
+
+    python bench/bench_collision.py [--repeats 5] [--scenario 6b] [--duration 30]
+
+The run: the scenario's vehicles (their L-MPCs as the fleet builds them, ``vehicle.core.build_outer_loop``)
+closed around the prediction model (4.24) as the plant, every vehicle holding the others' newest plans
+(ideal sharing, no channel: this measures the solver, not the acoustic link) and γ̇ the nominal one
+(no cooperation). At every control step each vehicle's problem is solved by the OCP with the separation
+rows (the one applied) and by the OCP of the thesis without them (``collision.enabled = false``), from
+their own warm starts; ``solve_ms`` is the thread CPU time per solve (vehicle/mpc.py). Reports the
+median and p95 per repeat and the median of the repeats' medians; writes bench/results/collision.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from fleet.scenario.config import load_scenario
+from vehicle.collision import HeldPlan, NeighbourPlans
+from vehicle.core import build_outer_loop
+from vehicle.flc import OuterInput
+
+
+def one_run(name: str, duration_s: float) -> dict:
+    sc = load_scenario(name, duration_s=duration_s, controller="lmpc")
+    plain_sc = dataclasses.replace(sc, collision=dataclasses.replace(sc.collision, enabled=False))
+    ids = sc.vehicle_ids
+    ts = sc.time.control_step_s
+    with_sep = {vid: build_outer_loop(sc, vid) for vid in ids}
+    without = {vid: build_outer_loop(plain_sc, vid) for vid in ids}
+    stores = {vid: NeighbourPlans(sc.collision, vid=vid, control_step_s=ts, horizon=sc.vehicle(vid).mpc.horizon,
+                                  ids=ids) for vid in ids}
+    eta = {v.id: np.array(v.start, float) for v in sc.vehicles}
+    gamma = {v.id: float(v.gamma0) for v in sc.vehicles}
+    speed = {v.id: (v.path.build(), v.speed.build()) for v in sc.vehicles}
+    plans: dict[str, tuple[float, np.ndarray]] = {}
+    t_sep, t_plain, slots_used, fails = [], [], [], 0
+    min_sep = np.inf
+    for step in range(round(duration_s / ts)):
+        t = step * ts
+        new_plans = {}
+        for vid in ids:
+            st = stores[vid]
+            st.plans.clear()
+            for src, (t0, plan) in plans.items():
+                if src != vid:
+                    st.plans[src] = HeldPlan(src, t0, plan, t)
+            centres, radii, _ = st.slots(t, eta[vid][:2])
+            with_sep[vid].set_neighbours(centres, radii)
+            x = OuterInput(eta=eta[vid].copy(), v_r=0.0, current=(0.0, 0.0), gamma=gamma[vid], u_c=0.0)
+            out = with_sep[vid].step(x)
+            ref = without[vid].step(x)
+            tel = out.telemetry
+            fails += int(tel["fallback"] > 0)
+            t_sep.append(tel["solve_ms"])
+            t_plain.append(ref.telemetry["solve_ms"])
+            slots_used.append(int(tel.get("sep_slots", 0)))
+            new_plans[vid] = (t, np.asarray(out.plan, float))
+            # the plant: the prediction model (4.24) with the applied first control over one t_s
+            c, s = np.cos(eta[vid][2]), np.sin(eta[vid][2])
+            eta[vid] = eta[vid] + ts * np.array([out.u_d * c, out.u_d * s, out.r_d])
+            path, sp = speed[vid]
+            gamma[vid] += ts * float(sp.gamma_dot(path, gamma[vid]))
+        plans = new_plans
+        pos = [eta[v][:2] for v in ids]
+        min_sep = min(min_sep, min(float(np.hypot(*(a - b))) for i, a in enumerate(pos) for b in pos[i + 1:]))
+    active = [a for a, n in zip(t_sep, slots_used, strict=True) if n == 2]
+    return {
+        "solves": len(t_sep),
+        "solves_with_two_neighbours": len(active),
+        "with_separation_ms_p50": float(np.median(t_sep)),
+        "with_separation_ms_p95": float(np.percentile(t_sep, 95)),
+        "with_two_neighbours_ms_p50": float(np.median(active)) if active else float("nan"),
+        "without_ms_p50": float(np.median(t_plain)),
+        "without_ms_p95": float(np.percentile(t_plain, 95)),
+        "fallbacks_with_separation": fails,
+        "min_separation_m": min_sep,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--scenario", default="6b")
+    ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--output", default="collision.json")
+    a = ap.parse_args()
+    runs = [one_run(a.scenario, a.duration) for _ in range(a.repeats)]
+    keys = [k for k in runs[0] if k.endswith("_ms_p50") or k.endswith("_ms_p95")]
+    summary = {k: statistics.median(r[k] for r in runs) for k in keys}
+    out = {"scenario": a.scenario, "duration_s": a.duration, "repeats": a.repeats, "runs": runs,
+           "median_of_repeats": summary}
+    res = Path(__file__).resolve().parent / "results"
+    res.mkdir(exist_ok=True)
+    (res / a.output).write_text(json.dumps(out, indent=2) + "\n")
+    print(json.dumps(summary, indent=2))
+    print(f"solves per run {runs[0]['solves']}, with both slots in use {runs[0]['solves_with_two_neighbours']}, "
+          f"fallbacks {[r['fallbacks_with_separation'] for r in runs]}, "
+          f"min separation {[round(r['min_separation_m'], 3) for r in runs]} m")
+
+
+if __name__ == "__main__":
+    main()
