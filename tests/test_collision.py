@@ -68,6 +68,21 @@ def test_slots_the_nearest_neighbours_with_the_growing_disc():
     assert used == [] and not radii.any()  # all switched off
 
 
+def test_a_neighbour_is_at_its_start_pose_until_its_first_packet():
+    """The prior from the scenario (start pose, straight at the start speed, time-stamped 0): slotted
+    like a plan, replaced by the first packet even one stamped 0, and its disc grows past max_age_s."""
+    store = NeighbourPlans(CFG, vid="a", control_step_s=TS, horizon=N,
+                           priors={"a": (0.0, 0.0, 0.0, 1.0), "b": (3.0, 0.0, math.pi / 2, 0.5)})
+    assert list(store.plans) == ["b"]
+    centres, radii, used = store.slots(0.0, (0.0, 0.0))
+    times = TS * np.arange(1, N + 1)
+    assert used == ["b"] and np.allclose(centres[0], np.c_[np.full(N, 3.0), 0.5 * times])
+    _, radii, _ = store.slots(3.0, (0.0, 0.0))
+    assert np.allclose(radii[0], store.radius_m("b", 3.0))
+    store.receive(0.0, [delivered("b", 1, 0.0, straight(0.0, (9.0, 9.0)))])
+    assert not store.plans["b"].prior and store.plans["b"].plan_xy[0] == pytest.approx((9.0, 9.0))
+
+
 def test_the_trigger_sends_the_first_plan_a_deviating_plan_and_refreshes_in_range():
     cfg = CollisionConfig(enabled=True, trigger_threshold_m=0.5, trigger_range_m=15.0, refresh_s=1.0)
     trig = PlanTrigger(cfg, control_step_s=TS)

@@ -14,6 +14,8 @@ plan must be broadcast.
   R(a) = min_separation_m + margin_m + disc_growth_mps·max(a − max_age_s, 0) (a disc that grows once the
   plan is older than ``max_age_s``); a plan older than ``forget_s`` is dropped. Right of way by scenario
   order: a vehicle keeps R(a) from those listed before it and R(a) − margin_m/2 from those after it.
+  Before a neighbour's first packet its plan is its scenario start pose moving straight at its start
+  speed, time-stamped 0 (``priors``).
 - The send trigger (event-triggered, as the γ packets (5.8)–(5.10)): a vehicle sends its plan when it
   differs from what its neighbours extrapolate from its last packet (the same :func:`extrapolate`) by
   more than ``trigger_threshold_m`` at any stage, or when a neighbour it holds a plan of is within
@@ -52,18 +54,27 @@ class HeldPlan:
     t0_s: float
     plan_xy: np.ndarray  # (N+1, 2)
     received_s: float
+    prior: bool = False  # from the scenario's start pose, not a packet: any packet replaces it
 
 
 class NeighbourPlans:
     """The neighbour plans a vehicle holds (the newest per neighbour, by t_0) and the OCP's slots."""
 
     def __init__(self, cfg: CollisionConfig, *, vid: str, control_step_s: float, horizon: int,
-                 ids: Sequence[str] = ()) -> None:
+                 ids: Sequence[str] = (), priors: dict[str, tuple[float, float, float, float]] | None = None) -> None:
         self.cfg, self.vid = cfg, vid
         self.ids = tuple(ids)  # scenario order: the right of way (earlier stands on, later gives way)
         self.ts = float(control_step_s)
         self.horizon = int(horizon)
         self.plans: dict[str, HeldPlan] = {}
+        # before its first packet, a neighbour is where the scenario starts it, (x, y, ψ, u) at t = 0,
+        # moving straight at its start speed: every process reads the scenario (mission knowledge, no
+        # message), and at a bunched start the first packets come one delay late, or not at all
+        for src, (x, y, psi, u) in sorted((priors or {}).items()):
+            if src != vid:
+                k = self.ts * np.arange(self.horizon + 1)
+                plan = np.c_[x + u * math.cos(psi) * k, y + u * math.sin(psi) * k]
+                self.plans[src] = HeldPlan(src, 0.0, plan, 0.0, prior=True)
         self.received = 0
         self.stale = 0  # packets older than the plan held (reordered or duplicated)
 
@@ -74,7 +85,7 @@ class NeighbourPlans:
                 continue
             self.received += 1
             held = self.plans.get(p.src)
-            if held is not None and held.t0_s >= p.t_s:
+            if held is not None and held.t0_s >= p.t_s and not held.prior:
                 self.stale += 1
                 continue
             self.plans[p.src] = HeldPlan(p.src, float(p.t_s), np.array(p.positions(), float), float(t_s))

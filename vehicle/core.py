@@ -88,8 +88,9 @@ class VehicleCore:
             from vehicle.collision import NeighbourPlans, PlanTrigger
 
             ts = sc.time.control_step_s
-            self.neighbour_plans = NeighbourPlans(sc.collision, vid=vid, control_step_s=ts, horizon=v.mpc.horizon,
-                                                  ids=sc.vehicle_ids)
+            self.neighbour_plans = NeighbourPlans(
+                sc.collision, vid=vid, control_step_s=ts, horizon=v.mpc.horizon, ids=sc.vehicle_ids,
+                priors={w.id: (*w.start, w.start_speed_mps) for w in sc.vehicles if w.controller is not Controller.FLC})
             self.plan_trigger = PlanTrigger(sc.collision, control_step_s=ts)
 
     def rejoin(self, k: int, meas: Meas) -> None:

@@ -25,8 +25,8 @@ class CollisionConfig:
     enabled: bool = False
     min_separation_m: float = 2.0  # the distance between two vehicles' centres that must be kept [m]
     margin_m: float = 1.0  # added to min_separation_m in the OCP (tracking and quantisation error) [m]
-    max_age_s: float = 2.0  # a neighbour plan older than this gets a growing uncertainty disc [s]
-    disc_growth_mps: float = 0.5  # … whose radius grows at this rate past max_age_s [m/s]
+    max_age_s: float = 0.5  # a neighbour plan older than this gets a growing uncertainty disc [s]
+    disc_growth_mps: float = 1.0  # … whose radius grows at this rate past max_age_s [m/s]
     forget_s: float = 30.0  # a neighbour plan older than this is dropped [s]
     trigger_threshold_m: float = 0.5  # send when the plan is this far from the extrapolated last one [m]
     trigger_range_m: float = 15.0  # … or when a neighbour is within this range (then every refresh_s) [m]
