@@ -25,14 +25,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fleet.scenario.config import load_scenario
+from fleet.scenario.config import load_scenario, parse_value
 from vehicle.collision import HeldPlan, NeighbourPlans
 from vehicle.core import build_outer_loop
 from vehicle.flc import OuterInput
 
 
-def one_run(name: str, duration_s: float) -> dict:
-    sc = load_scenario(name, duration_s=duration_s, controller="lmpc")
+def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
+    sc = load_scenario(name, duration_s=duration_s, controller="lmpc", overrides=overrides)
     plain_sc = dataclasses.replace(sc, collision=dataclasses.replace(sc.collision, enabled=False))
     ids = sc.vehicle_ids
     ts = sc.time.control_step_s
@@ -44,7 +44,7 @@ def one_run(name: str, duration_s: float) -> dict:
     gamma = {v.id: float(v.gamma0) for v in sc.vehicles}
     speed = {v.id: (v.path.build(), v.speed.build()) for v in sc.vehicles}
     plans: dict[str, tuple[float, np.ndarray]] = {}
-    t_sep, t_plain, slots_used, fails = [], [], [], 0
+    t_sep, t_plain, slots_used, fails, it_sep, it_plain = [], [], [], 0, [], []
     min_sep = np.inf
     for step in range(round(duration_s / ts)):
         t = step * ts
@@ -64,6 +64,8 @@ def one_run(name: str, duration_s: float) -> dict:
             fails += int(tel["fallback"] > 0)
             t_sep.append(tel["solve_ms"])
             t_plain.append(ref.telemetry["solve_ms"])
+            it_sep.append(tel["iterations"])
+            it_plain.append(ref.telemetry["iterations"])
             slots_used.append(int(tel.get("sep_slots", 0)))
             new_plans[vid] = (t, np.asarray(out.plan, float))
             # the plant: the prediction model (4.24) with the applied first control over one t_s
@@ -84,6 +86,10 @@ def one_run(name: str, duration_s: float) -> dict:
         "without_ms_p50": float(np.median(t_plain)),
         "without_ms_p95": float(np.percentile(t_plain, 95)),
         "fallbacks_with_separation": fails,
+        "iterations_with_separation_p50": float(np.median(it_sep)),
+        "iterations_without_p50": float(np.median(it_plain)),
+        "ms_per_iteration_with": float(np.sum(t_sep) / max(np.sum(it_sep), 1)),
+        "ms_per_iteration_without": float(np.sum(t_plain) / max(np.sum(it_plain), 1)),
         "min_separation_m": min_sep,
     }
 
@@ -94,11 +100,13 @@ def main() -> None:
     ap.add_argument("--scenario", default="6b")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--output", default="collision.json")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override")
     a = ap.parse_args()
-    runs = [one_run(a.scenario, a.duration) for _ in range(a.repeats)]
-    keys = [k for k in runs[0] if k.endswith("_ms_p50") or k.endswith("_ms_p95")]
+    overrides = tuple((kv.split("=", 1)[0], parse_value(kv.split("=", 1)[1])) for kv in a.set)
+    runs = [one_run(a.scenario, a.duration, overrides) for _ in range(a.repeats)]
+    keys = [k for k in runs[0] if k.endswith(("_ms_p50", "_ms_p95", "_p50")) or k.startswith("ms_per")]
     summary = {k: statistics.median(r[k] for r in runs) for k in keys}
-    out = {"scenario": a.scenario, "duration_s": a.duration, "repeats": a.repeats, "runs": runs,
+    out = {"scenario": a.scenario, "duration_s": a.duration, "repeats": a.repeats, "set": a.set, "runs": runs,
            "median_of_repeats": summary}
     res = Path(__file__).resolve().parent / "results"
     res.mkdir(exist_ok=True)
