@@ -250,7 +250,7 @@ def fleet_of_two(run_dir: Path, tmp_path: Path) -> Path:
 
 def test_fleet_figures(fleet_of_two: Path, tmp_path: Path) -> None:
     written = make_report(fleet_of_two, tmp_path / "fig")
-    assert {p.name for p in written} == SINGLE_FIGURES | {"u_c.png", "comms.png", "estimates.png"}
+    assert {p.name for p in written} == SINGLE_FIGURES | {"u_c.png", "comms.png", "estimates.png", "separation.png"}
     for p in written:
         assert_png(p)
 
