@@ -40,6 +40,11 @@ state and control of the horizon is a decision variable, the model an equality c
   margin), that obstacle's radius is relaxed to the current distance for this solve, so that the
   OCP stays feasible (u = 0 keeps the distance) and the plan does not go deeper (telemetry
   ``obstacle_relaxed``);
+- **separation from the neighbours** (``[collision]``, issue 15; thesis §7.2): with
+  ``separation`` given, every predicted position p_1 … p_N keeps R_j from each of ``max_neighbours``
+  neighbour slots (their shared plans at the stage's time, parameters set by :meth:`MPC.set_neighbours`;
+  R = 0 switches a slot off), soft with an exact penalty (:func:`separation_rows`); without it the OCP
+  has none of these variables, rows or parameters;
 - **detour reference** (the thesis is silent; ``MPCConfig.detour``, on by default): with the
   thesis's 2 s horizon and the target's point p_ref(γ) passing *through* an obstacle on the path,
   the MPC parks in front of the obstacle (a local minimum: measured on 2a, for N up to 30) and the
