@@ -174,7 +174,7 @@ def test_a_neighbour_too_close_to_clear_is_a_penalised_slack_not_a_failure():
 
 @pytest.mark.parametrize("key, value, reason", [
     ("collision.min_separation_m", -1.0, "must be positive"),
-    ("collision.forget_s", 1.0, "exceed max_age_s"),
+    ("collision.forget_s", 0.4, "exceed max_age_s"),
     ("collision.max_neighbours", 0, "1 … 16"),
     ("collision.bogus", 1, "unknown key"),
 ])  # fmt: skip
