@@ -241,8 +241,15 @@ def test_a_stranger_changes_nothing_and_no_secret_is_on_a_command_line(tmp_path:
         passwords = [json.loads(f.read_text()).get("password") for f in creds.glob("*.json")]
         passwords = [p for p in passwords if p]  # the world's file names the dictionary
         assert len(passwords) == 6  # channel, recorder, observer, 3a's three vehicles
-        launcher_children = children_of(proc.pid)
-        assert len(launcher_children) == 6  # world, recorder, channel, three vehicles
+        launcher_children, todo = [], [proc.pid]  # every descendant (the vehicles are forks of the fork server)
+        while todo:
+            kids = children_of(todo.pop())
+            launcher_children += kids
+            todo += kids
+        cmdlines = [Path(f"/proc/{p}/cmdline").read_bytes() for p in launcher_children]
+        for role in (b"world", b"fleet.run.recorder", b"channel"):
+            assert sum(b"\0" + role + b"\0" in c for c in cmdlines) == 1, role
+        assert sum(b"\0vehicle\0--id\0" in c for c in cmdlines) == 3  # 3a's three vehicles
         assert secrets_seen([proc.pid, *launcher_children], passwords) == []
         results = []
         for kwargs in ({}, {"password": "guess"}):  # no credentials; a real user with a guessed password
