@@ -172,6 +172,9 @@ def main(argv: list[str] | None = None) -> int:
         token = session.liveliness().declare_token(keys.alive("channel", "channel"))
         status = 0
         k = 0
+        # ticks 0 … K−1 step the medium; the vehicles' last batch (K−1) goes to the end below, after the
+        # world's "done", whether or not it came before it (the same events.csv whatever the timing)
+        last = sc.ticks
         while True:
 
             def inputs_in(k: int = k) -> bool:
@@ -183,12 +186,12 @@ def main(argv: list[str] | None = None) -> int:
                 return all(v in gone or ("tx", k - 1, v) in mb.slots or excused(v, k) for v in ids)
 
             def ready(k: int = k) -> bool:
-                return inputs_in(k) or mb.control is not None or ("world", "world") in mb.lost
+                return (k < last and inputs_in(k)) or mb.control is not None or ("world", "world") in mb.lost
 
             if not mb.wait(ready, None):
                 status = 1
                 break
-            if inputs_in(k):
+            if k < last and inputs_in(k):
                 if k > 0:
                     truth = mb.pop(("truth", k - 1))
                     positions = predicted_positions(truth, sc.time.tick_s)

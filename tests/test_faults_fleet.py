@@ -218,10 +218,8 @@ def test_restart_lost_brings_the_vehicle_back_to_its_path(tmp_path):
 @pytest.mark.timeout(1800)
 def test_5_lost_the_other_two_keep_their_formation_to_the_end(tmp_path):
     out = tmp_path / "5-lost"
-    # 200 of its 270 s: AUV3 crashes at 120 s, the others drop it at ~132 s; the last 10 % (180–200 s) is
-    # ~50 s after that (the whole run is in docs/experiments.md, "Losing a vehicle")
-    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "5-lost", "--duration", "200", "--out", str(out),
-                          "--no-rrd", "-q"], capture_output=True, text=True, timeout=1700)
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "5-lost", "--out", str(out), "--no-rrd", "-q"],
+                         capture_output=True, text=True, timeout=1700)
     assert res.returncode == 0, res.stderr
     m, trace, _ = load(out)
     assert m["degraded"] == ["auv3"] and m["vehicles"]["auv3"]["lost_at_s"] == 120.0
