@@ -232,6 +232,7 @@ class Fleet:
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(dump_scenario(self.sc), encoding="utf-8")
         if self.hosts is not None:
+            self.launch_unix_s = time.time()  # startup_s: the hosts share this clock in the tests (NTP elsewhere)
             return self._run_on_hosts(scenario_file)
         port = free_port()
         endpoint = f"tcp/127.0.0.1:{port}"
