@@ -114,7 +114,9 @@ def assert_same_run(out: Path, ref: Path) -> None:
 @pytest.mark.netns
 @pytest.mark.timeout(600)
 def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_host: Path, tmp_path: Path):
-    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
+    # paced at half real time (≥ 20 s of wall) so that the strangers' probes end while the run is on;
+    # pacing changes no sample of the trace (a 0.1 s deadline per tick is far above a step's cost)
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts), "--realtime", "0.5")
     try:
         creds = wait_for(lambda: sorted((out / "credentials").glob("*.json")) if trace_rows(out) >= 2 else None,
                          120, "the run's first ticks")
