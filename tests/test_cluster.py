@@ -25,7 +25,8 @@ distributed = pytest.importorskip("distributed") if not os.environ.get("CI") els
 from procs import fleet_cmd, processes_mentioning, wait_for  # noqa: E402
 
 SWEEP = ["sweep", "1b", "--duration", "3", "--grid", "channel.extra_delay_s=0,1"]
-CLOCK = {"lockstep_wall_s", "realtime_factor", "wall_per_tick_ms", "wall_time_s", "run_id", "startup_s"}  # differ run to run
+# the columns that differ run to run
+CLOCK = {"lockstep_wall_s", "realtime_factor", "wall_per_tick_ms", "wall_time_s", "run_id", "startup_s"}
 
 
 def clock(column: str) -> bool:
