@@ -18,12 +18,9 @@ import argparse
 import dataclasses
 import json
 import statistics
-import sys
 from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fleet.scenario.config import load_scenario, parse_value
 from vehicle.collision import HeldPlan, NeighbourPlans
