@@ -272,8 +272,8 @@ def test_the_viewer_stays_open_after_the_run_until_ctrl_c(tmp_path: Path) -> Non
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10) as r:  # … the viewer is not
             assert r.status == 200
         assert alive(info["pid"])
-        proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=30) == 0  # the run's own exit code
+        proc.send_signal(signal.SIGINT)  # handled from the line above on: an exit, not an interrupt
+        assert proc.wait(timeout=30) == 0, proc.stderr.read()  # the run's own exit code
     finally:
         if proc.poll() is None:
             proc.kill()

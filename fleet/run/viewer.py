@@ -328,16 +328,16 @@ def start_live(kind: str, *, web_port: int, run_dir: Path, out: Any = None) -> V
 
 def hold_open(viewer: Viewer, out: Any = None) -> None:
     """After the run: keep the viewer up until it is closed (the native window) or the user
-    presses Ctrl-C (or the process gets SIGTERM); then stop it."""
+    presses Ctrl-C (or the process gets SIGTERM); then stop it. The handlers are in place before
+    the line that invites Ctrl-C is printed: a Ctrl-C right after it is an exit, not an interrupt."""
     stream = out or sys.stdout
     how = "close its window or press Ctrl-C" if viewer.kind == "native" else "press Ctrl-C"
-    print(f"fleet: the run is over; the viewer stays open ({how} to exit)", file=stream, flush=True)
-    old = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    asked: list[int] = []
+    old = {s: signal.signal(s, lambda signum, _frame: asked.append(signum)) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        while viewer.alive():
-            time.sleep(0.2)
-    except KeyboardInterrupt:
-        pass
+        print(f"fleet: the run is over; the viewer stays open ({how} to exit)", file=stream, flush=True)
+        while not asked and viewer.alive():
+            time.sleep(0.1)
     finally:
         for s in old:  # a second Ctrl-C while the viewer stops changes nothing
             signal.signal(s, signal.SIG_IGN)
