@@ -96,6 +96,19 @@ def env_with(display: str, tmp: Path) -> dict[str, str]:
     return env
 
 
+def state_of(client, tries: int = 10):
+    """The viewer's state; a viewer rendering on the CPU (lavapipe) under load can miss the
+    control call's deadline, which is asked again, up to ``tries`` times."""
+    for i in range(tries):
+        try:
+            return client.get_state()
+        except TimeoutError:
+            if i == tries - 1:
+                raise
+            time.sleep(0.5)
+    raise AssertionError("unreachable")
+
+
 def recording_of(state, run_id: str):
     wanted = f"Recording:cpf_fleet:{run_id}"
     return next((r for r in state.recordings if r.store_id == wanted), None)
@@ -128,13 +141,15 @@ def colour_pixels(png: bytes, box: tuple[float, float, float, float]) -> dict[tu
 
 @pytest.fixture(scope="module")
 def native_run(display: str, tmp_path_factory) -> dict:
-    """``fleet run 4b --view`` (auto → native, a display is there) at real time, the viewer polled
-    while the fleet runs, looked at once more when the run is over, then Ctrl-C."""
+    """``fleet run 4b --view`` (auto → native, a display is there) at half real time, the viewer
+    polled while the fleet runs, looked at once more when the run is over, then Ctrl-C. Half real
+    time: 16 s of wall for the polls (one ``get_state`` took seconds on a loaded machine, and at
+    real time only two polls fell inside the run)."""
     from rerun.experimental import ViewerClient
 
     tmp = tmp_path_factory.mktemp("native")
     out = tmp / "run"
-    proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", "8", "--realtime", "1", "--out", str(out),
+    proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", "8", "--realtime", "0.5", "--out", str(out),
                                       "--view"),
                             cwd=ROOT, env=env_with(display, tmp), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
@@ -151,13 +166,13 @@ def native_run(display: str, tmp_path_factory) -> dict:
             assert proc.poll() is None, proc.stderr.read()
             if run_id is None and (out / "bus.json").is_file():
                 run_id = json.loads((out / "bus.json").read_text())["run_id"]
-            rec = recording_of(client.get_state(), run_id) if run_id else None
+            rec = recording_of(state_of(client), run_id) if run_id else None
             end = timeline_end(rec, "sim_time") if rec is not None else None
             if end is not None and not (out / "metrics.json").is_file():
                 during.append(end)
             time.sleep(0.5)
         found["during"], found["run_id"] = during, run_id
-        found["state"] = client.get_state()
+        found["state"] = state_of(client)
         found["png"] = client.take_screenshot()
         found["viewer_alive_after_run"] = alive(info["pid"])
         found["stdout"] = "".join(lines.lines)
@@ -242,11 +257,11 @@ def test_fleet_view_replays_a_run_in_the_native_viewer(native_run: dict, display
     with replaying(out, display, tmp_path) as (_, client):
 
         def whole() -> bool:
-            rec = recording_of(client.get_state(), native_run["run_id"])
+            rec = recording_of(state_of(client), native_run["run_id"])
             return rec is not None and timeline_end(rec, "tick") == k_last
 
         wait_for(whole, 60, "the replayed recording to arrive whole")
-        views = client.get_state().views
+        views = state_of(client).views
         assert {v.name for v in views} == VIEWS
         assert [(v.name, r.summary) for v in views for r in v.reports] == []
 
@@ -262,7 +277,7 @@ def test_fleet_view_opens_every_run_of_a_compare_folder(native_run: dict, displa
         assert "replaying 2 runs of" in line
 
         def shown() -> set[str]:
-            return {r.store_id.rsplit(":", 1)[1] for r in client.get_state().recordings
+            return {r.store_id.rsplit(":", 1)[1] for r in state_of(client).recordings
                     if r.store_id.startswith("Recording:cpf_fleet:") and r.timelines}
 
         wait_for(lambda: shown() == ids, 60, "both runs in the viewer")
