@@ -23,6 +23,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from contract_cases import BAD_INPUTS, FAULTS, GOOD, BadInput, render_table
 from procs import alive, fleet_cmd, processes_mentioning, wait_for
@@ -281,7 +282,7 @@ def test_spilled_metrics_equal_the_metrics_of_the_rows_read_back(tmp_path):
         vm, want = m["vehicles"][v.id], vehicle_metrics(rows[v.id])
         want.update(estimation_metrics(rows[v.id], sc.current.velocity_mps))
         ages = [r[k] for r in rows[v.id] for k in r if k.startswith("info_age_") and math.isfinite(r[k])]
-        want["info_age_mean_s"] = sum(ages) / len(ages)
+        want["info_age_mean_s"] = float(np.mean(ages))
         for key, x in want.items():
             got = vm.get(key)
             assert _same(got, x), (v.id, key, got, x)

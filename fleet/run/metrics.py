@@ -4,12 +4,12 @@ documents every key).
 Where it sits: the recorder (``fleet/run/recorder.py``) calls these at the end of a run with the
 rows it wrote to ``trace.csv``; ``fleet run`` prints the verdict. Pure functions of the trace rows
 (and of the scenario's speed assignments), so ``fleet report`` and tests can recompute them from
-``trace.csv`` alone.
+``trace.csv`` alone. They read whole columns (:func:`column`) as numpy arrays, never a Python
+object per row: the recorder's memory at the end of a run does not grow with its duration.
 """
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Mapping, Sequence
 
@@ -28,7 +28,7 @@ VERDICT_AGREEMENT_EPSILONS = 2.0  # cooperative runs: final γ disagreement ≤ 
 
 def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
     """Mean over the last ``fraction`` of the samples (at least one)."""
-    if not values:
+    if len(values) == 0:
         return math.nan
     n = max(1, math.ceil(len(values) * fraction))
     return float(np.mean(values[-n:]))
@@ -36,7 +36,7 @@ def tail_mean(values: Sequence[float], fraction: float = 0.1) -> float:
 
 def tail_max(values: Sequence[float], fraction: float = 0.1) -> float:
     """Largest value over the last ``fraction`` of the samples (at least one; NaN if none)."""
-    if not values:
+    if len(values) == 0:
         return math.nan
     n = max(1, math.ceil(len(values) * fraction))
     return float(np.max(values[-n:]))
@@ -44,17 +44,19 @@ def tail_max(values: Sequence[float], fraction: float = 0.1) -> float:
 
 def reach_time(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> float:
     """First time ``err`` is below ``threshold`` (NaN if never)."""
-    return next((float(ti) for ti, e in zip(t, err, strict=True) if e < threshold), math.nan)
+    below = np.flatnonzero(np.asarray(err, dtype=np.float64) < threshold)
+    return float(t[below[0]]) if below.size else math.nan
 
 
 def converge_time(t: Sequence[float], err: Sequence[float], threshold: float = CONVERGE_THRESHOLD_M) -> float:
     """First time after which ``err`` stays below ``threshold`` to the end (NaN if never)."""
-    if not t:
+    if len(t) == 0:
         return math.nan
-    above = [i for i, e in enumerate(err) if not e < threshold]
-    if not above:
+    with np.errstate(invalid="ignore"):
+        above = np.flatnonzero(~(np.asarray(err, dtype=np.float64) < threshold))
+    if not above.size:
         return float(t[0])
-    last = above[-1]
+    last = int(above[-1])
     return float(t[last + 1]) if last + 1 < len(t) else math.nan
 
 
@@ -62,16 +64,19 @@ def excursions(t: Sequence[float], err: Sequence[float], threshold: float = CONV
     """The times ``err`` rose back above ``threshold`` after first being below it: how many, when
     the last one began and the largest ``err`` among them (explains a converge_time_s much later
     than reach_time_s: it is the end of the last excursion, e.g. an obstacle detour or noise)."""
-    first = next((i for i, e in enumerate(err) if e < threshold), None)
-    count, last_start, worst, above = 0, math.nan, 0.0, False
-    if first is not None:
-        for i in range(first, len(err)):
-            if not err[i] < threshold:
-                if not above:
-                    count, last_start = count + 1, float(t[i])
-                worst, above = max(worst, float(err[i])), True
-            else:
-                above = False
+    err = np.asarray(err, dtype=np.float64)
+    below = err < threshold
+    count, last_start, worst = 0, math.nan, 0.0
+    if below.any():
+        first = int(np.argmax(below))
+        above = ~below[first:]  # above[0] is False: the first row below
+        starts = np.flatnonzero(above[1:] & ~above[:-1]) + 1  # rising edges
+        count = int(starts.size)
+        if count:
+            last_start = float(t[first + int(starts[-1])])
+            vals = err[first:][above]
+            vals = vals[~np.isnan(vals)]  # as max() over floats: a NaN never wins
+            worst = max(0.0, float(vals.max())) if vals.size else 0.0
     return {"path_excursions": float(count), "last_excursion_start_s": last_start,
             "path_excursion_max_m": worst if count else math.nan}
 
@@ -90,6 +95,12 @@ def column(rows: Sequence[Mapping[str, float]], key: str) -> tuple[np.ndarray, n
     return np.array([math.nan if v is None else v for v in vals], dtype=np.float64), has
 
 
+def last_value(rows: Sequence[Mapping[str, float]], key: str) -> float:
+    """The value of ``key`` in the last row that has it (NaN if none does)."""
+    vals, has = column(rows, key)
+    return float(vals[has][-1]) if has.any() else math.nan
+
+
 def vehicle_metrics(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
     """Per-vehicle metrics from its trace rows (dicts with at least t, e_pos, cross_track)."""
     cols = {k: column(rows, k) for k in ("t", "e_pos", "cross_track", "saturated", "vdot", "vdot_bound",
@@ -97,12 +108,12 @@ def vehicle_metrics(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
     for k in ("t", "e_pos", "cross_track"):
         if not cols[k][1].all():
             raise KeyError(k)
-    t, e_pos, xt = (cols[k][0].tolist() for k in ("t", "e_pos", "cross_track"))
+    t, e_pos, xt = (cols[k][0] for k in ("t", "e_pos", "cross_track"))
     out = {
         "position_error_final_m": tail_mean(e_pos),
-        "position_error_last_m": e_pos[-1] if e_pos else math.nan,
+        "position_error_last_m": float(e_pos[-1]) if len(e_pos) else math.nan,
         "cross_track_error_final_m": tail_mean(xt),
-        "cross_track_error_rms_m": float(np.sqrt(np.mean(np.square(xt)))) if xt else math.nan,
+        "cross_track_error_rms_m": float(np.sqrt(np.mean(np.square(xt)))) if len(xt) else math.nan,
         "converge_time_s": converge_time(t, xt),
         "reach_time_s": reach_time(t, xt),
         "samples": float(len(rows)),
@@ -125,15 +136,15 @@ def vehicle_metrics(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
             no_slack = ~(cols["slack"][0] > 0.0)  # a row without a slack counts as none used
         out["vdot_above_bound_steps"] = float(np.count_nonzero(no_slack & exceeds("vdot_bound")))
         out["vdot_above_ref_steps"] = float(np.count_nonzero(exceeds("vdot_ref")))
-    u_d = cols["u_d"][0][cols["u_d"][1]].tolist()
-    r_d = cols["r_d"][0][cols["r_d"][1]].tolist()
+    u_d = cols["u_d"][0][cols["u_d"][1]]
+    r_d = cols["r_d"][0][cols["r_d"][1]]
     if len(r_d) > 2 and len(t) == len(r_d):
         dt = float(t[1] - t[0])
         # smoothness of the outer loop's commands: RMS of their step-to-step rate of change
         out["u_d_roughness_mps2"] = float(np.sqrt(np.mean(np.square(np.diff(u_d) / dt))))
         out["r_d_roughness_radps2"] = float(np.sqrt(np.mean(np.square(np.diff(r_d) / dt))))
-    if u_d:
-        out["u_d_max_mps"] = float(max(u_d))
+    if len(u_d):
+        out["u_d_max_mps"] = float(np.max(u_d))
         out["u_d_final_mps"] = tail_mean(u_d)
     return out
 
@@ -159,28 +170,28 @@ def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[f
             out[f"{name}_rmse_psi_rad"] = float(np.sqrt(np.mean(dpsi**2)))
     cx, has_c = column(rows, "cx_hat")
     if has_c.any():
-        cy = column(rows, "cy_hat")[0][has_c].tolist()
-        err = [math.hypot(a - current_mps[0], b - current_mps[1]) for a, b in zip(cx[has_c].tolist(), cy, strict=True)]
+        cy = column(rows, "cy_hat")[0][has_c]
+        err = np.hypot(cx[has_c] - current_mps[0], cy - current_mps[1])
         out["current_error_final_mps"] = tail_mean(err)
         out["current_error_rms_mps"] = float(np.sqrt(np.mean(np.square(err))))
         speed = math.hypot(*current_mps)
         if speed > 0:
-            out["current_converge_time_s"] = converge_time(column(rows, "t")[0][has_c].tolist(), err, 0.1 * speed)
+            out["current_converge_time_s"] = converge_time(column(rows, "t")[0][has_c], err, 0.1 * speed)
     return out
 
 
-def formation_metrics(ticks: Sequence[tuple[float, float, float, float]], sim_time_s: float) -> dict[str, float]:
-    """Cooperation (SPEC §3) from per-tick (t, max pairwise γ error, min separation, broadcasts)."""
-    if not ticks:
+def formation_metrics(ticks: Sequence[tuple[float, float, float, float]] | np.ndarray,
+                      sim_time_s: float) -> dict[str, float]:
+    """Cooperation (SPEC §3) from per-tick (t, max pairwise γ error, min separation, broadcasts):
+    a sequence of 4-tuples or an (n, 4) array."""
+    if len(ticks) == 0:
         return {}
-    t = np.array([x[0] for x in ticks])
-    err = np.array([x[1] for x in ticks])
-    sep = np.array([x[2] for x in ticks])
-    sent = np.array([x[3] for x in ticks])
+    a = np.asarray(ticks, dtype=np.float64).reshape(-1, 4)
+    t, err, sep, sent = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     span = max(sim_time_s, float(t[-1]))
     first, last = t < 0.2 * span, t >= 0.8 * span
     return {
-        "gamma_error_final": tail_mean(list(err)),
+        "gamma_error_final": tail_mean(err),
         "formation_error_rms": float(np.sqrt(np.nanmean(err**2))),
         "gamma_error_max_last_20pct": float(np.nanmax(err[last])) if last.any() else math.nan,
         "min_separation_m": float(np.nanmin(sep)),
@@ -209,47 +220,35 @@ def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tupl
     """(t, max_ij |(γ_i − s_i) − (γ_j − s_j)|) at every control tick where every vehicle has a row
     with γ (s_i = ``gamma_offset``, 0 when absent): the recorder's per-tick γ error, from rows.
 
-    Rows in tick order (a trace's) are merged as they stream, holding one tick at a time, not a
-    dict of every tick; any other order takes the dict. Both give the same list."""
-    streams = [((int(r["k"]), r["gamma"] - (r.get("gamma_offset") or 0.0), r["t"]) for r in vrows if "gamma" in r)
-               for vrows in rows.values()]
-    out: list[tuple[float, float]] = []
-    try:
-        group: list[float] = []
-        k_now, t_now, last = None, math.nan, [-math.inf] * len(streams)
+    In ascending tick order; a tick counts when the rows with γ at it number the vehicles (a vehicle
+    with two rows at one tick counts twice, as a dict of lists per tick would), and its t is that
+    of the last such row, in vehicle then row order."""
+    t, err = disagreement_arrays(rows)
+    return list(zip(t.tolist(), err.tolist(), strict=True))
 
-        def in_order(i: int, it):
-            for item in it:
-                if item[0] < last[i]:
-                    raise _UnorderedError
-                last[i] = item[0]
-                yield item
 
-        for k, th, t in heapq.merge(*(in_order(i, it) for i, it in enumerate(streams)), key=lambda x: x[0]):
-            if k != k_now:
-                if group and len(group) == len(rows):
-                    out.append((t_now, max(group) - min(group)))
-                group, k_now = [], k
-            group.append(th)
-            t_now = t
-        if group and len(group) == len(rows):
-            out.append((t_now, max(group) - min(group)))
-        return out
-    except _UnorderedError:
-        pass
-    by_k: dict[int, list[float]] = {}
-    t_of: dict[int, float] = {}
+def disagreement_arrays(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`disagreement` as two arrays (t, error), without a Python object per tick."""
+    ks, ths, ts = [], [], []
     for vrows in rows.values():
-        for r in vrows:
-            if "gamma" in r:
-                k = int(r["k"])
-                by_k.setdefault(k, []).append(r["gamma"] - (r.get("gamma_offset") or 0.0))
-                t_of[k] = r["t"]
-    return [(t_of[k], max(th) - min(th)) for k, th in sorted(by_k.items()) if len(th) == len(rows)]
-
-
-class _UnorderedError(Exception):
-    """Rows not in tick order: :func:`disagreement` falls back to a dict of every tick."""
+        g, has = column(vrows, "gamma")
+        off, has_off = column(vrows, "gamma_offset")
+        ks.append(column(vrows, "k")[0][has].astype(np.int64))
+        ths.append((g - np.where(has_off, off, 0.0))[has])
+        ts.append(column(vrows, "t")[0][has])
+    if not rows or not sum(k.size for k in ks):
+        return np.empty(0), np.empty(0)
+    k_all = np.concatenate(ks)
+    del ks
+    order = np.argsort(k_all, kind="stable")  # equal ticks keep vehicle, then row, order
+    k_all = k_all[order]
+    th, t = np.concatenate(ths)[order], np.concatenate(ts)[order]
+    del ths, ts, order
+    start = np.flatnonzero(np.r_[True, k_all[1:] != k_all[:-1]])  # first row of each tick
+    count = np.diff(np.r_[start, k_all.size])
+    full = count == len(rows)
+    err = np.maximum.reduceat(th, start) - np.minimum.reduceat(th, start)
+    return t[start + count - 1][full], err[full]
 
 
 def mission_verdict(
@@ -305,8 +304,10 @@ def mission_verdict(
     if status != "completed":
         failures.append(f"run {status}" + (f": {reason}" if reason else ""))
     for vid, vrows in rows.items():
+        xt_all, has_xt = column(vrows, "cross_track")
+        xt_all = xt_all[has_xt]
         if vid in lost:  # rejoined: on its path again and clear of obstacles, nothing else
-            xt = tail_max([r["cross_track"] for r in vrows if "cross_track" in r], VERDICT_TAIL_FRACTION)
+            xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
             if not xt < CONVERGE_THRESHOLD_M:
                 failures.append(f"{vid}: not on its path after rejoining (cross-track up to {xt:.3g} m over the "
                                 f"last 10 % of its rows, limit {CONVERGE_THRESHOLD_M:g} m)")
@@ -318,21 +319,22 @@ def mission_verdict(
         t_end = vrows[-1]["t"]
         if duration_s is not None and t_end < duration_s - control_step_s - 1e-9:
             failures.append(f"{vid}: trace ends at {t_end:.4g} s of a {duration_s:g} s run")
-        xt = tail_max([r["cross_track"] for r in vrows if "cross_track" in r], VERDICT_TAIL_FRACTION)
+        xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
         if not xt < CONVERGE_THRESHOLD_M:
             failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
                             f"limit {CONVERGE_THRESHOLD_M:g} m)")
         want = assigned.get(vid, math.nan)
-        g_end = next((r["gamma"] for r in reversed(vrows) if "gamma" in r), math.nan)
+        g_end = last_value(vrows, "gamma")
         done = g_end - gamma0.get(vid, math.nan)
         if math.isfinite(want) and abs(want) > 1e-12:
             ratio = math.copysign(1.0, want) * done / abs(want)
             if not ratio >= VERDICT_PROGRESS_RATIO:
                 failures.append(f"{vid}: virtual target advanced {100 * ratio:.0f} % of its assigned progress "
                                 f"(Δγ {done:.4g} of {want:.4g}, at least {100 * VERDICT_PROGRESS_RATIO:.0f} %)")
-        clear = [r["clearance"] for r in vrows if "clearance" in r]
+        clear, has_clear = column(vrows, "clearance")
+        clear = clear[has_clear]
         inside = (penetration_ticks or {}).get(vid, 0.0)
-        deepest = -min(clear) if clear else 0.0
+        deepest = -float(np.min(clear)) if clear.size else 0.0
         if deepest > 0.0 or inside > 0:
             what = [f"{deepest:.3g} m deep"] if deepest > 0.0 else []
             what += [f"{inside:.0f} world ticks inside"] if inside > 0 else []
@@ -340,8 +342,8 @@ def mission_verdict(
     for group in [list(rows)] if groups is None else [[v for v in g if v in rows] for g in groups]:
         if epsilon is None or len(group) < 2:
             continue
-        err = [e for _, e in disagreement({v: rows[v] for v in group})]
-        final = tail_mean(err, VERDICT_TAIL_FRACTION) if err else math.nan
+        err = disagreement_arrays({v: rows[v] for v in group})[1]
+        final = tail_mean(err, VERDICT_TAIL_FRACTION) if err.size else math.nan
         if not final <= VERDICT_AGREEMENT_EPSILONS * epsilon:
             among = "" if groups is None and not lost else f" among {', '.join(group)}"
             failures.append(f"no agreement{among}: final γ disagreement {final:.3g} > 2ε = "

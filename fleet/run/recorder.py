@@ -52,6 +52,7 @@ from fleet.run.metrics import (
     estimation_metrics,
     formation_metrics,
     json_safe,
+    last_value,
     mission_verdict,
     percentile,
     separation_metrics,
@@ -62,6 +63,26 @@ from fleet.run.trace import EVENT_NAMES, METRIC_COLUMNS, TIMING_COLUMNS, Spill, 
 from fleet.scenario.config import Scenario
 
 log = logging.getLogger("recorder")
+
+
+def release_free_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc ``malloc_trim``; elsewhere nothing):
+    finalize reads one vehicle's columns at a time, and without this the arrays of the vehicle
+    before stay resident as free heap, so the peak would grow with the run's duration."""
+    global _malloc_trim
+    if _malloc_trim is None:
+        import ctypes
+        import ctypes.util
+
+        try:
+            _malloc_trim = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _malloc_trim = False
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim = None
 
 
 def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dict[str, float]]:
@@ -369,7 +390,7 @@ class RunRecorder:
             self.rows[v.id].load()  # one vehicle's metric columns in memory at a time
             vm = vehicle_metrics(self.rows[v.id])
             vm["controller"] = v.controller.value
-            g_end = next((r["gamma"] for r in reversed(self.rows[v.id]) if "gamma" in r), math.nan)
+            g_end = last_value(self.rows[v.id], "gamma")
             vm["progress_gamma"] = g_end - v.gamma0
             vm["assigned_progress_gamma"] = assigned[v.id]
             if abs(assigned[v.id]) > 1e-12:
@@ -394,27 +415,28 @@ class RunRecorder:
             vm.update(est)
             rows = self.rows[v.id]
             age_cols = [column(rows, c) for c in rows.columns if c.startswith("info_age_")]
-            if age_cols:  # row by row, in column order (the order of the sum)
+            if age_cols:  # age of the neighbour information used, over every neighbour and row
                 a = np.column_stack([vals for vals, _ in age_cols])
-                ages = a[np.column_stack([has for _, has in age_cols]) & np.isfinite(a)].tolist()
-            else:
-                ages = []
-            if ages:
-                vm["info_age_mean_s"] = float(sum(ages) / len(ages))  # age of the neighbour information used
+                ages = a[np.column_stack([has for _, has in age_cols]) & np.isfinite(a)]
+                if ages.size:
+                    vm["info_age_mean_s"] = float(np.mean(ages))
+                del a, ages
+            del age_cols, rows
             self.rows[v.id].unload()
+            release_free_memory()
             for key, spill in sorted(self.timings[v.id].items()):
                 if key == "mhe_ms":
                     continue  # the vehicle reports every MHE solve in its goodbye (above)
-                vals = [float(x) for x in spill.load()[:, 0]]
+                vals = spill.load()[:, 0]
                 if key.endswith("_ms"):
                     vm[f"{key}_p50"] = percentile(vals, 50)
                     vm[f"{key}_p95"] = percentile(vals, 95)
-                    vm[f"{key}_max"] = max(vals)
+                    vm[f"{key}_max"] = float(np.max(vals))
                 elif key == "shadow_du":
-                    finite = [x for x in vals if math.isfinite(x)]
-                    vm["shadow_du_max"] = max(finite) if finite else math.nan
+                    finite = vals[np.isfinite(vals)]
+                    vm["shadow_du_max"] = float(np.max(finite)) if finite.size else math.nan
                 elif key == "shadow_status":
-                    vm["shadow_failures"] = float(sum(1 for s in vals if s != 0))
+                    vm["shadow_failures"] = float(np.count_nonzero(vals != 0))
             if v.id in self.lost_at:
                 vm["lost_at_s"] = self.lost_at[v.id] * self.tick_s
                 if v.id in self.rejoined_at:
@@ -428,9 +450,7 @@ class RunRecorder:
                 metrics["links"].update(link_metrics([(src, dst, FATE_NAMES[round(c)], float(t), round(q))
                                                       for t, q, c in spill.load()]))
         if self.sc.cooperation.enabled:
-            ticks = [tuple(float(x) for x in row) for row in self.fleet_ticks.load()]
-            metrics.update(formation_metrics(ticks, sim_time))
-            del ticks
+            metrics.update(formation_metrics(self.fleet_ticks.load(), sim_time))
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
         metrics.update(separation_metrics(self.sep_min, self.traj_fates, metrics["vehicles"]))
         for rows in self.rows.values():  # the verdict reads every vehicle: only its columns

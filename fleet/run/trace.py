@@ -140,15 +140,25 @@ class Spill:
         self._array(self.typecode, values).tofile(self._f)
         self.n += 1
 
-    def load(self):
+    def load(self, pick: list[int] | None = None, block_rows: int = 4096):
+        """The records as an (n, width) array, or only the fields ``pick`` as (n, len(pick)), read
+        ``block_rows`` records at a time (what is read beyond the result is one block)."""
         import numpy as np
 
+        dtype = np.float64 if self.typecode == "d" else np.uint8
         self._f.flush()
         self._f.seek(0)
-        dtype = np.float64 if self.typecode == "d" else np.uint8
-        data = np.fromfile(self._f, dtype=dtype, count=self.n * self.width)
+        if pick is None:
+            data = np.fromfile(self._f, dtype=dtype, count=self.n * self.width).reshape(self.n, self.width)
+        else:
+            data = np.empty((self.n, len(pick)), dtype=dtype)
+            block = np.empty((block_rows, self.width), dtype=dtype)
+            for i in range(0, self.n, block_rows):
+                m = min(block_rows, self.n - i)
+                self._f.readinto(memoryview(block[:m]).cast("B"))
+                data[i:i + m] = block[:m, pick]
         self._f.seek(0, 2)
-        return data.reshape(self.n, self.width)
+        return data
 
     def close(self) -> None:
         self._f.close()
@@ -178,11 +188,9 @@ class SpilledRows:
     def load(self, columns: tuple[str, ...] | None = None) -> SpilledRows:
         """Read the rows back with only ``columns`` (default: all); returns self."""
         cols = tuple(c for c in (columns or self.columns) if c in self.index)
-        vals, has = self._values.load(), self._present.load().astype(bool)
-        if cols != self.columns:
-            pick = [self.index[c] for c in cols]
-            vals, has = vals[:, pick].copy(), has[:, pick].copy()
-        self._vals, self._has = vals, has
+        pick = None if cols == self.columns else [self.index[c] for c in cols]
+        self._vals = self._has = None  # what was loaded before goes first
+        self._vals, self._has = self._values.load(pick), self._present.load(pick).view(bool)
         self._pos = {c: j for j, c in enumerate(cols)}
         return self
 
