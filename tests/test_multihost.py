@@ -58,17 +58,23 @@ def single_host(tmp_path_factory) -> Path:
     return out
 
 
-def hosts_file(path: Path, h: Hosts, port_a: int = 7447, port_b: int = 7447) -> Path:
-    """w: world, recorder, channel; a: auv1, asc1; b: auv2 (reaching the world on port_a/port_b)."""
+def hosts_file(path: Path, h: Hosts, port_a: int = 7447, port_b: int = 7447, *, recorder: str = "w",
+               workdir: Path | None = None) -> Path:
+    """w: world, recorder, channel; a: auv1, asc1; b: auv2 (reaching the world on port_a/port_b).
+    ``recorder``: its host; ``workdir``: that host does not share the launcher's files, the
+    recorder writes the run there and the launcher copies it back."""
+    share = f"workdir = {json.dumps(str(workdir))}" if workdir else "shared = true"
+    w_roles = ["world", "channel"] + (["recorder"] if recorder == "w" else [])
+    b_roles = ["recorder"] if recorder == "b" else []
     path.write_text(textwrap.dedent(f"""\
         python = {json.dumps(sys.executable)}
         port = 7447
 
         [hosts.w]
         prefix = {json.dumps(h.prefix("w"))}
-        roles = ["world", "recorder", "channel"]
+        roles = {json.dumps(w_roles)}
         listen = ["{W_A}", "{W_B}"]
-        shared = true
+        {share if recorder == "w" else "shared = true"}
 
         [hosts.a]
         prefix = {json.dumps(h.prefix("a"))}
@@ -78,9 +84,16 @@ def hosts_file(path: Path, h: Hosts, port_a: int = 7447, port_b: int = 7447) -> 
         [hosts.b]
         prefix = {json.dumps(h.prefix("b"))}
         vehicles = ["auv2"]
+        roles = {json.dumps(b_roles)}
         connect = "{W_B}:{port_b}"
+        {share if recorder == "b" else ""}
         """))
     return path
+
+
+def remote_run_dirs(workdir: Path) -> list[Path]:
+    """A non-shared recorder host's run folders (fleet/run/hosts.py: WORKDIR/cpf-fleet-run-RUNID)."""
+    return sorted(workdir.glob("cpf-fleet-run-*"))
 
 
 def start_run(tmp_path: Path, hosts_toml: Path, *extra: str) -> tuple[subprocess.Popen, Path]:
@@ -161,14 +174,25 @@ def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_h
 @pytest.mark.netns
 @pytest.mark.timeout(600)
 def test_delayed_links_same_trace(hosts: Hosts, single_host: Path, tmp_path: Path):
-    """A relay in w on each link (port 7448 → the world's 7447), 20 ms ± 5 ms each way."""
+    """A relay in w on each link (port 7448 → the world's 7447), 20 ms ± 5 ms each way. The
+    recorder runs in b, on a "disk" of b's own (the namespaces share one file system: b's recorder
+    writes a folder the launcher does not look at), behind the relay: the launcher copies its run
+    folder back at the end, byte for byte, and the copy on b is gone."""
     relays = [subprocess.Popen([*hosts.prefix("w"), sys.executable, str(RELAY), f"{addr}:7448", f"{addr}:7447",
                                 "--delay-ms", "20", "--jitter-ms", "5", "--seed", str(i)],
                                stdout=subprocess.PIPE, text=True) for i, addr in enumerate((W_A, W_B))]
     for r in relays:
         assert r.stdout is not None and r.stdout.readline().startswith("relay")
-    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts, 7448, 7448))
+    b_disk = tmp_path / "b-disk"
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts, 7448, 7448, recorder="b",
+                                               workdir=b_disk))
     text = finish_relays = None
+    peek = []  # the recorder's folder on b while the run is on: it is there, and not the launcher's
+    try:
+        wait_for(lambda: remote_run_dirs(b_disk), 120, "the recorder's folder on b")
+        peek = [remote_run_dirs(b_disk)[0]]
+    except AssertionError:
+        pass
     try:
         text = proc.communicate(timeout=400)[0]
     finally:
@@ -179,7 +203,11 @@ def test_delayed_links_same_trace(hosts: Hosts, single_host: Path, tmp_path: Pat
             r.send_signal(signal.SIGTERM)
             finish_relays.append(json.loads(r.communicate(timeout=30)[0].strip().splitlines()[-1]))
     assert proc.returncode == 0, text
-    assert_same_run(out, single_host)
+    assert peek and peek[0].name.endswith(json.loads((out / "metrics.json").read_text())["launcher"]["run_id"])
+    assert_same_run(out, single_host)  # copied back from b: trace.csv and events.csv byte-identical
+    assert {p.name for p in out.iterdir()} >= {"trace.csv", "events.csv", "timing.csv", "metrics.json", "logs"}
+    assert not remote_run_dirs(b_disk), "the recorder's folder on b is still there"
+    assert (out / "logs" / "recorder.log").is_file()  # its output came back through the prefix, as any process's
     ref = json.loads((single_host / "metrics.json").read_text())["launcher"]["wall_time_s"]
     wall = json.loads((out / "metrics.json").read_text())["launcher"]["wall_time_s"]
     print(f"\nwall time: {wall:.1f} s with 20 ± 5 ms on both links, {ref:.1f} s on one host; relays: {finish_relays}")
@@ -208,10 +236,13 @@ def test_link_cut_for_two_seconds_same_trace(hosts: Hosts, single_host: Path, tm
 
 @pytest.mark.netns
 @pytest.mark.timeout(600)
-def test_ctrl_c_reaps_every_host(hosts: Hosts, tmp_path: Path):
-    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts))
+def test_ctrl_c_reaps_every_host(hosts: Hosts, single_host: Path, tmp_path: Path):
+    """Ctrl-C mid-run, the recorder writing on a "disk" of w's own (not shared with the launcher):
+    every host reaped, and what was recorded up to the interruption copied back."""
+    w_disk = tmp_path / "w-disk"
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts, workdir=w_disk))
     try:
-        wait_for(lambda: trace_rows(out) > 5, 120, "5 ticks")
+        remote = wait_for(lambda: [d for d in remote_run_dirs(w_disk) if trace_rows(d) > 5], 120, "5 ticks")[0]
         proc.send_signal(signal.SIGINT)
     finally:
         text = finish(proc, hosts, 120)
@@ -219,6 +250,13 @@ def test_ctrl_c_reaps_every_host(hosts: Hosts, tmp_path: Path):
     assert "interrupted (SIGINT)" in text
     assert not processes_mentioning(str(out))
     assert not (out / "credentials").exists()
+    assert not remote.exists() and not remote_run_dirs(w_disk)
+    rows = trace_rows(out)
+    assert rows > 5, "the recorded ticks did not come back"
+    head = (single_host / "trace.csv").read_bytes().splitlines()[:16]  # the header and five ticks of 3 rows
+    assert (out / "trace.csv").read_bytes().splitlines()[:16] == head  # the lockstep's ticks, as on one host
+    m = json.loads((out / "metrics.json").read_text())  # the recorder's, with the launcher's view added
+    assert m["status"] != "completed" and m["ticks"] >= 5 and m["launcher"]["exit_code"] == 1, m
 
 
 @pytest.mark.netns
@@ -347,9 +385,18 @@ def test_hosts_file_ssh_by_default_and_checked(tmp_path: Path):
     assert plan.world_endpoint(boat) == "tls/192.0.2.1:7447"  # off the world's host: TLS
     assert plan.world_endpoint(plan.world) == "tcp/127.0.0.1:7447"  # on it: loopback
     assert plan.listen_endpoints() == ["tcp/127.0.0.1:7447", "tls/192.0.2.1:7447"]
+    assert plan.recorder_dir("r1") is None  # an empty prefix: this machine, the launcher's folder
+    f.write_text(f.read_text().replace('roles = ["world", "recorder", "channel"]', 'roles = ["world", "channel"]')
+                 + 'roles = ["recorder"]\nworkdir = "/data/cpf/"\n')
+    plan = load_hosts(str(f), ["auv1"])  # the recorder on the ssh host, no shared folder: it writes there
+    assert plan.recorder_dir("r1") == "/data/cpf/cpf-fleet-run-r1"
+    f.write_text(f.read_text().replace('workdir = "/data/cpf/"', "shared = true"))
+    assert load_hosts(str(f), ["auv1"]).recorder_dir("r1") is None
+    f.write_text(f.read_text().replace("shared = true", ""))
+    assert load_hosts(str(f), ["auv1"]).recorder_dir("r1") == "@TMP@/cpf-fleet-run-r1"  # the host's temp folder
     bad = {
-        'prefix = ["ssh", "w"]\nroles = ["world", "recorder", "channel"]\nlisten = ["192.0.2.1"]\nvehicles = ["auv1"]':
-            "hosts.w.shared: the recorder writes the run folder",
+        'prefix = []\nroles = ["world", "recorder", "channel"]\nvehicles = ["auv1"]\nworkdir = "data"':
+            "hosts.w.workdir: expected an absolute path",
         'prefix = []\nroles = ["world", "recorder", "channel", "pilot"]\nvehicles = ["auv1"]':
             "hosts.w.roles: 'pilot' is not a role",
         'prefix = []\nroles = ["world", "recorder", "channel"]\nvehicles = ["auv1", "auv9"]':
@@ -363,3 +410,41 @@ def test_hosts_file_ssh_by_default_and_checked(tmp_path: Path):
         f.write_text("[hosts.w]\n" + body + "\n")
         with pytest.raises(HostsError, match=re.escape(message)):
             load_hosts(str(f), ["auv1"])
+
+
+def test_fetch_waits_for_the_recorder_copies_byte_for_byte_and_removes(tmp_path: Path):
+    """The copy-back of a non-shared recorder's folder (fleet.run.hosts.fetch_folder through an
+    empty prefix, the same ``python -m fleet.run.remote fetch|remove`` a remote host runs): it
+    waits while the recorder holds its folder, takes every file byte for byte, removes the remote
+    copy, and refuses folders that are not a recorder's run folder."""
+    from fleet.run.hosts import Host, fetch_folder
+
+    remote = tmp_path / "host-disk" / "cpf-fleet-run-0123"
+    (remote / "sub").mkdir(parents=True)
+    blobs = {"trace.csv": os.urandom(200_000), "sub/part.bin": os.urandom(1000), "empty.csv": b""}
+    for rel, data in blobs.items():
+        (remote / rel).write_bytes(data)
+    writer = subprocess.Popen([sys.executable, "-c", textwrap.dedent("""\
+        import fcntl, os, sys, time
+        fd = os.open(sys.argv[1], os.O_RDONLY | os.O_DIRECTORY)
+        fcntl.flock(fd, fcntl.LOCK_EX)  # as fleet.run.remote holds it for a recorder
+        print("locked", flush=True)
+        time.sleep(1.0)
+        open(os.path.join(sys.argv[1], "metrics.json"), "w").write("{}\\n")  # its last file
+        """), str(remote)], stdout=subprocess.PIPE, text=True)
+    assert writer.stdout is not None and writer.stdout.readline().strip() == "locked"
+    here = Host("here", [], python=sys.executable)
+    dest = tmp_path / "run"
+    dest.mkdir()
+    assert fetch_folder(here, str(remote), dest, tmp_path / "fetch.log") == "", (tmp_path / "fetch.log").read_text()
+    assert writer.wait(timeout=30) == 0
+    assert {str(p.relative_to(dest)): p.read_bytes() for p in dest.rglob("*") if p.is_file()} == \
+        {**blobs, "metrics.json": b"{}\n"}  # the file written while fetch waited came too
+    assert not remote.exists() and (tmp_path / "host-disk").is_dir()
+    assert "no run folder on host here" in fetch_folder(here, str(remote), dest, tmp_path / "fetch.log")
+    from fleet.run.remote import main as remote_main
+
+    for bad in (str(tmp_path / "host-disk"), "relative/cpf-fleet-run-1", f"{tmp_path}/cpf-fleet-run-1/../x"):
+        for cmd in ("remove", "fetch"):
+            assert remote_main([cmd, bad]) == 2
+    assert (tmp_path / "host-disk").is_dir()

@@ -15,21 +15,34 @@ scenario, its own credentials, the TLS certificates) on standard input, never on
     listen = ["10.250.1.1", "10.250.2.1"]       # the world's host: the addresses it listens on (TLS)
     shared = true                    # the launcher's run folder is at the same path here
 
+    [hosts.r]                        # a recorder on a host of its own, no shared folder:
+    prefix = ["ssh", "-T", "r.example"]
+    roles = ["recorder"]
+    workdir = "/data/cpf"            # it writes the run there (default: the host's temp folder)
+
     [hosts.a]
     prefix = ["ip", "netns", "exec", "cpf-a"]
     vehicles = ["auv1", "asc1"]
     connect = "10.250.1.1:7447"      # how this host reaches the world (default: its first address)
 
 Every role (world, recorder, channel) and every vehicle of the scenario runs on exactly one host.
-The recorder writes the run folder, so its host must be ``shared`` (same path, e.g. NFS or a
-namespace of this machine). Bad input: :class:`HostsError` (file, key, reason; exit 2).
+The recorder writes the run folder: on a ``shared`` host (same path, e.g. NFS) or one with an
+empty prefix (this machine) straight into the launcher's folder; on any other host into a fresh
+folder ``WORKDIR/cpf-fleet-run-RUNID`` there, which the launcher copies back through the host's
+prefix when the run ends, fails or is interrupted (:func:`fetch_folder`: a tar stream from
+``python -m fleet.run.remote fetch DIR`` on the host, then ``… remove DIR``). Bad input:
+:class:`HostsError` (file, key, reason; exit 2).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import shlex
+import subprocess
 import sys
+import tarfile
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -42,6 +55,9 @@ else:  # pragma: no cover
 
 ROLES = ("world", "recorder", "channel")
 DEFAULT_PORT = 7447
+RUN_DIR_PREFIX = "cpf-fleet-run-"  # a remote recorder's folder: WORKDIR/cpf-fleet-run-RUNID
+TMP = "@TMP@"  # in a remote command: the host's temp folder (fleet.run.remote resolves it)
+FETCH_TIMEOUT_S = 900.0  # the copy-back of a remote recorder's folder (run.rrd can be large)
 
 
 class HostsError(ScenarioError):
@@ -58,6 +74,7 @@ class Host:
     connect: str | None = None  # "ADDRESS:PORT" of the world as seen from this host
     shared: bool = False
     python: str = "python3"
+    workdir: str | None = None  # where a non-shared recorder writes the run on this host (default: its temp folder)
 
     def command(self, args: list[str]) -> list[str]:
         """The local command that runs ``python -m fleet.run.remote ARGS…`` on this host."""
@@ -83,6 +100,14 @@ class HostPlan:
     @property
     def world(self) -> Host:
         return self.host_of("world", "world")
+
+    def recorder_dir(self, run_id: str) -> str | None:
+        """Where the recorder writes the run on its host, when that is not the launcher's folder
+        (a non-shared host with a prefix); None when it writes the launcher's folder itself."""
+        h = self.host_of("recorder", "recorder")
+        if h.shared or not h.prefix:
+            return None
+        return f"{(h.workdir or TMP).rstrip('/') or '/'}/{RUN_DIR_PREFIX}{run_id}"
 
     def world_endpoint(self, host: Host) -> str:
         """The endpoint the processes on ``host`` connect to: loopback TCP on the world's own host
@@ -134,7 +159,7 @@ def load_hosts(path: str, vehicle_ids: list[str]) -> HostPlan:
         key = f"hosts.{name}"
         if not isinstance(t, dict):
             raise HostsError(path, key, "expected a table")
-        bad = set(t) - {"prefix", "roles", "vehicles", "listen", "connect", "shared", "python"}
+        bad = set(t) - {"prefix", "roles", "vehicles", "listen", "connect", "shared", "python", "workdir"}
         if bad:
             raise HostsError(path, f"{key}.{sorted(bad)[0]}", "unknown key")
         prefix = _strings(path, f"{key}.prefix", t["prefix"]) if "prefix" in t else \
@@ -158,8 +183,11 @@ def load_hosts(path: str, vehicle_ids: list[str]) -> HostPlan:
         host_python = t.get("python", python)
         if not isinstance(host_python, str) or not host_python:
             raise HostsError(path, f"{key}.python", "expected a string")
+        workdir = t.get("workdir")
+        if workdir is not None and (not isinstance(workdir, str) or not workdir.startswith("/")):
+            raise HostsError(path, f"{key}.workdir", "expected an absolute path on that host")
         hosts.append(Host(name, prefix, roles, _strings(path, f"{key}.vehicles", t.get("vehicles", [])),
-                          listen, connect, shared, host_python))
+                          listen, connect, shared, host_python, workdir))
     wanted = [(r, r) for r in ROLES] + [("vehicle", v) for v in vehicle_ids]
     for role, pid in wanted:
         on = [h.name for h in hosts if (pid in h.vehicles if role == "vehicle" else role in h.roles)]
@@ -178,10 +206,6 @@ def load_hosts(path: str, vehicle_ids: list[str]) -> HostPlan:
         raise HostsError(path, f"hosts.{world.name}.listen", "the world's host needs the addresses it listens on")
     if world.listen and world.listen[0] in ("0.0.0.0", "::"):
         raise HostsError(path, f"hosts.{world.name}.listen", "name the addresses (the certificate names them)")
-    recorder = plan.host_of("recorder", "recorder")
-    if recorder.prefix and not recorder.shared:
-        raise HostsError(path, f"hosts.{recorder.name}.shared", "the recorder writes the run folder: its host "
-                         "must share the launcher's files (shared = true) or have an empty prefix")
     tls_dir = data.get("tls_dir")
     if tls_dir is not None:
         d = (Path(path).parent / str(tls_dir)).resolve()
@@ -191,3 +215,50 @@ def load_hosts(path: str, vehicle_ids: list[str]) -> HostPlan:
             raise HostsError(path, "tls_dir", f"{d}: no {missing[0]}")
         plan.tls_dir = d
     return plan
+
+
+def fetch_folder(host: Host, remote_dir: str, dest: Path, log_path: Path) -> str:
+    """Copy a remote recorder's folder back into ``dest`` and remove it there; "" when done, else
+    why not (the folder then stays on the host, and the reason says where).
+
+    ``PREFIX… python -m fleet.run.remote fetch DIR`` waits until the recorder that writes DIR has
+    ended (it holds a lock on DIR for as long as it runs), then writes DIR as a tar stream to its
+    standard output; only regular files and folders inside ``dest`` are taken. Once every byte is
+    in, ``… remove DIR`` deletes the remote copy."""
+    with open(log_path, "ab") as log_f:
+        proc = subprocess.Popen(host.command(["fetch", remote_dir]), stdout=subprocess.PIPE, stderr=log_f,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        timer = threading.Timer(FETCH_TIMEOUT_S, proc.kill)
+        timer.start()
+        error = ""
+        try:
+            assert proc.stdout is not None
+            with tarfile.open(fileobj=proc.stdout, mode="r|") as tar:
+                for m in tar:
+                    parts = Path(m.name).parts
+                    if Path(m.name).is_absolute() or ".." in parts or not (m.isfile() or m.isdir()):
+                        raise tarfile.TarError(f"refused member {m.name!r}")
+                    if parts and parts != (".",):
+                        kw = {"filter": "data"} if hasattr(tarfile, "data_filter") else {}
+                        tar.extract(m, dest, set_attrs=False, **kw)
+        except (tarfile.TarError, OSError) as exc:
+            error = f"{exc.__class__.__name__}: {exc}"
+        finally:
+            with contextlib.suppress(OSError):
+                proc.stdout.close()  # type: ignore[union-attr]
+            rc = proc.wait()
+            timer.cancel()
+        if rc == 3:  # fleet.run.remote.NO_FOLDER (an empty stream: no tar either)
+            return f"no run folder on host {host.name} at {remote_dir}: the recorder never started there"
+        if rc != 0 or error:
+            why = error or f"fetch exited with code {rc}"
+            return f"could not copy the run folder back from host {host.name} ({why}; log: {log_path}): " \
+                   f"it stays there at {remote_dir}"
+        try:  # the copy is complete: a remote copy that cannot be removed is noted, not a failure
+            rc = subprocess.run(host.command(["remove", remote_dir]), stdout=log_f, stderr=log_f,
+                                stdin=subprocess.DEVNULL, timeout=120).returncode
+        except subprocess.TimeoutExpired:
+            rc = None
+        if rc != 0:
+            log_f.write(f"remove {remote_dir} on {host.name}: {f'exit {rc}' if rc else 'timed out'}\n".encode())
+    return ""

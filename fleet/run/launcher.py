@@ -43,7 +43,7 @@ from typing import Any
 
 from fleet.bus.session import TICK_MARK, TLS_FILES, write_credentials, write_tls
 from fleet.run.forkserver import ForkServer
-from fleet.run.hosts import Host, HostPlan
+from fleet.run.hosts import Host, HostPlan, fetch_folder
 from fleet.scenario.config import Scenario, dump_scenario
 from fleet.scenario.faults import ABORTED_EXIT_CODE
 
@@ -157,6 +157,7 @@ class Fleet:
         self.sc, self.out = sc, out
         self.hosts = hosts  # fleet run --hosts: where each process runs (fleet/run/hosts.py)
         self._placed: dict[str, tuple[Host, dict[str, str]]] = {}  # child name → its host, its stdin files
+        self._remote_out: str | None = None  # a non-shared recorder host's run folder (copied back at the end)
         self.claimed = claimed  # the caller already holds the run folder (claim_run_folder)
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
@@ -362,8 +363,9 @@ class Fleet:
             if self.realtime > 0:
                 world_args += ["--realtime", str(self.realtime)]
             world = self._spawn("world", world_args)
+            self._remote_out = plan.recorder_dir(self.run_id)
             rec_args = ["-m", "fleet.run.recorder", *common, *place("recorder", "recorder", "recorder"),
-                        "--out", str(self.out.resolve())]
+                        "--out", self._remote_out or str(self.out.resolve())]
             if not self.rrd:
                 rec_args.append("--no-rrd")
             if self.viewer_url:
@@ -384,6 +386,11 @@ class Fleet:
                     c.proc.stdin.close()
             self._reap()
             shutil.rmtree(self.out / "credentials", ignore_errors=True)
+            if self._remote_out is not None:  # ended, failed or interrupted: the recorder's files come home
+                failed = fetch_folder(plan.host_of("recorder", "recorder"), self._remote_out, self.out,
+                                      self.out / "logs" / "recorder-fetch.log")
+                if failed:
+                    reason, code = (f"{reason}; {failed}" if reason else failed), 1
             for s, h in old.items():
                 signal.signal(s, h)
         wall = time.perf_counter() - t0
@@ -441,7 +448,11 @@ class Fleet:
         return "", 0
 
     def _lockstep_started(self) -> bool:
-        """Has the recorder written a first trace row (the header, then tick 0)?"""
+        """Has the recorder written a first trace row (the header, then tick 0)? (A recorder on a
+        host of its own writes there: then the world's tick-0 line says it.)"""
+        if self._remote_out is not None:
+            world = next((c for c in self.children if c.name == "world"), None)
+            return world is not None and any(ln.startswith(TICK_MARK.format(k=0)) for ln in _lines(world.log))
         try:
             with open(self.out / "trace.csv", "rb") as f:
                 return f.read(1 << 16).count(b"\n") >= 2
