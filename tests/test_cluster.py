@@ -4,8 +4,9 @@ The summary of a batch on the cluster is that of the same batch run locally (``-
 for column, but for what the wall clock and the run ids make differ between any two batches; each
 run's trace.csv is byte-identical. Ctrl-C stops the running fleets on the workers (each run's
 folder comes back, status aborted; the runs not started are ``not_started``), as for a local
-batch. Dask's LocalCluster (one worker process, two threads) in the default suite; a scheduler and
-a worker in two network namespaces with ``-m netns``.
+batch. Dask's LocalCluster (one worker process, two threads, plain TCP on loopback) in the default
+suite; a TLS scheduler and worker in two network namespaces with ``-m netns``, where clients
+without the cluster's certificates are refused.
 """
 
 from __future__ import annotations
@@ -119,30 +120,117 @@ def test_cluster_unreachable_is_one_line_and_exit_2(batch: list[str], tmp_path: 
     assert r.stderr.strip().count("\n") == 0 and "--cluster" in r.stderr and "cannot reach" in r.stderr, r.stderr
 
 
+PROBE = """
+import sys
+from distributed import Client
+from distributed.security import Security
+address, ca, cert = sys.argv[1:4]  # cert: the folder of client.pem and client-key.pem; "-": no TLS
+sec = None if cert == "-" else Security(tls_ca_file=f"{ca}/ca.pem", tls_client_cert=f"{cert}/client.pem",
+                                        tls_client_key=f"{cert}/client-key.pem", require_encryption=True)
+try:
+    Client(address, timeout=4, security=sec, set_as_default=False).close()
+    print("joined")
+except (OSError, TimeoutError) as exc:
+    print("refused", exc.__class__.__name__)
+"""
+
+RAW = """
+import socket, ssl, sys
+ctx = ssl.create_default_context(cafile=sys.argv[3])
+ctx.check_hostname = False  # as Dask: the chain, not the name
+if len(sys.argv) > 4:
+    ctx.load_cert_chain(sys.argv[4], sys.argv[5])
+try:
+    with ctx.wrap_socket(socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=10)) as s:
+        # TLS 1.3: the server's verdict on the client's certificate comes with the first read; a Dask
+        # scheduler that took the connection speaks first (its handshake message)
+        print("joined" if s.recv(1) else "closed")
+except ssl.SSLError as exc:
+    print("refused", exc.reason)
+except OSError as exc:
+    print("refused", exc.__class__.__name__)
+"""
+
+
+def test_cluster_certificates_and_their_checks(tmp_path: Path):
+    """The cluster's CA signs node (server and client use) and client (client use) certificates;
+    the files are private; a tls:// scheduler needs them and a tcp:// one refuses them."""
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID as Eku
+
+    from fleet.analysis.cluster import CLUSTER_TLS_FILES, client_security, write_cluster_tls
+    from fleet.scenario.schema import ScenarioError
+
+    d = write_cluster_tls(tmp_path / "tls")
+    assert sorted(p.name for p in d.iterdir()) == sorted(CLUSTER_TLS_FILES)  # no CA key
+    assert {oct(p.stat().st_mode & 0o777) for p in d.iterdir()} == {"0o600"} and d.stat().st_mode & 0o777 == 0o700
+    ca = x509.load_pem_x509_certificate((d / "ca.pem").read_bytes())
+    for leaf, usages in (("node.pem", {Eku.SERVER_AUTH, Eku.CLIENT_AUTH}), ("client.pem", {Eku.CLIENT_AUTH})):
+        cert = x509.load_pem_x509_certificate((d / leaf).read_bytes())
+        cert.verify_directly_issued_by(ca)
+        assert set(cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value) == usages
+    sec = client_security("tls://192.0.2.1:8786", d)
+    assert sec.require_encryption and sec.tls_client_cert == str(d / "client.pem")
+    assert client_security("tcp://127.0.0.1:8786", None) is None  # loopback LocalCluster: plain
+    for address, tls, message in (("tls://192.0.2.1:8786", None, "needs --cluster-tls"),
+                                  ("tcp://192.0.2.1:8786", d, "needs a tls:// scheduler"),
+                                  ("tls://192.0.2.1:8786", tmp_path, "no ca.pem")):
+        with pytest.raises(ScenarioError, match=message):
+            client_security(address, tls)
+
+
 @pytest.mark.netns
 @pytest.mark.cluster
 @pytest.mark.timeout(900)
-def test_sweep_with_scheduler_and_worker_in_two_namespaces(local_batch: Path, tmp_path: Path):
-    """The scheduler (and the batch) in w, the worker in a: the runs execute in a."""
+def test_tls_sweep_with_scheduler_and_worker_in_two_namespaces(local_batch: Path, tmp_path: Path):
+    """The scheduler (and the batch) in w, the worker in a, every Dask link TLS with the cluster's
+    certificates (python -m fleet.analysis.cluster certs|scheduler|worker): clients in a without
+    them are refused; the batch with them runs in a and is the local batch."""
     from netns import W_A, Hosts, require
 
     require()
     h = Hosts(f"cpf{os.getpid() % 100000}c{next(_n)}")
     procs: list[subprocess.Popen] = []
+    cluster = [sys.executable, "-m", "fleet.analysis.cluster"]
     try:
-        address = f"tcp://{W_A}:8786"
-        procs.append(subprocess.Popen([*h.prefix("w"), sys.executable, "-m", "distributed.cli.dask_scheduler",
-                                       "--host", W_A, "--port", "8786", "--no-dashboard"],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        procs.append(subprocess.Popen([*h.prefix("a"), sys.executable, "-m", "distributed.cli.dask_worker", address,
-                                       "--nthreads", "2", "--nworkers", "1", "--no-dashboard"],
-                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        out = tmp_path / "sweep"  # the client retries the scheduler until it is up (its 20 s timeout)
-        r = subprocess.run([*h.prefix("w"), *fleet_cmd(*SWEEP, "--cluster", address, "--out", str(out))],
-                           capture_output=True, text=True, timeout=600)
+        tls, other = tmp_path / "tls", tmp_path / "other"  # the cluster's, and another cluster's
+        for d in (tls, other):
+            subprocess.run([*cluster, "certs", str(d)], check=True, capture_output=True)
+        address = f"tls://{W_A}:8786"
+        sched_log = tmp_path / "scheduler.log"
+        with open(sched_log, "wb") as log:
+            procs.append(subprocess.Popen([*h.prefix("w"), *cluster, "scheduler", "--tls-dir", str(tls), "--host",
+                                           W_A, "--port", "8786"], stdout=log, stderr=subprocess.STDOUT))
+        procs.append(subprocess.Popen([*h.prefix("a"), *cluster, "worker", address, "--tls-dir", str(tls),
+                                       "--nthreads", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        wait_for(lambda: "joined" in subprocess.run([*h.prefix("a"), sys.executable, "-c", PROBE, address, str(tls),
+                                                     str(tls)], capture_output=True, text=True).stdout, 120,
+                 "the TLS scheduler")
+        ca = str(tls / "ca.pem")
+        strangers = {  # at once, from a: each refusal waits for its timeout
+            "plain TCP": ([sys.executable, "-c", PROBE, f"tcp://{W_A}:8786", str(tls), "-"], ["refused"]),
+            "another cluster's client certificate": ([sys.executable, "-c", PROBE, address, str(tls), str(other)],
+                                                     ["refused"]),
+            "no client certificate": ([sys.executable, "-c", RAW, W_A, "8786", ca],
+                                      ["refused", "TLSV13_ALERT_CERTIFICATE_REQUIRED"]),
+            "the same, with the certificate (the probe's control)": (
+                [sys.executable, "-c", RAW, W_A, "8786", ca, str(tls / "client.pem"), str(tls / "client-key.pem")],
+                ["joined"]),
+        }
+        running = {k: subprocess.Popen([*h.prefix("a"), *cmd], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                       text=True) for k, (cmd, _) in strangers.items()}
+        seen = {k: p.communicate(timeout=120)[0].split()[:len(strangers[k][1])] for k, p in running.items()}
+        assert seen == {k: want for k, (_, want) in strangers.items()}, seen
+        assert "TLS handshake failed" in sched_log.read_text()  # the scheduler itself turned them away
+        out = tmp_path / "sweep"
+        r = subprocess.run([*h.prefix("w"), *fleet_cmd(*SWEEP, "--cluster", address, "--cluster-tls", str(tls),
+                                                       "--out", str(out))], capture_output=True, text=True,
+                           timeout=600)
         assert r.returncode == 0, r.stdout + r.stderr
         assert "2 at a time" in r.stdout  # the worker's two threads
         same_batch(out, local_batch)
+        ss = subprocess.run([*h.prefix("a"), "ss", "-tnH"], capture_output=True, text=True).stdout
+        assert f"{W_A}:8786" in ss, ss  # the worker's link to the scheduler leaves its namespace
     finally:
         for p in procs:
             p.terminate()

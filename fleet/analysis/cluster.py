@@ -12,10 +12,19 @@ tasks poll; each then sends SIGINT to its ``fleet run`` (whose launcher aborts i
 still writes its folder) and SIGKILL after the same grace period as locally; a second Ctrl-C
 sets the kill event. A worker that dies mid-run turns the run into a failed row (Dask's own
 retries aside). Needs the optional extra: ``pip install 'cpf-fleet[cluster]'``.
+
+Security: a ``tls://`` scheduler with ``--cluster-tls DIR`` (:data:`CLUSTER_TLS_FILES`) makes every
+Dask link (client ↔ scheduler ↔ worker) TLS with mutual authentication against the cluster's own
+CA; a client without a certificate that CA signed is refused. ``python -m fleet.analysis.cluster
+certs DIR`` makes such a folder (:func:`write_cluster_tls`, the ``cryptography`` code of the run's
+Zenoh certificates), ``… scheduler --tls-dir DIR --host ADDR`` and ``… worker tls://ADDR:PORT
+--tls-dir DIR`` start Dask's scheduler and worker with it (docs/multi-host.md). A plain ``tcp://``
+address stays plain (Dask's LocalCluster in the tests: loopback only).
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import shutil
@@ -35,16 +44,99 @@ WORKER_WAIT_S = 60.0
 MAX_FILE_BYTES = 512 << 20  # a run folder larger than this is a failure, not a memory blow-up
 
 
-def connect(address: str) -> Any:
-    """A Dask client of the scheduler at ``address``; bad input (no Dask, no scheduler): exit 2."""
+CLUSTER_TLS_FILES = ("ca.pem", "node.pem", "node-key.pem", "client.pem", "client-key.pem")
+
+
+def write_cluster_tls(folder: Path, *, days: int = 30) -> Path:
+    """A cluster's certificates in ``folder`` (0700, :data:`CLUSTER_TLS_FILES` 0600): a CA made for
+    this cluster alone, whose private key is never written; ``node.pem`` for the scheduler and the
+    workers (each both listens and connects: server and client use) and ``client.pem`` for the
+    batches (client use only). Dask checks the chain, not the address (``check_hostname`` off: the
+    CA is the trust), so the certificates name no host. ECDSA P-256, valid ``days``."""
+    import datetime
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    os.chmod(folder, 0o700)
+    now = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(minutes=5)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(name("cpf-fleet cluster CA")).issuer_name(name("cpf-fleet cluster CA"))
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(now).not_valid_after(now + datetime.timedelta(days=days))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+          .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    texts = [ca.public_bytes(serialization.Encoding.PEM).decode()]
+    for cn, usages in (("cpf-fleet cluster node", [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                       ("cpf-fleet cluster client", [ExtendedKeyUsageOID.CLIENT_AUTH])):
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject).public_key(key.public_key())
+                .serial_number(x509.random_serial_number()).not_valid_before(now)
+                .not_valid_after(now + datetime.timedelta(days=days))
+                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+                .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
+                .sign(ca_key, hashes.SHA256()))
+        texts += [cert.public_bytes(serialization.Encoding.PEM).decode(),
+                  key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                    serialization.NoEncryption()).decode()]
+    for file, text in zip(CLUSTER_TLS_FILES, texts, strict=True):
+        fd = os.open(folder / file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+    return folder
+
+
+def tls_files(tls_dir: str | Path, key: str = "--cluster-tls") -> Path:
+    """The folder of :data:`CLUSTER_TLS_FILES`, checked (bad input: exit 2)."""
+    d = Path(tls_dir)
+    missing = [f for f in CLUSTER_TLS_FILES if not (d / f).is_file()]
+    if missing:
+        raise ScenarioError(key, str(d), f"no {missing[0]} (python -m fleet.analysis.cluster certs DIR makes them)")
+    return d
+
+
+def client_security(address: str, tls_dir: str | Path | None) -> Any:
+    """The batch's Dask security: the cluster's CA and client certificate for a ``tls://``
+    scheduler (``--cluster-tls DIR``, or Dask's own ``distributed.comm.tls`` configuration), None
+    for a plain ``tcp://`` one."""
+    import dask
+
+    tls = address.startswith("tls://")
+    if tls_dir is None:
+        if tls and not dask.config.get("distributed.comm.tls.ca-file", None):
+            raise ScenarioError("--cluster", address, "a tls:// scheduler needs --cluster-tls DIR (or Dask's "
+                                "distributed.comm.tls configuration)")
+        return None
+    if not tls:
+        raise ScenarioError("--cluster-tls", str(tls_dir), f"needs a tls:// scheduler address, not {address}")
+    from distributed.security import Security
+
+    d = tls_files(tls_dir)
+    return Security(tls_ca_file=str(d / "ca.pem"), tls_client_cert=str(d / "client.pem"),
+                    tls_client_key=str(d / "client-key.pem"), require_encryption=True)
+
+
+def connect(address: str, tls_dir: str | Path | None = None) -> Any:
+    """A Dask client of the scheduler at ``address``; bad input (no Dask, no scheduler, no
+    certificates for a ``tls://`` one, or refused): exit 2."""
     try:
         from distributed import Client
     except ImportError:
         raise ScenarioError("--cluster", address, "needs Dask distributed: pip install 'cpf-fleet[cluster]'") from None
     import dask
 
+    security = client_security(address, tls_dir)
     try:  # Dask's own connect timeout (distributed.comm.timeouts.connect, 30 s unless configured)
-        return Client(address, timeout=dask.config.get("distributed.comm.timeouts.connect"), set_as_default=False)
+        return Client(address, timeout=dask.config.get("distributed.comm.timeouts.connect"), set_as_default=False,
+                      security=security)
     except (OSError, TimeoutError, ValueError) as exc:
         raise ScenarioError("--cluster", address, f"cannot reach the scheduler ({exc.__class__.__name__}: "
                             f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
@@ -122,11 +214,11 @@ class ClusterRun:
 class ClusterBackend:
     """One batch's runs on the cluster at ``address``."""
 
-    def __init__(self, address: str) -> None:
+    def __init__(self, address: str, tls_dir: str | Path | None = None) -> None:
         from distributed import Event
 
         self.address = address
-        self.client = connect(address)
+        self.client = connect(address, tls_dir)
         try:  # --jobs defaults to the workers' threads: count them once at least one has joined
             self.client.wait_for_workers(1, timeout=WORKER_WAIT_S)
         except TimeoutError:
@@ -170,3 +262,58 @@ class ClusterBackend:
     def close(self) -> None:
         with contextlib.suppress(Exception):
             self.client.close()
+
+
+# -- python -m fleet.analysis.cluster certs|scheduler|worker: a TLS cluster (docs/multi-host.md) --
+def dask_command(kind: str, tls_dir: Path, args: argparse.Namespace) -> list[str]:
+    """The ``dask scheduler``/``dask worker`` command line with the cluster's certificates."""
+    tls = ["--tls-ca-file", str(tls_dir / "ca.pem"), "--tls-cert", str(tls_dir / "node.pem"),
+           "--tls-key", str(tls_dir / "node-key.pem")]
+    if kind == "scheduler":
+        return [sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host", args.host,
+                "--port", str(args.port), "--no-dashboard", *tls]
+    cmd = [sys.executable, "-m", "distributed.cli.dask_worker", args.address, "--nthreads", str(args.nthreads),
+           "--nworkers", "1", "--no-dashboard", *tls]
+    return cmd + (["--host", args.host] if args.host else [])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m fleet.analysis.cluster",
+                                 description="a Dask cluster whose every link is TLS (fleet sweep|sensitivity "
+                                             "--cluster tls://… --cluster-tls DIR)")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    p = sub.add_parser("certs", help="make a cluster's CA (its key never written) and certificates in DIR")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--days", type=int, default=30, help="validity (default 30)")
+    p = sub.add_parser("scheduler", help="start a TLS Dask scheduler (exec dask scheduler --protocol tls …)")
+    p.add_argument("--tls-dir", required=True, metavar="DIR")
+    p.add_argument("--host", required=True, metavar="ADDRESS", help="the address it listens on")
+    p.add_argument("--port", type=int, default=8786)
+    p.add_argument("--print", action="store_true", help="print the command instead of running it")
+    p = sub.add_parser("worker", help="start a TLS Dask worker (exec dask worker tls://… --tls-ca-file …)")
+    p.add_argument("address", metavar="tls://ADDRESS:PORT")
+    p.add_argument("--tls-dir", required=True, metavar="DIR")
+    p.add_argument("--nthreads", type=int, default=1, help="runs at a time on this worker (default 1)")
+    p.add_argument("--host", default=None, metavar="ADDRESS", help="the address the worker listens on")
+    p.add_argument("--print", action="store_true", help="print the command instead of running it")
+    args = ap.parse_args(argv)
+    try:
+        if args.cmd == "certs":
+            d = write_cluster_tls(Path(args.dir), days=args.days)
+            print(f"{d}: {', '.join(CLUSTER_TLS_FILES)} (the scheduler and workers need ca.pem, node*.pem; "
+                  "the batches ca.pem, client*.pem)")
+            return 0
+        if args.cmd == "worker" and not args.address.startswith("tls://"):
+            raise ScenarioError("worker", args.address, "expected a tls:// scheduler address")
+        cmd = dask_command(args.cmd, tls_files(args.tls_dir, "--tls-dir").resolve(), args)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.print:
+        print(" ".join(cmd))
+        return 0
+    os.execv(cmd[0], cmd)  # Dask's own process: its signals, its logs
+
+
+if __name__ == "__main__":
+    sys.exit(main())

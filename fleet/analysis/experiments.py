@@ -224,7 +224,7 @@ def _cluster(args: argparse.Namespace) -> Any:
         return None
     from fleet.analysis.cluster import ClusterBackend
 
-    return ClusterBackend(args.cluster)
+    return ClusterBackend(args.cluster, getattr(args, "cluster_tls", None))
 
 
 def _where(args: argparse.Namespace) -> str:
@@ -908,6 +908,9 @@ def _batch_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cluster", default=None, metavar="ADDRESS",
                    help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
                         "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
+    p.add_argument("--cluster-tls", default=None, metavar="DIR",
+                   help="the cluster's CA and client certificate (ca.pem, client.pem, client-key.pem; "
+                        "python -m fleet.analysis.cluster certs DIR) for a tls:// --cluster")
 
 
 def add_commands(sub: Any, scenario_args: Callable[[argparse.ArgumentParser], None]) -> None:
