@@ -64,7 +64,7 @@ def hosts_file(path: Path, h: Hosts, port_a: int = 7447, port_b: int = 7447, *, 
     ``recorder``: its host; ``workdir``: that host does not share the launcher's files, the
     recorder writes the run there and the launcher copies it back."""
     share = f"workdir = {json.dumps(str(workdir))}" if workdir else "shared = true"
-    w_roles = ["world", "channel"] + (["recorder"] if recorder == "w" else [])
+    w_roles = ["world", *(["recorder"] if recorder == "w" else []), "channel"]
     b_roles = ["recorder"] if recorder == "b" else []
     path.write_text(textwrap.dedent(f"""\
         python = {json.dumps(sys.executable)}

@@ -226,8 +226,11 @@ def fetch_folder(host: Host, remote_dir: str, dest: Path, log_path: Path) -> str
     standard output; only regular files and folders inside ``dest`` are taken. Once every byte is
     in, ``… remove DIR`` deletes the remote copy."""
     with open(log_path, "ab") as log_f:
-        proc = subprocess.Popen(host.command(["fetch", remote_dir]), stdout=subprocess.PIPE, stderr=log_f,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+        try:
+            proc = subprocess.Popen(host.command(["fetch", remote_dir]), stdout=subprocess.PIPE, stderr=log_f,
+                                    stdin=subprocess.DEVNULL, start_new_session=True)
+        except OSError as exc:
+            return f"could not copy the run folder back from host {host.name} ({exc}): it stays there at {remote_dir}"
         timer = threading.Timer(FETCH_TIMEOUT_S, proc.kill)
         timer.start()
         error = ""
