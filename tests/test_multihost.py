@@ -8,7 +8,9 @@ with a delaying TCP relay (20 ms ± 5 ms, seeded: tests/netrelay.py) on both lin
 one link cut for 2 s mid-run (``ip link set … down``, then up). Across the namespaces every link
 is TLS (the relay sees a TLS handshake open each connection) and a process without the run's
 certificate or password is refused; no secret is on any command line or in any environment;
-nothing is left running in any namespace after a run, after Ctrl-C too.
+nothing is left running in any namespace after a run, after Ctrl-C too. A recorder on a host
+without the launcher's folder (``workdir``: a folder of its own) has its run folder copied back
+(the relay test's recorder in ``b``, the Ctrl-C test's in ``w``).
 
 Cost: ~3 min on 2 cores (five 10 s runs of scenario 3a); deselected by default, ``.ci/run``
 runs ``pytest -m netns``.
