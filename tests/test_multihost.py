@@ -126,12 +126,25 @@ def assert_same_run(out: Path, ref: Path) -> None:
     assert set(m["launcher"]["processes"].values()) == {0}
 
 
+def assert_same_prefix(out: Path, ref: Path) -> None:
+    """A longer run's trace.csv up to the reference run's last row is the reference's, byte for byte."""
+    ref_lines = (ref / "trace.csv").read_bytes().splitlines(keepends=True)
+    lines = (out / "trace.csv").read_bytes().splitlines(keepends=True)
+    assert len(lines) > len(ref_lines), "the run is no longer than the reference"
+    assert lines[:len(ref_lines)] == ref_lines, "trace.csv differs from the single-host run"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed", m.get("reason")
+    assert set(m["launcher"]["processes"].values()) == {0}
+
+
 @pytest.mark.netns
 @pytest.mark.timeout(600)
 def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_host: Path, tmp_path: Path):
-    # paced at half real time (≥ 20 s of wall) so that the strangers' probes end while the run is on;
-    # pacing changes no sample of the trace (a 0.1 s deadline per tick is far above a step's cost)
-    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts), "--realtime", "0.5")
+    # six times the reference's duration, in lockstep, so that the strangers' probes end while the run
+    # is on; its rows up to the reference's end are the reference's (a scenario's duration changes
+    # nothing before its end). Not paced: under --realtime a command that misses its tick's deadline
+    # is replaced by the previous one, and on a loaded machine one did (auv2 at k = 116, once)
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts), "--duration", "60")
     try:
         creds = wait_for(lambda: sorted((out / "credentials").glob("*.json")) if trace_rows(out) >= 2 else None,
                          120, "the run's first ticks")
@@ -165,7 +178,7 @@ def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_h
     finally:
         text = finish(proc, hosts)
     assert proc.returncode == 0, text
-    assert_same_run(out, single_host)  # the strangers changed nothing
+    assert_same_prefix(out, single_host)  # the strangers changed nothing
     assert rows_refused < trace_rows(out), "the run had ended before the strangers gave up: proves nothing"
     m = json.loads((out / "metrics.json").read_text())
     assert m["launcher"]["hosts"] == {"w": ["world", "recorder", "channel"], "a": ["vehicle-auv1", "vehicle-asc1"],
