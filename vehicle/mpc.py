@@ -64,7 +64,9 @@ Solvers (``MPCConfig.solver``): ``"fatrop"`` (default: structure-exploiting inte
 variables laid out stage-wise [z_0, w_0, s, z_1, w_1, …, z_N] and each stage's constraints
 starting with its gap-closing rows, as its ``structure_detection='auto'`` needs), ``"ipopt"``
 (the thesis's reference, MUMPS, warm-started in primal and dual variables) and ``"sqpmethod"``
-(SQP with qrqp and eigen-clip convexification; listed for comparison, it fails more often).
+(SQP with qrqp and eigen-clip convexification; listed for comparison, it fails more often) and
+``"rti"`` (not an NLP solver: one Gauss-Newton QP per step from the shifted previous solution, the
+real-time iteration of ``vehicle/rti.py``; its solution is converged only over several steps).
 Every solve is warm-started from the shifted previous solution. **Second start** (``MPCConfig.guess``,
 ``"auto"``: plain MPC only): the plain MPC's OCP at a start far ahead of the target has an idle basin
 (turn slowly toward the path's heading and wait for the target) that the shifted warm start, and the
@@ -187,6 +189,10 @@ class OCP:
     n_sep: int = 0  # neighbour slots of the separation constraints (collision avoidance; 0: none)
     idx_s_sep: list[np.ndarray] = field(default_factory=list)  # slack variables s_j,k, k = 0 … N−1
     idx_sep: list[np.ndarray] = field(default_factory=list)  # rows of the separation at p_{k+1}, k = 0 … N−1
+    # the cost (4.30) as a least-squares sum, f = |r(x, p)|² + ℓ(x), ℓ the linear parts ρ s of the exact slack
+    # penalties (SX in nlp["x"], nlp["p"]; equal to f wherever ū_r(γ) ≠ 0); used by the Gauss-Newton RTI
+    lsq_residual: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
+    lsq_linear: ca.SX = field(default_factory=lambda: ca.SX(0))
 
     @property
     def n_var(self) -> int:
@@ -326,6 +332,15 @@ def build_ocp(
         e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
     l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
     state_cost = ca.Function("l_eta", [z, sigma], [l_eta], ["z", "sigma"], ["l"])
+    # the same ℓ_η as a sum of squares |r_η|² (Gauss-Newton, vehicle/rti.py): the pseudo-Huber h(e_q) =
+    # e_q·2/(1 + √(1 + e_q/s)), so the position residual is Q^½(p − p_ref)·√(2/(1 + √(1 + e_q/s))) (a smooth,
+    # positive factor), and 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², t̂ the unit tangent of travel
+    e_plain = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2
+    huber = ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + e_plain / s_q))) if s_q > 0 else 1.0
+    r_eta = ca.vertcat(math.sqrt(qx) * (x_ - px) * huber, math.sqrt(qy) * (y_ - py) * huber,
+                       math.sqrt(qpsi) * (ca.cos(psi) - dirn * dx / tn),
+                       math.sqrt(qpsi) * (ca.sin(psi) - dirn * dy / tn))  # fmt: skip
+    state_res = ca.Function("r_eta", [z, sigma], [r_eta])
     p_mod = ca.vertcat(px, py)
     reference = ca.Function("p_ref", [gam, sigma], [p_mod, ca.jacobian(p_mod, gam)], ["gamma", "sigma"], ["p", "dp"])
     # (4.32) control part against u_ref = (speed along the path, path yaw rate) of the target
@@ -335,6 +350,10 @@ def build_ocp(
     if vt:
         l_w = l_w + cfg.vt_weight * w[2] ** 2
     control_cost = ca.Function("l_w", [z, w, uc], [l_w])
+    r_w = [math.sqrt(ru) * (u_ - u_ref), math.sqrt(rr) * (r_ - r_ref)]
+    if vt:
+        r_w.append(math.sqrt(cfg.vt_weight) * w[2])
+    control_res = ca.Function("r_w", [z, w, uc], [ca.vertcat(*r_w)])  # l_w = |r_w|²
 
     # -- parameters ------------------------------------------------------------------------------
     n_contr = (4 if vt else 3) if contractive else 0  # (a, b, [d], rhs)
@@ -394,6 +413,8 @@ def build_ocp(
 
     inf = math.inf
     cost = 0
+    lsq: list[ca.SX] = []  # the cost as |r(x, p)|² + (linear slack penalties): Gauss-Newton's view of it
+    lsq_lin: Any = 0
     obs_rows: list[np.ndarray] = []
     for k in range(N + 1):
         ocp.idx_z.append(add_var(Z[k], [-inf] * nx, [inf] * nx))
@@ -409,6 +430,7 @@ def build_ocp(
             ocp.nu_stage.append(nu_k)
             ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * nx, [0.0] * nx, True))
             cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost(Z[k + 1], P_sigma)
+            lsq.extend([control_res(Z[k], W[k], P_uc[k]), state_res(Z[k + 1], P_sigma)])
         else:
             ocp.nu_stage.append(0)
         row0 = nrow
@@ -421,6 +443,8 @@ def build_ocp(
                     vdot_w = vdot_w + P_contr[2] * W[0][2]
                 ocp.idx_contr = add_con(vdot_w - S[0] - P_contr[n_contr - 1], [-inf], [0.0], False)
                 cost = cost + cfg.slack_weight * S[0] + S[0] ** 2  # exact penalty ρ s + s²
+                lsq.append(S[0])
+                lsq_lin = lsq_lin + cfg.slack_weight * S[0]
         elif n_obs:
             d2 = ca.vertcat(*[(Z[k][0] - cx) ** 2 + (Z[k][1] - cy) ** 2 for cx, cy, _ in obstacles])
             obs_rows.append(add_con(d2 - P_r2, [0.0] * n_obs, [inf] * n_obs, False))
@@ -431,12 +455,16 @@ def build_ocp(
             g_sep, pen = separation_rows(p_next, S_sep[k], P_sep[3 * n_sep * k:3 * n_sep * (k + 1)], rho_sep)
             ocp.idx_sep.append(add_con(g_sep, [0.0] * n_sep, [inf] * n_sep, False))
             cost = cost + pen
+            lsq.append(S_sep[k])
+            lsq_lin = lsq_lin + rho_sep * ca.sum1(S_sep[k])
         ocp.ng_stage.append(nrow - row0)  # path constraints of stage k (gap rows not counted)
     ocp.idx_obs = obs_rows
     ocp.nlp = {"x": ca.vertcat(*xs), "f": cost, "g": ca.vertcat(*gs), "p": p}
     ocp.lbx, ocp.ubx = np.array(lbx), np.array(ubx)
     ocp.lbg, ocp.ubg = np.array(lbg), np.array(ubg)
     ocp.equality = eq
+    ocp.lsq_residual = ca.vertcat(*lsq)
+    ocp.lsq_linear = ca.SX(lsq_lin)
     return ocp
 
 
@@ -670,6 +698,16 @@ class SolverRunner:
         return res
 
 
+def make_runner(name: str, ocp: OCP, cfg: MPCConfig) -> Any:
+    """The solver instance of ``name``: a :class:`SolverRunner` (an NLP solver, converged) or, for
+    ``"rti"``, a :class:`vehicle.rti.RTIRunner` (one Gauss-Newton QP per step, the same contract)."""
+    if name == "rti":
+        from vehicle.rti import RTIRunner  # vehicle/rti.py builds on this module
+
+        return RTIRunner(ocp, cfg)
+    return SolverRunner(name, ocp, cfg)
+
+
 def _classify(stats: dict[str, Any], max_iter: int) -> SolveStatus:
     """SolveStatus from a CasADi ``stats()`` dict (fatrop reports only an integer flag, 1 for both an
     iteration limit and an infeasible problem, hence the iteration count test)."""
@@ -761,9 +799,9 @@ class MPC:
         # collision avoidance: the neighbour slots' parameters of the next step (all off until set_neighbours)
         self.sep_params = np.zeros(3 * self.ocp.n_sep * cfg.horizon)
         self.hydro = hydro
-        self.solver = SolverRunner(cfg.solver, self.ocp, cfg)
+        self.solver = make_runner(cfg.solver, self.ocp, cfg)
         self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
-        self.shadow = SolverRunner(shadow_solver, self.ocp, cfg) if shadow_solver else None
+        self.shadow = make_runner(shadow_solver, self.ocp, cfg) if shadow_solver else None
         self._sigma = np.full(len(self.obstacles), np.nan)  # detour side per obstacle, latched when near
         self._sigma_last = np.full(len(self.obstacles), -1.0)
         self._latch_m = np.array(

@@ -11,8 +11,9 @@ from dataclasses import dataclass
 
 from fleet.scenario.schema import FieldError
 
-# NLP solvers the builder knows (``vehicle.mpc.SOLVERS`` maps them to CasADi plugins and options).
-SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod")
+# NLP solvers the builder knows (``vehicle.mpc.make_runner`` maps them to CasADi plugins and options);
+# "rti" is the real-time iteration of vehicle/rti.py (one Gauss-Newton QP per step, not converged)
+SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod", "rti")
 # prediction models: the thesis's (4.24) without sway, with the estimated sway v̂_r held, or with v
 # a fifth state from v̂_r, propagated by the nominal sway row of the 3-DOF model
 MODEL_NAMES: tuple[str, ...] = ("kinematic", "sway", "sway-model")
