@@ -33,12 +33,14 @@ Function of one vector [x̄; p]): the condensed QP data (an SX Function, expande
 subexpressions eliminated: H, q, A and the bounds at x̄, the states eliminated by the linearised gap
 rows, :func:`qp_functions`), the ``ca.conic`` QP (``RTI_QP``, chosen by measurement, docs/decisions.md
 "SQP-RTI") and the point x̄ + Δ with g, f and the violations there; its ``stats()`` are the QP's.
-Checks (SPEC failure policy): non-finite parameters or guess → ``BAD_INPUT`` (never given to CasADi); a QP that does not
-report success → ``SOLVER_ERROR`` (``INFEASIBLE`` if the QP says so, ``MAX_ITER`` at its iteration
-cap); a non-finite result → ``NOT_FINITE``; a result whose bounds or linear rows (input bounds,
-initial state, contractive row) are violated by more than 1e-4, or whose nonlinear rows (gaps,
-obstacles, separation: met only to first order by one iteration) are violated by more than
-``RTI_NONLINEAR_TOL``, → ``VIOLATION``. Every one of them is a fallback, counted by the caller.
+Checks (SPEC failure policy): non-finite parameters or guess → ``BAD_INPUT`` (never given to
+CasADi); a QP that does not report success → ``SOLVER_ERROR`` (``INFEASIBLE`` if the QP says so,
+``MAX_ITER`` at its iteration cap); a non-finite result → ``NOT_FINITE``; a result whose bounds or
+strict rows (the linear ones: initial state, contractive row; and the first stage's: gap, obstacles at
+z_1, separation at p_1, on which the applied control depends) are violated by more than 1e-4, or
+whose tail rows (the later stages' gaps, obstacles, separation: met only to first order by one
+iteration, refined by the next) by more than ``RTI_TAIL_TOL``, → ``VIOLATION``. Every one of them is
+a fallback, counted by the caller.
 """
 
 from __future__ import annotations
@@ -63,10 +65,13 @@ _QP_OPTIONS: dict[str, dict[str, Any]] = {
     "hpipm": {"error_on_fail": False},
 }
 _PROX = 1e-8  # εI added to the Gauss-Newton Hessian (positive definite for every back-end)
-# largest violation of a nonlinear row (gap [m, rad], obstacle [m²], separation [m]) accepted after one
-# iteration: the linearisation error of a step is second order in its size; beyond this the step left
-# the region where the linearisation holds and the FLC fallback is safer
+# a violation of a tail row (gap [m, rad], obstacle [m²], separation [m] of the stages after the first) beyond
+# this after a QP triggers another (damped) QP in the same step: the linearisation error of a step is
+# second order in its size, so a large one means a transient
 RTI_NONLINEAR_TOL = 0.05
+# the largest tail violation accepted (the applied control does not depend on it, the next steps refine the
+# tail); beyond it the step left the region where the linearisation holds and the FLC fallback is safer
+RTI_TAIL_TOL = 0.5
 # QPs one step may take when the first leaves a nonlinear row violated beyond RTI_NONLINEAR_TOL (never more
 # than MPCConfig.max_iter): the real-time iteration's transients (cold start) need 2–4, steady state 1
 RTI_MAX_QPS = 4
@@ -75,7 +80,7 @@ RTI_MAX_QPS = 4
 RTI_DAMPING = 0.5
 
 
-def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.ndarray]:
+def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.ndarray, np.ndarray]:
     """The condensed Gauss-Newton QP of the OCP at a guess (two SX Functions) and its index sets.
 
     The states are eliminated by the linearised gap rows (dense condensing, exact for the QP):
@@ -86,8 +91,8 @@ def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.nda
         s.t. lbg − g − J m ≤ J M Δu ≤ ubg − g − J m  (the rows ``idx_rows``: contractive, obstacles,
              separation),  lbx − x̄ ≤ Δu ≤ ubx − x̄  (on ``idx_u``).
 
-    Returns (qp_data: x̄, p → (H, q, A, lba, uba, lbu, ubu); expand: x̄, p, Δu → (x̄ + MΔu + m, g, f) at it,
-    idx_u, idx_rows)."""
+    Returns (qp_data: x̄, p → (H, q, A, lba, uba, lbu, ubu); expand: x̄, p, Δu → (x̄ + MΔu + m, g and f there,
+    the violations (bounds, strict rows, tail rows) there), idx_u, idx_rows, the mask of the strict rows)."""
     x, p = ocp.nlp["x"], ocp.nlp["p"]
     f, g = ocp.nlp["f"], ocp.nlp["g"]
     n = x.numel()
@@ -127,17 +132,22 @@ def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.nda
     xn = x + delta
     gn, fn = nlp_eval(xn, p)
     # the checks' numbers at the point (computed here: numpy on small arrays costs more than the QP)
-    lin = _linear_rows(ocp)
+    # strict rows: the linear ones (exact in the QP) and those of the first stage (gap row 0, obstacles at z_1,
+    # separation at p_1: exact or conservatively linearised, z_0 being fixed); the rest, the predicted tail,
+    # is met to first order and refined by the next iterations
+    strict = _linear_rows(ocp)
+    first = [ocp.idx_gap[0], ocp.idx_obs[0] if ocp.idx_obs else [], ocp.idx_sep[0] if ocp.idx_sep else []]
+    strict[np.concatenate(first).astype(int)] = True
     rows = ca.fmax(ca.DM(ocp.lbg) - gn, gn - ca.DM(ocp.ubg))
     fin = np.isfinite(ocp.lbx) | np.isfinite(ocp.ubx)  # bounded variables (the others cannot be violated)
     vx = ca.mmax(ca.fmax(ca.DM(ocp.lbx[fin]) - xn[np.flatnonzero(fin).tolist()],
                          xn[np.flatnonzero(fin).tolist()] - ca.DM(ocp.ubx[fin])))  # fmt: skip
-    v_lin = ca.mmax(rows[np.flatnonzero(lin).tolist()]) if lin.any() else ca.SX(0)
-    v_nl = ca.mmax(rows[np.flatnonzero(~lin).tolist()]) if (~lin).any() else ca.SX(0)
+    v_lin = ca.mmax(rows[np.flatnonzero(strict).tolist()]) if strict.any() else ca.SX(0)
+    v_nl = ca.mmax(rows[np.flatnonzero(~strict).tolist()]) if (~strict).any() else ca.SX(0)
     viol = ca.fmax(ca.vertcat(vx, v_lin, v_nl), 0.0)
     expand = ca.Function("rti_expand", [x, p, du], [xn, gn, fn, viol], ["x", "p", "du"], ["x_next", "g", "f", "viol"],
                          {"cse": True})  # fmt: skip
-    return qp_data, expand, idx_u, idx_rows
+    return qp_data, expand, idx_u, idx_rows, strict
 
 
 def _linear_rows(ocp: OCP) -> np.ndarray:
@@ -152,11 +162,12 @@ class RTIRunner:
     name = "rti"
     warm_duals = False  # the QP is re-solved from its own active-set start (qpOASES keeps it in memory)
 
-    def __init__(self, ocp: OCP, cfg: MPCConfig, qp: str | None = None) -> None:
+    def __init__(self, ocp: OCP, cfg: MPCConfig, qp: str | None = None, qp_options: dict | None = None) -> None:
+        """``qp``/``qp_options``: another ``ca.conic`` back-end or options (benchmarks and tests)."""
         qp = RTI_QP if qp is None else qp
         self.ocp, self.cfg, self.qp_name = ocp, cfg, qp
-        self.qp_data, self.expand, self.idx_u, self.idx_rows = qp_functions(ocp)
-        opts = dict(_QP_OPTIONS[qp])
+        self.qp_data, self.expand, self.idx_u, self.idx_rows, self.strict_rows = qp_functions(ocp)
+        opts = dict(_QP_OPTIONS.get(qp, {"error_on_fail": False})) | (qp_options or {})
         h_sp = self.qp_data.sparsity_out("h")
         a_sp = self.qp_data.sparsity_out("a")
         self.qp = ca.conic(f"lmpc_rti_{qp}", qp, {"h": h_sp, "a": a_sp}, opts)
@@ -173,6 +184,7 @@ class RTIRunner:
         self._split = np.cumsum([n, ng, 1, 3, self.idx_u.size])
         self.prev: SolveResult | None = None
         self.dead = False
+        self.worst_tail_violation = 0.0  # the largest tail-row violation of an accepted step
         self.qp_failures = 0  # QPs that did not report success (each one a fallback or a cold retry)
         self._worker = _CappedWorker(cfg.solve_cap_ms) if cfg.solve_cap_ms > 0 else None
 
@@ -257,8 +269,10 @@ class RTIRunner:
                           else SolveStatus.SOLVER_ERROR)  # fmt: skip
         elif not (np.all(np.isfinite(x)) and np.all(np.isfinite(g)) and math.isfinite(f)):
             res.status = SolveStatus.NOT_FINITE
-        elif max(viol[0], viol[1]) > _FEAS_TOL or viol[2] > RTI_NONLINEAR_TOL:
+        elif max(viol[0], viol[1]) > _FEAS_TOL or viol[2] > RTI_TAIL_TOL:
             res.status = SolveStatus.VIOLATION
+        if res.status is SolveStatus.SUCCESS:
+            self.worst_tail_violation = max(self.worst_tail_violation, float(viol[2]))
         return res
 
 

@@ -1,0 +1,198 @@
+"""Tests of the real-time iteration ``mpc.solver = "rti"`` (vehicle/rti.py) against a second code path:
+the converged solver fatrop on the same step problems, the NLP's own cost for the least-squares
+residuals, a numpy check of the violations, the SPEC's fallback policy on real QP failures and NaN
+input, and a short fleet run over real processes repeated byte for byte."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from fleet.model.paths import Circle, Line, SpeedProfile
+from fleet.scenario.config import Controller
+from fleet.scenario.mpc import MPCConfig
+from fleet.scenario.schema import FieldError
+from vehicle.flc import FLCGains, InputSet, OuterInput
+from vehicle.mpc import MPC, SolveStatus, make_runner
+from vehicle.rti import RTIRunner, violations
+
+TS = 0.2
+CIRCLE = Circle(center=(0.0, 0.0), radius=30.0)  # 1b
+LINE = Line(origin=(30.0, 30.0), direction=(0.7, 0.7))  # 2a
+OBSTACLE_2A = (72.0, 72.0, 2.5)
+
+
+def make(variant=Controller.LMPC, *, path=CIRCLE, obstacles=(), **cfg) -> MPC:
+    cfg.setdefault("solve_cap_ms", 0.0)
+    return MPC(path=path, speed=SpeedProfile(unit="mps", base=1.0), gains=FLCGains(delta=-0.2), inputs=InputSet(),
+               cfg=MPCConfig(**cfg), obstacles=obstacles, control_step_s=TS, variant=variant)  # fmt: skip
+
+
+def inp(eta, gamma) -> OuterInput:
+    return OuterInput(eta=np.asarray(eta, float), v_r=0.0, current=(0.05, -0.02), gamma=gamma, u_c=0.0)
+
+
+# step problems: (variant, path, obstacles, pose, γ, steps of fatrop's closed loop before the problem)
+CASES = {
+    "1b-lmpc-start": (Controller.LMPC, CIRCLE, (), (28.0, 5.0, 1.7), 0.1, 0),
+    "1b-lmpc-tracking": (Controller.LMPC, CIRCLE, (), (28.0, 5.0, 1.7), 0.1, 40),
+    "1b-lmpc-vt": (Controller.LMPC_VT, CIRCLE, (), (31.0, -2.0, 1.5), 0.0, 10),
+    "2a-lmpc-obstacle": (Controller.LMPC, LINE, (OBSTACLE_2A,), (62.0, 66.0, 0.9), 40.0, 0),
+    "1b-mpc": (Controller.MPC, CIRCLE, (), (25.0, 3.0, 2.0), 0.2, 5),
+}
+
+
+def step_problem(name):
+    """The fatrop MPC after ``steps`` of its own closed loop (Euler plant) and the next step's problem."""
+    variant, path, obstacles, eta, g, steps = CASES[name]
+    mpc = make(variant, path=path, obstacles=obstacles, guess="warm")
+    eta = np.array(eta, float)
+    for _ in range(steps):
+        out = mpc.step(inp(eta, g))
+        c, s = math.cos(eta[2]), math.sin(eta[2])
+        eta = eta + TS * np.array([out.u_d * c + 0.05, out.u_d * s - 0.02, out.r_d])
+        g += TS * out.telemetry["gamma_dot"]
+    x = inp(eta, g)
+    prob = mpc.problem(x)
+    return mpc, prob, x
+
+
+def test_rti_is_a_solver_name_and_a_bad_name_is_refused():
+    MPCConfig(solver="rti").validate()
+    with pytest.raises(FieldError, match="solver"):
+        MPCConfig(solver="rtii").validate()
+    with pytest.raises(FieldError, match="shadow_solver"):
+        MPCConfig(shadow_solver="rti ").validate()
+
+
+@pytest.mark.parametrize("variant", [Controller.MPC, Controller.LMPC, Controller.LMPC_VT])
+def test_least_squares_residuals_are_the_cost(variant):
+    """f(x, p) = |r(x, p)|² + ℓ(x) at random points: the residuals Gauss-Newton uses are the OCP's cost."""
+    mpc = make(variant, path=LINE, obstacles=(OBSTACLE_2A,))
+    ocp = mpc.ocp
+    x, p = ocp.nlp["x"], ocp.nlp["p"]
+    fn = ca.Function("f", [x, p], [ocp.nlp["f"], ca.sumsqr(ocp.lsq_residual) + ocp.lsq_linear])
+    rng = np.random.default_rng(3)
+    prob = mpc.problem(inp((60.0, 64.0, 0.8), 40.0))
+    for _ in range(20):
+        xv = mpc.cold_guess(prob, (0.05, -0.02)) + rng.normal(0.0, 3.0, ocp.n_var)
+        xv[ocp.idx_s] = np.abs(xv[ocp.idx_s])
+        f, lsq = (float(v) for v in fn(xv, prob.p))
+        assert lsq == pytest.approx(f, rel=1e-10, abs=1e-9)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_rti_iterated_at_a_fixed_parameter_reaches_the_fatrop_solution(name):
+    mpc, prob, x = step_problem(name)
+    ref = mpc.solver.solve(prob.p, mpc.cold_guess(prob, x.current))
+    assert ref.status is SolveStatus.SUCCESS
+    rti = make_runner("rti", mpc.ocp, mpc.cfg)
+    assert isinstance(rti, RTIRunner)
+    xk = mpc.cold_guess(prob, x.current)
+    for _ in range(60):
+        res = rti.solve(prob.p, xk)
+        assert res.status is SolveStatus.SUCCESS, res.detail
+        step = np.max(np.abs(res.x - xk))
+        xk = res.x
+        if step < 1e-9:
+            break
+    assert step < 1e-7  # a fixed point …
+    w = mpc.ocp.idx_w[0]
+    assert np.max(np.abs(xk[w] - ref.x[w])) < 1e-4  # … with fatrop's first control …
+    assert np.max(np.abs(xk - ref.x)) < 1e-3  # … and plan (fatrop stops at tol 1e-6)
+    # the cost at fatrop's point with its slacks clipped into s ≥ 0 (it stops ~1e-8 outside, and ρ = 1e5)
+    ocp = mpc.ocp
+    x_ref = ref.x.copy()
+    slacks = np.concatenate([ocp.idx_s, *ocp.idx_s_sep]).astype(int)
+    x_ref[slacks] = np.maximum(x_ref[slacks], 0.0)
+    f_ref = float(ca.Function("f", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["f"]])(x_ref, prob.p))
+    assert res.f == pytest.approx(f_ref, rel=1e-6, abs=1e-8)
+    # the violations the RTI reports are those of a numpy check of the same point
+    lin = np.array([not ca.depends_on(ca.jacobian(mpc.ocp.nlp["g"][i], mpc.ocp.nlp["x"]), mpc.ocp.nlp["x"])
+                    for i in range(mpc.ocp.lbg.size)])  # fmt: skip
+    assert max(violations(mpc.ocp, res.x, res.g, lin)) < 1e-6
+
+
+@pytest.mark.parametrize("name", ["1b-lmpc-tracking", "2a-lmpc-obstacle", "1b-lmpc-vt"])
+def test_one_rti_step_from_the_converged_solution_stays_there(name):
+    mpc, prob, x = step_problem(name)
+    ref = mpc.solver.solve(prob.p, mpc.cold_guess(prob, x.current))
+    res = make_runner("rti", mpc.ocp, mpc.cfg).solve(prob.p, ref.x)
+    assert res.status is SolveStatus.SUCCESS and res.iterations == 1
+    assert np.max(np.abs(res.x - ref.x)) < 1e-4  # fatrop's point is optimal to ~1e-6
+
+
+def test_rti_drives_the_closed_loop_like_fatrop():
+    """1b L-MPC, 40 s of an Euler closed loop: the RTI's loop ends where fatrop's does (its first control
+    deviates only in the transient), with no fallback, and keeps the contractive bound as often."""
+    runs = {}
+    for solver in ("fatrop", "rti"):
+        mpc = make(solver=solver)
+        eta, g, above = np.array([28.0, 5.0, 1.7]), 0.1, 0
+        for _ in range(200):
+            out = mpc.step(inp(eta, g))
+            tel = out.telemetry
+            above += tel["vdot"] > tel["vdot_bound"] + tel["slack"] + 1e-6
+            c, s = math.cos(eta[2]), math.sin(eta[2])
+            eta = eta + TS * np.array([out.u_d * c + 0.05, out.u_d * s - 0.02, out.r_d])
+            g += TS * tel["gamma_dot"]
+        p = np.array([float(v) for v in CIRCLE.p(g)])
+        runs[solver] = (float(np.hypot(*(eta[:2] - p))), mpc.fallbacks, above)
+    (e_f, fb_f, ab_f), (e_r, fb_r, ab_r) = runs["fatrop"], runs["rti"]
+    assert fb_r == fb_f == 0
+    assert ab_r == ab_f == 0
+    assert e_r == pytest.approx(e_f, rel=0.05)
+
+
+def test_a_failed_qp_falls_back_to_the_flc_law_and_is_counted():
+    """A QP back-end that cannot finish (qrqp capped at one iteration): status not SUCCESS, the saturated
+    FLC law applied, the fallback counted; the runner counts its QP failures."""
+    mpc = make(solver="rti", retry_cold=False)
+    mpc.solver = RTIRunner(mpc.ocp, mpc.cfg, qp="qrqp", qp_options={"max_iter": 1})
+    x = inp((28.0, 5.0, 1.7), 0.1)
+    out = mpc.step(x)
+    tel = out.telemetry
+    assert tel["solver_status"] in (float(SolveStatus.MAX_ITER), float(SolveStatus.SOLVER_ERROR))
+    assert tel["fallback"] == 1.0 and mpc.fallbacks == 1 and mpc.solver.qp_failures >= 1
+    prob = mpc.last_problem
+    assert (out.u_d, out.r_d) == pytest.approx(prob.fallback)
+    # with the cold retry on, a failed QP is tried once more (counted again) before the fallback
+    mpc2 = make(solver="rti")
+    mpc2.solver = RTIRunner(mpc2.ocp, mpc2.cfg, qp="qrqp", qp_options={"max_iter": 1})
+    mpc2.step(x)
+    mpc2.step(x)
+    assert mpc2.fallbacks == 2
+
+
+def test_non_finite_input_never_reaches_the_qp_and_is_counted():
+    mpc = make(solver="rti")
+    out = mpc.step(inp((28.0, float("nan"), 1.7), 0.1))
+    assert out.telemetry["solver_status"] == float(SolveStatus.BAD_INPUT)
+    assert mpc.fallbacks == 1 and mpc.solver.qp_failures == 0
+    prob = mpc.problem(inp((28.0, 5.0, 1.7), 0.1))
+    bad = prob.p.copy()
+    bad[0] = np.inf
+    res = mpc.solver.solve(bad, mpc.cold_guess(prob, (0.05, -0.02)))
+    assert res.status is SolveStatus.BAD_INPUT
+    assert mpc.solver.qp_failures == 0
+
+
+def test_short_fleet_run_with_rti_completes_and_repeats_byte_for_byte(tmp_path):
+    traces = []
+    for name in ("a", "b"):
+        res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "1b", "--controller", "lmpc", "--set",
+                              'vehicles.*.mpc.solver="rti"', "--duration", "5", "--out", str(tmp_path / name),
+                              "--no-rrd"], capture_output=True, text=True, timeout=150)  # fmt: skip
+        assert res.returncode == 0, res.stderr  # a failed verdict exits 0 (5 s is too short to reach the path)
+        m = json.loads((tmp_path / name / "metrics.json").read_text())
+        assert m["status"] == "completed"
+        v = m["vehicles"]["asc1"]
+        assert v["samples"] == 25 and v["fallbacks"] == 0
+        traces.append((tmp_path / name / "trace.csv").read_bytes())
+    assert traces[0] == traces[1]
