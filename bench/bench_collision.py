@@ -1,7 +1,7 @@
 """Cost of the separation constraints (issue 15, item 5): the L-MPC of scenario 6b with two neighbours'
 constraints against the same OCP without them, solved on identical inputs in the same run.
 
-    python bench/bench_collision.py [--repeats 5] [--scenario 6b] [--duration 30]
+    python bench/bench_collision.py [--repeats 5] [--scenario 6b] [--duration 30] [--solver fatrop|rti|…]
 
 The run: the scenario's vehicles (their L-MPCs as the fleet builds them, ``vehicle.core.build_outer_loop``)
 closed around the prediction model (4.24) as the plant, every vehicle holding the others' newest plans
@@ -10,6 +10,8 @@ closed around the prediction model (4.24) as the plant, every vehicle holding th
 rows (the one applied) and by the OCP of the thesis without them (``collision.enabled = false``), from
 their own warm starts; ``solve_ms`` is the thread CPU time per solve (vehicle/mpc.py). Reports the
 median and p95 per repeat and the median of the repeats' medians; writes bench/results/collision.json.
+``--solver`` sets ``vehicles.*.mpc.solver`` for both OCPs (default the scenario's, fatrop); the load
+average (1 min) at the start and end of each repeat is recorded with it (the VM is shared).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import statistics
 from pathlib import Path
 
@@ -29,6 +32,7 @@ from vehicle.flc import OuterInput
 
 
 def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
+    load0 = os.getloadavg()[0]
     sc = load_scenario(name, duration_s=duration_s, controller="lmpc", overrides=overrides)
     plain_sc = dataclasses.replace(sc, collision=dataclasses.replace(sc.collision, enabled=False))
     ids = sc.vehicle_ids
@@ -88,6 +92,8 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
         "ms_per_iteration_with": float(np.sum(t_sep) / max(np.sum(it_sep), 1)),
         "ms_per_iteration_without": float(np.sum(t_plain) / max(np.sum(it_plain), 1)),
         "min_separation_m": min_sep,
+        "load_avg_start": load0,
+        "load_avg_end": os.getloadavg()[0],
     }
 
 
@@ -98,12 +104,16 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--output", default="collision.json")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override")
+    ap.add_argument("--solver", default=None, help="the L-MPC solver of both OCPs (fatrop, ipopt, sqpmethod, rti)")
     a = ap.parse_args()
     overrides = tuple((kv.split("=", 1)[0], parse_value(kv.split("=", 1)[1])) for kv in a.set)
+    if a.solver:
+        overrides += (("vehicles.*.mpc.solver", a.solver),)
     runs = [one_run(a.scenario, a.duration, overrides) for _ in range(a.repeats)]
     keys = [k for k in runs[0] if k.endswith(("_ms_p50", "_ms_p95", "_p50")) or k.startswith("ms_per")]
     summary = {k: statistics.median(r[k] for r in runs) for k in keys}
-    out = {"scenario": a.scenario, "duration_s": a.duration, "repeats": a.repeats, "set": a.set, "runs": runs,
+    out = {"scenario": a.scenario, "duration_s": a.duration, "repeats": a.repeats, "set": a.set,
+           "solver": a.solver or "scenario's", "runs": runs,
            "median_of_repeats": summary}
     res = Path(__file__).resolve().parent / "results"
     res.mkdir(exist_ok=True)

@@ -75,6 +75,11 @@ RTI_TAIL_TOL = 0.5
 # QPs one step may take when the first leaves a nonlinear row violated beyond RTI_NONLINEAR_TOL (never more
 # than MPCConfig.max_iter): the real-time iteration's transients (cold start) need 2–4, steady state 1
 RTI_MAX_QPS = 4
+# the first problem of a run (and the first after a fallback: no previous solution to shift) is iterated
+# until the full step is below RTI_COLD_STEP_TOL, at most RTI_COLD_QPS QPs: the real-time iteration's
+# initialisation (a plan from a single QP at the cold guess misleads the neighbours that receive it, 6b)
+RTI_COLD_QPS = 30
+RTI_COLD_STEP_TOL = 1e-6
 # the extra QPs' linearisation point moves by this fraction of the step: full Gauss-Newton steps 2-cycled
 # on the 2a start (the curvature of the gap rows' multipliers is not in H); half steps converge to fatrop's point
 RTI_DAMPING = 0.5
@@ -202,19 +207,22 @@ class RTIRunner:
 
     def _iterate(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """One QP; while its full step violates a nonlinear row by more than ``RTI_NONLINEAR_TOL`` (a
-        transient: a cold start, a jump of the reference) and the QP succeeded, another QP linearised at
-        x̄ + ``RTI_DAMPING``·Δ, at most ``RTI_MAX_QPS`` in all (so the step's cost stays bounded). Returns the
-        last QP's numbers (its full step, with g and f there) and the count."""
+        transient: a jump of the reference) and the QP succeeded, another QP linearised at x̄ +
+        ``RTI_DAMPING``·Δ, at most ``RTI_MAX_QPS`` in all (so the step's cost stays bounded); without a
+        previous solution (cold start) until the step is below ``RTI_COLD_STEP_TOL``, at most
+        ``RTI_COLD_QPS``. Returns the last QP's numbers (its full step, with g and f there) and the count."""
         xd = xbar
-        n_qp = max(1, min(RTI_MAX_QPS, self.cfg.max_iter))
+        cold = self.prev is None  # no previous solution: iterate this first problem to convergence
+        n_qp = max(1, min(RTI_COLD_QPS if cold else RTI_MAX_QPS, self.cfg.max_iter))
         for i in range(n_qp):
             out = self._qp_step(p, xd)
             x, viol, stats = out[0], out[3], out[-1]
             if not stats.get("success", False) or i == n_qp - 1 or not np.all(np.isfinite(viol)):
                 break
-            if viol[2] <= RTI_NONLINEAR_TOL:
+            if (cold and np.max(np.abs(x - xd)) > RTI_COLD_STEP_TOL) or (not cold and viol[2] > RTI_NONLINEAR_TOL):
+                xd = xd + RTI_DAMPING * (x - xd)  # the next QP at a damped step (a full one can 2-cycle)
+            else:
                 break
-            xd = xd + RTI_DAMPING * (x - xd)  # the next QP at a damped step (a full one can 2-cycle)
         return (*out, i + 1)
 
     def solve(
