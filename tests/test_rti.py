@@ -94,6 +94,7 @@ def test_rti_iterated_at_a_fixed_parameter_reaches_the_fatrop_solution(name):
     assert ref.status is SolveStatus.SUCCESS
     rti = make_runner("rti", mpc.ocp, mpc.cfg)
     assert isinstance(rti, RTIRunner)
+    rti.prev = ref  # a warm runner: each call is one real-time iteration (a cold one would converge by itself)
     xk = mpc.cold_guess(prob, x.current)
     for _ in range(60):
         res = rti.solve(prob.p, xk)
@@ -123,7 +124,9 @@ def test_rti_iterated_at_a_fixed_parameter_reaches_the_fatrop_solution(name):
 def test_one_rti_step_from_the_converged_solution_stays_there(name):
     mpc, prob, x = step_problem(name)
     ref = mpc.solver.solve(prob.p, mpc.cold_guess(prob, x.current))
-    res = make_runner("rti", mpc.ocp, mpc.cfg).solve(prob.p, ref.x)
+    rti = make_runner("rti", mpc.ocp, mpc.cfg)
+    rti.prev = ref  # warm: one QP
+    res = rti.solve(prob.p, ref.x)
     assert res.status is SolveStatus.SUCCESS and res.iterations == 1
     assert np.max(np.abs(res.x - ref.x)) < 1e-4  # fatrop's point is optimal to ~1e-6
 
@@ -148,6 +151,23 @@ def test_rti_drives_the_closed_loop_like_fatrop():
     assert fb_r == fb_f == 0
     assert ab_r == ab_f == 0
     assert e_r == pytest.approx(e_f, rel=0.05)
+
+
+def test_a_cold_start_converges_and_takes_the_better_basin():
+    """The 1b start (35, 35, 0), ψ = 0, the circle 19.5 m away: the FLC guess turns left (a local minimum of
+    cost ≈ 23380), the right turn costs ≈ 23020; the cold RTI, converged from both the FLC and the pursuit
+    guess, returns fatrop's right turn."""
+    CASES["1b-start-far"] = (Controller.LMPC, CIRCLE, (), (35.0, 35.0, 0.0), 0.0, 0)
+    mpc, prob, x = step_problem("1b-start-far")
+    ref = mpc.solver.solve(prob.p, mpc.cold_guess(prob, x.current))
+    rti = make_runner("rti", mpc.ocp, mpc.cfg)
+    res = mpc.run_solver(rti, prob, x.current)
+    assert res.status is SolveStatus.SUCCESS and res.iterations > 1
+    w = mpc.ocp.idx_w[0]
+    assert np.max(np.abs(res.x[w] - ref.x[w])) < 1e-4
+    assert res.f == pytest.approx(ref.f, rel=1e-6)
+    single = rti.solve(prob.p, mpc.cold_guess(prob, x.current))  # warm now: one iteration from the FLC guess
+    assert single.iterations <= 4
 
 
 def test_a_failed_qp_falls_back_to_the_flc_law_and_is_counted():

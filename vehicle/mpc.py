@@ -1027,9 +1027,12 @@ class MPC:
                 res = runner.solve(prob.p, self.cold_guess(prob, vc))
                 res.solve_ms += spent
                 res.retried = True
-        if self.multistart and not runner.dead:
+        cold_rti = runner.prev is None and getattr(runner, "cold_multistart", False)
+        if (self.multistart or cold_rti) and not runner.dead:
             # the plain MPC's idle basin (docs/decisions.md "MPC ranking"): also solve from the pursuit
-            # rollout and keep the lower cost (the thesis's OCP either way; only the search differs)
+            # rollout and keep the lower cost (the thesis's OCP either way; only the search differs). The RTI
+            # does so on its cold starts (it converges those): it does not leave the basin of its first guess
+            # (docs/decisions.md "SQP-RTI": from the 1b start the FLC guess's left turn costs 23380, the right 23020)
             alt = runner.solve(prob.p, self.pursuit_guess(prob, vc))
             spent = res.solve_ms + alt.solve_ms
             if alt.status is SolveStatus.SUCCESS and (res.status is not SolveStatus.SUCCESS or alt.f < res.f - 1e-9):

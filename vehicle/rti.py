@@ -165,7 +165,8 @@ class RTIRunner:
     """One Gauss-Newton SQP-RTI step per solve, the :class:`vehicle.mpc.SolverRunner` contract."""
 
     name = "rti"
-    warm_duals = False  # the QP is re-solved from its own active-set start (qpOASES keeps it in memory)
+    warm_duals = False  # the QP needs no dual warm start
+    cold_multistart = True  # MPC.run_solver: a cold start is also solved from the pursuit guess, lower cost wins
 
     def __init__(self, ocp: OCP, cfg: MPCConfig, qp: str | None = None, qp_options: dict | None = None) -> None:
         """``qp``/``qp_options``: another ``ca.conic`` back-end or options (benchmarks and tests)."""
