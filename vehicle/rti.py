@@ -187,7 +187,8 @@ class RTIRunner:
         sol = self.qp(h=h, g=q, a=a, lba=lba, uba=uba, lbx=lbu, ubx=ubu)
         xn, gn, fn, viol = self.expand(xs, ps, sol["x"])
         self.iteration = ca.Function("lmpc_rti_step", [xp], [ca.vertcat(xn, gn, fn, viol, sol["lam_x"], sol["lam_a"])])
-        self._split = np.cumsum([n, ng, 1, 3, self.idx_u.size])
+        ends = np.cumsum([n, ng, 1, 3, self.idx_u.size, self.idx_rows.size])
+        self._slices = [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
         self.prev: SolveResult | None = None
         self.dead = False
         self.worst_tail_violation = 0.0  # the largest tail-row violation of an accepted step
@@ -203,8 +204,9 @@ class RTIRunner:
         """The condensed QP at x̄: (x̄ + Δ, g and f there, violations (bounds, linear, nonlinear rows), λ_u,
         λ_rows, the QP's stats)."""
         out = np.array(self.iteration(np.concatenate([xbar, p])).nonzeros())
-        x, g, f, viol, lam_u, lam_rows = np.split(out, self._split)
-        return x, g, float(f[0]), viol, lam_u, lam_rows, self.iteration.stats()
+        finite = math.isfinite(float(out.sum()))  # one test for NaN/inf anywhere in the point, g, f, the checks
+        x, g, f, viol, lam_u, lam_rows = (out[s] for s in self._slices)
+        return x, g, float(f[0]), viol, lam_u, lam_rows, finite, self.iteration.stats()
 
     def _iterate(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """One QP; while its full step violates a nonlinear row by more than ``RTI_NONLINEAR_TOL`` (a
@@ -217,8 +219,8 @@ class RTIRunner:
         n_qp = max(1, min(RTI_COLD_QPS if cold else RTI_MAX_QPS, self.cfg.max_iter))
         for i in range(n_qp):
             out = self._qp_step(p, xd)
-            x, viol, stats = out[0], out[3], out[-1]
-            if not stats.get("success", False) or i == n_qp - 1 or not np.all(np.isfinite(viol)):
+            x, viol, finite, stats = out[0], out[3], out[-2], out[-1]
+            if not stats.get("success", False) or i == n_qp - 1 or not finite:
                 break
             if (cold and np.max(np.abs(x - xd)) > RTI_COLD_STEP_TOL) or (not cold and viol[2] > RTI_NONLINEAR_TOL):
                 xd = xd + RTI_DAMPING * (x - xd)  # the next QP at a damped step (a full one can 2-cycle)
@@ -262,7 +264,7 @@ class RTIRunner:
         if isinstance(out, RuntimeError):
             self.qp_failures += 1
             return self._failed(SolveStatus.SOLVER_ERROR, ms, str(out).splitlines()[0])
-        x, g, f, viol, lx, la, stats, n_qp = out
+        x, g, f, viol, lx, la, finite, stats, n_qp = out
         detail = str(stats.get("unified_return_status", stats.get("return_status", "")))
         lam_x = np.zeros(self.ocp.n_var)
         lam_x[self.idx_u] = lx
@@ -276,7 +278,7 @@ class RTIRunner:
             res.status = (SolveStatus.INFEASIBLE if "infeas" in low
                           else SolveStatus.MAX_ITER if "iter" in low or "limit" in low
                           else SolveStatus.SOLVER_ERROR)  # fmt: skip
-        elif not (np.all(np.isfinite(x)) and np.all(np.isfinite(g)) and math.isfinite(f)):
+        elif not finite:
             res.status = SolveStatus.NOT_FINITE
         elif max(viol[0], viol[1]) > _FEAS_TOL or viol[2] > RTI_TAIL_TOL:
             res.status = SolveStatus.VIOLATION
