@@ -66,7 +66,9 @@ starting with its gap-closing rows, as its ``structure_detection='auto'`` needs)
 (the thesis's reference, MUMPS, warm-started in primal and dual variables) and ``"sqpmethod"``
 (SQP with qrqp and eigen-clip convexification; listed for comparison, it fails more often) and
 ``"rti"`` (not an NLP solver: one Gauss-Newton QP per step from the shifted previous solution, the
-real-time iteration of ``vehicle/rti.py``; its solution is converged only over several steps).
+real-time iteration of ``vehicle/rti.py``; its solution is converged only over several steps, except
+on a cold start, which it converges and also starts from :meth:`MPC.pursuit_guess`, keeping the lower
+cost: Gauss-Newton SQP stays in the basin of its guess).
 Every solve is warm-started from the shifted previous solution. **Second start** (``MPCConfig.guess``,
 ``"auto"``: plain MPC only): the plain MPC's OCP at a start far ahead of the target has an idle basin
 (turn slowly toward the path's heading and wait for the target) that the shifted warm start, and the
