@@ -311,7 +311,7 @@ def test_telemetry_keys_and_plan():
 
 
 def test_unknown_solver_is_a_clear_error():
-    with pytest.raises(FieldError, match=r"unknown solver 'snopt' \(choose from fatrop, ipopt, sqpmethod\)"):
+    with pytest.raises(FieldError, match=r"unknown solver 'snopt' \(choose from fatrop, ipopt, sqpmethod, rti\)"):
         MPCConfig(solver="snopt").validate()
     with pytest.raises(FieldError, match="unknown solver 'snopt'"):
         make(solver="snopt")

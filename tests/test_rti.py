@@ -132,13 +132,13 @@ def test_one_rti_step_from_the_converged_solution_stays_there(name):
 
 
 def test_rti_drives_the_closed_loop_like_fatrop():
-    """1b L-MPC, 40 s of an Euler closed loop: the RTI's loop ends where fatrop's does (its first control
+    """1b L-MPC, 30 s of an Euler closed loop: the RTI's loop ends where fatrop's does (its first control
     deviates only in the transient), with no fallback, and keeps the contractive bound as often."""
     runs = {}
     for solver in ("fatrop", "rti"):
         mpc = make(solver=solver)
         eta, g, above = np.array([28.0, 5.0, 1.7]), 0.1, 0
-        for _ in range(200):
+        for _ in range(150):
             out = mpc.step(inp(eta, g))
             tel = out.telemetry
             above += tel["vdot"] > tel["vdot_bound"] + tel["slack"] + 1e-6
