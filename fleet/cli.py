@@ -492,8 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=None, help="random seed (sensors, channel)")
         p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
         p.add_argument("--controller", default=None, help="outer loop for every vehicle: flc, mpc, lmpc, lmpc-vt")
-        p.add_argument("--solver", default=None, help="NLP solver of the receding-horizon loops: fatrop, ipopt, "
-                       "sqpmethod")
+        p.add_argument("--solver", default=None, help="solver of the receding-horizon loops: fatrop, ipopt, "
+                       "sqpmethod, rti (one Gauss-Newton QP per step)")
 
     p_run = sub.add_parser("run", help="run a scenario as a fleet of processes", epilog=RUN_EPILOG,
                            formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -204,12 +204,14 @@ def test_non_finite_input_never_reaches_the_qp_and_is_counted():
 
 
 def test_short_fleet_run_with_rti_completes_and_repeats_byte_for_byte(tmp_path):
+    procs = {name: subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", "1b", "--controller", "lmpc", "--set",
+                                     'vehicles.*.mpc.solver="rti"', "--duration", "5", "--out", str(tmp_path / name),
+                                     "--no-rrd", "-q"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for name in ("a", "b")}  # both at once: the same trace whatever the other one does to the load
     traces = []
-    for name in ("a", "b"):
-        res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "1b", "--controller", "lmpc", "--set",
-                              'vehicles.*.mpc.solver="rti"', "--duration", "5", "--out", str(tmp_path / name),
-                              "--no-rrd"], capture_output=True, text=True, timeout=150)  # fmt: skip
-        assert res.returncode == 0, res.stderr  # a failed verdict exits 0 (5 s is too short to reach the path)
+    for name, proc in procs.items():
+        _, err = proc.communicate(timeout=150)
+        assert proc.returncode == 0, err  # a failed verdict exits 0 (5 s is too short to reach the path)
         m = json.loads((tmp_path / name / "metrics.json").read_text())
         assert m["status"] == "completed"
         v = m["vehicles"]["asc1"]
