@@ -94,6 +94,7 @@ import casadi as ca
 import numpy as np
 
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
+from vehicle import solver_cache
 from vehicle.flc import InputSet
 
 _NX = 3  # η = (x, y, ψ)
@@ -269,7 +270,7 @@ def build_window_solver(
         "g": ca.vertcat(*gap),
     }
     plugin, opts = _solver_options(kind, n, tol, max_iter)
-    solver = ca.nlpsol(f"mhe_{kind.name.lower()}_{n}", plugin, nlp, opts)
+    solver = solver_cache.nlpsol(f"mhe_{kind.name.lower()}_{n}", plugin, nlp, opts)  # compiled C, cached
 
     if position_box_m is None:
         eta_lo = [-math.inf, -math.inf, -math.inf]

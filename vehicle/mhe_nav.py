@@ -74,6 +74,7 @@ import numpy as np
 
 from fleet.model.vehicles import HydroParams
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
+from vehicle import solver_cache
 
 NX = 8  # (x, y, ψ, u_r, v_r, r, v_cx, v_cy)
 NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
@@ -223,7 +224,7 @@ def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarra
     nlp = {"x": ca.vertcat(*dec), "p": ca.vertcat(ca.vec(z), ca.vec(tau), x_bar, ca.vec(p_inv)),
            "f": cost, "g": ca.vertcat(*gap)}
     plugin, opts = _options(kind, n, tol, max_iter)
-    solver = ca.nlpsol(f"mhe_nav_{kind.name.lower()}_{n}", plugin, nlp, opts)
+    solver = solver_cache.nlpsol(f"mhe_nav_{kind.name.lower()}_{n}", plugin, nlp, opts)  # compiled C, cached
     zeros = np.zeros(NX * n)
     return _Window(n=n, solver=solver, lbg=zeros, ubg=zeros)
 

@@ -105,6 +105,7 @@ from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import SOLVER_NAMES, MPCConfig
 from fleet.scenario.schema import FieldError
+from vehicle import solver_cache
 from vehicle.flc import (
     FLCGains,
     InputSet,
@@ -596,7 +597,7 @@ class SolverRunner:
     def __init__(self, name: str, ocp: OCP, cfg: MPCConfig) -> None:
         opts = _solver_options(name, ocp, cfg)
         self.name, self.ocp, self.cfg = name, ocp, cfg
-        self.solver = ca.nlpsol(f"lmpc_{name}", name, ocp.nlp, opts)
+        self.solver = solver_cache.nlpsol(f"lmpc_{name}", name, ocp.nlp, opts)  # compiled C, cached
         self.warm_duals = _WARM_DUALS[name]
         # constant bounds converted once (a numpy -> DM conversion costs ~15 µs per argument)
         self._bounds = {
