@@ -362,6 +362,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from fleet.run.launcher import Fleet
 
     check_run_options(args)
+    if args.no_compile:  # read by vehicle/solver_cache.py in every vehicle process (the launcher passes os.environ)
+        os.environ["CPF_SOLVER_CACHE"] = "off"
     sc = _load(args)
     hosts = None
     if args.hosts:  # before the run folder: a bad hosts file writes nothing
@@ -501,6 +503,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p_run.add_argument("--no-compile", action="store_true",
+                       help="run the solvers uncompiled (sets CPF_SOLVER_CACHE=off; by default their NLP "
+                       "functions are compiled once and cached, docs/scenarios.md)")
     p_run.add_argument("--hosts", default=None, metavar="FILE",
                        help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
     p_run.add_argument("--restart-lost", action="store_true",

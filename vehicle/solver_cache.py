@@ -185,6 +185,7 @@ def library(key_parts: tuple[str, ...], stem: str, source: Callable[[], str]) ->
                 return None
             if res.returncode != 0 or not out.exists():
                 first = (res.stderr.strip().splitlines() or [f"exit {res.returncode}"])[0]
+                _compiler_ids[cc] = None  # one failure is enough: no more attempts in this process
                 warn_once(f"{cc} failed ({first})")
                 return None
             tmp_digest = Path(tmp) / "digest"
@@ -251,3 +252,36 @@ def compiled(fn: ca.Function) -> ca.Function:
     except RuntimeError as exc:
         warn_once(f"CasADi could not load {lib.name} ({(str(exc).splitlines() or ['?'])[0]})")
         return fn
+
+
+def precompile(scenario_path: str, jobs: int | None = None) -> int:
+    """Build every vehicle's solvers of a scenario once, so that the cache holds them before the
+    vehicles start (the vehicle fork server calls this, fleet/run/forkserver.py ``--precompile``):
+    ``jobs`` (default ``os.cpu_count()``) forked workers each construct the
+    :class:`vehicle.core.VehicleCore` of a share of the vehicles and exit; what they compile stays in
+    the cache, nothing else of theirs is kept. Returns the number of workers that failed (a vehicle
+    that cannot be built says so itself when it starts). Nothing to do when compilation is off."""
+    if not enabled():
+        return 0
+    from fleet.bus.session import read_scenario_arg
+    from vehicle.core import VehicleCore
+
+    sc = read_scenario_arg(scenario_path)
+    ids = list(sc.vehicle_ids)
+    n = max(1, min(jobs or os.cpu_count() or 1, len(ids)))
+    pids = []
+    for w in range(n):
+        pid = os.fork()
+        if pid == 0:  # a worker: build, keep nothing, never return
+            code = 0
+            try:
+                for vid in ids[w::n]:
+                    VehicleCore(sc, vid)
+            except BaseException:  # the vehicle reports it when it starts
+                code = 1
+            finally:
+                with contextlib.suppress(Exception):
+                    sys.stderr.flush()
+                os._exit(code)
+        pids.append(pid)
+    return sum(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) != 0 for pid in pids)

@@ -102,7 +102,7 @@ def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
 MODULE = ""
 
 
-def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "") -> int:
+def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "", precompile: str = "") -> int:
     global MODULE
     MODULE = module
     entry = importlib.import_module(f"{module}.__main__").main
@@ -126,6 +126,14 @@ def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "") -> int
         with lock:
             out.write(json.dumps(obj) + "\n")
             out.flush()
+
+    if precompile and scenario:  # "MODULE:FUNCTION"(scenario): the solvers compiled before any vehicle starts
+        mod, _, fn = precompile.partition(":")
+        try:
+            getattr(importlib.import_module(mod), fn)(scenario)
+        except Exception:  # the vehicles then build (and compile) their own, as without it
+            traceback.print_exc()
+    send({"ready": True})
 
     def reap(_signum: int = 0, _frame: Any = None) -> None:
         while True:
@@ -192,10 +200,11 @@ class ForkServer:
     """The launcher's side: start the server, ask it for children, hear their exits."""
 
     def __init__(self, module: str, env: dict[str, str], log: Path, preexec: Any = None,
-                 preload: tuple[str, ...] = (), scenario: Path | None = None) -> None:
+                 preload: tuple[str, ...] = (), scenario: Path | None = None, precompile: str = "") -> None:
         self._log = open(log, "wb")  # noqa: SIM115  (the server's own errors)
         cmd = [sys.executable, "-m", "fleet.run.forkserver", "--module", module, "--preload", ",".join(preload),
                *(["--scenario", str(scenario)] if scenario is not None else []),
+               *(["--precompile", precompile] if precompile else []),
                "--room", "." * ROOM]
         self.proc = subprocess.Popen(cmd,
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env,
@@ -203,6 +212,7 @@ class ForkServer:
         self._children: dict[int, Adopted] = {}
         self._early: dict[int, int] = {}  # exits heard before the spawn reply was read
         self._replies: list[dict[str, Any]] = []
+        self._ready = threading.Event()  # the server has loaded (and precompiled) and reads requests
         self._cond = threading.Condition()
         self._reader = threading.Thread(target=self._read, args=(self.proc.stdout,), name="forkserver", daemon=True)
         self._reader.start()
@@ -211,7 +221,9 @@ class ForkServer:
         for line in stream:
             msg = json.loads(line)
             with self._cond:
-                if "code" in msg:
+                if "ready" in msg:
+                    self._ready.set()
+                elif "code" in msg:
                     child = self._children.get(msg["pid"])
                     if child is None:
                         self._early[msg["pid"]] = msg["code"]
@@ -225,7 +237,13 @@ class ForkServer:
                 if child.returncode is None:
                     child._exited(-signal.SIGKILL)
             self._replies.append({"name": None, "pid": None})
+            self._ready.set()
             self._cond.notify_all()
+
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        """Until the server has done its loading (and ``precompile``); False if it died first or the
+        timeout passed."""
+        return self._ready.wait(timeout_s) and self.proc.poll() is None
 
     def spawn(self, name: str, args: list[str], log: Path, timeout_s: float = 120.0) -> Adopted:
         assert self.proc.stdin is not None
@@ -263,9 +281,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--module", required=True, help="the process kind whose __main__.main(argv) children run")
     ap.add_argument("--scenario", default="", help="the run's resolved scenario file, loaded before forking")
     ap.add_argument("--preload", default="", help="comma-separated modules to import before forking")
+    ap.add_argument("--precompile", default="", metavar="MODULE:FUNCTION",
+                    help="called with the scenario file before the first fork (vehicle.solver_cache:precompile)")
     ap.add_argument("--room", default="", help="padding: room in the command line for the children's (set_cmdline)")
     args = ap.parse_args(argv)
-    return serve(args.module, tuple(m for m in args.preload.split(",") if m), args.scenario)
+    return serve(args.module, tuple(m for m in args.preload.split(",") if m), args.scenario, args.precompile)
 
 
 if __name__ == "__main__":

@@ -49,6 +49,12 @@ from fleet.scenario.faults import ABORTED_EXIT_CODE
 
 PR_SET_PDEATHSIG = 1
 # what a vehicle imports lazily: the fork server imports it once for all (CasADi, the solvers' code)
+# vehicle/solver_cache.py: the fork server compiles every vehicle's solvers (cached on disk) before the
+# world starts, so that N vehicles do not race to compile and a cold cache cannot trip the world's start
+# timeout; past PRECOMPILE_TIMEOUT_S the run goes on and the vehicles build their own
+PRECOMPILE = "vehicle.solver_cache:precompile"
+PRECOMPILE_TIMEOUT_S = 1800.0
+SOLVER_CACHE_OFF = frozenset({"off", "0", "false", "no", "none"})  # CPF_SOLVER_CACHE values that turn it off
 VEHICLE_PRELOAD = ("vehicle.core", "vehicle.mpc", "vehicle.mhe", "vehicle.mhe_nav", "vehicle.observer")
 
 
@@ -255,9 +261,12 @@ class Fleet:
             if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
                 (self.out / "logs").mkdir(parents=True, exist_ok=True)
                 parent = os.getpid()
+                compiling = os.environ.get("CPF_SOLVER_CACHE", "").strip().lower() not in SOLVER_CACHE_OFF
                 self._forks = ForkServer("vehicle", child_env(), self.out / "logs" / "forkserver.log",
                                          preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD,
-                                         scenario=scenario_file)
+                                         scenario=scenario_file, precompile=PRECOMPILE if compiling else "")
+                if compiling:  # every vehicle's solvers in the cache before the world's start timeout runs
+                    self._forks.wait_ready(PRECOMPILE_TIMEOUT_S)
             world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
                           "--start-timeout", str(self.start_timeout_s)]
             if self.realtime > 0:
