@@ -190,11 +190,13 @@ def top_frames(raw: Path, n: int = 12) -> list[tuple[str, float]]:
     return [(f, c / total) for f, c in own.most_common(n)] if total else []
 
 
-def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s: float) -> dict:
+def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s: float,
+            extra: tuple[str, ...] = ()) -> dict:
     scen = out_root / f"scale-{n}.toml"
     scen.write_text(scenario_text(n), encoding="utf-8")
     out = out_root / f"run-{n}"
-    cmd = [sys.executable, "-m", "fleet.cli", "run", str(scen), "--duration", str(duration), "--out", str(out)]
+    cmd = [sys.executable, "-m", "fleet.cli", "run", str(scen), "--duration", str(duration), "--out", str(out),
+           *extra]
     load = Path("/proc/loadavg").read_text().split()[:3]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     sampler = Sampler(proc.pid)
@@ -314,11 +316,13 @@ def main() -> int:
     ap.add_argument("--py-spy", type=Path, default=None, metavar="DIR", help="profile with py-spy into DIR")
     ap.add_argument("--profile-s", type=float, default=5.0)
     ap.add_argument("--output", default="scale.json")
+    ap.add_argument("--no-compile", action="store_true", help="uncompiled solvers (fleet run --no-compile)")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         for n in [int(x) for x in args.n.split(",")]:
-            row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s)
+            row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s,
+                          ("--no-compile",) if args.no_compile else ())
             rows.append(row)
             cpu = " ".join(f"{r} {v:.2f}" for r, v in row["cpu_ms"].items())
             print(f"N={n:3d} load {' '.join(row['loadavg'])}: startup {row['startup_s']:.1f} s "

@@ -1,6 +1,7 @@
 """Solver benchmark over whole closed-loop runs of the real fleet (processes over Zenoh).
 
     python bench/bench_solvers.py [--repeats 3] [--scenarios 1b,2a] [--mhe-scenario 4a-ii|none] [--set KEY=VALUE]
+                                  [--no-compile]
 
 L-MPC: each repeat runs the scenario with the fast solver (the scenario's, fatrop by default)
 applied and warm-started IPOPT solving the same problem at every step as a shadow
@@ -58,8 +59,8 @@ def lmpc_case(scenario: str, out: Path, extra: list[str] = ()) -> dict:
     }  # fmt: skip
 
 
-def mhe_case(scenario: str, solver: str, out: Path) -> dict:
-    run([scenario, "--set", f'vehicles.*.mhe.solver="{solver}"'], out)
+def mhe_case(scenario: str, solver: str, out: Path, extra: list[str] = ()) -> dict:
+    run([scenario, "--set", f'vehicles.*.mhe.solver="{solver}"', *extra], out)
     vm = next(iter(json.loads((out / "metrics.json").read_text())["vehicles"].values()))
     return {k: vm[k] for k in ("mhe_ms_p50", "mhe_ms_p95", "mhe_ms_max", "mhe_solves", "mhe_failures")}
 
@@ -72,8 +73,10 @@ def main() -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="passed to every L-MPC run (e.g. vehicles.*.mpc.model=\"sway\")")
     ap.add_argument("--output", default="solvers.json", help="file name under bench/results/")
+    ap.add_argument("--no-compile", action="store_true", help="uncompiled solvers (fleet run --no-compile; "
+                    "default: compiled and cached, vehicle/solver_cache.py)")
     args = ap.parse_args()
-    extra = [a for kv in args.set for a in ("--set", kv)]
+    extra = [a for kv in args.set for a in ("--set", kv)] + (["--no-compile"] if args.no_compile else [])
     med = statistics.median
     result: dict = {"repeats": args.repeats, "lmpc": {}, "mhe": {}}
     with tempfile.TemporaryDirectory() as tmp:
@@ -82,7 +85,8 @@ def main() -> int:
             result["lmpc"][sc] = {k: (med(r[k] for r in runs) if k != "max_first_control_diff"
                                       else max(r[k] for r in runs)) for k in runs[0]}
         for solver in ("fatrop", "ipopt") if args.mhe_scenario != "none" else ():
-            runs = [mhe_case(args.mhe_scenario, solver, Path(tmp) / f"mhe-{solver}-{i}") for i in range(args.repeats)]
+            runs = [mhe_case(args.mhe_scenario, solver, Path(tmp) / f"mhe-{solver}-{i}",
+                             ["--no-compile"] if args.no_compile else []) for i in range(args.repeats)]
             result["mhe"][solver] = {k: med(r[k] for r in runs) for k in runs[0]}
     if result["mhe"]:
         result["mhe"]["speedup_p50"] = result["mhe"]["ipopt"]["mhe_ms_p50"] / result["mhe"]["fatrop"]["mhe_ms_p50"]

@@ -54,9 +54,8 @@ def lmpc(monkeypatch, cache: str) -> MPC:
                control_step_s=0.2, variant=Controller.LMPC)  # fmt: skip
 
 
-def test_compiled_lmpc_gives_the_uncompiled_solution(monkeypatch):
-    session = os.environ["CPF_SOLVER_CACHE"]  # tests/conftest.py: compiled once per test session
-    plain, fast = lmpc(monkeypatch, "off"), lmpc(monkeypatch, session)
+def test_compiled_lmpc_gives_the_uncompiled_solution(monkeypatch, solver_cache_dir):
+    plain, fast = lmpc(monkeypatch, "off"), lmpc(monkeypatch, solver_cache_dir)
     assert not is_compiled(plain.solver.solver) and is_compiled(fast.solver.solver)
     for eta, g in [((28.0, 5.0, 1.7), 0.1), ((0.0, 33.0, math.pi), 1.5), ((29.0, 3.0, 1.6), 0.1)]:
         u = OuterInput(eta=np.asarray(eta), v_r=0.0, current=(0.0, 0.0), gamma=g, u_c=0.0)
@@ -66,14 +65,13 @@ def test_compiled_lmpc_gives_the_uncompiled_solution(monkeypatch):
         assert (b.u_d, b.r_d) == pytest.approx((a.u_d, a.r_d), abs=1e-9)
 
 
-def test_compiled_mhe_window_gives_the_uncompiled_estimate(monkeypatch):
+def test_compiled_mhe_window_gives_the_uncompiled_estimate(monkeypatch, solver_cache_dir):
     n = 3
     kw = dict(step_s=0.2, w_eta=np.array([10.0, 10.0, 100.0]), w_nu=np.array([5.0, 20.0]), inputs=InputSet(),
               kind=MHESolver.FATROP, tol=1e-8, max_iter=100)  # fmt: skip
-    session = os.environ["CPF_SOLVER_CACHE"]
     monkeypatch.setenv("CPF_SOLVER_CACHE", "off")
     plain = build_window_solver(n, **kw)
-    monkeypatch.setenv("CPF_SOLVER_CACHE", session)
+    monkeypatch.setenv("CPF_SOLVER_CACHE", solver_cache_dir)
     fast = build_window_solver(n, **kw)
     assert is_compiled(fast.solver) and not is_compiled(plain.solver)
     rng = np.random.default_rng(3)
@@ -150,13 +148,16 @@ def test_no_compiler_gives_the_uncompiled_solver_with_one_warning(fresh, monkeyp
 def test_a_fleet_run_gives_the_same_trace_from_a_cold_and_a_warm_cache(tmp_path):
     env = dict(os.environ, CPF_SOLVER_CACHE=str(tmp_path / "cache"))
     traces = []
-    for name in ("cold", "warm"):
+    for name, flags in (("cold", []), ("warm", []), ("uncompiled", ["--no-compile"])):
         out = tmp_path / name
         res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "1b", "--controller", "lmpc",
-                              "--duration", "5", "--out", str(out), "--no-rrd", "-q"],
+                              "--duration", "5", "--out", str(out), "--no-rrd", "-q", *flags],
                              env=env, capture_output=True, text=True, timeout=280)  # fmt: skip
         assert res.returncode == 0, res.stderr
-        assert "solver_cache" not in res.stderr
+        logs = "".join(p.read_text() for p in (out / "logs").glob("*.log"))
+        assert "solver_cache" not in logs  # no warning: compiled (or deliberately not)
         traces.append((out / "trace.csv").read_bytes())
-    assert len(list((tmp_path / "cache").glob("lmpc_fatrop-*.so"))) == 1  # compiled, once
-    assert traces[0] == traces[1]
+        if name == "cold":
+            assert len(list((tmp_path / "cache").glob("lmpc_fatrop-*.so"))) == 1  # compiled, once
+    assert traces[0] == traces[1]  # the cache's state does not show in the trace
+    assert traces[0] == traces[2]  # nor, with gcc here, whether the solver was compiled at all

@@ -275,6 +275,7 @@ def precompile(scenario_path: str, jobs: int | None = None) -> int:
         if pid == 0:  # a worker: build, keep nothing, never return
             code = 0
             try:
+                os.dup2(2, 1)  # the fork server's stdout is its protocol: nothing of a worker's goes there
                 for vid in ids[w::n]:
                     VehicleCore(sc, vid)
             except BaseException:  # the vehicle reports it when it starts
