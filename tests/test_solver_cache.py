@@ -5,6 +5,7 @@ a short real fleet run giving the same trace from a cold and from a warm cache."
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -158,6 +159,8 @@ def test_a_fleet_run_gives_the_same_trace_from_a_cold_and_a_warm_cache(tmp_path)
         assert "solver_cache" not in logs  # no warning: compiled (or deliberately not)
         traces.append((out / "trace.csv").read_bytes())
         if name == "cold":
-            assert len(list((tmp_path / "cache").glob("lmpc_fatrop-*.so"))) == 1  # compiled, once
+            (lib,) = (tmp_path / "cache").glob("lmpc_fatrop-*.so")  # compiled, once
+            (stamp,) = (tmp_path / "cache").glob("scenario-*.json")  # the fork server's precompile
+            assert json.loads(stamp.read_text()) == [lib.name]  # the warm run builds nothing before the world
     assert traces[0] == traces[1]  # the cache's state does not show in the trace
     assert traces[0] == traces[2]  # nor, with gcc here, whether the solver was compiled at all
