@@ -1,7 +1,7 @@
 """Solver benchmark over whole closed-loop runs of the real fleet (processes over Zenoh).
 
     python bench/bench_solvers.py [--repeats 3] [--scenarios 1b,2a] [--mhe-scenario 4a-ii|none] [--set KEY=VALUE]
-                                  [--solver fatrop|rti|…] [--controller lmpc|scenario]
+                                  [--solver fatrop|rti|…] [--controller lmpc|scenario] [--compile]
 
 L-MPC: each repeat runs the scenario with the fast solver (``--solver``; default the scenario's, fatrop)
 applied and warm-started IPOPT solving the same problem at every step as a shadow
@@ -93,8 +93,8 @@ def lmpc_case(scenario: str, out: Path, extra: list[str] = (), controller: str =
     }  # fmt: skip
 
 
-def mhe_case(scenario: str, solver: str, out: Path) -> dict:
-    run([scenario, "--set", f'vehicles.*.mhe.solver="{solver}"'], out)
+def mhe_case(scenario: str, solver: str, out: Path, extra: list[str] = ()) -> dict:
+    run([scenario, "--set", f'vehicles.*.mhe.solver="{solver}"', *extra], out)
     vm = next(iter(json.loads((out / "metrics.json").read_text())["vehicles"].values()))
     return {k: vm[k] for k in ("mhe_ms_p50", "mhe_ms_p95", "mhe_ms_max", "mhe_solves", "mhe_failures")}
 
@@ -110,8 +110,10 @@ def main() -> int:
     ap.add_argument("--solver", default=None, help="the applied L-MPC solver (fatrop, ipopt, sqpmethod, rti); "
                     "default the scenario's")
     ap.add_argument("--controller", default="lmpc", help="outer loop of the runs; 'scenario': each scenario's own")
+    ap.add_argument("--compile", action="store_true", help="compiled solvers (fleet run --compile: their NLP "
+                    "functions compiled once and cached, vehicle/solver_cache.py)")
     args = ap.parse_args()
-    extra = [a for kv in args.set for a in ("--set", kv)]
+    extra = [a for kv in args.set for a in ("--set", kv)] + (["--compile"] if args.compile else [])
     if args.solver:
         extra += ["--set", f'vehicles.*.mpc.solver="{args.solver}"']
     med = statistics.median
@@ -124,7 +126,8 @@ def main() -> int:
                                       else runs[0][k] if k == "tracking"  # deterministic: equal in every repeat
                                       else med(r[k] for r in runs)) for k in runs[0]}  # fmt: skip
         for solver in ("fatrop", "ipopt") if args.mhe_scenario != "none" else ():
-            runs = [mhe_case(args.mhe_scenario, solver, Path(tmp) / f"mhe-{solver}-{i}") for i in range(args.repeats)]
+            runs = [mhe_case(args.mhe_scenario, solver, Path(tmp) / f"mhe-{solver}-{i}",
+                             ["--compile"] if args.compile else []) for i in range(args.repeats)]
             result["mhe"][solver] = {k: med(r[k] for r in runs) for k in runs[0]}
     if result["mhe"]:
         result["mhe"]["speedup_p50"] = result["mhe"]["ipopt"]["mhe_ms_p50"] / result["mhe"]["fatrop"]["mhe_ms_p50"]

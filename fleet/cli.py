@@ -362,6 +362,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from fleet.run.launcher import Fleet
 
     check_run_options(args)
+    if args.compile and not os.environ.get("CPF_SOLVER_CACHE", "").strip():
+        os.environ["CPF_SOLVER_CACHE"] = "on"  # read by vehicle/solver_cache.py in every vehicle process
     sc = _load(args)
     hosts = None
     if args.hosts:  # before the run folder: a bad hosts file writes nothing
@@ -501,6 +503,9 @@ def build_parser() -> argparse.ArgumentParser:
     p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p_run.add_argument("--compile", action="store_true",
+                       help="compile the solvers' NLP functions with gcc, once, cached on disk (sets "
+                       "CPF_SOLVER_CACHE=on; the first run with a new problem waits for gcc, docs/scenarios.md)")
     p_run.add_argument("--hosts", default=None, metavar="FILE",
                        help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
     p_run.add_argument("--restart-lost", action="store_true",

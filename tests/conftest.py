@@ -1,0 +1,28 @@
+"""Session-wide test setup: the compiled-solver cache (vehicle/solver_cache.py).
+
+Compiling is off unless ``CPF_SOLVER_CACHE`` names a cache, and every fleet run's processes inherit
+it; the session sets it ``off`` unless the caller set it, so that a user's own setting of ``on``
+does not turn the suite into one gcc build per distinct problem (measured: tests/test_fleet.py 100 s
+uncompiled, 209 s with one fresh cache for the session; docs/benchmarks.md).
+tests/test_solver_cache.py compares compiled and uncompiled numbers and gives the compiled code its
+own cache; ``CPF_SOLVER_CACHE=DIR pytest`` runs the whole suite compiled, one cache for the session."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+
+def pytest_configure(config) -> None:
+    os.environ.setdefault("CPF_SOLVER_CACHE", "off")
+
+
+@pytest.fixture(scope="session")
+def solver_cache_dir(tmp_path_factory) -> str:
+    """The session's compiled-solver cache: CPF_SOLVER_CACHE when the session was started with a
+    directory, else one temporary directory shared by the tests that compile."""
+    val = os.environ["CPF_SOLVER_CACHE"]
+    if val.strip().lower() not in {"off", "0", "false", "no", "none"}:
+        return val
+    return str(tmp_path_factory.mktemp("solver-cache"))
