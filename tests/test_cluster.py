@@ -152,6 +152,18 @@ except OSError as exc:
 """
 
 
+def test_a_plain_tcp_cluster_off_this_host_is_warned_about(capsys):
+    from fleet.analysis.cluster import client_security
+
+    for address in ("tcp://127.0.0.1:8786", "tcp://localhost:8786", "tcp://[::1]:8786"):
+        assert client_security(address, None) is None
+        assert capsys.readouterr().err == ""  # loopback: plain is fine
+    for address in ("tcp://10.0.0.5:8786", "tcp://sched.example:8786"):
+        assert client_security(address, None) is None
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and err[0].startswith(f"fleet: warning: --cluster {address}: ") and "tls://" in err[0]
+
+
 def test_cluster_certificates_and_their_checks(tmp_path: Path):
     """The cluster's CA signs node (server and client use) and client (client use) certificates;
     the files are private; a tls:// scheduler needs them and a tcp:// one refuses them."""

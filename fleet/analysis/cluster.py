@@ -103,6 +103,22 @@ def tls_files(tls_dir: str | Path, key: str = "--cluster-tls") -> Path:
     return d
 
 
+def _loopback(address: str) -> bool:
+    """Whether a Dask address (``tcp://HOST:PORT``, ``inproc://…``) stays on this host."""
+    import ipaddress
+    from urllib.parse import urlsplit
+
+    if not address.startswith(("tcp://", "tls://")):
+        return True  # inproc:// and the like never leave the process
+    host = urlsplit(address).hostname or ""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a name: assume it leaves
+
+
 def client_security(address: str, tls_dir: str | Path | None) -> Any:
     """The batch's Dask security: the cluster's CA and client certificate for a ``tls://``
     scheduler (``--cluster-tls DIR``, or Dask's own ``distributed.comm.tls`` configuration), None
@@ -114,6 +130,9 @@ def client_security(address: str, tls_dir: str | Path | None) -> Any:
         if tls and not dask.config.get("distributed.comm.tls.ca-file", None):
             raise ScenarioError("--cluster", address, "a tls:// scheduler needs --cluster-tls DIR (or Dask's "
                                 "distributed.comm.tls configuration)")
+        if not tls and not _loopback(address):  # allowed (a network the user trusts), but said
+            print(f"fleet: warning: --cluster {address}: the batch's links to the cluster leave this host "
+                  "unencrypted (use a tls:// scheduler and --cluster-tls DIR, docs/multi-host.md)", file=sys.stderr)
         return None
     if not tls:
         raise ScenarioError("--cluster-tls", str(tls_dir), f"needs a tls:// scheduler address, not {address}")
