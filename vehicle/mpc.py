@@ -617,7 +617,57 @@ class _CappedWorker:
         return box[0]
 
 
-class SolverRunner:
+class CappedRunner:
+    """What every solver runner of an :class:`OCP` shares (``SolverRunner``, ``vehicle.rti.RTIRunner``):
+    the failed result, the refusal of a retired instance and of non-finite input, and the timed call,
+    in the :class:`_CappedWorker` when ``cfg.solve_cap_ms`` > 0. Subclasses set ``ocp``, ``cfg``,
+    ``dead`` and ``_worker``."""
+
+    ocp: OCP
+    cfg: MPCConfig
+    dead: bool
+    _worker: _CappedWorker | None
+
+    def _failed(self, status: SolveStatus, ms: float, detail: str) -> SolveResult:
+        ocp = self.ocp
+        nan, ng = np.full(ocp.n_var, np.nan), np.full(ocp.lbg.size, np.nan)
+        return SolveResult(nan, nan.copy(), ng, ng.copy(), math.nan, status, 0, ms, detail)
+
+    def _refused(self, p: np.ndarray, x_guess: np.ndarray) -> SolveResult | None:
+        """A result without solving: the instance is retired, or the input is not finite (NaN/inf never
+        reach the solver); None when the solve may go on."""
+        if self.dead:
+            return self._failed(SolveStatus.CAPPED, 0.0, "solver retired after a capped solve")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(x_guess))):
+            return self._failed(SolveStatus.BAD_INPUT, 0.0, "non-finite parameters or guess")
+        return None
+
+    def _timed(self, fn: Any) -> tuple[Any, float] | SolveResult:
+        """(fn() — or the RuntimeError it raised, CasADi's evaluation errors —, its thread CPU time in
+        ms), run in the capped worker when there is one; past the cap a ``CAPPED`` result, and the
+        instance is retired."""
+
+        def timed() -> tuple[Any, float]:  # runs in the thread that solves
+            t0 = time.thread_time()
+            try:
+                out = fn()
+            except RuntimeError as exc:
+                out = exc
+            return out, 1e3 * (time.thread_time() - t0)
+
+        if self._worker is None:
+            return timed()
+        try:
+            ok, val = self._worker.call(timed)
+        except TimeoutError:
+            self.dead = True
+            return self._failed(SolveStatus.CAPPED, self.cfg.solve_cap_ms, "solve abandoned at the CPU cap")
+        if not ok:
+            raise val
+        return val
+
+
+class SolverRunner(CappedRunner):
     """A CasADi ``nlpsol`` over an :class:`OCP` with its own warm start (shifted previous solution).
 
     With ``cfg.solve_cap_ms`` > 0 every solve runs in a :class:`_CappedWorker`; a solve past the
@@ -637,11 +687,6 @@ class SolverRunner:
         self.dead = False  # a solve overran the cap: this instance is never called again
         self._worker = _CappedWorker(cfg.solve_cap_ms) if cfg.solve_cap_ms > 0 else None
 
-    def _failed(self, status: SolveStatus, ms: float, detail: str) -> SolveResult:
-        ocp = self.ocp
-        nan, ng = np.full(ocp.n_var, np.nan), np.full(ocp.lbg.size, np.nan)
-        return SolveResult(nan, nan.copy(), ng, ng.copy(), math.nan, status, 0, ms, detail)
-
     def solve(
         self,
         p: np.ndarray,
@@ -651,35 +696,20 @@ class SolverRunner:
     ) -> SolveResult:
         """Solve with parameters ``p`` from ``x_guess``; time it in thread CPU time; classify."""
         ocp = self.ocp
-        if self.dead:
-            return self._failed(SolveStatus.CAPPED, 0.0, "solver retired after a capped solve")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(x_guess))):  # NaN/inf never reach the solver
-            return self._failed(SolveStatus.BAD_INPUT, 0.0, "non-finite parameters or guess")
+        refused = self._refused(p, x_guess)
+        if refused is not None:
+            return refused
         args: dict[str, Any] = {"x0": ca.DM(x_guess), "p": ca.DM(p), **self._bounds}
         if self.warm_duals and lam_x is not None and lam_g is not None:
             args["lam_x0"], args["lam_g0"] = ca.DM(lam_x), ca.DM(lam_g)
 
-        def timed() -> tuple[Any, float, dict[str, Any]]:  # runs in the thread that solves
-            t0 = time.thread_time()
-            try:
-                out = self.solver(**args)
-            except RuntimeError as exc:  # CasADi raises RuntimeError for evaluation errors
-                return exc, 1e3 * (time.thread_time() - t0), {}
-            return out, 1e3 * (time.thread_time() - t0), self.solver.stats()
-
-        if self._worker is None:
-            sol, ms, stats = timed()
-        else:
-            try:
-                ok, val = self._worker.call(timed)
-            except TimeoutError:
-                self.dead = True
-                return self._failed(SolveStatus.CAPPED, self.cfg.solve_cap_ms, "solve abandoned at the CPU cap")
-            if not ok:
-                raise val
-            sol, ms, stats = val
+        timed = self._timed(lambda: self.solver(**args))
+        if isinstance(timed, SolveResult):
+            return timed
+        sol, ms = timed
         if isinstance(sol, RuntimeError):
             return self._failed(SolveStatus.SOLVER_ERROR, ms, str(sol).splitlines()[0])
+        stats = self.solver.stats()  # the call is over: its worker is idle
         x = np.asarray(sol["x"]).ravel()
         g = np.asarray(sol["g"]).ravel()
         res = SolveResult(

@@ -46,14 +46,13 @@ a fallback, counted by the caller.
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
 from fleet.scenario.mpc import MPCConfig
-from vehicle.mpc import _FEAS_TOL, OCP, SolveResult, SolveStatus, _CappedWorker
+from vehicle.mpc import _FEAS_TOL, OCP, CappedRunner, SolveResult, SolveStatus, _CappedWorker
 
 # the QP back-end and its options (docs/decisions.md "SQP-RTI": measured on the 1b/2a/5 step problems)
 RTI_QP = "daqp"
@@ -161,7 +160,7 @@ def _linear_rows(ocp: OCP) -> np.ndarray:
     return np.array([not ca.depends_on(ca.jacobian(g[i], x), x) for i in range(g.numel())], bool)
 
 
-class RTIRunner:
+class RTIRunner(CappedRunner):
     """One Gauss-Newton SQP-RTI step per solve, the :class:`vehicle.mpc.SolverRunner` contract."""
 
     name = "rti"
@@ -194,11 +193,6 @@ class RTIRunner:
         self.worst_tail_violation = 0.0  # the largest tail-row violation of an accepted step
         self.qp_failures = 0  # QPs that did not report success (each one a fallback or a cold retry)
         self._worker = _CappedWorker(cfg.solve_cap_ms) if cfg.solve_cap_ms > 0 else None
-
-    def _failed(self, status: SolveStatus, ms: float, detail: str) -> SolveResult:
-        ocp = self.ocp
-        nan, ng = np.full(ocp.n_var, np.nan), np.full(ocp.lbg.size, np.nan)
-        return SolveResult(nan, nan.copy(), ng, ng.copy(), math.nan, status, 0, ms, detail)
 
     def _qp_step(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """The condensed QP at x̄: (x̄ + Δ, g and f there, violations (bounds, linear, nonlinear rows), λ_u,
@@ -237,30 +231,13 @@ class RTIRunner:
     ) -> SolveResult:
         """One RTI step from ``x_guess`` at parameters ``p``; thread CPU time; classified like an NLP solve."""
         del lam_x, lam_g  # the QP needs no dual warm start
-        if self.dead:
-            return self._failed(SolveStatus.CAPPED, 0.0, "solver retired after a capped solve")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(x_guess))):
-            return self._failed(SolveStatus.BAD_INPUT, 0.0, "non-finite parameters or guess")
-
-        def timed() -> tuple[Any, float]:
-            t0 = time.thread_time()
-            try:
-                out = self._iterate(p, x_guess)
-            except RuntimeError as exc:  # CasADi raises RuntimeError for evaluation errors
-                return exc, 1e3 * (time.thread_time() - t0)
-            return out, 1e3 * (time.thread_time() - t0)
-
-        if self._worker is None:
-            out, ms = timed()
-        else:
-            try:
-                ok, val = self._worker.call(timed)
-            except TimeoutError:
-                self.dead = True
-                return self._failed(SolveStatus.CAPPED, self.cfg.solve_cap_ms, "solve abandoned at the CPU cap")
-            if not ok:
-                raise val
-            out, ms = val
+        refused = self._refused(p, x_guess)
+        if refused is not None:
+            return refused
+        timed = self._timed(lambda: self._iterate(p, x_guess))
+        if isinstance(timed, SolveResult):
+            return timed
+        out, ms = timed
         if isinstance(out, RuntimeError):
             self.qp_failures += 1
             return self._failed(SolveStatus.SOLVER_ERROR, ms, str(out).splitlines()[0])
