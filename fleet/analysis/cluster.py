@@ -53,45 +53,13 @@ def write_cluster_tls(folder: Path, *, days: int = 30) -> Path:
     workers (each both listens and connects: server and client use) and ``client.pem`` for the
     batches (client use only). Dask checks the chain, not the address (``check_hostname`` off: the
     CA is the trust), so the certificates name no host. ECDSA P-256, valid ``days``."""
-    import datetime
+    from cryptography.x509.oid import ExtendedKeyUsageOID as Eku
 
-    from cryptography import x509
-    from cryptography.hazmat.primitives import hashes, serialization
-    from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    from fleet.bus.session import write_certificates
 
-    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-    os.chmod(folder, 0o700)
-    now = datetime.datetime.now(datetime.timezone.utc) - datetime.timedelta(minutes=5)
-
-    def name(cn: str) -> x509.Name:
-        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
-
-    ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca = (x509.CertificateBuilder().subject_name(name("cpf-fleet cluster CA")).issuer_name(name("cpf-fleet cluster CA"))
-          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
-          .not_valid_before(now).not_valid_after(now + datetime.timedelta(days=days))
-          .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-          .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
-          .sign(ca_key, hashes.SHA256()))
-    texts = [ca.public_bytes(serialization.Encoding.PEM).decode()]
-    for cn, usages in (("cpf-fleet cluster node", [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
-                       ("cpf-fleet cluster client", [ExtendedKeyUsageOID.CLIENT_AUTH])):
-        key = ec.generate_private_key(ec.SECP256R1())
-        cert = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject).public_key(key.public_key())
-                .serial_number(x509.random_serial_number()).not_valid_before(now)
-                .not_valid_after(now + datetime.timedelta(days=days))
-                .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-                .add_extension(x509.ExtendedKeyUsage(usages), critical=False)
-                .sign(ca_key, hashes.SHA256()))
-        texts += [cert.public_bytes(serialization.Encoding.PEM).decode(),
-                  key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                    serialization.NoEncryption()).decode()]
-    for file, text in zip(CLUSTER_TLS_FILES, texts, strict=True):
-        fd = os.open(folder / file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-    return folder
+    return write_certificates(folder, "cpf-fleet cluster CA",
+                              [("cpf-fleet cluster node", [Eku.SERVER_AUTH, Eku.CLIENT_AUTH], []),
+                               ("cpf-fleet cluster client", [Eku.CLIENT_AUTH], [])], CLUSTER_TLS_FILES, days=days)
 
 
 def tls_files(tls_dir: str | Path, key: str = "--cluster-tls") -> Path:

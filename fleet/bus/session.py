@@ -102,13 +102,27 @@ def write_tls(folder: Path, names: list[str], *, days: int = 2) -> Path:
     alone, whose private key is never written (nobody can issue another certificate), the
     router's certificate for ``names`` (IP addresses or DNS names the clients connect to; loopback
     always) and one client certificate. ECDSA P-256, valid ``days``."""
+    from cryptography.x509.oid import ExtendedKeyUsageOID as Eku
+
+    return write_certificates(folder, "cpf-fleet run CA",
+                              [("cpf-fleet world", [Eku.SERVER_AUTH], [*names, "127.0.0.1", "localhost"]),
+                               ("cpf-fleet client", [Eku.CLIENT_AUTH], [])], TLS_FILES, days=days)
+
+
+def write_certificates(folder: Path, ca_name: str, leaves: list[tuple[str, list[Any], list[str]]],
+                       files: tuple[str, ...], *, days: int) -> Path:
+    """``folder`` (0700) with a CA named ``ca_name`` made for it alone (its private key never
+    written) and one certificate per leaf (common name, extended key usages, subject alternative
+    names: IP addresses or DNS names, none for a certificate that names no host), written 0600
+    as ``files``: the CA's certificate, then each leaf's certificate and key. ECDSA P-256, valid
+    ``days`` (from five minutes ago: clocks differ)."""
     import datetime
     import ipaddress
 
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
-    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+    from cryptography.x509.oid import NameOID
 
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
@@ -117,25 +131,21 @@ def write_tls(folder: Path, names: list[str], *, days: int = 2) -> Path:
     def name(cn: str) -> x509.Name:
         return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
 
-    def pem_key(key: ec.EllipticCurvePrivateKey) -> str:
-        return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
-                                 serialization.NoEncryption()).decode()
-
     ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca = (x509.CertificateBuilder().subject_name(name("cpf-fleet run CA")).issuer_name(name("cpf-fleet run CA"))
+    ca = (x509.CertificateBuilder().subject_name(name(ca_name)).issuer_name(name(ca_name))
           .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
           .not_valid_before(now).not_valid_after(now + datetime.timedelta(days=days))
           .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
           .add_extension(x509.KeyUsage(False, False, False, False, False, True, True, False, False), critical=True)
           .sign(ca_key, hashes.SHA256()))
-
-    def leaf(cn: str, usage, sans: list[str]) -> tuple[str, str]:
+    texts = [ca.public_bytes(serialization.Encoding.PEM).decode()]
+    for cn, usages, sans in leaves:
         key = ec.generate_private_key(ec.SECP256R1())
         b = (x509.CertificateBuilder().subject_name(name(cn)).issuer_name(ca.subject).public_key(key.public_key())
              .serial_number(x509.random_serial_number()).not_valid_before(now)
              .not_valid_after(now + datetime.timedelta(days=days))
              .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-             .add_extension(x509.ExtendedKeyUsage([usage]), critical=False))
+             .add_extension(x509.ExtendedKeyUsage(usages), critical=False))
         if sans:
             alt: list[x509.GeneralName] = []
             for s in dict.fromkeys(sans):
@@ -144,14 +154,10 @@ def write_tls(folder: Path, names: list[str], *, days: int = 2) -> Path:
                 except ValueError:
                     alt.append(x509.DNSName(s))
             b = b.add_extension(x509.SubjectAlternativeName(alt), critical=False)
-        cert = b.sign(ca_key, hashes.SHA256())
-        return cert.public_bytes(serialization.Encoding.PEM).decode(), pem_key(key)
-
-    router_pem, router_key = leaf("cpf-fleet world", ExtendedKeyUsageOID.SERVER_AUTH,
-                                  [*names, "127.0.0.1", "localhost"])
-    client_pem, client_key = leaf("cpf-fleet client", ExtendedKeyUsageOID.CLIENT_AUTH, [])
-    texts = [ca.public_bytes(serialization.Encoding.PEM).decode(), router_pem, router_key, client_pem, client_key]
-    for file, text in zip(TLS_FILES, texts, strict=True):
+        texts += [b.sign(ca_key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM).decode(),
+                  key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                    serialization.NoEncryption()).decode()]
+    for file, text in zip(files, texts, strict=True):
         _write_private(folder / file, text)
     return folder
 
