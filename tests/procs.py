@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -46,3 +47,26 @@ def wait_for(cond, timeout_s: float, what: str):
             return v
         time.sleep(0.05)
     raise AssertionError(f"timed out waiting for {what}")
+
+
+def interrupt_when(proc, cond, timeout_s: float, what: str, wait_s: float = 120) -> tuple[str, str]:
+    """Ctrl-C ``proc`` once ``cond()`` holds (it must within ``timeout_s``); its (stdout, stderr).
+    Killed if it outlives ``wait_s`` after the signal (or anything fails)."""
+    try:
+        wait_for(cond, timeout_s, what)
+        proc.send_signal(signal.SIGINT)
+        return proc.communicate(timeout=wait_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def assert_batch_interrupted(proc, stdout: str, stderr: str, rows: list[dict]) -> None:
+    """A batch stopped by Ctrl-C in its first run: exit 1, said so, that run ``aborted`` (its exit
+    code 1, the reason "interrupted"), the next one ``not_started``."""
+    assert proc.returncode == 1, stdout + stderr
+    assert "interrupted" in stderr
+    assert rows[0]["status"] == "aborted" and rows[0]["exit_code"] == "1", rows[0]
+    assert "interrupted" in rows[0]["reason"]
+    assert rows[1]["status"] == "not_started"

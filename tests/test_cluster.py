@@ -14,7 +14,6 @@ from __future__ import annotations
 import csv
 import itertools
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +22,7 @@ import pytest
 
 distributed = pytest.importorskip("distributed") if not os.environ.get("CI") else __import__("distributed")
 
-from procs import fleet_cmd, processes_mentioning, wait_for  # noqa: E402
+from procs import assert_batch_interrupted, fleet_cmd, interrupt_when, processes_mentioning, wait_for  # noqa: E402
 
 SWEEP = ["sweep", "1b", "--duration", "3", "--grid", "channel.extra_delay_s=0,1"]
 # the columns that differ run to run
@@ -88,24 +87,14 @@ def test_cluster_batch_ctrl_c_stops_the_fleets_on_the_workers(local_cluster: str
     proc = subprocess.Popen(fleet_cmd("sweep", "1b", "--duration", "300", "--jobs", "1", "--grid",
                                       "channel.extra_delay_s=0,1", "--cluster", local_cluster, "--out", str(out)),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        def ticking() -> bool:  # the first run's folder on the worker has a trace row
-            return any(len(p.read_text().splitlines()) > 1 for d in set(tmp.glob("cpf-fleet-task-*")) - before
-                       for p in d.glob("run/trace.csv"))
 
-        wait_for(ticking, 120, "the first run on the worker to tick")
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 1, stdout + stderr
-    assert "interrupted" in stderr
+    def ticking() -> bool:  # the first run's folder on the worker has a trace row
+        return any(len(p.read_text().splitlines()) > 1 for d in set(tmp.glob("cpf-fleet-task-*")) - before
+                   for p in d.glob("run/trace.csv"))
+
+    stdout, stderr = interrupt_when(proc, ticking, 120, "the first run on the worker to tick")
     rows = summary(out / "summary.csv")
-    assert rows[0]["status"] == "aborted" and rows[0]["exit_code"] == "1", rows[0]
-    assert "interrupted" in rows[0]["reason"]
-    assert rows[1]["status"] == "not_started"
+    assert_batch_interrupted(proc, stdout, stderr, rows)
     assert 0 < int(rows[0]["ticks"]) < 6000
     wait_for(lambda: not processes_mentioning("cpf-fleet-task-"), 30, "the worker's fleets to be gone")
     assert not set(tmp.glob("cpf-fleet-task-*")) - before  # the worker cleaned up its run folders

@@ -9,13 +9,12 @@ import csv
 import json
 import math
 import re
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from procs import assert_batch_interrupted, interrupt_when
 
 from fleet.analysis import experiments
 from fleet.analysis.experiments import flatten_metrics, parse_grid, read_samples, split_values
@@ -140,27 +139,14 @@ def test_sweep_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "sweep", "1b", "--duration", "300", "--jobs", "1",
                              "--grid", "channel.extra_delay_s=0,1", "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        def ticking() -> bool:  # a row, not just the header: the recorder writes that before the world's tick 0
-            return any(len(p.read_text().splitlines()) > 1 for p in out.glob("runs/000-*/trace.csv"))
 
-        deadline = time.monotonic() + 90
-        while not ticking() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        assert ticking(), "the first run never started ticking"
-        time.sleep(0.5)
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 1, stdout + stderr
-    assert "interrupted" in stderr
+    def ticking() -> bool:  # rows, not just the header (the recorder writes that before the world's tick 0)
+        return any(len(p.read_text().splitlines()) > 2 for p in out.glob("runs/000-*/trace.csv"))
+
+    stdout, stderr = interrupt_when(proc, ticking, 90, "the first run to tick", wait_s=60)
     _, rows = read_csv(out / "summary.csv")
-    assert rows[0]["status"] == "aborted" and rows[0]["exit_code"] == "1", rows[0]
-    assert "interrupted" in rows[0]["reason"]
-    assert rows[1]["status"] == "not_started" and rows[1]["exit_code"] == ""
+    assert_batch_interrupted(proc, stdout, stderr, rows)
+    assert rows[1]["exit_code"] == ""
     assert not (out / rows[1]["folder"]).exists()
     # every process of the interrupted fleet was reaped by its launcher
     launcher = json.loads((out / rows[0]["folder"] / "metrics.json").read_text())["launcher"]
