@@ -427,6 +427,50 @@ def test_links_light_up_and_go_dark(tmp_path: Path) -> None:
     assert cols == {"tick": [0], "Scalars:scalars": [[0.0]]}
 
 
+def test_rrd_chunks_go_with_the_data_not_with_the_wall_time(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """rerun's FileSink keeps an index entry per chunk until the end (docs/decisions.md "Bounded
+    memory"): a slow run (here a wall clock that jumps 1000 s at every look, and real pauses longer
+    than rerun's default 200 ms batcher tick between packet links) must not cut run.rrd into more
+    chunks than a fast one. Every entity's samples here are far below CHUNK_BYTES: one chunk each."""
+    import time as real_time
+
+    from rerun.chunk import RrdReader
+
+    from fleet.bus.messages import PacketFate, Truth, VehicleTruth
+    from fleet.run import rrlog
+    from fleet.scenario.config import load_scenario
+
+    class SlowWall:
+        now = 0.0
+
+        @classmethod
+        def monotonic(cls) -> float:
+            cls.now += 1000.0
+            return cls.now
+
+    monkeypatch.setattr(rrlog, "time", SlowWall)
+    sc = load_scenario("4b")
+    log = rrlog.RunLog(sc, run_id="slow", path=tmp_path / "run.rrd")
+    tick = sc.time.tick_s
+    for k in range(200):
+        log.truth(Truth(k=k, vehicles=tuple(VehicleTruth(vid=v, x_m=0.1 * k, y_m=float(i), psi_rad=0.0, u_mps=1.0,
+                                                         v_mps=0.0, r_radps=0.0, tau_u_n=0.0, tau_r_nm=0.0,
+                                                         clearance_m=math.inf)
+                                            for i, v in enumerate(sc.vehicle_ids))), tick)
+        if k % 40 == 0:  # a packet link lit (and cleared LINK_HOLD_S later), 0.25 s of wall apart
+            log.fate(PacketFate(src="auv1", dst="auv2", seq=k, t_sent_s=k * tick, fate="delivered",
+                                t_delivered_s=k * tick + 0.1, delay_s=0.1))
+            real_time.sleep(0.25)
+    log.close()
+    chunks: dict[str, int] = collections.Counter()
+    for ch in RrdReader(tmp_path / "run.rrd").store().stream():
+        if not ch.is_static:
+            chunks[ch.entity_path.lstrip("/")] += 1
+    assert chunks["world/truth/auv1"] == 1
+    assert chunks["world/links/auv1/auv2"] <= 2  # the lit strips and the clears (two component sets)
+    assert max(chunks.values()) <= 2, chunks
+
+
 def test_a_line_path_is_drawn_ahead_in_the_targets_direction_of_travel() -> None:
     import numpy as np
 

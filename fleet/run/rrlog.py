@@ -28,9 +28,11 @@ order, as in ``fleet report``).
 Cheap by construction: the recorder shares the fleet's cores. Samples are buffered (typed arrays,
 ~8 bytes a number) and sent as columns (``send_columns``, ~150 µs a call whatever its length) every
 FLUSH_LIVE_S of wall time with a live viewer; to the file only, an entity's samples go as one chunk
-once they fill CHUNK_BYTES, or after FLUSH_FILE_MAX_S of wall time (so run.rrd's chunk count, whose
-per-chunk index rerun's FileSink keeps in memory until the file's footer is written, grows with the
-data, ~1 chunk per entity per 2 700 scalar samples, not with the wall time); styles (colours, radii,
+once they fill CHUNK_BYTES, and the few single ``log`` calls (packet links and their clears) are
+batched by rerun up to CHUNK_BYTES too, never by wall time (``FILE_BATCHER``): run.rrd's chunk
+count, whose per-chunk index rerun's FileSink keeps in memory until the file's footer is written,
+grows with the data, ~1 chunk per entity per 2 700 scalar samples, not with the wall time (every
+exit path sends what is buffered, ``close``); styles (colours, radii,
 labels, series names) are static, logged once per entity. On a 60 s run of 3a this costs ~0.2 s of
 CPU, against ~0.8 s for logging each sample with ``rr.log`` as before (bench/bench_viewer.py measures whole runs).
 
@@ -46,6 +48,7 @@ import math
 import time
 from array import array
 from collections import deque
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -63,8 +66,10 @@ DELIVERED_RGB, LOST_RGB = (0, 190, 80), (230, 30, 30)
 # and a viewer's cost goes with the number of chunks more than with their size (the web viewer in
 # headless Chromium on 2 shared vCPUs took in ~20 chunks/s); run.rrd is smaller with fewer chunks.
 FLUSH_LIVE_S = 1.0  # with a live viewer
-FLUSH_FILE_MAX_S = 60.0  # to the file only: the longest an entity's samples wait (every exit path sends the rest)
 CHUNK_BYTES = 64 * 1024  # to the file only: an entity's buffered samples go as one chunk at this size
+# to the file only: rerun's own batcher (the single log calls) flushes on size alone; its default
+# flushes every 200 ms of wall, i.e. one chunk per packet link in a slow run
+FILE_BATCHER = rr.ChunkBatcherConfig(flush_tick=timedelta(days=365), flush_num_bytes=CHUNK_BYTES)
 TRAIL_S = 60.0  # trail length [s of sim time]
 TRAIL_DT_S = 0.5  # spacing of the trail's points [s]
 TRAIL_EVERY_S = 1.0  # how often the trail is logged [s of sim time]
@@ -123,7 +128,8 @@ class RunLog:
         """``path``: write run.rrd there; ``viewer_url``: also stream to the viewer listening there
         (``rerun+http://HOST:PORT/proxy``: a viewer started by ``fleet run --view``, or any rerun
         viewer, on this host or another)."""
-        self.rec = stream or rr.RecordingStream(viewers.APP_ID, recording_id=run_id)
+        self.rec = stream or rr.RecordingStream(viewers.APP_ID, recording_id=run_id,
+                                                batcher_config=None if viewer_url else FILE_BATCHER)
         self.rec.set_log_time_enabled(False)  # the timelines are tick and sim_time
         self.viewer_url = viewer_url
         self.tick_s = sc.time.tick_s
@@ -131,7 +137,7 @@ class RunLog:
         self.colour = {v.id: vehicle_colour(i) for i, v in enumerate(sc.vehicles)}
         self._rows: dict[str, _Rows] = {}
         self._styled: set[str] = set()
-        self._flush_s = FLUSH_LIVE_S if viewer_url else FLUSH_FILE_MAX_S
+        self._flush_s = FLUSH_LIVE_S if viewer_url else math.inf  # the file: by size only (_add)
         self._chunk_bytes = None if viewer_url else CHUNK_BYTES  # a live viewer gets every sample each second
         self._last_flush = time.monotonic()
         self._pos: dict[str, tuple[float, float]] = {}  # latest true positions
