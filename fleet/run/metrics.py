@@ -227,15 +227,38 @@ def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tupl
     return list(zip(t.tolist(), err.tolist(), strict=True))
 
 
+def _gamma_rows(vrows: Sequence[Mapping[str, float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(k, γ − s, t) of a vehicle's rows that have γ."""
+    g, has = column(vrows, "gamma")
+    off, has_off = column(vrows, "gamma_offset")
+    return (column(vrows, "k")[0][has].astype(np.int64), (g - np.where(has_off, off, 0.0))[has],
+            column(vrows, "t")[0][has])
+
+
 def disagreement_arrays(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`disagreement` as two arrays (t, error), without a Python object per tick."""
+    """:func:`disagreement` as two arrays (t, error), without a Python object per tick. When every
+    vehicle has at most one row per tick (a recorder's rows), vehicle by vehicle: the ticks common
+    to the vehicles so far and their running max and min, so that one vehicle's columns at a time
+    are in memory; otherwise every row sorted by tick."""
+    k = hi = lo = t = None
+    for vrows in rows.values():
+        kv, thv, tv = _gamma_rows(vrows)
+        if kv.size > 1 and not bool(np.all(kv[1:] > kv[:-1])):
+            break  # two rows at a tick, or out of order: the general path below
+        if k is None:
+            k, hi, lo, t = kv, thv, thv, tv
+        else:
+            _, i, j = np.intersect1d(k, kv, assume_unique=True, return_indices=True)
+            k, hi, lo, t = k[i], np.maximum(hi[i], thv[j]), np.minimum(lo[i], thv[j]), tv[j]
+    else:
+        return (np.empty(0), np.empty(0)) if k is None else (t, hi - lo)
+    del k, hi, lo, t
     ks, ths, ts = [], [], []
     for vrows in rows.values():
-        g, has = column(vrows, "gamma")
-        off, has_off = column(vrows, "gamma_offset")
-        ks.append(column(vrows, "k")[0][has].astype(np.int64))
-        ths.append((g - np.where(has_off, off, 0.0))[has])
-        ts.append(column(vrows, "t")[0][has])
+        kv, thv, tv = _gamma_rows(vrows)
+        ks.append(kv)
+        ths.append(thv)
+        ts.append(tv)
     if not rows or not sum(k.size for k in ks):
         return np.empty(0), np.empty(0)
     k_all = np.concatenate(ks)
@@ -291,65 +314,107 @@ def mission_verdict(
     on 2 only (it was away: its coverage and its target's progress say nothing) and on 5. The verdict
     names them (``lost``, and a line each in ``notes``).
     """
-    failures: list[str] = []
     lost = dict(lost or {})
-    notes: list[str] = []
-    for vid in sorted(lost):
-        back = "" if vid in lost_at_end else ", then rejoined"
-        notes.append(f"{vid} lost at {lost[vid]:g} s (its plant held at zero thrust{back})")
-    if groups is not None and len(groups) > 1:
-        notes.append("the losses disconnected the graph: components " + " | ".join(", ".join(g) for g in groups)
-                     + " (each agrees on its own)")
     rows = {vid: vrows for vid, vrows in rows.items() if vid not in lost_at_end}
-    if status != "completed":
-        failures.append(f"run {status}" + (f": {reason}" if reason else ""))
+    failures = [] if status == "completed" else [f"run {status}" + (f": {reason}" if reason else "")]
     for vid, vrows in rows.items():
-        xt_all, has_xt = column(vrows, "cross_track")
-        xt_all = xt_all[has_xt]
-        if vid in lost:  # rejoined: on its path again and clear of obstacles, nothing else
-            xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
-            if not xt < CONVERGE_THRESHOLD_M:
-                failures.append(f"{vid}: not on its path after rejoining (cross-track up to {xt:.3g} m over the "
-                                f"last 10 % of its rows, limit {CONVERGE_THRESHOLD_M:g} m)")
-        if not vrows:
-            failures.append(f"{vid}: no trace rows")
-            continue
-        if vid in lost:
-            continue
-        t_end = vrows[-1]["t"]
-        if duration_s is not None and t_end < duration_s - control_step_s - 1e-9:
-            failures.append(f"{vid}: trace ends at {t_end:.4g} s of a {duration_s:g} s run")
+        failures += vehicle_verdict(
+            vid, vrows, gamma0=gamma0.get(vid, math.nan), assigned=assigned.get(vid, math.nan),
+            penetration_ticks=(penetration_ticks or {}).get(vid, 0.0), duration_s=duration_s,
+            control_step_s=control_step_s, rejoined=vid in lost)
+    failures += agreement_verdict(rows, epsilon=epsilon, groups=groups, named=groups is not None or bool(lost))
+    return verdict_result(failures, lost=lost, lost_at_end=lost_at_end, groups=groups)
+
+
+def vehicle_verdict(
+    vid: str,
+    vrows: Sequence[Mapping[str, float]],
+    *,
+    gamma0: float,
+    assigned: float,
+    penetration_ticks: float = 0.0,
+    duration_s: float | None = None,
+    control_step_s: float = 0.0,
+    rejoined: bool = False,
+) -> list[str]:
+    """:func:`mission_verdict`'s checks 1–4 of one vehicle (a vehicle that was lost and ``rejoined``:
+    2 only), one line per failure; it reads t, cross_track, gamma and clearance of its rows
+    alone, so the recorder judges each vehicle while its columns are in memory."""
+    failures: list[str] = []
+    xt_all, has_xt = column(vrows, "cross_track")
+    xt_all = xt_all[has_xt]
+    if rejoined:  # on its path again and clear of obstacles, nothing else
         xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
         if not xt < CONVERGE_THRESHOLD_M:
-            failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
-                            f"limit {CONVERGE_THRESHOLD_M:g} m)")
-        want = assigned.get(vid, math.nan)
-        g_end = last_value(vrows, "gamma")
-        done = g_end - gamma0.get(vid, math.nan)
-        if math.isfinite(want) and abs(want) > 1e-12:
-            ratio = math.copysign(1.0, want) * done / abs(want)
-            if not ratio >= VERDICT_PROGRESS_RATIO:
-                failures.append(f"{vid}: virtual target advanced {100 * ratio:.0f} % of its assigned progress "
-                                f"(Δγ {done:.4g} of {want:.4g}, at least {100 * VERDICT_PROGRESS_RATIO:.0f} %)")
-        clear, has_clear = column(vrows, "clearance")
-        clear = clear[has_clear]
-        inside = (penetration_ticks or {}).get(vid, 0.0)
-        deepest = -float(np.min(clear)) if clear.size else 0.0
-        if deepest > 0.0 or inside > 0:
-            what = [f"{deepest:.3g} m deep"] if deepest > 0.0 else []
-            what += [f"{inside:.0f} world ticks inside"] if inside > 0 else []
-            failures.append(f"{vid}: entered an obstacle ({', '.join(what)})")
+            failures.append(f"{vid}: not on its path after rejoining (cross-track up to {xt:.3g} m over the "
+                            f"last 10 % of its rows, limit {CONVERGE_THRESHOLD_M:g} m)")
+    if not vrows:
+        failures.append(f"{vid}: no trace rows")
+    if not vrows or rejoined:
+        return failures
+    t_end = last_value(vrows, "t")
+    if duration_s is not None and t_end < duration_s - control_step_s - 1e-9:
+        failures.append(f"{vid}: trace ends at {t_end:.4g} s of a {duration_s:g} s run")
+    xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
+    if not xt < CONVERGE_THRESHOLD_M:
+        failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
+                        f"limit {CONVERGE_THRESHOLD_M:g} m)")
+    done = last_value(vrows, "gamma") - gamma0
+    if math.isfinite(assigned) and abs(assigned) > 1e-12:
+        ratio = math.copysign(1.0, assigned) * done / abs(assigned)
+        if not ratio >= VERDICT_PROGRESS_RATIO:
+            failures.append(f"{vid}: virtual target advanced {100 * ratio:.0f} % of its assigned progress "
+                            f"(Δγ {done:.4g} of {assigned:.4g}, at least {100 * VERDICT_PROGRESS_RATIO:.0f} %)")
+    clear, has_clear = column(vrows, "clearance")
+    clear = clear[has_clear]
+    deepest = -float(np.min(clear)) if clear.size else 0.0
+    if deepest > 0.0 or penetration_ticks > 0:
+        what = [f"{deepest:.3g} m deep"] if deepest > 0.0 else []
+        what += [f"{penetration_ticks:.0f} world ticks inside"] if penetration_ticks > 0 else []
+        failures.append(f"{vid}: entered an obstacle ({', '.join(what)})")
+    return failures
+
+
+def agreement_verdict(
+    rows: Mapping[str, Sequence[Mapping[str, float]]],
+    *,
+    epsilon: float | None,
+    groups: Sequence[Sequence[str]] | None = None,
+    named: bool = False,
+) -> list[str]:
+    """:func:`mission_verdict`'s check 5 (``epsilon`` None: not cooperative, nothing to check) over
+    every vehicle of ``rows`` (it reads t, k, gamma and gamma_offset), or within each of ``groups``;
+    ``named``: the failure line names the group's vehicles."""
+    failures: list[str] = []
     for group in [list(rows)] if groups is None else [[v for v in g if v in rows] for g in groups]:
         if epsilon is None or len(group) < 2:
             continue
         err = disagreement_arrays({v: rows[v] for v in group})[1]
         final = tail_mean(err, VERDICT_TAIL_FRACTION) if err.size else math.nan
         if not final <= VERDICT_AGREEMENT_EPSILONS * epsilon:
-            among = "" if groups is None and not lost else f" among {', '.join(group)}"
+            among = f" among {', '.join(group)}" if named else ""
             failures.append(f"no agreement{among}: final γ disagreement {final:.3g} > 2ε = "
                             f"{VERDICT_AGREEMENT_EPSILONS * epsilon:.3g}")
+    return failures
+
+
+def verdict_result(
+    failures: list[str],
+    *,
+    lost: Mapping[str, float] | None = None,
+    lost_at_end: Sequence[str] = (),
+    groups: Sequence[Sequence[str]] | None = None,
+) -> dict[str, object]:
+    """The verdict of :func:`mission_verdict` from its failure lines, naming the lost vehicles."""
     out: dict[str, object] = {"ok": not failures, "failures": failures}
     if lost:
+        notes = []
+        for vid in sorted(lost):
+            back = "" if vid in lost_at_end else ", then rejoined"
+            notes.append(f"{vid} lost at {lost[vid]:g} s (its plant held at zero thrust{back})")
+        if groups is not None and len(groups) > 1:
+            notes.append("the losses disconnected the graph: components "
+                         + " | ".join(", ".join(g) for g in groups) + " (each agrees on its own)")
         out["lost"] = sorted(lost)
         out["notes"] = notes
     return out

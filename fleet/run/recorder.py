@@ -47,17 +47,19 @@ from fleet.bus.session import (
     setup_logging,
 )
 from fleet.run.metrics import (
+    agreement_verdict,
     assigned_progress,
     column,
     estimation_metrics,
     formation_metrics,
     json_safe,
     last_value,
-    mission_verdict,
     percentile,
     separation_metrics,
     surviving_components,
     vehicle_metrics,
+    vehicle_verdict,
+    verdict_result,
 )
 from fleet.run.trace import EVENT_NAMES, METRIC_COLUMNS, TIMING_COLUMNS, Spill, SpilledRows, fmt, trace_names
 from fleet.scenario.config import Scenario
@@ -108,7 +110,7 @@ def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dic
 
 FATE_NAMES = ("delivered", "in_flight", "lost")  # what link_metrics tells apart (every other fate is a loss)
 FATE_CODES = {name: i for i, name in enumerate(FATE_NAMES)}
-VERDICT_COLUMNS = ("t", "k", "gamma", "cross_track", "clearance", "gamma_offset")  # what mission_verdict reads
+AGREEMENT_COLUMNS = ("t", "k", "gamma", "gamma_offset")  # what metrics.agreement_verdict reads
 
 VIEWER_URL = re.compile(r"rerun(\+https?)?://[^/\s]+/proxy")  # what rerun's GrpcSink accepts
 
@@ -386,8 +388,9 @@ class RunRecorder:
         assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0,
                                             self.rows[v.id].load(("t",))[-1]["t"] if self.rows[v.id] else 0.0)
                     for v in self.sc.vehicles}
+        judged: dict[str, list[str]] = {}  # the verdict's failure lines of each vehicle judged
         for v in self.sc.vehicles:
-            self.rows[v.id].load()  # one vehicle's metric columns in memory at a time
+            self.rows[v.id].load(lazy=True)  # a column in memory when a metric reads it
             vm = vehicle_metrics(self.rows[v.id])
             vm["controller"] = v.controller.value
             g_end = last_value(self.rows[v.id], "gamma")
@@ -414,6 +417,12 @@ class RunRecorder:
                 est = {k2: x for k2, x in est.items() if not k2.startswith("current_")}
             vm.update(est)
             rows = self.rows[v.id]
+            if v.id not in self.lost_now:  # the verdict's checks of this vehicle, while its columns are here
+                judged[v.id] = vehicle_verdict(
+                    v.id, rows, gamma0=v.gamma0, assigned=assigned[v.id],
+                    penetration_ticks=wstats.get(f"penetration_ticks.{v.id}", 0.0),
+                    duration_s=self.sc.ticks * self.tick_s, control_step_s=self.sc.time.control_step_s,
+                    rejoined=v.id in self.lost_at)
             age_cols = [column(rows, c) for c in rows.columns if c.startswith("info_age_")]
             if age_cols:  # age of the neighbour information used, over every neighbour and row
                 a = np.column_stack([vals for vals, _ in age_cols])
@@ -453,23 +462,26 @@ class RunRecorder:
             metrics.update(formation_metrics(self.fleet_ticks.load(), sim_time))
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
         metrics.update(separation_metrics(self.sep_min, self.traj_fates, metrics["vehicles"]))
-        for rows in self.rows.values():  # the verdict reads every vehicle: only its columns
-            rows.load(VERDICT_COLUMNS)
         groups = None
         if self.lost_at:
             metrics["degraded"] = sorted(self.lost_at)
             if self.sc.cooperation.enabled:
                 groups = surviving_components(self.ids, self.sc.cooperation.edges, sorted(self.lost_now))
                 metrics["components"] = groups  # of the graph left at the end (one: still connected)
-        metrics["verdict"] = mission_verdict(
-            self.rows, gamma0={v.id: v.gamma0 for v in self.sc.vehicles}, assigned=assigned,
-            epsilon=self.sc.cooperation.epsilon if self.sc.cooperation.enabled else None, status=status,
-            reason=reason, penetration_ticks={vid: wstats[f"penetration_ticks.{vid}"] for vid in self.ids
-                                              if f"penetration_ticks.{vid}" in wstats},
-            duration_s=self.sc.ticks * self.tick_s, control_step_s=self.sc.time.control_step_s,
-            lost={vid: k * self.tick_s for vid, k in self.lost_at.items()}, lost_at_end=sorted(self.lost_now),
-            groups=groups,
-        )  # fmt: skip
+        # the verdict (metrics.mission_verdict, composed here from its parts so that one vehicle's
+        # columns are in memory at a time): the run, each vehicle (above), then the agreement, which
+        # reads t, k and γ − s of every vehicle
+        failures = [] if status == "completed" else [f"run {status}" + (f": {reason}" if reason else "")]
+        for vid in self.ids:
+            failures += judged.get(vid, [])
+        if self.sc.cooperation.enabled:
+            for vid in self.ids:
+                self.rows[vid].load(AGREEMENT_COLUMNS, lazy=True)
+            failures += agreement_verdict(
+                {vid: rows for vid, rows in self.rows.items() if vid not in self.lost_now},
+                epsilon=self.sc.cooperation.epsilon, groups=groups, named=bool(self.lost_at))
+        metrics["verdict"] = verdict_result(failures, lost={vid: k * self.tick_s for vid, k in self.lost_at.items()},
+                                            lost_at_end=sorted(self.lost_now), groups=groups)
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
             f.close()

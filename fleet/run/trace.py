@@ -140,7 +140,7 @@ class Spill:
         self._array(self.typecode, values).tofile(self._f)
         self.n += 1
 
-    def load(self, pick: list[int] | None = None, block_rows: int = 4096):
+    def load(self, pick: list[int] | None = None, block_rows: int = 1024):
         """The records as an (n, width) array, or only the fields ``pick`` as (n, len(pick)), read
         ``block_rows`` records at a time (what is read beyond the result is one block)."""
         import numpy as np
@@ -160,6 +160,17 @@ class Spill:
         self._f.seek(0, 2)
         return data
 
+    def record(self, i: int):
+        """Record ``i`` alone, as a (width,) array."""
+        import numpy as np
+
+        dtype = np.dtype(np.float64 if self.typecode == "d" else np.uint8)
+        self._f.flush()
+        self._f.seek(i * self.width * dtype.itemsize)
+        data = np.fromfile(self._f, dtype=dtype, count=self.width)
+        self._f.seek(0, 2)
+        return data
+
     def close(self) -> None:
         self._f.close()
 
@@ -170,7 +181,9 @@ class SpilledRows:
     dict of ~50 floats is ~3.6 KB; a spilled row is 9 bytes per metric column, on disk).
 
     ``load(columns)`` reads the spill back, keeping only ``columns``; rows are then views on that
-    array: ``rows[i]["x"]`` is the very float that was appended (``k`` an int, as written)."""
+    array: ``rows[i]["x"]`` is the very float that was appended (``k`` an int, as written).
+    ``load(lazy=True)`` reads nothing at once: each column is read from the spill when asked for,
+    so what is in memory is what the metric computed from the rows holds."""
 
     def __init__(self, columns: tuple[str, ...]) -> None:
         self.columns = columns
@@ -179,17 +192,23 @@ class SpilledRows:
         self._present = Spill(len(columns), "B")  # 1 where the row has the key
         self._vals = None
         self._has = None
-        self._pos: dict[str, int] = {}
+        self._pos: dict[str, int] = {}  # loaded column → its index in _vals (lazy: in the spill's record)
+        self._lazy = False
 
     def append(self, row: dict) -> None:
         self._values.append([float(row[c]) if c in row else 0.0 for c in self.columns])
         self._present.append([c in row for c in self.columns])
 
-    def load(self, columns: tuple[str, ...] | None = None) -> SpilledRows:
-        """Read the rows back with only ``columns`` (default: all); returns self."""
+    def load(self, columns: tuple[str, ...] | None = None, *, lazy: bool = False) -> SpilledRows:
+        """Read the rows back with only ``columns`` (default: all), or (``lazy``) make them readable
+        one column at a time from the spill; returns self."""
         cols = tuple(c for c in (columns or self.columns) if c in self.index)
-        pick = None if cols == self.columns else [self.index[c] for c in cols]
         self._vals = self._has = None  # what was loaded before goes first
+        self._lazy = lazy
+        if lazy:
+            self._pos = {c: self.index[c] for c in cols}
+            return self
+        pick = None if cols == self.columns else [self.index[c] for c in cols]
         self._vals, self._has = self._values.load(pick), self._present.load(pick).view(bool)
         self._pos = {c: j for j, c in enumerate(cols)}
         return self
@@ -201,12 +220,22 @@ class SpilledRows:
         j = self._pos.get(key)
         if j is None:
             return np.full(len(self), np.nan), np.zeros(len(self), dtype=bool)
+        if self._lazy:
+            has = self._present.load([j])[:, 0].view(bool)
+            return np.where(has, self._values.load([j])[:, 0], np.nan), has
         has = self._has[:, j]
         return np.where(has, self._vals[:, j], np.nan), has
+
+    def _row(self, i: int):
+        """(values, presence) of row ``i``, indexed by ``_pos``."""
+        if self._lazy:
+            return self._values.record(i), self._present.record(i).view(bool)
+        return self._vals[i], self._has[i]
 
     def unload(self) -> None:
         self._vals = self._has = None
         self._pos = {}
+        self._lazy = False
 
     def close(self) -> None:
         self.unload()
@@ -244,7 +273,7 @@ class _SpilledRow:
 
     def _col(self, key: object) -> int | None:
         j = self._rows._pos.get(key)
-        return j if j is not None and self._rows._has[self._i, j] else None
+        return j if j is not None and self._rows._row(self._i)[1][j] else None
 
     def __contains__(self, key: object) -> bool:
         return self._col(key) is not None
@@ -253,14 +282,14 @@ class _SpilledRow:
         j = self._col(key)
         if j is None:
             raise KeyError(key)
-        v = float(self._rows._vals[self._i, j])
+        v = float(self._rows._row(self._i)[0][j])
         return int(v) if key == "k" else v
 
     def get(self, key: str, default=None):
         return self[key] if self._col(key) is not None else default
 
     def __iter__(self):
-        has = self._rows._has[self._i]
+        has = self._rows._row(self._i)[1]
         return (c for c, j in self._rows._pos.items() if has[j])
 
     def keys(self):
