@@ -15,11 +15,12 @@ import numpy as np
 import pytest
 
 from fleet.model.paths import Circle, Line, SpeedProfile
+from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
 from vehicle.flc import FLCGains, InputSet, OuterInput
-from vehicle.mpc import MPC, SolveStatus, make_runner
+from vehicle.mpc import MPC, SolveStatus, make_runner, separation_slack_guess
 from vehicle.rti import RTIRunner, violations
 
 TS = 0.2
@@ -168,6 +169,96 @@ def test_a_cold_start_converges_and_takes_the_better_basin():
     assert res.f == pytest.approx(ref.f, rel=1e-6)
     single = rti.solve(prob.p, mpc.cold_guess(prob, x.current))  # warm now: one iteration from the FLC guess
     assert single.iterations <= 4
+
+
+# ---- with the separation rows of two neighbours ([collision], issue 15) ---------------------------------
+
+ALONG_X = Line(origin=(0.0, 0.0), direction=(1.0, 0.0))
+N_SEP = 10  # the default horizon
+
+
+def two_neighbour_mpc(centres, radii) -> MPC:
+    """The L-MPC on the x axis at (0, 0, 0) with two neighbour slots set (centres (2, N, 2), radii (2, N))."""
+    mpc = MPC(path=ALONG_X, speed=SpeedProfile(unit="mps", base=1.0), gains=FLCGains(delta=-0.2), inputs=InputSet(),
+              cfg=MPCConfig(solve_cap_ms=0.0), control_step_s=TS, variant=Controller.LMPC,
+              separation=CollisionConfig(enabled=True))  # fmt: skip
+    mpc.set_neighbours(centres, radii)
+    return mpc
+
+
+def neighbour_distances(mpc: MPC, x: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """|p_{k+1} − c_j,k| (2, N) of a decision vector's plan."""
+    p = np.stack([x[mpc.ocp.idx_z[k + 1][:2]] for k in range(mpc.ocp.n_stages)])
+    return np.stack([np.hypot(*(p - c).T) for c in centres])
+
+
+def test_rti_iterated_with_two_neighbours_reaches_fatrop_solution_and_separation():
+    """Two neighbour slots on: one crossing the path 3 m ahead (R = 3 m, its row binding at the optimum), one
+    parked off the path (R = 2.5 m). The RTI iterated at the fixed parameters from the cold guess (which runs
+    through the crossing neighbour: slack ≈ 10 m), with the runner's own damping of repeated QPs, reaches
+    fatrop's point: the same first control, plan, cost and closest approach to each neighbour."""
+    k = TS * np.arange(1, N_SEP + 1)
+    centres = np.stack([np.c_[3.0 + 0 * k, -2.5 + k], np.c_[5.0 + 0 * k, 2.6 + 0 * k]])
+    radii = np.stack([np.full(N_SEP, 3.0), np.full(N_SEP, 2.5)])
+    mpc = two_neighbour_mpc(centres, radii)
+    x = OuterInput(eta=np.zeros(3), v_r=0.0, current=(0.0, 0.0), gamma=0.5, u_c=0.0)
+    prob = mpc.problem(x)
+    guess = mpc.cold_guess(prob, x.current)
+    slacks = np.concatenate(mpc.ocp.idx_s_sep)
+    assert guess[slacks].sum() > 5.0  # the guess drives through the crossing neighbour
+    ref = mpc.solver.solve(prob.p, guess)
+    assert ref.status is SolveStatus.SUCCESS
+    rti = make_runner("rti", mpc.ocp, mpc.cfg)
+    rti.prev = ref  # warm: each call is one real-time iteration (more QPs only on its own transient rule)
+    xk = guess
+    for _ in range(200):
+        res = rti.solve(prob.p, xk)
+        assert res.status is SolveStatus.SUCCESS, res.detail
+        step = np.max(np.abs(res.x - xk))
+        xk = xk + 0.5 * (res.x - xk)  # damped, as the runner damps its repeated QPs (full steps can 2-cycle)
+        if step < 1e-8:
+            break
+    assert step < 1e-7
+    w = mpc.ocp.idx_w[0]
+    assert np.max(np.abs(res.x[w] - ref.x[w])) < 1e-3
+    assert np.max(np.abs(res.x - ref.x)) < 1e-3
+    ocp = mpc.ocp  # fatrop's cost with its slacks clipped into s ≥ 0 (it stops ~1e-8 outside, ρ = 1e6 per metre)
+    x_ref = ref.x.copy()
+    x_ref[slacks] = np.maximum(x_ref[slacks], 0.0)
+    x_ref[ocp.idx_s] = np.maximum(x_ref[ocp.idx_s], 0.0)
+    f_ref = float(ca.Function("f", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["f"]])(x_ref, prob.p))
+    assert res.f == pytest.approx(f_ref, rel=1e-6)
+    d_rti, d_ref = neighbour_distances(mpc, res.x, centres), neighbour_distances(mpc, ref.x, centres)
+    assert np.max(np.abs(d_rti.min(axis=1) - d_ref.min(axis=1))) < 1e-3
+    assert d_ref[0].min() == pytest.approx(3.0, abs=1e-3)  # the crossing neighbour's row is active …
+    assert np.max(np.abs(res.x[slacks])) < 1e-6  # … and met without slack
+
+
+@pytest.mark.parametrize("at", [(2.0, 0.3), (2.5, 0.05), (3.0, -0.2)])
+def test_each_separation_slack_the_rti_returns_is_the_least_its_row_needs(at):
+    """A neighbour appears on the plan (parked 2–3 m ahead, R = 3 m) after a step without one: one warm RTI
+    solve from that plan. The QP sets the slacks against the linearised distance, which under-estimates the
+    convex |p − c|; at the returned point every slack is the least its row needs (s = 0 or the row d + s − R
+    active, read from the returned g: min(s, g − lbg) = 0) and the returned cost is the NLP's there."""
+    centres, radii = np.zeros((2, N_SEP, 2)), np.zeros((2, N_SEP))
+    mpc = two_neighbour_mpc(centres, radii)
+    x = OuterInput(eta=np.zeros(3), v_r=0.0, current=(0.0, 0.0), gamma=0.5, u_c=0.0)
+    prob = mpc.problem(x)
+    free = mpc.solver.solve(prob.p, mpc.cold_guess(prob, x.current))  # no neighbour yet
+    centres[0], radii[0] = np.asarray(at, float), 3.0
+    mpc.set_neighbours(centres, radii)
+    prob = mpc.problem(x)
+    rti = make_runner("rti", mpc.ocp, mpc.cfg)
+    rti.prev = free
+    res = rti.solve(prob.p, separation_slack_guess(mpc.ocp, free.x.copy(), prob.p[-3 * 2 * N_SEP:]))
+    assert res.status is SolveStatus.SUCCESS
+    ocp = mpc.ocp
+    s = res.x[np.concatenate(ocp.idx_s_sep)]
+    row = res.g[np.concatenate(ocp.idx_sep)] - ocp.lbg[np.concatenate(ocp.idx_sep)]
+    assert np.max(np.minimum(s, row)) < 1e-9
+    assert np.min(s) >= 0.0 and np.min(row) > -1e-4
+    f = ca.Function("f", [ocp.nlp["x"], ocp.nlp["p"]], [ocp.nlp["f"]])
+    assert res.f == pytest.approx(float(f(res.x, prob.p)), rel=1e-12)
 
 
 def test_a_failed_qp_falls_back_to_the_flc_law_and_is_counted():

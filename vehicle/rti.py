@@ -134,6 +134,20 @@ def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.nda
                           ["x", "p"], ["h", "q", "a", "lba", "uba", "lbx", "ubx"], {"cse": True})  # fmt: skip
     nlp_eval = ca.Function("rti_nlp", [x, p], [g, f])
     xn = x + delta
+    # the separation slacks at their least value at the new point (s_j,k ← max(R − d, 0) = max(s − g_sep, 0): the
+    # row is d + s − R, linear in s with slope 1): the QP set them against the LINEARISED distance, which
+    # under-estimates the convex |p − c|, so after a large step they overstate what the point needs (by up to
+    # metres, each costing ρ = 1e6 per metre) and hide the row's linearisation error from the violation check;
+    # the excess is returned as that error (more than RTI_NONLINEAR_TOL triggers another QP, as a violation does)
+    excess = ca.SX(0)
+    if ocp.n_sep:
+        s_idx = np.concatenate(ocp.idx_s_sep).astype(int).tolist()
+        r_idx = np.concatenate(ocp.idx_sep).astype(int).tolist()
+        g_sep = nlp_eval(xn, p)[0][r_idx]
+        s_new = ca.fmax(xn[s_idx] - g_sep, 0.0)
+        excess = ca.mmax(xn[s_idx] - s_new)
+        xn = ca.SX(xn)
+        xn[s_idx] = s_new
     gn, fn = nlp_eval(xn, p)
     # the checks' numbers at the point (computed here: numpy on small arrays costs more than the QP)
     # strict rows: the linear ones (exact in the QP) and those of the first stage (gap row 0, obstacles at z_1,
@@ -148,7 +162,7 @@ def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.nda
                          xn[np.flatnonzero(fin).tolist()] - ca.DM(ocp.ubx[fin])))  # fmt: skip
     v_lin = ca.mmax(rows[np.flatnonzero(strict).tolist()]) if strict.any() else ca.SX(0)
     v_nl = ca.mmax(rows[np.flatnonzero(~strict).tolist()]) if (~strict).any() else ca.SX(0)
-    viol = ca.fmax(ca.vertcat(vx, v_lin, v_nl), 0.0)
+    viol = ca.fmax(ca.vertcat(vx, v_lin, v_nl, excess), 0.0)
     expand = ca.Function("rti_expand", [x, p, du], [xn, gn, fn, viol], ["x", "p", "du"], ["x_next", "g", "f", "viol"],
                          {"cse": True})  # fmt: skip
     return qp_data, expand, idx_u, idx_rows, strict
@@ -186,7 +200,7 @@ class RTIRunner(CappedRunner):
         sol = self.qp(h=h, g=q, a=a, lba=lba, uba=uba, lbx=lbu, ubx=ubu)
         xn, gn, fn, viol = self.expand(xs, ps, sol["x"])
         self.iteration = ca.Function("lmpc_rti_step", [xp], [ca.vertcat(xn, gn, fn, viol, sol["lam_x"], sol["lam_a"])])
-        ends = np.cumsum([n, ng, 1, 3, self.idx_u.size, self.idx_rows.size])
+        ends = np.cumsum([n, ng, 1, 4, self.idx_u.size, self.idx_rows.size])
         self._slices = [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
         self.prev: SolveResult | None = None
         self.dead = False
@@ -216,7 +230,8 @@ class RTIRunner(CappedRunner):
             x, viol, finite, stats = out[0], out[3], out[-2], out[-1]
             if not stats.get("success", False) or i == n_qp - 1 or not finite:
                 break
-            if (cold and np.max(np.abs(x - xd)) > RTI_COLD_STEP_TOL) or (not cold and viol[2] > RTI_NONLINEAR_TOL):
+            nonlinear = max(viol[2], viol[3])  # a tail row's violation, or the separation slacks' excess
+            if (cold and np.max(np.abs(x - xd)) > RTI_COLD_STEP_TOL) or (not cold and nonlinear > RTI_NONLINEAR_TOL):
                 xd = xd + RTI_DAMPING * (x - xd)  # the next QP at a damped step (a full one can 2-cycle)
             else:
                 break
