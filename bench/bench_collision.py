@@ -9,7 +9,9 @@ closed around the prediction model (4.24) as the plant, every vehicle holding th
 (no cooperation). At every control step each vehicle's problem is solved by the OCP with the separation
 rows (the one applied) and by the OCP of the thesis without them (``collision.enabled = false``), from
 their own warm starts; ``solve_ms`` is the thread CPU time per solve (vehicle/mpc.py). Reports the
-median and p95 per repeat and the median of the repeats' medians; writes bench/results/collision.json.
+median and p95 per repeat and the median of the repeats' medians, the minimum separation, the fraction of
+steps that took more than one iteration (the RTI's extra QPs) and the tracking (|p − p_d(γ)| over the last
+10 s, every vehicle); writes bench/results/collision.json.
 ``--solver`` sets ``vehicles.*.mpc.solver`` for both OCPs (default the scenario's, fatrop); the load
 average (1 min) at the start and end of each repeat is recorded with it (the VM is shared).
 """
@@ -47,7 +49,9 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
     plans: dict[str, tuple[float, np.ndarray]] = {}
     t_sep, t_plain, slots_used, fails, it_sep, it_plain = [], [], [], 0, [], []
     min_sep = np.inf
-    for step in range(round(duration_s / ts)):
+    n_steps = round(duration_s / ts)
+    pos_err: list[float] = []  # |p − p_d(γ)| [m] of every vehicle over the last 10 s (tracking, with the rows)
+    for step in range(n_steps):
         t = step * ts
         new_plans = {}
         for vid in ids:
@@ -74,6 +78,8 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
             eta[vid] = eta[vid] + ts * np.array([out.u_d * c, out.u_d * s, out.r_d])
             path, sp = speed[vid]
             gamma[vid] += ts * float(sp.gamma_dot(path, gamma[vid]))
+            if (n_steps - 1 - step) * ts < 10.0:
+                pos_err.append(float(np.hypot(*(eta[vid][:2] - np.asarray(path.p(gamma[vid]), float).ravel()))))
         plans = new_plans
         pos = [eta[v][:2] for v in ids]
         min_sep = min(min_sep, min(float(np.hypot(*(a - b))) for i, a in enumerate(pos) for b in pos[i + 1:]))
@@ -88,10 +94,13 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
         "without_ms_p95": float(np.percentile(t_plain, 95)),
         "fallbacks_with_separation": fails,
         "iterations_with_separation_p50": float(np.median(it_sep)),
+        "iterations_with_separation_p95": float(np.percentile(it_sep, 95)),
+        "fraction_iterating_with_separation": float(np.mean(np.asarray(it_sep) > 1)),  # RTI: steps of > 1 QP
         "iterations_without_p50": float(np.median(it_plain)),
         "ms_per_iteration_with": float(np.sum(t_sep) / max(np.sum(it_sep), 1)),
         "ms_per_iteration_without": float(np.sum(t_plain) / max(np.sum(it_plain), 1)),
         "min_separation_m": min_sep,
+        "position_error_last_10s_m": float(np.mean(pos_err)),
         "load_avg_start": load0,
         "load_avg_end": os.getloadavg()[0],
     }
@@ -121,7 +130,9 @@ def main() -> None:
     print(json.dumps(summary, indent=2))
     print(f"solves per run {runs[0]['solves']}, with both slots in use {runs[0]['solves_with_two_neighbours']}, "
           f"fallbacks {[r['fallbacks_with_separation'] for r in runs]}, "
-          f"min separation {[round(r['min_separation_m'], 3) for r in runs]} m")
+          f"min separation {[round(r['min_separation_m'], 3) for r in runs]} m, "
+          f"|p − p_d| over the last 10 s {[round(r['position_error_last_10s_m'], 3) for r in runs]} m, "
+          f"steps of > 1 iteration {[round(r['fraction_iterating_with_separation'], 3) for r in runs]}")
 
 
 if __name__ == "__main__":

@@ -14,9 +14,11 @@ and the quadratic programme
     min_Δ  ½ Δᵀ H Δ + ∇f(x̄)ᵀ Δ
     s.t.   lbg − g(x̄) ≤ ∂g/∂x(x̄) Δ ≤ ubg − g(x̄),   lbx − x̄ ≤ Δ ≤ ubx − x̄
 
-is solved once (only in a transient, when the full step leaves a nonlinear row violated by more than
-``RTI_NONLINEAR_TOL``, up to ``RTI_MAX_QPS`` QPs, each linearised at a half step: full Gauss-Newton
-steps 2-cycled from the 2a start); x̄ + Δ is the step's solution. H = 2 J_rᵀ J_r + εI is the Gauss-Newton Hessian of the
+is solved once (only in a transient, when the full step leaves a nonlinear row violated, or a separation
+slack above what its row needs at the new point (the QP sets it against the linearised distance; it is
+returned at the least value), by more than ``RTI_NONLINEAR_TOL``, up to ``RTI_MAX_QPS`` QPs, each linearised
+at a half step: full Gauss-Newton steps 2-cycled from the 2a start); x̄ + Δ is the step's solution.
+H = 2 J_rᵀ J_r + εI is the Gauss-Newton Hessian of the
 least-squares cost f = |r(x, p)|² + ℓ(x) (``OCP.lsq_residual``: the position and heading residuals
 of (4.32), 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², the control residuals, and the slacks of
 the exact penalties ρ s + s², whose linear parts ℓ enter through the exact gradient), ε = 1e-8 a
@@ -96,7 +98,8 @@ def qp_functions(ocp: OCP) -> tuple[ca.Function, ca.Function, np.ndarray, np.nda
              separation),  lbx − x̄ ≤ Δu ≤ ubx − x̄  (on ``idx_u``).
 
     Returns (qp_data: x̄, p → (H, q, A, lba, uba, lbu, ubu); expand: x̄, p, Δu → (x̄ + MΔu + m, g and f there,
-    the violations (bounds, strict rows, tail rows) there), idx_u, idx_rows, the mask of the strict rows)."""
+    the violations (bounds, strict rows, tail rows) and the separation slacks' excess there: the separation
+    slacks are returned at the least value their rows need), idx_u, idx_rows, the mask of the strict rows)."""
     x, p = ocp.nlp["x"], ocp.nlp["p"]
     f, g = ocp.nlp["f"], ocp.nlp["g"]
     n = x.numel()
@@ -192,7 +195,8 @@ class RTIRunner(CappedRunner):
         self.qp = ca.conic(f"lmpc_rti_{qp}", qp, {"h": h_sp, "a": a_sp}, opts)
         # the whole iteration as ONE call from Python (each call costs tens of µs): QP data → QP → point;
         # its stats() are those of the QP inside (CasADi forwards them), so the QP's status is still read
-        # and one vector in and out: [x̄; p] → [x̄ + Δ; g; f; violations (bounds, linear, nonlinear); λ_u; λ_rows]
+        # and one vector in and out: [x̄; p] → [x̄ + Δ; g; f; violations (bounds, linear, nonlinear, slack excess);
+        # λ_u; λ_rows]
         n, ng = ocp.n_var, ocp.lbg.size
         xp = ca.MX.sym("xp", n + ocp.nlp["p"].numel())
         xs, ps = xp[:n], xp[n:]
