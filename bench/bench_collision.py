@@ -50,6 +50,7 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
     t_sep, t_plain, slots_used, fails, it_sep, it_plain = [], [], [], 0, [], []
     min_sep = np.inf
     n_steps = round(duration_s / ts)
+    per_vehicle: dict[str, list[float]] = {vid: [] for vid in ids}  # solve_ms with the rows, per vehicle
     pos_err: list[float] = []  # |p − p_d(γ)| [m] of every vehicle over the last 10 s (tracking, with the rows)
     for step in range(n_steps):
         t = step * ts
@@ -68,6 +69,7 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
             tel = out.telemetry
             fails += int(tel["fallback"] > 0)
             t_sep.append(tel["solve_ms"])
+            per_vehicle[vid].append(tel["solve_ms"])
             t_plain.append(ref.telemetry["solve_ms"])
             it_sep.append(tel["iterations"])
             it_plain.append(ref.telemetry["iterations"])
@@ -90,6 +92,7 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
         "with_separation_ms_p50": float(np.median(t_sep)),
         "with_separation_ms_p95": float(np.percentile(t_sep, 95)),
         "with_two_neighbours_ms_p50": float(np.median(active)) if active else float("nan"),
+        "with_separation_ms_p50_per_vehicle": {vid: float(np.median(v)) for vid, v in per_vehicle.items()},
         "without_ms_p50": float(np.median(t_plain)),
         "without_ms_p95": float(np.percentile(t_plain, 95)),
         "fallbacks_with_separation": fails,
