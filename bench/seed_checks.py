@@ -90,10 +90,16 @@ def check(scenario: str, metrics: dict[str, dict[str, float]]) -> list[str]:
 
 
 def collect(folder: Path) -> list[tuple[int, dict[str, dict[str, float]]]]:
+    """(seed, metrics) of every finished run of the sweep. A run without ``metrics.json`` never
+    finished (a batch stopped mid-run): its ``trace.csv`` is streamed, so it would read as a short
+    run; it is left out, with a note on stderr."""
     sweep = json.loads((folder / "sweep.json").read_text())
     out = []
     for run in sweep["runs"]:
         d = folder / run["folder"]
+        if (d / "trace.csv").is_file() and not (d / "metrics.json").is_file():
+            print(f"seed_checks: {d}: unfinished (no metrics.json), left out", file=sys.stderr)
+            continue
         if (d / "trace.csv").is_file():
             seed = tomllib.loads((d / "scenario.toml").read_text())["scenario"]["seed"]
             out.append((int(seed), run_metrics(d)))
