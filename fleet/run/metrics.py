@@ -316,7 +316,7 @@ def mission_verdict(
     """
     lost = dict(lost or {})
     rows = {vid: vrows for vid, vrows in rows.items() if vid not in lost_at_end}
-    failures = [] if status == "completed" else [f"run {status}" + (f": {reason}" if reason else "")]
+    failures = run_verdict(status, reason)
     for vid, vrows in rows.items():
         failures += vehicle_verdict(
             vid, vrows, gamma0=gamma0.get(vid, math.nan), assigned=assigned.get(vid, math.nan),
@@ -324,6 +324,11 @@ def mission_verdict(
             control_step_s=control_step_s, rejoined=vid in lost)
     failures += agreement_verdict(rows, epsilon=epsilon, groups=groups, named=groups is not None or bool(lost))
     return verdict_result(failures, lost=lost, lost_at_end=lost_at_end, groups=groups)
+
+
+def run_verdict(status: str, reason: str = "") -> list[str]:
+    """:func:`mission_verdict`'s check 1 of the run itself: its failure line unless it completed."""
+    return [] if status == "completed" else [f"run {status}" + (f": {reason}" if reason else "")]
 
 
 def vehicle_verdict(

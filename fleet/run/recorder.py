@@ -55,6 +55,7 @@ from fleet.run.metrics import (
     json_safe,
     last_value,
     percentile,
+    run_verdict,
     separation_metrics,
     surviving_components,
     vehicle_metrics,
@@ -385,8 +386,8 @@ class RunRecorder:
             metrics["wall_per_tick_ms"] = 1e3 * wstats["lockstep_wall_s"] / ticks
         # assigned progress over the time each vehicle's trace covers (0 … its last row; the verdict
         # checks that this is the run's duration, to one control step)
-        assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0,
-                                            self.rows[v.id].load(("t",))[-1]["t"] if self.rows[v.id] else 0.0)
+        t_end = {vid: rows.load(("t",), lazy=True)[-1]["t"] if rows else 0.0 for vid, rows in self.rows.items()}
+        assigned = {v.id: assigned_progress(self.paths[v.id], v.speed.build(), v.gamma0, t_end[v.id])
                     for v in self.sc.vehicles}
         judged: dict[str, list[str]] = {}  # the verdict's failure lines of each vehicle judged
         for v in self.sc.vehicles:
@@ -471,7 +472,7 @@ class RunRecorder:
         # the verdict (metrics.mission_verdict, composed here from its parts so that one vehicle's
         # columns are in memory at a time): the run, each vehicle (above), then the agreement, which
         # reads t, k and γ − s of every vehicle
-        failures = [] if status == "completed" else [f"run {status}" + (f": {reason}" if reason else "")]
+        failures = run_verdict(status, reason)
         for vid in self.ids:
             failures += judged.get(vid, [])
         if self.sc.cooperation.enabled:
