@@ -1,7 +1,8 @@
 """The sway-aware MHE's solve time in a whole fleet run, against warm IPOPT on the same problems.
 
 Runs ``fleet run 5`` (real processes) with ``vehicles.auv2.mhe.shadow_solver = "ipopt"``: AUV2's
-vehicle process solves every MHE window with its solver (fatrop, applied) and again with IPOPT
+vehicle process solves every MHE window with its solver (the scenario's: Gauss-Newton since Dec 16,
+fatrop before; ``--mhe-solver`` overrides it; applied) and again with IPOPT
 (warm-started from its own previous solution, not applied), and logs both CPU times (thread time
 of the solver call) to ``timing.csv`` (``mhe_ms``, ``mhe_shadow_ms``) with the largest state
 difference between the two (``shadow_mhe_dx``). Prints medians, p95, the ratio and the agreement.
@@ -13,7 +14,8 @@ by fatrop (applied) and by warm IPOPT (shadow) in the same run (``solve_ms``, ``
 ``shadow_du`` the largest difference of the first control), so both targets (MHE ≤ 1 ms, L-MPC
 ≤ 0.7 ms median) come from one fleet run.
 
-Usage: ``python -m bench.bench_mhe_fleet [--scenario 5] [--duration S] [--out DIR] [--lmpc] [--reuse]``.
+Usage: ``python -m bench.bench_mhe_fleet [--scenario 5] [--duration S] [--out DIR] [--lmpc] [--mhe-solver NAME]
+[--reuse]``.
 """
 
 from __future__ import annotations
@@ -39,8 +41,8 @@ def read_timing(run: Path, vid: str = "auv2") -> dict[str, np.ndarray]:
 
 def summary(t: dict[str, np.ndarray]) -> dict[str, float]:
     a, b = t["mhe_ms"], t["mhe_shadow_ms"]
-    return {"samples": float(a.size), "fatrop_median_ms": float(np.median(a)),
-            "fatrop_p95_ms": float(np.percentile(a, 95)),
+    return {"samples": float(a.size), "applied_median_ms": float(np.median(a)),
+            "applied_p95_ms": float(np.percentile(a, 95)),
             "ipopt_median_ms": float(np.median(b)), "ipopt_p95_ms": float(np.percentile(b, 95)),
             "ratio_median": float(np.median(b) / np.median(a)),
             "ipopt_failures": float(np.sum(t["shadow_mhe_ok"] < 0.5)),
@@ -73,18 +75,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("runs/bench-mhe-fleet"))
     ap.add_argument("--reuse", action="store_true")
     ap.add_argument("--lmpc", action="store_true", help="also shadow every L-MPC step with warm IPOPT")
+    ap.add_argument("--mhe-solver", help="AUV2's applied MHE solver (default: the scenario's)")
     args = ap.parse_args(argv)
     if not args.reuse:
         cmd = [sys.executable, "-m", "fleet.cli", "run", args.scenario, "--no-rrd", "--out", str(args.out),
                "--set", 'vehicles.auv2.mhe.shadow_solver="ipopt"']
         if args.lmpc:
             cmd += ["--set", 'vehicles.*.mpc.shadow_solver="ipopt"']
+        if args.mhe_solver:
+            cmd += ["--set", f'vehicles.auv2.mhe.solver="{args.mhe_solver}"']
         if args.duration:
             cmd += ["--duration", str(args.duration)]
         subprocess.run(cmd, check=True)
     s = summary(read_timing(args.out))
     metrics = json.loads((args.out / "metrics.json").read_text())["vehicles"]["auv2"]
-    s["fatrop_failures"] = float(metrics.get("mhe_failures", float("nan")))
+    s["applied_failures"] = float(metrics.get("mhe_failures", float("nan")))
     if args.lmpc:
         s.update(read_lmpc(args.out))
     for k, v in s.items():

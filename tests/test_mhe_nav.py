@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -15,7 +16,7 @@ from fleet.scenario.config import load_scenario
 from fleet.scenario.estimation import MHEConfig, MHEModel, MHESolver, VelocityInput
 from fleet.scenario.schema import ScenarioError
 from vehicle.inner import InnerLoop
-from vehicle.mhe_nav import ActuatorModel, NavMHE, discrete_model, model_rhs
+from vehicle.mhe_nav import ActuatorModel, NavMHE, discrete_model, gauss_newton_step, model_rhs
 from world.plant import ActuatorLimits, Plant, derivatives
 
 SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 [m², m², rad²]
@@ -150,11 +151,70 @@ def test_the_arrival_cost_matters(with_arrival, without_arrival):
     assert np.sqrt(np.mean(off["pos"] ** 2)) > np.sqrt(np.mean(on["pos"] ** 2))
 
 
-def test_fatrop_matches_ipopt():
-    run = simulate(dyn_cfg(), seconds=12.0, extra=(MHESolver.IPOPT,))
+@pytest.mark.parametrize("kind", [MHESolver.GAUSS_NEWTON, MHESolver.FATROP])
+def test_solver_matches_ipopt(kind):
+    run = simulate(dyn_cfg(solver=kind), seconds=12.0, extra=(MHESolver.IPOPT,))
     a, b = run["est"][None], run["est"][MHESolver.IPOPT]
+    assert run["mhe"][None].kind is kind
     assert run["mhe"][MHESolver.IPOPT].failures == 0 and run["mhe"][None].failures == 0
     np.testing.assert_allclose(a, b, atol=1e-4)
+
+
+@pytest.mark.parametrize("n", [1, 4, 10])
+@pytest.mark.parametrize("speeds_measured", [True, False])
+def test_riccati_step_is_the_dense_gauss_newton_step(n, speeds_measured):
+    """The Riccati recursion's step against −(JᵀJ + D)⁻¹ g built in numpy from the rollout's Jacobian
+    (CasADi AD of the single-shooting residual: a second code path), V and λ² = −gᵀd too."""
+    f = discrete_model(MARES, 0.1)
+    w_z = np.array([10.0, 10.0, 100.0, 10.0, 100.0]) if speeds_measured else np.array([10.0, 10.0, 100.0, 0.0, 0.0])
+    w_w = 1.0 / np.array([1e-4, 1e-4, 1e-4, 1e-7, 1e-7])
+    step = gauss_newton_step(n, f, w_z=w_z, w_w=w_w)
+    nth = 8 + 5 * n
+    th = ca.SX.sym("th", nth)
+    z, tau = ca.SX.sym("z", 5, n + 1), ca.SX.sym("tau", 2, n)
+    xs = [th[:8]]
+    for i in range(n):
+        xs.append(f(xs[i], tau[:, i]) + ca.vertcat(ca.SX(3, 1), th[8 + 5 * i:13 + 5 * i]))
+    rows = np.flatnonzero(w_z > 0)
+    h_rows = np.array([0, 1, 2, 3, 5])[rows]
+    r = ca.vertcat(*[np.sqrt(w_z[rows]) * (z[list(rows), i] - xs[i][list(h_rows)]) for i in range(n + 1)])
+    res_jac = ca.Function("rj", [th, z, tau], [r, ca.jacobian(r, th)])
+    rng = np.random.default_rng(n)
+    for _ in range(3):
+        thv = rng.normal(size=nth) * 0.05
+        thv[3] = 1.0
+        zv, tv = rng.normal(size=(5, n + 1)), rng.normal(size=(2, n)) * 5.0
+        x_bar = rng.normal(size=8)
+        a = rng.normal(size=(8, 8))
+        p_inv = a @ a.T + np.eye(8)
+        rv, jac = (np.asarray(m) for m in res_jac(thv, zv, tv))
+        rv = rv.ravel()
+        e0, ww = thv[:8] - x_bar, np.tile(w_w, n)
+        hess = jac.T @ jac + np.diag(np.concatenate([np.zeros(8), ww]))
+        hess[:8, :8] += p_inv
+        grad = jac.T @ rv + np.concatenate([p_inv @ e0, ww * thv[8:]])
+        d_ref = -np.linalg.solve(hess, grad)
+        v, d, lam2 = (np.asarray(m).ravel() for m in step(thv, zv, tv, x_bar, p_inv))
+        assert v[0] == pytest.approx(rv @ rv + e0 @ p_inv @ e0 + ww @ thv[8:] ** 2, rel=1e-12)
+        np.testing.assert_allclose(d, d_ref, rtol=1e-7, atol=1e-9 * np.max(np.abs(d_ref)))
+        assert lam2[0] == pytest.approx(-grad @ d_ref, rel=1e-7)
+
+
+def test_gauss_newton_is_the_default_where_it_applies():
+    assert dyn_cfg().resolved_solver is MHESolver.GAUSS_NEWTON
+    assert dyn_cfg(arrival_cost=False).resolved_solver is MHESolver.FATROP
+    assert MHEConfig(enabled=True).resolved_solver is MHESolver.FATROP  # the thesis's kinematic MHE
+    assert dyn_cfg(solver=MHESolver.IPOPT).resolved_solver is MHESolver.IPOPT
+    with pytest.raises(ScenarioError, match=r"gauss-newton.*dynamic"):
+        load_scenario("4b", overrides=(("vehicles.auv2.mhe.model", "kinematic"),
+                                       ("vehicles.auv2.mhe.solver", "gauss-newton")))
+    with pytest.raises(ScenarioError, match=r"gauss-newton.*arrival_cost"):
+        load_scenario("5", overrides=(("vehicles.auv2.mhe.arrival_cost", False),
+                                      ("vehicles.auv2.mhe.shadow_solver", "gauss-newton")))
+    # the thesis's estimator by the bundled files' own recipe still loads (fatrop, resolved)
+    sc = load_scenario("5", overrides=(("vehicles.auv2.mhe.model", "kinematic"),
+                                       ("vehicles.auv2.mhe.arrival_cost", False)))
+    assert sc.vehicle("auv2").mhe.resolved_solver is MHESolver.FATROP
 
 
 def test_heading_is_continuous_through_the_wrap(with_arrival):
@@ -193,8 +253,9 @@ def test_the_consistent_linear_case_is_a_kalman_filter():
     np.testing.assert_allclose(est.state, x, atol=2e-3)
 
 
-def test_failed_solves_fall_back_to_the_prediction():
-    cfg = dyn_cfg(max_iter=1, tol=1e-12)
+@pytest.mark.parametrize("kind", [MHESolver.GAUSS_NEWTON, MHESolver.FATROP])
+def test_failed_solves_fall_back_to_the_prediction(kind):
+    cfg = dyn_cfg(max_iter=1, tol=1e-12, solver=kind)
     m = NavMHE(cfg, params=MARES, sigma2_eta=SIGMA2_ETA, sigma2_nu=(0.0, 0.0), nu0=(1.0, 0.0, 0.0))
     m.step((0.0, 0.0, 0.0), (1.0, 0.0), (0.0, 0.0))
     prev = m.estimate.state

@@ -325,7 +325,7 @@ class MHE:
         sigma2_nu: (σ_u² [(m/s)²], σ_r² [(rad/s)²]) of the speed sensors (4.47); unused when
             ``cfg.velocity_input`` is ``"command"`` (see the module docstring).
         inputs: the input set U (4.51), Table 6-2.
-        solver: overrides ``cfg.solver`` (e.g. IPOPT as the reference in a comparison).
+        solver: overrides ``cfg.resolved_solver`` (e.g. IPOPT as the reference in a comparison).
     """
 
     def __init__(
@@ -340,7 +340,7 @@ class MHE:
         cfg.validate()
         self.cfg = cfg
         self.inputs = inputs if inputs is not None else InputSet()
-        self.kind = solver if solver is not None else cfg.solver
+        self.kind = solver if solver is not None else cfg.resolved_solver
         self.n_max = cfg.window
         self.dt_s = cfg.step_s
         self.w_eta, self.w_nu = mhe_weights(cfg, sigma2_eta, sigma2_nu)

@@ -55,7 +55,8 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   on one window of data (1 s): ``tests/test_mhe_nav.py`` shows the difference.
 - **Heading branch**, **variance floor** (of the measurement variances; the process variances are
   used as given) and the timing of u_M are those of ``vehicle/mhe.py``.
-- **Solver**: fatrop (default) on the structure above (gap rows first); IPOPT as the reference.
+- **Solver**: Gauss-Newton on the condensed window (:class:`GaussNewtonWindow`, the default with the
+  arrival cost), or fatrop on the structure above (gap rows first); IPOPT as the reference.
   Status checked at every solve; on failure the output is the model's one-step prediction of the
   previous estimate, corrected by nothing (counted in :attr:`failures`), and the next warm start
   restarts from that prediction.
@@ -229,6 +230,172 @@ def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarra
     return _Window(n=n, solver=solver, lbg=zeros, ubg=zeros)
 
 
+def gauss_newton_step(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray) -> ca.Function:
+    """(θ, z, τ, x̄, P⁻¹) ↦ (V(θ), d, λ²): one Gauss-Newton step of the condensed window (see
+    :class:`GaussNewtonWindow`), solved as the linear-quadratic smoothing problem it is, by a
+    backward Riccati recursion over the stages and a forward pass (8×8 and 5×5 blocks, O(n) work):
+
+        δx(i+1) = A(i) δx(i) + G δw(i),   A(i) = ∂F/∂x at the rollout,
+        min |x̃(0) + δx(0) − x̄|²_{P⁻¹} + Σ_i |S δx(i) − ρ(i)|²_{W_z} + Σ_i |w̃(i) + δw(i)|²_{Q_w⁻¹}
+
+    with ρ(i) = z(i) − h(x̃(i)) and S the measured rows. Cost-to-go δxᵀ P(i) δx + 2 q(i)ᵀ δx:
+    P(n) = SᵀW_zS, q(n) = −SᵀW_zρ(n); R = Q_w⁻¹ + GᵀP(i+1)G, M = GᵀP(i+1)A(i), b = Gᵀq(i+1) + Q_w⁻¹w̃(i),
+    P(i) = SᵀW_zS + AᵀP(i+1)A − MᵀR⁻¹M, q(i) = −SᵀW_zρ(i) + Aᵀq(i+1) − MᵀR⁻¹b, δw(i) = −R⁻¹(M δx(i) + b);
+    at the first stage the arrival cost adds P⁻¹ and P⁻¹(x̃(0) − x̄), and δx(0) = −P(0)⁻¹q(0).
+    λ² = Σ_i bᵀR⁻¹b + q(0)ᵀP(0)⁻¹q(0), the predicted decrease. MX over small SX functions, so the
+    block algebra runs in CasADi's C kernels. The same step as the dense −(JᵀJ + D)⁻¹ g
+    (``tests/test_mhe_nav.py`` checks it against that)."""
+    nth = NX + NW * n
+    rows = [j for j in range(NZ) if w_z[j] > 0]
+    sel = np.eye(NX)[[_H_ROWS[j] for j in rows]]  # S
+    wz = np.asarray(w_z, float)[rows]
+    ww = np.asarray(w_w, float)
+    sws = ca.DM(sel.T @ np.diag(wz) @ sel)
+    sw = ca.DM(sel.T @ np.diag(wz))  # SᵀW_z
+    x, t = ca.SX.sym("x", NX), ca.SX.sym("tau", NT)
+    fx = f_disc(x, t)
+    f_and_a = ca.Function("F_A", [x, t], [fx, ca.jacobian(fx, x)])
+    th, z, tau = ca.MX.sym("theta", nth), ca.MX.sym("z", NZ, n + 1), ca.MX.sym("tau", NT, n)
+    x_bar, p_inv = ca.MX.sym("x_bar", NX), ca.MX.sym("P_inv", NX, NX)
+    xs, a_mats, ws = [th[:NX]], [], [th[NX + NW * i:NX + NW * (i + 1)] for i in range(n)]
+    for i in range(n):
+        x_next, a_i = f_and_a(xs[i], tau[:, i])
+        xs.append(x_next + ca.vertcat(ca.MX(3, 1), ws[i]))
+        a_mats.append(a_i)
+    rhos = [z[rows, i] - ca.mtimes(ca.DM(sel), xs[i]) for i in range(n + 1)]
+    e0 = xs[0] - x_bar
+    pe = ca.mtimes(p_inv, e0)
+    v = ca.dot(e0, pe) + sum(ca.dot(wz * r, r) for r in rhos) + sum(ca.dot(ww * w, w) for w in ws)
+    p_mat, q = sws, -ca.mtimes(sw, rhos[n])
+    gains, lam2 = [None] * n, 0
+    for i in range(n - 1, -1, -1):
+        pa = ca.mtimes(p_mat, a_mats[i])
+        m_i = pa[3:, :]
+        r_i = p_mat[3:, 3:] + ca.DM(np.diag(ww))
+        b_i = q[3:] + ww * ws[i]
+        kk = ca.solve(r_i, ca.horzcat(m_i, b_i), "ldl")  # R⁻¹[M b]
+        gains[i] = kk
+        lam2 = lam2 + ca.dot(b_i, kk[:, NX])
+        p_mat = sws + ca.mtimes(a_mats[i].T, pa) - ca.mtimes(m_i.T, kk[:, :NX])
+        p_mat = 0.5 * (p_mat + p_mat.T)
+        q = -ca.mtimes(sw, rhos[i]) + ca.mtimes(a_mats[i].T, q) - ca.mtimes(m_i.T, kk[:, NX])
+    # (1 + 1e-9) on P(0)'s diagonal (Levenberg-Marquardt's scaling): a near-singular window gets a
+    # bounded step, not a failed factorisation; the stationary point (g = 0) is unchanged
+    p_mat, q = p_mat + p_inv, q + pe
+    p_mat = p_mat + 1e-9 * ca.diag(ca.diag(p_mat))
+    dx = -ca.solve(p_mat, q, "ldl")
+    lam2 = lam2 - ca.dot(q, dx)
+    d, dws = [dx], []
+    for i in range(n):
+        dw = -(ca.mtimes(gains[i][:, :NX], dx) + gains[i][:, NX])
+        dws.append(dw)
+        dx = ca.mtimes(a_mats[i], dx) + ca.vertcat(ca.MX(3, 1), dw)
+    return ca.Function(f"mhe_nav_gn_{n}", [th, z, tau, x_bar, p_inv], [v, ca.vertcat(d[0], *dws), lam2])
+
+
+class GaussNewtonWindow:
+    """The window's NLP solved by Gauss-Newton on its condensed form (``solver = "gauss-newton"``).
+
+    The NLP above has no inequalities and a least-squares cost, so eliminating the states by the
+    rollout x(i+1) = F(x(i), τ(i)) + G w(i) leaves an unconstrained problem in θ = (x_0, w_0 … w_{n−1})
+    (8 + 5n unknowns) with the same minimiser:
+
+        min_θ V(θ) = |r(θ)|² + |x_0 − x̄|²_{P⁻¹} + Σ_i |w(i)|²_{Q_w⁻¹},   r = W_z^½ (z(i) − h(x(i; θ)))
+
+    One CasADi function (:func:`gauss_newton_step`, a Riccati recursion) evaluates V, the
+    Gauss-Newton step d = −(JᵀJ + blkdiag(P⁻¹, Q_w⁻¹))⁻¹ g (J the rollout's Jacobian, g = ½ ∇V) and the
+    Newton decrement λ² = −gᵀd (the model's predicted decrease of V, in the cost's χ² units; λ is the
+    step's length in posterior standard deviations: tol = 1e-6 is λ ≤ 1e-3 σ), through a
+    ``FunctionBuffer`` into numpy arrays. Converged when λ² ≤ ``tol`` (the step is then taken);
+    otherwise a backtracking (Armijo) line search on V takes the step. A warm-started window needs
+    two or three evaluations. ``max_iter`` bounds the steps.
+    A stationary point of V is a KKT point of the multiple-shooting NLP (same cost, the equalities
+    hold by construction), so the estimate is fatrop's/IPOPT's to their tolerances
+    (``tests/test_mhe_nav.py``). Status: ``Solve_Succeeded``, ``Maximum_Iterations_Exceeded``,
+    ``Not_Descent`` (a singular or indefinite system: the window does not observe the state),
+    ``Line_Search_Failed``.
+    """
+
+    def __init__(self, n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray, tol: float,
+                 max_iter: int) -> None:
+        self.n, self.tol, self.max_iter = n, tol, max_iter
+        nth = NX + NW * n
+        th = ca.SX.sym("theta", nth)
+        tau = ca.SX.sym("tau", NT, n)
+        g_mat = ca.DM(np.vstack([np.zeros((3, NW)), np.eye(NW)]))
+        xs = [th[:NX]]
+        for i in range(n):
+            xs.append(f_disc(xs[i], tau[:, i]) + ca.mtimes(g_mat, th[NX + NW * i:NX + NW * (i + 1)]))
+        step = solver_cache.compiled(gauss_newton_step(n, f_disc, w_z=w_z, w_w=w_w))
+        rollout = solver_cache.compiled(ca.Function(f"mhe_nav_gn_x_{n}", [th, tau], [ca.horzcat(*xs)]))
+        # numpy buffers CasADi reads and writes in place (column-major: the (n + 1, 8) C-order array
+        # receives the 8 × (n + 1) states, one per row)
+        self._th, self._z, self._tau = np.zeros(nth), np.zeros(NZ * (n + 1)), np.zeros(NT * n)
+        self._x_bar, self._p_inv = np.zeros(NX), np.zeros(NX * NX)
+        self._v, self._d, self._lam2, self._xs = np.zeros(1), np.zeros(nth), np.zeros(1), np.zeros((n + 1, NX))
+        self._step, self._step_eval = step.buffer()
+        for i, arr in enumerate((self._th, self._z, self._tau, self._x_bar, self._p_inv)):
+            self._step.set_arg(i, memoryview(arr))
+        for i, arr in enumerate((self._v, self._d, self._lam2)):
+            self._step.set_res(i, memoryview(arr))
+        self._roll, self._roll_eval = rollout.buffer()
+        self._roll.set_arg(0, memoryview(self._th))
+        self._roll.set_arg(1, memoryview(self._tau))
+        self._roll.set_res(0, memoryview(self._xs))
+        stride = NX + NW
+        body = np.arange(stride * n).reshape(n, stride)
+        self._theta_idx = np.concatenate([np.arange(NX), body[:, NX:].reshape(-1)])  # θ within [x_0, w_0, …, x_n]
+        self._state_idx = np.concatenate([body[:, :NX].reshape(-1), np.arange(stride * n, stride * n + NX)])
+        self._packed = np.zeros(stride * n + NX)
+        self.iterations = 0
+
+    def _at(self, theta: np.ndarray) -> tuple[float, np.ndarray, float]:
+        """V, d and λ² at θ."""
+        self._th[:] = theta
+        self._step_eval()
+        return float(self._v[0]), self._d.copy(), float(self._lam2[0])
+
+    def solve(self, x0: np.ndarray, params: np.ndarray) -> tuple[bool, str, np.ndarray]:
+        """Same arguments and result layout as the nlpsol windows: x0 and the result are
+        [x_0, w_0, x_1, …, x_n]; ``params`` = [vec z, vec τ, x̄, vec P⁻¹]."""
+        nz, nt = NZ * (self.n + 1), NT * self.n
+        self._z[:] = params[:nz]
+        self._tau[:] = params[nz:nz + nt]
+        self._x_bar[:] = params[nz + nt:nz + nt + NX]
+        self._p_inv[:] = params[nz + nt + NX:]
+        theta = x0[self._theta_idx]
+        ok, status, steps = False, "Maximum_Iterations_Exceeded", 0
+        v, d, lam2 = self._at(theta)
+        while True:
+            if not (math.isfinite(v) and math.isfinite(lam2) and lam2 >= 0.0):
+                status = "Not_Descent"
+                break
+            if lam2 <= self.tol:
+                theta, ok, status = theta + d, True, "Solve_Succeeded"
+                break
+            if steps >= self.max_iter:
+                break
+            t = 1.0
+            while True:
+                v_new, d_new, lam2_new = self._at(theta + t * d)
+                if v_new <= v - 1e-4 * t * lam2:
+                    break
+                t *= 0.5
+                if t < 1e-10:
+                    break
+            if t < 1e-10:
+                status = "Line_Search_Failed"
+                break
+            theta, v, d, lam2, steps = theta + t * d, v_new, d_new, lam2_new, steps + 1
+        self.iterations = steps
+        self._th[:] = theta
+        self._roll_eval()
+        out = self._packed.copy()
+        out[self._state_idx] = self._xs.reshape(-1)
+        out[self._theta_idx[NX:]] = theta[NX:]
+        return ok and bool(np.all(np.isfinite(out))), status, out
+
+
 def _pack(states: np.ndarray, noises: np.ndarray) -> np.ndarray:
     n = noises.shape[0]
     body = np.hstack([states[:n], noises]).reshape(-1)
@@ -281,7 +448,7 @@ class NavMHE:
         sigma2_eta, sigma2_nu: sensor variances as for :class:`vehicle.mhe.MHE`.
         sway_kinematics: the plant key ``plant.sway_kinematics`` (the vehicle models its own physics).
         nu0: (u_r, v_r, r) at the start [m/s, m/s, rad/s]; c0: the prior current [m/s].
-        solver: overrides ``cfg.solver`` (e.g. IPOPT as a shadow in a benchmark).
+        solver: overrides ``cfg.resolved_solver`` (e.g. IPOPT as a shadow in a benchmark).
     Telemetry: :attr:`last_solve_ms` (thread CPU time), :attr:`last_ok`, :attr:`last_status`,
     :attr:`failures`, :attr:`solves`.
     """
@@ -293,7 +460,7 @@ class NavMHE:
         self.cfg = cfg
         self.dt_s = cfg.step_s
         self.n_max = cfg.window
-        self.kind = solver if solver is not None else cfg.solver
+        self.kind = solver if solver is not None else cfg.resolved_solver
         self.w_z, self.w_w = nav_weights(cfg, sigma2_eta, sigma2_nu)
         rows = np.flatnonzero(self.w_z > 0)  # the measured rows of h (the EKF's update)
         self._r = np.diag(1.0 / self.w_z[rows])
@@ -304,8 +471,13 @@ class NavMHE:
         self.F = discrete_model(params, self.dt_s, sway_kinematics=sway_kinematics, method=method)
         xs, ts = ca.SX.sym("x", NX), ca.SX.sym("t", NT)
         self._jac = ca.Function("A_nav", [xs, ts], [ca.jacobian(self.F(xs, ts), xs)])
-        self._windows = {n: build_window(n, self.F, w_z=self.w_z, w_w=self.w_w, kind=self.kind, tol=cfg.tol,
-                                         max_iter=cfg.max_iter) for n in range(1, self.n_max + 1)}
+        if self.kind is MHESolver.GAUSS_NEWTON:
+            self._windows: dict[int, Any] = {
+                n: GaussNewtonWindow(n, self.F, w_z=self.w_z, w_w=self.w_w, tol=cfg.tol, max_iter=cfg.max_iter)
+                for n in range(1, self.n_max + 1)}
+        else:
+            self._windows = {n: build_window(n, self.F, w_z=self.w_z, w_w=self.w_w, kind=self.kind, tol=cfg.tol,
+                                             max_iter=cfg.max_iter) for n in range(1, self.n_max + 1)}
         self._nu0 = np.asarray(nu0, float).reshape(3)
         self._c0 = np.asarray(c0, float).reshape(2)
         self.failures = 0
@@ -416,8 +588,13 @@ class NavMHE:
         self.last_ok, self.last_status = ok, status
         return self.estimate  # type: ignore[return-value]
 
-    def _solve(self, w: _Window, x0: np.ndarray, params: np.ndarray) -> tuple[bool, str, np.ndarray]:
+    def _solve(self, w: _Window | GaussNewtonWindow, x0: np.ndarray,
+               params: np.ndarray) -> tuple[bool, str, np.ndarray]:
         t0 = time.thread_time()
+        if isinstance(w, GaussNewtonWindow):
+            ok, status, xv = w.solve(x0, params)
+            self.last_solve_ms = (time.thread_time() - t0) * 1e3
+            return ok, status, xv
         try:
             sol = w.solver(x0=x0, p=params, lbg=w.lbg, ubg=w.ubg)
         except RuntimeError as exc:

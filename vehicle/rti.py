@@ -30,7 +30,8 @@ first control satisfies them to the QP's tolerance; the obstacle rows |p − c|�
 their linearisation is conservative wherever the gap rows are met; the first stage's gap row is exact
 (z_0 is fixed at the guess), so the first predicted position clears the inflated obstacles.
 
-Everything one step needs from CasADi is ONE call from Python (``RTIRunner.iteration``, an MX
+Everything one step needs from CasADi is ONE call from Python (``RTIRunner.iteration`` through a
+``FunctionBuffer`` over numpy arrays, an MX
 Function of one vector [x̄; p]): the condensed QP data (an SX Function, expanded, common
 subexpressions eliminated: H, q, A and the bounds at x̄, the states eliminated by the linearised gap
 rows, :func:`qp_functions`), the ``ca.conic`` QP (``RTI_QP``, chosen by measurement, docs/decisions.md
@@ -206,6 +207,12 @@ class RTIRunner(CappedRunner):
         self.iteration = ca.Function("lmpc_rti_step", [xp], [ca.vertcat(xn, gn, fn, viol, sol["lam_x"], sol["lam_a"])])
         ends = np.cumsum([n, ng, 1, 4, self.idx_u.size, self.idx_rows.size])
         self._slices = [slice(int(a), int(b)) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+        # evaluated through a FunctionBuffer into numpy arrays: no DM conversion in or out (that cost as
+        # much as the QP itself, docs/decisions.md "SQP-RTI"); its stats() are the call's
+        self._xp, self._out = np.zeros(xp.numel()), np.zeros(int(ends[-1]))
+        self._buf, self._eval = self.iteration.buffer()
+        self._buf.set_arg(0, memoryview(self._xp))
+        self._buf.set_res(0, memoryview(self._out))
         self.prev: SolveResult | None = None
         self.dead = False
         self.worst_tail_violation = 0.0  # the largest tail-row violation of an accepted step
@@ -215,10 +222,16 @@ class RTIRunner(CappedRunner):
     def _qp_step(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """The condensed QP at x̄: (x̄ + Δ, g and f there, violations (bounds, linear, nonlinear rows), λ_u,
         λ_rows, the QP's stats)."""
-        out = np.array(self.iteration(np.concatenate([xbar, p])).nonzeros())
+        n = xbar.size
+        self._xp[:n] = xbar
+        self._xp[n:] = p
+        self._eval()
+        if self._buf.ret() != 0:
+            raise RuntimeError(f"lmpc_rti_step returned {self._buf.ret()}")
+        out = self._out.copy()
         finite = math.isfinite(float(out.sum()))  # one test for NaN/inf anywhere in the point, g, f, the checks
         x, g, f, viol, lam_u, lam_rows = (out[s] for s in self._slices)
-        return x, g, float(f[0]), viol, lam_u, lam_rows, finite, self.iteration.stats()
+        return x, g, float(f[0]), viol, lam_u, lam_rows, finite, self._buf.stats()
 
     def _iterate(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """One QP; while its full step violates a nonlinear row by more than ``RTI_NONLINEAR_TOL`` (a

@@ -45,11 +45,12 @@ class MHEModel(enum.Enum):
 
 
 class MHESolver(enum.Enum):
-    """NLP solver of the MHE. All are CasADi plugins built once at construction."""
+    """NLP solver of the MHE, built once at construction (CasADi plug-ins, or our Gauss-Newton)."""
 
-    FATROP = "fatrop"  # structure-exploiting interior point (default; ~0.3 ms for N = 10)
+    FATROP = "fatrop"  # structure-exploiting interior point (default of the kinematic MHE; ~0.3 ms for N = 10)
     SQP_QRQP = "sqp-qrqp"  # sqpmethod, exact Hessian clipped to PD ('eigen-clip'), qrqp QPs
     IPOPT = "ipopt"  # the thesis's reference/baseline (MUMPS)
+    GAUSS_NEWTON = "gauss-newton"  # model = "dynamic" + arrival cost (its default): condensed GN, Riccati steps
 
 
 def _positive(value: float) -> bool:
@@ -90,7 +91,7 @@ class MHEConfig:
     velocity_input: VelocityInput = VelocityInput.MEASUREMENT
     command_sigma2_nu: tuple[float, float] = (0.01, 0.1)  # σ_u,cmd = 0.1 m/s, σ_r,cmd ≈ 0.32 rad/s
     min_sigma2: float = 1e-6  # variance floor: weight ≤ 1e6
-    solver: MHESolver = MHESolver.FATROP
+    solver: MHESolver | None = None  # unset: resolved_solver (gauss-newton where it applies, else fatrop)
     tol: float = 1e-8  # NLP tolerance, the same for every solver
     max_iter: int = 100
     arrival_cost: bool = False
@@ -101,7 +102,24 @@ class MHEConfig:
     shadow_solver: MHESolver | None = None
     inner_loop_estimate: bool = False  # dynamic model: the inner loop tracks on (û_r, r̂) instead of z_ν
 
+    @property
+    def resolved_solver(self) -> MHESolver:
+        """``solver``, or when unset: Gauss-Newton for the sway-aware MHE with its arrival cost (an
+        unconstrained least-squares window, ``vehicle/mhe_nav.py``), fatrop otherwise."""
+        if self.solver is not None:
+            return self.solver
+        if self.model is MHEModel.DYNAMIC and self.arrival_cost:
+            return MHESolver.GAUSS_NEWTON
+        return MHESolver.FATROP
+
     def validate(self) -> None:
+        for name in ("solver", "shadow_solver"):
+            if getattr(self, name) is MHESolver.GAUSS_NEWTON:
+                if self.model is not MHEModel.DYNAMIC:
+                    raise FieldError(name, '"gauss-newton" needs model = "dynamic" (the kinematic MHE has bounds)')
+                if not self.arrival_cost:
+                    raise FieldError(name, '"gauss-newton" needs arrival_cost = true (without it the window '
+                                           'does not observe the current well enough for Gauss-Newton)')
         if not all(_positive(v) for v in self.process_sigma2_nu):
             raise FieldError("process_sigma2_nu", "variances must be positive")
         if not all(_positive(v) for v in self.current_sigma2):
