@@ -60,8 +60,8 @@ def read_lmpc(run: Path) -> dict[str, float]:
     fast = np.array([v["solve_ms"] for v in rows])
     ipopt = np.array([v["shadow_solve_ms"] for v in rows])
     both = [v for v in rows if v.get("shadow_status", 1.0) == 0.0]
-    return {"lmpc_steps": float(fast.size), "lmpc_fatrop_median_ms": float(np.median(fast)),
-            "lmpc_fatrop_p95_ms": float(np.percentile(fast, 95)), "lmpc_ipopt_median_ms": float(np.median(ipopt)),
+    return {"lmpc_steps": float(fast.size), "lmpc_applied_median_ms": float(np.median(fast)),
+            "lmpc_applied_p95_ms": float(np.percentile(fast, 95)), "lmpc_ipopt_median_ms": float(np.median(ipopt)),
             "lmpc_ipopt_p95_ms": float(np.percentile(ipopt, 95)),
             "lmpc_ratio_median": float(np.median(ipopt) / np.median(fast)),
             "lmpc_ipopt_failures": float(len(rows) - len(both)),
@@ -76,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reuse", action="store_true")
     ap.add_argument("--lmpc", action="store_true", help="also shadow every L-MPC step with warm IPOPT")
     ap.add_argument("--mhe-solver", help="AUV2's applied MHE solver (default: the scenario's)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="more scenario overrides for the run, e.g. 'vehicles.*.mpc.solver=\"rti\"'")
     args = ap.parse_args(argv)
     if not args.reuse:
         cmd = [sys.executable, "-m", "fleet.cli", "run", args.scenario, "--no-rrd", "--out", str(args.out),
@@ -84,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
             cmd += ["--set", 'vehicles.*.mpc.shadow_solver="ipopt"']
         if args.mhe_solver:
             cmd += ["--set", f'vehicles.auv2.mhe.solver="{args.mhe_solver}"']
+        for kv in args.set:
+            cmd += ["--set", kv]
         if args.duration:
             cmd += ["--duration", str(args.duration)]
         subprocess.run(cmd, check=True)
