@@ -55,6 +55,7 @@ import casadi as ca
 import numpy as np
 
 from fleet.scenario.mpc import MPCConfig
+from vehicle import solver_cache
 from vehicle.mpc import _FEAS_TOL, OCP, CappedRunner, SolveResult, SolveStatus, _CappedWorker
 
 # the QP back-end and its options (docs/decisions.md "SQP-RTI": measured on the 1b/2a/5 step problems)
@@ -190,6 +191,8 @@ class RTIRunner(CappedRunner):
         qp = RTI_QP if qp is None else qp
         self.ocp, self.cfg, self.qp_name = ocp, cfg, qp
         self.qp_data, self.expand, self.idx_u, self.idx_rows, self.strict_rows = qp_functions(ocp)
+        # compiled C from the cache when it is on (CPF_SOLVER_CACHE / --compile), else these SX Functions
+        self.qp_data, self.expand = solver_cache.compiled(self.qp_data), solver_cache.compiled(self.expand)
         opts = dict(_QP_OPTIONS.get(qp, {"error_on_fail": False})) | (qp_options or {})
         h_sp = self.qp_data.sparsity_out("h")
         a_sp = self.qp_data.sparsity_out("a")
