@@ -8,6 +8,9 @@ import sys
 import time
 from pathlib import Path
 
+# the batch several tests look at (tests/conftest.py ``sweep_1b``): two 3 s runs of 1b, two extra delays
+SWEEP_1B = ("sweep", "1b", "--duration", "3", "--grid", "channel.extra_delay_s=0,1")
+
 
 def fleet_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "fleet.cli", *args]

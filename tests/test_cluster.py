@@ -22,9 +22,16 @@ import pytest
 
 distributed = pytest.importorskip("distributed") if not os.environ.get("CI") else __import__("distributed")
 
-from procs import assert_batch_interrupted, fleet_cmd, interrupt_when, processes_mentioning, wait_for  # noqa: E402
+from procs import (  # noqa: E402
+    SWEEP_1B,
+    assert_batch_interrupted,
+    fleet_cmd,
+    interrupt_when,
+    processes_mentioning,
+    wait_for,
+)
 
-SWEEP = ["sweep", "1b", "--duration", "3", "--grid", "channel.extra_delay_s=0,1"]
+SWEEP = list(SWEEP_1B)  # sweep 1b --duration 3 --grid channel.extra_delay_s=0,1
 # the columns that differ run to run
 CLOCK = {"lockstep_wall_s", "realtime_factor", "wall_per_tick_ms", "wall_time_s", "run_id", "startup_s"}
 
@@ -51,12 +58,10 @@ def same_batch(cluster_out: Path, local_out: Path) -> None:
 
 
 @pytest.fixture(scope="module")
-def local_batch(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("local") / "sweep"
-    r = subprocess.run(fleet_cmd(*SWEEP, "--jobs", "2", "--out", str(out)), capture_output=True, text=True,
-                       timeout=240)
-    assert r.returncode == 0, r.stdout + r.stderr
-    return out
+def local_batch(sweep_1b) -> Path:
+    """SWEEP run locally with --jobs 2: the session's batch (tests/conftest.py), also read by
+    tests/test_experiments.py."""
+    return sweep_1b[0]
 
 
 @pytest.fixture(scope="module")

@@ -26,9 +26,29 @@ def run(tmp_path, name: str, *extra: str) -> tuple[dict, list[dict]]:
     return json.loads((out / "metrics.json").read_text()), events
 
 
-def test_event_triggered_agreement_with_fewer_messages_than_periodic(tmp_path):
-    etc, events = run(tmp_path, "etc")
-    per, _ = run(tmp_path, "periodic", "--set", 'cooperation.mode="continuous"')
+def run_3a_flc(out, *extra: str) -> subprocess.CompletedProcess:
+    """3a as it is (ū_r 0.020 rad/s until γ = π) with FLC for a minute."""
+    return subprocess.run([sys.executable, "-m", "fleet.cli", "run", "3a", "--out", str(out), "--duration", "60",
+                           "--controller", "flc", "--no-rrd", *extra], capture_output=True, text=True, timeout=250)
+
+
+@pytest.fixture(scope="module")
+def flc_3a(tmp_path_factory):
+    """One minute of 3a with FLC, event-triggered (the scenario's mode): the ETC run of
+    test_event_triggered_… and the counter-clockwise run test_clockwise_… mirrors."""
+    out = tmp_path_factory.mktemp("3a") / "3a"
+    res = run_3a_flc(out)
+    assert res.returncode == 0, res.stderr
+    with open(out / "events.csv") as f:
+        events = list(csv.DictReader(f))
+    return out, res, json.loads((out / "metrics.json").read_text()), events
+
+
+def test_event_triggered_agreement_with_fewer_messages_than_periodic(flc_3a, tmp_path):
+    _, _, etc, events = flc_3a
+    res = run_3a_flc(tmp_path / "periodic", "--set", 'cooperation.mode="continuous"')
+    assert res.returncode == 0, res.stderr
+    per = json.loads((tmp_path / "periodic" / "metrics.json").read_text())
     for m in (etc, per):
         assert m["status"] == "completed"
         assert m["gamma_error_final"] < 0.02  # agreement on γ − s [rad]
@@ -61,17 +81,20 @@ def test_cooperative_run_is_reproducible(tmp_path):
     assert outs[0] == outs[1]
 
 
-def test_clockwise_3a_agrees_follows_its_paths_and_mirrors_3a(tmp_path):
+def test_clockwise_3a_agrees_follows_its_paths_and_mirrors_3a(flc_3a, tmp_path):
     """3a-cw (3a mirrored about the x axis: every target runs in decreasing γ, ū_r < 0) with FLC for
     a minute: the fleet agrees on γ, follows its paths, passes its verdict, and its trace is the
     mirror image of 3a's — (x, y, ψ, γ) → (x, −y, −ψ, −γ), the same broadcasts at the same times."""
-    short = ("--duration", "60", "--controller", "flc", "--no-rrd")
     traces = {}
     for name in ("3a", "3a-cw"):
-        out = tmp_path / name
-        res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", name, "--out", str(out), *short],
-                             capture_output=True, text=True, timeout=250)
-        assert res.returncode == 0, res.stderr
+        if name == "3a":
+            out, res = flc_3a[0], flc_3a[1]
+        else:
+            out = tmp_path / name
+            res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", name, "--out", str(out), "--duration",
+                                  "60", "--controller", "flc", "--no-rrd"], capture_output=True, text=True,
+                                 timeout=250)  # fmt: skip
+            assert res.returncode == 0, res.stderr
         m = json.loads((out / "metrics.json").read_text())
         assert m["status"] == "completed"
         assert m["verdict"] == {"ok": True, "failures": []}, m["verdict"]

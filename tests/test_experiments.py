@@ -1,6 +1,7 @@
 """``fleet sweep`` and ``fleet sensitivity`` (fleet/analysis/experiments.py) on real fleets of processes.
 
-Whole file: ~25 s on 2 cores (two 1b runs of 5 s, three 4-current runs of 10 s, one interrupted run).
+Whole file: ~25 s on 2 cores (the session's sweep of two 1b runs of 3 s, tests/conftest.py, which the resume
+test completes on a copy; three 4-current runs of 10 s, one interrupted run).
 """
 
 from __future__ import annotations
@@ -9,12 +10,13 @@ import csv
 import json
 import math
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
-from procs import assert_batch_interrupted, interrupt_when
+from procs import SWEEP_1B, assert_batch_interrupted, interrupt_when
 
 from fleet.analysis import experiments
 from fleet.analysis.experiments import flatten_metrics, parse_grid, read_samples, split_values
@@ -89,10 +91,8 @@ def test_flatten_metrics() -> None:
 
 
 # -- fleet sweep ----------------------------------------------------------------------------------
-def test_sweep_1b_two_delays_in_parallel(tmp_path: Path) -> None:
-    out = tmp_path / "sweep"
-    res = fleet("sweep", "1b", "--duration", "5", "--grid", "channel.extra_delay_s=0,1", "--seeds", "1",
-                "--jobs", "2", "--out", str(out))
+def test_sweep_1b_two_delays_in_parallel(sweep_1b) -> None:
+    out, res = sweep_1b  # fleet sweep 1b --duration 3 --grid channel.extra_delay_s=0,1 --jobs 2 (tests/conftest.py)
     assert res.returncode == 0, res.stdout + res.stderr
     assert re.search(r"\[2/2\] done, 0 running, eta \w+", res.stderr), res.stderr
     assert "| channel.extra_delay_s | completed | γ error final |" in res.stdout
@@ -102,8 +102,8 @@ def test_sweep_1b_two_delays_in_parallel(tmp_path: Path) -> None:
     assert [r["channel.extra_delay_s"] for r in rows] == ["0", "1"]
     assert [r["status"] for r in rows] == ["completed", "completed"]
     assert [r["exit_code"] for r in rows] == ["0", "0"]
-    assert {r["seed"] for r in rows} == {"1"}  # 1b's seed + 0
-    assert all(r["ticks"] == "100" for r in rows)
+    assert {r["seed"] for r in rows} == {"1"}  # 1b's seed + 0 (--seeds 1, the default)
+    assert all(r["ticks"] == "60" for r in rows)  # 3 s at tick_s = 0.05 s
     assert rows[0]["run_id"] != rows[1]["run_id"]  # isolated runs
     for r, delay in zip(rows, (0.0, 1.0), strict=True):
         run_dir = out / r["folder"]
@@ -201,11 +201,10 @@ def test_sensitivity_needs_a_mares(tmp_path: Path) -> None:
 
 
 # -- resuming a batch, and a subset of the plants -------------------------------------------------
-def test_sweep_resume_keeps_completed_runs_and_redoes_the_rest(tmp_path: Path) -> None:
-    out = tmp_path / "sweep"
-    args = ("sweep", "1b", "--duration", "3", "--grid", "channel.extra_delay_s=0,1", "--jobs", "2", "--out", str(out))
-    res = fleet(*args)
-    assert res.returncode == 0, res.stdout + res.stderr
+def test_sweep_resume_keeps_completed_runs_and_redoes_the_rest(sweep_1b, tmp_path: Path) -> None:
+    # the session's batch (tests/conftest.py), copied: the same folder as after `fleet(*args)`
+    out = Path(shutil.copytree(sweep_1b[0], tmp_path / "sweep", symlinks=True))
+    args = (*SWEEP_1B, "--jobs", "2", "--out", str(out))
     _, rows = read_csv(out / "summary.csv")
     kept, redo = (out / r["folder"] for r in rows)
     # the second run did not finish (as after a crash or Ctrl-C); the first did

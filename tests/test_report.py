@@ -137,21 +137,19 @@ def rewrite_trace(run: Path, edit) -> None:
 
 
 # -- one real run ------------------------------------------------------------------------------------
-def test_single_run_figures(run_dir: Path, tmp_path: Path) -> None:
-    written = make_report(run_dir, tmp_path / "fig")
+def test_single_run_figures_in_the_default_out_dir(run_dir: Path, tmp_path: Path) -> None:
+    """Without an out dir the figures go to RUN/report (an explicit one: test_fleet_figures,
+    test_compare_folder, …), and drawing them raises no warning."""
+    run = copy_run(run_dir, tmp_path / "r")
+    with no_warnings():
+        written = make_report(run)
     assert {p.name for p in written} == SINGLE_FIGURES  # u_c ≡ 0, no packets, no estimator: skipped
-    assert all(p.parent == tmp_path / "fig" for p in written)
+    assert all(p.parent == run / "report" for p in written)
     for p in written:
         w, h = assert_png(p)
         if p.name not in ("vdot.png", "controls.png"):  # one vehicle: the standard 8 × 5 in at 120 dpi
             assert (w, h) == (960, 600), p.name
-    assert sorted(p.name for p in (tmp_path / "fig").iterdir()) == sorted(SINGLE_FIGURES)
-
-
-def test_default_out_dir_is_report_subfolder(run_dir: Path, tmp_path: Path) -> None:
-    run = copy_run(run_dir, tmp_path / "r")
-    written = make_report(run)
-    assert written and all(p.parent == run / "report" for p in written)
+    assert sorted(p.name for p in (run / "report").iterdir()) == sorted(SINGLE_FIGURES)
 
 
 def test_vdot_counts_match_the_metrics(run_dir: Path) -> None:
@@ -249,8 +247,10 @@ def fleet_of_two(run_dir: Path, tmp_path: Path) -> Path:
 
 
 def test_fleet_figures(fleet_of_two: Path, tmp_path: Path) -> None:
-    written = make_report(fleet_of_two, tmp_path / "fig")
+    with no_warnings():
+        written = make_report(fleet_of_two, tmp_path / "fig")
     assert {p.name for p in written} == SINGLE_FIGURES | {"u_c.png", "comms.png", "estimates.png", "separation.png"}
+    assert all(p.parent == tmp_path / "fig" for p in written)
     for p in written:
         assert_png(p)
 
@@ -386,12 +386,6 @@ def test_fleet_figure_structure(fleet_of_two: Path) -> None:
     # paths: no formation snapshot at t = 0, whose label would sit on the start markers
     texts = [t.get_text() for t in figs["paths"].axes[0].texts]
     assert texts and "0 s" not in texts
-
-
-def test_every_report_kind_draws_without_warnings(run_dir: Path, fleet_of_two: Path, tmp_path: Path) -> None:
-    with no_warnings():
-        assert make_report(run_dir, tmp_path / "one")
-        assert make_report(fleet_of_two, tmp_path / "two")
 
 
 def sweep_folder(run_dir: Path, root: Path) -> Path:

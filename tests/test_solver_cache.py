@@ -56,8 +56,10 @@ def lmpc(monkeypatch, cache: str) -> MPC:
                control_step_s=0.2, variant=Controller.LMPC)  # fmt: skip
 
 
-def test_compiled_lmpc_gives_the_uncompiled_solution(monkeypatch, solver_cache_dir):
-    plain, fast = lmpc(monkeypatch, "off"), lmpc(monkeypatch, solver_cache_dir)
+def test_compiled_lmpc_gives_the_uncompiled_solution(monkeypatch, fleet_runs):
+    # the cache the fleet's vehicle compiled 1b's L-MPC into (the same problem: no second gcc run;
+    # another problem would be compiled here)
+    plain, fast = lmpc(monkeypatch, "off"), lmpc(monkeypatch, str(fleet_runs[0]))
     assert not is_compiled(plain.solver.solver) and is_compiled(fast.solver.solver)
     for eta, g in [((28.0, 5.0, 1.7), 0.1), ((0.0, 33.0, math.pi), 1.5), ((29.0, 3.0, 1.6), 0.1)]:
         u = OuterInput(eta=np.asarray(eta), v_r=0.0, current=(0.0, 0.0), gamma=g, u_c=0.0)
@@ -162,21 +164,35 @@ def test_compiling_is_off_unless_asked_for(monkeypatch, tmp_path):
     assert args.compile
 
 
-def test_a_fleet_run_gives_the_same_trace_from_a_cold_and_a_warm_cache(tmp_path):
-    traces = []
-    for name, cache in (("cold", str(tmp_path / "cache")), ("warm", str(tmp_path / "cache")), ("uncompiled", "")):
-        out = tmp_path / name
-        env = dict(os.environ, CPF_SOLVER_CACHE=cache)  # empty: the default, uncompiled
+@pytest.fixture(scope="module")
+def fleet_runs(tmp_path_factory) -> tuple[Path, dict]:
+    """A short real fleet run of 1b with the L-MPC three times: from a cold cache, from the same
+    cache warm, and uncompiled; what each left (its exit, logs, trace, and after the cold run the
+    cache's files). The cache then holds the fleet's compiled L-MPC for the test that compares it
+    with the uncompiled one."""
+    tmp = tmp_path_factory.mktemp("fleet-cache")
+    cache = tmp / "cache"
+    runs = {}
+    for name, val in (("cold", str(cache)), ("warm", str(cache)), ("uncompiled", "")):
+        out = tmp / name
+        env = dict(os.environ, CPF_SOLVER_CACHE=val)  # empty: the default, uncompiled
         res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "1b", "--controller", "lmpc",
                               "--duration", "5", "--out", str(out), "--no-rrd", "-q"],
                              env=env, capture_output=True, text=True, timeout=280)  # fmt: skip
-        assert res.returncode == 0, res.stderr
-        logs = "".join(p.read_text() for p in (out / "logs").glob("*.log"))
-        assert "solver_cache" not in logs  # no warning: compiled (or deliberately not)
-        traces.append((out / "trace.csv").read_bytes())
-        if name == "cold":
-            (lib,) = (tmp_path / "cache").glob("lmpc_fatrop-*.so")  # compiled, once
-            (stamp,) = (tmp_path / "cache").glob("scenario-*.json")  # the fork server's precompile
-            assert json.loads(stamp.read_text()) == [lib.name]  # the warm run builds nothing before the world
+        runs[name] = {"res": res, "logs": "".join(p.read_text() for p in (out / "logs").glob("*.log")),
+                      "trace": (out / "trace.csv").read_bytes() if (out / "trace.csv").is_file() else None,
+                      "libs": sorted(cache.glob("lmpc_fatrop-*.so")), "stamps": sorted(cache.glob("scenario-*.json"))}
+    return cache, runs
+
+
+def test_a_fleet_run_gives_the_same_trace_from_a_cold_and_a_warm_cache(fleet_runs):
+    _, runs = fleet_runs
+    for name, r in runs.items():
+        assert r["res"].returncode == 0, (name, r["res"].stderr)
+        assert "solver_cache" not in r["logs"]  # no warning: compiled (or deliberately not)
+    (lib,), (stamp,) = runs["cold"]["libs"], runs["cold"]["stamps"]  # compiled, once; the fork server's precompile
+    assert json.loads(stamp.read_text()) == [lib.name]  # the warm run builds nothing before the world
+    assert runs["warm"]["libs"] == runs["cold"]["libs"]  # nothing new built warm
+    traces = [runs[n]["trace"] for n in ("cold", "warm", "uncompiled")]
     assert traces[0] == traces[1]  # the cache's state does not show in the trace
     assert traces[0] == traces[2]  # nor, with gcc here, whether the solver was compiled at all
