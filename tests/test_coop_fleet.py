@@ -62,22 +62,31 @@ def test_event_triggered_agreement_with_fewer_messages_than_periodic(flc_3a, tmp
     assert etc["message_rate_last_20pct_hz"] <= 0.1 * etc["message_rate_first_20pct_hz"]
 
 
-def test_lossy_channel_is_recorded_and_tolerated(tmp_path):
-    m, events = run(tmp_path, "lossy", "--set", "channel.loss_probability=0.3",
-                    "--set", "cooperation.max_silence_s=5.0")
+# 30 % loss and 0.3 s of jitter, heartbeats every 5 s of silence: 30 s (the γ agree within ~20 s at this loss)
+LOSSY = ("--set", "channel.loss_probability=0.3", "--set", "channel.jitter_s=0.3",
+         "--set", "cooperation.max_silence_s=5.0", "--duration", "30")
+
+
+@pytest.fixture(scope="module")
+def lossy_pair(tmp_path_factory):
+    """The same lossy, jittery run twice (same seed): what the lossy-channel test and the
+    reproducibility test both look at."""
+    tmp = tmp_path_factory.mktemp("lossy")
+    return tmp, [run(tmp, name, *LOSSY) for name in ("a", "b")]
+
+
+def test_lossy_channel_is_recorded_and_tolerated(lossy_pair):
+    m, events = lossy_pair[1][0]
     assert m["status"] == "completed"
     fates = {e["fate"] for e in events}
     assert fates <= {"delivered", "lost", "in_flight"} and "lost" in fates
     assert m["gamma_error_final"] < 0.05
 
 
-def test_cooperative_run_is_reproducible(tmp_path):
+def test_cooperative_run_is_reproducible(lossy_pair):
     """Three vehicles, a lossy jittery channel: same seed ⇒ byte-identical trace and events."""
-    lossy = ("--set", "channel.loss_probability=0.2", "--set", "channel.jitter_s=0.3", "--duration", "30")
-    outs = []
-    for name in ("a", "b"):
-        run(tmp_path, name, *lossy)
-        outs.append(((tmp_path / name / "trace.csv").read_bytes(), (tmp_path / name / "events.csv").read_bytes()))
+    tmp = lossy_pair[0]
+    outs = [((tmp / name / "trace.csv").read_bytes(), (tmp / name / "events.csv").read_bytes()) for name in ("a", "b")]
     assert outs[0] == outs[1]
 
 

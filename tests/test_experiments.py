@@ -1,7 +1,7 @@
 """``fleet sweep`` and ``fleet sensitivity`` (fleet/analysis/experiments.py) on real fleets of processes.
 
 Whole file: ~25 s on 2 cores (the session's sweep of two 1b runs of 3 s, tests/conftest.py, which the resume
-test completes on a copy; three 4-current runs of 10 s, one interrupted run).
+test completes on a copy; three 4-current runs of 5 s, one interrupted run).
 """
 
 from __future__ import annotations
@@ -163,7 +163,8 @@ def test_sensitivity_two_plants_reach_the_world(tmp_path: Path) -> None:
               {"m": 48.0, "Iz": 7.0, "Xuu": -2.0, "Yvv": -170.0, "Nrr": -1.0}]
     samples.write_text("m,Iz,Xuu,Yvv,Nrr\n" + "".join(",".join(repr(p[c]) for c in p) + "\n" for p in plants))
     out = tmp_path / "sens"
-    res = fleet("sensitivity", "4-current", "--duration", "10", "--samples", str(samples), "--jobs", "2",
+    # 5 s: the three trajectories are apart by 0.31–0.68 m by then (as much as in 10 s)
+    res = fleet("sensitivity", "4-current", "--duration", "5", "--samples", str(samples), "--jobs", "2",
                 "--out", str(out))
     assert res.returncode == 0, res.stdout + res.stderr
     header, rows = read_csv(out / "summary.csv")
@@ -186,7 +187,7 @@ def test_sensitivity_two_plants_reach_the_world(tmp_path: Path) -> None:
     for row, plant in zip(rows[1:], plants, strict=True):
         assert scenario(row)["vehicles"][0]["plant_overrides"] == {SAMPLE_COLUMNS[c]: v for c, v in plant.items()}
     nominal, a, b = (positions(out / r["folder"]) for r in rows)
-    assert len(nominal) == len(a) == len(b) == 50
+    assert len(nominal) == len(a) == len(b) == 25  # 5 s at t_s = 0.2 s
     assert nominal[0] == a[0] == b[0]  # same start, same seed …
     assert max(math.dist(p, q) for p, q in zip(nominal, a, strict=True)) > 0.05  # … another plant
     assert max(math.dist(p, q) for p, q in zip(nominal, b, strict=True)) > 0.05

@@ -152,8 +152,10 @@ def test_sensor_dropout_dead_reckons_then_recovers(faulty):
 # -- losses that are not scheduled, abort mode, a restart -----------------------------------------
 def test_kill_9_of_a_vehicle_is_survived(tmp_path):
     out = tmp_path / "kill"
-    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", "3a", "--out", str(out), "--duration", "40",
-                             "-q", *FAST, "--realtime", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    duration = 20.0  # at --realtime 2: 10 s of wall; the kill comes ~4 s of simulated time in (60 rows)
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", "3a", "--out", str(out), "--duration",
+                             str(duration), "-q", *FAST, "--realtime", "2"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
     try:
         wait_for(lambda: (out / "trace.csv").is_file() and len((out / "trace.csv").read_text().splitlines()) > 60,
                  90, "the run to start")
@@ -169,7 +171,7 @@ def test_kill_9_of_a_vehicle_is_survived(tmp_path):
     m, trace, _ = load(out)
     assert m["status"] == "completed" and m["degraded"] == ["auv2"]
     lost_at = m["vehicles"]["auv2"]["lost_at_s"]
-    assert 0.0 < lost_at < 40.0 and m["launcher"]["processes"]["vehicle-auv2"] == -9
+    assert 0.0 < lost_at < duration and m["launcher"]["processes"]["vehicle-auv2"] == -9
     # consistent: flagged from the tick the world noticed, to the end
     a2 = of(trace, "auv2")
     assert [r["lost"] for r in a2] == ["1" if float(r["t"]) >= lost_at - 1e-9 else "0" for r in a2]
