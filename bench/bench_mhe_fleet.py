@@ -10,12 +10,13 @@ Not a timed test (FIELD-NOTES: wall and CPU time on the shared VM vary 3–10×;
 is the meaningful number).
 
 ``--lmpc`` also sets ``vehicles.*.mpc.shadow_solver = "ipopt"``: every vehicle's L-MPC step is solved
-by fatrop (applied) and by warm IPOPT (shadow) in the same run (``solve_ms``, ``shadow_solve_ms``,
+by its solver (the scenario's, fatrop as bundled; ``--set 'vehicles.*.mpc.solver="rti"'`` for the RTI;
+applied) and by warm IPOPT (shadow) in the same run (``solve_ms``, ``shadow_solve_ms``,
 ``shadow_du`` the largest difference of the first control), so both targets (MHE ≤ 1 ms, L-MPC
 ≤ 0.7 ms median) come from one fleet run.
 
 Usage: ``python -m bench.bench_mhe_fleet [--scenario 5] [--duration S] [--out DIR] [--lmpc] [--mhe-solver NAME]
-[--reuse]``.
+[--set KEY=VALUE ...] [--reuse]``.
 """
 
 from __future__ import annotations

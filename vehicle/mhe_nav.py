@@ -342,17 +342,14 @@ class GaussNewtonWindow:
         self._roll.set_arg(0, memoryview(self._th))
         self._roll.set_arg(1, memoryview(self._tau))
         self._roll.set_res(0, memoryview(self._xs))
-        stride = NX + NW
-        body = np.arange(stride * n).reshape(n, stride)
-        self._theta_idx = np.concatenate([np.arange(NX), body[:, NX:].reshape(-1)])  # θ within [x_0, w_0, …, x_n]
-        self._state_idx = np.concatenate([body[:, :NX].reshape(-1), np.arange(stride * n, stride * n + NX)])
-        self._packed = np.zeros(stride * n + NX)
         self.iterations = 0
 
     def _at(self, theta: np.ndarray) -> tuple[float, np.ndarray, float]:
-        """V, d and λ² at θ."""
+        """V, d and λ² at θ (V = NaN if CasADi reports an error: the caller's non-finite check)."""
         self._th[:] = theta
         self._step_eval()
+        if self._step.ret() != 0:
+            return math.nan, self._d.copy(), math.nan
         return float(self._v[0]), self._d.copy(), float(self._lam2[0])
 
     def solve(self, x0: np.ndarray, params: np.ndarray) -> tuple[bool, str, np.ndarray]:
@@ -363,7 +360,8 @@ class GaussNewtonWindow:
         self._tau[:] = params[nz:nz + nt]
         self._x_bar[:] = params[nz + nt:nz + nt + NX]
         self._p_inv[:] = params[nz + nt + NX:]
-        theta = x0[self._theta_idx]
+        states, noises = _unpack(x0, self.n)
+        theta = np.concatenate([states[0], noises.reshape(-1)])
         ok, status, steps = False, "Maximum_Iterations_Exceeded", 0
         v, d, lam2 = self._at(theta)
         while True:
@@ -376,23 +374,19 @@ class GaussNewtonWindow:
             if steps >= self.max_iter:
                 break
             t = 1.0
-            while True:
+            for _ in range(34):  # t = 1, 1/2, …, 2⁻³³ ≈ 1e-10
                 v_new, d_new, lam2_new = self._at(theta + t * d)
                 if v_new <= v - 1e-4 * t * lam2:
                     break
                 t *= 0.5
-                if t < 1e-10:
-                    break
-            if t < 1e-10:
+            else:
                 status = "Line_Search_Failed"
                 break
             theta, v, d, lam2, steps = theta + t * d, v_new, d_new, lam2_new, steps + 1
         self.iterations = steps
         self._th[:] = theta
         self._roll_eval()
-        out = self._packed.copy()
-        out[self._state_idx] = self._xs.reshape(-1)
-        out[self._theta_idx[NX:]] = theta[NX:]
+        out = _pack(self._xs, theta[NX:].reshape(self.n, NW))
         return ok and bool(np.all(np.isfinite(out))), status, out
 
 
