@@ -7,14 +7,17 @@ the last 20 %, and AUV2's current-estimate error |ĉ − c| averaged over the la
 the acceptance thresholds hold (< 0.3 m, < 0.5 m, < 0.02 m/s).
 
 Variants: ``--estimator kinematic`` runs the thesis's MHE + observer on AUV2 (no arrival cost,
-tol 1e-8, as before the sway-aware MHE), ``--plant thesis`` sets ``plant.sway_kinematics = false``.
+tol 1e-8, as before the sway-aware MHE), ``--plant thesis`` sets ``plant.sway_kinematics = false``,
+``--set KEY=VALUE`` adds any scenario override (with ``--tag NAME`` naming the variant's folders).
 
 Usage::
 
     python -m bench.seed_checks [--scenarios 4b 5] [--seeds 10] [--jobs 1] [--estimator dynamic]
-                                [--plant realistic] [--out DIR] [--reuse]
+                                [--plant realistic] [--set KEY=VALUE …] [--tag NAME] [--out DIR]
+                                [--reuse | --resume]
 
-``--reuse`` reads the sweep folders already under ``--out`` instead of running them again.
+``--reuse`` reads the sweep folders already under ``--out`` instead of running them again;
+``--resume`` completes them (``fleet sweep --resume``: the finished runs kept, the others run).
 """
 
 from __future__ import annotations
@@ -68,9 +71,9 @@ def run_metrics(run_dir: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-def run_sweep(scenario: str, seeds: int, jobs: int, sets: list[str], out: Path) -> None:
+def run_sweep(scenario: str, seeds: int, jobs: int, sets: list[str], out: Path, resume: bool = False) -> None:
     cmd = [sys.executable, "-m", "fleet.cli", "sweep", scenario, "--seeds", str(seeds), "--jobs", str(jobs),
-           "--out", str(out)]
+           "--out", str(out)] + (["--resume"] if resume and out.exists() else [])
     for s in sets:
         cmd += ["--set", s]
     subprocess.run(cmd, check=False)
@@ -114,11 +117,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--estimator", choices=("dynamic", "kinematic"), default="dynamic")
     ap.add_argument("--plant", choices=("realistic", "thesis"), default="realistic")
     ap.add_argument("--out", type=Path, default=Path("runs/seed-checks"))
-    ap.add_argument("--reuse", action="store_true")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--tag", help="the variant's name in the folder names (with --set)")
+    again = ap.add_mutually_exclusive_group()
+    again.add_argument("--reuse", action="store_true")
+    again.add_argument("--resume", action="store_true")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    sets = variant_sets(args.estimator, args.plant)
-    tag = f"{args.estimator}-{args.plant}"
+    if args.sets and not args.tag:
+        ap.error("--set needs --tag NAME (the variant's folders must not mix with the bundled ones)")
+    sets = variant_sets(args.estimator, args.plant) + args.sets
+    tag = f"{args.estimator}-{args.plant}" + (f"-{args.tag}" if args.tag else "")
     print(f"# seed checks: estimator={args.estimator}, plant={args.plant} ({' '.join(sets) or 'as bundled'})")
     print("| scenario | seed | auv1 xt10 / max20 [m] | auv2 xt10 / max20 [m] | auv3 xt10 / max20 [m] | "
           "auv2 current error, last 20 % [m/s] | misses |")
@@ -128,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     for scen in args.scenarios:
         folder = args.out / f"{scen}-{tag}"
         if not args.reuse:
-            run_sweep(scen, args.seeds, args.jobs, sets, folder)
+            run_sweep(scen, args.seeds, args.jobs, sets, folder, resume=args.resume)
         for seed, m in collect(folder):
             bad = check(scen, m)
             failures += bool(bad)

@@ -1,10 +1,13 @@
-"""bench/seed_checks.py's reading of a sweep folder (no fleet runs): a run stopped before it
-finished (streamed trace.csv, no metrics.json) is not counted as a result."""
+"""bench/seed_checks.py without fleet runs: its reading of a sweep folder (a run stopped before it
+finished, a streamed trace.csv without metrics.json, is not counted as a result) and the sweeps it asks for."""
 
 from __future__ import annotations
 
 import json
 
+import pytest
+
+import bench.seed_checks as sc
 from bench.seed_checks import check, collect
 
 
@@ -29,3 +32,22 @@ def test_collect_leaves_out_an_unfinished_run(tmp_path, capsys):
     # the finished run's tails are its last 10 / 20 rows (all on the path)
     assert abs(got[0][1]["auv1"]["xt_mean_10"] - 0.01) < 1e-12 and check("4b", got[0][1]) == []
     assert "001-s2" in capsys.readouterr().err
+
+
+def test_a_variant_of_set_keys_runs_in_its_own_folders_and_resume_completes_them(tmp_path, monkeypatch):
+
+    calls = []
+    monkeypatch.setattr(sc.subprocess, "run", lambda cmd, check: calls.append(cmd))
+    (tmp_path / "4b-kinematic-thesis-none").mkdir()  # a batch stopped part-way: completed with --resume
+    (tmp_path / "4b-kinematic-thesis-none" / "sweep.json").write_text(json.dumps({"runs": []}))
+    (tmp_path / "5-kinematic-thesis-none").mkdir()
+    (tmp_path / "5-kinematic-thesis-none" / "sweep.json").write_text(json.dumps({"runs": []}))
+    sc.main(["--estimator", "kinematic", "--plant", "thesis", "--set", 'vehicles.*.observer.sway="none"',
+             "--tag", "none", "--out", str(tmp_path), "--resume"])
+    assert [c[c.index("--out") + 1] for c in calls] == [str(tmp_path / "4b-kinematic-thesis-none"),
+                                                        str(tmp_path / "5-kinematic-thesis-none")]
+    sets = [c[i + 1] for c in calls[:1] for i, a in enumerate(c) if a == "--set"]
+    assert sets == [*sc.KINEMATIC, "plant.sway_kinematics=false", 'vehicles.*.observer.sway="none"']
+    assert all("--resume" in c for c in calls)
+    with pytest.raises(SystemExit):  # a variant without a name would mix its runs with the bundled ones
+        sc.main(["--set", "plant.sway_kinematics=false", "--out", str(tmp_path)])
