@@ -22,6 +22,7 @@ import dataclasses
 import itertools
 import math
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, get_args, get_origin, get_type_hints
 
@@ -48,10 +49,7 @@ class Message:
             _REGISTRY[cls.TYPE] = cls
 
     def to_wire(self) -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for f in dataclasses.fields(self):
-            out[f.name] = _to_wire(getattr(self, f.name))
-        return out
+        return {name: enc(getattr(self, name)) for name, enc in _codec(type(self)).encoders}
 
     def encode(self) -> bytes:
         body = self.to_wire()
@@ -63,75 +61,165 @@ class Message:
     def from_wire(cls, body: Any) -> Message:
         if not isinstance(body, dict):
             raise MessageError(f"{cls.__name__}: expected a map, got {type(body).__name__}")
-        hints = _hints(cls)
-        kwargs = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in body:
-                if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING:
-                    continue
-                raise MessageError(f"{cls.__name__}: missing field {f.name!r}")
-            kwargs[f.name] = _from_wire(hints[f.name], body[f.name], f"{cls.__name__}.{f.name}")
-        return cls(**kwargs)
+        values = {}
+        for name, conv, where, default in _codec(cls).decoders:
+            if name in body:
+                values[name] = conv(body[name], where)
+            elif default is _REQUIRED:
+                raise MessageError(f"{cls.__name__}: missing field {name!r}")
+            else:
+                values[name] = default()
+        # what the frozen dataclass's __init__ would do (it has no __post_init__), at a third of its cost
+        msg = object.__new__(cls)
+        msg.__dict__.update(values)
+        return msg
 
 
-_HINTS: dict[type, dict[str, Any]] = {}
+# -- the codec: one converter per field type, built once per class from its annotations -----------
+# A value's wire form is what msgpack packs; a decoder checks and converts what msgpack unpacked
+# (arrays as lists) into the field's type, or raises MessageError naming the field.
+Encoder = Callable[[Any], Any]
+Decoder = Callable[[Any, str], Any]
 
 
-def _hints(cls: type) -> dict[str, Any]:
-    h = _HINTS.get(cls)
-    if h is None:
-        h = _HINTS[cls] = get_type_hints(cls)
-    return h
+@dataclass(frozen=True)
+class _Codec:
+    encoders: tuple[tuple[str, Encoder], ...]
+    decoders: tuple[tuple[str, Decoder, str, Callable[[], Any]], ...]  # name, converter, "Class.field", default
 
 
-def _to_wire(v: Any) -> Any:
-    if isinstance(v, Message):
-        return v.to_wire()
-    if isinstance(v, tuple | list):
-        return [_to_wire(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _to_wire(x) for k, x in v.items()}
+def _REQUIRED() -> Any:  # the default of a field without one
+    raise AssertionError("unreachable")
+
+
+def _default(f: dataclasses.Field) -> Callable[[], Any]:
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory
+    if f.default is not dataclasses.MISSING:
+        return lambda value=f.default: value
+    return _REQUIRED
+
+
+_CODECS: dict[type, _Codec] = {}
+
+
+def _codec(cls: type) -> _Codec:
+    c = _CODECS.get(cls)
+    if c is None:
+        hints = get_type_hints(cls)
+        fields = dataclasses.fields(cls)
+        c = _CODECS[cls] = _Codec(
+            encoders=tuple((f.name, _encoder(hints[f.name])) for f in fields),
+            decoders=tuple((f.name, _decoder(hints[f.name]), f"{cls.__name__}.{f.name}", _default(f))
+                           for f in fields))
+        if "__post_init__" in vars(cls) or not cls.__dataclass_params__.frozen:  # from_wire bypasses __init__
+            raise TypeError(f"{cls.__name__}: a message is a frozen dataclass without __post_init__")
+    return c
+
+
+def _identity(v: Any) -> Any:
     return v
 
 
-def _from_wire(tp: Any, v: Any, where: str) -> Any:
-    origin = get_origin(tp)
-    if tp is float:
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise MessageError(f"{where}: expected a number")
-        return float(v)
-    if tp is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise MessageError(f"{where}: expected an integer")
-        return v
-    if tp is str:
-        if not isinstance(v, str):
-            raise MessageError(f"{where}: expected a string")
-        return v
-    if tp is bytes:
-        if not isinstance(v, bytes):
-            raise MessageError(f"{where}: expected bytes")
-        return v
-    if tp is bool:
-        if not isinstance(v, bool):
-            raise MessageError(f"{where}: expected a boolean")
-        return v
+def _holds_messages(tp: Any) -> bool:
     if isinstance(tp, type) and issubclass(tp, Message):
-        return tp.from_wire(v)
+        return True
+    return any(_holds_messages(a) for a in get_args(tp) if a is not Ellipsis)
+
+
+def _encoder(tp: Any) -> Encoder:
+    """msgpack packs scalars, tuples and dicts of them as they are; only messages inside need work."""
+    if not _holds_messages(tp):
+        return _identity
+    if isinstance(tp, type) and issubclass(tp, Message):
+        return lambda v: v.to_wire()
+    origin, args = get_origin(tp), get_args(tp)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        inner = _encoder(args[0])
+        return lambda v: [inner(x) for x in v]
     if origin is tuple:
-        if not isinstance(v, list | tuple):
-            raise MessageError(f"{where}: expected an array")
-        args = get_args(tp)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_from_wire(args[0], x, where) for x in v)
-        if len(v) != len(args):
-            raise MessageError(f"{where}: expected {len(args)} values")
-        return tuple(_from_wire(a, x, where) for a, x in zip(args, v, strict=True))
+        inners = [_encoder(a) for a in args]
+        return lambda v: [e(x) for e, x in zip(inners, v, strict=True)]
     if origin is dict:
-        if not isinstance(v, dict):
-            raise MessageError(f"{where}: expected a map")
-        _, v_tp = get_args(tp)
-        return {str(k): _from_wire(v_tp, x, where) for k, x in v.items()}
+        inner = _encoder(args[1])
+        return lambda v: {k: inner(x) for k, x in v.items()}
+    raise TypeError(f"unsupported message field type {tp!r}")  # a bug in this module
+
+
+def _float(v: Any, where: str) -> float:
+    if v.__class__ is float:
+        return v
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise MessageError(f"{where}: expected a number")
+    return float(v)
+
+
+def _int(v: Any, where: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise MessageError(f"{where}: expected an integer")
+    return v
+
+
+def _scalar(tp: type, what: str) -> Decoder:
+    def conv(v: Any, where: str) -> Any:
+        if not isinstance(v, tp):
+            raise MessageError(f"{where}: expected {what}")
+        return v
+
+    return conv
+
+
+_SCALARS: dict[Any, Decoder] = {float: _float, int: _int, str: _scalar(str, "a string"),
+                                bytes: _scalar(bytes, "bytes"), bool: _scalar(bool, "a boolean")}
+
+
+_EXACT = {float: float, int: int, str: str, bytes: bytes, bool: bool}  # scalar field type → the class msgpack gives
+
+
+def _decoder(tp: Any) -> Decoder:
+    if tp in _SCALARS:
+        return _SCALARS[tp]
+    if isinstance(tp, type) and issubclass(tp, Message):
+        return lambda v, where: tp.from_wire(v)
+    origin, args = get_origin(tp), get_args(tp)
+    # fast paths: where every element already has its field's exact class (msgpack's float, int, str …),
+    # the converters would return each one unchanged, so the container is taken as it is
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+        inner, exact = _decoder(args[0]), _EXACT.get(args[0])
+
+        def homogeneous(v: Any, where: str) -> tuple:
+            if not isinstance(v, list | tuple):
+                raise MessageError(f"{where}: expected an array")
+            if exact is not None and all(x.__class__ is exact for x in v):
+                return tuple(v)
+            return tuple([inner(x, where) for x in v])
+
+        return homogeneous
+    if origin is tuple:
+        inners = [_decoder(a) for a in args]
+        exacts = [_EXACT.get(a) for a in args]
+
+        def fixed(v: Any, where: str) -> tuple:
+            if not isinstance(v, list | tuple):
+                raise MessageError(f"{where}: expected an array")
+            if len(v) != len(inners):
+                raise MessageError(f"{where}: expected {len(inners)} values")
+            if all(x.__class__ is e for x, e in zip(v, exacts, strict=True)):
+                return tuple(v)
+            return tuple([c(x, where) for c, x in zip(inners, v, strict=True)])
+
+        return fixed
+    if origin is dict:
+        value, exact = _decoder(args[1]), _EXACT.get(args[1])
+
+        def mapping(v: Any, where: str) -> dict:
+            if not isinstance(v, dict):
+                raise MessageError(f"{where}: expected a map")
+            if exact is not None and all(k.__class__ is str and x.__class__ is exact for k, x in v.items()):
+                return dict(v)
+            return {str(k): value(x, where) for k, x in v.items()}
+
+        return mapping
     raise TypeError(f"unsupported message field type {tp!r}")  # a bug in this module
 
 
