@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from fleet.bus.messages import Delivered, Packet
-from fleet.model.paths import Circle, Line, SpeedProfile
+from fleet.model.paths import Circle, Line, Sinusoid, SpeedProfile
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
 from fleet.scenario.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
 from vehicle.coop import Cooperation, CoopOutput, NominalFlow, gamma_rate_bounds
@@ -309,9 +309,28 @@ def test_estimate_flow_is_exact_across_speed_breakpoints():
     assert towards.advance(1.01, -0.025, 50.0) == 1.0
     assert towards.advance(0.99, -0.025, 50.0) == 1.0
     assert towards.advance(0.99, -0.025, 1.0) == pytest.approx(0.998, abs=1e-15)
-    # the RK4 path (a speed in m/s) on a circle: γ̇ = v/R + c exactly linear
-    rk4 = NominalFlow(Circle((0.0, 0.0), 30.0), SpeedProfile(unit="mps", base=1.0), rk4_step_s=0.05)
-    assert rk4.advance(0.3, 0.01, 7.3) == pytest.approx(0.3 + (1.0 / 30.0 + 0.01) * 7.3, abs=1e-12)
+    # a speed in m/s on a circle: γ̇ = v/R + c, linear (closed form)
+    circle = NominalFlow(Circle((0.0, 0.0), 30.0), SpeedProfile(unit="mps", base=1.0), rk4_step_s=0.05)
+    assert circle.advance(0.3, 0.01, 7.3) == pytest.approx(0.3 + (1.0 / 30.0 + 0.01) * 7.3, abs=1e-12)
+
+
+def test_a_constant_speed_on_a_line_or_a_circle_flows_in_closed_form_as_rk4_does():
+    for path in (Line((1.0, 2.0), (0.6, 0.8)), Line((0.0, 0.0), (3.0, 0.0)), Circle((5.0, -1.0), 30.0)):
+        for base in (1.0, -0.7):
+            fast = NominalFlow(path, SpeedProfile(unit="mps", base=base))
+            rk4 = NominalFlow(path, SpeedProfile(unit="mps", base=base))
+            rk4._rate = None  # the general RK4 of the same flow: the second code path
+            assert fast._rate is not None
+            for g0, c, dt in ((0.3, 0.01, 7.3), (-2.0, -0.02, 0.2), (5.0, 0.0, 60.0), (1.0, 0.5, 0.0)):
+                assert fast.advance(g0, c, dt) == pytest.approx(rk4.advance(g0, c, dt), abs=1e-11)
+            assert fast.u_r(1.234) == pytest.approx(rk4.u_r(1.234), rel=1e-14)
+    # a speed that varies along the path, or a path whose |∂p/∂γ| varies, keeps the RK4
+    assert NominalFlow(Circle((0.0, 0.0), 30.0),
+                       SpeedProfile(unit="mps", base=1.0, amplitude=0.2, wavenumber=1.0))._rate is None
+    wave = NominalFlow(Sinusoid(10.0, 0.1), SpeedProfile(unit="mps", base=1.0), rk4_step_s=0.01)
+    assert wave._rate is None
+    fine = NominalFlow(Sinusoid(10.0, 0.1), SpeedProfile(unit="mps", base=1.0), rk4_step_s=0.001)
+    assert wave.advance(0.0, 0.0, 10.0) == pytest.approx(fine.advance(0.0, 0.0, 10.0), abs=1e-9)
 
 
 def test_no_message_after_consensus_with_a_constant_speed_profile():

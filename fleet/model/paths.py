@@ -285,7 +285,9 @@ class NominalFlow:
 
     Exact for a piecewise-constant γ-rate profile (``SpeedProfile.unit == "gamma_rate"``): the
     motion is piecewise linear between breakpoints; a breakpoint where the rate changes sign is
-    an equilibrium (Filippov sliding). Otherwise classical RK4 with equal substeps ≤ ``rk4_step_s``.
+    an equilibrium (Filippov sliding). Exact too for a constant speed along a line or a circle, where
+    |∂p/∂γ| and so ū_r are constant: γ + (ū_r + c) dt. Otherwise classical RK4 with equal substeps
+    ≤ ``rk4_step_s``.
     """
 
     def __init__(self, path: Path, speed: SpeedProfile, *, rk4_step_s: float = 0.05) -> None:
@@ -295,9 +297,14 @@ class NominalFlow:
         self.exact = speed.unit == "gamma_rate"
         self._bps = tuple(float(b) for b in speed.breakpoints)
         self._vals = tuple(float(v) for v in speed.values)
+        # ū_r when it does not depend on γ (a constant speed on a line or a circle), else None
+        constant = not self.exact and speed.amplitude == 0.0 and path.kind in ("line", "circle")
+        self._rate = float(speed.gamma_dot(path, 0.0)) if constant else None
 
     def u_r(self, gamma: float) -> float:
         """ū_r(γ) [γ-units/s]."""
+        if self._rate is not None:
+            return self._rate
         if self.exact:
             return self._vals[bisect_right(self._bps, gamma)]
         return float(self.speed.gamma_dot(self.path, gamma))
@@ -306,6 +313,8 @@ class NominalFlow:
         """γ(t + dt) from γ(t) under γ̇ = ū_r(γ) + c; dt ≤ 0 returns γ unchanged."""
         if not dt > 0:
             return gamma
+        if self._rate is not None:
+            return gamma + (self._rate + c) * dt
         if self.exact:
             return self._advance_exact(gamma, c, dt)
         n = max(1, math.ceil(dt / self.rk4_step_s - 1e-9))
