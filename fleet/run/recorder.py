@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import functools
 import json
 import logging
 import math
@@ -116,6 +117,7 @@ AGREEMENT_COLUMNS = ("t", "k", "gamma", "gamma_offset")  # what metrics.agreemen
 VIEWER_URL = re.compile(r"rerun(\+https?)?://[^/\s]+/proxy")  # what rerun's GrpcSink accepts
 
 
+@functools.lru_cache(maxsize=4096)  # a handful of keys, asked for every row
 def _is_timing(key: str) -> bool:
     """Wall-clock measurements and the shadow solver's results: timing.csv, not trace.csv."""
     return key.endswith("_ms") or key.startswith("shadow_")

@@ -128,17 +128,26 @@ class Spill:
     when closed or when the process dies) and read back whole as an (n, width) array. Python floats
     round-trip exactly (NaN and inf included), so what is computed from them equals what lists gave."""
 
+    PENDING_VALUES = 512  # values held in memory before they go to the file (4 KB of float64)
+
     def __init__(self, width: int, typecode: str = "d") -> None:
         import array
         import tempfile
 
         self.width, self.n, self.typecode = width, 0, typecode
         self._f = tempfile.TemporaryFile(prefix="fleet-spill-")  # noqa: SIM115 (closed by close())
-        self._array = array.array
+        self._pending = array.array(typecode)
 
     def append(self, values) -> None:
-        self._array(self.typecode, values).tofile(self._f)
+        pending = self._pending
+        pending.extend(values)
         self.n += 1
+        if len(pending) >= self.PENDING_VALUES:
+            self._drain()
+
+    def _drain(self) -> None:
+        self._pending.tofile(self._f)
+        del self._pending[:]
 
     def load(self, pick: list[int] | None = None, block_rows: int = 1024):
         """The records as an (n, width) array, or only the fields ``pick`` as (n, len(pick)), read
@@ -146,6 +155,7 @@ class Spill:
         import numpy as np
 
         dtype = np.float64 if self.typecode == "d" else np.uint8
+        self._drain()
         self._f.flush()
         self._f.seek(0)
         if pick is None:
@@ -165,6 +175,7 @@ class Spill:
         import numpy as np
 
         dtype = np.dtype(np.float64 if self.typecode == "d" else np.uint8)
+        self._drain()
         self._f.flush()
         self._f.seek(i * self.width * dtype.itemsize)
         data = np.fromfile(self._f, dtype=dtype, count=self.width)
