@@ -29,6 +29,9 @@ import math
 import signal
 import sys
 import time
+from typing import Any
+
+import numpy as np
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
@@ -77,6 +80,11 @@ def dead_reckon(eta_hat, psi_meas: float, u_mps: float, v_mps: float, current: t
     c, s = math.cos(psi_meas), math.sin(psi_meas)
     return (float(eta_hat[0]) + dt_s * (c * u_mps - s * v_mps + current[0]),
             float(eta_hat[1]) + dt_s * (s * u_mps + c * v_mps + current[1]))
+
+
+def _xy_pairs(points: Any) -> tuple[tuple[float, float], ...]:
+    """An (n, 2) array of positions as the Telemetry field's pairs of Python floats (the same values)."""
+    return tuple((a, b) for a, b in np.asarray(points, dtype=float).tolist())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -213,8 +221,8 @@ def main(argv: list[str] | None = None) -> int:
                 tel["step_ms"], step_cpu_s = step_cpu_s * 1e3, 0.0  # CPU of the steps since the last one (timing.csv)
                 if dropout:
                     tel["x_meas"] = tel["y_meas"] = math.nan  # no fix
-                plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)
-                held = {src: tuple((float(a), float(b)) for a, b in c) for src, c in res.neighbour_plans.items()}
+                plan = () if res.plan is None else _xy_pairs(res.plan)
+                held = {src: _xy_pairs(c) for src, c in res.neighbour_plans.items()}
                 pub_tel.put(Telemetry(k=k, vid=vid, values=tel, plan_xy=plan, neighbour_plans=held).encode())
                 sent["telemetry"] += 1
             k += 1

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import hashlib
 import hmac
 import json
@@ -316,6 +317,7 @@ class Mailbox:
     def __init__(self, keys: Keys | None = None) -> None:
         self.cond = threading.Condition()
         self.keys = keys
+        self._sender = None if keys is None else functools.lru_cache(maxsize=1024)(keys.sender)  # per key, once
         self.slots: dict[Any, Message] = {}
         self.malformed = 0
         self.forged = 0
@@ -339,8 +341,8 @@ class Mailbox:
         why = ""
         if expect is not None and type(msg) is not expect:
             why = f"a {msg.TYPE} on a {expect.TYPE} key"
-        elif self.keys is not None:
-            sender = self.keys.sender(str(sample.key_expr))
+        elif self._sender is not None:
+            sender = self._sender(str(sample.key_expr))
             if sender is not None:
                 field, value = sender
                 carried = f"{getattr(msg, 'role', '')}/{getattr(msg, 'pid', '')}" if field == "role/pid" \
