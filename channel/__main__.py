@@ -164,8 +164,12 @@ def main(argv: list[str] | None = None) -> int:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.truth, file_truth, Truth)
-        mb.subscribe(session, keys.tx_all, file_tx, TxBatch)
-        pub_rx = {vid: publisher(session, keys.rx(vid)) for vid in ids}
+        # a run without modems (no cooperation, no collision avoidance): the vehicles send no TxBatch and
+        # wait for no RxBatch, and this loop steps on Truth alone (its events.csv is empty either way)
+        senders = ids if sc.acoustic else []
+        if senders:
+            mb.subscribe(session, keys.tx_all, file_tx, TxBatch)
+        pub_rx = {vid: publisher(session, keys.rx(vid)) for vid in senders}
         pub_events = publisher(session, keys.events)
         pub_fin = publisher(session, keys.finished("channel", "channel"))
         wait_matching([*pub_rx.values(), pub_events], mb, 60.0)
@@ -183,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
                 if ("truth", k - 1) not in mb.slots:
                     return False
                 gone = lost_in(mb.slots[("truth", k - 1)])
-                return all(v in gone or ("tx", k - 1, v) in mb.slots or excused(v, k) for v in ids)
+                return all(v in gone or ("tx", k - 1, v) in mb.slots or excused(v, k) for v in senders)
 
             def ready(k: int = k) -> bool:
                 return (k < last and inputs_in(k)) or mb.control is not None or ("world", "world") in mb.lost
@@ -196,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
                     truth = mb.pop(("truth", k - 1))
                     positions = predicted_positions(truth, sc.time.tick_s)
                     roster = [v for v in ids if v not in lost_in(truth) and crash_tick[v] != k]
-                    for vid in ids:  # scenario order: deterministic whatever the arrival order
+                    for vid in senders:  # scenario order: deterministic whatever the arrival order
                         batch = mb.pop(("tx", k - 1, vid))
                         if batch is None:  # lost: nothing from it at k − 1
                             if vid in roster:
@@ -231,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
                     else:
                         per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
                     counts["deliveries"] += 1
-                for vid in roster:
+                for vid in roster if senders else ():
                     pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(per_dst[vid]),
                                             trajectories=tuple(per_dst_traj[vid])).encode())
                 if fates:
@@ -245,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
                 status = 1
             break
         # the vehicles' last batch (tick K−1) and whatever is still in flight get their fates
-        for vid in ids:
+        for vid in senders:
             batch = mb.pop(("tx", k - 1, vid)) if k > 0 else None
             for p in (*batch.packets, *batch.trajectories) if batch is not None else ():
                 model.transmit(k - 1, vid, offer(vid, p), frame(p, ids), p.dsts or tuple(d for d in ids if d != vid))

@@ -37,6 +37,9 @@ def test_bundled_scenarios_load():
     for name in names:
         sc = load_scenario(name)
         assert sc.scenario.name == name
+    acoustic = {name for name in names if load_scenario(name).acoustic}  # a modem: γ or trajectory packets
+    assert {"1a", "1b", "2a", "2b"}.isdisjoint(acoustic)  # one vehicle alone on its path
+    assert {"3a", "4b", "5", "scale-16"} <= acoustic
 
 
 def test_good_file_and_defaults(tmp_path):

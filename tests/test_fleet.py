@@ -45,6 +45,36 @@ sigma2_y_m2 = {noise}
 """
 
 
+# two vehicles in consensus: every process then subscribes to its keys, the channel's TxBatch and the
+# vehicles' RxBatch included (a run without modems has neither: Scenario.acoustic)
+TWO_ON_CIRCLES = """
+[scenario]
+name = "two-near-circles"
+description = "test: two Medusas close to concentric circles, consensus on γ"
+duration_s = {duration}
+seed = 1
+
+[cooperation]
+enabled = true
+
+[defaults.vehicle]
+model = "medusa"
+start_speed_mps = 0.5
+flc = {{ delta_m = -0.2 }}
+speed = {{ mps = 1.0 }}
+
+[[vehicles]]
+id = "asc1"
+start = [33.0, -2.0, 1.4]
+path = {{ type = "circle", center = [0.0, 0.0], radius = 30.0 }}
+
+[[vehicles]]
+id = "asc2"
+start = [43.0, -2.0, 1.4]
+path = {{ type = "circle", center = [0.0, 0.0], radius = 40.0 }}
+"""
+
+
 def fleet(*args: str, timeout: float = 150.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "fleet.cli", *args], capture_output=True, text=True,
                           timeout=timeout)
@@ -174,7 +204,9 @@ def test_sigint_stops_the_fleet_cleanly(tmp_path):
 
 def test_malformed_messages_are_counted_and_dropped(tmp_path):
     out = tmp_path / "garbage"
-    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", scenario(tmp_path, duration=10.0),
+    sc = tmp_path / "two.toml"
+    sc.write_text(TWO_ON_CIRCLES.format(duration=10.0))
+    proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "run", str(sc),
                              "--out", str(out), "--realtime", "2"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:

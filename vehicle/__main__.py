@@ -132,12 +132,14 @@ def main(argv: list[str] | None = None) -> int:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.meas(vid), file_meas, Meas)
-        mb.subscribe(session, keys.rx(vid), file_rx, RxBatch)
+        acoustic = sc.acoustic  # no modem in the run: no TxBatch to send, no RxBatch to wait for
+        if acoustic:
+            mb.subscribe(session, keys.rx(vid), file_rx, RxBatch)
         pub_cmd = publisher(session, keys.cmd(vid))
-        pub_tx = publisher(session, keys.tx(vid))
+        pub_tx = publisher(session, keys.tx(vid)) if acoustic else None
         pub_tel = publisher(session, keys.telemetry(vid))
         pub_fin = publisher(session, keys.finished("vehicle", vid))
-        wait_matching([pub_cmd, pub_tx, pub_tel], mb, args.start_timeout)
+        wait_matching([p for p in (pub_cmd, pub_tx, pub_tel) if p is not None], mb, args.start_timeout)
         token = session.liveliness().declare_token(keys.alive("vehicle", vid))
 
         status = 0
@@ -158,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             def ready(k: int = k, joining: bool = joining) -> bool:
                 if joining:
                     return bool(ahead(-1)) or mb.control is not None or ("world", "world") in mb.lost
-                return (("meas", k) in mb.slots and ("rx", k) in mb.slots) or mb.control is not None \
+                return (("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic)) or mb.control is not None \
                     or ("world", "world") in mb.lost or (("meas", k) not in mb.slots and bool(ahead()))
 
             if not mb.wait(ready, None):
@@ -178,10 +180,10 @@ def main(argv: list[str] | None = None) -> int:
                 rx_packets: tuple = ()  # the channel adds this vehicle to its roster from the next tick
                 rx_traj: tuple = ()
                 joining = False
-            elif ("meas", k) in mb.slots and ("rx", k) in mb.slots:
+            elif ("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic):
                 meas = mb.pop(("meas", k))
                 rx = mb.pop(("rx", k))
-                rx_packets, rx_traj = rx.packets, rx.trajectories
+                rx_packets, rx_traj = (rx.packets, rx.trajectories) if rx is not None else ((), ())
             else:
                 ctl = mb.control
                 if isinstance(ctl, Control) and ctl.kind == "abort":
@@ -213,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             trajectories = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.trajectories)
             # the two messages the next tick waits for first, the recorder's after them
             pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
-            pub_tx.put(TxBatch(k=k, vid=vid, packets=packets, trajectories=trajectories).encode())
+            if pub_tx is not None:
+                pub_tx.put(TxBatch(k=k, vid=vid, packets=packets, trajectories=trajectories).encode())
             sent["packets"] += len(packets)
             if res.telemetry is not None:
                 tel = dict(res.telemetry)

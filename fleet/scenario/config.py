@@ -419,6 +419,13 @@ class Scenario:
     def vehicle_ids(self) -> tuple[str, ...]:
         return tuple(v.id for v in self.vehicles)
 
+    @property
+    def acoustic(self) -> bool:
+        """Whether a modem can send anything in this run: γ packets (cooperation) or trajectory packets
+        (collision avoidance). Without, the vehicles send no TxBatch and wait for no RxBatch and the
+        channel steps on the world's Truth alone (docs/keys.md)."""
+        return self.cooperation.enabled or self.collision.enabled
+
 
 # -- loading --------------------------------------------------------------------------------------
 def bundled_names() -> list[str]:
