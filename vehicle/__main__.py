@@ -29,6 +29,9 @@ import math
 import signal
 import sys
 import time
+from typing import Any
+
+import numpy as np
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
@@ -79,6 +82,11 @@ def dead_reckon(eta_hat, psi_meas: float, u_mps: float, v_mps: float, current: t
             float(eta_hat[1]) + dt_s * (s * u_mps + c * v_mps + current[1]))
 
 
+def _xy_pairs(points: Any) -> tuple[tuple[float, float], ...]:
+    """An (n, 2) array of positions as the Telemetry field's pairs of Python floats (the same values)."""
+    return tuple((a, b) for a, b in np.asarray(points, dtype=float).tolist())
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m vehicle", description=__doc__.splitlines()[0])
     ap.add_argument("--id", required=True, help="vehicle id (as in the scenario's [[vehicles]] table)")
@@ -124,12 +132,14 @@ def main(argv: list[str] | None = None) -> int:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.meas(vid), file_meas, Meas)
-        mb.subscribe(session, keys.rx(vid), file_rx, RxBatch)
+        acoustic = sc.acoustic  # no modem in the run: no TxBatch to send, no RxBatch to wait for
+        if acoustic:
+            mb.subscribe(session, keys.rx(vid), file_rx, RxBatch)
         pub_cmd = publisher(session, keys.cmd(vid))
-        pub_tx = publisher(session, keys.tx(vid))
+        pub_tx = publisher(session, keys.tx(vid)) if acoustic else None
         pub_tel = publisher(session, keys.telemetry(vid))
         pub_fin = publisher(session, keys.finished("vehicle", vid))
-        wait_matching([pub_cmd, pub_tx, pub_tel], mb, args.start_timeout)
+        wait_matching([p for p in (pub_cmd, pub_tx, pub_tel) if p is not None], mb, args.start_timeout)
         token = session.liveliness().declare_token(keys.alive("vehicle", vid))
 
         status = 0
@@ -150,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
             def ready(k: int = k, joining: bool = joining) -> bool:
                 if joining:
                     return bool(ahead(-1)) or mb.control is not None or ("world", "world") in mb.lost
-                return (("meas", k) in mb.slots and ("rx", k) in mb.slots) or mb.control is not None \
+                return (("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic)) or mb.control is not None \
                     or ("world", "world") in mb.lost or (("meas", k) not in mb.slots and bool(ahead()))
 
             if not mb.wait(ready, None):
@@ -170,10 +180,10 @@ def main(argv: list[str] | None = None) -> int:
                 rx_packets: tuple = ()  # the channel adds this vehicle to its roster from the next tick
                 rx_traj: tuple = ()
                 joining = False
-            elif ("meas", k) in mb.slots and ("rx", k) in mb.slots:
+            elif ("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic):
                 meas = mb.pop(("meas", k))
                 rx = mb.pop(("rx", k))
-                rx_packets, rx_traj = rx.packets, rx.trajectories
+                rx_packets, rx_traj = (rx.packets, rx.trajectories) if rx is not None else ((), ())
             else:
                 ctl = mb.control
                 if isinstance(ctl, Control) and ctl.kind == "abort":
@@ -205,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
             trajectories = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.trajectories)
             # the two messages the next tick waits for first, the recorder's after them
             pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
-            pub_tx.put(TxBatch(k=k, vid=vid, packets=packets, trajectories=trajectories).encode())
+            if pub_tx is not None:
+                pub_tx.put(TxBatch(k=k, vid=vid, packets=packets, trajectories=trajectories).encode())
             sent["packets"] += len(packets)
             if res.telemetry is not None:
                 tel = dict(res.telemetry)
@@ -213,8 +224,8 @@ def main(argv: list[str] | None = None) -> int:
                 tel["step_ms"], step_cpu_s = step_cpu_s * 1e3, 0.0  # CPU of the steps since the last one (timing.csv)
                 if dropout:
                     tel["x_meas"] = tel["y_meas"] = math.nan  # no fix
-                plan = () if res.plan is None else tuple((float(a), float(b)) for a, b in res.plan)
-                held = {src: tuple((float(a), float(b)) for a, b in c) for src, c in res.neighbour_plans.items()}
+                plan = () if res.plan is None else _xy_pairs(res.plan)
+                held = {src: _xy_pairs(c) for src, c in res.neighbour_plans.items()}
                 pub_tel.put(Telemetry(k=k, vid=vid, values=tel, plan_xy=plan, neighbour_plans=held).encode())
                 sent["telemetry"] += 1
             k += 1
