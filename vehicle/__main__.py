@@ -157,10 +157,13 @@ def main(argv: list[str] | None = None) -> int:
             def ahead(k: int = k) -> list[int]:
                 return sorted(key[1] for key in list(mb.slots) if key[0] == "meas" and key[1] > k)
 
+            def inputs_in(k: int = k) -> bool:  # this tick's Meas, and its RxBatch in a run with modems
+                return ("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic)
+
             def ready(k: int = k, joining: bool = joining) -> bool:
                 if joining:
                     return bool(ahead(-1)) or mb.control is not None or ("world", "world") in mb.lost
-                return (("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic)) or mb.control is not None \
+                return inputs_in(k) or mb.control is not None \
                     or ("world", "world") in mb.lost or (("meas", k) not in mb.slots and bool(ahead()))
 
             if not mb.wait(ready, None):
@@ -180,7 +183,7 @@ def main(argv: list[str] | None = None) -> int:
                 rx_packets: tuple = ()  # the channel adds this vehicle to its roster from the next tick
                 rx_traj: tuple = ()
                 joining = False
-            elif ("meas", k) in mb.slots and (("rx", k) in mb.slots or not acoustic):
+            elif inputs_in():
                 meas = mb.pop(("meas", k))
                 rx = mb.pop(("rx", k))
                 rx_packets, rx_traj = (rx.packets, rx.trajectories) if rx is not None else ((), ())

@@ -106,14 +106,14 @@ _CODECS: dict[type, _Codec] = {}
 def _codec(cls: type) -> _Codec:
     c = _CODECS.get(cls)
     if c is None:
+        if "__post_init__" in vars(cls) or not cls.__dataclass_params__.frozen:  # from_wire bypasses __init__
+            raise TypeError(f"{cls.__name__}: a message is a frozen dataclass without __post_init__")
         hints = get_type_hints(cls)
         fields = dataclasses.fields(cls)
         c = _CODECS[cls] = _Codec(
             encoders=tuple((f.name, _encoder(hints[f.name])) for f in fields),
             decoders=tuple((f.name, _decoder(hints[f.name]), f"{cls.__name__}.{f.name}", _default(f))
                            for f in fields))
-        if "__post_init__" in vars(cls) or not cls.__dataclass_params__.frozen:  # from_wire bypasses __init__
-            raise TypeError(f"{cls.__name__}: a message is a frozen dataclass without __post_init__")
     return c
 
 
@@ -173,7 +173,9 @@ _SCALARS: dict[Any, Decoder] = {float: _float, int: _int, str: _scalar(str, "a s
                                 bytes: _scalar(bytes, "bytes"), bool: _scalar(bool, "a boolean")}
 
 
-_EXACT = {float: float, int: int, str: str, bytes: bytes, bool: bool}  # scalar field type → the class msgpack gives
+def _exact(tp: Any) -> type | None:
+    """The class every value of a scalar field type has on arrival (None for other types)."""
+    return tp if tp in _SCALARS else None
 
 
 def _decoder(tp: Any) -> Decoder:
@@ -182,10 +184,10 @@ def _decoder(tp: Any) -> Decoder:
     if isinstance(tp, type) and issubclass(tp, Message):
         return lambda v, where: tp.from_wire(v)
     origin, args = get_origin(tp), get_args(tp)
-    # fast paths: where every element already has its field's exact class (msgpack's float, int, str …),
-    # the converters would return each one unchanged, so the container is taken as it is
+    # fast paths: where every element already has its field's exact class (a scalar type is the class
+    # msgpack gives), the converters would return each one unchanged, so the container is taken as it is
     if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
-        inner, exact = _decoder(args[0]), _EXACT.get(args[0])
+        inner, exact = _decoder(args[0]), _exact(args[0])
 
         def homogeneous(v: Any, where: str) -> tuple:
             if not isinstance(v, list | tuple):
@@ -197,7 +199,7 @@ def _decoder(tp: Any) -> Decoder:
         return homogeneous
     if origin is tuple:
         inners = [_decoder(a) for a in args]
-        exacts = [_EXACT.get(a) for a in args]
+        exacts = [_exact(a) for a in args]
 
         def fixed(v: Any, where: str) -> tuple:
             if not isinstance(v, list | tuple):
@@ -210,7 +212,7 @@ def _decoder(tp: Any) -> Decoder:
 
         return fixed
     if origin is dict:
-        value, exact = _decoder(args[1]), _EXACT.get(args[1])
+        value, exact = _decoder(args[1]), _exact(args[1])
 
         def mapping(v: Any, where: str) -> dict:
             if not isinstance(v, dict):
