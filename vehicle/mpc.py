@@ -91,6 +91,7 @@ from __future__ import annotations
 
 import contextlib
 import enum
+import functools
 import math
 import os
 import queue
@@ -110,6 +111,7 @@ from fleet.scenario.config import Controller
 from fleet.scenario.mpc import SOLVER_NAMES, MPCConfig
 from fleet.scenario.schema import FieldError
 from vehicle import solver_cache
+from vehicle.buffered import Buffered
 from vehicle.flc import (
     FLCGains,
     InputSet,
@@ -200,6 +202,32 @@ class OCP:
     @property
     def n_var(self) -> int:
         return int(self.lbx.size)
+
+    @functools.cached_property
+    def shift_index(self) -> np.ndarray:
+        """Gather index of the one-stage shift of a decision vector: z_k ← z_{k+1} (k < N), w_k ←
+        w_{k+1} (k < N − 1), every other variable (z_N, w_{N−1}, slacks) kept: ``x[shift_index]``."""
+        idx = np.arange(self.n_var)
+        for k in range(self.n_stages):
+            idx[self.idx_z[k]] = self.idx_z[k + 1]
+        for k in range(self.n_stages - 1):
+            idx[self.idx_w[k]] = self.idx_w[k + 1]
+        return idx
+
+    @functools.cached_property
+    def xy_index(self) -> np.ndarray:
+        """(N + 1, 2) indices of the predicted positions (x_k, y_k) in a decision vector."""
+        return np.stack([i[:2] for i in self.idx_z])
+
+    @functools.cached_property
+    def model_np(self) -> Buffered:
+        """``model`` on numbers (flat arrays in and out, no DM: vehicle/buffered.py)."""
+        return Buffered(self.model)
+
+    @functools.cached_property
+    def reference_np(self) -> Buffered:
+        """``reference`` on numbers: (γ, σ) → (p_ref, ∂p_ref/∂γ) as flat arrays."""
+        return Buffered(self.reference)
 
     def params(
         self,
@@ -638,7 +666,7 @@ class CappedRunner:
         reach the solver); None when the solve may go on."""
         if self.dead:
             return self._failed(SolveStatus.CAPPED, 0.0, "solver retired after a capped solve")
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(x_guess))):
+        if not (np.isfinite(p).all() and np.isfinite(x_guess).all()):
             return self._failed(SolveStatus.BAD_INPUT, 0.0, "non-finite parameters or guess")
         return None
 
@@ -859,8 +887,7 @@ class MPC:
         ``sigma``: the detour sides (default: those of the last step, starboard before any step).
         """
         sig = self._sigma_last if sigma is None else sigma
-        p_mod, dp_mod = self.ocp.reference(gamma, sig)
-        p_mod, dp_mod = np.asarray(p_mod).ravel(), np.asarray(dp_mod).ravel()
+        p_mod, dp_mod = self.ocp.reference_np(gamma, sig)
         return PathPoint(p_ref=(float(p_mod[0]), float(p_mod[1])), dp=(float(dp_mod[0]), float(dp_mod[1])),
                          gamma_dot=float(gamma_dot))  # fmt: skip
 
@@ -972,7 +999,7 @@ class MPC:
         xg[ocp.idx_z[0]] = zk
         for k in range(ocp.n_stages):
             xg[ocp.idx_w[k]] = w
-            zk = np.asarray(ocp.model(zk, w, vc, prob.u_c[k], prob.v_r)).ravel()
+            zk = ocp.model_np(zk, w, vc, prob.u_c[k], prob.v_r)
             xg[ocp.idx_z[k + 1]] = zk
         return separation_slack_guess(ocp, xg, self._sep_of(prob))
 
@@ -1013,30 +1040,21 @@ class MPC:
         ocp = self.ocp
         N = ocp.n_stages
         xs = prev.x
-        xg = xs.copy()
-        for k in range(N):
-            xg[ocp.idx_z[k]] = xs[ocp.idx_z[k + 1]]
-        for k in range(N - 1):
-            xg[ocp.idx_w[k]] = xs[ocp.idx_w[k + 1]]
+        xg = xs[ocp.shift_index]
         w_last = xs[ocp.idx_w[N - 1]]
-        xg[ocp.idx_z[N]] = np.asarray(ocp.model(xs[ocp.idx_z[N]], w_last, vc, prob.u_c[N - 1], prob.v_r)).ravel()
+        xg[ocp.idx_z[N]] = ocp.model_np(xs[ocp.idx_z[N]], w_last, vc, prob.u_c[N - 1], prob.v_r)
         # keep the predicted headings on the branch of the measured one (ψ may be wrapped outside)
         turn = _TWO_PI * round((prob.z0[2] - xg[ocp.idx_z[0][2]]) / _TWO_PI)
         if turn:
-            for k in range(N + 1):
-                xg[ocp.idx_z[k][2]] += turn
+            xg[[int(i[2]) for i in ocp.idx_z]] += turn
         xg[ocp.idx_z[0]] = prob.z0
         if ocp.has_slack:
             xg[ocp.idx_s] = 0.0
         xg = separation_slack_guess(ocp, xg, self._sep_of(prob))
         if not warm_duals:
             return xg, None, None
-        lx, lg = prev.lam_x.copy(), prev.lam_g.copy()
-        shifted_lx = lx.copy()
-        for k in range(N):
-            shifted_lx[ocp.idx_z[k]] = lx[ocp.idx_z[k + 1]]
-        for k in range(N - 1):
-            shifted_lx[ocp.idx_w[k]] = lx[ocp.idx_w[k + 1]]
+        lx, lg = prev.lam_x, prev.lam_g.copy()
+        shifted_lx = lx[ocp.shift_index]
         shifted_lg = lg.copy()
         for k in range(N - 1):
             shifted_lg[ocp.idx_gap[k]] = lg[ocp.idx_gap[k + 1]]
@@ -1088,7 +1106,7 @@ class MPC:
 
     def plan(self, xvec: np.ndarray) -> np.ndarray:
         """Predicted positions (N+1, 2) of a decision vector."""
-        return np.stack([xvec[i[:2]] for i in self.ocp.idx_z])
+        return xvec[self.ocp.xy_index]
 
     def _vdot_of(self, prob: StepProblem, w: np.ndarray) -> float:
         c = prob.contr
