@@ -73,3 +73,18 @@ def test_speed_profiles():
     pw = SpeedProfile(unit="gamma_rate", breakpoints=(math.pi,), values=(0.02, 0.033))
     assert float(pw.gamma_dot(line, 1.0)) == pytest.approx(0.02)
     assert float(pw.gamma_dot(line, 4.0)) == pytest.approx(0.033)
+
+
+def test_a_piecewise_rate_at_a_number_is_the_array_evaluation_bit_for_bit():
+    """The scalar branch of SpeedProfile._piecewise (plain floats) against its array branch (numpy)."""
+    line = Line((0.0, 0.0), (1.0, 0.0))
+    pw = SpeedProfile(unit="gamma_rate", breakpoints=(-1.0, math.pi, 5.0), values=(0.1, -0.03, 0.033, 2))
+    rng = np.random.default_rng(7)
+    gammas = [*rng.uniform(-3.0, 8.0, 200), -1.0, math.pi, 5.0, np.nextafter(math.pi, 0.0), math.inf,
+              -math.inf, math.nan, 0, np.float64(4.0)]
+    with np.errstate(invalid="ignore"):  # 0·inf in the array branch, as in the scalar one
+        arrays = np.asarray(pw.gamma_dot(line, np.array(gammas, float)))
+    for g, want in zip(gammas, arrays, strict=True):
+        got = pw.gamma_dot(line, g)
+        assert (math.isnan(got) and math.isnan(want)) or got == want, g
+        assert np.float64(got).tobytes() == np.float64(want).tobytes() or math.isnan(want)

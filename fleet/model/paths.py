@@ -268,6 +268,13 @@ class SpeedProfile:
         return self._piecewise(gamma, xp)
 
     def _piecewise(self, gamma: Scalar, xp: ModuleType) -> Scalar:
+        if xp is np and isinstance(gamma, (float, int, np.floating, np.integer)):
+            # a number (every call of a step): the same IEEE sums as the array branch, without numpy's
+            # ~20 µs of np.where per call
+            acc = self.values[0] + 0.0 * float(gamma)
+            for g_k, v_prev, v_k in zip(self.breakpoints, self.values[:-1], self.values[1:], strict=True):
+                acc = acc + ((v_k - v_prev) if gamma >= g_k else 0.0)
+            return acc
         out = self.values[0] + 0.0 * gamma
         for g_k, v_prev, v_k in zip(self.breakpoints, self.values[:-1], self.values[1:], strict=True):
             if xp is np:
