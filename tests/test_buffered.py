@@ -40,6 +40,8 @@ def test_matrices_go_in_column_major_and_sparse_results_come_out_dense():
     diag, gram = Buffered(fn)(m)
     assert np.array_equal(diag, np.array([[0.0, 0.0], [0.0, 3.0]]).ravel(order="F"))
     assert np.array_equal(gram, (m.T @ m).ravel(order="F"))
+    only = Buffered(ca.Function("d", [a], [ca.diag(a[:, 0])]))(m)  # one sparse result: an array, not a tuple
+    assert np.array_equal(only, diag)
 
 
 def test_a_wrong_call_is_refused():

@@ -23,7 +23,7 @@ class Buffered:
     def __init__(self, fn: ca.Function) -> None:
         if not all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())):
             ins = [ca.MX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(fn.n_in())]
-            fn = ca.Function(fn.name(), ins, [ca.densify(o) for o in fn(*ins)])
+            fn = ca.Function(fn.name(), ins, [ca.densify(o) for o in fn.call(ins)])
         if not all(fn.sparsity_in(i).is_dense() for i in range(fn.n_in())):
             raise ValueError(f"{fn.name()}: a sparse input cannot be set from a dense array")
         self.fn = fn

@@ -76,6 +76,7 @@ import numpy as np
 from fleet.model.vehicles import HydroParams
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from vehicle import solver_cache
+from vehicle.buffered import Buffered
 
 NX = 8  # (x, y, ψ, u_r, v_r, r, v_cx, v_cy)
 NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
@@ -465,6 +466,7 @@ class NavMHE:
         self.F = discrete_model(params, self.dt_s, sway_kinematics=sway_kinematics, method=method)
         xs, ts = ca.SX.sym("x", NX), ca.SX.sym("t", NT)
         self._jac = ca.Function("A_nav", [xs, ts], [ca.jacobian(self.F(xs, ts), xs)])
+        self._F_np, self._jac_np = Buffered(self.F), Buffered(self._jac)  # the same on numpy buffers
         if self.kind is MHESolver.GAUSS_NEWTON:
             self._windows: dict[int, Any] = {
                 n: GaussNewtonWindow(n, self.F, w_z=self.w_z, w_w=self.w_w, tol=cfg.tol, max_iter=cfg.max_iter)
@@ -502,7 +504,7 @@ class NavMHE:
 
     def predict(self, x: np.ndarray, tau: np.ndarray) -> np.ndarray:
         """F(x, τ) in numpy."""
-        return np.asarray(self.F(x, tau), dtype=float).reshape(-1)
+        return self._F_np(x, tau)
 
     # -- arrival cost -------------------------------------------------------------------------
     def _initial_prior(self, z: np.ndarray) -> None:
@@ -522,7 +524,7 @@ class NavMHE:
         innov = z_old[self._rows] - h @ m
         m = m + k @ innov
         p = (np.eye(NX) - k @ h) @ p
-        a = np.asarray(self._jac(m, tau_old), dtype=float)
+        a = self._jac_np(m, tau_old).reshape((NX, NX), order="F")
         m = self.predict(m, tau_old)
         p = a @ p @ a.T + self._g @ self._q @ self._g.T
         self._prior_mean, self._prior_cov = m, 0.5 * (p + p.T)
