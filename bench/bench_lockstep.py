@@ -7,12 +7,18 @@ For each repeat it runs ``fleet run`` (FLC, recorder on, run.rrd written) and re
 lockstep wall time per tick from metrics.json; the baseline steps the same World and VehicleCore
 objects directly (pure cores, no messages). Overhead per tick = fleet − baseline. Reports medians
 (and the CPU time of the baseline), writes bench/results/lockstep.json.
+
+``--decompose`` runs one more fleet with ``CPF_TICK_TRACE`` (fleet/bus/session.py ``TickTrace``)
+and splits the tick (one vehicle: its first) into its segments — the world's work, each message's
+put and transit (put → the receiver's callback), the callback, the receiver's wake-up, the
+vehicle's step — as medians over ticks 100 … K−5 (CLOCK_MONOTONIC, shared by the processes).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -52,11 +58,61 @@ def fleet_run(scenario: str, duration: float | None, out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+# (segment, from event, to event, tick offset of the "to" event): they chain around one tick
+SEGMENTS = [
+    ("world: measure + encode Meas", "world_top", "meas_put", 0),
+    ("world: Meas put()", "meas_put", "meas_put_done", 0),
+    ("Meas transit (put -> vehicle's callback)", "meas_put", "meas_in", 0),
+    ("vehicle's callback: decode + file", "meas_in", "meas_filed", 0),
+    ("vehicle's main thread wakes", "meas_filed", "vehicle_woke", 0),
+    ("vehicle: step + encode Cmd", "vehicle_woke", "cmd_put", 0),
+    ("vehicle: Cmd put()", "cmd_put", "cmd_put_done", 0),
+    ("Cmd transit (put -> world's callback)", "cmd_put", "cmd_in", 0),
+    ("world's callback: decode + file", "cmd_in", "cmd_filed", 0),
+    ("world's main thread wakes", "cmd_filed", "world_woke", 0),
+    ("world: pop, plant step, Truth, next tick", "world_woke", "world_top", 1),
+]
+
+
+def read_trace(path: Path) -> dict[tuple[str, int], float]:
+    out: dict[tuple[str, int], float] = {}
+    with open(path, encoding="utf-8") as f:
+        next(f)
+        for line in f:
+            event, k, t = line.rstrip("\n").split(",")
+            out.setdefault((event, int(k)), float(t))  # the first of an event at a tick (one vehicle)
+    return out
+
+
+def decompose(scenario: str, duration: float | None, out: Path) -> dict[str, float]:
+    """Median ms of each segment of :data:`SEGMENTS` and of the whole tick, from a traced fleet run."""
+    trace_dir = out / "tick-trace"
+    trace_dir.mkdir(parents=True)
+    os.environ["CPF_TICK_TRACE"] = str(trace_dir)
+    try:
+        fleet_run(scenario, duration, out / "run")
+    finally:
+        del os.environ["CPF_TICK_TRACE"]
+    world = read_trace(trace_dir / "world.csv")
+    vehicle = read_trace(sorted(trace_dir.glob("vehicle-*.csv"))[0])
+    ev = {**world, **vehicle}
+    last = max(k for (e, k) in world if e == "world_top")
+    ticks = range(100, last - 5)
+    res = {}
+    for name, a, b, dk in SEGMENTS:
+        d = [ev[(b, k + dk)] - ev[(a, k)] for k in ticks if (a, k) in ev and (b, k + dk) in ev]
+        res[name] = 1e3 * statistics.median(d)
+    res["tick (world_top -> world_top)"] = 1e3 * statistics.median(
+        ev[("world_top", k + 1)] - ev[("world_top", k)] for k in ticks)
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="1b")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--decompose", action="store_true", help="one more run, its tick split into segments")
     args = ap.parse_args()
     sc = load_scenario(args.scenario, duration_s=args.duration, controller="flc")
     fleet_ms, base_ms, base_cpu_ms, rtf = [], [], [], []
@@ -82,11 +138,17 @@ def main() -> int:
         "fleet_wall_per_tick_ms": fleet_ms,
         "baseline_wall_per_tick_ms": base_ms,
     }
+    if args.decompose:
+        with tempfile.TemporaryDirectory() as tmp:
+            result["decomposed_ms_median"] = decompose(args.scenario, args.duration, Path(tmp))
     out = Path(__file__).parent / "results"
     out.mkdir(exist_ok=True)
     (out / "lockstep.json").write_text(json.dumps(result, indent=2) + "\n")
     for key, value in result.items():
-        if not isinstance(value, list):
+        if isinstance(value, dict):
+            for name, ms in value.items():
+                print(f"  {name:44s} {ms:.3f} ms")
+        elif not isinstance(value, list):
             print(f"{key:36s} {value:.4g}" if isinstance(value, float) else f"{key:36s} {value}")
     return 0
 

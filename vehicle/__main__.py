@@ -37,6 +37,7 @@ from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
 from fleet.bus.session import (
     FORGED,
+    TRACE,
     Mailbox,
     add_bus_arguments,
     die,
@@ -169,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             if not mb.wait(ready, None):
                 status = 1  # interrupted by a signal
                 break
+            TRACE.mark("vehicle_woke", k)
             if not joining and ("meas", k) not in mb.slots and ahead():  # Meas come in order: k was skipped
                 joining = True  # dropped and re-admitted: the world is ahead of this process
                 log.warning("the world is at tick %d, this vehicle at %d: rejoining", ahead()[0], k)
@@ -217,7 +219,10 @@ def main(argv: list[str] | None = None) -> int:
             packets = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.packets)
             trajectories = () if fault(FaultKind.MODEM_SILENT, k) else tuple(res.trajectories)
             # the two messages the next tick waits for first, the recorder's after them
-            pub_cmd.put(Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode())
+            body = Cmd(k=k, vid=vid, tau_u_n=tau_u, tau_r_nm=tau_r).encode()
+            TRACE.mark("cmd_put", k)
+            pub_cmd.put(body)
+            TRACE.mark("cmd_put_done", k)
             if pub_tx is not None:
                 pub_tx.put(TxBatch(k=k, vid=vid, packets=packets, trajectories=trajectories).encode())
             sent["packets"] += len(packets)
@@ -233,6 +238,7 @@ def main(argv: list[str] | None = None) -> int:
                 sent["telemetry"] += 1
             k += 1
             current["k"] = k
+        TRACE.save(f"vehicle-{vid}")
         stats = {"telemetry_sent": float(sent["telemetry"]), "packets_sent": float(sent["packets"]),
                  "malformed": float(mb.malformed), "forged": float(mb.forged), "ticks": float(k)}
         stats.update(core.stats())

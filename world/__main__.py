@@ -30,6 +30,7 @@ from fleet.bus.messages import Cmd, Control, Finished, Message
 from fleet.bus.session import (
     FORGED,
     TICK_MARK,
+    TRACE,
     Mailbox,
     add_bus_arguments,
     install_stop_handlers,
@@ -174,9 +175,13 @@ def main(argv: list[str] | None = None) -> int:
                 delay = wall0 + k * period - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
+            TRACE.mark("world_top", k)
             for vid in ids:  # the vehicles wait for these; the channel needs Truth(k) only at k + 1
                 if vid in active:
-                    pub_meas[vid].put(world.measure(vid).encode())
+                    body = world.measure(vid).encode()
+                    TRACE.mark("meas_put", k)
+                    pub_meas[vid].put(body)
+                    TRACE.mark("meas_put_done", k)
             pub_truth.put(world.truth().encode())
 
             def waited(k: int = k) -> list[str]:
@@ -201,6 +206,7 @@ def main(argv: list[str] | None = None) -> int:
                 pending.update(gone)  # held from k + 1; its Cmd(k), if it came, is still applied
                 if not waited():
                     break
+            TRACE.mark("world_woke", k)
             if not ok and not pace and waited():
                 return abort(f"stalled: no command for tick {k} from {', '.join(waited())}", k)
             for vid in ids:
@@ -221,6 +227,8 @@ def main(argv: list[str] | None = None) -> int:
                 return abort(f"non-finite plant state of vehicle {vid} at tick {k + 1} ({what}; τ = "
                              f"{held[vid][0]:.4g} N, {held[vid][1]:.4g} N m held over tick {k})", k + 1)
         current["k"] = n_ticks
+        TRACE.mark("world_top", n_ticks)
+        TRACE.save("world")
         mark(n_ticks)
         pub_truth.put(world.truth().encode())
         wall = time.perf_counter() - t_start

@@ -299,6 +299,31 @@ def publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
     )
 
 
+class TickTrace:
+    """Timestamps of the lockstep's path, for ``bench/bench_lockstep.py --decompose``: off unless
+    ``CPF_TICK_TRACE=DIR`` is set, then each process keeps (event, k, CLOCK_MONOTONIC seconds) in
+    memory — a clock shared by the processes of one host — and writes them to ``DIR/<name>.csv``
+    at :meth:`save`. Events: ``<kind>_in``/``<kind>_filed`` when a message of a slot (kind, k, …)
+    enters a subscriber's callback and is filed (:class:`Mailbox`), and whatever the loops mark."""
+
+    def __init__(self) -> None:
+        self.dir = os.environ.get("CPF_TICK_TRACE") or None
+        self.rows: list[tuple[str, int, float]] = []
+
+    def mark(self, event: str, k: int, t: float | None = None) -> None:
+        if self.dir is not None:
+            self.rows.append((event, k, time.monotonic() if t is None else t))
+
+    def save(self, name: str) -> None:
+        if self.dir is None:
+            return
+        with open(Path(self.dir) / f"{name}.csv", "w", encoding="utf-8") as f:
+            f.write("event,k,t_s\n")
+            f.writelines(f"{e},{k},{t!r}\n" for e, k, t in self.rows)
+
+
+TRACE = TickTrace()
+
 # the world logs this line at ticks 0, 10 and at the end (k = ticks); the launcher reads startup_s from tick 0's
 TICK_MARK = "world: tick {k} starts at unix time "
 FORGED = object()  # what a ``file`` callback returns for a message that cannot be genuine (counted)
@@ -363,6 +388,7 @@ class Mailbox:
         self, session: zenoh.Session, key: str, file: Callable[[Message], Any], expect: type[Message]
     ) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
+            t_in = time.monotonic() if TRACE.dir else 0.0
             msg = self._receive(sample, expect)
             if msg is None:
                 return
@@ -374,6 +400,9 @@ class Mailbox:
                 if slot is None:  # not for this process, or too late for its tick
                     return
                 self.slots[slot] = msg
+                if TRACE.dir and isinstance(slot, tuple) and len(slot) > 1 and isinstance(slot[1], int):
+                    TRACE.mark(f"{slot[0]}_in", slot[1], t_in)
+                    TRACE.mark(f"{slot[0]}_filed", slot[1])
                 self.cond.notify_all()
 
         self._subs.append(session.declare_subscriber(key, on_sample))
