@@ -1,7 +1,7 @@
 """Lockstep overhead per tick: whole fleet runs (real processes over Zenoh) against the same
 computation in one process without a bus, measured in the same invocation.
 
-    python bench/bench_lockstep.py [--scenario 1b] [--repeats 5] [--duration S]
+    python bench/bench_lockstep.py [--scenario 1b] [--repeats 5] [--duration S] [--decompose]
 
 For each repeat it runs ``fleet run`` (FLC, recorder on, run.rrd written) and reads the world's
 lockstep wall time per tick from metrics.json; the baseline steps the same World and VehicleCore
@@ -9,9 +9,12 @@ objects directly (pure cores, no messages). Overhead per tick = fleet − baseli
 (and the CPU time of the baseline), writes bench/results/lockstep.json.
 
 ``--decompose`` runs one more fleet with ``CPF_TICK_TRACE`` (fleet/bus/session.py ``TickTrace``)
-and splits the tick (one vehicle: its first) into its segments — the world's work, each message's
-put and transit (put → the receiver's callback), the callback, the receiver's wake-up, the
-vehicle's step — as medians over ticks 100 … K−5 (CLOCK_MONOTONIC, shared by the processes).
+and splits the tick into its segments — the world's work, each message's put and transit (put →
+the receiver's callback), the callback, the receiver's wake-up, the vehicle's step — as medians
+over ticks 100 … K−5 (CLOCK_MONOTONIC, shared by the processes). With several vehicles: the first
+vehicle's messages, and the world's first Meas put and first Cmd in of each tick (so the world's
+wait includes the other vehicles'); with modems also how much later than Meas(k) the vehicle's
+RxBatch(k) is filed.
 """
 
 from __future__ import annotations
@@ -64,12 +67,12 @@ SEGMENTS = [
     ("world: Meas put()", "meas_put", "meas_put_done", 0),
     ("Meas transit (put -> vehicle's callback)", "meas_put", "meas_in", 0),
     ("vehicle's callback: decode + file", "meas_in", "meas_filed", 0),
-    ("vehicle's main thread wakes", "meas_filed", "vehicle_woke", 0),
+    ("vehicle: its RxBatch (with modems), its wake-up", "meas_filed", "vehicle_woke", 0),
     ("vehicle: step + encode Cmd", "vehicle_woke", "cmd_put", 0),
     ("vehicle: Cmd put()", "cmd_put", "cmd_put_done", 0),
     ("Cmd transit (put -> world's callback)", "cmd_put", "cmd_in", 0),
     ("world's callback: decode + file", "cmd_in", "cmd_filed", 0),
-    ("world's main thread wakes", "cmd_filed", "world_woke", 0),
+    ("world: the other vehicles' Cmd, its wake-up", "cmd_filed", "world_woke", 0),
     ("world: pop, plant step, Truth, next tick", "world_woke", "world_top", 1),
 ]
 
@@ -102,6 +105,10 @@ def decompose(scenario: str, duration: float | None, out: Path) -> dict[str, flo
     for name, a, b, dk in SEGMENTS:
         d = [ev[(b, k + dk)] - ev[(a, k)] for k in ticks if (a, k) in ev and (b, k + dk) in ev]
         res[name] = 1e3 * statistics.median(d)
+    rx = [vehicle[("rx_filed", k)] - vehicle[("meas_filed", k)] for k in ticks
+          if ("rx_filed", k) in vehicle and ("meas_filed", k) in vehicle]
+    if rx:  # a run with modems: the vehicle waits for RxBatch(k) too (> 0: the channel's path is the later)
+        res["RxBatch filed after Meas (vehicle)"] = 1e3 * statistics.median(rx)
     res["tick (world_top -> world_top)"] = 1e3 * statistics.median(
         ev[("world_top", k + 1)] - ev[("world_top", k)] for k in ticks)
     return res
