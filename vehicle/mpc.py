@@ -1053,8 +1053,8 @@ class MPC:
         xg = separation_slack_guess(ocp, xg, self._sep_of(prob))
         if not warm_duals:
             return xg, None, None
-        lx, lg = prev.lam_x, prev.lam_g.copy()
-        shifted_lx = lx[ocp.shift_index]
+        lg = prev.lam_g
+        shifted_lx = prev.lam_x[ocp.shift_index]  # a gather: a new array
         shifted_lg = lg.copy()
         for k in range(N - 1):
             shifted_lg[ocp.idx_gap[k]] = lg[ocp.idx_gap[k + 1]]
