@@ -100,7 +100,9 @@ def decompose(scenario: str, duration: float | None, out: Path) -> dict[str, flo
     vehicle = read_trace(sorted(trace_dir.glob("vehicle-*.csv"))[0])
     ev = {**world, **vehicle}
     last = max(k for (e, k) in world if e == "world_top")
-    ticks = range(100, last - 5)
+    ticks = range(min(100, last // 4), last - 5)  # past the start-up transient, before the shutdown
+    if len(ticks) < 10:
+        raise SystemExit(f"--decompose needs a run of at least ~40 ticks (this one had {last + 1})")
     res = {}
     for name, a, b, dk in SEGMENTS:
         d = [ev[(b, k + dk)] - ev[(a, k)] for k in ticks if (a, k) in ev and (b, k + dk) in ev]

@@ -2,6 +2,7 @@
 count set to N), whole fleet runs over Zenoh, one OS process per vehicle (issue 13, item 1).
 
     python bench/bench_scale.py [--n 1,4,16,32,64] [--duration 10] [--py-spy DIR] [--output scale.json]
+                                [--compile] [--set KEY=VALUE]…
 
 Per N it runs ``fleet run`` and samples every process of the run from /proc (CPU time per process
 and per thread, RSS) every 0.2 s, and reports:
@@ -317,12 +318,15 @@ def main() -> int:
     ap.add_argument("--profile-s", type=float, default=5.0)
     ap.add_argument("--output", default="scale.json")
     ap.add_argument("--compile", action="store_true", help="compiled solvers (fleet run --compile)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="passed to every run's fleet run --set (e.g. 'vehicles.*.mpc.solver=\"rti\"')")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         for n in [int(x) for x in args.n.split(",")]:
-            row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s,
-                          ("--compile",) if args.compile else ())
+            extra = (*(("--compile",) if args.compile else ()), *(a for kv in args.set for a in ("--set", kv)))
+            row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s, extra)
+            row["set"], row["compile"] = list(args.set), args.compile
             rows.append(row)
             cpu = " ".join(f"{r} {v:.2f}" for r, v in row["cpu_ms"].items())
             print(f"N={n:3d} load {' '.join(row['loadavg'])}: startup {row['startup_s']:.1f} s "
