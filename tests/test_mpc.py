@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -342,3 +343,30 @@ def test_bad_arguments_are_rejected():
     mpc = make(Controller.LMPC)
     with pytest.raises(ValueError, match="u_c_stages needs 10 values"):
         mpc.step(inp((35.0, 35.0, 0.0), 0.0), u_c_stages=[0.0] * 3)
+
+
+# ---- the path's offset is a parameter: one NLP for every vehicle on a path of the same shape -----------
+
+@pytest.mark.parametrize("path, moved", [
+    (LINE, Line(origin=(-40.0, 15.0), direction=LINE.direction)),
+    (CIRCLE, Circle(center=(25.0, -60.0), radius=CIRCLE.radius)),
+])
+def test_a_translated_path_has_the_same_nlp_and_the_translated_solution(path, moved):
+    """The NLP of a path moved by d is the same CasADi function (so one compiled library serves both,
+    vehicle/solver_cache.py), its p ends with the path's own offset, its numeric reference is the moved
+    path, and the same state moved by d gets the same controls (the problem is translation-invariant)."""
+    a, b = make(path=path), make(path=moved)
+    fa, fb = (ca.Function("nlp", [m.ocp.nlp["x"], m.ocp.nlp["p"]], [m.ocp.nlp["f"], m.ocp.nlp["g"]]) for m in (a, b))
+    assert fa.serialize() == fb.serialize()
+    off_a = np.asarray(getattr(path, "origin", getattr(path, "center", None)), float)
+    off_b = np.asarray(getattr(moved, "origin", getattr(moved, "center", None)), float)
+    d = off_b - off_a
+    g = 1.3
+    assert np.allclose(np.asarray(b.ocp.reference(g, [])[0]).ravel(), np.asarray(moved.p(g)), atol=1e-12)
+    px, py = path.p(g)
+    eta = np.array([px + 1.5, py - 2.0, path.heading(g) + 0.4])
+    out_a = a.step(inp(eta, g))
+    out_b = b.step(inp(eta + np.array([d[0], d[1], 0.0]), g))
+    assert a.problem(inp(eta, g)).p[-2:] == pytest.approx(off_a)
+    assert out_a.u_d == pytest.approx(out_b.u_d, abs=1e-6)
+    assert out_a.r_d == pytest.approx(out_b.r_d, abs=1e-6)

@@ -250,7 +250,7 @@ def test_each_separation_slack_the_rti_returns_is_the_least_its_row_needs(at):
     prob = mpc.problem(x)
     rti = make_runner("rti", mpc.ocp, mpc.cfg)
     rti.prev = free
-    res = rti.solve(prob.p, separation_slack_guess(mpc.ocp, free.x.copy(), prob.p[-3 * 2 * N_SEP:]))
+    res = rti.solve(prob.p, separation_slack_guess(mpc.ocp, free.x.copy(), prob.p[mpc.ocp.p_sep]))
     assert res.status is SolveStatus.SUCCESS
     ocp = mpc.ocp
     s = res.x[np.concatenate(ocp.idx_s_sep)]

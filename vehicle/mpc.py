@@ -98,13 +98,13 @@ import queue
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from fleet.model.paths import Path, SpeedProfile
+from fleet.model.paths import Circle, Line, Path, SpeedProfile
 from fleet.model.vehicles import HydroParams
 from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.config import Controller
@@ -189,7 +189,8 @@ class OCP:
     idx_init: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     idx_contr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     # parameter vector p = [ẑ_0 (4; 5 with the sway state), v̂_c (2), v̂_r (1), ũ_c (N), contractive
-    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs), separation (3·n_sep·N: c_x, c_y, R per stage and slot)]
+    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs), separation (3·n_sep·N: c_x, c_y, R per stage and slot),
+    # the path's offset (2 for a line or a circle, else 0: ``path_offset``)]
     n_contr_coef: int = 0
     n_sep: int = 0  # neighbour slots of the separation constraints (collision avoidance; 0: none)
     idx_s_sep: list[np.ndarray] = field(default_factory=list)  # slack variables s_j,k, k = 0 … N−1
@@ -198,10 +199,19 @@ class OCP:
     # penalties (SX in nlp["x"], nlp["p"]; equal to f wherever ū_r(γ) ≠ 0); used by the Gauss-Newton RTI
     lsq_residual: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
     lsq_linear: ca.SX = field(default_factory=lambda: ca.SX(0))
+    # the path's offset (a line's origin, a circle's centre), the last entries of p: the NLP is then the
+    # same for every vehicle on a path of the same shape (one compiled library for all, solver_cache)
+    path_offset: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @property
     def n_var(self) -> int:
         return int(self.lbx.size)
+
+    @functools.cached_property
+    def p_sep(self) -> slice:
+        """The separation parameters' place in p (just before the path's offset)."""
+        end = int(self.nlp["p"].numel()) - self.path_offset.size
+        return slice(end - 3 * self.n_sep * self.n_stages, end)
 
     @functools.cached_property
     def shift_index(self) -> np.ndarray:
@@ -241,7 +251,8 @@ class OCP:
         sep: np.ndarray | None = None,
     ) -> np.ndarray:
         sep = np.zeros(3 * self.n_sep * self.n_stages) if sep is None else np.asarray(sep, float)
-        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma, sep])
+        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma, sep,
+                               self.path_offset])
 
 
 def sway_rate(p: HydroParams, v: Any, u: Any, r: Any, lib: Any = math) -> Any:
@@ -285,6 +296,16 @@ def detour_reference(
         push = sigma[j] * _bump(s_ / (2.5 * r_d)) * _bump(l_ / (3.0 * r_d)) * _smooth_pos(r_d - sigma[j] * l_)
         ox, oy = ox + nx_ * push, oy + ny_ * push
     return px + ox, py + oy
+
+
+def symbolic_offset(path: Path) -> tuple[Path, ca.SX, np.ndarray]:
+    """(the path with its offset — a line's origin, a circle's centre — as SX symbols, the symbols, the
+    offset's values); a path of another kind unchanged, with no symbols."""
+    name = {Line: "origin", Circle: "center"}.get(type(path))
+    if name is None:
+        return path, ca.SX.sym("path_offset", 0), np.zeros(0)
+    sym = ca.SX.sym("path_offset", 2)
+    return replace(path, **{name: (sym[0], sym[1])}), sym, np.asarray(getattr(path, name), float)
 
 
 def build_ocp(
@@ -353,7 +374,10 @@ def build_ocp(
     sigma = ca.SX.sym("sigma", n_obs)
     detours = [(cx, cy, r + cfg.vehicle_radius_m + cfg.obstacle_margin_m + cfg.detour_clearance_m)
                for cx, cy, r in obstacles] if cfg.detour else []  # fmt: skip
-    px, py = detour_reference(path, gam, sigma, detours)
+    # the offset of the path is a parameter of the NLP (P_off, the last of p): the NLP is the same for every
+    # vehicle on a path of the same shape; the Functions used on numbers outside it get its value back
+    path_p, P_off, offset = symbolic_offset(path)
+    px, py = detour_reference(path_p, gam, sigma, detours)
     dx, dy = path.dp(gam, ca)
     # cos(ψ − ψ_ref), ψ_ref the heading of travel: atan2(dy, dx) for increasing γ, opposite for decreasing
     cos_err = dirn * (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn
@@ -362,7 +386,11 @@ def build_ocp(
     if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
         e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
     l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
-    state_cost = ca.Function("l_eta", [z, sigma], [l_eta], ["z", "sigma"], ["l"])
+    def at_offset(ex: ca.SX) -> ca.SX:  # the path's own offset in place of its symbols
+        return ca.substitute(ex, P_off, ca.SX(ca.DM(offset))) if offset.size else ex
+
+    state_cost_p = ca.Function("l_eta", [z, sigma, P_off], [l_eta])
+    state_cost = ca.Function("l_eta", [z, sigma], [at_offset(l_eta)], ["z", "sigma"], ["l"])
     # the same ℓ_η as a sum of squares |r_η|² (Gauss-Newton, vehicle/rti.py): the pseudo-Huber h(e_q) =
     # e_q·2/(1 + √(1 + e_q/s)), so the position residual is Q^½(p − p_ref)·√(2/(1 + √(1 + e_q/s))) (a smooth,
     # positive factor), and 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², t̂ the unit tangent of travel
@@ -371,9 +399,10 @@ def build_ocp(
     r_eta = ca.vertcat(math.sqrt(qx) * (x_ - px) * huber, math.sqrt(qy) * (y_ - py) * huber,
                        math.sqrt(qpsi) * (ca.cos(psi) - dirn * dx / tn),
                        math.sqrt(qpsi) * (ca.sin(psi) - dirn * dy / tn))  # fmt: skip
-    state_res = ca.Function("r_eta", [z, sigma], [r_eta])
+    state_res_p = ca.Function("r_eta", [z, sigma, P_off], [r_eta])
     p_mod = ca.vertcat(px, py)
-    reference = ca.Function("p_ref", [gam, sigma], [p_mod, ca.jacobian(p_mod, gam)], ["gamma", "sigma"], ["p", "dp"])
+    reference = ca.Function("p_ref", [gam, sigma], [at_offset(p_mod), at_offset(ca.jacobian(p_mod, gam))],
+                            ["gamma", "sigma"], ["p", "dp"])  # fmt: skip
     # (4.32) control part against u_ref = (speed along the path, path yaw rate) of the target
     u_ref = dirn * tn * gamma_dot  # the target's speed in its direction of travel
     r_ref = path.curvature_per_gamma(gam, ca) * gamma_dot
@@ -397,7 +426,7 @@ def build_ocp(
     P_sigma = ca.SX.sym("sigma", n_obs)
     n_sep, rho_sep = separation if separation is not None else (0, 0.0)
     P_sep = ca.SX.sym("sep", 3 * n_sep * N)  # stage k, slot j: (c_x, c_y, R) at 3 (k n_sep + j)
-    p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma, P_sep)
+    p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma, P_sep, P_off)
 
     # -- decision variables, stage-wise: [z0, w0, (s), z1, w1, …, z_N] --------------------------
     Z = [ca.SX.sym(f"z_{k}", nx) for k in range(N + 1)]
@@ -411,7 +440,7 @@ def build_ocp(
     ocp = OCP(
         n_stages=N, nu=nu, has_slack=contractive, n_obs=n_obs, nlp={}, lbx=np.zeros(0), ubx=np.zeros(0),
         lbg=np.zeros(0), ubg=np.zeros(0), equality=[], model=model, state_cost=state_cost, reference=reference,
-        nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr, n_sep=n_sep,
+        nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr, n_sep=n_sep, path_offset=offset,
     )  # fmt: skip
     S_sep = [ca.SX.sym(f"s_sep_{k}", n_sep) for k in range(N)]
     nvar = 0
@@ -460,8 +489,8 @@ def build_ocp(
                 nu_k += n_sep
             ocp.nu_stage.append(nu_k)
             ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * nx, [0.0] * nx, True))
-            cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost(Z[k + 1], P_sigma)
-            lsq.extend([control_res(Z[k], W[k], P_uc[k]), state_res(Z[k + 1], P_sigma)])
+            cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost_p(Z[k + 1], P_sigma, P_off)
+            lsq.extend([control_res(Z[k], W[k], P_uc[k]), state_res_p(Z[k + 1], P_sigma, P_off)])
         else:
             ocp.nu_stage.append(0)
         row0 = nrow
@@ -986,8 +1015,7 @@ class MPC:
             raise ValueError(f"need {self.ocp.n_sep} slots × {self.cfg.horizon} stages")
 
     def _sep_of(self, prob: StepProblem) -> np.ndarray:
-        n = 3 * self.ocp.n_sep * self.ocp.n_stages
-        return prob.p[prob.p.size - n:]
+        return prob.p[self.ocp.p_sep]
 
     # -- warm start ----------------------------------------------------------------------------
     def cold_guess(self, prob: StepProblem, vc: tuple[float, float]) -> np.ndarray:
