@@ -322,9 +322,9 @@ def main() -> int:
                     help="passed to every run's fleet run --set (e.g. 'vehicles.*.mpc.solver=\"rti\"')")
     args = ap.parse_args()
     rows = []
+    extra = (*(("--compile",) if args.compile else ()), *(a for kv in args.set for a in ("--set", kv)))
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         for n in [int(x) for x in args.n.split(",")]:
-            extra = (*(("--compile",) if args.compile else ()), *(a for kv in args.set for a in ("--set", kv)))
             row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s, extra)
             row["set"], row["compile"] = list(args.set), args.compile
             rows.append(row)

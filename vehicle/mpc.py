@@ -377,6 +377,10 @@ def build_ocp(
     # the offset of the path is a parameter of the NLP (P_off, the last of p): the NLP is the same for every
     # vehicle on a path of the same shape; the Functions used on numbers outside it get its value back
     path_p, P_off, offset = symbolic_offset(path)
+
+    def at_offset(ex: ca.SX) -> ca.SX:  # the path's own offset in place of its symbols
+        return ca.substitute(ex, P_off, ca.SX(ca.DM(offset))) if offset.size else ex
+
     px, py = detour_reference(path_p, gam, sigma, detours)
     dx, dy = path.dp(gam, ca)
     # cos(ψ − ψ_ref), ψ_ref the heading of travel: atan2(dy, dx) for increasing γ, opposite for decreasing
@@ -386,9 +390,6 @@ def build_ocp(
     if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
         e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
     l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
-    def at_offset(ex: ca.SX) -> ca.SX:  # the path's own offset in place of its symbols
-        return ca.substitute(ex, P_off, ca.SX(ca.DM(offset))) if offset.size else ex
-
     state_cost_p = ca.Function("l_eta", [z, sigma, P_off], [l_eta])
     state_cost = ca.Function("l_eta", [z, sigma], [at_offset(l_eta)], ["z", "sigma"], ["l"])
     # the same ℓ_η as a sum of squares |r_η|² (Gauss-Newton, vehicle/rti.py): the pseudo-Huber h(e_q) =
