@@ -46,10 +46,10 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from fleet.analysis.tables import csv_value, markdown_table, write_dict_csv
+from fleet.run.metrics import CONVERGE_THRESHOLD_M
 from fleet.scenario.schema import ScenarioError
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what `fleet run --log-level` takes
-CONVERGED_M = 0.5  # the thesis's convergence threshold on the final cross-track error (CONVERGE_THRESHOLD_M)
 STOP_GRACE_S = 45.0  # after SIGINT, how long a run may take to abort before it gets SIGKILL
 NOT_STARTED = "not_started"
 TIMEOUT = "timeout"
@@ -811,7 +811,7 @@ def converged(o: RunOutcome, vehicle_ids: Sequence[str]) -> bool:
         return False
     for vid in vehicle_ids:
         e = (vehicles.get(vid) or {}).get("cross_track_error_final_m")
-        if not isinstance(e, (int, float)) or not math.isfinite(e) or e >= CONVERGED_M:
+        if not isinstance(e, (int, float)) or not math.isfinite(e) or e >= CONVERGE_THRESHOLD_M:
             return False
     return True
 
@@ -869,7 +869,7 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
                                    *(r[f"{vid}.cross_track_error_rms_m"] for vid in ids)] for r in rows])
     n_conv = sum(r["converged"] for r in rows[1:])
     verdict = (f"{n_conv}/{n} sampled plant(s) converged (every vehicle's final cross-track error < "
-               f"{CONVERGED_M:g} m); nominal: {'converged' if rows[0]['converged'] else 'not converged'}")
+               f"{CONVERGE_THRESHOLD_M:g} m); nominal: {'converged' if rows[0]['converged'] else 'not converged'}")
     (out / "summary.md").write_text(f"# sensitivity of {sc.scenario.name} (§6.3)\n\n{table}\n\n{verdict}\n")
     print(table)
     missing = _matplotlib_missing()
@@ -881,7 +881,7 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
         runs = [SensitivityRun(str(r["sample"]), o.run_dir, bool(r["converged"])) for r, o in zip(rows, outcomes,
                                                                                                  strict=True)]
         try:
-            png = sensitivity_figure(runs, mares, out / "sensitivity.png", threshold_m=CONVERGED_M,
+            png = sensitivity_figure(runs, mares, out / "sensitivity.png", threshold_m=CONVERGE_THRESHOLD_M,
                                      title=f"{sc.scenario.name}: nominal plant and {n} sampled plants, controllers "
                                      f"on the nominal model ({n_conv}/{n} converged)")
             print(f"fleet sensitivity: {png}" if png else "fleet sensitivity: no sensitivity.png (no trace)")

@@ -1074,7 +1074,7 @@ def _is_sensitivity(batch_dir: Path) -> bool:
 
 def report_sensitivity(batch_dir: Path, out_dir: Path) -> list[Path]:
     """``sensitivity.png`` of a ``fleet sensitivity`` folder, from its summary.csv and run folders."""
-    from fleet.analysis.experiments import CONVERGED_M
+    from fleet.run.metrics import CONVERGE_THRESHOLD_M
 
     with open(batch_dir / "summary.csv", newline="", encoding="utf-8") as f:
         rows = list(csv.DictReader(f))
@@ -1089,7 +1089,7 @@ def report_sensitivity(batch_dir: Path, out_dir: Path) -> list[Path]:
     name = plan.get("scenario") or batch_dir.name
     title = (f"{Path(str(name)).stem}: nominal plant and {n} sampled plants, controllers on the nominal model "
              f"({ok}/{n} converged)")
-    png = sensitivity_figure(runs, ids, out_dir / "sensitivity.png", title=title, threshold_m=CONVERGED_M)
+    png = sensitivity_figure(runs, ids, out_dir / "sensitivity.png", title=title, threshold_m=CONVERGE_THRESHOLD_M)
     return [png] if png is not None else []
 
 

@@ -513,7 +513,8 @@ def load_scenario(
 ) -> Scenario:
     """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason."""
     raw, label = read_raw(spec)
-    expand(raw, label)  # [defaults.vehicle] and [[vehicle_groups]] into plain [[vehicles]]
+    # [defaults.vehicle] and [[vehicle_groups]] into plain [[vehicles]]
+    expand(raw, label, vehicle_keys=frozenset(f.name for f in dataclasses.fields(VehicleConfig)))
     for key, value in overrides:
         apply_override(raw, key, value, label)
     meta = raw.setdefault("scenario", {})

@@ -27,7 +27,6 @@ Listed ``[[vehicles]]`` come first, then the groups in order. Errors are one lin
 from __future__ import annotations
 
 import copy
-import dataclasses
 import itertools
 import math
 from typing import Any
@@ -177,7 +176,7 @@ def group_vehicles(group: Any, where: str, label: str) -> tuple[list[dict[str, A
     return vehicles, edges
 
 
-def expand(raw: dict[str, Any], label: str) -> dict[str, Any]:
+def expand(raw: dict[str, Any], label: str, *, vehicle_keys: frozenset[str]) -> dict[str, Any]:
     """``raw`` with ``defaults`` and ``vehicle_groups`` resolved into ``vehicles`` (in place)."""
     defaults = raw.pop("defaults", None)
     groups = raw.pop("vehicle_groups", None)
@@ -195,10 +194,7 @@ def expand(raw: dict[str, Any], label: str) -> dict[str, Any]:
             raise ScenarioError(label, "defaults.vehicle", "expected a table of vehicle keys")
         if "id" in base:
             raise ScenarioError(label, "defaults.vehicle.id", "every vehicle needs its own id")
-        from fleet.scenario.config import VehicleConfig  # local: config imports this module
-
-        known = {f.name for f in dataclasses.fields(VehicleConfig)}
-        bad = sorted(set(base) - known)
+        bad = sorted(set(base) - vehicle_keys)
         if bad:
             raise ScenarioError(label, f"defaults.vehicle.{bad[0]}", "unknown vehicle key")
     listed = raw.get("vehicles", [])
