@@ -1,7 +1,8 @@
 """``fleet report DIR``: the thesis's figures (§6.2) drawn from a run folder's files, as PNG.
 
 Reads what the recorder wrote (``trace.csv``, ``events.csv``, ``metrics.json``) and the resolved
-``scenario.toml`` (paths, obstacles, input bounds, vehicle order) and draws, one PNG each:
+``scenario.toml`` (paths, obstacles, input bounds, vehicle order), through the run-folder reader
+(fleet/run/folder.py), and draws, one PNG each:
 
 =============== =====================================================================================
 paths.png       reference paths, trajectories, obstacles, start poses; formation snapshots (n > 1)
@@ -37,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from fleet.run.folder import SCENARIO, TRACE, RunFileError, RunFolder
 
 log = logging.getLogger("report")
 
@@ -125,62 +128,38 @@ def _float(text: str) -> float:
         return math.nan
 
 
-def read_trace(path: Path) -> tuple[list[str], dict[str, dict[str, np.ndarray]]]:
-    """trace.csv → (vehicle ids in order of appearance, {vid: {column: array}})."""
-    rows: dict[str, list[list[str]]] = {}
-    with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if not header or "vehicle" not in header or "t" not in header:
-            raise ReportError(f"{path}: not a trace.csv (no header with t and vehicle)")
-        vi = header.index("vehicle")
-        for rec in reader:
-            if len(rec) == len(header):  # a run cut mid-write may leave a short last line
-                rows.setdefault(rec[vi], []).append(rec)
-    series: dict[str, dict[str, np.ndarray]] = {}
-    for vid, recs in rows.items():
-        cols = list(zip(*recs, strict=True))
-        series[vid] = {name: np.array([_float(c) for c in cols[j]]) for j, name in enumerate(header) if j != vi}
-    return list(rows), series
-
-
-def read_events(path: Path) -> list[dict[str, str]]:
-    if not path.is_file():
-        return []
-    with open(path, newline="", encoding="utf-8") as f:
-        return [r for r in csv.DictReader(f) if r.get("src") and r.get("dst")]
-
-
 def load_run(run_dir: Path) -> RunData:
-    run_dir = Path(run_dir)
+    """A run folder (fleet.run.folder.RunFolder) as the figures read it; the vehicles in
+    scenario order (stable colours), then any other vehicle of the trace."""
+    folder = RunFolder(run_dir)
+    run_dir = folder.path
     if not run_dir.is_dir():
         raise ReportError(f"{run_dir}: no such run folder")
-    trace = run_dir / "trace.csv"
-    if not trace.is_file():
+    if not folder.has_trace:
         raise ReportError(f"{run_dir}: no trace.csv here (a run folder of 'fleet run' or 'fleet compare' is needed)")
-    ids, series = read_trace(trace)
-    if not ids:
-        raise ReportError(f"{trace}: no rows (the run recorded no outer-loop step)")
+    try:
+        trace = folder.trace()
+    except RunFileError as exc:
+        raise ReportError(str(exc)) from None
+    if not trace.ids:
+        raise ReportError(f"{folder.file(TRACE)}: no rows (the run recorded no outer-loop step)")
+    ids, series = list(trace.ids), trace.series
     scenario = None
-    sc_path = run_dir / "scenario.toml"
-    if sc_path.is_file():
-        from fleet.scenario.config import load_scenario
-
-        try:
-            scenario = load_scenario(str(sc_path))
-        except Exception as exc:  # an old folder whose scenario the schema no longer reads: draw without it
-            log.warning("%s: %s; drawing without the scenario (no paths from p_ref, no obstacles)", sc_path, exc)
+    try:
+        scenario = folder.scenario()
+    except Exception as exc:  # an old folder whose scenario the schema no longer reads: draw without it
+        log.warning("%s: %s; drawing without the scenario (no paths from p_ref, no obstacles)",
+                    folder.file(SCENARIO), exc)
     metrics: dict[str, Any] = {}
-    if (run_dir / "metrics.json").is_file():
-        try:
-            metrics = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
-        except ValueError as exc:
-            log.warning("%s: %s", run_dir / "metrics.json", exc)
+    try:
+        metrics = folder.metrics()
+    except RunFileError as exc:
+        log.warning("%s", exc)
     if scenario is not None:  # scenario order first (stable colours), then anything else in the trace
         order = [vid for vid in scenario.vehicle_ids if vid in series]
         ids = order + [vid for vid in ids if vid not in order]
-    return RunData(run_dir=run_dir, ids=ids, series=series, events=read_events(run_dir / "events.csv"),
-                   scenario=scenario, metrics=metrics)
+    return RunData(run_dir=run_dir, ids=ids, series=series, events=folder.events(), scenario=scenario,
+                   metrics=metrics)
 
 
 # -- helpers ---------------------------------------------------------------------------------------
@@ -752,9 +731,9 @@ def compare_runs(compare_dir: Path) -> list[tuple[str, Path]]:
             c = r.get("controller") or ""
             if c and c not in names:
                 names.append(c)
-    runs = [(c, compare_dir / c) for c in names if (compare_dir / c / "trace.csv").is_file()]
+    runs = [(c, compare_dir / c) for c in names if RunFolder(compare_dir / c).has_trace]
     if not runs:  # a compare.csv without controller names: every subfolder that is a run folder
-        runs = [(p.name, p) for p in sorted(compare_dir.iterdir()) if (p / "trace.csv").is_file()]
+        runs = [(p.name, p) for p in sorted(compare_dir.iterdir()) if RunFolder(p).has_trace]
     return runs
 
 
@@ -856,14 +835,12 @@ def _batch_plan(batch_dir: Path, name: str) -> dict[str, Any]:
 
 def batch_gamma_unit(batch_dir: Path) -> str:
     """The γ-unit of a batch's paths, from the first run folder's scenario (rad for circles)."""
-    for sc_path in sorted(batch_dir.glob("runs/*/scenario.toml"))[:1]:
-        from fleet.scenario.config import load_scenario
-
+    for sc_path in sorted(batch_dir.glob(f"runs/*/{SCENARIO}"))[:1]:
         try:
-            sc = load_scenario(str(sc_path))
+            sc = RunFolder(sc_path.parent).scenario()
         except Exception:  # an old folder: the generic unit
             break
-        if all(v.path.type.value == "circle" for v in sc.vehicles):
+        if sc is not None and all(v.path.type.value == "circle" for v in sc.vehicles):
             return "rad"
     return "γ-units"
 
@@ -983,8 +960,8 @@ class SensitivityRun:
 def read_cross_track(run_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """vehicle → (t, |cross-track|) from a run's trace.csv (empty when there is none)."""
     try:
-        _, series = read_trace(run_dir / "trace.csv")
-    except (OSError, ReportError):
+        series = RunFolder(run_dir).trace().series
+    except (OSError, RunFileError):
         return {}
     out = {}
     for vid, s in series.items():
@@ -1160,7 +1137,7 @@ def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
         raise ReportError(f"{run_dir}: no such run folder")
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "report"
     written: list[Path] = []
-    if (run_dir / "trace.csv").is_file():
+    if RunFolder(run_dir).has_trace:
         written += report_run(load_run(run_dir), out_dir)
     elif (run_dir / "compare.csv").is_file():
         from matplotlib.figure import Figure
