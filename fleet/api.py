@@ -21,11 +21,11 @@ from the main thread (a notebook's cells are). pandas is the optional extra ``ap
 from __future__ import annotations
 
 import datetime
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet.run.folder import EVENTS, TIMING, TRACE, RunFolder
 from fleet.scenario.config import Scenario, load_scenario
 from fleet.scenario.schema import ScenarioError
 
@@ -41,14 +41,6 @@ def _pandas() -> Any:
     except ImportError as exc:
         raise ImportError(PANDAS_MISSING) from exc
     return pandas
-
-
-def _read_csv(path: Path) -> Any:
-    """A CSV of the run folder as a DataFrame (an absent or empty file: an empty one)."""
-    pd = _pandas()
-    if not path.is_file() or path.stat().st_size == 0:
-        return pd.DataFrame()
-    return pd.read_csv(path, dtype={"vehicle": str, "src": str, "dst": str, "key": str, "fate": str})
 
 
 @dataclass
@@ -99,22 +91,20 @@ class Run:
 
 
 def load_run(run_dir: str | Path) -> Run:
-    """A run folder written by ``fleet run`` (or :func:`run`) as a :class:`Run`."""
-    d = Path(run_dir)
-    if not (d / "trace.csv").is_file():
+    """A run folder written by ``fleet run`` (or :func:`run`) as a :class:`Run` (read by
+    fleet.run.folder.RunFolder, as ``fleet report`` reads it)."""
+    folder = RunFolder(run_dir)
+    d = folder.path
+    if not folder.has_trace:
         raise FileNotFoundError(f"{d}: no trace.csv here (not a run folder of fleet run)")
-    metrics: dict[str, Any] = {}
-    if (d / "metrics.json").is_file():
-        metrics = json.loads((d / "metrics.json").read_text(encoding="utf-8"))
-    scenario = None
-    if (d / "scenario.toml").is_file():
-        try:
-            scenario = load_scenario(str(d / "scenario.toml"))
-        except ScenarioError:  # an older folder the schema no longer reads: the tables still are
-            scenario = None
-    return Run(dir=d, trace=_read_csv(d / "trace.csv"), events=_read_csv(d / "events.csv"),
-               timing=_read_csv(d / "timing.csv"), metrics=metrics, scenario=scenario,
-               exit_code=(metrics.get("launcher") or {}).get("exit_code"))
+    metrics = folder.metrics()
+    try:
+        scenario = folder.scenario()
+    except ScenarioError:  # an older folder the schema no longer reads: the tables still are
+        scenario = None
+    _pandas()  # before the frames: without pandas, the one line that says how to get it
+    return Run(dir=d, trace=folder.frame(TRACE), events=folder.frame(EVENTS), timing=folder.frame(TIMING),
+               metrics=metrics, scenario=scenario, exit_code=(metrics.get("launcher") or {}).get("exit_code"))
 
 
 def _scenario_key(name: str) -> str:
@@ -169,7 +159,7 @@ def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
         raise ScenarioError("out", str(out), "folder exists and is not empty")
     res = Fleet(sc, out, realtime=float(opts.get("realtime") or 0.0), log_level=str(opts.get("log_level", "WARNING")),
                 rrd=bool(opts.get("rrd", False))).run()
-    r = load_run(out) if (out / "trace.csv").is_file() else Run(
+    r = load_run(out) if RunFolder(out).has_trace else Run(
         dir=out, trace=_pandas().DataFrame(), events=_pandas().DataFrame(), timing=_pandas().DataFrame(),
         metrics=res.metrics, scenario=sc)
     r.exit_code = res.exit_code
