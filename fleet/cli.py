@@ -25,10 +25,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import datetime
 import importlib
-import io
 import logging
 import math
 import os
@@ -38,6 +36,7 @@ import threading
 import time
 from pathlib import Path
 
+from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
 from fleet.scenario.schema import ScenarioError
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
@@ -118,10 +117,8 @@ class RunProgress:
         self.stream = stream if stream is not None else sys.stdout
         self.t_sim = 0.0
         self.messages = 0
-        self._offset = 0
-        self._header: list[str] | None = None
+        self._tail = TraceTail(out / TRACE)
         self._i_t, self._i_b = 0, None  # columns of t and of broadcast (cooperative runs) in trace.csv
-        self._partial = ""
         self._first: tuple[float, float] | None = None  # (wall, sim) of the first row seen
         self._decile = 0
         self._drawn = False
@@ -174,25 +171,13 @@ class RunProgress:
 
     def poll(self) -> None:
         """Read the rows appended to trace.csv since the last poll."""
-        try:
-            with open(self.out / "trace.csv", encoding="utf-8", newline="") as f:
-                f.seek(self._offset)
-                chunk = f.read()
-                self._offset = f.tell()
-        except OSError:
-            return
-        text = self._partial + chunk
-        lines = text.split("\n")
-        self._partial = lines.pop()  # an incomplete last line waits for the next poll
-        if not lines:
-            return
-        reader = csv.reader(io.StringIO("\n".join(lines)))
-        for row in reader:
-            if self._header is None:
-                self._header = row
-                self._i_t = row.index("t") if "t" in row else 0
-                self._i_b = row.index("broadcast") if "broadcast" in row else None
-                continue
+        known = self._tail.header is not None
+        rows = self._tail.read()  # an incomplete last line waits for the next poll
+        header = self._tail.header
+        if header is not None and not known:
+            self._i_t = header.index("t") if "t" in header else 0
+            self._i_b = header.index("broadcast") if "broadcast" in header else None
+        for row in rows:
             try:
                 self.t_sim = max(self.t_sim, float(row[self._i_t]))
                 if self._i_b is not None and row[self._i_b] not in ("", "0", "0.0"):
@@ -306,9 +291,9 @@ def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
     reason = f" ({m.get('reason')})" if m.get("reason") else ""
     ticks = m.get("ticks", 0)
     lines.append(f"  run: {m.get('status')}{reason}, {ticks} tick(s) = {sim:g} s simulated{speed}{per_tick}")
-    names = sorted(p.name + ("/" if p.is_dir() else "") for p in out.iterdir()) if out.is_dir() else []
-    lines.append(f"  files: {out}/ " + " ".join(names))
-    nxt = [f"fleet report {out}"] + ([f"fleet view {out}"] if (out / "run.rrd").is_file() else [])
+    folder = RunFolder(out)
+    lines.append(f"  files: {out}/ " + " ".join(folder.listing()))
+    nxt = [f"fleet report {out}"] + ([f"fleet view {out}"] if folder.file(RECORDING).is_file() else [])
     lines.append("  next: " + "   ".join(nxt))
     return lines
 
@@ -424,7 +409,7 @@ def _unclaim(out: Path, made: bool) -> None:
         shutil.rmtree(out, ignore_errors=True)
     else:
         with contextlib.suppress(OSError):
-            (out / "scenario.toml").unlink()
+            RunFolder(out).file(SCENARIO).unlink()
 
 
 def cmd_compare(args: argparse.Namespace) -> int:

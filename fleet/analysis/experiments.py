@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from fleet.analysis.tables import csv_value, markdown_table, write_dict_csv
+from fleet.run.folder import RunFileError, RunFolder
 from fleet.run.metrics import CONVERGE_THRESHOLD_M
 from fleet.scenario.schema import ScenarioError
 
@@ -370,10 +371,10 @@ class BatchRunner:
         ``completed``), or None: what ``--resume`` keeps instead of running it again."""
         run_dir = self.out / "runs" / spec.name
         try:
-            metrics = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
+            metrics = RunFolder(run_dir).metrics()
+        except (OSError, RunFileError):
             return None
-        if not isinstance(metrics, dict) or metrics.get("status") != "completed":
+        if metrics.get("status") != "completed":
             return None
         return RunOutcome(spec, 0, "completed", str(metrics.get("reason") or ""), metrics, run_dir, resumed=True)
 
@@ -445,10 +446,8 @@ class BatchRunner:
     def _outcome(self, spec: RunSpec, code: int, run_dir: Path, log_path: Path, wall: float,
                  timed_out: bool) -> RunOutcome:
         try:
-            metrics = json.loads((run_dir / "metrics.json").read_text())
-            if not isinstance(metrics, dict):
-                metrics = {}
-        except (OSError, ValueError):
+            metrics = RunFolder(run_dir).metrics()
+        except (OSError, RunFileError):
             metrics = {}
         status = str(metrics.get("status") or "failed")
         if code != 0 and status == "completed":

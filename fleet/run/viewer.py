@@ -367,12 +367,12 @@ def _recordings(target: Path) -> list[tuple[Path, Path | None]]:
 
 
 def _load_scenario(run_dir: Path | None) -> Any:
-    if run_dir is None or not (run_dir / "scenario.toml").is_file():
+    if run_dir is None:
         return None
-    from fleet.scenario.config import load_scenario
+    from fleet.run.folder import RunFolder
 
     try:
-        return load_scenario(str(run_dir / "scenario.toml"))
+        return RunFolder(run_dir).scenario()
     except Exception:  # an old folder the schema no longer reads: the generic layout will do
         return None
 
