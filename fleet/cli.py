@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
-import importlib
 import logging
 import math
 import os
@@ -36,10 +35,12 @@ import threading
 import time
 from pathlib import Path
 
+from fleet.analysis import experiments
+from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
 from fleet.scenario.schema import ScenarioError
 
-LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what every --log-level takes
 DEFAULT_LOG_LEVEL = "WARNING"
 
 
@@ -360,8 +361,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     quiet, verbose = _quiet(args), _verbose(args)
     viewer = None
     if args.view:  # before the fleet: a viewer that cannot start starts nothing
-        from fleet.run import viewer as viewers
-
         try:
             viewer = viewers.start_live(args.view, web_port=args.web_port, run_dir=out)
         except viewers.ViewerError as exc:
@@ -525,15 +524,52 @@ def build_parser() -> argparse.ArgumentParser:
     p_show = sub.add_parser("show", help="print the resolved scenario")
     scenario_args(p_show)
     p_show.set_defaults(func=cmd_show)
-    # more commands live in their own modules, each with add_commands(sub, scenario_args)
-    for name in EXTENSIONS:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue
-        module.add_commands(sub, scenario_args)
+
+    def batch_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--jobs", type=int, default=None, metavar="J",
+                       help=f"runs at a time (default: the number of cores, {os.cpu_count() or 1} here)")
+        p.add_argument("--out", default=None, metavar="DIR", help="batch folder (must not exist or be empty)")
+        p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                       help="stop a run after S s of wall time (its row gets status timeout)")
+        p.add_argument("--rrd", action="store_true", help="write each run's run.rrd (off by default in a batch)")
+        p.add_argument("--resume", action="store_true",
+                       help="complete the batch in --out DIR: keep the runs whose folder completed, run the others")
+        p.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                       help="log level of every run's processes (default WARNING, or as -v/-q say)")
+        p.add_argument("--cluster", default=None, metavar="ADDRESS",
+                       help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
+                            "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
+        p.add_argument("--cluster-tls", default=None, metavar="DIR",
+                       help="the cluster's CA and client certificate (ca.pem, client.pem, client-key.pem; "
+                            "python -m fleet.analysis.cluster certs DIR) for a tls:// --cluster")
+
+    p = sub.add_parser("sweep", help="run the product of parameter grids × seeds, in parallel, and tabulate")
+    scenario_args(p)
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,…",
+                   help="a scenario key (as for --set) and its values; repeat for a product")
+    p.add_argument("--seeds", type=int, default=1, metavar="K",
+                   help="seeds per grid point: the scenario's seed (or --seed) + 0 … K−1 (default 1)")
+    batch_args(p)
+    p.set_defaults(func=experiments.cmd_sweep)
+
+    p = sub.add_parser("sensitivity", help="§6.3: the nominal and the sampled Mares plants, controllers nominal")
+    scenario_args(p)
+    p.add_argument("--samples", default=None, metavar="FILE",
+                   help="CSV of plants, one per line (default: the thesis's 30, Table 6-6)")
+    p.add_argument("--samples-only", default=None, metavar="LIST",
+                   help="run only these samples (1-based, e.g. 1-5,19), besides the nominal plant")
+    batch_args(p)
+    p.set_defaults(func=experiments.cmd_sensitivity)
+
+    p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
+                       description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
+                       "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed. A "
+                       "folder of runs (fleet compare, fleet sweep) opens every run in it, one recording each.")
+    p.add_argument("dir", help="a run folder (fleet run), a folder of runs (fleet compare/sweep) or an .rrd file")
+    p.add_argument("--web", action="store_true", help="serve the web viewer on localhost even where a display exists")
+    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090; a free one if "
+                   "taken)")
+    p.set_defaults(func=viewers.cmd_view)
     for p in sub.choices.values():  # -v/-q after the command too (`fleet run 1b -v`); SUPPRESS keeps the global one
         p.add_argument("-v", "--verbose", dest="sub_verbose", action="count", default=argparse.SUPPRESS,
                        help="more log output (-v INFO, -vv DEBUG)")
@@ -563,9 +599,6 @@ def resolve_log_level(args: argparse.Namespace) -> str:
              - getattr(args, "quiet", 0) - getattr(args, "sub_quiet", 0))
     i = LOG_LEVELS.index(DEFAULT_LOG_LEVEL) - steps
     return LOG_LEVELS[min(max(i, 0), len(LOG_LEVELS) - 1)]
-
-
-EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -39,7 +39,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -50,7 +50,6 @@ from fleet.run.folder import RunFileError, RunFolder
 from fleet.run.metrics import CONVERGE_THRESHOLD_M
 from fleet.scenario.schema import ScenarioError
 
-LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what `fleet run --log-level` takes
 STOP_GRACE_S = 45.0  # after SIGINT, how long a run may take to abort before it gets SIGKILL
 NOT_STARTED = "not_started"
 TIMEOUT = "timeout"
@@ -890,43 +889,3 @@ def cmd_sensitivity(args: argparse.Namespace) -> int:
     if interrupted:
         print("fleet sensitivity: interrupted", file=sys.stderr)
     return 0 if all(o.ok for o in outcomes) and not interrupted else 1
-
-
-# -- command line ---------------------------------------------------------------------------------
-def _batch_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--jobs", type=int, default=None, metavar="J",
-                   help=f"runs at a time (default: the number of cores, {os.cpu_count() or 1} here)")
-    p.add_argument("--out", default=None, metavar="DIR", help="batch folder (must not exist or be empty)")
-    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
-                   help="stop a run after S s of wall time (its row gets status timeout)")
-    p.add_argument("--rrd", action="store_true", help="write each run's run.rrd (off by default in a batch)")
-    p.add_argument("--resume", action="store_true",
-                   help="complete the batch in --out DIR: keep the runs whose folder completed, run the others")
-    p.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
-                   help="log level of every run's processes (default WARNING, or as -v/-q say)")
-    p.add_argument("--cluster", default=None, metavar="ADDRESS",
-                   help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
-                        "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
-    p.add_argument("--cluster-tls", default=None, metavar="DIR",
-                   help="the cluster's CA and client certificate (ca.pem, client.pem, client-key.pem; "
-                        "python -m fleet.analysis.cluster certs DIR) for a tls:// --cluster")
-
-
-def add_commands(sub: Any, scenario_args: Callable[[argparse.ArgumentParser], None]) -> None:
-    p = sub.add_parser("sweep", help="run the product of parameter grids × seeds, in parallel, and tabulate")
-    scenario_args(p)
-    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,…",
-                   help="a scenario key (as for --set) and its values; repeat for a product")
-    p.add_argument("--seeds", type=int, default=1, metavar="K",
-                   help="seeds per grid point: the scenario's seed (or --seed) + 0 … K−1 (default 1)")
-    _batch_args(p)
-    p.set_defaults(func=cmd_sweep)
-
-    p = sub.add_parser("sensitivity", help="§6.3: the nominal and the sampled Mares plants, controllers nominal")
-    scenario_args(p)
-    p.add_argument("--samples", default=None, metavar="FILE",
-                   help="CSV of plants, one per line (default: the thesis's 30, Table 6-6)")
-    p.add_argument("--samples-only", default=None, metavar="LIST",
-                   help="run only these samples (1-based, e.g. 1-5,19), besides the nominal plant")
-    _batch_args(p)
-    p.set_defaults(func=cmd_sensitivity)

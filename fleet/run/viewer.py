@@ -21,7 +21,7 @@ Analytics are off in every viewer started here: each runs with its own XDG confi
 (a temporary folder, removed when it stops) in which ``rerun analytics disable`` has been run, so
 nothing is written to ``~/.config/rerun`` and nothing is sent.
 
-Nothing here imports rerun at module level (``fleet`` imports this module to build its parser;
+Nothing here imports rerun at module level (``fleet run`` and ``fleet view`` import this module;
 ``import rerun`` costs ~1 s): the blueprint builder imports it when called.
 """
 
@@ -464,15 +464,3 @@ def cmd_view(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.stop()
         shutil.rmtree(workdir, ignore_errors=True)
-
-
-def add_commands(sub: Any, scenario_args: Any) -> None:  # (sub, scenario_args): the interface of fleet.cli
-    p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
-                       description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
-                       "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed. A "
-                       "folder of runs (fleet compare, fleet sweep) opens every run in it, one recording each.")
-    p.add_argument("dir", help="a run folder (fleet run), a folder of runs (fleet compare/sweep) or an .rrd file")
-    p.add_argument("--web", action="store_true", help="serve the web viewer on localhost even where a display exists")
-    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090; a free one if "
-                   "taken)")
-    p.set_defaults(func=cmd_view)
