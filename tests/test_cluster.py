@@ -185,6 +185,26 @@ def test_cluster_certificates_and_their_checks(tmp_path: Path):
             client_security(address, tls)
 
 
+def test_dask_commands_carry_their_options_and_the_certificates():
+    """The scheduler's and the worker's command lines (python -m fleet.analysis.cluster scheduler|worker
+    --print), each option one that Dask's own command line has."""
+    from fleet.analysis.cluster import SchedulerOptions, WorkerOptions, dask_command
+
+    tls = Path("/c")
+    certs = ["--tls-ca-file", "/c/ca.pem", "--tls-cert", "/c/node.pem", "--tls-key", "/c/node-key.pem"]
+    scheduler = dask_command(SchedulerOptions(host="10.0.0.5", port=9000), tls)
+    assert scheduler == [sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host",
+                         "10.0.0.5", "--port", "9000", "--no-dashboard", *certs]
+    worker = dask_command(WorkerOptions(address="tls://10.0.0.5:9000", nthreads=2), tls)
+    assert worker == [sys.executable, "-m", "distributed.cli.dask_worker", "tls://10.0.0.5:9000", "--nthreads", "2",
+                      "--nworkers", "1", "--no-dashboard", *certs]
+    listening = dask_command(WorkerOptions(address="tls://10.0.0.5:9000", host="10.0.0.7"), tls)
+    assert listening == [*worker[:5], "1", *worker[6:], "--host", "10.0.0.7"]
+    for cmd in (scheduler, listening):
+        usage = subprocess.run([*cmd[:3], "--help"], capture_output=True, text=True, timeout=60).stdout
+        assert all(opt in usage for opt in cmd[3:] if opt.startswith("--")), cmd
+
+
 @pytest.mark.netns
 @pytest.mark.cluster
 @pytest.mark.timeout(900)

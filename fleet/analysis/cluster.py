@@ -34,6 +34,7 @@ import sys
 import tempfile
 import time
 import uuid
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -252,19 +253,39 @@ class ClusterBackend:
 
 
 # -- python -m fleet.analysis.cluster certs|scheduler|worker: a TLS cluster (docs/multi-host.md) --
-def dask_command(kind: str, tls_dir: Path, args: argparse.Namespace) -> list[str]:
+@dataclass(frozen=True)
+class SchedulerOptions:
+    """``… scheduler --host ADDRESS [--port P]``: where the TLS scheduler listens."""
+
+    host: str
+    port: int = 8786
+
+
+@dataclass(frozen=True)
+class WorkerOptions:
+    """``… worker tls://ADDRESS:PORT [--nthreads N] [--host ADDRESS]``: the scheduler to join, the
+    runs at a time on this worker, and the address it listens on (None: Dask's choice)."""
+
+    address: str
+    nthreads: int = 1
+    host: str | None = None
+
+
+def dask_command(node: SchedulerOptions | WorkerOptions, tls_dir: Path) -> list[str]:
     """The ``dask scheduler``/``dask worker`` command line with the cluster's certificates."""
     tls = ["--tls-ca-file", str(tls_dir / "ca.pem"), "--tls-cert", str(tls_dir / "node.pem"),
            "--tls-key", str(tls_dir / "node-key.pem")]
-    if kind == "scheduler":
-        return [sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host", args.host,
-                "--port", str(args.port), "--no-dashboard", *tls]
-    cmd = [sys.executable, "-m", "distributed.cli.dask_worker", args.address, "--nthreads", str(args.nthreads),
+    if isinstance(node, SchedulerOptions):
+        return [sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host", node.host,
+                "--port", str(node.port), "--no-dashboard", *tls]
+    cmd = [sys.executable, "-m", "distributed.cli.dask_worker", node.address, "--nthreads", str(node.nthreads),
            "--nworkers", "1", "--no-dashboard", *tls]
-    return cmd + (["--host", args.host] if args.host else [])
+    return cmd + (["--host", node.host] if node.host else [])
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``python -m fleet.analysis.cluster``: its own small command line (not a ``fleet`` command),
+    parsed here into the options above."""
     ap = argparse.ArgumentParser(prog="python -m fleet.analysis.cluster",
                                  description="a Dask cluster whose every link is TLS (fleet sweep|sensitivity "
                                              "--cluster tls://… --cluster-tls DIR)")
@@ -292,7 +313,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.cmd == "worker" and not args.address.startswith("tls://"):
             raise ScenarioError("worker", args.address, "expected a tls:// scheduler address")
-        cmd = dask_command(args.cmd, tls_files(args.tls_dir, "--tls-dir").resolve(), args)
+        node = (SchedulerOptions(host=args.host, port=args.port) if args.cmd == "scheduler" else
+                WorkerOptions(address=args.address, nthreads=args.nthreads, host=args.host))
+        cmd = dask_command(node, tls_files(args.tls_dir, "--tls-dir").resolve())
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
