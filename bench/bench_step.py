@@ -25,8 +25,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from fleet.cli import _overrides
-from fleet.scenario.config import load_scenario
+from fleet.run.options import ScenarioOptions
 from vehicle.core import VehicleCore
 from world.sim import World
 
@@ -81,7 +80,7 @@ def main() -> int:
     ap.add_argument("--compile", action="store_true", help="compiled solvers, in the fleet and in process")
     ap.add_argument("--output", default="step.json")
     args = ap.parse_args()
-    sc = load_scenario(args.scenario, duration_s=args.duration, overrides=_overrides(args.set))
+    sc = ScenarioOptions(args.scenario, set=tuple(args.set), duration_s=args.duration).load()
     med = statistics.median
     rows = defaultdict(list)
     with tempfile.TemporaryDirectory() as tmp:

@@ -9,6 +9,8 @@
     fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run, compare, sweep or
                                                 sensitivity folder
     fleet show SCENARIO [--set …]               print the resolved scenario
+    fleet sweep | sensitivity SCENARIO …        batches of runs (fleet/analysis/experiments.py)
+    fleet view DIR [--web]                      replay recorded runs (fleet/run/viewer.py)
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
@@ -19,6 +21,13 @@ Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reaso
 so the run itself is untouched): one line redrawn in place on a terminal, a line every 10 % on a
 pipe, nothing with ``-q``. It ends with a summary per vehicle, the files written, the next commands
 and, on its last line, the mission verdict (``verdict`` in metrics.json, docs/outputs.md).
+
+Where it sits: on top of every layer. This module alone builds the ``fleet`` parser (the command
+tree at the end, :data:`COMMANDS`), and no handler sees argparse: each command's parsed arguments
+become the frozen options its handler takes (:class:`RunOptions` here,
+:class:`fleet.run.options.ScenarioOptions`, :class:`fleet.analysis.experiments.SweepOptions`, …).
+The handlers of ``list``, ``show``, ``run``, ``compare`` and ``report`` are here; those of the
+batches and of ``fleet view`` in their modules.
 """
 
 from __future__ import annotations
@@ -33,46 +42,72 @@ import shutil
 import sys
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from fleet.analysis import experiments
 from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
+from fleet.run.options import ScenarioOptions
 from fleet.scenario.schema import ScenarioError
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what every --log-level takes
 DEFAULT_LOG_LEVEL = "WARNING"
+EXIT_STRICT_VERDICT = 3  # fleet run --strict: the run completed but its mission verdict failed
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse's own exit code is 2 too; keep it one line
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+# -- the options of the commands handled here ---------------------------------------------------
+@dataclass(frozen=True)
+class RunOptions:
+    """``fleet run``: the scenario and how its one fleet runs.
+
+    ``out``: the run folder (None: ``runs/<name>-<time>-s<seed>``); ``realtime``: pace to that
+    factor of wall clock (None: as fast as it goes); ``rrd``: write run.rrd; ``compile``: compile
+    the solvers (``CPF_SOLVER_CACHE=on``); ``hosts``: the hosts file of a multi-host run;
+    ``restart_lost``: restart a lost vehicle once; ``view``: a live viewer (``auto``, ``native``,
+    ``web``; None: none) on ``web_port``, stopped at the end with ``close_viewer``; ``strict``:
+    exit 3 when the verdict fails; ``log_level``: of the run's processes; ``quiet``: no progress
+    and no summary; ``verbose``: every per-vehicle metric in the summary."""
+
+    scenario: ScenarioOptions
+    out: str | None = None
+    realtime: float | None = None
+    rrd: bool = True
+    compile: bool = False
+    hosts: str | None = None
+    restart_lost: bool = False
+    view: str | None = None
+    web_port: int = 9090
+    close_viewer: bool = False
+    strict: bool = False
+    log_level: str = DEFAULT_LOG_LEVEL
+    quiet: bool = False
+    verbose: bool = False
 
 
-def _overrides(items: list[str]) -> tuple[tuple[str, object], ...]:
-    from fleet.scenario.config import parse_value
+@dataclass(frozen=True)
+class CompareOptions:
+    """``fleet compare``: the scenario, the outer loops as given (comma-separated), the folder
+    (None: ``runs/compare-<name>-<time>``) and the runs' log level."""
 
-    out = []
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key.strip():
-            raise ScenarioError("--set", item, "expected KEY=VALUE")
-        out.append((key.strip(), parse_value(value.strip())))
-    return tuple(out)
-
-
-def _load(args: argparse.Namespace):
-    from fleet.scenario.config import load_scenario
-
-    overrides = _overrides(args.set)
-    if getattr(args, "solver", None):
-        overrides += (("vehicles.*.mpc.solver", args.solver),)
-    return load_scenario(args.scenario, overrides=overrides, seed=getattr(args, "seed", None),
-                         duration_s=getattr(args, "duration", None), controller=getattr(args, "controller", None))
+    scenario: ScenarioOptions
+    controllers: str = "flc,mpc,lmpc"
+    out: str | None = None
+    log_level: str = DEFAULT_LOG_LEVEL
 
 
-def cmd_list(_args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class ReportOptions:
+    """``fleet report``: the folder to draw and where to write (None: ``DIR/report``)."""
+
+    dir: str
+    out: str | None = None
+
+
+# -- fleet list, fleet show -------------------------------------------------------------------------
+def cmd_list(_options: None = None) -> int:
     from fleet.scenario.config import bundled_description, bundled_names
 
     names = bundled_names()
@@ -82,13 +117,14 @@ def cmd_list(_args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_show(args: argparse.Namespace) -> int:
+def cmd_show(opts: ScenarioOptions) -> int:
     from fleet.scenario.config import dump_scenario
 
-    print(dump_scenario(_load(args)), end="")
+    print(dump_scenario(opts.load()), end="")
     return 0
 
 
+# -- fleet run --------------------------------------------------------------------------------------
 def _fmt_metric(v: object) -> str:
     if isinstance(v, float):
         return "nan" if not math.isfinite(v) else f"{v:.3g}"
@@ -100,9 +136,6 @@ def resolve_view(view: str | None) -> str | None:
     if view == "auto":
         return "native" if os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY") else "web"
     return view
-
-
-EXIT_STRICT_VERDICT = 3  # fleet run --strict: the run completed but its mission verdict failed
 
 
 class RunProgress:
@@ -207,24 +240,14 @@ def _secs(t: float) -> str:
     return f"{t:.0f}" if abs(t) >= 10 else f"{t:.2g}"
 
 
-def progress_mode(args: argparse.Namespace, stream=None) -> str:
+def progress_mode(quiet: bool, stream=None) -> str:
     stream = stream if stream is not None else sys.stdout
-    if _quiet(args):
+    if quiet:
         return "off"
     try:
         return "tty" if stream.isatty() else "pipe"
     except (AttributeError, ValueError):
         return "pipe"
-
-
-def _quiet(args: argparse.Namespace) -> bool:
-    """-q (before or after the command): no progress, no summary, and the processes' log one level down."""
-    return bool(getattr(args, "quiet", 0) or getattr(args, "sub_quiet", 0))
-
-
-def _verbose(args: argparse.Namespace) -> bool:
-    """-v: every per-vehicle metric in the summary, and the processes' log one level up."""
-    return bool(getattr(args, "verbose", 0) or getattr(args, "sub_verbose", 0)) and not _quiet(args)
 
 
 def _finite(v: object) -> bool:
@@ -299,14 +322,14 @@ def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
     return lines
 
 
-def check_run_options(args: argparse.Namespace) -> None:
+def check_run_options(opts: RunOptions) -> None:
     """The options of ``fleet run`` that the scenario does not check (exit 2 before anything starts)."""
-    if args.realtime is not None and not (math.isfinite(args.realtime) and args.realtime > 0):
-        raise ScenarioError("--realtime", str(args.realtime), "must be a finite positive factor of wall-clock time")
-    if not 0 <= args.web_port <= 65535:
-        raise ScenarioError("--web-port", str(args.web_port), "must be a TCP port, 0 … 65535 (0: any free port)")
-    if args.out is not None:
-        check_out(args.out, "--out")
+    if opts.realtime is not None and not (math.isfinite(opts.realtime) and opts.realtime > 0):
+        raise ScenarioError("--realtime", str(opts.realtime), "must be a finite positive factor of wall-clock time")
+    if not 0 <= opts.web_port <= 65535:
+        raise ScenarioError("--web-port", str(opts.web_port), "must be a TCP port, 0 … 65535 (0: any free port)")
+    if opts.out is not None:
+        check_out(opts.out, "--out")
 
 
 def check_out(text: str, option: str) -> None:
@@ -319,7 +342,7 @@ def check_out(text: str, option: str) -> None:
         raise ScenarioError(option, text[:40] + "…", "a path component is longer than 255 bytes")
 
 
-def claim_out(args: argparse.Namespace, sc) -> tuple[Path, bool]:
+def claim_out(out_text: str | None, sc) -> tuple[Path, bool]:
     """The run folder, claimed atomically (fleet.run.launcher.claim_run_folder); (folder, created).
 
     An explicit ``--out`` that is a file, lies under a file, cannot be created or is another run's
@@ -327,8 +350,8 @@ def claim_out(args: argparse.Namespace, sc) -> tuple[Path, bool]:
     when a run started in the same second already holds it."""
     from fleet.run.launcher import RunFolderError, claim_run_folder
 
-    if args.out:
-        out = Path(args.out)
+    if out_text:
+        out = Path(out_text)
         try:
             return out, claim_run_folder(out)
         except RunFolderError as exc:
@@ -344,36 +367,37 @@ def claim_out(args: argparse.Namespace, sc) -> tuple[Path, bool]:
     raise ScenarioError("--out", str(Path("runs") / stem), "999 runs already started in this second")
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+def cmd_run(opts: RunOptions) -> int:
+    """``fleet run``: one fleet, its progress, its summary and verdict; the exit code."""
     from fleet.run.launcher import Fleet
 
-    check_run_options(args)
-    if args.compile and not os.environ.get("CPF_SOLVER_CACHE", "").strip():
+    check_run_options(opts)
+    if opts.compile and not os.environ.get("CPF_SOLVER_CACHE", "").strip():
         os.environ["CPF_SOLVER_CACHE"] = "on"  # read by vehicle/solver_cache.py in every vehicle process
-    sc = _load(args)
+    sc = opts.scenario.load()
     hosts = None
-    if args.hosts:  # before the run folder: a bad hosts file writes nothing
+    if opts.hosts:  # before the run folder: a bad hosts file writes nothing
         from fleet.run.hosts import load_hosts
 
-        hosts = load_hosts(args.hosts, list(sc.vehicle_ids))
-    args.view = resolve_view(args.view)
-    out, made = claim_out(args, sc)
-    quiet, verbose = _quiet(args), _verbose(args)
+        hosts = load_hosts(opts.hosts, list(sc.vehicle_ids))
+    view = resolve_view(opts.view)
+    out, made = claim_out(opts.out, sc)
+    quiet, verbose = opts.quiet, opts.verbose
     viewer = None
-    if args.view:  # before the fleet: a viewer that cannot start starts nothing
+    if view:  # before the fleet: a viewer that cannot start starts nothing
         try:
-            viewer = viewers.start_live(args.view, web_port=args.web_port, run_dir=out)
+            viewer = viewers.start_live(view, web_port=opts.web_port, run_dir=out)
         except viewers.ViewerError as exc:
             _unclaim(out, made)
-            raise ScenarioError("--view", args.view, str(exc)) from None
+            raise ScenarioError("--view", view, str(exc)) from None
     if not quiet:
         print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
               f"simulated) → {out}", flush=True)
-    progress = RunProgress(out, sc.ticks * sc.time.tick_s, mode=progress_mode(args))
+    progress = RunProgress(out, sc.ticks * sc.time.tick_s, mode=progress_mode(quiet))
     try:
-        fleet = Fleet(sc, out, realtime=args.realtime or 0.0, log_level=args.log_level, rrd=not args.no_rrd,
+        fleet = Fleet(sc, out, realtime=opts.realtime or 0.0, log_level=opts.log_level, rrd=opts.rrd,
                       viewer_url=viewer.grpc_url if viewer is not None else None, claimed=True,
-                      restart_lost=args.restart_lost, hosts=hosts)
+                      restart_lost=opts.restart_lost, hosts=hosts)
         progress.start()
         res = None
         try:
@@ -388,15 +412,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         else:
             print("\n".join(run_ending(out, m, verbose=verbose)))
         if viewer is not None and not viewer.alive():
-            hint = "" if args.no_rrd else f"; replay the run with: fleet view {out}"
+            hint = "" if not opts.rrd else f"; replay the run with: fleet view {out}"
             print(f"fleet: the viewer went away during the run{hint}", flush=True)
         print(verdict_line(m), flush=True)
-        if viewer is not None and viewer.alive() and not args.close_viewer and not fleet.stop_requested:
+        if viewer is not None and viewer.alive() and not opts.close_viewer and not fleet.stop_requested:
             viewers.hold_open(viewer)  # the user looks at the finished run until closing it or Ctrl-C
         if res.exit_code != 0:
             return res.exit_code
         ok = isinstance(m.get("verdict"), dict) and m["verdict"].get("ok") and m.get("status") == "completed"
-        return EXIT_STRICT_VERDICT if args.strict and not ok else 0
+        return EXIT_STRICT_VERDICT if opts.strict and not ok else 0
     finally:
         if viewer is not None:
             viewer.stop()
@@ -404,26 +428,29 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _unclaim(out: Path, made: bool) -> None:
     """Give back a claimed run folder nothing ran in (bad input found after the claim)."""
+    folder = RunFolder(out)
     if made:
         shutil.rmtree(out, ignore_errors=True)
     else:
         with contextlib.suppress(OSError):
-            RunFolder(out).file(SCENARIO).unlink()
+            folder.file(SCENARIO).unlink()
 
 
-def cmd_compare(args: argparse.Namespace) -> int:
+# -- fleet compare, fleet report -----------------------------------------------------------------
+def cmd_compare(opts: CompareOptions) -> int:
+    """``fleet compare``: the scenario once per outer loop, and the table; the exit code."""
     from fleet.analysis.compare import compare
     from fleet.scenario.config import Controller
 
-    sc = _load(args)
-    names = [n.strip() for n in args.controllers.split(",") if n.strip()]
+    sc = opts.scenario.load()
+    names = [n.strip() for n in opts.controllers.split(",") if n.strip()]
     valid = {c.value: c for c in Controller}
     for n in names:
         if n not in valid:
             raise ScenarioError("--controllers", n, f"unknown controller (choose from {', '.join(valid)})")
-    if args.out is not None:
-        check_out(args.out, "--out")
-    out = Path(args.out) if args.out else Path("runs") / (
+    if opts.out is not None:
+        check_out(opts.out, "--out")
+    out = Path(opts.out) if opts.out else Path("runs") / (
         f"compare-{sc.scenario.name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
     try:
         if out.exists() and not out.is_dir():
@@ -433,21 +460,44 @@ def cmd_compare(args: argparse.Namespace) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise ScenarioError("--out", str(out), f"cannot create the folder ({exc.strerror or exc})") from None
-    rows = compare(sc, [valid[n] for n in names], out, log_level=args.log_level)
+    rows = compare(sc, [valid[n] for n in names], out, log_level=opts.log_level)
     return 0 if all(r.get("status") == "completed" for r in rows) and rows else 1
 
 
-def cmd_report(args: argparse.Namespace) -> int:
+def cmd_report(opts: ReportOptions) -> int:
+    """``fleet report``: the figures of a folder, one PNG path a line; the exit code."""
     from fleet.analysis.report import make_report
 
     try:
-        written = make_report(Path(args.dir), Path(args.out) if args.out else None)
+        written = make_report(Path(opts.dir), Path(opts.out) if opts.out else None)
     except RuntimeError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
     for p in written:
         print(p)
     return 0
+
+
+# -- the command tree -------------------------------------------------------------------------------
+# Every subcommand of `fleet` is one entry of COMMANDS (in the order `fleet --help` lists them): a
+# function that adds its parser and arguments (each with its help), a function that turns the
+# parsed arguments into the frozen options its handler takes, and the handler (options → exit
+# code). A new subcommand is one more entry; options several commands share have one function
+# here that adds them (_scenario_arguments, _batch_arguments) and one that reads them.
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # argparse's own exit code is 2 too; keep it one line
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+@dataclass(frozen=True)
+class Command:
+    """One subcommand: ``add(sub)`` adds its parser to ``fleet``'s sub-parsers, ``options(args)``
+    reads the parsed arguments into the typed options that ``handler`` takes."""
+
+    add: Callable[[Any], None]
+    options: Callable[[argparse.Namespace], Any]
+    handler: Callable[[Any], int]
 
 
 RUN_EPILOG = """\
@@ -460,107 +510,154 @@ exit codes: 0 the run completed (whatever its verdict, unless --strict), 1 the r
 verdict failed and --strict was given."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
-    ap.add_argument("--version", action="version", version=f"fleet (cpf-fleet) {version()}")
-    ap.add_argument("--log-level", dest="global_log_level", default=None, type=str.upper, choices=LOG_LEVELS,
-                    help="log level of every process (default WARNING)")
-    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v INFO, -vv DEBUG)")
-    ap.add_argument("-q", "--quiet", action="count", default=0, help="less log output (-q ERROR, -qq CRITICAL)")
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    sub.add_parser("list", help="list the bundled scenarios").set_defaults(func=cmd_list)
+def _scenario_arguments(p: argparse.ArgumentParser) -> None:
+    """SCENARIO and what changes it: run, compare, show, sweep, sensitivity."""
+    p.add_argument("scenario", help="bundled scenario name (fleet list) or a .toml file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a scenario key, e.g. channel.loss_probability=0.3 "
+                   "or vehicles.asc1.flc.delta_m=-0.2")
+    p.add_argument("--seed", type=int, default=None, help="random seed (sensors, channel)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
+    p.add_argument("--controller", default=None, help="outer loop for every vehicle: flc, mpc, lmpc, lmpc-vt")
+    p.add_argument("--solver", default=None, help="solver of the receding-horizon loops: fatrop, ipopt, "
+                   "sqpmethod, rti (one Gauss-Newton QP per step)")
 
-    def scenario_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("scenario", help="bundled scenario name (fleet list) or a .toml file")
-        p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                       help="override a scenario key, e.g. channel.loss_probability=0.3 "
-                       "or vehicles.asc1.flc.delta_m=-0.2")
-        p.add_argument("--seed", type=int, default=None, help="random seed (sensors, channel)")
-        p.add_argument("--duration", type=float, default=None, metavar="S", help="simulated seconds")
-        p.add_argument("--controller", default=None, help="outer loop for every vehicle: flc, mpc, lmpc, lmpc-vt")
-        p.add_argument("--solver", default=None, help="solver of the receding-horizon loops: fatrop, ipopt, "
-                       "sqpmethod, rti (one Gauss-Newton QP per step)")
 
-    p_run = sub.add_parser("run", help="run a scenario as a fleet of processes", epilog=RUN_EPILOG,
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
-    scenario_args(p_run)
-    p_run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
-    p_run.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
-    p_run.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
-    p_run.add_argument("--compile", action="store_true",
-                       help="compile the solvers' NLP functions with gcc, once, cached on disk (sets "
-                       "CPF_SOLVER_CACHE=on; the first run with a new problem waits for gcc, docs/scenarios.md)")
-    p_run.add_argument("--hosts", default=None, metavar="FILE",
-                       help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
-    p_run.add_argument("--restart-lost", action="store_true",
-                       help="restart a lost vehicle once (python -m vehicle --rejoin): it rejoins at the next tick")
-    p_run.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
-                       help="live viewer while the fleet runs: native where a display exists, else web "
-                       "(with --realtime 1 to watch it at the speed of the sea)")
-    p_run.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
-    p_run.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
-                       "(default: it stays open until its window is closed or Ctrl-C)")
-    p_run.add_argument("--strict", action="store_true", help="exit 3 when the mission verdict fails (see the "
-                       "exit codes below; without --strict a failed verdict is printed and exits 0)")
-    p_run.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
-                       help="log level of the run's processes (default WARNING, or as -v/-q say)")
-    p_run.set_defaults(func=cmd_run)
+def _scenario_options(a: argparse.Namespace) -> ScenarioOptions:
+    return ScenarioOptions(scenario=a.scenario, set=tuple(a.set), seed=a.seed, duration_s=a.duration,
+                           controller=a.controller, solver=a.solver)
 
-    p_cmp = sub.add_parser("compare", help="run a scenario with each outer loop and tabulate the metrics")
-    scenario_args(p_cmp)
-    p_cmp.add_argument("--controllers", default="flc,mpc,lmpc", help="comma-separated (default flc,mpc,lmpc)")
-    p_cmp.add_argument("--out", default=None, metavar="DIR")
-    p_cmp.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
-                       help="log level of the runs' processes (default WARNING, or as -v/-q say)")
-    p_cmp.set_defaults(func=cmd_compare)
 
-    p_rep = sub.add_parser("report", help="write the thesis's figures (PNG) for a run, compare, sweep or "
-                           "sensitivity folder")
-    p_rep.add_argument("dir", help="a run folder (fleet run), a compare folder (fleet compare) or a batch folder "
-                       "(fleet sweep, fleet sensitivity)")
-    p_rep.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR/report)")
-    p_rep.set_defaults(func=cmd_report)
+def _log_level_argument(p: argparse.ArgumentParser, whose: str) -> None:
+    p.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
+                   help=f"log level of {whose} processes (default WARNING, or as -v/-q say)")
 
-    p_show = sub.add_parser("show", help="print the resolved scenario")
-    scenario_args(p_show)
-    p_show.set_defaults(func=cmd_show)
 
-    def batch_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--jobs", type=int, default=None, metavar="J",
-                       help=f"runs at a time (default: the number of cores, {os.cpu_count() or 1} here)")
-        p.add_argument("--out", default=None, metavar="DIR", help="batch folder (must not exist or be empty)")
-        p.add_argument("--run-timeout", type=float, default=None, metavar="S",
-                       help="stop a run after S s of wall time (its row gets status timeout)")
-        p.add_argument("--rrd", action="store_true", help="write each run's run.rrd (off by default in a batch)")
-        p.add_argument("--resume", action="store_true",
-                       help="complete the batch in --out DIR: keep the runs whose folder completed, run the others")
-        p.add_argument("--log-level", default=None, type=str.upper, choices=LOG_LEVELS,
-                       help="log level of every run's processes (default WARNING, or as -v/-q say)")
-        p.add_argument("--cluster", default=None, metavar="ADDRESS",
-                       help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
-                            "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
-        p.add_argument("--cluster-tls", default=None, metavar="DIR",
-                       help="the cluster's CA and client certificate (ca.pem, client.pem, client-key.pem; "
-                            "python -m fleet.analysis.cluster certs DIR) for a tls:// --cluster")
+def _quiet(a: argparse.Namespace) -> bool:
+    """-q (before or after the command): no progress, no summary, and the processes' log one level down."""
+    return bool(getattr(a, "quiet", 0) or getattr(a, "sub_quiet", 0))
 
+
+def _verbose(a: argparse.Namespace) -> bool:
+    """-v: every per-vehicle metric in the summary, and the processes' log one level up."""
+    return bool(getattr(a, "verbose", 0) or getattr(a, "sub_verbose", 0)) and not _quiet(a)
+
+
+def _add_list(sub: Any) -> None:
+    sub.add_parser("list", help="list the bundled scenarios")
+
+
+def _add_run(sub: Any) -> None:
+    p = sub.add_parser("run", help="run a scenario as a fleet of processes", epilog=RUN_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    _scenario_arguments(p)
+    p.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
+    p.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
+    p.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
+    p.add_argument("--compile", action="store_true",
+                   help="compile the solvers' NLP functions with gcc, once, cached on disk (sets "
+                   "CPF_SOLVER_CACHE=on; the first run with a new problem waits for gcc, docs/scenarios.md)")
+    p.add_argument("--hosts", default=None, metavar="FILE",
+                   help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
+    p.add_argument("--restart-lost", action="store_true",
+                   help="restart a lost vehicle once (python -m vehicle --rejoin): it rejoins at the next tick")
+    p.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
+                   help="live viewer while the fleet runs: native where a display exists, else web "
+                   "(with --realtime 1 to watch it at the speed of the sea)")
+    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
+    p.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
+                   "(default: it stays open until its window is closed or Ctrl-C)")
+    p.add_argument("--strict", action="store_true", help="exit 3 when the mission verdict fails (see the "
+                   "exit codes below; without --strict a failed verdict is printed and exits 0)")
+    _log_level_argument(p, "the run's")
+
+
+def _run_options(a: argparse.Namespace) -> RunOptions:
+    return RunOptions(scenario=_scenario_options(a), out=a.out, realtime=a.realtime, rrd=not a.no_rrd,
+                      compile=a.compile, hosts=a.hosts, restart_lost=a.restart_lost, view=a.view,
+                      web_port=a.web_port, close_viewer=a.close_viewer, strict=a.strict, log_level=a.log_level,
+                      quiet=_quiet(a), verbose=_verbose(a))
+
+
+def _add_compare(sub: Any) -> None:
+    p = sub.add_parser("compare", help="run a scenario with each outer loop and tabulate the metrics")
+    _scenario_arguments(p)
+    p.add_argument("--controllers", default="flc,mpc,lmpc", help="comma-separated (default flc,mpc,lmpc)")
+    p.add_argument("--out", default=None, metavar="DIR")
+    _log_level_argument(p, "the runs'")
+
+
+def _compare_options(a: argparse.Namespace) -> CompareOptions:
+    return CompareOptions(scenario=_scenario_options(a), controllers=a.controllers, out=a.out, log_level=a.log_level)
+
+
+def _add_report(sub: Any) -> None:
+    p = sub.add_parser("report", help="write the thesis's figures (PNG) for a run, compare, sweep or "
+                       "sensitivity folder")
+    p.add_argument("dir", help="a run folder (fleet run), a compare folder (fleet compare) or a batch folder "
+                   "(fleet sweep, fleet sensitivity)")
+    p.add_argument("--out", default=None, metavar="DIR", help="where to write (default DIR/report)")
+
+
+def _add_show(sub: Any) -> None:
+    _scenario_arguments(sub.add_parser("show", help="print the resolved scenario"))
+
+
+def _batch_arguments(p: argparse.ArgumentParser) -> None:
+    """How a batch runs its fleets: sweep, sensitivity."""
+    p.add_argument("--jobs", type=int, default=None, metavar="J",
+                   help=f"runs at a time (default: the number of cores, {os.cpu_count() or 1} here)")
+    p.add_argument("--out", default=None, metavar="DIR", help="batch folder (must not exist or be empty)")
+    p.add_argument("--run-timeout", type=float, default=None, metavar="S",
+                   help="stop a run after S s of wall time (its row gets status timeout)")
+    p.add_argument("--rrd", action="store_true", help="write each run's run.rrd (off by default in a batch)")
+    p.add_argument("--resume", action="store_true",
+                   help="complete the batch in --out DIR: keep the runs whose folder completed, run the others")
+    _log_level_argument(p, "every run's")
+    p.add_argument("--cluster", default=None, metavar="ADDRESS",
+                   help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
+                        "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
+    p.add_argument("--cluster-tls", default=None, metavar="DIR",
+                   help="the cluster's CA and client certificate (ca.pem, client.pem, client-key.pem; "
+                        "python -m fleet.analysis.cluster certs DIR) for a tls:// --cluster")
+
+
+def _batch_options(a: argparse.Namespace) -> experiments.BatchOptions:
+    return experiments.BatchOptions(jobs=a.jobs, out=a.out, run_timeout_s=a.run_timeout, rrd=a.rrd, resume=a.resume,
+                                    log_level=a.log_level, cluster=a.cluster, cluster_tls=a.cluster_tls)
+
+
+def _add_sweep(sub: Any) -> None:
     p = sub.add_parser("sweep", help="run the product of parameter grids × seeds, in parallel, and tabulate")
-    scenario_args(p)
+    _scenario_arguments(p)
     p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,…",
                    help="a scenario key (as for --set) and its values; repeat for a product")
     p.add_argument("--seeds", type=int, default=1, metavar="K",
                    help="seeds per grid point: the scenario's seed (or --seed) + 0 … K−1 (default 1)")
-    batch_args(p)
-    p.set_defaults(func=experiments.cmd_sweep)
+    _batch_arguments(p)
 
+
+def _sweep_options(a: argparse.Namespace) -> experiments.SweepOptions:
+    return experiments.SweepOptions(scenario=_scenario_options(a), batch=_batch_options(a), grid=tuple(a.grid),
+                                    seeds=a.seeds)
+
+
+def _add_sensitivity(sub: Any) -> None:
     p = sub.add_parser("sensitivity", help="§6.3: the nominal and the sampled Mares plants, controllers nominal")
-    scenario_args(p)
+    _scenario_arguments(p)
     p.add_argument("--samples", default=None, metavar="FILE",
                    help="CSV of plants, one per line (default: the thesis's 30, Table 6-6)")
     p.add_argument("--samples-only", default=None, metavar="LIST",
                    help="run only these samples (1-based, e.g. 1-5,19), besides the nominal plant")
-    batch_args(p)
-    p.set_defaults(func=experiments.cmd_sensitivity)
+    _batch_arguments(p)
 
+
+def _sensitivity_options(a: argparse.Namespace) -> experiments.SensitivityOptions:
+    return experiments.SensitivityOptions(scenario=_scenario_options(a), batch=_batch_options(a), samples=a.samples,
+                                          samples_only=a.samples_only)
+
+
+def _add_view(sub: Any) -> None:
     p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
                        description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
                        "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed. A "
@@ -569,7 +666,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--web", action="store_true", help="serve the web viewer on localhost even where a display exists")
     p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090; a free one if "
                    "taken)")
-    p.set_defaults(func=viewers.cmd_view)
+
+
+COMMANDS: dict[str, Command] = {
+    "list": Command(_add_list, lambda a: None, cmd_list),
+    "run": Command(_add_run, _run_options, cmd_run),
+    "compare": Command(_add_compare, _compare_options, cmd_compare),
+    "report": Command(_add_report, lambda a: ReportOptions(dir=a.dir, out=a.out), cmd_report),
+    "show": Command(_add_show, _scenario_options, cmd_show),
+    "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
+    "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
+    "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, web=a.web, web_port=a.web_port),
+                    viewers.cmd_view),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole ``fleet`` parser: the global options, then every entry of :data:`COMMANDS`."""
+    ap = _Parser(prog="fleet", description="Cooperative path following of ocean vehicles over Zenoh")
+    ap.add_argument("--version", action="version", version=f"fleet (cpf-fleet) {version()}")
+    ap.add_argument("--log-level", dest="global_log_level", default=None, type=str.upper, choices=LOG_LEVELS,
+                    help="log level of every process (default WARNING)")
+    ap.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v INFO, -vv DEBUG)")
+    ap.add_argument("-q", "--quiet", action="count", default=0, help="less log output (-q ERROR, -qq CRITICAL)")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for command in COMMANDS.values():
+        command.add(sub)
     for p in sub.choices.values():  # -v/-q after the command too (`fleet run 1b -v`); SUPPRESS keeps the global one
         p.add_argument("-v", "--verbose", dest="sub_verbose", action="count", default=argparse.SUPPRESS,
                        help="more log output (-v INFO, -vv DEBUG)")
@@ -601,14 +723,27 @@ def resolve_log_level(args: argparse.Namespace) -> str:
     return LOG_LEVELS[min(max(i, 0), len(LOG_LEVELS) - 1)]
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """``fleet ARGV`` parsed (bad input: one line, exit 2), ``log_level`` resolved."""
     args = build_parser().parse_args(argv)
     args.log_level = resolve_log_level(args)
+    return args
+
+
+def options_of(argv: list[str]) -> Any:
+    """The typed options ``fleet ARGV`` hands its command's handler (nothing is run)."""
+    args = parse_args(argv)
+    return COMMANDS[args.command].options(args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
     if args.log_level != DEFAULT_LOG_LEVEL:  # asked for: this process logs at that level too
         logging.basicConfig(level=getattr(logging, args.log_level), format="fleet: %(name)s: %(levelname)s: "
                             "%(message)s")
+    command = COMMANDS[args.command]
     try:
-        return args.func(args)
+        return command.handler(command.options(args))
     except ScenarioError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2

@@ -184,9 +184,6 @@ def test_default_folders_of_runs_in_one_second_differ(tmp_path, monkeypatch):
     (tmp_path / "sc.toml").write_text(GOOD)
     sc = load_scenario("sc.toml")
 
-    class Args:
-        out = None
-
     fixed = cli.datetime.datetime(2026, 1, 2, 3, 4, 5)
 
     class Frozen:  # both "runs" start in the same second
@@ -195,8 +192,8 @@ def test_default_folders_of_runs_in_one_second_differ(tmp_path, monkeypatch):
             return fixed
 
     monkeypatch.setattr(cli.datetime, "datetime", Frozen)
-    a, made_a = cli.claim_out(Args, sc)
-    b, made_b = cli.claim_out(Args, sc)
+    a, made_a = cli.claim_out(None, sc)  # no --out: the default folder
+    b, made_b = cli.claim_out(None, sc)
     assert made_a and made_b and a != b
     assert b.name == a.name + "-2" and a.parent == b.parent == Path("runs")
 

@@ -67,10 +67,10 @@ def test_verbosity_maps_to_log_levels() -> None:
     assert level("-q", "run", "1b", "--log-level", "debug") == "DEBUG"  # an explicit level wins
     # what a batch hands to each `fleet run`
     from fleet.analysis.experiments import _run_argv
+    from fleet.cli import options_of
 
-    args = p.parse_args(["-vv", "sweep", "1b", "--grid", "channel.extra_delay_s=0"])
-    args.log_level = resolve_log_level(args)
-    argv = _run_argv(args, (), 1)
+    opts = options_of(["-vv", "sweep", "1b", "--grid", "channel.extra_delay_s=0"])
+    argv = _run_argv(opts.scenario, opts.batch, (), seed=1)
     assert argv[argv.index("--log-level") + 1] == "DEBUG"
 
 

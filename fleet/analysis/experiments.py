@@ -8,7 +8,9 @@
 ``--resume`` completes a batch in its folder: runs whose ``metrics.json`` says completed are
 kept, the others run again (the plan in ``sweep.json``/``sensitivity.json`` must agree).
 
-Where it sits: above the launcher. Each run of a batch is a complete ``fleet run … --out DIR``
+Where it sits: above the launcher; fleet/cli.py parses the command lines into the frozen
+:class:`SweepOptions` and :class:`SensitivityOptions` that :func:`cmd_sweep` and
+:func:`cmd_sensitivity` take. Each run of a batch is a complete ``fleet run … --out DIR``
 in a child process of its own (``python -m fleet.cli run``), so every run has its own run id,
 its own free port and its own processes, and concurrent runs never hear each other. A
 :class:`BatchRunner` keeps ``--jobs`` of them going from a thread pool (the work happens in the
@@ -23,7 +25,6 @@ SIGTERM handlers with ``signal.signal``, which raises ``ValueError`` outside the
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import datetime
@@ -48,6 +49,7 @@ from typing import Any, TextIO
 from fleet.analysis.tables import csv_value, markdown_table, write_dict_csv
 from fleet.run.folder import RunFileError, RunFolder
 from fleet.run.metrics import CONVERGE_THRESHOLD_M
+from fleet.run.options import ScenarioOptions, Setting
 from fleet.scenario.schema import ScenarioError
 
 STOP_GRACE_S = 45.0  # after SIGINT, how long a run may take to abort before it gets SIGKILL
@@ -71,20 +73,50 @@ runpy.run_module("fleet.cli", run_name="__main__", alter_sys=True)
 """
 
 
-# -- command-line values ------------------------------------------------------------------------
+# -- the options of a batch (fleet/cli.py parses them) -------------------------------------------
 @dataclass(frozen=True)
-class Setting:
-    """One ``KEY=VALUE`` as given (``raw``, passed on to ``fleet run --set``) and as parsed."""
+class BatchOptions:
+    """How a batch runs its fleets: the options ``fleet sweep`` and ``fleet sensitivity`` share.
 
-    key: str
-    raw: str
-    value: Any
+    ``jobs``: runs at a time (None: the cores here, or the cluster's worker threads); ``out``: the
+    batch folder (None: ``runs/<kind>-<name>-<time>``); ``run_timeout_s``: a run's wall-time limit;
+    ``rrd``: each run writes its run.rrd; ``resume``: complete the batch in ``out``;
+    ``log_level``: of every run's processes; ``cluster``/``cluster_tls``: the Dask scheduler's
+    address and the folder of its certificates (fleet/analysis/cluster.py)."""
 
-    @property
-    def arg(self) -> str:
-        return f"{self.key}={self.raw}"
+    jobs: int | None = None
+    out: str | None = None
+    run_timeout_s: float | None = None
+    rrd: bool = False
+    resume: bool = False
+    log_level: str = "WARNING"
+    cluster: str | None = None
+    cluster_tls: str | None = None
 
 
+@dataclass(frozen=True)
+class SweepOptions:
+    """``fleet sweep``: the base scenario, the ``--grid KEY=V1,V2,…`` items as given, the seeds per
+    grid point and how the batch runs."""
+
+    scenario: ScenarioOptions
+    batch: BatchOptions = field(default_factory=BatchOptions)
+    grid: tuple[str, ...] = ()
+    seeds: int = 1
+
+
+@dataclass(frozen=True)
+class SensitivityOptions:
+    """``fleet sensitivity``: the scenario, the samples file (None: the thesis's 30 plants) and
+    ``--samples-only`` as given, and how the batch runs."""
+
+    scenario: ScenarioOptions
+    batch: BatchOptions = field(default_factory=BatchOptions)
+    samples: str | None = None
+    samples_only: str | None = None
+
+
+# -- command-line values ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Grid:
     key: str
@@ -114,18 +146,6 @@ def split_values(text: str) -> list[str]:
     return parts
 
 
-def parse_settings(items: Iterable[str], option: str = "--set") -> tuple[Setting, ...]:
-    from fleet.scenario.config import parse_value
-
-    out = []
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise ScenarioError(option, item, "expected KEY=VALUE")
-        out.append(Setting(key.strip(), raw.strip(), parse_value(raw.strip())))
-    return tuple(out)
-
-
 def parse_grid(item: str) -> Grid:
     from fleet.scenario.config import parse_value
 
@@ -137,53 +157,39 @@ def parse_grid(item: str) -> Grid:
     return Grid(key, tuple(Setting(key, v, parse_value(v)) for v in values))
 
 
-def _solver_settings(args: argparse.Namespace) -> tuple[Setting, ...]:
-    # what fleet.cli._load does with --solver (applied after every --set)
-    solver = getattr(args, "solver", None)
-    return (Setting("vehicles.*.mpc.solver", json.dumps(solver), solver),) if solver else ()
-
-
-def _load(args: argparse.Namespace, settings: Sequence[Setting]):
-    """The scenario as ``fleet run`` would resolve it with these ``--set``s (validated)."""
-    from fleet.scenario.config import load_scenario
-
-    overrides = tuple((s.key, s.value) for s in (*settings, *_solver_settings(args)))
-    return load_scenario(args.scenario, overrides=overrides, seed=args.seed, duration_s=args.duration,
-                         controller=args.controller)
-
-
 def _scenario_spec(spec: str) -> str:
     """A scenario file as an absolute path (the record in sweep.json works from anywhere)."""
     p = Path(spec)
     return str(p.resolve()) if p.is_file() else spec
 
 
-def _run_argv(args: argparse.Namespace, settings: Sequence[Setting], seed: int) -> tuple[str, ...]:
+def _run_argv(scenario: ScenarioOptions, batch: BatchOptions, settings: Sequence[Setting], *,
+              seed: int) -> tuple[str, ...]:
     """Arguments of ``fleet run`` (after ``run``, before ``--out``) for one run of a batch."""
-    argv = [_scenario_spec(args.scenario), "--seed", str(seed)]
-    if args.duration is not None:
-        argv += ["--duration", repr(args.duration)]
-    if args.controller:
-        argv += ["--controller", args.controller]
-    if args.solver:
-        argv += ["--solver", args.solver]
+    argv = [_scenario_spec(scenario.scenario), "--seed", str(seed)]
+    if scenario.duration_s is not None:
+        argv += ["--duration", repr(scenario.duration_s)]
+    if scenario.controller:
+        argv += ["--controller", scenario.controller]
+    if scenario.solver:
+        argv += ["--solver", scenario.solver]
     for s in settings:
         argv += ["--set", s.arg]
-    argv += ["--log-level", args.log_level or "WARNING"]
-    if not args.rrd:
+    argv += ["--log-level", batch.log_level or "WARNING"]
+    if not batch.rrd:
         argv.append("--no-rrd")
     return tuple(argv)
 
 
-def _out_dir(args: argparse.Namespace, kind: str, name: str) -> Path:
+def _out_dir(batch: BatchOptions, kind: str, name: str) -> Path:
     """The batch folder: new or empty, or with ``--resume`` the folder of the same batch to complete."""
-    if args.resume and not args.out:
+    if batch.resume and not batch.out:
         raise ScenarioError("--resume", "", "needs --out DIR, the batch folder to complete")
-    out = Path(args.out) if args.out else Path("runs") / (
+    out = Path(batch.out) if batch.out else Path("runs") / (
         f"{kind}-{name}-{datetime.datetime.now().strftime('%Y%m%d-%H%M%S')}")
     if out.exists() and not out.is_dir():
         raise ScenarioError("--out", str(out), "is a file")
-    if out.exists() and any(out.iterdir()) and not args.resume:
+    if out.exists() and any(out.iterdir()) and not batch.resume:
         raise ScenarioError("--out", str(out), "folder exists and is not empty (--resume completes a batch there)")
     return out
 
@@ -211,24 +217,24 @@ def _write_plan(out: Path, name: str, plan: dict[str, Any], *, resume: bool) -> 
     path.write_text(text)
 
 
-def _jobs(args: argparse.Namespace, cluster: Any = None) -> int:
+def _jobs(batch: BatchOptions, cluster: Any = None) -> int:
     """``--jobs``; by default the cores here, or the cluster's worker threads."""
-    if args.jobs is not None and args.jobs < 1:
-        raise ScenarioError("--jobs", str(args.jobs), "must be at least 1")
-    return args.jobs or (cluster.threads() if cluster is not None else os.cpu_count() or 1)
+    if batch.jobs is not None and batch.jobs < 1:
+        raise ScenarioError("--jobs", str(batch.jobs), "must be at least 1")
+    return batch.jobs or (cluster.threads() if cluster is not None else os.cpu_count() or 1)
 
 
-def _cluster(args: argparse.Namespace) -> Any:
+def _cluster(batch: BatchOptions) -> Any:
     """The Dask cluster of ``--cluster ADDRESS`` (fleet/analysis/cluster.py), or None."""
-    if not getattr(args, "cluster", None):
+    if not batch.cluster:
         return None
     from fleet.analysis.cluster import ClusterBackend
 
-    return ClusterBackend(args.cluster, getattr(args, "cluster_tls", None))
+    return ClusterBackend(batch.cluster, batch.cluster_tls)
 
 
-def _where(args: argparse.Namespace) -> str:
-    return f" on the cluster at {args.cluster}" if getattr(args, "cluster", None) else ""
+def _where(batch: BatchOptions) -> str:
+    return f" on the cluster at {batch.cluster}" if batch.cluster else ""
 
 
 def _slug(text: str, limit: int = 80) -> str:
@@ -584,24 +590,24 @@ class SweepPoint:
         return {s.key: s.value if isinstance(s.value, (int, float, str)) else s.raw for s in self.settings}
 
 
-def plan_sweep(args: argparse.Namespace) -> tuple[list[Grid], list[int], list[RunSpec]]:
+def plan_sweep(opts: SweepOptions) -> tuple[list[Grid], list[int], list[RunSpec]]:
     """Parse and validate everything; raise ScenarioError before anything is written."""
-    grids = [parse_grid(g) for g in args.grid]
+    grids = [parse_grid(g) for g in opts.grid]
     keys = [g.key for g in grids]
     for i, k in enumerate(keys):
         if k in keys[:i]:
             raise ScenarioError("--grid", k, "the same key is given twice")
     if "scenario.seed" in keys:
         raise ScenarioError("--grid", "scenario.seed", "use --seeds K (and --seed) to repeat runs over seeds")
-    if args.seeds < 1:
-        raise ScenarioError("--seeds", str(args.seeds), "must be at least 1")
-    base = parse_settings(args.set)
-    sc = _load(args, base)  # the base scenario: --set, --seed, --duration, --controller, --solver
-    seeds = [sc.scenario.seed + i for i in range(args.seeds)]
+    if opts.seeds < 1:
+        raise ScenarioError("--seeds", str(opts.seeds), "must be at least 1")
+    base = opts.scenario.settings()
+    sc = opts.scenario.load()  # the base scenario: --set, --seed, --duration, --controller, --solver
+    seeds = [sc.scenario.seed + i for i in range(opts.seeds)]
     points = [SweepPoint(tuple(combo)) for combo in itertools.product(*(g.values for g in grids))]
     for p in points:
         try:
-            _load(args, (*base, *p.settings))
+            opts.scenario.load(p.settings)
         except ScenarioError as exc:
             where = ", ".join(f"--grid {s.arg}" for s in p.settings)
             raise ScenarioError(exc.file, exc.key, f"{exc.reason} (with {where})") from None
@@ -611,7 +617,7 @@ def plan_sweep(args: argparse.Namespace) -> tuple[list[Grid], list[int], list[Ru
     for i, (p, seed) in enumerate(itertools.product(points, seeds)):
         label = ",".join(s.arg for s in p.settings)
         name = f"{i:0{width}d}-" + (f"{_slug(label)}-" if label else "") + f"s{seed}"
-        specs.append(RunSpec(i, name, _run_argv(args, (*base, *p.settings), seed),
+        specs.append(RunSpec(i, name, _run_argv(opts.scenario, opts.batch, (*base, *p.settings), seed=seed),
                              {"run": i, **p.columns(), "seed": seed}))
     return grids, seeds, specs
 
@@ -638,24 +644,26 @@ def sweep_means(grids: Sequence[Grid], outcomes: Sequence[RunOutcome]) -> tuple[
     return head, rows
 
 
-def cmd_sweep(args: argparse.Namespace) -> int:
-    grids, seeds, specs = plan_sweep(args)
-    out = _out_dir(args, "sweep", Path(args.scenario).stem)
-    cluster = _cluster(args)
-    jobs = _jobs(args, cluster)
+def cmd_sweep(opts: SweepOptions) -> int:
+    """``fleet sweep``: plan, run and tabulate the batch; the exit code (0: every run completed)."""
+    batch, spec = opts.batch, opts.scenario.scenario
+    grids, seeds, specs = plan_sweep(opts)
+    out = _out_dir(batch, "sweep", Path(spec).stem)
+    cluster = _cluster(batch)
+    jobs = _jobs(batch, cluster)
     _write_plan(out, "sweep.json", {
-        "scenario": _scenario_spec(args.scenario),
+        "scenario": _scenario_spec(spec),
         "grid": {g.key: [s.raw for s in g.values] for g in grids},
         "seeds": seeds,
-        "set": list(args.set),
+        "set": list(opts.scenario.set),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
-    }, resume=args.resume)
-    runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sweep", resume=args.resume,
+    }, resume=batch.resume)
+    runner = BatchRunner(out, jobs=jobs, run_timeout_s=batch.run_timeout_s, label="fleet sweep", resume=batch.resume,
                          cluster=cluster)
-    kept = sum(1 for s in specs if runner.completed(s) is not None) if args.resume else 0
-    print(f"fleet sweep: {args.scenario}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
-          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time{_where(args)} → {out}"
-          + (f" (resumed: {kept} completed run(s) kept)" if args.resume else ""), flush=True)
+    kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
+    print(f"fleet sweep: {spec}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
+          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time{_where(batch)} → {out}"
+          + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
     try:
         outcomes, interrupted = runner.run(specs)
     finally:
@@ -665,7 +673,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     write_csv(out / "summary.csv", sweep_rows(outcomes), ["run", *params, "seed", "exit_code", "status", "reason"])
     head, rows = sweep_means(grids, outcomes)
     table = markdown_table(head, rows)
-    (out / "summary.md").write_text(f"# sweep of {args.scenario}: mean over {len(seeds)} seed(s)\n\n{table}\n")
+    (out / "summary.md").write_text(f"# sweep of {spec}: mean over {len(seeds)} seed(s)\n\n{table}\n")
     print(table)
     missing = _matplotlib_missing()
     if missing:
@@ -747,23 +755,23 @@ def _inline_table(values: dict[str, float]) -> str:
     return "{" + ", ".join(f"{k} = {float(v)!r}" for k, v in values.items()) + "}"
 
 
-def plan_sensitivity(args: argparse.Namespace) -> tuple[Any, list[str], list[RunSpec]]:
+def plan_sensitivity(opts: SensitivityOptions) -> tuple[Any, list[str], list[RunSpec]]:
     """(scenario, Mares vehicle ids, run specs: the nominal plant, then each sample)."""
     from fleet.model.vehicles import VehicleModel
 
-    label, col_field, samples = read_samples(Path(args.samples) if args.samples else None)
+    label, col_field, samples = read_samples(Path(opts.samples) if opts.samples else None)
     columns = list(col_field)
-    base = parse_settings(args.set)
-    sc = _load(args, base)
+    base = opts.scenario.settings()
+    sc = opts.scenario.load()
     mares = [v for v in sc.vehicles if v.model is VehicleModel.MARES]
     if not mares:
-        raise ScenarioError(args.scenario, "vehicles", "no Mares vehicle (the §6.3 samples are Mares plants)")
+        raise ScenarioError(opts.scenario.scenario, "vehicles", "no Mares vehicle (the §6.3 samples are Mares plants)")
     ids = [v.id for v in mares]
-    chosen = parse_sample_list(args.samples_only, len(samples)) if args.samples_only else None
+    chosen = parse_sample_list(opts.samples_only, len(samples)) if opts.samples_only else None
     nominal = mares[0].model.params.with_overrides(**mares[0].plant_overrides)
     seed = sc.scenario.seed  # the same noise and channel draws for every plant: only the plant differs
     width = len(str(len(samples)))
-    specs = [RunSpec(0, "nominal", _run_argv(args, base, seed),
+    specs = [RunSpec(0, "nominal", _run_argv(opts.scenario, opts.batch, base, seed=seed),
                      {"sample": "nominal", **{c: getattr(nominal, col_field[c]) for c in columns}})]
     for i, sample in enumerate(samples, start=1):
         if chosen is not None and i not in chosen:
@@ -773,11 +781,12 @@ def plan_sensitivity(args: argparse.Namespace) -> tuple[Any, list[str], list[Run
                     {**v.plant_overrides, **sample})
             for v in mares)
         try:
-            _load(args, (*base, *settings))
+            opts.scenario.load(settings)
         except ScenarioError as exc:
             raise ScenarioError(label, f"sample {i}", str(exc)) from None
         cols = {c: sample.get(col_field[c]) for c in columns}
-        specs.append(RunSpec(i, f"sample-{i:0{width}d}", _run_argv(args, (*base, *settings), seed),
+        specs.append(RunSpec(i, f"sample-{i:0{width}d}", _run_argv(opts.scenario, opts.batch, (*base, *settings),
+                                                                   seed=seed),
                              {"sample": i, **cols}))
     return sc, ids, specs
 
@@ -831,27 +840,29 @@ def sensitivity_rows(sc: Any, outcomes: Sequence[RunOutcome]) -> list[dict[str, 
     return rows
 
 
-def cmd_sensitivity(args: argparse.Namespace) -> int:
-    sc, mares, specs = plan_sensitivity(args)
-    out = _out_dir(args, "sensitivity", sc.scenario.name)
-    cluster = _cluster(args)
-    jobs = _jobs(args, cluster)
+def cmd_sensitivity(opts: SensitivityOptions) -> int:
+    """``fleet sensitivity``: plan, run and tabulate the batch; the exit code (0: every run completed)."""
+    batch = opts.batch
+    sc, mares, specs = plan_sensitivity(opts)
+    out = _out_dir(batch, "sensitivity", sc.scenario.name)
+    cluster = _cluster(batch)
+    jobs = _jobs(batch, cluster)
     n = len(specs) - 1
     _write_plan(out, "sensitivity.json", {
-        "scenario": _scenario_spec(args.scenario),
-        "samples": args.samples or f"fleet/{SAMPLES_RESOURCE}",
-        "samples_only": args.samples_only,
+        "scenario": _scenario_spec(opts.scenario.scenario),
+        "samples": opts.samples or f"fleet/{SAMPLES_RESOURCE}",
+        "samples_only": opts.samples_only,
         "vehicles": mares,
-        "set": list(args.set),
+        "set": list(opts.scenario.set),
         "runs": [{"sample": s.columns["sample"], "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]}
                  for s in specs],
-    }, resume=args.resume)
-    runner = BatchRunner(out, jobs=jobs, run_timeout_s=args.run_timeout, label="fleet sensitivity",
-                         resume=args.resume, cluster=cluster)
-    kept = sum(1 for s in specs if runner.completed(s) is not None) if args.resume else 0
+    }, resume=batch.resume)
+    runner = BatchRunner(out, jobs=jobs, run_timeout_s=batch.run_timeout_s, label="fleet sensitivity",
+                         resume=batch.resume, cluster=cluster)
+    kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
     print(f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on "
-          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time{_where(args)} → {out}"
-          + (f" (resumed: {kept} completed run(s) kept)" if args.resume else ""), flush=True)
+          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time{_where(batch)} → {out}"
+          + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
     try:
         outcomes, interrupted = runner.run(specs)
     finally:

@@ -27,7 +27,6 @@ Nothing here imports rerun at module level (``fleet run`` and ``fleet view`` imp
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
 import json
@@ -422,24 +421,34 @@ def _interrupt(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def cmd_view(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class ViewOptions:
+    """``fleet view DIR [--web] [--web-port N]`` (fleet/cli.py parses them)."""
+
+    dir: str  # a run folder, a folder of runs (fleet compare, sweep) or an .rrd file
+    web: bool = False  # the web viewer even where a display exists
+    web_port: int = 9090  # of the web viewer (a free one when it is taken)
+
+
+def cmd_view(opts: ViewOptions) -> int:
+    """``fleet view``: replay the recordings until the viewer is closed or Ctrl-C; the exit code."""
     try:
-        runs = _recordings(Path(args.dir))
+        runs = _recordings(Path(opts.dir))
     except ViewerError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
-    kind = "web" if args.web or not has_display() else "native"
+    kind = "web" if opts.web or not has_display() else "native"
     viewer = None
     recs: list[Any] = []
     workdir = Path(tempfile.mkdtemp(prefix="cpf-view-"))
     old = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        viewer = start_viewer(kind, web_port=args.web_port)
-        if kind == "web" and args.web_port and viewer.web_port != args.web_port:
-            print(f"fleet: port {args.web_port} is taken; serving on {viewer.web_port}", file=sys.stderr)
+        viewer = start_viewer(kind, web_port=opts.web_port)
+        if kind == "web" and opts.web_port and viewer.web_port != opts.web_port:
+            print(f"fleet: port {opts.web_port} is taken; serving on {viewer.web_port}", file=sys.stderr)
         for rrd, run_dir in runs:  # one recording each (its run id); the viewer lists them to switch between
             recs.append(replay(viewer, rrd, blueprint_for(_load_scenario(run_dir)), workdir))
-        what = str(runs[0][0]) if len(runs) == 1 else f"{len(runs)} runs of {args.dir}"
+        what = str(runs[0][0]) if len(runs) == 1 else f"{len(runs)} runs of {opts.dir}"
         if kind == "web":
             print(f"fleet: replaying {what}: open {viewer.url}  (Ctrl-C to stop)", flush=True)
         else:
