@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from fleet.analysis.cluster import SchedulerOptions, WorkerOptions
 from fleet.analysis.experiments import BatchOptions, SensitivityOptions, SweepOptions
 from fleet.cli import COMMANDS, CompareOptions, ReportOptions, RunOptions, build_parser, options_of
 from fleet.run.options import ScenarioOptions
@@ -58,7 +59,7 @@ def test_the_other_commands() -> None:
     assert options_of(["list"]) is None
     assert all(dataclasses.is_dataclass(t) and t.__dataclass_params__.frozen  # type: ignore[attr-defined]
                for t in (RunOptions, CompareOptions, ReportOptions, ScenarioOptions, SweepOptions,
-                         SensitivityOptions, BatchOptions, ViewOptions))
+                         SensitivityOptions, BatchOptions, ViewOptions, SchedulerOptions, WorkerOptions))
 
 
 def test_every_command_is_in_the_one_tree() -> None:
