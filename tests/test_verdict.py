@@ -15,9 +15,16 @@ import math
 
 import pytest
 
-from fleet.cli import RunProgress, run_ending, vehicle_summary, verdict_line
+from fleet.cli import RunProgress, run_ending, vehicle_summary
 from fleet.model.paths import Circle, Line, SpeedProfile
-from fleet.run.metrics import assigned_progress, disagreement, excursions, mission_verdict, vehicle_metrics
+from fleet.run.metrics import (
+    assigned_progress,
+    disagreement,
+    excursions,
+    mission_verdict,
+    vehicle_metrics,
+    verdict_line,
+)
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
 from vehicle.coop import Cooperation, NominalFlow
 
@@ -258,3 +265,88 @@ def test_progress_reads_the_growing_trace_and_prints_every_10_percent():
         assert [ln.split("%")[0].strip() for ln in lines] == [str(10 * k) for k in range(1, 11)]
         assert lines[-1].strip().startswith("100 % 10/10 s simulated")
         assert all("messages" in ln for ln in lines)
+
+
+# -- a run shorter than its mission -----------------------------------------------------------------
+def _first(rows: dict[str, list[dict[str, float]]], until_s: float) -> dict[str, list[dict[str, float]]]:
+    """The rows of a run stopped at ``until_s`` (the same trajectory, cut)."""
+    return {v: [r for r in vr if r["t"] <= until_s + 1e-9] for v, vr in rows.items()}
+
+
+def short_verdict(rows, until_s: float, *, mission_s: float | None = T, epsilon=EPS, **kw):
+    """The verdict of the first ``until_s`` of ``rows`` (their target's assigned progress over that
+    time), as the first part of a ``mission_s`` mission."""
+    cut = _first(rows, until_s)
+    return mission_verdict(cut, gamma0=dict.fromkeys(cut, 0.0), assigned=dict.fromkeys(cut, RATE * until_s),
+                           epsilon=epsilon, duration_s=until_s, control_step_s=STEP, mission_s=mission_s, **kw)
+
+
+def test_a_short_cooperative_run_is_judged_on_what_it_can_show(monkeypatch):
+    """The cooperating targets' first 10 s: auv1's target waits for asc1's (the formation puts asc1
+    0.1 rad behind it, the consensus meets half-way), so it has 77 % of the progress assigned over
+    10 s. Judged as a 10 s mission that fails; as the first 10 s of the 100 s mission it passes
+    and says what it was judged on."""
+    rows = targets_rows()
+    alone = short_verdict(rows, 10.0, mission_s=None)
+    assert [f.split(":")[0] for f in alone["failures"]] == ["auv1"], alone
+    assert "advanced 77 % of its assigned progress" in alone["failures"][0]
+    v = short_verdict(rows, 10.0)
+    assert v == {"ok": True, "failures": [], "short_run": (
+        "stopped at 10 s of a 100 s mission: progress judged against 10 s, every target advancing (80 % from "
+        "90 s on); the paths and the γ agreement not judged: the mission expects them over its last 10 %, from 90 s")}
+    assert verdict_line({"status": "completed", "verdict": v}) == f"verdict: ok ({v['short_run']})"
+    # the old bound: auv1's target runs backwards, asc1's freezes after a first step (2 % in 10 s);
+    # a short run shows the first, not the second (a target may wait that long for the others):
+    # the whole mission fails both (test_frozen_targets_fail_the_verdict_on_progress)
+    old = _first(targets_rows(monkeypatch), 10.0)
+    frozen = short_verdict(old, 10.0)
+    done = old["auv1"][-1]["gamma"]
+    assert done > 0 > RATE  # backwards
+    pct = 100 * done / (RATE * 10)
+    assert frozen["failures"] == [f"auv1: virtual target did not advance in its direction ({pct:.0f} % of its "
+                                  f"assigned progress over 10 s: Δγ {done:.4g} of {RATE * 10:.4g})"], frozen
+
+
+def test_a_short_run_is_judged_where_it_reaches_the_mission_s_last_10_percent():
+    rows = good()
+    rows["asc1"] = [dict(x, cross_track=3.0 if x["t"] < 60.0 else 0.05) for x in rows["asc1"]]  # a late approach
+    assert short_verdict(rows, 50.0)["ok"]  # stopped before 90 s: its path is not judged
+    assert not short_verdict(rows, 50.0, mission_s=None)["ok"]  # a 50 s mission: it is
+    late = good()
+    late["asc1"] = [dict(x, cross_track=0.7 if 88.0 < x["t"] < 91.0 else 0.05) for x in late["asc1"]]
+    v = short_verdict(late, 95.0)
+    assert v["failures"] == ["asc1: not on its path (cross-track up to 0.7 m over 90–95 s, the mission's last 10 % "
+                             "as far as the run went, limit 0.5 m)"]
+    assert v["short_run"].endswith("the paths and the γ agreement over 90–95 s, the mission's last 10 % as far as "
+                                   "the run went")
+    early = good()
+    early["asc1"] = [dict(x, cross_track=0.7 if x["t"] < 89.0 else 0.05) for x in early["asc1"]]
+    assert short_verdict(early, 95.0)["ok"]  # the run's own last 10 % (85.5–95 s) would have failed it
+    slow = {v: rows_for(v, progress=0.79) for v in IDS}
+    assert [f.split(":")[0] for f in short_verdict(slow, 95.0)["failures"]] == IDS  # from 0.9·T_m: 80 %
+    assert short_verdict(slow, 50.0)["ok"]  # before: only in its direction
+    ahead = good()
+    ahead["asc1"] = [dict(x, gamma=x["gamma"] + (3 * EPS if x["t"] < 89.0 else 0.0)) for x in ahead["asc1"]]
+    assert short_verdict(ahead, 95.0)["ok"]  # a disagreement before 90 s is not the mission's
+    ahead["asc1"] = [dict(x, gamma=x["gamma"] + 3 * EPS) for x in good()["asc1"]]
+    assert short_verdict(ahead, 95.0)["failures"] == ["no agreement: γ disagreement over 90–95 s 0.03 > 2ε = 0.02"]
+
+
+def test_a_run_as_long_as_its_mission_is_judged_as_before():
+    spoilt = _late_off_path(good())
+    for rows in (good(), spoilt, _frozen(good()), _lead(good())):
+        assert short_verdict(rows, T, mission_s=T) == short_verdict(rows, T, mission_s=None)
+        assert short_verdict(rows, T, mission_s=T / 2) == short_verdict(rows, T, mission_s=None)  # longer: too
+    assert "short_run" not in short_verdict(good(), T, mission_s=T)
+
+
+def test_duration_changes_the_run_and_keeps_the_mission():
+    from fleet.scenario.config import load_scenario
+
+    assert load_scenario("4b").scenario.mission_s is None  # the mission is the duration itself
+    short = load_scenario("4b", duration_s=20.0).scenario
+    assert (short.duration_s, short.mission_s) == (20.0, 270.0)
+    by_set = load_scenario("4b", overrides=(("scenario.duration_s", 20.0),)).scenario
+    assert (by_set.duration_s, by_set.mission_s) == (20.0, None)  # the file's key changed: the mission with it
+    kept = load_scenario("4b", overrides=(("scenario.mission_s", 100.0),), duration_s=20.0).scenario
+    assert kept.mission_s == 100.0

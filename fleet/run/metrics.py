@@ -288,6 +288,7 @@ def mission_verdict(
     lost: Mapping[str, float] | None = None,
     lost_at_end: Sequence[str] = (),
     groups: Sequence[Sequence[str]] | None = None,
+    mission_s: float | None = None,
 ) -> dict[str, object]:
     """Did the mission succeed? ``{"ok": bool, "failures": [one line per reason]}`` from the trace rows.
 
@@ -309,6 +310,14 @@ def mission_verdict(
        max_ij |(γ_i − s_i) − (γ_j − s_j)|, the metric gamma_error_final) is ≤ 2ε — within each of
        ``groups`` (the connected components of the graph left after the losses) when given.
 
+    A run shorter than its mission (``mission_s`` T_m, the scenario's own duration; ``duration_s``
+    T < T_m, e.g. ``fleet run --duration``) is judged on what it can show: 1 and 4 as above; 2 and
+    5 over the part of the mission's last 10 % (t ≥ 0.9·T_m, :func:`mission_window_s`) that the
+    run reached, not at all when it stopped before it; 3 against the assigned progress over T —
+    ≥ 80 % once T ≥ 0.9·T_m, else only in its direction (a frozen or reversed target fails, a
+    target held back while the fleet agrees on γ does not). The verdict says so (``short_run``,
+    :func:`short_run_note`).
+
     Lost vehicles (``lost``: vehicle → the time it was lost, docs/decisions.md "Losing a vehicle"):
     one still lost at the end (``lost_at_end``) is judged on nothing; one that rejoined is judged
     on 2 only (it was away: its coverage and its target's progress say nothing) and on 5. The verdict
@@ -321,9 +330,34 @@ def mission_verdict(
         failures += vehicle_verdict(
             vid, vrows, gamma0=gamma0.get(vid, math.nan), assigned=assigned.get(vid, math.nan),
             penetration_ticks=(penetration_ticks or {}).get(vid, 0.0), duration_s=duration_s,
-            control_step_s=control_step_s, rejoined=vid in lost)
-    failures += agreement_verdict(rows, epsilon=epsilon, groups=groups, named=groups is not None or bool(lost))
-    return verdict_result(failures, lost=lost, lost_at_end=lost_at_end, groups=groups)
+            control_step_s=control_step_s, rejoined=vid in lost, mission_s=mission_s)
+    failures += agreement_verdict(rows, epsilon=epsilon, groups=groups, named=groups is not None or bool(lost),
+                                  duration_s=duration_s, mission_s=mission_s)
+    return verdict_result(failures, lost=lost, lost_at_end=lost_at_end, groups=groups,
+                          short_run=short_run_note(duration_s, mission_s, cooperative=epsilon is not None))
+
+
+def mission_window_s(duration_s: float | None, mission_s: float | None) -> float | None:
+    """Where a run shorter than its mission is judged on its path and agreement: from the start of
+    the mission's last 10 %, (1 − 0.1)·T_m; None for a run as long as its mission or longer (or
+    either unknown), which is judged over its own last 10 %."""
+    if duration_s is None or mission_s is None or not duration_s < mission_s - 1e-9:
+        return None
+    return (1.0 - VERDICT_TAIL_FRACTION) * mission_s
+
+
+def short_run_note(duration_s: float | None, mission_s: float | None, *, cooperative: bool = False) -> str | None:
+    """What the verdict of a run shorter than its mission judged (None for a run as long as it):
+    ``stopped at 20 s of a 270 s mission: progress judged against 20 s …``."""
+    window = mission_window_s(duration_s, mission_s)
+    if window is None or duration_s is None or mission_s is None:
+        return None
+    end = "the paths and the γ agreement" if cooperative else "the paths"
+    head = f"stopped at {duration_s:g} s of a {mission_s:g} s mission: progress judged against {duration_s:g} s"
+    if duration_s < window:
+        return (f"{head}, every target advancing (80 % from {window:g} s on); {end} not judged: the mission "
+                f"expects them over its last 10 %, from {window:g} s")
+    return f"{head}; {end} over {window:g}–{duration_s:g} s, the mission's last 10 % as far as the run went"
 
 
 def run_verdict(status: str, reason: str = "") -> list[str]:
@@ -341,18 +375,30 @@ def vehicle_verdict(
     duration_s: float | None = None,
     control_step_s: float = 0.0,
     rejoined: bool = False,
+    mission_s: float | None = None,
 ) -> list[str]:
     """:func:`mission_verdict`'s checks 1–4 of one vehicle (a vehicle that was lost and ``rejoined``:
     2 only), one line per failure; it reads t, cross_track, gamma and clearance of its rows
-    alone, so the recorder judges each vehicle while its columns are in memory."""
+    alone, so the recorder judges each vehicle while its columns are in memory. ``mission_s``:
+    the mission's duration, when the run (``duration_s``) may be shorter (see mission_verdict)."""
     failures: list[str] = []
     xt_all, has_xt = column(vrows, "cross_track")
     xt_all = xt_all[has_xt]
-    if rejoined:  # on its path again and clear of obstacles, nothing else
-        xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
+    window = mission_window_s(duration_s, mission_s)
+    xt_window = xt_all[column(vrows, "t")[0][has_xt] >= window - 1e-9] if window is not None else xt_all
+
+    def span(t_end: float) -> str:  # the rows a short run's path check read
+        return f"over {window:g}–{t_end:.4g} s, the mission's last 10 % as far as the run went"
+
+    if rejoined and (window is None or xt_window.size):  # on its path again and clear of obstacles, nothing else
+        if window is None:
+            xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
+            where = "over the last 10 % of its rows"
+        else:
+            xt, where = float(np.max(xt_window)), span(last_value(vrows, "t"))
         if not xt < CONVERGE_THRESHOLD_M:
-            failures.append(f"{vid}: not on its path after rejoining (cross-track up to {xt:.3g} m over the "
-                            f"last 10 % of its rows, limit {CONVERGE_THRESHOLD_M:g} m)")
+            failures.append(f"{vid}: not on its path after rejoining (cross-track up to {xt:.3g} m {where}, "
+                            f"limit {CONVERGE_THRESHOLD_M:g} m)")
     if not vrows:
         failures.append(f"{vid}: no trace rows")
     if not vrows or rejoined:
@@ -360,14 +406,24 @@ def vehicle_verdict(
     t_end = last_value(vrows, "t")
     if duration_s is not None and t_end < duration_s - control_step_s - 1e-9:
         failures.append(f"{vid}: trace ends at {t_end:.4g} s of a {duration_s:g} s run")
-    xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
-    if not xt < CONVERGE_THRESHOLD_M:
-        failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
-                        f"limit {CONVERGE_THRESHOLD_M:g} m)")
+    if window is None:
+        xt = tail_max(xt_all, VERDICT_TAIL_FRACTION)
+        if not xt < CONVERGE_THRESHOLD_M:
+            failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m over the last 10 % of the run, "
+                            f"limit {CONVERGE_THRESHOLD_M:g} m)")
+    elif xt_window.size:  # a short run that reached the mission's last 10 %
+        xt = float(np.max(xt_window))
+        if not xt < CONVERGE_THRESHOLD_M:
+            failures.append(f"{vid}: not on its path (cross-track up to {xt:.3g} m {span(t_end)}, "
+                            f"limit {CONVERGE_THRESHOLD_M:g} m)")
     done = last_value(vrows, "gamma") - gamma0
     if math.isfinite(assigned) and abs(assigned) > 1e-12:
         ratio = math.copysign(1.0, assigned) * done / abs(assigned)
-        if not ratio >= VERDICT_PROGRESS_RATIO:
+        if window is not None and duration_s is not None and duration_s < window:  # too short for 80 %
+            if not ratio > 0.0:
+                failures.append(f"{vid}: virtual target did not advance in its direction ({100 * ratio:.0f} % of "
+                                f"its assigned progress over {t_end:.4g} s: Δγ {done:.4g} of {assigned:.4g})")
+        elif not ratio >= VERDICT_PROGRESS_RATIO:
             failures.append(f"{vid}: virtual target advanced {100 * ratio:.0f} % of its assigned progress "
                             f"(Δγ {done:.4g} of {assigned:.4g}, at least {100 * VERDICT_PROGRESS_RATIO:.0f} %)")
     clear, has_clear = column(vrows, "clearance")
@@ -386,19 +442,31 @@ def agreement_verdict(
     epsilon: float | None,
     groups: Sequence[Sequence[str]] | None = None,
     named: bool = False,
+    duration_s: float | None = None,
+    mission_s: float | None = None,
 ) -> list[str]:
     """:func:`mission_verdict`'s check 5 (``epsilon`` None: not cooperative, nothing to check) over
     every vehicle of ``rows`` (it reads t, k, gamma and gamma_offset), or within each of ``groups``;
-    ``named``: the failure line names the group's vehicles."""
+    ``named``: the failure line names the group's vehicles. A run (``duration_s``) shorter than its
+    mission (``mission_s``) is judged over the ticks of the mission's last 10 % it reached."""
     failures: list[str] = []
+    window = mission_window_s(duration_s, mission_s)
     for group in [list(rows)] if groups is None else [[v for v in g if v in rows] for g in groups]:
         if epsilon is None or len(group) < 2:
             continue
-        err = disagreement_arrays({v: rows[v] for v in group})[1]
-        final = tail_mean(err, VERDICT_TAIL_FRACTION) if err.size else math.nan
+        t, err = disagreement_arrays({v: rows[v] for v in group})
+        what = "final γ disagreement"
+        if window is None:
+            final = tail_mean(err, VERDICT_TAIL_FRACTION) if err.size else math.nan
+        else:
+            sel = t >= window - 1e-9
+            if not sel.any():
+                continue  # stopped before the mission's last 10 %: nothing to judge
+            final = float(np.mean(err[sel]))
+            what = f"γ disagreement over {window:g}–{float(t[-1]):.4g} s"
         if not final <= VERDICT_AGREEMENT_EPSILONS * epsilon:
             among = f" among {', '.join(group)}" if named else ""
-            failures.append(f"no agreement{among}: final γ disagreement {final:.3g} > 2ε = "
+            failures.append(f"no agreement{among}: {what} {final:.3g} > 2ε = "
                             f"{VERDICT_AGREEMENT_EPSILONS * epsilon:.3g}")
     return failures
 
@@ -409,9 +477,13 @@ def verdict_result(
     lost: Mapping[str, float] | None = None,
     lost_at_end: Sequence[str] = (),
     groups: Sequence[Sequence[str]] | None = None,
+    short_run: str | None = None,
 ) -> dict[str, object]:
-    """The verdict of :func:`mission_verdict` from its failure lines, naming the lost vehicles."""
+    """The verdict of :func:`mission_verdict` from its failure lines, naming the lost vehicles and,
+    for a run shorter than its mission, what it was judged on (``short_run``, :func:`short_run_note`)."""
     out: dict[str, object] = {"ok": not failures, "failures": failures}
+    if short_run:
+        out["short_run"] = short_run
     if lost:
         notes = []
         for vid in sorted(lost):
@@ -423,6 +495,27 @@ def verdict_result(
         out["lost"] = sorted(lost)
         out["notes"] = notes
     return out
+
+
+def verdict_line(m: Mapping[str, object]) -> str:
+    """The verdict of a run's metrics.json as one line — the last line of ``fleet run``, printed by
+    ``fleet.api.run`` too: ``verdict: ok`` or ``verdict: FAIL — reason; reason``, then for a run
+    shorter than its mission what it was judged on, for a degraded fleet its losses."""
+    v = m.get("verdict")
+    failures = list(v.get("failures", [])) if isinstance(v, dict) else ["no verdict: the recorder wrote none"]
+    status = m.get("status")
+    if status != "completed" and not any(f.startswith("run ") for f in failures):
+        failures.insert(0, f"run {status}" + (f": {m.get('reason')}" if m.get("reason") else ""))
+    lost = "; ".join(v.get("notes", [])) if isinstance(v, dict) and v.get("lost") else ""
+    short = v.get("short_run") if isinstance(v, dict) else None
+    line = "verdict: ok" if not failures else "verdict: FAIL — " + "; ".join(failures)
+    return line + (f" ({short})" if short else "") + (f" (degraded: {lost})" if lost else "")
+
+
+def verdict_passed(m: Mapping[str, object]) -> bool:
+    """Whether a run's metrics.json says it completed and passed its mission verdict."""
+    v = m.get("verdict")
+    return isinstance(v, dict) and v.get("ok") is True and m.get("status") == "completed"
 
 
 def surviving_components(ids: Sequence[str], edges: Sequence[tuple[str, str]], lost: Sequence[str]) -> list[list[str]]:

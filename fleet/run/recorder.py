@@ -58,6 +58,7 @@ from fleet.run.metrics import (
     percentile,
     run_verdict,
     separation_metrics,
+    short_run_note,
     surviving_components,
     vehicle_metrics,
     vehicle_verdict,
@@ -425,7 +426,7 @@ class RunRecorder:
                     v.id, rows, gamma0=v.gamma0, assigned=assigned[v.id],
                     penetration_ticks=wstats.get(f"penetration_ticks.{v.id}", 0.0),
                     duration_s=self.sc.ticks * self.tick_s, control_step_s=self.sc.time.control_step_s,
-                    rejoined=v.id in self.lost_at)
+                    rejoined=v.id in self.lost_at, mission_s=self.sc.scenario.mission_s)
             age_cols = [column(rows, c) for c in rows.columns if c.startswith("info_age_")]
             if age_cols:  # age of the neighbour information used, over every neighbour and row
                 a = np.column_stack([vals for vals, _ in age_cols])
@@ -482,9 +483,13 @@ class RunRecorder:
                 self.rows[vid].load(AGREEMENT_COLUMNS, lazy=True)
             failures += agreement_verdict(
                 {vid: rows for vid, rows in self.rows.items() if vid not in self.lost_now},
-                epsilon=self.sc.cooperation.epsilon, groups=groups, named=bool(self.lost_at))
+                epsilon=self.sc.cooperation.epsilon, groups=groups, named=bool(self.lost_at),
+                duration_s=self.sc.ticks * self.tick_s, mission_s=self.sc.scenario.mission_s)
         metrics["verdict"] = verdict_result(failures, lost={vid: k * self.tick_s for vid, k in self.lost_at.items()},
-                                            lost_at_end=sorted(self.lost_now), groups=groups)
+                                            lost_at_end=sorted(self.lost_now), groups=groups,
+                                            short_run=short_run_note(self.sc.ticks * self.tick_s,
+                                                                     self.sc.scenario.mission_s,
+                                                                     cooperative=self.sc.cooperation.enabled))
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
             f.close()

@@ -49,11 +49,16 @@ class ScenarioMeta:
     duration_s: float
     description: str = ""
     seed: int = 0
+    # the mission's length, which the verdict judges the end against (docs/outputs.md, "Mission
+    # verdict"); None: duration_s. --duration changes duration_s and keeps the file's here.
+    mission_s: float | None = None
 
     def validate(self) -> None:
         check_safe_name("name", self.name)  # run folders are named after it
         if self.duration_s <= 0:
             raise FieldError("duration_s", "must be positive")
+        if self.mission_s is not None and not (math.isfinite(self.mission_s) and self.mission_s > 0):
+            raise FieldError("mission_s", "must be a finite positive number of seconds")
         if self.seed < 0:
             raise FieldError("seed", "must be a non-negative integer")
 
@@ -523,6 +528,9 @@ def load_scenario(
     if seed is not None:
         meta["seed"] = seed
     if duration_s is not None:
+        file_s = meta.get("duration_s")
+        if "mission_s" not in meta and isinstance(file_s, int | float) and not isinstance(file_s, bool):
+            meta["mission_s"] = float(file_s)  # the run changes length, the mission does not
         meta["duration_s"] = duration_s
     if controller is not None:
         valid = [c.value for c in Controller]
