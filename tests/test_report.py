@@ -21,6 +21,7 @@ pytest.importorskip("matplotlib")
 
 from fleet.analysis import report
 from fleet.analysis.report import ReportError, make_report, sweep_figure
+from fleet.run.hints import install_hint
 from fleet.scenario.config import dump_scenario, load_scenario
 
 pytestmark = pytest.mark.timeout(180)
@@ -199,7 +200,9 @@ def test_missing_matplotlib_says_how_to_install(run_dir: Path, tmp_path: Path,
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
     with pytest.raises(RuntimeError) as exc:
         make_report(run_dir, tmp_path / "fig")
-    assert str(exc.value) == "fleet report needs matplotlib: pip install 'cpf-fleet[report]'"
+    # the command that installs the extra into this interpreter from the project's folder (test_hints.py)
+    assert str(exc.value) == f"fleet report needs matplotlib: {install_hint('report')}"
+    assert "[report]" in str(exc.value) and "cpf-fleet[" not in str(exc.value)  # not from an index
 
 
 def test_importing_the_module_does_not_import_matplotlib() -> None:

@@ -11,7 +11,7 @@ Stopping: the batch's Ctrl-C (or ``--run-timeout``) sets a Dask :class:`distribu
 tasks poll; each then sends SIGINT to its ``fleet run`` (whose launcher aborts its fleet and
 still writes its folder) and SIGKILL after the same grace period as locally; a second Ctrl-C
 sets the kill event. A worker that dies mid-run turns the run into a failed row (Dask's own
-retries aside). Needs the optional extra: ``pip install 'cpf-fleet[cluster]'``.
+retries aside). Needs the optional extra ``cluster`` (``.venv/bin/pip install '.[cluster]'`` from the source folder).
 
 Security: a ``tls://`` scheduler with ``--cluster-tls DIR`` (:data:`CLUSTER_TLS_FILES`) makes every
 Dask link (client ↔ scheduler ↔ worker) TLS with mutual authentication against the cluster's own
@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fleet.run.hints import install_hint
 from fleet.scenario.schema import ScenarioError
 
 POLL_S = 0.5
@@ -118,7 +119,7 @@ def connect(address: str, tls_dir: str | Path | None = None) -> Any:
     try:
         from distributed import Client
     except ImportError:
-        raise ScenarioError("--cluster", address, "needs Dask distributed: pip install 'cpf-fleet[cluster]'") from None
+        raise ScenarioError("--cluster", address, f"needs Dask distributed: {install_hint('cluster')}") from None
     import dask
 
     security = client_security(address, tls_dir)

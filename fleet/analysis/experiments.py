@@ -48,6 +48,7 @@ from typing import Any, TextIO
 
 from fleet.analysis.tables import csv_value, markdown_table, write_dict_csv
 from fleet.run.folder import RunFileError, RunFolder
+from fleet.run.hints import install_hint
 from fleet.run.metrics import CONVERGE_THRESHOLD_M
 from fleet.run.options import ScenarioOptions, Setting
 from fleet.scenario.schema import ScenarioError
@@ -567,7 +568,7 @@ def _matplotlib_missing() -> str | None:
         import matplotlib  # noqa: F401
         from matplotlib.backends import backend_agg  # noqa: F401
     except ImportError:
-        return "matplotlib is not installed (pip install 'cpf-fleet[report]')"
+        return f"matplotlib is not installed ({install_hint('report')})"
     return None
 
 

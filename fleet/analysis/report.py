@@ -40,12 +40,13 @@ from typing import Any
 import numpy as np
 
 from fleet.run.folder import SCENARIO, TRACE, RunFileError, RunFolder
+from fleet.run.hints import install_hint
 
 log = logging.getLogger("report")
 
 DPI = 120
 SIZE_IN = (8.0, 5.0)
-MATPLOTLIB_MISSING = "fleet report needs matplotlib: pip install 'cpf-fleet[report]'"
+MATPLOTLIB_MISSING = "fleet report needs matplotlib: {install}"  # the extra report (fleet.run.hints)
 DEFAULT_U_MAX_MPS, DEFAULT_R_MAX_RADPS = 1.5, 0.5  # Table 6-2, when the scenario cannot be read
 FORMATION_SNAPSHOTS = 5
 
@@ -1084,7 +1085,7 @@ def _require_matplotlib() -> None:
         import matplotlib  # noqa: F401
         from matplotlib.backends import backend_agg  # noqa: F401
     except ImportError as exc:
-        raise ReportError(MATPLOTLIB_MISSING) from exc
+        raise ReportError(MATPLOTLIB_MISSING.format(install=install_hint("report"))) from exc
 
 
 def _save(fig: Any, path: Path, written: list[Path]) -> None:
