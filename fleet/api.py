@@ -7,6 +7,8 @@
     r.timing         # timing.csv (long format: t, k, vehicle, key, value)
     r.metrics        # metrics.json as a dict
     r.report()       # the figures of ``fleet report`` (PNG paths)
+    r.verdict_line   # "verdict: ok", or what failed (run() prints it, as ``fleet run`` does)
+    api.run("1b", check=True)  # raises MissionError when the run or its mission verdict fails
     api.load_run("runs/1b-…")  # the same object from a folder written earlier (by the CLI too)
 
 Where it sits: on top of the layers, beside ``fleet/cli.py`` (tests/test_layout.py). :func:`run`
@@ -15,31 +17,43 @@ overrides) and calls the same launcher, :class:`fleet.run.launcher.Fleet`: every
 processes over real Zenoh, and the same scenario and seed give the same byte-identical trace.csv
 as the command line. The launcher installs SIGINT/SIGTERM handlers, so :func:`run` must be called
 from the main thread (a notebook's cells are). pandas is the optional extra ``api``
-(``pip install 'cpf-fleet[api]'``); it is imported on first use, not at import of this module.
+(``.venv/bin/pip install '.[api]'`` from the source folder); it is imported on first use, not at import of this module.
 """
 
 from __future__ import annotations
 
 import datetime
-from dataclasses import dataclass, field
+import difflib
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from fleet.run.folder import EVENTS, TIMING, TRACE, RunFolder
+from fleet.run.hints import install_hint
+from fleet.run.metrics import verdict_line, verdict_passed
 from fleet.scenario.config import Scenario, load_scenario
 from fleet.scenario.schema import ScenarioError
 
-PANDAS_MISSING = "fleet.api needs pandas: pip install 'cpf-fleet[api]'"
+PANDAS_MISSING = "fleet.api needs pandas: {install}"  # the extra api (fleet.run.hints)
 
 # keyword arguments of run() that are not scenario keys
-_RUN_OPTIONS = ("out", "seed", "duration_s", "controller", "realtime", "rrd", "log_level")
+_RUN_OPTIONS = ("out", "seed", "duration_s", "controller", "realtime", "rrd", "log_level", "check", "quiet")
+
+
+class MissionError(RuntimeError):
+    """``run(..., check=True)``: the run failed or its mission verdict did. The message is the
+    verdict line (what failed); ``run`` is the :class:`Run`, its folder written as without check."""
+
+    def __init__(self, run: Run) -> None:
+        super().__init__(f"{run.dir}: {run.verdict_line}")
+        self.run = run
 
 
 def _pandas() -> Any:
     try:
         import pandas
     except ImportError as exc:
-        raise ImportError(PANDAS_MISSING) from exc
+        raise ImportError(PANDAS_MISSING.format(install=install_hint("api"))) from exc
     return pandas
 
 
@@ -66,6 +80,22 @@ class Run:
     @property
     def reason(self) -> str:
         return str(self.metrics.get("reason") or "")
+
+    @property
+    def verdict(self) -> dict[str, Any]:
+        """The mission verdict of metrics.json: ``{"ok": …, "failures": […]}`` ({} without one)."""
+        v = self.metrics.get("verdict")
+        return v if isinstance(v, dict) else {}
+
+    @property
+    def passed(self) -> bool:
+        """The run completed and its mission verdict is ok (what ``fleet run --strict`` exits 0 on)."""
+        return self.ok and verdict_passed(self.metrics)
+
+    @property
+    def verdict_line(self) -> str:
+        """The verdict as ``fleet run`` prints it last: ``verdict: ok`` or ``verdict: FAIL — …``."""
+        return verdict_line(self.metrics)
 
     @property
     def vehicle_ids(self) -> list[str]:
@@ -132,10 +162,25 @@ def resolve(scenario: str | Path | Scenario, *, seed: int | None = None, duratio
         from dataclasses import replace
 
         meta = scenario.scenario
-        meta = replace(meta, seed=meta.seed if seed is None else seed,
+        mission = meta.mission_s if meta.mission_s is not None or duration_s is None else meta.duration_s
+        meta = replace(meta, seed=meta.seed if seed is None else seed, mission_s=mission,
                        duration_s=meta.duration_s if duration_s is None else float(duration_s))
         return replace(scenario, scenario=meta)
     return load_scenario(str(scenario), overrides=items, seed=seed, duration_s=duration_s, controller=controller)
+
+
+def _check_keywords(overrides: dict[str, Any]) -> None:
+    """A keyword of :func:`run` that is neither one of its options nor a scenario key (``table__key``,
+    or a whole top-level table): TypeError naming the function's keywords, as Python's own does."""
+    tables = {f.name for f in fields(Scenario)}
+    for name in overrides:
+        if "__" in name or name in tables:
+            continue  # a scenario key: the scenario's own check names its table's keys
+        close = difflib.get_close_matches(name, [*_RUN_OPTIONS, *sorted(tables)], n=1)
+        hint = f"; did you mean {close[0]}?" if close else ""
+        raise TypeError(f"run() got an unexpected keyword argument {name!r}{hint} (its keywords: "
+                        f"{', '.join(_RUN_OPTIONS)}; a scenario key with __ for its dots, e.g. "
+                        "channel__loss_probability=0.3)")
 
 
 def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
@@ -143,15 +188,20 @@ def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
 
     ``scenario``: a bundled name (``"1b"``), a ``.toml`` file or a :class:`Scenario`. Keywords:
     ``out`` (run folder; default ``runs/<name>-<time>-s<seed>``, which must not hold files),
-    ``seed``, ``duration_s``, ``controller`` (``flc``, ``mpc``, ``lmpc``, ``lmpc-vt``),
-    ``realtime`` (pace to that factor of wall clock), ``rrd`` (write run.rrd; default False),
-    ``log_level``; every other keyword is a scenario key as for ``--set``, with ``__`` for the dots
-    (``channel__loss_probability=0.3``, ``vehicles__asc1__flc__delta_m=-0.2``). A run that fails
-    is returned too: look at ``r.ok`` and ``r.reason``.
+    ``seed``, ``duration_s`` (the run's length; the mission stays the scenario's own, and a shorter
+    run is judged on what it can show: docs/outputs.md, "Mission verdict"), ``controller``
+    (``flc``, ``mpc``, ``lmpc``, ``lmpc-vt``), ``realtime`` (pace to that factor of wall clock),
+    ``rrd`` (write run.rrd; default False), ``log_level``, ``check`` (raise :class:`MissionError`
+    when the run or its mission verdict fails; default False: the run is returned, look at
+    ``r.passed``, ``r.verdict_line``) and ``quiet`` (do not print the verdict line); every other
+    keyword is a scenario key as for ``--set``, with ``__`` for the dots
+    (``channel__loss_probability=0.3``, ``vehicles__asc1__flc__delta_m=-0.2``). A keyword that is
+    neither raises TypeError; a bad scenario key or value ScenarioError, before anything starts.
     """
     from fleet.run.launcher import Fleet
 
     opts = {k: overrides.pop(k) for k in _RUN_OPTIONS if k in overrides}
+    _check_keywords(overrides)
     sc = resolve(scenario, seed=opts.get("seed"), duration_s=opts.get("duration_s"),
                  controller=opts.get("controller"), overrides=overrides)
     out = Path(opts["out"]) if opts.get("out") is not None else _default_out(sc)
@@ -163,4 +213,8 @@ def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
         dir=out, trace=_pandas().DataFrame(), events=_pandas().DataFrame(), timing=_pandas().DataFrame(),
         metrics=res.metrics, scenario=sc)
     r.exit_code = res.exit_code
+    if not opts.get("quiet"):
+        print(r.verdict_line, flush=True)
+    if opts.get("check") and not r.passed:
+        raise MissionError(r)
     return r

@@ -10,7 +10,7 @@
                                                 sensitivity folder
     fleet show SCENARIO [--set …]               print the resolved scenario
     fleet sweep | sensitivity SCENARIO …        batches of runs (fleet/analysis/experiments.py)
-    fleet view DIR [--web]                      replay recorded runs (fleet/run/viewer.py)
+    fleet view DIR [--view [native|web]]        replay recorded runs (fleet/run/viewer.py)
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
@@ -38,6 +38,8 @@ import datetime
 import logging
 import math
 import os
+import re
+import shlex
 import shutil
 import sys
 import threading
@@ -48,8 +50,10 @@ from pathlib import Path
 from typing import Any
 
 from fleet.analysis import experiments
+from fleet.run import hints
 from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
+from fleet.run.metrics import verdict_line, verdict_passed
 from fleet.run.options import ScenarioOptions
 from fleet.scenario.schema import ScenarioError
 
@@ -281,20 +285,9 @@ def vehicle_summary(vid: str, vm: dict, sim_time_s: float) -> str:
     return " ".join(parts[:2]) + ("; " + "; ".join(parts[2:]) if parts[2:] else "")
 
 
-def verdict_line(m: dict) -> str:
-    """The last line of ``fleet run``: ``verdict: ok`` or ``verdict: FAIL — reason; reason``."""
-    v = m.get("verdict")
-    failures = list(v.get("failures", [])) if isinstance(v, dict) else ["no verdict: the recorder wrote none"]
-    status = m.get("status")
-    if status != "completed" and not any(f.startswith("run ") for f in failures):
-        failures.insert(0, f"run {status}" + (f": {m.get('reason')}" if m.get("reason") else ""))
-    lost = "; ".join(v.get("notes", [])) if isinstance(v, dict) and v.get("lost") else ""
-    line = "verdict: ok" if not failures else "verdict: FAIL — " + "; ".join(failures)
-    return line + (f" (degraded: {lost})" if lost else "")
-
-
-def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
-    """The summary, the files written and the next commands (the verdict line comes after)."""
+def run_ending(out: Path, m: dict, *, verbose: bool = False, failed: bool = False, reason_text: str = "") -> list[str]:
+    """The summary, the files written and the next commands (the verdict line comes after);
+    ``failed``/``reason_text``: the launcher's exit and reason (which point the next step at a log)."""
     lines = []
     sim = m.get("sim_time_s") or 0.0
     for vid, vm in (m.get("vehicles") or {}).items():
@@ -317,9 +310,45 @@ def run_ending(out: Path, m: dict, *, verbose: bool = False) -> list[str]:
     lines.append(f"  run: {m.get('status')}{reason}, {ticks} tick(s) = {sim:g} s simulated{speed}{per_tick}")
     folder = RunFolder(out)
     lines.append(f"  files: {out}/ " + " ".join(folder.listing()))
-    nxt = [f"fleet report {out}"] + ([f"fleet view {out}"] if folder.file(RECORDING).is_file() else [])
-    lines.append("  next: " + "   ".join(nxt))
+    nxt = next_steps(out, failed=failed or m.get("status") != "completed", reason=reason_text or m.get("reason") or "")
+    if nxt:
+        lines.append("  next: " + "   ".join(nxt))
     return lines
+
+
+LOG_NAMED = re.compile(r"(?:log:|see) ([^\s()]+\.log)\b")  # "(log: runs/…/logs/vehicle-asc1.log)" in a reason
+LOG_LINES = 40
+
+
+def next_steps(out: Path, *, failed: bool = False, reason: str = "") -> list[str]:
+    """The commands to paste after a run, as the user can type them here (fleet.run.hints): for a
+    failed run first the end of the log its reason names (else of every process's log); the report
+    when the trace has rows; the replay when run.rrd was written."""
+    fleet = hints.fleet_command()
+    folder = RunFolder(out)
+    q = shlex.quote(str(out))
+    steps = []
+    if failed:
+        named = [Path(p) for p in LOG_NAMED.findall(reason)]
+        named = [p for p in named if p.is_file()]
+        if named:
+            steps.append(f"tail -n {LOG_LINES} {shlex.quote(str(named[0]))}")
+        elif (folder.path / "logs").is_dir():
+            steps.append(f"tail -n {LOG_LINES} {q}/logs/*.log")
+    if _has_rows(folder.file(TRACE)):
+        steps.append(f"{fleet} report {q}")
+    if folder.file(RECORDING).is_file():
+        steps.append(f"{fleet} view {q}")
+    return steps
+
+
+def _has_rows(trace: Path) -> bool:
+    """Whether trace.csv holds a row below its header (a run that failed at start-up has none)."""
+    try:
+        with open(trace, encoding="utf-8") as f:
+            return bool(f.readline()) and bool(f.readline().strip())
+    except OSError:
+        return False
 
 
 def check_run_options(opts: RunOptions) -> None:
@@ -410,17 +439,18 @@ def cmd_run(opts: RunOptions) -> int:
         if quiet:
             print(f"fleet: {out}")
         else:
-            print("\n".join(run_ending(out, m, verbose=verbose)))
+            print("\n".join(run_ending(out, m, verbose=verbose, failed=res.exit_code != 0,
+                                        reason_text=res.reason or "")))
         if viewer is not None and not viewer.alive():
-            hint = "" if not opts.rrd else f"; replay the run with: fleet view {out}"
+            replay = f"{hints.fleet_command()} view {shlex.quote(str(out))}"
+            hint = "" if not opts.rrd else f"; replay the run with: {replay}"
             print(f"fleet: the viewer went away during the run{hint}", flush=True)
         print(verdict_line(m), flush=True)
         if viewer is not None and viewer.alive() and not opts.close_viewer and not fleet.stop_requested:
             viewers.hold_open(viewer)  # the user looks at the finished run until closing it or Ctrl-C
         if res.exit_code != 0:
             return res.exit_code
-        ok = isinstance(m.get("verdict"), dict) and m["verdict"].get("ok") and m.get("status") == "completed"
-        return EXIT_STRICT_VERDICT if opts.strict and not ok else 0
+        return EXIT_STRICT_VERDICT if opts.strict and not verdict_passed(m) else 0
     finally:
         if viewer is not None:
             viewer.stop()
@@ -461,6 +491,12 @@ def cmd_compare(opts: CompareOptions) -> int:
     except OSError as exc:
         raise ScenarioError("--out", str(out), f"cannot create the folder ({exc.strerror or exc})") from None
     rows = compare(sc, [valid[n] for n in names], out, log_level=opts.log_level)
+    q = shlex.quote(str(out))
+    print(f"  files: {out}/ compare.md (every column) compare.csv " + " ".join(f"{n}/" for n in names)
+          + " (a run folder each)")
+    fleet = hints.fleet_command()
+    print(f"  next: {fleet} report {q}" + (f"   {fleet} view {q}" if any(
+        RunFolder(out / n).file(RECORDING).is_file() for n in names) else ""))
     return 0 if all(r.get("status") == "completed" for r in rows) and rows else 1
 
 
@@ -543,6 +579,46 @@ def _verbose(a: argparse.Namespace) -> bool:
     return bool(getattr(a, "verbose", 0) or getattr(a, "sub_verbose", 0)) and not _quiet(a)
 
 
+VIEWS = ("auto", "native", "web")
+DEFAULT_WEB_PORT = 9090
+
+
+def _view_argument(p: argparse.ArgumentParser, text: str) -> None:
+    """``--view [auto|native|web]`` of fleet run and fleet view: one spelling for both."""
+    p.add_argument("--view", nargs="?", const="auto", default=None, choices=VIEWS, help=text)
+
+
+def _web_port_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--web-port", type=int, default=None, metavar="P",
+                   help=f"port of the web viewer on localhost (default {DEFAULT_WEB_PORT}; a free one if taken; "
+                   "needs a web viewer: --view web, or --view where there is no display)")
+
+
+def _web_port(a: argparse.Namespace, view: str | None) -> int:
+    """``--web-port``, refused where no web viewer can start (no --view, or --view native)."""
+    if a.web_port is None:
+        return DEFAULT_WEB_PORT
+    if not 0 <= a.web_port <= 65535:
+        raise ScenarioError("--web-port", str(a.web_port), "must be a TCP port, 0 … 65535 (0: any free port)")
+    if view not in ("auto", "web"):
+        given = f"--view {view}" if view else "no --view"
+        raise ScenarioError("--web-port", str(a.web_port), f"needs a web viewer ({given}: none is started)")
+    return a.web_port
+
+
+class _DeprecatedAlias(argparse.Action):
+    """An old spelling kept working: sets ``dest`` to ``value`` and says on stderr what replaced it."""
+
+    def __init__(self, option_strings: list[str], dest: str, *, alias: str, value: Any, **kw: Any) -> None:
+        super().__init__(option_strings, dest, **kw)
+        self.alias, self.value = alias, value
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        print(f"{parser.prog}: {option_string} is deprecated, use {self.alias}", file=sys.stderr)
+        setattr(namespace, self.dest, self.value)
+
+
 def _add_list(sub: Any) -> None:
     sub.add_parser("list", help="list the bundled scenarios")
 
@@ -561,33 +637,39 @@ def _add_run(sub: Any) -> None:
                    help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
     p.add_argument("--restart-lost", action="store_true",
                    help="restart a lost vehicle once (python -m vehicle --rejoin): it rejoins at the next tick")
-    p.add_argument("--view", nargs="?", const="auto", default=None, choices=("auto", "native", "web"),
-                   help="live viewer while the fleet runs: native where a display exists, else web "
+    _view_argument(p, "live viewer while the fleet runs: native where a display exists, else web "
                    "(with --realtime 1 to watch it at the speed of the sea)")
-    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (localhost)")
+    _web_port_argument(p)
     p.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
-                   "(default: it stays open until its window is closed or Ctrl-C)")
+                   "(default: it stays open until its window is closed or Ctrl-C; needs --view)")
     p.add_argument("--strict", action="store_true", help="exit 3 when the mission verdict fails (see the "
                    "exit codes below; without --strict a failed verdict is printed and exits 0)")
     _log_level_argument(p, "the run's")
 
 
 def _run_options(a: argparse.Namespace) -> RunOptions:
+    if a.close_viewer and a.view is None:
+        raise ScenarioError("--close-viewer", "", "needs --view (there is no viewer to close)")
     return RunOptions(scenario=_scenario_options(a), out=a.out, realtime=a.realtime, rrd=not a.no_rrd,
                       compile=a.compile, hosts=a.hosts, restart_lost=a.restart_lost, view=a.view,
-                      web_port=a.web_port, close_viewer=a.close_viewer, strict=a.strict, log_level=a.log_level,
-                      quiet=_quiet(a), verbose=_verbose(a))
+                      web_port=_web_port(a, a.view), close_viewer=a.close_viewer, strict=a.strict,
+                      log_level=a.log_level, quiet=_quiet(a), verbose=_verbose(a))
 
 
 def _add_compare(sub: Any) -> None:
     p = sub.add_parser("compare", help="run a scenario with each outer loop and tabulate the metrics")
     _scenario_arguments(p)
-    p.add_argument("--controllers", default="flc,mpc,lmpc", help="comma-separated (default flc,mpc,lmpc)")
-    p.add_argument("--out", default=None, metavar="DIR")
+    p.add_argument("--controllers", default="flc,mpc,lmpc", help="the outer loops to run, one run each, "
+                   "comma-separated (default flc,mpc,lmpc; --controller is refused here)")
+    p.add_argument("--out", default=None, metavar="DIR", help="the compare folder: one run folder per outer "
+                   "loop, compare.md, compare.csv (default runs/compare-<name>-<time>; must not hold files)")
     _log_level_argument(p, "the runs'")
 
 
 def _compare_options(a: argparse.Namespace) -> CompareOptions:
+    if a.controller is not None:  # every vehicle gets each of --controllers in turn: one would be overridden
+        raise ScenarioError("--controller", a.controller, "fleet compare runs each outer loop of --controllers in "
+                            f"turn; give --controllers {a.controller} (or a list) instead")
     return CompareOptions(scenario=_scenario_options(a), controllers=a.controllers, out=a.out, log_level=a.log_level)
 
 
@@ -616,13 +698,15 @@ def _batch_arguments(p: argparse.ArgumentParser) -> None:
     _log_level_argument(p, "every run's")
     p.add_argument("--cluster", default=None, metavar="ADDRESS",
                    help="run each fleet as a task on the Dask scheduler at ADDRESS (e.g. tcp://10.0.0.5:8786; "
-                        "pip install 'cpf-fleet[cluster]'); --jobs defaults to its worker threads")
+                        f"{hints.install_hint('cluster')}); --jobs defaults to its worker threads")
     p.add_argument("--cluster-tls", default=None, metavar="DIR",
                    help="the cluster's CA and client certificate (ca.pem, client.pem, client-key.pem; "
                         "python -m fleet.analysis.cluster certs DIR) for a tls:// --cluster")
 
 
 def _batch_options(a: argparse.Namespace) -> experiments.BatchOptions:
+    if a.cluster_tls is not None and a.cluster is None:
+        raise ScenarioError("--cluster-tls", a.cluster_tls, "needs --cluster ADDRESS (the runs are local without it)")
     return experiments.BatchOptions(jobs=a.jobs, out=a.out, run_timeout_s=a.run_timeout, rrd=a.rrd, resume=a.resume,
                                     log_level=a.log_level, cluster=a.cluster, cluster_tls=a.cluster_tls)
 
@@ -660,12 +744,14 @@ def _sensitivity_options(a: argparse.Namespace) -> experiments.SensitivityOption
 def _add_view(sub: Any) -> None:
     p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
                        description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
-                       "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed. A "
+                       "exists, else (or with --view web) the web viewer on 127.0.0.1, whose address is printed. A "
                        "folder of runs (fleet compare, fleet sweep) opens every run in it, one recording each.")
     p.add_argument("dir", help="a run folder (fleet run), a folder of runs (fleet compare/sweep) or an .rrd file")
-    p.add_argument("--web", action="store_true", help="serve the web viewer on localhost even where a display exists")
-    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090; a free one if "
-                   "taken)")
+    _view_argument(p, "which viewer (as fleet run --view): native where a display exists, else web (the default); "
+                   "web: the web viewer on localhost even where a display exists")
+    p.add_argument("--web", action=_DeprecatedAlias, nargs=0, dest="view", alias="--view web", value="web",
+                   help="deprecated spelling of --view web")
+    _web_port_argument(p)
 
 
 COMMANDS: dict[str, Command] = {
@@ -676,7 +762,8 @@ COMMANDS: dict[str, Command] = {
     "show": Command(_add_show, _scenario_options, cmd_show),
     "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
-    "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, web=a.web, web_port=a.web_port),
+    "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, view=a.view or "auto",
+                                                             web_port=_web_port(a, a.view or "auto")),
                     viewers.cmd_view),
 }
 

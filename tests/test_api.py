@@ -1,6 +1,7 @@
 """fleet.api (runs and run folders as pandas DataFrames) and the example notebook docs/api-notebook.ipynb.
 
-~20 s: two 5 s runs of 1b (the API and the command line), then the notebook's two 10 s runs."""
+~60 s: two 5 s runs of 1b (the API and the command line), two 3 s ones (the verdict), a run that
+is refused, then the notebook's two 60 s runs (the L-MPC and the FLC reach the path)."""
 
 from __future__ import annotations
 
@@ -92,6 +93,32 @@ def test_bad_input_starts_nothing(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
 
 
+def test_a_mistyped_keyword_names_the_keywords_of_run(tmp_path: Path) -> None:
+    with pytest.raises(TypeError, match=r"unexpected keyword argument 'duraton_s'; did you mean duration_s\?") as exc:
+        api.run("1b", duraton_s=30, out=tmp_path / "x")
+    assert all(k in str(exc.value) for k in ("out", "seed", "duration_s", "controller", "check", "quiet"))
+    assert "known here" not in str(exc.value)  # not the scenario's tables
+    with pytest.raises(TypeError, match="did you mean duration_s"):
+        api.run("1b", duration=30, out=tmp_path / "x")  # the command line's spelling
+    assert not (tmp_path / "x").exists()
+
+
+def test_run_prints_its_verdict_and_raises_on_request(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """3 s of 1b: too short for its 120 s mission to judge the path, so it passes and says so; the
+    same 3 s as the whole mission (scenario.mission_s) fails — printed, or raised with check=True."""
+    short = api.run("1b", duration_s=3, out=tmp_path / "short")
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line == short.verdict_line and short.passed
+    assert line.startswith("verdict: ok (stopped at 3 s of a 120 s mission: progress judged against 3 s")
+    with pytest.raises(api.MissionError) as exc:
+        api.run("1b", duration_s=3, scenario__mission_s=3, check=True, quiet=True, out=tmp_path / "whole")
+    r = exc.value.run
+    assert not r.passed and r.ok  # the run completed; its mission did not
+    assert str(exc.value) == f"{r.dir}: {r.verdict_line}" and "asc1: not on its path" in str(exc.value)
+    assert capsys.readouterr().out == ""  # quiet
+    assert r.verdict == json.loads((r.dir / "metrics.json").read_text())["verdict"]
+
+
 def test_the_example_notebook_runs(tmp_path: Path) -> None:
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
@@ -102,5 +129,14 @@ def test_the_example_notebook_runs(tmp_path: Path) -> None:
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "L-MPC: status completed" in text and "FLC: status completed" in text
+    assert text.count("verdict: ok") == 2  # each run printed its verdict
     assert "True" in text  # load_run reads back the same trace
     assert any("image/png" in o.get("data", {}) for o in outputs)  # the plot
+    # it runs long enough to show convergence: both vehicles end on their path, from the traces
+    folders = [Path(line.rpartition(" in ")[2]) for line in text.splitlines() if ": status completed" in line]
+    assert len(folders) == 2
+    for folder in folders:
+        with open(folder / "trace.csv", newline="") as f:
+            cross = [abs(float(r["cross_track"])) for r in csv.DictReader(f)]
+        tail = cross[-max(1, len(cross) // 10):]  # the last 10 % of the rows
+        assert sum(tail) / len(tail) < 0.5 and max(tail) < 0.5, (folder, tail[-3:])

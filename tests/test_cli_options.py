@@ -55,7 +55,7 @@ def test_the_other_commands() -> None:
         ScenarioOptions("2a"), controllers="flc,lmpc", out="c")
     assert options_of(["report", "runs/x"]) == ReportOptions("runs/x")
     assert options_of(["show", "1b", "--duration", "7"]) == ScenarioOptions("1b", duration_s=7.0)
-    assert options_of(["view", "d", "--web"]) == ViewOptions("d", web=True)
+    assert options_of(["view", "d", "--view", "web"]) == ViewOptions("d", view="web")
     assert options_of(["list"]) is None
     assert all(dataclasses.is_dataclass(t) and t.__dataclass_params__.frozen  # type: ignore[attr-defined]
                for t in (RunOptions, CompareOptions, ReportOptions, ScenarioOptions, SweepOptions,

@@ -16,6 +16,7 @@ import zenoh
 from procs import processes_mentioning, wait_for
 
 from fleet.bus.session import zenoh_config
+from fleet.run import hints
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -118,7 +119,8 @@ def test_short_run_converges_and_writes_every_file(tmp_path, controller):
     assert any(ln.startswith("  asc1 (") and "on its path (cross-track < 0.5 m) from" in ln for ln in lines)
     files = next(ln for ln in lines if ln.startswith("  files: "))
     assert all(name in files for name in ("trace.csv", "metrics.json", "events.csv", "run.rrd", "logs/"))
-    assert f"  next: fleet report {out}   fleet view {out}" in lines
+    fleet_cmd = hints.fleet_command()  # the fleet this interpreter runs, as typed from here (test_hints.py)
+    assert f"  next: {fleet_cmd} report {out}   {fleet_cmd} view {out}" in lines
     assert lines[-1] == "verdict: ok"
     assert "None" not in res.stdout
 

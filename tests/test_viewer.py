@@ -4,7 +4,7 @@ Real runs (``fleet run 4b`` for a few seconds: three vehicles, consensus, an MHE
 read back with rerun's own API (``rerun.chunk.RrdReader``) and checked against the run's own
 files (trace.csv, events.csv, metrics.json, bus.json): documented entity paths, samples per
 vehicle, the two timelines, γ − s, colours. The live web viewer of ``fleet run --view web`` and
-the replay of ``fleet view DIR --web`` must answer on their port, bound to 127.0.0.1, deliver the
+the replay of ``fleet view DIR --view web`` must answer on their port, bound to 127.0.0.1, deliver the
 whole run to a client, keep analytics off and leave no process behind.
 """
 
@@ -355,7 +355,7 @@ def test_web_viewer_takes_a_free_port_when_its_own_is_taken(tmp_path: Path) -> N
 # -- replay ---------------------------------------------------------------------------------------------
 def test_fleet_view_web_replays_a_run_on_its_port(plain_run: Path, tmp_path: Path) -> None:
     port = free_port()
-    proc = subprocess.Popen(fleet_cmd("view", str(plain_run), "--web", "--web-port", str(port)), cwd=ROOT,
+    proc = subprocess.Popen(fleet_cmd("view", str(plain_run), "--view", "web", "--web-port", str(port)), cwd=ROOT,
                             env=clean_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -372,7 +372,7 @@ def test_fleet_view_web_replays_a_run_on_its_port(plain_run: Path, tmp_path: Pat
 
 
 def test_fleet_view_rejects_a_folder_without_a_recording(tmp_path: Path) -> None:
-    res = subprocess.run(fleet_cmd("view", str(tmp_path), "--web"), cwd=ROOT, capture_output=True, text=True,
+    res = subprocess.run(fleet_cmd("view", str(tmp_path), "--view", "web"), cwd=ROOT, capture_output=True, text=True,
                          timeout=60)
     assert res.returncode == 2
     assert "no run.rrd here" in res.stderr

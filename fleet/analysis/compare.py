@@ -1,9 +1,10 @@
 """``fleet compare``: the same case with each outer loop, as the thesis's comparison (§6.2.1, 6.2.2).
 
 Runs the scenario once per controller (each a full fleet of processes, one after the other so they
-do not compete for the two cores), then prints and writes a table of the metrics that carry the
-thesis's claims: time to reach and to stay on the path, final errors, the speed command, V̇ against
-its bound, the obstacle clearance and the solver's cost.
+do not compete for the two cores), then writes a table of the metrics that carry the thesis's
+claims — time to reach and to stay on the path, final errors, the speed command, V̇ against its
+bound, the obstacle clearance and the solver's cost — as compare.md and compare.csv, and prints
+the columns that fit a 100-column terminal (:data:`TERMINAL_COLUMNS`), aligned.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
-from fleet.analysis.tables import markdown_table, write_csv
+from fleet.analysis.tables import markdown_table, md_value, write_csv
 from fleet.run.launcher import Fleet
 from fleet.scenario.config import Controller, Scenario
 
@@ -32,6 +33,19 @@ COLUMNS = (
     ("solve_ms_p50", "solve p50 [ms]"),
     ("solve_ms_p95", "solve p95 [ms]"),
 )
+
+
+# the printed table (every line ≤ TERMINAL_WIDTH characters): the times and final errors, the solver
+TERMINAL_COLUMNS = (
+    ("controller", "controller"),
+    ("reach_time_s", "reach [s]"),
+    ("converge_time_s", "converge [s]"),
+    ("cross_track_error_final_m", "cross-track [m]"),
+    ("position_error_final_m", "|p − p_ref| [m]"),
+    ("solve_ms_p95", "solve p95 [ms]"),
+)
+TERMINAL_WIDTH = 100
+TERMINAL_CELL = 13  # the widest a cell may print: the titles and separators take the other 87 columns
 
 
 def with_controller(sc: Scenario, controller: Controller) -> Scenario:
@@ -55,8 +69,31 @@ def compare(sc: Scenario, controllers: list[Controller], out: Path, *, log_level
               [[r["vehicle"], r["status"], *(r.get(k) for k, _ in COLUMNS)] for r in rows])
     table = markdown(rows)
     (out / "compare.md").write_text(f"# {sc.scenario.name}: {sc.scenario.description}\n\n{table}\n")
-    echo(table)
+    echo(terminal_table(rows))
     return rows
+
+
+def terminal_table(rows: list[dict]) -> str:
+    """The compare table for a terminal, at most :data:`TERMINAL_WIDTH` wide: :data:`TERMINAL_COLUMNS`
+    (a vehicle column when there is more than one vehicle; an id longer than :data:`TERMINAL_CELL`
+    cut), right-aligned numbers, and a line saying what the finals are."""
+    multi = len({r["vehicle"] for r in rows}) > 1
+    cols = ([("vehicle", "vehicle")] if multi else []) + list(TERMINAL_COLUMNS)
+    cells = [[title for _, title in cols]] + [[_cut(md_value(r.get(k))) for k, _ in cols] for r in rows]
+    widths = [max(len(c[j]) for c in cells) for j in range(len(cols))]
+    text = []
+    left = len(cols) - len(TERMINAL_COLUMNS) + 1  # the names, left-aligned; the numbers right
+    for line in cells:
+        parts = [c.ljust(w) if j < left else c.rjust(w)
+                 for j, (c, w) in enumerate(zip(line, widths, strict=True))]
+        text.append("  ".join(parts).rstrip())
+    text.append("cross-track, |p − p_ref|: means over the last 10 % of the run; every column: compare.md")
+    return "\n".join(text)
+
+
+def _cut(text: str, width: int = TERMINAL_CELL) -> str:
+    """A cell of the printed table: a longer name (a vehicle id) ends in "…" (compare.md has it whole)."""
+    return text if len(text) <= width else text[: width - 1] + "…"
 
 
 def markdown(rows: list[dict]) -> str:

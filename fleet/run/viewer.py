@@ -6,8 +6,9 @@ streams the run to it and to ``run.rrd``; when the run is over the viewer stays 
 (:func:`hold_open`) until it is closed or Ctrl-C (``--close-viewer``: stopped at once).
 ``fleet view DIR`` replays a recorded run.
 
-    fleet view DIR [--web] [--web-port N]    open DIR/run.rrd (native where a display exists, else web);
-                                             a compare or sweep folder: every run in it
+    fleet view DIR [--view [native|web]] [--web-port N]
+                                             open DIR/run.rrd (native where a display exists, else web;
+                                             --view as for fleet run); a compare or sweep folder: every run
 
 A viewer is the ``rerun`` binary of the installed rerun-sdk, started directly (not through the
 ``rerun`` Python wrapper, whose death would leave the binary running) in its own process group
@@ -423,10 +424,10 @@ def _interrupt(_signum: int, _frame: object) -> None:
 
 @dataclass(frozen=True)
 class ViewOptions:
-    """``fleet view DIR [--web] [--web-port N]`` (fleet/cli.py parses them)."""
+    """``fleet view DIR [--view [native|web]] [--web-port N]`` (fleet/cli.py parses them)."""
 
     dir: str  # a run folder, a folder of runs (fleet compare, sweep) or an .rrd file
-    web: bool = False  # the web viewer even where a display exists
+    view: str = "auto"  # which viewer, as fleet run --view: auto (native where a display exists), native, web
     web_port: int = 9090  # of the web viewer (a free one when it is taken)
 
 
@@ -437,7 +438,7 @@ def cmd_view(opts: ViewOptions) -> int:
     except ViewerError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
-    kind = "web" if opts.web or not has_display() else "native"
+    kind = opts.view if opts.view != "auto" else ("native" if has_display() else "web")
     viewer = None
     recs: list[Any] = []
     workdir = Path(tempfile.mkdtemp(prefix="cpf-view-"))
