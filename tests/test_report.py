@@ -431,7 +431,8 @@ def test_sweep_folder_figure(run_dir: Path, tmp_path: Path, monkeypatch: pytest.
     monkeypatch.setattr(report, "_save", keep)
     (folder / "sweep.json").unlink()
     with no_warnings():
-        report.sweep_figure(folder / "summary.csv", tmp_path / "again.png")  # found in summary.csv's layout
+        report.sweep_figure(folder / "summary.csv", tmp_path / "again.png",  # found in summary.csv's layout
+                            scenario=report.batch_scenario_name(folder))  # its runs' scenario: 1b
     fig = captured["fig"]
     check_figure(fig)
     axes = [ax for ax in fig.axes if ax.get_visible()]
@@ -442,6 +443,11 @@ def test_sweep_folder_figure(run_dir: Path, tmp_path: Path, monkeypatch: pytest.
         assert ax.get_xlabel() == "channel.loss_probability"
         means = [ln for ln in ax.get_lines() if ln.get_label() == "mean over seeds"]
         assert len(means) == 1 and list(means[0].get_xdata()) == [0.0, 0.3, 0.6]
+    # the scenario and the statistics drawn: the worst vehicle here, the mean in summary.md's table
+    assert fig.get_suptitle().splitlines() == [
+        "1b: metrics against channel.loss_probability",
+        "lines: mean over seeds, dots: single runs; worst vehicle: the largest over the vehicles (summary.md's "
+        "table: their mean)"]
     worst = next(ax for ax in axes if ax.get_title().startswith("worst vehicle: cross-track"))
     mean_line = next(ln for ln in worst.get_lines() if ln.get_label() == "mean over seeds")
     expected = [np.mean([max(0.02 + 0.01 * p, 0.03 + 0.02 * p * s) for s in (1, 2)]) for p in (0.0, 0.3, 0.6)]
@@ -490,3 +496,115 @@ def test_sensitivity_folder_figure(run_dir: Path, tmp_path: Path) -> None:
         ct = [abs(float(r["cross_track"])) for r in csv.DictReader(f)]
     nominal = next(ln for ln in ax.get_lines() if ln.get_label() == "nominal plant")
     assert list(nominal.get_ydata()) == pytest.approx(ct)
+
+
+# -- each figure's artists, where a style can hide what it should show -------------------------------
+def _labelled(ax) -> dict:
+    return {ln.get_label(): ln for ln in ax.get_lines() if not ln.get_label().startswith("_")}
+
+
+def test_compare_draws_coinciding_paths_so_that_each_shows(run_dir: Path, tmp_path: Path) -> None:
+    """Three controllers with the very same trajectory (the MPC and the L-MPC of 1b nearly are):
+    each drawn in its own colour and line style, each narrower than the one under it."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    runs = [(c, report.load_run(copy_run(run_dir, tmp_path / c))) for c in ("flc", "mpc", "lmpc")]
+    with no_warnings(), report._style():
+        fig = report.fig_compare(runs, Figure, Circle)
+    drawn(fig)
+    for ax in fig.axes:
+        lines = _labelled(ax)
+        got = [lines[c] for c in ("flc", "mpc", "lmpc")]
+        assert all(np.array_equal(a.get_xydata(), got[0].get_xydata(), equal_nan=True) for a in got)  # the same data
+        assert len({ln.get_color() for ln in got}) == 3
+        assert len({str(ln.get_linestyle()) + str(ln._dash_pattern) for ln in got}) == 3
+        by_z = sorted(got, key=lambda ln: ln.get_zorder())
+        assert [ln.get_zorder() for ln in by_z] == sorted({ln.get_zorder() for ln in got})  # one above the other
+        widths = [ln.get_linewidth() for ln in by_z]
+        assert widths == sorted(widths, reverse=True) and len(set(widths)) == 3  # the one on top is narrower
+
+
+def contrast(a, b) -> float:
+    """The WCAG 2.1 contrast ratio of two colours (1: the same luminance … 21: black on white)."""
+    from matplotlib.colors import to_rgb
+
+    def luminance(c) -> float:
+        lin = [x / 12.92 if x <= 0.04045 else ((x + 0.055) / 1.055) ** 2.4 for x in to_rgb(c)]
+        return 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]
+
+    hi, lo = sorted((luminance(a), luminance(b)), reverse=True)
+    return (hi + 0.05) / (lo + 0.05)
+
+
+def test_vdot_bounds_can_be_told_apart(run_dir: Path) -> None:
+    """(4.21) and (4.31) coincide wherever the reference control is not saturated: apart in colour
+    and style, the one on top broken (its gaps show the other), each in the legend."""
+    from matplotlib.figure import Figure
+
+    with no_warnings(), report._style():
+        fig = report.fig_vdot(report.load_run(run_dir), Figure)
+    lines = _labelled(fig.axes[0])
+    flc = next(ln for lab, ln in lines.items() if "(4.21)" in lab)
+    enforced = next(ln for lab, ln in lines.items() if "(4.31)" in lab)
+    assert contrast(flc.get_color(), enforced.get_color()) >= 3.0  # WCAG 2.1's minimum for graphics
+    assert flc._dash_pattern != enforced._dash_pattern
+    top = max((flc, enforced), key=lambda ln: ln.get_zorder())
+    assert top.get_zorder() != min(flc.get_zorder(), enforced.get_zorder()) and top.get_linestyle() != "-"
+    legend = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert any("(4.21)" in t for t in legend) and any("(4.31)" in t for t in legend)
+
+
+def test_paths_draw_the_reference_on_top_of_the_trajectories(fleet_of_two: Path) -> None:
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    run = report.load_run(fleet_of_two)
+    with no_warnings(), report._style():
+        fig = report.fig_paths(run, Figure, Circle)
+    ax = fig.axes[0]
+    colours = report._colours(run)
+    lines = ax.get_lines()
+    trajectories = [ln for ln in lines if ln.get_label() in ("asc1 (lmpc)", "asc2 (lmpc)")]
+    references = [ln for ln in lines if ln.get_label().startswith("_") and len(ln.get_xdata()) >= 400]
+    assert len(trajectories) == 2 and len(references) == 2
+    for ref in references:
+        assert ref.get_color() not in colours.values()  # not the colour of the trajectory under it
+        for tr in trajectories:
+            assert ref.get_zorder() > tr.get_zorder() and ref.get_linewidth() < tr.get_linewidth()
+
+
+def test_comms_counts_what_the_run_summary_counts(fleet_of_two: Path) -> None:
+    """events.csv has a row per message and receiver: with two receivers a message, the title says
+    how many messages were sent (the summary's messages_sent) and how many pairs were delivered."""
+    from matplotlib.figure import Figure
+
+    events = fleet_of_two / "events.csv"
+    with open(events, newline="") as f:
+        rows = list(csv.DictReader(f))
+    extra = [dict(r, dst="auv9") for r in rows if r["src"] == "asc1"]  # asc1's messages reach a second receiver
+    with open(events, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows + extra)
+    sent = len({(r["src"], r["seq"]) for r in rows})
+    pairs = rows + extra
+    delivered = sum(1 for r in pairs if r["fate"] == "delivered")
+    with no_warnings(), report._style():
+        fig = report.fig_comms(report.load_run(fleet_of_two), Figure)
+    title = fig.axes[0].get_title()
+    assert f"{sent} γ messages sent; of their {len(pairs)} (message, receiver) pairs {delivered} delivered" in title
+    assert (sent, len(pairs)) == (40, 60)
+
+
+def test_estimates_say_which_vehicles_they_leave_out(fleet_of_two: Path) -> None:
+    from matplotlib.figure import Figure
+
+    run = report.load_run(fleet_of_two)
+    v = run.vehicle_cfg("asc1")
+    assert not v.mhe.enabled and not any(getattr(v.sensors, f) for f in vars(v.sensors))  # 1b's: exact, no MHE
+    with no_warnings(), report._style():
+        fig = report.fig_estimates(run, Figure)
+    assert fig.get_suptitle().startswith("1b: estimation errors")
+    assert fig.axes[0].get_title(loc="left") == ("asc1 not drawn: exact sensors and no MHE: their pose and speed "
+                                                 "estimates are the truth")

@@ -578,7 +578,7 @@ SWEEP_MEANS = (  # (title, how to get the value of one run from its metrics)
     ("messages sent", lambda m: m.get("messages_sent")),
     ("to receivers", lambda m: m.get("messages_sent_to_receivers")),
     ("delivered", lambda m: m.get("messages_delivered")),
-    ("cross-track final [m]",
+    ("cross-track final, mean of vehicles [m]",  # sweep.png draws the worst vehicle's: said in both titles
      lambda m: _mean(vm.get("cross_track_error_final_m") for vm in (m.get("vehicles") or {}).values())),
 )
 
@@ -680,11 +680,11 @@ def cmd_sweep(opts: SweepOptions) -> int:
     if missing:
         print(f"fleet sweep: no sweep.png: {missing}")
     else:
-        from fleet.analysis.report import batch_gamma_unit, sweep_figure
+        from fleet.analysis.report import batch_gamma_unit, batch_scenario_name, sweep_figure
 
         try:
             png = sweep_figure(out / "summary.csv", out / "sweep.png", params=params or ["seed"],
-                               gamma_unit=batch_gamma_unit(out))
+                               gamma_unit=batch_gamma_unit(out), scenario=batch_scenario_name(out, {"scenario": spec}))
             print(f"fleet sweep: {png}" if png else "fleet sweep: no sweep.png (nothing numeric to plot)")
         except (RuntimeError, ValueError, OSError) as exc:
             print(f"fleet sweep: {_figure_note(exc)}")

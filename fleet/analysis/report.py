@@ -33,7 +33,7 @@ import logging
 import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -63,6 +63,20 @@ FATE_COLOURS = {
 }
 LINE_STYLES = ("-", "--", "-.", ":")
 CONTROLLER_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
+# compare.png: the k-th controller's line style and width. Each is drawn narrower than the one before
+# it and on top of it, so controllers whose paths coincide (the MPC and the L-MPC on 1b) both show:
+# a wide solid line with a dashed, then a dotted one inside it.
+CONTROLLER_LINES = (("-", 3.0), ((0, (5.0, 2.5)), 2.0), ((0, (1.2, 1.6)), 1.5), ((0, (6.0, 2.0, 1.2, 2.0)), 1.1),
+                    ((0, (3.0, 1.5)), 0.9), ("-", 0.7))
+VEHICLE_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "*")  # compare.png with several vehicles: one each
+# paths.png: the trajectory wide in the vehicle's colour, its reference path thin, dark and dashed on
+# top of it (underneath, a vehicle on its path hides it)
+TRAJECTORY_LW = 2.2
+REFERENCE_STYLE = {"ls": (0, (4.0, 3.0)), "lw": 1.0, "color": "0.1", "alpha": 0.8, "zorder": 4}
+# vdot.png: the two bounds apart in colour and style, the FLC's (4.21) dotted on top of the enforced
+# (4.31) dashed, so that where they coincide both show
+VDOT_BOUND_STYLE = {"color": "k", "ls": "--", "lw": 1.1, "zorder": 3}
+VDOT_FLC_STYLE = {"color": "#9467bd", "ls": (0, (1.0, 2.0)), "lw": 2.0, "zorder": 4, "dash_capstyle": "round"}
 
 STYLE = {
     "font.size": 10,
@@ -284,18 +298,19 @@ def fig_paths(run: RunData, Figure: Any, Circle: Any) -> Any:
     ax = fig.add_subplot()
     for vid in run.ids:  # trajectories first: the legend lists the vehicles, then the symbols
         s, ctrl = run.series[vid], run.controller(vid)
-        ax.plot(s["x"], s["y"], color=colours[vid], lw=1.6, label=f"{vid} ({ctrl})" if ctrl else vid, zorder=3)
+        ax.plot(s["x"], s["y"], color=colours[vid], lw=TRAJECTORY_LW, label=f"{vid} ({ctrl})" if ctrl else vid,
+                zorder=3)
     multi = len(run.ids) > 1
     for vid in run.ids:
         s, c = run.series[vid], colours[vid]
         ref = _ref_polyline(run, vid)
-        if ref is not None:
-            ax.plot(ref[:, 0], ref[:, 1], ls="--", lw=1.0, color=c, alpha=0.6, zorder=2)
+        if ref is not None:  # on top of the trajectory, thin and dark: visible where the vehicle follows it
+            ax.plot(ref[:, 0], ref[:, 1], **REFERENCE_STYLE)
         _draw_start(ax, _start_pose(run, vid), c, None)
         ax.plot([s["x"][-1]], [s["y"][-1]], marker="o", ms=5, color=c, mec="k", mew=0.6, ls="none", zorder=5)
     # legend entries of the symbols, in a neutral colour when they stand for every vehicle
     neutral = "0.55" if multi else colours[run.ids[0]]
-    ax.plot([], [], ls="--", lw=1.0, color=neutral, label="reference path p_ref(γ)")
+    ax.plot([], [], **{**REFERENCE_STYLE, "label": "reference path p_ref(γ)"})
     ax.plot([], [], marker=(3, 0, 0), ms=9, color=neutral, mec="k", mew=0.8, ls="none", label="start pose")
     ax.plot([], [], marker="o", ms=5, color=neutral, mec="k", mew=0.6, ls="none", label="end")
     _draw_obstacles(ax, run, Circle)
@@ -454,11 +469,11 @@ def fig_vdot(run: RunData, Figure: Any) -> Any | None:
         ax.plot(t, vdot, color=colours[vid], lw=2.2, alpha=0.85, label=f"V̇ of the applied control ({vid})", zorder=2)
         vals = [vdot]
         if ref is not None:
-            ax.plot(t, ref, color="0.3", ls=":", lw=1.3, label="FLC bound −(e − δ)ᵀK_k tanh(e − δ) (4.21)", zorder=3)
+            ax.plot(t, ref, label="FLC bound −(e − δ)ᵀK_k tanh(e − δ) (4.21)", **VDOT_FLC_STYLE)
             vals.append(ref)
         notes = []
         if bound is not None and _differs(bound, vdot, tol=1e-12):  # the FLC records its own V̇ as the bound
-            ax.plot(t, bound, color="k", ls="--", lw=1.0, label="contractive bound enforced (4.31)", zorder=4)
+            ax.plot(t, bound, label="contractive bound enforced (4.31)", **VDOT_BOUND_STYLE)
             vals.append(bound)
             slack = s.get("slack")
             free = ~(slack > 0.0) if slack is not None else np.ones(vdot.shape, dtype=bool)
@@ -631,10 +646,13 @@ def fig_comms(run: RunData, Figure: Any) -> Any | None:
     ax.set_ylim(n - 0.5, -0.5)
     ax.grid(axis="y", alpha=0.0)
     ax.set_ylabel("link (sender → receiver)")
+    # the run summary counts messages (each broadcast once, as messages_sent); a row here is one
+    # message at one receiver, with its fate there
+    sent = _packets_sent(ev)
     total = len(ev)
     ok = sum(1 for e in ev if e["fate"] == "delivered")
-    ax.set_title(_title(run, f"communication events at send time ({ok}/{total} delivered)"))
-    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), title="fate")
+    ax.set_title(_title(run, f"{sent} sent; of their {total} (message, receiver) pairs {ok} delivered"), fontsize=10)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.0, 1.0), title="fate at the receiver")
     if axd is not None:
         for src in sorted({e["src"] for e in delivered}, key=lambda v: order.get(v, 99)):
             sel = [e for e in delivered if e["src"] == src]
@@ -647,6 +665,17 @@ def fig_comms(run: RunData, Figure: Any) -> Any | None:
     else:
         ax.set_xlabel("t sent [s]")
     return fig
+
+
+def _packets_sent(ev: list[dict[str, str]]) -> str:
+    """The packets of events.csv as the run summary counts them: γ messages (``messages_sent``),
+    then trajectory packets (``trajectory_packets_sent``), each broadcast once."""
+    kinds: dict[str, set[tuple[str, str, str]]] = {}
+    for e in ev:
+        kinds.setdefault(e.get("kind") or "gamma", set()).add((e["src"], e.get("seq", ""), e["t_sent"]))
+    names = {"gamma": "γ messages", "trajectory": "trajectory packets"}
+    order = sorted(kinds, key=lambda k: (k not in names, k != "gamma", k))
+    return " and ".join(f"{len(kinds[k])} {names.get(k, k + ' packets')}" for k in order)
 
 
 def _true_relative_surge(run: RunData, vid: str) -> np.ndarray:
@@ -718,9 +747,37 @@ def fig_estimates(run: RunData, Figure: Any) -> Any | None:
         ax.set_ylabel(ylabel)
         _legend(ax, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the panel, never on the data
     note = "; dots: measurement − truth" if any_meas else ""
-    axes[0].set_title(_title(run, f"estimation errors, estimate − truth{note}"))
+    title = _title(run, f"estimation errors, estimate − truth{note}")
+    absent = _not_estimated(run, {vid for k, lines in used.items() if k != current for vid, *_ in lines},
+                            {vid for vid, *_ in used.get(current, [])})
+    if absent:  # say why a vehicle is missing (scenario 5: only AUV2 has noisy sensors and an MHE)
+        fig.suptitle(title, fontsize=11)
+        axes[0].set_title(absent, fontsize=8, loc="left", color="0.2")
+    else:
+        axes[0].set_title(title)
     axes[-1].set_xlabel("t [s]")
     return fig
+
+
+def _not_estimated(run: RunData, drawn: set[str], current: set[str]) -> str:
+    """Which vehicles the pose and speed panels of estimates.png (``drawn``: those they show) leave
+    out, and why: their estimate is the truth (exact sensors and no MHE, when the scenario says so);
+    ``current``: the vehicles of the current panel."""
+    absent = [vid for vid in run.ids if vid not in drawn]
+    if not absent or not drawn:
+        return ""
+
+    def exact(vid: str) -> bool:
+        v = run.vehicle_cfg(vid)
+        if v is None:
+            return False
+        sigmas = [getattr(v.sensors, f.name) for f in fields(v.sensors) if f.name.startswith("sigma")]
+        return not v.mhe.enabled and not any(sigmas)
+
+    why = ("exact sensors and no MHE: their pose and speed estimates are the truth" if all(map(exact, absent))
+           else "their pose and speed estimates equal the truth")
+    where = "only in the current panel" if set(absent) <= current else "not drawn"
+    return f"{', '.join(absent)} {where}: {why}"
 
 
 # -- fleet compare -------------------------------------------------------------------------------
@@ -747,7 +804,6 @@ def fig_compare(runs: list[tuple[str, RunData]], Figure: Any, Circle: Any) -> An
     axe = fig.add_subplot(gs[0, 1])
     axx = fig.add_subplot(gs[1, 1], sharex=axe)
     first = runs[0][1]
-    styles = ["-", "--", ":", "-."]
     for i, vid in enumerate(first.ids):
         ref = _ref_polyline(first, vid)
         if ref is not None:
@@ -758,12 +814,18 @@ def fig_compare(runs: list[tuple[str, RunData]], Figure: Any, Circle: Any) -> An
     multi = len(first.ids) > 1
     for j, (name, run) in enumerate(runs):
         c = CONTROLLER_COLOURS[j % len(CONTROLLER_COLOURS)]
+        ls, lw = CONTROLLER_LINES[j % len(CONTROLLER_LINES)]
         for i, vid in enumerate(run.ids):
-            s, ls = run.series[vid], styles[i % len(styles)]
+            s = run.series[vid]
             lab = f"{name} {vid}" if multi else name
-            axp.plot(s["x"], s["y"], color=c, ls=ls, lw=1.4, label=lab)
-            axe.plot(s["t"], s["e_pos"], color=c, ls=ls, label=lab)
-            axx.plot(s["t"], s["cross_track"], color=c, ls=ls, label=lab)
+            # several vehicles: a marker each, every ~tenth of the trace, the controllers' marks staggered
+            every = max(1, len(s["t"]) // 10)
+            mark = {"marker": VEHICLE_MARKERS[i % len(VEHICLE_MARKERS)], "ms": 3.5,
+                    "markevery": (j * every // max(1, len(runs)), every)} if multi else {}
+            style = {"color": c, "ls": ls, "lw": lw, "zorder": 3 + j, "solid_capstyle": "butt", **mark}
+            axp.plot(s["x"], s["y"], label=lab, **style)
+            axe.plot(s["t"], s["e_pos"], label=lab, **style)
+            axx.plot(s["t"], s["cross_track"], label=lab, **style)
     axp.set_aspect("equal", adjustable="datalim")
     axp.set_xlabel("x [m]")
     axp.set_ylabel("y [m]")
@@ -846,6 +908,20 @@ def batch_gamma_unit(batch_dir: Path) -> str:
     return "γ-units"
 
 
+def batch_scenario_name(batch_dir: Path, plan: dict[str, Any] | None = None) -> str:
+    """The scenario of a batch, as its figures title it: its first run's resolved name, else the
+    plan's scenario (a bundled name or a file's stem), else the folder's name."""
+    for sc_path in sorted(batch_dir.glob(f"runs/*/{SCENARIO}"))[:1]:
+        try:
+            sc = RunFolder(sc_path.parent).scenario()
+        except Exception:  # an old folder: the plan's name
+            break
+        if sc is not None:
+            return str(sc.scenario.name)
+    spec = (plan or {}).get("scenario")
+    return Path(str(spec)).stem if spec else batch_dir.name
+
+
 def _sweep_params(header: Sequence[str]) -> list[str]:
     """The parameter columns of a sweep's summary.csv when sweep.json does not say: those
     between ``run`` and ``seed`` (the order ``fleet sweep`` writes), else the first column."""
@@ -855,7 +931,7 @@ def _sweep_params(header: Sequence[str]) -> list[str]:
 
 
 def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None = None,
-                 gamma_unit: str = "γ-units") -> Path | None:
+                 gamma_unit: str = "γ-units", scenario: str | None = None) -> Path | None:
     """The sweep's metrics against its first parameter, one panel each, titled with units.
 
     ``params`` are the parameter columns (the ``--grid`` keys; by default as
@@ -863,8 +939,10 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
     worst vehicle's :data:`SWEEP_VEHICLE_METRICS` (or, for a summary of another shape, up to nine
     of its numeric columns), each unless all its values are zero or missing. Rows are grouped by
     the other parameters: one line per group through the mean over its repeats (seeds), each
-    single run a dot; a parameter of strings is a categorical axis. Returns the PNG written, or
-    None when there is nothing to plot.
+    single run a dot; a parameter of strings is a categorical axis. The title names ``scenario``
+    and says which statistics are drawn (a per-vehicle metric is its worst vehicle's, where
+    summary.md's table has the vehicles' mean). Returns the PNG written, or None when there is
+    nothing to plot.
     """
     _require_matplotlib()
     from matplotlib.figure import Figure
@@ -883,6 +961,7 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
         return _float(r.get(k) or "")
 
     series: dict[str, list[float]] = {}  # panel title → one value per row
+    worst = False  # a panel of a per-vehicle metric over several vehicles: their worst (max)
     for m in SWEEP_METRICS:
         if m in header:
             series[metric_label(m, gamma_unit=gamma_unit)] = [number(r, m) for r in rows]
@@ -894,6 +973,7 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
             vals = [max((number(r, c) for c in cols), key=lambda v: -math.inf if math.isnan(v) else v) for r in rows]
             who = "worst vehicle: " if len(cols) > 1 else f"{vehicles[0]}: "
             series[who + metric_label(m, gamma_unit=gamma_unit)] = vals
+            worst = worst or len(cols) > 1
     if not series:  # another summary: its numeric columns
         skip = {"seed", "k", "run", "index", "exit_code", "ticks", "sim_time_s", *params}
         for h in header:
@@ -941,7 +1021,9 @@ def sweep_figure(summary_csv: Path, out: Path, *, params: Sequence[str] | None =
         handles.append(axes[0].plot([], [], ls="none", marker=".", color="0.4")[0])
         labels.append("single runs")
         fig.legend(handles, labels, loc="outside lower center", ncol=min(4, len(labels)))
-        fig.suptitle(f"sweep: metrics against {xname}")
+        what = "lines: mean over seeds, dots: single runs" + (
+            "; worst vehicle: the largest over the vehicles (summary.md's table: their mean)" if worst else "")
+        fig.suptitle(f"{scenario or 'sweep'}: metrics against {xname}\n{what}", fontsize=10)
         out = Path(out)
         out.parent.mkdir(parents=True, exist_ok=True)
         written: list[Path] = []
@@ -1162,10 +1244,11 @@ def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
         if _is_sensitivity(run_dir):
             written += report_sensitivity(run_dir, out_dir)
         else:
-            grid = _batch_plan(run_dir, "sweep.json").get("grid")
+            plan = _batch_plan(run_dir, "sweep.json")
+            grid = plan.get("grid")
             params = list(grid) if isinstance(grid, dict) and grid else None
             png = sweep_figure(run_dir / "summary.csv", out_dir / "sweep.png", params=params,
-                               gamma_unit=batch_gamma_unit(run_dir))
+                               gamma_unit=batch_gamma_unit(run_dir), scenario=batch_scenario_name(run_dir, plan))
             if png is not None:
                 written.append(png)
     return written
