@@ -202,6 +202,7 @@ def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
 
     opts = {k: overrides.pop(k) for k in _RUN_OPTIONS if k in overrides}
     _check_keywords(overrides)
+    _pandas()  # before the run: without pandas, the one line that says how to get it, nothing started
     sc = resolve(scenario, seed=opts.get("seed"), duration_s=opts.get("duration_s"),
                  controller=opts.get("controller"), overrides=overrides)
     out = Path(opts["out"]) if opts.get("out") is not None else _default_out(sc)

@@ -296,7 +296,7 @@ def test_spilled_metrics_equal_the_metrics_of_the_rows_read_back(tmp_path):
                               assigned={vid: vm["assigned_progress_gamma"] for vid, vm in m["vehicles"].items()},
                               epsilon=sc.cooperation.epsilon, status="completed",
                               penetration_ticks={}, duration_s=sc.ticks * sc.time.tick_s,
-                              control_step_s=sc.time.control_step_s)
+                              control_step_s=sc.time.control_step_s, mission_s=sc.scenario.mission_s)
     assert m["verdict"] == verdict
     by_k: dict[int, dict[str, dict]] = {}
     for vid, vr in rows.items():

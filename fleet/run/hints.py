@@ -77,19 +77,17 @@ def pip_command() -> str:
 def _source_folder() -> tuple[Path, bool] | None:
     """The folder the project was installed from and whether the install is editable (pip's
     ``direct_url.json``); else, when this code runs from a source tree, that tree (editable)."""
-    try:
-        text = metadata.distribution(DISTRIBUTION).read_text("direct_url.json")
-    except metadata.PackageNotFoundError:
-        text = None
-    try:
-        info = json.loads(text) if text else None
-    except ValueError:
-        info = None
-    if isinstance(info, dict) and isinstance(info.get("dir_info"), dict):
-        url = urlparse(str(info.get("url", "")))
-        folder = Path(unquote(url.path))
-        if url.scheme == "file" and (folder / "pyproject.toml").is_file():
-            return folder, bool(info["dir_info"].get("editable"))
+    # every installation of the name on sys.path (a source tree's own *.egg-info may come first)
+    for dist in metadata.distributions(name=DISTRIBUTION):
+        try:
+            info = json.loads(dist.read_text("direct_url.json") or "null")
+        except ValueError:
+            continue
+        if isinstance(info, dict) and isinstance(info.get("dir_info"), dict):
+            url = urlparse(str(info.get("url", "")))
+            folder = Path(unquote(url.path))
+            if url.scheme == "file" and (folder / "pyproject.toml").is_file():
+                return folder, bool(info["dir_info"].get("editable"))
     tree = Path(__file__).resolve().parents[2]
     if (tree / "pyproject.toml").is_file() and (tree / "fleet" / "cli.py").is_file():
         return tree, True

@@ -334,7 +334,8 @@ def mission_verdict(
     failures += agreement_verdict(rows, epsilon=epsilon, groups=groups, named=groups is not None or bool(lost),
                                   duration_s=duration_s, mission_s=mission_s)
     return verdict_result(failures, lost=lost, lost_at_end=lost_at_end, groups=groups,
-                          short_run=short_run_note(duration_s, mission_s, cooperative=epsilon is not None))
+                          short_run=short_run_note(duration_s, mission_s, cooperative=epsilon is not None,
+                                                   completed=status == "completed"))
 
 
 def mission_window_s(duration_s: float | None, mission_s: float | None) -> float | None:
@@ -346,14 +347,17 @@ def mission_window_s(duration_s: float | None, mission_s: float | None) -> float
     return (1.0 - VERDICT_TAIL_FRACTION) * mission_s
 
 
-def short_run_note(duration_s: float | None, mission_s: float | None, *, cooperative: bool = False) -> str | None:
+def short_run_note(duration_s: float | None, mission_s: float | None, *, cooperative: bool = False,
+                   completed: bool = True) -> str | None:
     """What the verdict of a run shorter than its mission judged (None for a run as long as it):
-    ``stopped at 20 s of a 270 s mission: progress judged against 20 s …``."""
+    ``stopped at 20 s of a 270 s mission: progress judged against 20 s …`` (a run that did not
+    complete: ``set to stop at``)."""
     window = mission_window_s(duration_s, mission_s)
     if window is None or duration_s is None or mission_s is None:
         return None
     end = "the paths and the γ agreement" if cooperative else "the paths"
-    head = f"stopped at {duration_s:g} s of a {mission_s:g} s mission: progress judged against {duration_s:g} s"
+    stop = "stopped" if completed else "set to stop"
+    head = f"{stop} at {duration_s:g} s of a {mission_s:g} s mission: progress judged against {duration_s:g} s"
     if duration_s < window:
         return (f"{head}, every target advancing (80 % from {window:g} s on); {end} not judged: the mission "
                 f"expects them over its last 10 %, from {window:g} s")

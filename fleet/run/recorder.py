@@ -489,7 +489,8 @@ class RunRecorder:
                                             lost_at_end=sorted(self.lost_now), groups=groups,
                                             short_run=short_run_note(self.sc.ticks * self.tick_s,
                                                                      self.sc.scenario.mission_s,
-                                                                     cooperative=self.sc.cooperation.enabled))
+                                                                     cooperative=self.sc.cooperation.enabled,
+                                                                     completed=status == "completed"))
         self.flush()
         for f in (self._trace_f, self._timing_f, self._events_f):
             f.close()
