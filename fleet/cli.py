@@ -588,10 +588,10 @@ def _view_argument(p: argparse.ArgumentParser, text: str) -> None:
     p.add_argument("--view", nargs="?", const="auto", default=None, choices=VIEWS, help=text)
 
 
-def _web_port_argument(p: argparse.ArgumentParser) -> None:
+def _web_port_argument(p: argparse.ArgumentParser, needs: str) -> None:
     p.add_argument("--web-port", type=int, default=None, metavar="P",
                    help=f"port of the web viewer on localhost (default {DEFAULT_WEB_PORT}; a free one if taken; "
-                   "needs a web viewer: --view web, or --view where there is no display)")
+                   f"refused {needs})")
 
 
 def _web_port(a: argparse.Namespace, view: str | None) -> int:
@@ -639,7 +639,7 @@ def _add_run(sub: Any) -> None:
                    help="restart a lost vehicle once (python -m vehicle --rejoin): it rejoins at the next tick")
     _view_argument(p, "live viewer while the fleet runs: native where a display exists, else web "
                    "(with --realtime 1 to watch it at the speed of the sea)")
-    _web_port_argument(p)
+    _web_port_argument(p, "without --view, or with --view native")
     p.add_argument("--close-viewer", action="store_true", help="stop the live viewer when the run ends "
                    "(default: it stays open until its window is closed or Ctrl-C; needs --view)")
     p.add_argument("--strict", action="store_true", help="exit 3 when the mission verdict fails (see the "
@@ -751,7 +751,7 @@ def _add_view(sub: Any) -> None:
                    "web: the web viewer on localhost even where a display exists")
     p.add_argument("--web", action=_DeprecatedAlias, nargs=0, dest="view", alias="--view web", value="web",
                    help="deprecated spelling of --view web")
-    _web_port_argument(p)
+    _web_port_argument(p, "with --view native")
 
 
 COMMANDS: dict[str, Command] = {

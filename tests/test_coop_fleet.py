@@ -26,9 +26,14 @@ def run(tmp_path, name: str, *extra: str) -> tuple[dict, list[dict]]:
     return json.loads((out / "metrics.json").read_text()), events
 
 
+# the minute is the mission of these runs: the verdict judges its end (on the paths, agreement), as
+# it would the scenario's 270 s (a shorter run is otherwise judged on what it can show)
+MINUTE = ("--duration", "60", "--set", "scenario.mission_s=60")
+
+
 def run_3a_flc(out, *extra: str) -> subprocess.CompletedProcess:
     """3a as it is (ū_r 0.020 rad/s until γ = π) with FLC for a minute."""
-    return subprocess.run([sys.executable, "-m", "fleet.cli", "run", "3a", "--out", str(out), "--duration", "60",
+    return subprocess.run([sys.executable, "-m", "fleet.cli", "run", "3a", "--out", str(out), *MINUTE,
                            "--controller", "flc", "--no-rrd", *extra], capture_output=True, text=True, timeout=250)
 
 
@@ -100,8 +105,8 @@ def test_clockwise_3a_agrees_follows_its_paths_and_mirrors_3a(flc_3a, tmp_path):
             out, res = flc_3a[0], flc_3a[1]
         else:
             out = tmp_path / name
-            res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", name, "--out", str(out), "--duration",
-                                  "60", "--controller", "flc", "--no-rrd"], capture_output=True, text=True,
+            res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", name, "--out", str(out), *MINUTE,
+                                  "--controller", "flc", "--no-rrd"], capture_output=True, text=True,
                                  timeout=250)  # fmt: skip
             assert res.returncode == 0, res.stderr
         m = json.loads((out / "metrics.json").read_text())
