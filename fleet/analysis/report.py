@@ -807,7 +807,7 @@ def fig_compare(runs: list[tuple[str, RunData]], Figure: Any, Circle: Any) -> An
     for i, vid in enumerate(first.ids):
         ref = _ref_polyline(first, vid)
         if ref is not None:
-            axp.plot(ref[:, 0], ref[:, 1], color="k", ls="--", lw=0.9, alpha=0.6,
+            axp.plot(ref[:, 0], ref[:, 1], **{**REFERENCE_STYLE, "zorder": 3 + len(runs)},  # above every path
                      label="reference path" if i == 0 else None)
         _draw_start(axp, _start_pose(first, vid), "0.8", "start pose" if i == 0 else None)
     _draw_obstacles(axp, first, Circle)
