@@ -9,6 +9,7 @@
     fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run, compare, sweep or
                                                 sensitivity folder
     fleet show SCENARIO [--set …]               print the resolved scenario
+    fleet export RUN [--format mcap] [--out FILE]   the run as an MCAP file of ROS 2 messages (extra export)
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
@@ -580,7 +581,7 @@ def resolve_log_level(args: argparse.Namespace) -> str:
     return LOG_LEVELS[min(max(i, 0), len(LOG_LEVELS) - 1)]
 
 
-EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer")
+EXTENSIONS = ("fleet.analysis.experiments", "fleet.run.viewer", "fleet.run.export")
 
 
 def main(argv: list[str] | None = None) -> int:
