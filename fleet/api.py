@@ -7,6 +7,7 @@
     r.timing         # timing.csv (long format: t, k, vehicle, key, value)
     r.metrics        # metrics.json as a dict
     r.report()       # the figures of ``fleet report`` (PNG paths)
+    r.to_mcap()      # the run as an MCAP file of ROS 2 messages (``fleet export``, extra ``export``)
     api.load_run("runs/1b-…")  # the same object from a folder written earlier (by the CLI too)
 
 Where it sits: on top of the layers, beside ``fleet/cli.py`` (tests/test_layout.py). :func:`run`
@@ -92,6 +93,13 @@ class Run:
         from fleet.analysis.report import make_report
 
         return make_report(self.dir, Path(out) if out is not None else None)
+
+    def to_mcap(self, path: str | Path | None = None) -> Path:
+        """The run as one MCAP file of ROS 2 messages, as ``fleet export`` (default ``DIR/run.mcap``); its path.
+        Needs the extra ``export``; raises :class:`fleet.run.export.ExportError` for a folder it cannot read."""
+        from fleet.run.export import export_mcap
+
+        return export_mcap(self.dir, path)
 
     def __repr__(self) -> str:
         return (f"Run({str(self.dir)!r}, status={self.status!r}, vehicles={self.vehicle_ids}, "
