@@ -239,8 +239,10 @@ def test_the_shipped_definitions_are_those_of_ros2_humble_and_jazzy(typename):
 
 
 def test_an_export_is_reproducible_and_reads_without_the_scenario(run_6c, exported, tmp_path):
-    again = export_mcap(run_6c, tmp_path / "again.mcap")
-    assert again.read_bytes() == exported.read_bytes()
+    from fleet import api
+
+    again = api.load_run(run_6c).to_mcap(tmp_path / "again.mcap")  # the API, as the command line
+    assert again == tmp_path / "again.mcap" and again.read_bytes() == exported.read_bytes()
     # a folder without scenario.toml, whose auv1 is lost for its last 5 rows (the vehicle's columns empty)
     d = tmp_path / "run"
     shutil.copytree(run_6c, d, ignore=shutil.ignore_patterns("scenario.toml", "*.mcap"))
