@@ -11,6 +11,7 @@
     fleet show SCENARIO [--set …]               print the resolved scenario
     fleet sweep | sensitivity SCENARIO …        batches of runs (fleet/analysis/experiments.py)
     fleet view DIR [--web]                      replay recorded runs (fleet/run/viewer.py)
+    fleet export RUN [--format mcap] [--out FILE]   the run as an MCAP file of ROS 2 messages (extra export)
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
@@ -48,6 +49,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.analysis import experiments
+from fleet.run import export
 from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
 from fleet.run.options import ScenarioOptions
@@ -668,6 +670,16 @@ def _add_view(sub: Any) -> None:
                    "taken)")
 
 
+def _add_export(sub: Any) -> None:
+    p = sub.add_parser("export", help="write a run folder as an MCAP file of ROS 2 messages (Foxglove, ros2 bag, "
+                       "PlotJuggler)", description="Write RUN's trace, packet fates, metrics and scenario as one "
+                       "MCAP file with ROS 2 messages (CDR, schemas embedded); docs/outputs.md \"MCAP export\". "
+                       "Needs the extra export: .venv/bin/pip install '.[export]'.")
+    p.add_argument("dir", metavar="RUN", help="a run folder (fleet run)")
+    p.add_argument("--format", default="mcap", choices=("mcap",), help="the file format (mcap, the default)")
+    p.add_argument("--out", default=None, metavar="FILE", help="the file to write (default RUN/run.mcap)")
+
+
 COMMANDS: dict[str, Command] = {
     "list": Command(_add_list, lambda a: None, cmd_list),
     "run": Command(_add_run, _run_options, cmd_run),
@@ -678,6 +690,8 @@ COMMANDS: dict[str, Command] = {
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
     "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, web=a.web, web_port=a.web_port),
                     viewers.cmd_view),
+    "export": Command(_add_export, lambda a: export.ExportOptions(dir=a.dir, out=a.out, format=a.format),
+                      export.cmd_export),
 }
 
 
