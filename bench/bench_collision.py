@@ -8,7 +8,7 @@ closed around the prediction model (4.24) as the plant, every vehicle holding th
 (ideal sharing, no channel: this measures the solver, not the acoustic link) and γ̇ the nominal one
 (no cooperation). At every control step each vehicle's problem is solved by the OCP with the separation
 rows (the one applied) and by the OCP of the thesis without them (``collision.enabled = false``), from
-their own warm starts; ``solve_ms`` is the thread CPU time per solve (vehicle/mpc.py). Reports the
+their own warm starts; ``solve_ms`` is the thread CPU time per solve (vehicle/control/mpc.py). Reports the
 median and p95 per repeat and the median of the repeats' medians, the minimum separation, the fraction of
 steps that took more than one iteration (the RTI's extra QPs) and the tracking (|p − p_d(γ)| over the last
 10 s, every vehicle); writes bench/results/collision.json.
@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from fleet.scenario.config import load_scenario, parse_value
-from vehicle.collision import HeldPlan, NeighbourPlans
+from vehicle.control.flc import OuterInput
+from vehicle.cooperation.collision import HeldPlan, NeighbourPlans
 from vehicle.core import build_outer_loop
-from vehicle.flc import OuterInput
 
 
 def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:

@@ -1,7 +1,7 @@
-"""In-process benchmark of the MHE core (vehicle/mhe.py): per-solve CPU time, fast solvers vs IPOPT.
+"""In-process benchmark of the MHE core (vehicle/estimation/mhe.py): per-solve CPU time, fast solvers vs IPOPT.
 
 Not the official fleet benchmark (that one runs the estimator inside the vehicle processes); this
-one times :meth:`vehicle.mhe.MHE.step`'s solver call alone, in one process, with every solver on
+one times :meth:`vehicle.estimation.mhe.MHE.step`'s solver call alone, in one process, with every solver on
 the same data in the same run, so the ratios are meaningful on a noisy shared VM. CPU time is
 ``time.thread_time`` (the solvers are single-threaded; the whole step's ``process_time`` is
 reported too, as a check that no solver hides work in other threads and to show the Python
@@ -35,10 +35,10 @@ import numpy as np
 from fleet.model.paths import Circle, SpeedProfile
 from fleet.model.vehicles import MARES
 from fleet.scenario.estimation import MHEConfig, MHESolver, ObserverConfig, VelocityInput
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
-from vehicle.inner import InnerLoop
-from vehicle.mhe import MHE, select_velocity
-from vehicle.observer import CurrentObserver
+from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
+from vehicle.control.inner import InnerLoop
+from vehicle.estimation.mhe import MHE, select_velocity
+from vehicle.estimation.observer import CurrentObserver
 from world.plant import ActuatorLimits, Plant
 from world.sensors import SensorNoise, Sensors, rng_for
 

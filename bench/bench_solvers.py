@@ -111,7 +111,7 @@ def main() -> int:
                     "default the scenario's")
     ap.add_argument("--controller", default="lmpc", help="outer loop of the runs; 'scenario': each scenario's own")
     ap.add_argument("--compile", action="store_true", help="compiled solvers (fleet run --compile: their NLP "
-                    "functions compiled once and cached, vehicle/solver_cache.py)")
+                    "functions compiled once and cached, vehicle/solvers/cache.py)")
     args = ap.parse_args()
     extra = [a for kv in args.set for a in ("--set", kv)] + (["--compile"] if args.compile else [])
     if args.solver:

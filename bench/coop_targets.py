@@ -1,5 +1,5 @@
 """Quick in-process model of the virtual targets alone (SPEC §3): n targets γ̇_i = ū_r(γ_i) + ũ_c^i
-(5.6), each with its own ``vehicle.coop.Cooperation``, exchanging γ packets over an ideal channel
+(5.6), each with its own ``vehicle.cooperation.consensus.Cooperation``, exchanging γ packets over an ideal channel
 with a fixed delay (no vehicles, no MPC, no Zenoh). Scenario 3a's schedule by default: circles
 R = 30, 35, 40 m (AUV1, ASC1, AUV2), ū_r = 0.020 rad/s, then 0.033 rad/s from γ ≥ π; offsets
 (0, 0.2, 0) before π, (0.2, 0.2, 0.2) after; complete graph; u_max = 1.5 m/s; one lap (the
@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 from fleet.bus.messages import Delivered, Packet
 from fleet.model.paths import Circle, SpeedProfile
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
-from vehicle.coop import Cooperation, NominalFlow
+from vehicle.cooperation.consensus import Cooperation, NominalFlow
 
 IDS_3A = ("auv1", "asc1", "auv2")
 RADII_3A = {"auv1": 30.0, "asc1": 35.0, "auv2": 40.0}

@@ -1,14 +1,14 @@
-"""In-process solver comparison for the MPC / L-MPC outer loop (``vehicle/mpc.py``).
+"""In-process solver comparison for the MPC / L-MPC outer loop (``vehicle/control/mpc.py``).
 
 Not the official benchmark (that one runs through the fleet's processes); this is the comparison
 logic it can import, plus a small closed-loop driver for development:
 
-- :func:`resolve` re-solves the problem an :class:`~vehicle.mpc.MPC` object solved last, with
+- :func:`resolve` re-solves the problem an :class:`~vehicle.control.mpc.MPC` object solved last, with
   another solver (warm-started its own way, from its own previous solution, or cold), on exactly
   the same inputs; :func:`compare_last` puts the two side by side;
 - :func:`closed_loop` runs one vehicle on scenario 1b or 2a with either the kinematic model
   (unicycle, u and r applied directly) or the 3-DOF plant of ``world/plant.py`` behind the inner
-  loop of ``vehicle/inner.py``, with a shadow solver solving every step's problem as well;
+  loop of ``vehicle/control/inner.py``, with a shadow solver solving every step's problem as well;
 - :func:`summarise` gives median / p95 / max CPU ms, failures and the agreement of the two solvers.
 
 ``python -m bench.mpc_solvers`` (from the project root) prints the table for 1b and 2a.
@@ -30,8 +30,8 @@ from fleet.model.paths import Circle, Line, Path, SpeedProfile
 from fleet.model.vehicles import MEDUSA
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
-from vehicle.flc import FLCGains, InputSet, OuterInput
-from vehicle.mpc import MPC, SolveResult, SolverRunner, SolveStatus
+from vehicle.control.flc import FLCGains, InputSet, OuterInput
+from vehicle.control.mpc import MPC, SolveResult, SolverRunner, SolveStatus
 
 # -- re-solving one step with another solver ---------------------------------------------------
 
@@ -166,7 +166,7 @@ def closed_loop(
         eta = np.array(case.start, float)
         nu = np.zeros(3)
     elif plant == "plant":
-        from vehicle.inner import InnerLoop
+        from vehicle.control.inner import InnerLoop
         from world.plant import ActuatorLimits, Plant
 
         pl = Plant(MEDUSA, eta0=case.start, limits=ActuatorLimits(-20.0, 100.0, 20.0), current_xy=case.current,

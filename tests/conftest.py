@@ -1,4 +1,4 @@
-"""Session-wide test setup: the compiled-solver cache (vehicle/solver_cache.py).
+"""Session-wide test setup: the compiled-solver cache (vehicle/solvers/cache.py).
 
 Compiling is off unless ``CPF_SOLVER_CACHE`` names a cache, and every fleet run's processes inherit
 it; the session sets it ``off`` unless the caller set it, so that a user's own setting of ``on``

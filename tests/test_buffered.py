@@ -1,4 +1,4 @@
-"""vehicle/buffered.py against CasADi's own DM call (the second code path), and the MPC's index-array
+"""vehicle/solvers/buffered.py against CasADi's own DM call (the second code path), and the MPC's index-array
 warm-start shift against the stage-by-stage loop it replaced."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import pytest
 
 from fleet.model.paths import Circle, SpeedProfile
 from fleet.scenario.mpc import MPCConfig
-from vehicle.buffered import Buffered
-from vehicle.flc import FLCGains, InputSet
-from vehicle.mpc import MPC
+from vehicle.control.flc import FLCGains, InputSet
+from vehicle.control.mpc import MPC
+from vehicle.solvers.buffered import Buffered
 
 
 def _mpc(**cfg) -> MPC:

@@ -1,4 +1,4 @@
-"""The cooperative layer's pure core (vehicle/coop.py, fleet/scenario/coop.py; thesis ch. 5, SPEC §3).
+"""The cooperative layer's pure core (vehicle/cooperation/consensus.py, fleet/scenario/coop.py; thesis ch. 5, SPEC §3).
 
 Virtual targets alone: n targets γ̇_i = ū_r(γ_i) + ũ_c^i (5.6), ũ_c held over a step, packets
 carried by a small in-test channel (fixed delay, delivered at the first step after arrival, never
@@ -21,7 +21,7 @@ from fleet.bus.messages import Delivered, Packet
 from fleet.model.paths import Circle, Line, Sinusoid, SpeedProfile
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
 from fleet.scenario.schema import FieldError, ScenarioError, build, dumps_toml, to_plain
-from vehicle.coop import Cooperation, CoopOutput, NominalFlow, gamma_rate_bounds
+from vehicle.cooperation.consensus import Cooperation, CoopOutput, NominalFlow, gamma_rate_bounds
 
 if sys.version_info >= (3, 11):
     import tomllib

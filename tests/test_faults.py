@@ -17,7 +17,7 @@ from fleet.scenario.coop import CooperationConfig, CoopMode, connected_component
 from fleet.scenario.faults import FaultKind
 from fleet.scenario.schema import ScenarioError
 from vehicle.__main__ import dead_reckon
-from vehicle.coop import Cooperation
+from vehicle.cooperation.consensus import Cooperation
 from world.plant import Plant
 from world.sim import World, _limits
 

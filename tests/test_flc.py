@@ -9,14 +9,14 @@ import pytest
 
 from fleet.model.paths import Circle, Line, SpeedProfile
 from fleet.model.vehicles import MARES, MEDUSA
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput, PathPoint, lyapunov, reference_law, vdot, vdot_ref
-from vehicle.inner import InnerLoop
+from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput, PathPoint, lyapunov, reference_law, vdot, vdot_ref
+from vehicle.control.inner import InnerLoop
 
 GAINS = FLCGains(delta=-0.5, kk=(1.0, 0.6))
 
 
 def kinematics(eta, u, r, v_r, current):
-    """Independent of vehicle.flc: η̇ = R(ψ)(u, v_r) + v_c, ψ̇ = r."""
+    """Independent of vehicle.control.flc: η̇ = R(ψ)(u, v_r) + v_c, ψ̇ = r."""
     c, s = math.cos(eta[2]), math.sin(eta[2])
     return np.array([c * u - s * v_r + current[0], s * u + c * v_r + current[1], r])
 

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from fleet.model.vehicles import MARES, MEDUSA
-from vehicle.inner import InnerLoop
+from vehicle.control.inner import InnerLoop
 from world.plant import ActuatorLimits, Plant, coriolis, damping
 
 

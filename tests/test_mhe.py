@@ -1,4 +1,4 @@
-"""Moving horizon estimator (vehicle/mhe.py, thesis (4.44)–(4.51), SPEC §2.4).
+"""Moving horizon estimator (vehicle/estimation/mhe.py, thesis (4.44)–(4.51), SPEC §2.4).
 
 Independent answers: trajectories generated here (exact Euler model or an exact circle), seeded
 noise, RMSE against the raw measurement, and IPOPT as the reference for the fast solvers.
@@ -14,7 +14,7 @@ import pytest
 
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from fleet.scenario.schema import FieldError, ScenarioError, build
-from vehicle.mhe import MHE, euler_step, mhe_weights, select_velocity, unwrap_near, wrap_to_pi
+from vehicle.estimation.mhe import MHE, euler_step, mhe_weights, select_velocity, unwrap_near, wrap_to_pi
 
 SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 (SPEC §1) [m², m², rad²]
 

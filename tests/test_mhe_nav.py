@@ -1,4 +1,4 @@
-"""Tests of the sway-aware MHE (vehicle/mhe_nav.py) on a simulated 3-DOF plant, no processes.
+"""Tests of the sway-aware MHE (vehicle/estimation/mhe_nav.py) on a simulated 3-DOF plant, no processes.
 
 Independent references: the world's plant (world/plant.py) for the model and the actuator
 limiter, the simulated truth (seeded noise) for the estimates, IPOPT for fatrop's solutions."""
@@ -15,8 +15,8 @@ from fleet.model.vehicles import MARES, MEDUSA
 from fleet.scenario.config import load_scenario
 from fleet.scenario.estimation import MHEConfig, MHEModel, MHESolver, VelocityInput
 from fleet.scenario.schema import ScenarioError
-from vehicle.inner import InnerLoop
-from vehicle.mhe_nav import ActuatorModel, NavMHE, discrete_model, gauss_newton_step, model_rhs
+from vehicle.control.inner import InnerLoop
+from vehicle.estimation.mhe_nav import ActuatorModel, NavMHE, discrete_model, gauss_newton_step, model_rhs
 from world.plant import ActuatorLimits, Plant, derivatives
 
 SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 [m², m², rad²]

@@ -1,5 +1,5 @@
-"""Tests of the MPC / L-MPC outer loop (vehicle/mpc.py) against independent answers: a numpy
-Euler model, the closed-form V̇ and bounds of vehicle/flc.py, an independent closed-loop
+"""Tests of the MPC / L-MPC outer loop (vehicle/control/mpc.py) against independent answers: a numpy
+Euler model, the closed-form V̇ and bounds of vehicle/control/flc.py, an independent closed-loop
 simulation of scenario 2a with its obstacle, the saturated FLC law on forced failures, and the
 reference solver IPOPT on the same problems."""
 
@@ -15,8 +15,8 @@ from fleet.model.paths import Circle, Line, Sinusoid, SpeedProfile
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError, ScenarioError, build
-from vehicle.flc import FLCGains, InputSet, OuterInput, PathPoint, reference_law, vdot, vdot_ref
-from vehicle.mpc import MPC, SolveStatus
+from vehicle.control.flc import FLCGains, InputSet, OuterInput, PathPoint, reference_law, vdot, vdot_ref
+from vehicle.control.mpc import MPC, SolveStatus
 
 U = InputSet()
 GAINS = FLCGains(delta=-0.2)
@@ -353,7 +353,7 @@ def test_bad_arguments_are_rejected():
 ])
 def test_a_translated_path_has_the_same_nlp_and_the_translated_solution(path, moved):
     """The NLP of a path moved by d is the same CasADi function (so one compiled library serves both,
-    vehicle/solver_cache.py), its p ends with the path's own offset, its numeric reference is the moved
+    vehicle/solvers/cache.py), its p ends with the path's own offset, its numeric reference is the moved
     path, and the same state moved by d gets the same controls (the problem is translation-invariant)."""
     a, b = make(path=path), make(path=moved)
     fa, fb = (ca.Function("nlp", [m.ocp.nlp["x"], m.ocp.nlp["p"]], [m.ocp.nlp["f"], m.ocp.nlp["g"]]) for m in (a, b))

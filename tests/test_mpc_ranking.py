@@ -1,4 +1,4 @@
-"""The plain MPC's idle basin and the pursuit-rollout initial guess that leaves it (vehicle/mpc.py,
+"""The plain MPC's idle basin and the pursuit-rollout initial guess that leaves it (vehicle/control/mpc.py,
 docs/decisions.md "MPC ranking"), and the "sway" prediction model — pure core, no processes.
 
 Independent answers: the same OCP solved by IPOPT, the NLP's own constraint function evaluated at the
@@ -17,8 +17,8 @@ from fleet.model.vehicles import MEDUSA
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
-from vehicle.mpc import MPC, SolveStatus
+from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
+from vehicle.control.mpc import MPC, SolveStatus
 
 U = InputSet()
 GAINS = FLCGains(delta=-0.2)
@@ -155,7 +155,7 @@ def test_unknown_model_and_guess_are_rejected():
 
 
 def test_sway_model_propagates_the_nominal_sway_row():
-    from vehicle.mpc import sway_rate
+    from vehicle.control.mpc import sway_rate
 
     mpc = MPC(path=CIRCLE, speed=ONE_MPS, gains=GAINS, inputs=U, cfg=MPCConfig(model="sway-model"),
               control_step_s=TS, variant=Controller.LMPC, hydro=MEDUSA)  # fmt: skip
@@ -167,7 +167,7 @@ def test_sway_model_propagates_the_nominal_sway_row():
         x, y, psi, _, v = z
         assert got[0] == pytest.approx(x + TS * (w[0] * math.cos(psi) - v * math.sin(psi) + 0.1), abs=1e-12)
         assert got[1] == pytest.approx(y + TS * (w[0] * math.sin(psi) + v * math.cos(psi)), abs=1e-12)
-        # the sway row of vehicle/sway.py (|·| unsmoothed) over one Euler step, to the smoothing's 1e-3
+        # the sway row of vehicle/estimation/sway.py (|·| unsmoothed) over one Euler step, to the smoothing's 1e-3
         p = MEDUSA
         vdot = (-(p.m - p.Xu_dot) * w[0] * w[1] - (-p.Yv - p.Yvv * abs(v)) * v - (-p.Yr - p.Yrr * abs(w[1])) * w[1]) \
             / (p.m - p.Yv_dot)  # fmt: skip

@@ -1,4 +1,4 @@
-"""Ocean-current observer (vehicle/observer.py, thesis (4.52)–(4.58), SPEC §2.5), and the
+"""Ocean-current observer (vehicle/estimation/observer.py, thesis (4.52)–(4.58), SPEC §2.5), and the
 MHE + observer chain fed by commands or by speed measurements.
 
 Independent answers: the closed-form e^{At} of the 2×2 error system (4.57)–(4.58) (Sylvester's
@@ -15,8 +15,8 @@ import pytest
 
 from fleet.scenario.estimation import MHEConfig, ObserverConfig, VelocityInput
 from fleet.scenario.schema import ScenarioError, build
-from vehicle.mhe import MHE, select_velocity
-from vehicle.observer import CurrentObserver, transition
+from vehicle.estimation.mhe import MHE, select_velocity
+from vehicle.estimation.observer import CurrentObserver, transition
 
 
 def expm_2x2(a: np.ndarray, t: float) -> np.ndarray:
@@ -146,7 +146,7 @@ def test_observer_bad_inputs_and_config():
 def run_chain(
     mcfg: MHEConfig, *, z_eta: np.ndarray, z_nu: np.ndarray, u_d: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The vehicle-process wiring of ``vehicle/mhe.py`` (observer fed by z_η and the MHE's ψ̂)."""
+    """The vehicle-process wiring of ``vehicle/estimation/mhe.py`` (observer fed by z_η and the MHE's ψ̂)."""
     mhe = MHE(mcfg, sigma2_eta=(0.1, 0.1, 0.01), sigma2_nu=(0.0, 0.0))
     obs = CurrentObserver(ObserverConfig(enabled=True), p0=z_eta[0, :2], dt_s=mcfg.step_s)
     c_hat = (0.0, 0.0)

@@ -3,7 +3,7 @@
 Mirror symmetry is the independent answer: (x, y, ψ) → (x, −y, −ψ) maps a circle's p(γ) onto p(−γ),
 so the vehicle at the mirrored pose, following the mirrored target (γ' = −γ, ū_r' = −ū_r), must be
 commanded the same surge u and the opposite yaw rate r. The FLC (4.15) meets it exactly. The MPC,
-L-MPC and L-MPC-VT of ``vehicle/mpc.py`` met it only after their stage cost (4.32) took the target's
+L-MPC and L-MPC-VT of ``vehicle/control/mpc.py`` met it only after their stage cost (4.32) took the target's
 direction of travel σ = sign ū_r into account: the speed reference σ|∂p/∂γ|γ̇ (it was |∂p/∂γ|γ̇,
 negative for γ̇ < 0, pulling the surge to u_min) and the heading reference the tangent of travel (it
 was the tangent of increasing γ, pointing backwards). Before that, on the circle at the target
@@ -21,7 +21,7 @@ import pytest
 from fleet.model.paths import Circle, SpeedProfile
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
+from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
 
 CIRCLE = Circle((0.0, 0.0), 30.0)
 GAINS = FLCGains(delta=-0.2)
@@ -31,7 +31,7 @@ POSES = [((31.0, 1.0, math.pi / 2 + 0.1), 0.03), ((29.0, 3.0, math.pi / 2), 0.1)
 def outer(kind: str, speed: SpeedProfile):
     if kind == "flc":
         return FLC(path=CIRCLE, speed=speed, gains=GAINS, inputs=InputSet())
-    from vehicle.mpc import MPC
+    from vehicle.control.mpc import MPC
 
     return MPC(path=CIRCLE, speed=speed, gains=GAINS, inputs=InputSet(), cfg=MPCConfig(), obstacles=(),
                control_step_s=0.2, variant=Controller(kind))  # fmt: skip

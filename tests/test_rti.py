@@ -1,4 +1,4 @@
-"""Tests of the real-time iteration ``mpc.solver = "rti"`` (vehicle/rti.py) against a second code path:
+"""Tests of the real-time iteration ``mpc.solver = "rti"`` (vehicle/control/rti.py) against a second code path:
 the converged solver fatrop on the same step problems, the NLP's own cost for the least-squares
 residuals, a numpy check of the violations, the SPEC's fallback policy on real QP failures and NaN
 input, and a short fleet run over real processes repeated byte for byte."""
@@ -19,9 +19,9 @@ from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
-from vehicle.flc import FLCGains, InputSet, OuterInput
-from vehicle.mpc import MPC, SolveStatus, make_runner, separation_slack_guess
-from vehicle.rti import RTIRunner, violations
+from vehicle.control.flc import FLCGains, InputSet, OuterInput
+from vehicle.control.mpc import MPC, SolveStatus, make_runner, separation_slack_guess
+from vehicle.control.rti import RTIRunner, violations
 
 TS = 0.2
 CIRCLE = Circle(center=(0.0, 0.0), radius=30.0)  # 1b

@@ -1,4 +1,4 @@
-"""A solve never hangs (vehicle/mpc.py, docs/decisions.md "MPC ranking"): bad numbers never reach
+"""A solve never hangs (vehicle/control/mpc.py, docs/decisions.md "MPC ranking"): bad numbers never reach
 the solver, the cost's position error is bounded so that a far-off vehicle is as well conditioned as
 one at the bound, a solve past its CPU cap is abandoned (the FLC law is applied and counted), and a
 vehicle process in a solve still dies on SIGTERM.
@@ -27,8 +27,8 @@ from fleet.model.paths import Circle, SpeedProfile
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
-from vehicle.flc import FLCGains, InputSet, OuterInput
-from vehicle.mpc import MPC, SolveStatus
+from vehicle.control.flc import FLCGains, InputSet, OuterInput
+from vehicle.control.mpc import MPC, SolveStatus
 
 pytestmark = pytest.mark.timeout(300)
 

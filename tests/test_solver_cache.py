@@ -1,4 +1,4 @@
-"""Tests of the compiled-solver cache (vehicle/solver_cache.py): the compiled solvers against the
+"""Tests of the compiled-solver cache (vehicle/solvers/cache.py): the compiled solvers against the
 uncompiled ones on the same problems (a second code path), a damaged cache entry rebuilt, two
 processes compiling one problem once, no compiler giving the uncompiled solver with one warning, and
 a short real fleet run giving the same trace from a cold and from a warm cache."""
@@ -22,10 +22,10 @@ from fleet.model.paths import Circle, SpeedProfile
 from fleet.scenario.config import Controller
 from fleet.scenario.estimation import MHESolver
 from fleet.scenario.mpc import MPCConfig
-from vehicle import solver_cache
-from vehicle.flc import FLCGains, InputSet, OuterInput
-from vehicle.mhe import build_window_solver
-from vehicle.mpc import MPC
+from vehicle.control.flc import FLCGains, InputSet, OuterInput
+from vehicle.control.mpc import MPC
+from vehicle.estimation.mhe import build_window_solver
+from vehicle.solvers import cache as solver_cache
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -117,7 +117,7 @@ def test_two_processes_asking_at_once_compile_once(fresh, tmp_path):
         import sys, casadi as ca
         sys.path.insert(0, sys.argv[1])
         from test_solver_cache import small_function
-        from vehicle import solver_cache
+        from vehicle.solvers import cache as solver_cache
         print(solver_cache.compiled(small_function()).class_name())
     """)
     env = dict(os.environ, CPF_SOLVER_CACHE=str(fresh), CC=str(cc))

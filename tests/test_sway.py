@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from fleet.model.vehicles import MARES, MEDUSA
-from vehicle.sway import SwayModel
+from vehicle.estimation.sway import SwayModel
 from world.plant import ActuatorLimits, Plant
 
 

@@ -19,7 +19,7 @@ from fleet.cli import RunProgress, run_ending, vehicle_summary, verdict_line
 from fleet.model.paths import Circle, Line, SpeedProfile
 from fleet.run.metrics import assigned_progress, disagreement, excursions, mission_verdict, vehicle_metrics
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
-from vehicle.coop import Cooperation, NominalFlow
+from vehicle.cooperation.consensus import Cooperation, NominalFlow
 
 IDS = ["auv1", "asc1"]
 RATE = -0.02  # rad/s, decreasing γ (clockwise)

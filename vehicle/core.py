@@ -9,7 +9,7 @@ Per tick, in order (thesis Fig. 4-2):
     L-MPC, every t_s) ─▶ inner loop (every tick, (4.43)) ─▶ τ;      γ̇ = u_ref(γ) + ũ_c (4.28)
 
 With ``mhe.model = "dynamic"`` the first two stages are one: the sway-aware MHE
-(``vehicle/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ this core
+(``vehicle/estimation/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ this core
 applied (through its own actuator model), and no observer runs.
 
 Each stage is an object with one ``step`` method, built once here from the scenario.
@@ -25,9 +25,9 @@ import numpy as np
 from fleet.bus.messages import Delivered, DeliveredTrajectory, Meas, Packet, TrajectoryPacket
 from fleet.scenario.config import Controller, Scenario
 from fleet.scenario.estimation import MHEModel, PositionInput, SwayEstimate, VelocityInput
-from vehicle.coop import Cooperation
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
-from vehicle.inner import InnerLoop
+from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
+from vehicle.control.inner import InnerLoop
+from vehicle.cooperation.consensus import Cooperation
 
 
 def build_outer_loop(sc: Scenario, vid: str):
@@ -38,7 +38,7 @@ def build_outer_loop(sc: Scenario, vid: str):
     inputs = InputSet(u_min=v.inputs.u_min_mps, u_max=v.inputs.u_max_mps, r_max=v.inputs.r_max_radps)
     if v.controller is Controller.FLC:
         return FLC(path=path, speed=speed, gains=gains, inputs=inputs)
-    from vehicle.mpc import MPC  # CasADi is loaded only by vehicles that need it
+    from vehicle.control.mpc import MPC  # CasADi is loaded only by vehicles that need it
 
     obstacles = [(o.center[0], o.center[1], o.radius) for o in sc.obstacles]
     return MPC(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
@@ -83,9 +83,9 @@ class VehicleCore:
         self._is_mpc = v.controller is not Controller.FLC
         self.eta_hat: np.ndarray | None = None  # the pose estimate of the last step (dead reckoning)
         self._adopt_until_s: float | None = None  # rejoining: take γ from the neighbours until then
-        self.neighbour_plans = self.plan_trigger = None  # collision avoidance (vehicle/collision.py)
+        self.neighbour_plans = self.plan_trigger = None  # collision avoidance (vehicle/cooperation/collision.py)
         if sc.collision.enabled and self._is_mpc:
-            from vehicle.collision import NeighbourPlans, PlanTrigger
+            from vehicle.cooperation.collision import NeighbourPlans, PlanTrigger
 
             ts = sc.time.control_step_s
             self.neighbour_plans = NeighbourPlans(
@@ -103,7 +103,7 @@ class VehicleCore:
         p = (meas.x_m, meas.y_m)
         self.gamma = float(self.path.closest_gamma(p, self.cfg.gamma0))
         if self.observer is not None:
-            from vehicle.observer import CurrentObserver
+            from vehicle.estimation.observer import CurrentObserver
 
             self.observer = CurrentObserver(self.cfg.observer, p0=p, dt_s=self.tick_s)
         if self.coop is not None:
@@ -126,7 +126,7 @@ class VehicleCore:
         self._shadow_tel: dict[str, float] = {}
         self._tau_applied: list[np.ndarray] = []  # mean τ of each tick since the last MHE sample
         if v.mhe.enabled and v.mhe.model is MHEModel.DYNAMIC:
-            from vehicle.mhe_nav import ActuatorModel, NavMHE
+            from vehicle.estimation.mhe_nav import ActuatorModel, NavMHE
 
             s = v.sensors
             kw = dict(params=v.model.params, sigma2_eta=(s.sigma2_x_m2, s.sigma2_y_m2, s.sigma2_psi_rad2),
@@ -146,7 +146,7 @@ class VehicleCore:
             self.v_hat = 0.0
             return
         if v.mhe.enabled:
-            from vehicle.mhe import MHE  # CasADi only where it is needed
+            from vehicle.estimation.mhe import MHE  # CasADi only where it is needed
 
             s = v.sensors
             self.mhe = MHE(v.mhe, sigma2_eta=(s.sigma2_x_m2, s.sigma2_y_m2, s.sigma2_psi_rad2),
@@ -157,12 +157,12 @@ class VehicleCore:
         self.sway = None
         self.v_hat = 0.0  # sway estimate (0 where none exists, SPEC §2.1)
         if v.observer.enabled and v.observer.sway is SwayEstimate.MODEL:
-            from vehicle.sway import SwayModel
+            from vehicle.estimation.sway import SwayModel
 
             self.sway = SwayModel(v.model.params)
         self.observer = None
         if v.observer.enabled:
-            from vehicle.observer import CurrentObserver
+            from vehicle.estimation.observer import CurrentObserver
 
             self.observer = CurrentObserver(v.observer, p0=v.start[:2], dt_s=sc.time.tick_s)
             self.current_hat = tuple(float(c) for c in v.observer.c0_mps)

@@ -4,7 +4,7 @@ Where it sits: in the vehicle process, between the sensors and the rest of the v
 ``step_s`` the world's noisy z_η = (x, y, ψ) arrives; :meth:`MHE.step` turns it, together with the
 velocity sample u_M = (u_r, r) (the speed sensors z_ν, or the outer loop's command u_d when the speed
 sensors are suppressed, thesis Fig. 6-1) and the current estimate v̂_c of the ocean current observer
-(``vehicle/observer.py``), into the estimate (x̂, ŷ, ψ̂, û, r̂) at the newest sample. That estimate
+(``vehicle/estimation/observer.py``), into the estimate (x̂, ŷ, ψ̂, û, r̂) at the newest sample. That estimate
 feeds the current observer and the outer loop (FLC / L-MPC). Pure CasADi/numpy: no I/O, no clock
 other than the CPU-time telemetry.
 
@@ -74,7 +74,7 @@ Conventions and decisions:
       c_hat = observer.step(z_eta[:2], est[2], u_M[0], cfg.step_s)           # v̂_c for the next one
 
   The observer takes the *measured* position by default: feeding it the MHE's output, which was
-  computed with v̂_c, closes an unstable estimator loop (``vehicle/observer.py``).
+  computed with v̂_c, closes an unstable estimator loop (``vehicle/estimation/observer.py``).
 
 - **Solvers.** One solver per window length 1 … N_MHE, all built at construction (nothing is built
   in the loop), SX-expanded. ``fatrop`` (default) or ``sqpmethod`` + ``qrqp``; IPOPT as the
@@ -94,8 +94,8 @@ import casadi as ca
 import numpy as np
 
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
-from vehicle import solver_cache
-from vehicle.flc import InputSet
+from vehicle.control.flc import InputSet
+from vehicle.solvers import cache as solver_cache
 
 _NX = 3  # η = (x, y, ψ)
 _NU = 2  # ν = (u, r)

@@ -1,13 +1,13 @@
 """Real-time iteration (SQP-RTI, Gauss-Newton) for the MPC / L-MPC OCP: ``mpc.solver = "rti"``.
 
-Where it sits: a solver instance of ``vehicle/mpc.py`` beside the converged NLP solvers (fatrop, ipopt,
-sqpmethod), with the same interface as :class:`vehicle.mpc.SolverRunner` (``solve(p, x_guess)`` →
-:class:`~vehicle.mpc.SolveResult`, ``prev`` the warm start, ``dead`` after a capped solve), so that
-:meth:`vehicle.mpc.MPC.run_solver` warm-starts it from its own shifted previous solution, retries
+Where it sits: a solver instance of ``vehicle/control/mpc.py`` beside the converged NLP solvers (fatrop, ipopt,
+sqpmethod), with the same interface as :class:`vehicle.control.mpc.SolverRunner` (``solve(p, x_guess)`` →
+:class:`~vehicle.control.mpc.SolveResult`, ``prev`` the warm start, ``dead`` after a capped solve), so that
+:meth:`vehicle.control.mpc.MPC.run_solver` warm-starts it from its own shifted previous solution, retries
 cold once and falls back to the FLC law exactly as for the others, and the shadow machinery
 (``mpc.shadow_solver``) times it against warm IPOPT on identical inputs.
 
-One step (Diehl's real-time iteration): the NLP (4.30)–(4.37) of :func:`vehicle.mpc.build_ocp` is
+One step (Diehl's real-time iteration): the NLP (4.30)–(4.37) of :func:`vehicle.control.mpc.build_ocp` is
 linearised ONCE at the guess x̄ (the shifted previous solution, z_0 already set to the measured state)
 and the quadratic programme
 
@@ -55,8 +55,8 @@ import casadi as ca
 import numpy as np
 
 from fleet.scenario.mpc import MPCConfig
-from vehicle import solver_cache
-from vehicle.mpc import _FEAS_TOL, OCP, CappedRunner, SolveResult, SolveStatus, _CappedWorker
+from vehicle.control.mpc import _FEAS_TOL, OCP, CappedRunner, SolveResult, SolveStatus, _CappedWorker
+from vehicle.solvers import cache as solver_cache
 
 # the QP back-end and its options (docs/decisions.md "SQP-RTI": measured on the 1b/2a/5 step problems)
 RTI_QP = "daqp"
@@ -180,7 +180,7 @@ def _linear_rows(ocp: OCP) -> np.ndarray:
 
 
 class RTIRunner(CappedRunner):
-    """One Gauss-Newton SQP-RTI step per solve, the :class:`vehicle.mpc.SolverRunner` contract."""
+    """One Gauss-Newton SQP-RTI step per solve, the :class:`vehicle.control.mpc.SolverRunner` contract."""
 
     name = "rti"
     warm_duals = False  # the QP needs no dual warm start

@@ -1,6 +1,6 @@
 """Ocean-current state observer (thesis §4.4, (4.52)–(4.58); SPEC §2.5).
 
-Where it sits: in the vehicle process, after the MHE (``vehicle/mhe.py``). At every estimator
+Where it sits: in the vehicle process, after the MHE (``vehicle/estimation/mhe.py``). At every estimator
 sample it takes the position p (the MHE's estimate, or the raw measurement), the heading ψ and the
 surge speed relative to the water u_r (speed sensor, or the outer loop's command when the speed
 sensors are suppressed) and returns the current estimate v̂_c in {I}, which feeds the MHE's model

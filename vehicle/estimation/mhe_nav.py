@@ -1,7 +1,7 @@
 """Sway-aware moving horizon estimator: pose, relative velocities and the current in one MHE.
 
-Where it sits: in the vehicle process, in place of the thesis's MHE (``vehicle/mhe.py``) *and* its
-current observer (``vehicle/observer.py``) when ``vehicles.<id>.mhe.model = "dynamic"``. Every
+Where it sits: in the vehicle process, in place of the thesis's MHE (``vehicle/estimation/mhe.py``) *and* its
+current observer (``vehicle/estimation/observer.py``) when ``vehicles.<id>.mhe.model = "dynamic"``. Every
 ``step_s`` it takes the noisy pose z_η, the velocity sample u_M = (u, r) (speed sensors, or the outer
 loop's command when the speed sensors are suppressed) and the thrust τ = (τ_u, τ_r) the vehicle's own
 inner loop applied over the interval that just ended, and returns η̂, ν̂_r = (û_r, v̂_r, r̂) and
@@ -43,7 +43,7 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   (m − Y_v̇ − m + X_u̇) u v of a turning Mares (~4 N m) holds r about 0.07 rad/s off r_d against the
   inner loop's K_d = 50. Measured on the simulated circle of ``tests/test_mhe_nav.py`` (after a hard
   turn, current walk 1e-6 per step): mean current error 0.023 m/s with the commands weighted as in
-  ``vehicle/mhe.py``, 0.010 without; sway bias 0.018 against 0.002 m/s.
+  ``vehicle/estimation/mhe.py``, 0.010 without; sway bias 0.018 against 0.002 m/s.
 - **Current in the state**, a random walk with a small ``current_sigma2`` per step: the current
   changes only slowly, so a transient sideslip (an approach turn at r = 0.5 rad/s) goes to v_r
   (fast, through w_v), not to ĉ — the mechanism that made the thesis's observer lose AUV2.
@@ -54,7 +54,7 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   current from ``observer.c0_mps``) with wide variances. Without the arrival cost the current rests
   on one window of data (1 s): ``tests/test_mhe_nav.py`` shows the difference.
 - **Heading branch**, **variance floor** (of the measurement variances; the process variances are
-  used as given) and the timing of u_M are those of ``vehicle/mhe.py``.
+  used as given) and the timing of u_M are those of ``vehicle/estimation/mhe.py``.
 - **Solver**: Gauss-Newton on the condensed window (:class:`GaussNewtonWindow`, the default with the
   arrival cost), or fatrop on the structure above (gap rows first); IPOPT as the reference.
   Status checked at every solve; on failure the output is the model's one-step prediction of the
@@ -75,8 +75,8 @@ import numpy as np
 
 from fleet.model.vehicles import HydroParams
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
-from vehicle import solver_cache
-from vehicle.buffered import Buffered
+from vehicle.solvers import cache as solver_cache
+from vehicle.solvers.buffered import Buffered
 
 NX = 8  # (x, y, ψ, u_r, v_r, r, v_cx, v_cy)
 NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
@@ -440,7 +440,7 @@ class NavMHE:
     Args:
         cfg: the vehicle's ``[vehicles.mhe]`` (``model = "dynamic"``).
         params: the *nominal* hydrodynamic parameters (never the sampled true plant's).
-        sigma2_eta, sigma2_nu: sensor variances as for :class:`vehicle.mhe.MHE`.
+        sigma2_eta, sigma2_nu: sensor variances as for :class:`vehicle.estimation.mhe.MHE`.
         sway_kinematics: the plant key ``plant.sway_kinematics`` (the vehicle models its own physics).
         nu0: (u_r, v_r, r) at the start [m/s, m/s, rad/s]; c0: the prior current [m/s].
         solver: overrides ``cfg.resolved_solver`` (e.g. IPOPT as a shadow in a benchmark).
@@ -531,7 +531,7 @@ class NavMHE:
 
     # -- one sample ---------------------------------------------------------------------------
     def step(self, z_eta, u_M, tau) -> NavEstimate:
-        """One sample: z_η = (x, y, ψ) now, u_M = (u, r) (see ``vehicle/mhe.py`` for its timing), τ =
+        """One sample: z_η = (x, y, ψ) now, u_M = (u, r) (see ``vehicle/estimation/mhe.py`` for its timing), τ =
         (τ_u [N], τ_r [N m]) applied over the interval that ended now (its mean)."""
         z_eta = np.asarray(z_eta, float).reshape(-1)
         u_m = np.asarray(u_M, float).reshape(-1)

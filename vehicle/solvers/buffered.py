@@ -1,6 +1,6 @@
 """A CasADi Function called on numpy buffers: the small functions of a controller step without DM.
 
-Where it sits: beside the solvers of ``vehicle/mpc.py`` (the prediction model F and the reference
+Where it sits: beside the solvers of ``vehicle/control/mpc.py`` (the prediction model F and the reference
 p_ref of the warm start and the step's numbers). Calling a CasADi Function from Python with numbers
 converts every argument and result to a DM (~50–200 µs for F(z, w, v_c, ũ_c, v̂_r), against its
 ~1 µs of arithmetic); :class:`Buffered` evaluates the same Function through ``Function.buffer()``

@@ -1,10 +1,10 @@
 """Receding-horizon outer loop: MPC and Lyapunov-based MPC (thesis (4.23)–(4.37), SPEC §2.2).
 
-Where it sits: in the vehicle process, in place of the FLC of ``vehicle/flc.py``. Every control
+Where it sits: in the vehicle process, in place of the FLC of ``vehicle/control/flc.py``. Every control
 step t_s it takes the estimated pose η̂, sway v̂_r, current v̂_c, the virtual target's γ and the
-cooperative correction ũ_c (an :class:`~vehicle.flc.OuterInput`) and returns the commanded speeds
-u_d = (u, r) for the inner loop (``vehicle/inner.py``), the telemetry and the predicted positions
-(an :class:`~vehicle.flc.OuterOutput`). Pure CasADi/numpy: no I/O, no threads, no clocks but the
+cooperative correction ũ_c (an :class:`~vehicle.control.flc.OuterInput`) and returns the commanded speeds
+u_d = (u, r) for the inner loop (``vehicle/control/inner.py``), the telemetry and the predicted positions
+(an :class:`~vehicle.control.flc.OuterOutput`). Pure CasADi/numpy: no I/O, no threads, no clocks but the
 thread CPU clock that times the solve.
 
 The optimal control problem is built ONCE (CasADi SX, expanded, direct multiple shooting: every
@@ -56,7 +56,7 @@ state and control of the horizon is a decision variable, the model an equality c
 - contractive constraint (4.31), L-MPC only, on the FIRST control:
   V̇(w_0) ≤ V̇_bound + s, s ≥ 0, cost ρ s + s² (SPEC decisions (1), (2)). V̇ at the current state is
   affine in w_0, V̇ = a u_0 + b r_0 (+ d v_0) + c, with a, b, c, d computed in numpy from
-  :func:`vehicle.flc.vdot` before the solve, so the constraint is linear and exact. The bound is
+  :func:`vehicle.control.flc.vdot` before the solve, so the constraint is linear and exact. The bound is
   V̇ at the saturated reference law sat_U(ū_d) for L-MPC (decision (1)) and (4.21) itself for
   L-MPC-VT (decision (3)); later stages are not constrained.
 
@@ -66,7 +66,7 @@ starting with its gap-closing rows, as its ``structure_detection='auto'`` needs)
 (the thesis's reference, MUMPS, warm-started in primal and dual variables) and ``"sqpmethod"``
 (SQP with qrqp and eigen-clip convexification; listed for comparison, it fails more often) and
 ``"rti"`` (not an NLP solver: one Gauss-Newton QP per step from the shifted previous solution, the
-real-time iteration of ``vehicle/rti.py``; its solution is converged only over several steps, except
+real-time iteration of ``vehicle/control/rti.py``; its solution is converged only over several steps, except
 on a cold start, which it converges and also starts from :meth:`MPC.pursuit_guess`, keeping the lower
 cost: Gauss-Newton SQP stays in the basin of its guess).
 Every solve is warm-started from the shifted previous solution. **Second start** (``MPCConfig.guess``,
@@ -110,9 +110,7 @@ from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import SOLVER_NAMES, MPCConfig
 from fleet.scenario.schema import FieldError
-from vehicle import solver_cache
-from vehicle.buffered import Buffered
-from vehicle.flc import (
+from vehicle.control.flc import (
     FLCGains,
     InputSet,
     OuterInput,
@@ -123,6 +121,8 @@ from vehicle.flc import (
     vdot,
     vdot_ref,
 )
+from vehicle.solvers import cache as solver_cache
+from vehicle.solvers.buffered import Buffered
 
 NX = 4  # z = (x, y, ψ, γ); model = "sway-model" appends the sway v (nx = 5)
 _FEAS_TOL = 1e-4  # largest constraint violation accepted from a "successful" solve
@@ -231,7 +231,7 @@ class OCP:
 
     @functools.cached_property
     def model_np(self) -> Buffered:
-        """``model`` on numbers (flat arrays in and out, no DM: vehicle/buffered.py)."""
+        """``model`` on numbers (flat arrays in and out, no DM: vehicle/solvers/buffered.py)."""
         return Buffered(self.model)
 
     @functools.cached_property
@@ -256,7 +256,7 @@ class OCP:
 
 
 def sway_rate(p: HydroParams, v: Any, u: Any, r: Any, lib: Any = math) -> Any:
-    """v̇ of the nominal sway row (vehicle/sway.py), |·| smoothed as √(·² + 1e-4) (CasADi or math)."""
+    """v̇ of the nominal sway row (vehicle/estimation/sway.py), |·| smoothed as √(·² + 1e-4) (CasADi or math)."""
     av, ar = lib.sqrt(v * v + 1e-4), lib.sqrt(r * r + 1e-4)
     return (-(p.m - p.Xu_dot) * u * r - (-p.Yv - p.Yvv * av) * v - (-p.Yr - p.Yrr * ar) * r) / (p.m - p.Yv_dot)
 
@@ -357,7 +357,7 @@ def build_ocp(
         gamma_dot = gamma_dot + dirn * w[2] / tn  # decision (3): the target's speed changes by v [m/s]
     # (4.24) Euler kinematics, current estimate added; γ by (4.28). model = "sway": R(ψ)(u, v̂_r) in
     # place of R(ψ)(u, 0), v̂_r held over the horizon; "sway-model": v a state from v̂_r, propagated by
-    # the nominal sway row (vehicle/sway.py, |·| smoothed)
+    # the nominal sway row (vehicle/estimation/sway.py, |·| smoothed)
     v_sway = vr if cfg.model == "sway" else (z[4] if sway_model else 0.0)
     rows = [
         x_ + ts * (u_ * ca.cos(psi) - v_sway * ca.sin(psi) + vc[0]),
@@ -392,7 +392,7 @@ def build_ocp(
     l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
     state_cost_p = ca.Function("l_eta", [z, sigma, P_off], [l_eta])
     state_cost = ca.Function("l_eta", [z, sigma], [at_offset(l_eta)], ["z", "sigma"], ["l"])
-    # the same ℓ_η as a sum of squares |r_η|² (Gauss-Newton, vehicle/rti.py): the pseudo-Huber h(e_q) =
+    # the same ℓ_η as a sum of squares |r_η|² (Gauss-Newton, vehicle/control/rti.py): the pseudo-Huber h(e_q) =
     # e_q·2/(1 + √(1 + e_q/s)), so the position residual is Q^½(p − p_ref)·√(2/(1 + √(1 + e_q/s))) (a smooth,
     # positive factor), and 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², t̂ the unit tangent of travel
     e_plain = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2
@@ -530,7 +530,7 @@ def build_ocp(
 
 
 # --------------------------------------------------------------------------------------------
-# Separation from the neighbours (collision avoidance, issue 15; vehicle/collision.py)
+# Separation from the neighbours (collision avoidance, issue 15; vehicle/cooperation/collision.py)
 # --------------------------------------------------------------------------------------------
 
 
@@ -676,7 +676,7 @@ class _CappedWorker:
 
 
 class CappedRunner:
-    """What every solver runner of an :class:`OCP` shares (``SolverRunner``, ``vehicle.rti.RTIRunner``):
+    """What every solver runner of an :class:`OCP` shares (``SolverRunner``, ``vehicle.control.rti.RTIRunner``):
     the failed result, the refusal of a retired instance and of non-finite input, and the timed call,
     in the :class:`_CappedWorker` when ``cfg.solve_cap_ms`` > 0. Subclasses set ``ocp``, ``cfg``,
     ``dead`` and ``_worker``."""
@@ -791,9 +791,9 @@ class SolverRunner(CappedRunner):
 
 def make_runner(name: str, ocp: OCP, cfg: MPCConfig) -> Any:
     """The solver instance of ``name``: a :class:`SolverRunner` (an NLP solver, converged) or, for
-    ``"rti"``, a :class:`vehicle.rti.RTIRunner` (one Gauss-Newton QP per step, the same contract)."""
+    ``"rti"``, a :class:`vehicle.control.rti.RTIRunner` (one Gauss-Newton QP per step, the same contract)."""
     if name == "rti":
-        from vehicle.rti import RTIRunner  # vehicle/rti.py builds on this module
+        from vehicle.control.rti import RTIRunner  # vehicle/control/rti.py builds on this module
 
         return RTIRunner(ocp, cfg)
     return SolverRunner(name, ocp, cfg)
@@ -1007,7 +1007,7 @@ class MPC:
         )  # fmt: skip
 
     def set_neighbours(self, centres: np.ndarray, radii: np.ndarray) -> None:
-        """The separation parameters of the next steps (``vehicle/collision.py``): centres (n_sep, N, 2) of
+        """The separation parameters of the next steps (``vehicle/cooperation/collision.py``): centres (n_sep, N, 2) of
         the neighbours' plans at t + k t_s, k = 1 … N, and radii (n_sep, N) [m] (0: slot off)."""
         if not self.ocp.n_sep:
             raise ValueError("this OCP has no separation constraints (collision.enabled = false)")

@@ -1,8 +1,8 @@
 """Feedback-linearising reference law of the outer loop (thesis (4.3)–(4.22), SPEC §2.1).
 
-In the vehicle process the outer loop (this FLC, or the MPC/L-MPC of ``vehicle/mpc.py``) turns
+In the vehicle process the outer loop (this FLC, or the MPC/L-MPC of ``vehicle/control/mpc.py``) turns
 the estimated pose, the current estimate and the virtual target γ into the commanded speeds
-u_d = (u, r); the inner loop (``vehicle/inner.py``) turns those into thrust.
+u_d = (u, r); the inner loop (``vehicle/control/inner.py``) turns those into thrust.
 
 Path error in the body frame (4.5): e = R(ψ)ᵀ (p − p_ref(γ)), with the offset δ_vec = (δ, 0),
 δ < 0, and Δ = [[1, 0], [0, −δ]]. With ε = e − δ_vec its dynamics along any control (u, r) are

@@ -1,13 +1,14 @@
 """Compiled solvers, cached on disk: the NLP functions a solver evaluates, as C built once by gcc.
 
-Where it sits: between the OCP/MHE builders (vehicle/mpc.py, vehicle/mhe.py, vehicle/mhe_nav.py)
-and CasADi. :func:`nlpsol` takes the same arguments as ``casadi.nlpsol``; it builds the symbolic
-solver, generates C for the functions that solver evaluates (``generate_dependencies``: the
-objective, constraints, their gradient, Jacobian and Lagrangian Hessian), compiles them once into a
-shared library and returns ``casadi.nlpsol(name, plugin, "<library>.so", opts)``: the same solver
-over compiled functions (fatrop's ``structure_detection='auto'`` and ``equality`` work unchanged,
-they read the Jacobian's sparsity, which the library carries). :func:`compiled` does the same for
-any CasADi Function (``casadi.external`` of the library, the name used at generation).
+Where it sits: between the OCP/MHE builders (vehicle/control/mpc.py, vehicle/estimation/mhe.py,
+vehicle/estimation/mhe_nav.py) and CasADi. :func:`nlpsol` takes the same arguments as
+``casadi.nlpsol``; it builds the symbolic solver, generates C for the functions that solver
+evaluates (``generate_dependencies``: the objective, constraints, their gradient, Jacobian and
+Lagrangian Hessian), compiles them once into a shared library and returns ``casadi.nlpsol(name,
+plugin, "<library>.so", opts)``: the same solver over compiled functions (fatrop's
+``structure_detection='auto'`` and ``equality`` work unchanged, they read the Jacobian's sparsity,
+which the library carries). :func:`compiled` does the same for any CasADi Function
+(``casadi.external`` of the library, the name used at generation).
 
 Off unless asked for: ``CPF_SOLVER_CACHE=DIR`` compiles into DIR, ``CPF_SOLVER_CACHE=on`` (or
 ``fleet run --compile``) into ``$XDG_CACHE_HOME/cpf-fleet/solvers`` (``~/.cache/…``); unset or
