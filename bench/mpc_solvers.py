@@ -31,7 +31,8 @@ from fleet.model.vehicles import MEDUSA
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from vehicle.control.flc import FLCGains, InputSet, OuterInput
-from vehicle.control.mpc import MPC, SolveResult, SolverRunner, SolveStatus
+from vehicle.control.mpc import MPC
+from vehicle.control.runner import SolveResult, SolverRunner, SolveStatus
 
 # -- re-solving one step with another solver ---------------------------------------------------
 

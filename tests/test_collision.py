@@ -1,4 +1,4 @@
-"""Collision avoidance, the pure core (vehicle/cooperation/collision.py, the separation rows of vehicle/control/mpc.py,
+"""Collision avoidance, the pure core (vehicle/cooperation/collision.py, vehicle/control/separation.py,
 fleet/scenario/collision.py) against independent answers: straight-line kinematics for the
 extrapolation, the R(age) formula, the OCP without separation rows (slots switched off by
 parameter must change nothing), a parked neighbour's distance on the returned plan, and IPOPT on the
@@ -18,7 +18,8 @@ from fleet.scenario.config import Controller, load_scenario
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import ScenarioError
 from vehicle.control.flc import FLCGains, InputSet, OuterInput
-from vehicle.control.mpc import MPC, SolveStatus
+from vehicle.control.mpc import MPC
+from vehicle.control.runner import SolveStatus
 from vehicle.cooperation.collision import NeighbourPlans, PlanTrigger, extrapolate
 
 TS = 0.2

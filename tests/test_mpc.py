@@ -16,7 +16,8 @@ from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError, ScenarioError, build
 from vehicle.control.flc import FLCGains, InputSet, OuterInput, PathPoint, reference_law, vdot, vdot_ref
-from vehicle.control.mpc import MPC, SolveStatus
+from vehicle.control.mpc import MPC
+from vehicle.control.runner import SolveStatus
 
 U = InputSet()
 GAINS = FLCGains(delta=-0.2)

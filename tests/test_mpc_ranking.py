@@ -18,7 +18,8 @@ from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
 from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
-from vehicle.control.mpc import MPC, SolveStatus
+from vehicle.control.mpc import MPC
+from vehicle.control.runner import SolveStatus
 
 U = InputSet()
 GAINS = FLCGains(delta=-0.2)
@@ -155,7 +156,7 @@ def test_unknown_model_and_guess_are_rejected():
 
 
 def test_sway_model_propagates_the_nominal_sway_row():
-    from vehicle.control.mpc import sway_rate
+    from vehicle.control.ocp import sway_rate
 
     mpc = MPC(path=CIRCLE, speed=ONE_MPS, gains=GAINS, inputs=U, cfg=MPCConfig(model="sway-model"),
               control_step_s=TS, variant=Controller.LMPC, hydro=MEDUSA)  # fmt: skip

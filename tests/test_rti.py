@@ -20,8 +20,10 @@ from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
 from vehicle.control.flc import FLCGains, InputSet, OuterInput
-from vehicle.control.mpc import MPC, SolveStatus, make_runner, separation_slack_guess
+from vehicle.control.mpc import MPC, make_runner
+from vehicle.control.ocp import separation_slack_guess
 from vehicle.control.rti import RTIRunner, violations
+from vehicle.control.runner import SolveStatus
 
 TS = 0.2
 CIRCLE = Circle(center=(0.0, 0.0), radius=30.0)  # 1b

@@ -28,7 +28,8 @@ from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
 from vehicle.control.flc import FLCGains, InputSet, OuterInput
-from vehicle.control.mpc import MPC, SolveStatus
+from vehicle.control.mpc import MPC
+from vehicle.control.runner import SolveStatus
 
 pytestmark = pytest.mark.timeout(300)
 

@@ -49,10 +49,10 @@ from fleet.scenario.faults import ABORTED_EXIT_CODE
 
 PR_SET_PDEATHSIG = 1
 # what a vehicle imports lazily: the fork server imports it once for all (CasADi, the solvers' code)
-# vehicle/solvers/cache.py: the fork server compiles every vehicle's solvers (cached on disk) before the
+# vehicle/precompile.py: the fork server compiles every vehicle's solvers (cached on disk) before the
 # world starts, so that N vehicles do not race to compile and a cold cache cannot trip the world's start
 # timeout; past PRECOMPILE_TIMEOUT_S the run goes on and the vehicles build their own
-PRECOMPILE = "vehicle.solvers.cache:precompile"
+PRECOMPILE = "vehicle.precompile:precompile"
 PRECOMPILE_TIMEOUT_S = 1800.0
 SOLVER_CACHE_OFF = frozenset({"off", "0", "false", "no", "none"})  # CPF_SOLVER_CACHE values that turn it off
 VEHICLE_PRELOAD = ("vehicle.core", "vehicle.control.mpc", "vehicle.estimation.mhe", "vehicle.estimation.mhe_nav",

@@ -1,13 +1,14 @@
 """Real-time iteration (SQP-RTI, Gauss-Newton) for the MPC / L-MPC OCP: ``mpc.solver = "rti"``.
 
-Where it sits: a solver instance of ``vehicle/control/mpc.py`` beside the converged NLP solvers (fatrop, ipopt,
-sqpmethod), with the same interface as :class:`vehicle.control.mpc.SolverRunner` (``solve(p, x_guess)`` →
-:class:`~vehicle.control.mpc.SolveResult`, ``prev`` the warm start, ``dead`` after a capped solve), so that
-:meth:`vehicle.control.mpc.MPC.run_solver` warm-starts it from its own shifted previous solution, retries
-cold once and falls back to the FLC law exactly as for the others, and the shadow machinery
-(``mpc.shadow_solver``) times it against warm IPOPT on identical inputs.
+Where it sits: a solver instance of the MPC outer loop (``vehicle/control/mpc.py``) beside the converged
+NLP solvers (fatrop, ipopt, sqpmethod) of ``vehicle/control/runner.py``, on the same
+:class:`~vehicle.control.runner.OCPRunner` base (``solve(p, x_guess)`` →
+:class:`~vehicle.control.runner.SolveResult`, ``prev`` the warm start, ``dead`` after a capped solve),
+so that :meth:`vehicle.control.mpc.MPC.run_solver` warm-starts it from its own shifted previous
+solution, retries cold once and falls back to the FLC law exactly as for the others, and the shadow
+machinery (``mpc.shadow_solver``) times it against warm IPOPT on identical inputs.
 
-One step (Diehl's real-time iteration): the NLP (4.30)–(4.37) of :func:`vehicle.control.mpc.build_ocp` is
+One step (Diehl's real-time iteration): the NLP (4.30)–(4.37) of :func:`vehicle.control.ocp.build_ocp` is
 linearised ONCE at the guess x̄ (the shifted previous solution, z_0 already set to the measured state)
 and the quadratic programme
 
@@ -55,8 +56,10 @@ import casadi as ca
 import numpy as np
 
 from fleet.scenario.mpc import MPCConfig
-from vehicle.control.mpc import _FEAS_TOL, OCP, CappedRunner, SolveResult, SolveStatus, _CappedWorker
+from vehicle.control.ocp import OCP
+from vehicle.control.runner import FEAS_TOL, OCPRunner, SolveResult, SolveStatus
 from vehicle.solvers import cache as solver_cache
+from vehicle.solvers.capped import CappedCall
 
 # the QP back-end and its options (docs/decisions.md "SQP-RTI": measured on the 1b/2a/5 step problems)
 RTI_QP = "daqp"
@@ -179,8 +182,8 @@ def _linear_rows(ocp: OCP) -> np.ndarray:
     return np.array([not ca.depends_on(ca.jacobian(g[i], x), x) for i in range(g.numel())], bool)
 
 
-class RTIRunner(CappedRunner):
-    """One Gauss-Newton SQP-RTI step per solve, the :class:`vehicle.control.mpc.SolverRunner` contract."""
+class RTIRunner(OCPRunner):
+    """One Gauss-Newton SQP-RTI step per solve, the :class:`~vehicle.control.runner.OCPRunner` contract."""
 
     name = "rti"
     warm_duals = False  # the QP needs no dual warm start
@@ -220,7 +223,7 @@ class RTIRunner(CappedRunner):
         self.dead = False
         self.worst_tail_violation = 0.0  # the largest tail-row violation of an accepted step
         self.qp_failures = 0  # QPs that did not report success (each one a fallback or a cold retry)
-        self._worker = _CappedWorker(cfg.solve_cap_ms) if cfg.solve_cap_ms > 0 else None
+        self.call = CappedCall(cfg.solve_cap_ms)  # the capped worker thread when solve_cap_ms > 0
 
     def _qp_step(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """The condensed QP at x̄: (x̄ + Δ, g and f there, violations (bounds, linear, nonlinear rows), λ_u,
@@ -266,16 +269,16 @@ class RTIRunner(CappedRunner):
     ) -> SolveResult:
         """One RTI step from ``x_guess`` at parameters ``p``; thread CPU time; classified like an NLP solve."""
         del lam_x, lam_g  # the QP needs no dual warm start
-        refused = self._refused(p, x_guess)
+        refused = self.refusal(p, x_guess)
         if refused is not None:
             return refused
-        timed = self._timed(lambda: self._iterate(p, x_guess))
+        timed = self.timed(lambda: self._iterate(p, x_guess))
         if isinstance(timed, SolveResult):
             return timed
         out, ms = timed
         if isinstance(out, RuntimeError):
             self.qp_failures += 1
-            return self._failed(SolveStatus.SOLVER_ERROR, ms, str(out).splitlines()[0])
+            return self.failed(SolveStatus.SOLVER_ERROR, ms, str(out).splitlines()[0])
         x, g, f, viol, lx, la, finite, stats, n_qp = out
         detail = str(stats.get("unified_return_status", stats.get("return_status", "")))
         lam_x = np.zeros(self.ocp.n_var)
@@ -292,7 +295,7 @@ class RTIRunner(CappedRunner):
                           else SolveStatus.SOLVER_ERROR)  # fmt: skip
         elif not finite:
             res.status = SolveStatus.NOT_FINITE
-        elif max(viol[0], viol[1]) > _FEAS_TOL or viol[2] > RTI_TAIL_TOL:
+        elif max(viol[0], viol[1]) > FEAS_TOL or viol[2] > RTI_TAIL_TOL:
             res.status = SolveStatus.VIOLATION
         if res.status is SolveStatus.SUCCESS:
             self.worst_tail_violation = max(self.worst_tail_violation, float(viol[2]))

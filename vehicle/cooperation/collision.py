@@ -1,11 +1,11 @@
-"""Inter-vehicle collision avoidance, the pure core (issue 15; thesis §1.4.2, §7.2): numpy only.
+"""Inter-vehicle collision avoidance, the pure core (thesis §1.4.2, §7.2; docs/model.md §MPC): numpy only.
 
-Where it sits: in the vehicle process, beside the cooperation (``vehicle/cooperation/consensus.py``). Every tick
-:meth:`NeighbourPlans.receive` files the trajectory packets the channel delivered
+Where it sits: in the vehicle process, beside the consensus on γ (``vehicle/cooperation/consensus.py``).
+Every tick :meth:`NeighbourPlans.receive` files the trajectory packets the channel delivered
 (:class:`fleet.bus.messages.TrajectoryPacket`); at every outer-loop step ``vehicle/core.py`` asks
-:meth:`NeighbourPlans.slots` for the OCP's separation parameters (``vehicle/control/mpc.py``,
-:func:`vehicle.control.mpc.separation_rows`) and, after the solve, :meth:`PlanTrigger.due` whether the new
-plan must be broadcast.
+:meth:`NeighbourPlans.slots` for the OCP's separation parameters (``vehicle/control/separation.py``,
+set by :meth:`vehicle.control.mpc.MPC.set_neighbours`) and, after the solve, :meth:`PlanTrigger.due`
+whether the new plan must be broadcast.
 
 - A plan p_0 … p_N of a neighbour, time-stamped t_0 on the control grid t_s, is read at time t as
   c(t) = the plan interpolated linearly at (t − t_0)/t_s, extrapolated past p_N with the last step's

@@ -1,7 +1,8 @@
 """A CasADi Function called on numpy buffers: the small functions of a controller step without DM.
 
-Where it sits: beside the solvers of ``vehicle/control/mpc.py`` (the prediction model F and the reference
-p_ref of the warm start and the step's numbers). Calling a CasADi Function from Python with numbers
+Where it sits: under the controllers and estimators (the OCP's prediction model F and reference p_ref
+on numbers, for the MPC's warm starts and the step's numbers, ``vehicle/control/ocp.py``; the
+sway-aware MHE's model, ``vehicle/estimation/mhe_nav.py``). Calling a CasADi Function from Python with numbers
 converts every argument and result to a DM (~50–200 µs for F(z, w, v_c, ũ_c, v̂_r), against its
 ~1 µs of arithmetic); :class:`Buffered` evaluates the same Function through ``Function.buffer()``
 into preallocated numpy arrays (~4 µs), the same arithmetic and so the same bits.

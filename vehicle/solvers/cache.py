@@ -72,6 +72,20 @@ def enabled() -> bool:
     return cache_dir() is not None
 
 
+def warned() -> bool:
+    """A solver of this process runs uncompiled (the reason went to stderr once)."""
+    return _warned
+
+
+def libraries_used() -> list[str]:
+    """The file names of the libraries this process got from the cache since :func:`forget_used`."""
+    return list(_used)
+
+
+def forget_used() -> None:
+    del _used[:]
+
+
 def warn_once(reason: str) -> None:
     """One line on stderr per process: why a solver runs uncompiled."""
     global _warned
@@ -108,7 +122,8 @@ def _digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _valid(lib: Path) -> bool:
+def valid(lib: Path) -> bool:
+    """The library is there and its SHA-256 matches its ``.sha256`` (not truncated or corrupted)."""
     try:
         return _digest(lib) == lib.with_suffix(".sha256").read_text().strip()
     except OSError:
@@ -168,10 +183,10 @@ def library(key_parts: tuple[str, ...], stem: str, source: Callable[[], str]) ->
         return None
     lib = root / f"{stem}-{key_of(*key_parts)}.so"
     _used.append(lib.name)
-    if _valid(lib):
+    if valid(lib):
         return lib
     with _flock(lib.with_suffix(".lock")):
-        if _valid(lib):  # another process compiled it while this one waited
+        if valid(lib):  # another process compiled it while this one waited
             return lib
         try:
             code = source()
@@ -257,60 +272,3 @@ def compiled(fn: ca.Function) -> ca.Function:
     except RuntimeError as exc:
         warn_once(f"CasADi could not load {lib.name} ({(str(exc).splitlines() or ['?'])[0]})")
         return fn
-
-
-def precompile(scenario_path: str, jobs: int | None = None) -> int:
-    """Build every vehicle's solvers of a scenario once, so that the cache holds them before the
-    vehicles start (the vehicle fork server calls this, fleet/run/forkserver.py ``--precompile``):
-    ``jobs`` (default ``os.cpu_count()``) forked workers each construct the
-    :class:`vehicle.core.VehicleCore` of a share of the vehicles and exit; what they compile stays in
-    the cache, nothing else of theirs is kept. A stamp keyed by the resolved scenario file (with the
-    CasADi version, compiler and flags) lists the libraries it needed: when they are all still there
-    and intact, nothing is built (a warm cache costs no second construction of every vehicle).
-    Returns the number of workers that failed (a vehicle that cannot be built says so itself when
-    it starts). Nothing to do when compilation is off."""
-    root = cache_dir()
-    if root is None:
-        return 0
-    from fleet.bus.session import read_scenario_arg
-    from vehicle.core import VehicleCore
-
-    stamp = root / f"scenario-{key_of(Path(scenario_path).read_text(encoding='utf-8'))}.json"
-    with contextlib.suppress(OSError, ValueError):
-        libs = json.loads(stamp.read_text())
-        if libs and all(_valid(root / name) for name in libs):
-            return 0
-    sc = read_scenario_arg(scenario_path)
-    ids = list(sc.vehicle_ids)
-    n = max(1, min(jobs or os.cpu_count() or 1, len(ids)))
-    lists = [root / f".used-{os.getpid()}-{w}" for w in range(n)]
-    pids = []
-    for w in range(n):
-        pid = os.fork()
-        if pid == 0:  # a worker: build, keep nothing, never return
-            code = 0
-            try:
-                os.dup2(2, 1)  # the fork server's stdout is its protocol: nothing of a worker's goes there
-                del _used[:]
-                for vid in ids[w::n]:
-                    VehicleCore(sc, vid)
-                lists[w].write_text(json.dumps(_used))
-                code = 2 if _warned else 0  # a warning: no stamp (the next run tries again)
-            except BaseException:  # the vehicle reports it when it starts
-                code = 1
-            finally:
-                with contextlib.suppress(Exception):
-                    sys.stderr.flush()
-                os._exit(code)
-        pids.append(pid)
-    failed = sum(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) != 0 for pid in pids)
-    with contextlib.suppress(OSError, ValueError):
-        used = sorted({name for p in lists for name in json.loads(p.read_text())})
-        if not failed and used:
-            tmp = stamp.with_name(f".{stamp.name}.{os.getpid()}")
-            tmp.write_text(json.dumps(used) + "\n")
-            os.replace(tmp, stamp)
-    for p in lists:
-        with contextlib.suppress(OSError):
-            p.unlink()
-    return failed
