@@ -240,6 +240,207 @@ def symbolic_offset(path: Path) -> tuple[Path, ca.SX, np.ndarray]:
     return replace(path, **{name: (sym[0], sym[1])}), sym, np.asarray(getattr(path, name), float)
 
 
+# --------------------------------------------------------------------------------------------
+# The pieces of the NLP: one stage's symbols, the prediction model, the stage cost, the parameters
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Stage:
+    """One stage's symbols — state z, control w, v̂_c, ũ_c, v̂_r — and the path's quantities at z's γ,
+    shared by the prediction model and the stage cost."""
+
+    z: ca.SX
+    w: ca.SX
+    vc: ca.SX
+    uc: ca.SX
+    vr: ca.SX  # v̂_r [m/s], the estimated relative sway (used by model = "sway" only)
+    tn: ca.SX  # |∂p/∂γ|
+    dirn: ca.SX  # the direction of travel along the path: +1 for increasing γ, −1 decreasing
+    gamma_dot: ca.SX  # γ̇ of (4.28) (+ ũ_c, (5.6); + the target's speed change v for L-MPC-VT)
+
+
+def _stage_symbols(path: Path, speed: SpeedProfile, *, nx: int, nu: int, vt: bool) -> _Stage:
+    z = ca.SX.sym("z", nx)
+    w = ca.SX.sym("w", nu)
+    vc = ca.SX.sym("vc", 2)
+    uc = ca.SX.sym("uc")
+    vr = ca.SX.sym("vr")
+    gam = z[3]
+    tn = path.tangent_norm(gam, ca)
+    u_bar_r = speed.gamma_dot(path, gam, ca)
+    dirn = ca.sign(u_bar_r)
+    gamma_dot = u_bar_r + uc  # (4.28) (+ ũ_c, (5.6))
+    if vt:
+        gamma_dot = gamma_dot + dirn * w[2] / tn  # L-MPC-VT: the target's speed changes by v [m/s]
+    return _Stage(z=z, w=w, vc=vc, uc=uc, vr=vr, tn=tn, dirn=dirn, gamma_dot=gamma_dot)
+
+
+def _prediction_model(st: _Stage, cfg: MPCConfig, ts: float, hydro: HydroParams | None) -> ca.Function:
+    """F(z, w, v̂_c, ũ_c, v̂_r) → z⁺: the Euler kinematics (4.24) with the current estimate added, γ by
+    (4.28). model = "sway": R(ψ)(u, v̂_r) in place of R(ψ)(u, 0), v̂_r held over the horizon;
+    "sway-model": v a state from v̂_r, propagated by the nominal sway row (vehicle/estimation/sway.py,
+    |·| smoothed)."""
+    z, w = st.z, st.w
+    x_, y_, psi, gam = z[0], z[1], z[2], z[3]
+    u_, r_ = w[0], w[1]
+    sway_model = cfg.model == "sway-model"
+    v_sway = st.vr if cfg.model == "sway" else (z[4] if sway_model else 0.0)
+    rows = [
+        x_ + ts * (u_ * ca.cos(psi) - v_sway * ca.sin(psi) + st.vc[0]),
+        y_ + ts * (u_ * ca.sin(psi) + v_sway * ca.cos(psi) + st.vc[1]),
+        psi + ts * r_,
+        gam + ts * st.gamma_dot,
+    ]
+    if sway_model:
+        rows.append(z[4] + ts * sway_rate(hydro, z[4], u_, r_, ca))
+    z_next = ca.vertcat(*rows)
+    return ca.Function("F", [z, w, st.vc, st.uc, st.vr], [z_next], ["z", "w", "vc", "uc", "vr"], ["z_next"])
+
+
+@dataclass(frozen=True)
+class _StateCost:
+    """ℓ_η of (4.32) at a state's own γ, against the detoured reference, and what is built with it."""
+
+    sigma: ca.SX  # the detour sides σ_j, one per obstacle
+    offset_sym: ca.SX  # the path's offset as symbols (a parameter of the NLP; 0 entries: none)
+    offset: np.ndarray  # … and its value
+    cost_p: ca.Function  # ℓ_η(z, σ, offset)
+    cost: ca.Function  # ℓ_η(z, σ) at the path's own offset (on numbers, outside the NLP)
+    residual_p: ca.Function  # r_η(z, σ, offset) with ℓ_η = |r_η|² (Gauss-Newton, vehicle/control/rti.py)
+    reference: ca.Function  # (γ, σ) → detoured p_ref, ∂p_ref/∂γ at the path's own offset
+
+
+def _state_cost(st: _Stage, path: Path, cfg: MPCConfig, *, n_obs: int,
+                detours: list[tuple[float, float, float]]) -> _StateCost:
+    """ℓ_η = e_q + q_ψ·2(1 − cos(ψ − ψ_ref)), e_q = |p − p_ref|²_Q through the pseudo-Huber of the error
+    bound (module docstring), and the same as a sum of squares."""
+    qx, qy, qpsi = cfg.q
+    z, gam, tn, dirn = st.z, st.z[3], st.tn, st.dirn
+    x_, y_, psi = z[0], z[1], z[2]
+    sigma = ca.SX.sym("sigma", n_obs)
+    # the offset of the path is a parameter of the NLP (the last of p): the NLP is the same for every
+    # vehicle on a path of the same shape; the Functions used on numbers outside it get its value back
+    path_p, P_off, offset = symbolic_offset(path)
+
+    def at_offset(ex: ca.SX) -> ca.SX:  # the path's own offset in place of its symbols
+        return ca.substitute(ex, P_off, ca.SX(ca.DM(offset))) if offset.size else ex
+
+    px, py = detour_reference(path_p, gam, sigma, detours)
+    dx, dy = path.dp(gam, ca)
+    # cos(ψ − ψ_ref), ψ_ref the heading of travel: atan2(dy, dx) for increasing γ, opposite for decreasing
+    cos_err = dirn * (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn
+    e_q = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2  # |p − p_ref|²_Q
+    s_q = max(qx, qy) * cfg.error_bound_m**2
+    if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
+        e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
+    l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
+    cost_p = ca.Function("l_eta", [z, sigma, P_off], [l_eta])
+    cost = ca.Function("l_eta", [z, sigma], [at_offset(l_eta)], ["z", "sigma"], ["l"])
+    # the same ℓ_η as a sum of squares |r_η|²: the pseudo-Huber h(e_q) = e_q·2/(1 + √(1 + e_q/s)), so the
+    # position residual is Q^½(p − p_ref)·√(2/(1 + √(1 + e_q/s))) (a smooth, positive factor), and
+    # 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², t̂ the unit tangent of travel
+    e_plain = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2
+    huber = ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + e_plain / s_q))) if s_q > 0 else 1.0
+    r_eta = ca.vertcat(math.sqrt(qx) * (x_ - px) * huber, math.sqrt(qy) * (y_ - py) * huber,
+                       math.sqrt(qpsi) * (ca.cos(psi) - dirn * dx / tn),
+                       math.sqrt(qpsi) * (ca.sin(psi) - dirn * dy / tn))  # fmt: skip
+    residual_p = ca.Function("r_eta", [z, sigma, P_off], [r_eta])
+    p_mod = ca.vertcat(px, py)
+    reference = ca.Function("p_ref", [gam, sigma], [at_offset(p_mod), at_offset(ca.jacobian(p_mod, gam))],
+                            ["gamma", "sigma"], ["p", "dp"])  # fmt: skip
+    return _StateCost(sigma=sigma, offset_sym=P_off, offset=offset, cost_p=cost_p, cost=cost,
+                      residual_p=residual_p, reference=reference)
+
+
+def _control_cost(st: _Stage, path: Path, cfg: MPCConfig, *, vt: bool) -> tuple[ca.Function, ca.Function]:
+    """ℓ_w(z, w, ũ_c) of (4.32) against u_ref = (the target's speed in its direction of travel, the path
+    yaw rate) (+ the penalty on v for L-MPC-VT), and r_w(z, w, ũ_c) with ℓ_w = |r_w|²."""
+    ru, rr = cfg.r
+    z, w = st.z, st.w
+    u_, r_ = w[0], w[1]
+    u_ref = st.dirn * st.tn * st.gamma_dot  # the target's speed in its direction of travel
+    r_ref = path.curvature_per_gamma(z[3], ca) * st.gamma_dot
+    l_w = ru * (u_ - u_ref) ** 2 + rr * (r_ - r_ref) ** 2
+    if vt:
+        l_w = l_w + cfg.vt_weight * w[2] ** 2
+    control_cost = ca.Function("l_w", [z, w, st.uc], [l_w])
+    r_w = [math.sqrt(ru) * (u_ - u_ref), math.sqrt(rr) * (r_ - r_ref)]
+    if vt:
+        r_w.append(math.sqrt(cfg.vt_weight) * w[2])
+    return control_cost, ca.Function("r_w", [z, w, st.uc], [ca.vertcat(*r_w)])
+
+
+@dataclass(frozen=True)
+class _Params:
+    """The parameter symbols of the NLP, in the order of p (:meth:`OCP.params`)."""
+
+    z0: ca.SX  # ẑ_0 (4; 5 with the sway state)
+    vc: ca.SX  # v̂_c (2)
+    vr: ca.SX  # v̂_r (1)
+    uc: ca.SX  # ũ_c per stage (N)
+    contr: ca.SX  # the contractive row's (a, b, [d], rhs)
+    r2: ca.SX  # R_j² of the inflated obstacles
+    sigma: ca.SX  # σ_j, the detour sides
+    sep: ca.SX  # the separation slots: (c_x, c_y, R) at 3 (k n_sep + j), stage k, slot j
+    offset: ca.SX  # the path's offset (2 for a line or a circle, else 0)
+
+    @property
+    def vector(self) -> ca.SX:
+        return ca.vertcat(self.z0, self.vc, self.vr, self.uc, self.contr, self.r2, self.sigma, self.sep,
+                          self.offset)  # fmt: skip
+
+
+def _parameters(*, nx: int, horizon: int, n_contr: int, n_obs: int, n_sep: int, offset: ca.SX) -> _Params:
+    return _Params(z0=ca.SX.sym("z0hat", nx), vc=ca.SX.sym("vc", 2), vr=ca.SX.sym("vr", 1),
+                   uc=ca.SX.sym("uc", horizon), contr=ca.SX.sym("contr", n_contr), r2=ca.SX.sym("r2", n_obs),
+                   sigma=ca.SX.sym("sigma", n_obs), sep=ca.SX.sym("sep", 3 * n_sep * horizon),
+                   offset=offset)  # fmt: skip
+
+
+class _NLPBuilder:
+    """The NLP as it is written, stage by stage: the decision variables with their bounds, the constraint
+    rows with theirs, the cost (4.30) and its least-squares form |r(x, p)|² + ℓ(x) (ℓ the linear parts ρ s
+    of the exact slack penalties: Gauss-Newton's view of the cost, vehicle/control/rti.py). ``var`` and
+    ``con`` return the indices they took."""
+
+    def __init__(self) -> None:
+        self.xs: list[ca.SX] = []
+        self.lbx: list[float] = []
+        self.ubx: list[float] = []
+        self.gs: list[ca.SX] = []
+        self.lbg: list[float] = []
+        self.ubg: list[float] = []
+        self.eq: list[bool] = []
+        self.cost: Any = 0
+        self.lsq: list[ca.SX] = []
+        self.lsq_lin: Any = 0
+        self.nvar = 0
+        self.nrow = 0
+
+    def var(self, sym: ca.SX, lb: list[float], ub: list[float]) -> np.ndarray:
+        self.xs.append(sym)
+        self.lbx.extend(lb)
+        self.ubx.extend(ub)
+        idx = np.arange(self.nvar, self.nvar + sym.numel())
+        self.nvar += sym.numel()
+        return idx
+
+    def con(self, expr: ca.SX, lb: list[float], ub: list[float], is_eq: bool) -> np.ndarray:
+        self.gs.append(expr)
+        self.lbg.extend(lb)
+        self.ubg.extend(ub)
+        self.eq.extend([is_eq] * expr.numel())
+        idx = np.arange(self.nrow, self.nrow + expr.numel())
+        self.nrow += expr.numel()
+        return idx
+
+
+# --------------------------------------------------------------------------------------------
+# The NLP
+# --------------------------------------------------------------------------------------------
+
+
 def build_ocp(
     *,
     path: Path,
@@ -257,209 +458,107 @@ def build_ocp(
 
     ``hydro``: the nominal 3-DOF coefficients, needed by ``cfg.model = "sway-model"`` only.
     ``separation``: (neighbour slots, slack weight ρ) of the collision-avoidance constraints
-    (:func:`separation_rows`); None: none (the thesis's OCP)."""
+    (:func:`~vehicle.control.separation.separation_rows`); None: none (the thesis's OCP)."""
+    del gains  # the contractive row's coefficients are parameters, computed per step by the outer loop
     if variant not in (Controller.MPC, Controller.LMPC, Controller.LMPC_VT):
         raise ValueError(f"variant must be mpc, lmpc or lmpc-vt, got {variant.value!r}")
     N = cfg.horizon
-    ts = float(control_step_s)
     vt = variant is Controller.LMPC_VT
     contractive = variant is not Controller.MPC
     nu = 3 if vt else 2
     n_obs = len(obstacles)
-    qx, qy, qpsi = cfg.q
-    ru, rr = cfg.r
-
-    # -- symbols -------------------------------------------------------------------------------
     sway_model = cfg.model == "sway-model"
     if sway_model and hydro is None:
         raise FieldError("model", '"sway-model" needs the vehicle\'s hydrodynamic parameters')
     nx = NX + 1 if sway_model else NX
-    z = ca.SX.sym("z", nx)
-    w = ca.SX.sym("w", nu)
-    vc = ca.SX.sym("vc", 2)
-    uc = ca.SX.sym("uc")
-    vr = ca.SX.sym("vr")  # v̂_r [m/s], the estimated relative sway (used by model = "sway" only)
-    x_, y_, psi, gam = z[0], z[1], z[2], z[3]
-    u_, r_ = w[0], w[1]
-    tn = path.tangent_norm(gam, ca)  # |∂p/∂γ|
-    u_bar_r = speed.gamma_dot(path, gam, ca)
-    dirn = ca.sign(u_bar_r)  # the direction of travel along the path: +1 for increasing γ, −1 decreasing
-    gamma_dot = u_bar_r + uc  # (4.28) (+ ũ_c, (5.6))
-    if vt:
-        gamma_dot = gamma_dot + dirn * w[2] / tn  # L-MPC-VT: the target's speed changes by v [m/s]
-    # (4.24) Euler kinematics, current estimate added; γ by (4.28). model = "sway": R(ψ)(u, v̂_r) in
-    # place of R(ψ)(u, 0), v̂_r held over the horizon; "sway-model": v a state from v̂_r, propagated by
-    # the nominal sway row (vehicle/estimation/sway.py, |·| smoothed)
-    v_sway = vr if cfg.model == "sway" else (z[4] if sway_model else 0.0)
-    rows = [
-        x_ + ts * (u_ * ca.cos(psi) - v_sway * ca.sin(psi) + vc[0]),
-        y_ + ts * (u_ * ca.sin(psi) + v_sway * ca.cos(psi) + vc[1]),
-        psi + ts * r_,
-        gam + ts * gamma_dot,
-    ]
-    if sway_model:
-        rows.append(z[4] + ts * sway_rate(hydro, z[4], u_, r_, ca))
-    z_next = ca.vertcat(*rows)
-    model = ca.Function("F", [z, w, vc, uc, vr], [z_next], ["z", "w", "vc", "uc", "vr"], ["z_next"])
 
-    # (4.32) state part at the state's own γ; heading wrapped as 2(1 − cos(ψ − ψ_ref))
-    sigma = ca.SX.sym("sigma", n_obs)
+    st = _stage_symbols(path, speed, nx=nx, nu=nu, vt=vt)
+    model = _prediction_model(st, cfg, float(control_step_s), hydro)
     detours = [(cx, cy, r + cfg.vehicle_radius_m + cfg.obstacle_margin_m + cfg.detour_clearance_m)
                for cx, cy, r in obstacles] if cfg.detour else []  # fmt: skip
-    # the offset of the path is a parameter of the NLP (P_off, the last of p): the NLP is the same for every
-    # vehicle on a path of the same shape; the Functions used on numbers outside it get its value back
-    path_p, P_off, offset = symbolic_offset(path)
-
-    def at_offset(ex: ca.SX) -> ca.SX:  # the path's own offset in place of its symbols
-        return ca.substitute(ex, P_off, ca.SX(ca.DM(offset))) if offset.size else ex
-
-    px, py = detour_reference(path_p, gam, sigma, detours)
-    dx, dy = path.dp(gam, ca)
-    # cos(ψ − ψ_ref), ψ_ref the heading of travel: atan2(dy, dx) for increasing γ, opposite for decreasing
-    cos_err = dirn * (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn
-    e_q = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2  # |p − p_ref|²_Q
-    s_q = max(qx, qy) * cfg.error_bound_m**2
-    if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
-        e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
-    l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
-    state_cost_p = ca.Function("l_eta", [z, sigma, P_off], [l_eta])
-    state_cost = ca.Function("l_eta", [z, sigma], [at_offset(l_eta)], ["z", "sigma"], ["l"])
-    # the same ℓ_η as a sum of squares |r_η|² (Gauss-Newton, vehicle/control/rti.py): the pseudo-Huber h(e_q) =
-    # e_q·2/(1 + √(1 + e_q/s)), so the position residual is Q^½(p − p_ref)·√(2/(1 + √(1 + e_q/s))) (a smooth,
-    # positive factor), and 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², t̂ the unit tangent of travel
-    e_plain = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2
-    huber = ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + e_plain / s_q))) if s_q > 0 else 1.0
-    r_eta = ca.vertcat(math.sqrt(qx) * (x_ - px) * huber, math.sqrt(qy) * (y_ - py) * huber,
-                       math.sqrt(qpsi) * (ca.cos(psi) - dirn * dx / tn),
-                       math.sqrt(qpsi) * (ca.sin(psi) - dirn * dy / tn))  # fmt: skip
-    state_res_p = ca.Function("r_eta", [z, sigma, P_off], [r_eta])
-    p_mod = ca.vertcat(px, py)
-    reference = ca.Function("p_ref", [gam, sigma], [at_offset(p_mod), at_offset(ca.jacobian(p_mod, gam))],
-                            ["gamma", "sigma"], ["p", "dp"])  # fmt: skip
-    # (4.32) control part against u_ref = (speed along the path, path yaw rate) of the target
-    u_ref = dirn * tn * gamma_dot  # the target's speed in its direction of travel
-    r_ref = path.curvature_per_gamma(gam, ca) * gamma_dot
-    l_w = ru * (u_ - u_ref) ** 2 + rr * (r_ - r_ref) ** 2
-    if vt:
-        l_w = l_w + cfg.vt_weight * w[2] ** 2
-    control_cost = ca.Function("l_w", [z, w, uc], [l_w])
-    r_w = [math.sqrt(ru) * (u_ - u_ref), math.sqrt(rr) * (r_ - r_ref)]
-    if vt:
-        r_w.append(math.sqrt(cfg.vt_weight) * w[2])
-    control_res = ca.Function("r_w", [z, w, uc], [ca.vertcat(*r_w)])  # l_w = |r_w|²
-
-    # -- parameters ------------------------------------------------------------------------------
+    ell_eta = _state_cost(st, path, cfg, n_obs=n_obs, detours=detours)
+    control_cost, control_res = _control_cost(st, path, cfg, vt=vt)
     n_contr = (4 if vt else 3) if contractive else 0  # (a, b, [d], rhs)
-    P_z0 = ca.SX.sym("z0hat", nx)
-    P_vc = ca.SX.sym("vc", 2)
-    P_vr = ca.SX.sym("vr", 1)
-    P_uc = ca.SX.sym("uc", N)
-    P_contr = ca.SX.sym("contr", n_contr)
-    P_r2 = ca.SX.sym("r2", n_obs)
-    P_sigma = ca.SX.sym("sigma", n_obs)
     n_sep, rho_sep = separation if separation is not None else (0, 0.0)
-    P_sep = ca.SX.sym("sep", 3 * n_sep * N)  # stage k, slot j: (c_x, c_y, R) at 3 (k n_sep + j)
-    p = ca.vertcat(P_z0, P_vc, P_vr, P_uc, P_contr, P_r2, P_sigma, P_sep, P_off)
+    par = _parameters(nx=nx, horizon=N, n_contr=n_contr, n_obs=n_obs, n_sep=n_sep, offset=ell_eta.offset_sym)
 
-    # -- decision variables, stage-wise: [z0, w0, (s), z1, w1, …, z_N] --------------------------
+    # decision variables, stage-wise: [z0, w0, (s), (s_sep,0), z1, w1, (s_sep,1), …, z_N]
     Z = [ca.SX.sym(f"z_{k}", nx) for k in range(N + 1)]
     W = [ca.SX.sym(f"w_{k}", nu) for k in range(N)]
     S = ca.SX.sym("s", 1 if contractive else 0)
-    xs: list[ca.SX] = []
-    lbx: list[float] = []
-    ubx: list[float] = []
     w_lb = [inputs.u_min, -inputs.r_max] + ([-cfg.vt_max_mps] if vt else [])
     w_ub = [inputs.u_max, inputs.r_max] + ([cfg.vt_max_mps] if vt else [])
     ocp = OCP(
         n_stages=N, nu=nu, has_slack=contractive, n_obs=n_obs, nlp={}, lbx=np.zeros(0), ubx=np.zeros(0),
-        lbg=np.zeros(0), ubg=np.zeros(0), equality=[], model=model, state_cost=state_cost, reference=reference,
-        nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr, n_sep=n_sep, path_offset=offset,
+        lbg=np.zeros(0), ubg=np.zeros(0), equality=[], model=model, state_cost=ell_eta.cost,
+        reference=ell_eta.reference, nx_stage=[nx] * (N + 1), nu_stage=[], ng_stage=[], n_contr_coef=n_contr,
+        n_sep=n_sep, path_offset=ell_eta.offset,
     )  # fmt: skip
     S_sep = [ca.SX.sym(f"s_sep_{k}", n_sep) for k in range(N)]
-    nvar = 0
 
-    def add_var(sym: ca.SX, lb: list[float], ub: list[float]) -> np.ndarray:
-        nonlocal nvar
-        xs.append(sym)
-        lbx.extend(lb)
-        ubx.extend(ub)
-        idx = np.arange(nvar, nvar + sym.numel())
-        nvar += sym.numel()
-        return idx
-
-    # -- constraints, stage-wise: gap-closing rows first, then the stage's path constraints ------
-    gs: list[ca.SX] = []
-    lbg: list[float] = []
-    ubg: list[float] = []
-    eq: list[bool] = []
-    nrow = 0
-
-    def add_con(expr: ca.SX, lb: list[float], ub: list[float], is_eq: bool) -> np.ndarray:
-        nonlocal nrow
-        gs.append(expr)
-        lbg.extend(lb)
-        ubg.extend(ub)
-        eq.extend([is_eq] * expr.numel())
-        idx = np.arange(nrow, nrow + expr.numel())
-        nrow += expr.numel()
-        return idx
-
+    # constraints, stage-wise: gap-closing rows first, then the stage's path constraints
+    nlp = _NLPBuilder()
     inf = math.inf
-    cost = 0
-    lsq: list[ca.SX] = []  # the cost as |r(x, p)|² + (linear slack penalties): Gauss-Newton's view of it
-    lsq_lin: Any = 0
-    obs_rows: list[np.ndarray] = []
     for k in range(N + 1):
-        ocp.idx_z.append(add_var(Z[k], [-inf] * nx, [inf] * nx))
-        if k < N:
-            ocp.idx_w.append(add_var(W[k], w_lb, w_ub))
+        ocp.idx_z.append(nlp.var(Z[k], [-inf] * nx, [inf] * nx))
+        if k < N:  # the stage's controls and slacks, its gap row, its cost (w_k paired with z_{k+1})
+            ocp.idx_w.append(nlp.var(W[k], w_lb, w_ub))
             nu_k = nu
             if k == 0 and contractive:
-                ocp.idx_s = add_var(S, [0.0], [inf])
+                ocp.idx_s = nlp.var(S, [0.0], [inf])
                 nu_k += 1
             if n_sep:  # the separation slacks are controls of stage k (fatrop's stage-wise layout)
-                ocp.idx_s_sep.append(add_var(S_sep[k], [0.0] * n_sep, [inf] * n_sep))
+                ocp.idx_s_sep.append(nlp.var(S_sep[k], [0.0] * n_sep, [inf] * n_sep))
                 nu_k += n_sep
             ocp.nu_stage.append(nu_k)
-            ocp.idx_gap.append(add_con(Z[k + 1] - model(Z[k], W[k], P_vc, P_uc[k], P_vr), [0.0] * nx, [0.0] * nx, True))
-            cost = cost + control_cost(Z[k], W[k], P_uc[k]) + state_cost_p(Z[k + 1], P_sigma, P_off)
-            lsq.extend([control_res(Z[k], W[k], P_uc[k]), state_res_p(Z[k + 1], P_sigma, P_off)])
+            gap = Z[k + 1] - model(Z[k], W[k], par.vc, par.uc[k], par.vr)
+            ocp.idx_gap.append(nlp.con(gap, [0.0] * nx, [0.0] * nx, True))
+            nlp.cost = nlp.cost + control_cost(Z[k], W[k], par.uc[k]) + ell_eta.cost_p(Z[k + 1], par.sigma, par.offset)
+            nlp.lsq.extend([control_res(Z[k], W[k], par.uc[k]), ell_eta.residual_p(Z[k + 1], par.sigma, par.offset)])
         else:
             ocp.nu_stage.append(0)
-        row0 = nrow
+        row0 = nlp.nrow
         if k == 0:
-            ocp.idx_init = add_con(Z[0] - P_z0, [0.0] * nx, [0.0] * nx, True)
-            if contractive:
-                # (4.31) linearised exactly at the current state: a u0 + b r0 (+ d v0) − s ≤ bound − c
-                vdot_w = P_contr[0] * W[0][0] + P_contr[1] * W[0][1]
-                if vt:
-                    vdot_w = vdot_w + P_contr[2] * W[0][2]
-                ocp.idx_contr = add_con(vdot_w - S[0] - P_contr[n_contr - 1], [-inf], [0.0], False)
-                cost = cost + cfg.slack_weight * S[0] + S[0] ** 2  # exact penalty ρ s + s²
-                lsq.append(S[0])
-                lsq_lin = lsq_lin + cfg.slack_weight * S[0]
-        elif n_obs:
+            _initial_rows(ocp, nlp, Z[0], W[0], S, par, slack_weight=cfg.slack_weight, vt=vt)
+        elif n_obs:  # the state set X: z_k outside every inflated obstacle
             d2 = ca.vertcat(*[(Z[k][0] - cx) ** 2 + (Z[k][1] - cy) ** 2 for cx, cy, _ in obstacles])
-            obs_rows.append(add_con(d2 - P_r2, [0.0] * n_obs, [inf] * n_obs, False))
+            ocp.idx_obs.append(nlp.con(d2 - par.r2, [0.0] * n_obs, [inf] * n_obs, False))
         else:
-            obs_rows.append(np.zeros(0, int))
+            ocp.idx_obs.append(np.zeros(0, int))
         if k < N and n_sep:
-            p_next = model(Z[k], W[k], P_vc, P_uc[k], P_vr)[:2]  # p_{k+1} as a function of stage k's (z_k, w_k)
-            g_sep, pen = separation_rows(p_next, S_sep[k], P_sep[3 * n_sep * k:3 * n_sep * (k + 1)], rho_sep)
-            ocp.idx_sep.append(add_con(g_sep, [0.0] * n_sep, [inf] * n_sep, False))
-            cost = cost + pen
-            lsq.append(S_sep[k])
-            lsq_lin = lsq_lin + rho_sep * ca.sum1(S_sep[k])
-        ocp.ng_stage.append(nrow - row0)  # path constraints of stage k (gap rows not counted)
-    ocp.idx_obs = obs_rows
-    ocp.nlp = {"x": ca.vertcat(*xs), "f": cost, "g": ca.vertcat(*gs), "p": p}
-    ocp.lbx, ocp.ubx = np.array(lbx), np.array(ubx)
-    ocp.lbg, ocp.ubg = np.array(lbg), np.array(ubg)
-    ocp.equality = eq
-    ocp.lsq_residual = ca.vertcat(*lsq)
-    ocp.lsq_linear = ca.SX(lsq_lin)
+            p_next = model(Z[k], W[k], par.vc, par.uc[k], par.vr)[:2]  # p_{k+1} as a function of stage k's (z_k, w_k)
+            g_sep, pen = separation_rows(p_next, S_sep[k], par.sep[3 * n_sep * k:3 * n_sep * (k + 1)], rho_sep)
+            ocp.idx_sep.append(nlp.con(g_sep, [0.0] * n_sep, [inf] * n_sep, False))
+            nlp.cost = nlp.cost + pen
+            nlp.lsq.append(S_sep[k])
+            nlp.lsq_lin = nlp.lsq_lin + rho_sep * ca.sum1(S_sep[k])
+        ocp.ng_stage.append(nlp.nrow - row0)  # path constraints of stage k (gap rows not counted)
+    ocp.nlp = {"x": ca.vertcat(*nlp.xs), "f": nlp.cost, "g": ca.vertcat(*nlp.gs), "p": par.vector}
+    ocp.lbx, ocp.ubx = np.array(nlp.lbx), np.array(nlp.ubx)
+    ocp.lbg, ocp.ubg = np.array(nlp.lbg), np.array(nlp.ubg)
+    ocp.equality = nlp.eq
+    ocp.lsq_residual = ca.vertcat(*nlp.lsq)
+    ocp.lsq_linear = ca.SX(nlp.lsq_lin)
     return ocp
 
+
+def _initial_rows(ocp: OCP, nlp: _NLPBuilder, z0: ca.SX, w0: ca.SX, s: ca.SX, par: _Params, *, slack_weight: float,
+                  vt: bool) -> None:
+    """Stage 0's path constraints: z_0 = ẑ_0 and, for the L-MPCs, the contractive row (4.31) linearised
+    exactly at the current state, a u_0 + b r_0 (+ d v_0) − s ≤ bound − c, with its exact penalty ρ s + s²."""
+    inf = math.inf
+    nx = z0.numel()
+    ocp.idx_init = nlp.con(z0 - par.z0, [0.0] * nx, [0.0] * nx, True)
+    if not ocp.has_slack:
+        return
+    n_contr = ocp.n_contr_coef
+    vdot_w = par.contr[0] * w0[0] + par.contr[1] * w0[1]
+    if vt:
+        vdot_w = vdot_w + par.contr[2] * w0[2]
+    ocp.idx_contr = nlp.con(vdot_w - s[0] - par.contr[n_contr - 1], [-inf], [0.0], False)
+    nlp.cost = nlp.cost + slack_weight * s[0] + s[0] ** 2  # exact penalty ρ s + s²
+    nlp.lsq.append(s[0])
+    nlp.lsq_lin = nlp.lsq_lin + slack_weight * s[0]
 
 
 def separation_slack_guess(ocp: OCP, xg: np.ndarray, sep: np.ndarray) -> np.ndarray:
