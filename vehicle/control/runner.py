@@ -26,6 +26,7 @@ from fleet.scenario.schema import FieldError
 from vehicle.control.ocp import OCP
 from vehicle.solvers import cache as solver_cache
 from vehicle.solvers.capped import CappedCall
+from vehicle.solvers.options import PLUGINS, nlpsol_options
 
 FEAS_TOL = 1e-4  # largest constraint violation accepted from a "successful" solve
 
@@ -63,41 +64,11 @@ class SolveResult:
 
 
 def _solver_options(name: str, ocp: OCP, cfg: MPCConfig) -> dict[str, Any]:
-    common: dict[str, Any] = {"expand": True, "print_time": False, "error_on_fail": False}
-    if name == "ipopt":
-        return common | {
-            "ipopt": {
-                "print_level": 0,
-                "sb": "yes",
-                "linear_solver": "mumps",
-                "tol": cfg.tol,
-                "max_iter": cfg.max_iter,
-                "warm_start_init_point": "yes",
-                "warm_start_bound_push": 1e-6,
-                "warm_start_slack_bound_push": 1e-6,
-                "warm_start_mult_bound_push": 1e-6,
-                "mu_init": 1e-3,
-            }
-        }
-    if name == "fatrop":
-        return common | {
-            "structure_detection": "auto",
-            "equality": ocp.equality,
-            "fatrop": {"print_level": 0, "tol": cfg.tol, "max_iter": cfg.max_iter},
-        }
-    if name == "sqpmethod":
-        return common | {
-            "qpsol": "qrqp",
-            "qpsol_options": {"print_iter": False, "print_header": False, "error_on_fail": False},
-            "convexify_strategy": "eigen-clip",
-            "print_header": False,
-            "print_iteration": False,
-            "print_status": False,
-            "max_iter": cfg.max_iter,
-            "tol_pr": cfg.tol,
-            "tol_du": cfg.tol,
-        }
-    raise FieldError("solver", f"unknown solver {name!r} (choose from {', '.join(SOLVER_NAMES)})")
+    """The NLP solver ``name``'s options for the OCP (``vehicle/solvers/options.py``): IPOPT warm-started
+    in primal and dual variables, fatrop on the OCP's stage-wise rows."""
+    if name not in PLUGINS:
+        raise FieldError("solver", f"unknown solver {name!r} (choose from {', '.join(SOLVER_NAMES)})")
+    return nlpsol_options(name, tol=cfg.tol, max_iter=cfg.max_iter, equality=ocp.equality, ipopt_warm_start=True)
 
 
 # solvers whose multipliers are worth passing back as a warm start

@@ -88,7 +88,6 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -96,6 +95,7 @@ import numpy as np
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from vehicle.control.flc import InputSet
 from vehicle.solvers import cache as solver_cache
+from vehicle.solvers.options import mhe_plugin, nlpsol_options
 
 _NX = 3  # η = (x, y, ψ)
 _NU = 2  # ν = (u, r)
@@ -188,33 +188,6 @@ class _WindowSolver:
     ubg: np.ndarray
 
 
-def _solver_options(kind: MHESolver, n: int, tol: float, max_iter: int) -> tuple[str, dict[str, Any]]:
-    common: dict[str, Any] = {"expand": True, "print_time": False}
-    if kind is MHESolver.FATROP:
-        return "fatrop", {
-            **common,
-            "structure_detection": "auto",
-            "equality": [True] * (_NX * n),
-            "fatrop": {"print_level": 0, "tol": tol, "max_iter": max_iter},
-        }
-    if kind is MHESolver.SQP_QRQP:
-        return "sqpmethod", {
-            **common,
-            "qpsol": "qrqp",
-            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
-            "convexify_strategy": "eigen-clip",
-            "print_header": False,
-            "print_iteration": False,
-            "print_status": False,
-            "tol_pr": tol,
-            "tol_du": tol,
-            "max_iter": max_iter,
-        }
-    if kind is MHESolver.IPOPT:
-        return "ipopt", {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter}}
-    raise ValueError(f"unknown MHE solver {kind!r}")  # pragma: no cover
-
-
 def build_window_solver(
     n: int,
     *,
@@ -269,7 +242,8 @@ def build_window_solver(
         "f": cost,
         "g": ca.vertcat(*gap),
     }
-    plugin, opts = _solver_options(kind, n, tol, max_iter)
+    plugin = mhe_plugin(kind)
+    opts = nlpsol_options(plugin, tol=tol, max_iter=max_iter, equality=[True] * (_NX * n))
     solver = solver_cache.nlpsol(f"mhe_{kind.name.lower()}_{n}", plugin, nlp, opts)  # compiled C, cached
 
     if position_box_m is None:

@@ -77,6 +77,7 @@ from fleet.model.vehicles import HydroParams
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from vehicle.solvers import cache as solver_cache
 from vehicle.solvers.buffered import Buffered
+from vehicle.solvers.options import mhe_plugin, nlpsol_options
 
 NX = 8  # (x, y, ψ, u_r, v_r, r, v_cx, v_cy)
 NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
@@ -185,23 +186,6 @@ class _Window:
     ubg: np.ndarray
 
 
-def _options(kind: MHESolver, n: int, tol: float, max_iter: int) -> tuple[str, dict[str, Any]]:
-    common: dict[str, Any] = {"expand": True, "print_time": False}
-    if kind is MHESolver.FATROP:
-        # no inequalities: the barrier is idle, and a small initial μ saves fatrop ~35 % (measured)
-        return "fatrop", {**common, "structure_detection": "auto", "equality": [True] * (NX * n),
-                          "fatrop": {"print_level": 0, "tol": tol, "max_iter": max_iter, "mu_init": 1e-6}}
-    if kind is MHESolver.IPOPT:
-        return "ipopt", {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter}}
-    if kind is MHESolver.SQP_QRQP:
-        return "sqpmethod", {**common, "qpsol": "qrqp", "convexify_strategy": "eigen-clip",
-                             "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
-                                               "error_on_fail": False},
-                             "print_header": False, "print_iteration": False, "print_status": False,
-                             "tol_pr": tol, "tol_du": tol, "max_iter": max_iter}
-    raise ValueError(f"unknown MHE solver {kind!r}")  # pragma: no cover
-
-
 def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray, kind: MHESolver, tol: float,
                  max_iter: int) -> _Window:
     """The NLP for n ≥ 1 intervals. x = [x_0, w_0, x_1, w_1, …, x_n]; p = [z (5×(n+1)), τ (2×n), x̄, P⁻¹]."""
@@ -225,7 +209,9 @@ def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarra
             gap.append(xs[i + 1] - f_disc(xs[i], tau[:, i]) - ca.mtimes(g_mat, ws[i]))
     nlp = {"x": ca.vertcat(*dec), "p": ca.vertcat(ca.vec(z), ca.vec(tau), x_bar, ca.vec(p_inv)),
            "f": cost, "g": ca.vertcat(*gap)}
-    plugin, opts = _options(kind, n, tol, max_iter)
+    plugin = mhe_plugin(kind)
+    # no inequalities: the barrier is idle, and a small initial μ saves fatrop ~35 % (measured)
+    opts = nlpsol_options(plugin, tol=tol, max_iter=max_iter, equality=[True] * (NX * n), fatrop_mu_init=1e-6)
     solver = solver_cache.nlpsol(f"mhe_nav_{kind.name.lower()}_{n}", plugin, nlp, opts)  # compiled C, cached
     zeros = np.zeros(NX * n)
     return _Window(n=n, solver=solver, lbg=zeros, ubg=zeros)
