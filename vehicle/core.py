@@ -5,12 +5,16 @@ vehicle's sensor readings and the γ packets the channel delivered; it returns t
 to hold over [t_k, t_{k+1}), the packets to hand the modem, and (at outer-loop steps) telemetry.
 Per tick, in order (thesis Fig. 4-2):
 
-    measurements ─▶ estimator (MHE, §2.4) ─▶ current observer (§2.5) ─▶ outer loop (FLC / MPC /
-    L-MPC, every t_s) ─▶ inner loop (every tick, (4.43)) ─▶ τ;      γ̇ = u_ref(γ) + ũ_c (4.28)
+    measurements ─▶ estimator (MHE (4.44)–(4.51)) ─▶ current observer ((4.52)–(4.58)) ─▶ outer loop
+    (FLC / MPC / L-MPC, every t_s) ─▶ inner loop (every tick, (4.43)) ─▶ τ;   γ̇ = u_ref(γ) + ũ_c (4.28)
 
-With ``mhe.model = "dynamic"`` the first two stages are one: the sway-aware MHE
-(``vehicle/estimation/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ this core
-applied (through its own actuator model), and no observer runs.
+The stages live by role: the estimators in ``vehicle/estimation/`` (``mhe.py``, ``observer.py``,
+``sway.py``), the outer and inner loops in ``vehicle/control/`` (``flc.py``, ``mpc.py`` with its OCP
+and solver instances, ``inner.py``), what the vehicle shares with its neighbours in
+``vehicle/cooperation/`` (``consensus.py``: ũ_c and the γ packets; ``collision.py``: the shared
+plans). With ``mhe.model = "dynamic"`` the first two stages are one: the sway-aware MHE
+(``vehicle/estimation/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ
+this core applied (through its own actuator model), and no observer runs.
 
 Each stage is an object with one ``step`` method, built once here from the scenario.
 """
@@ -113,7 +117,7 @@ class VehicleCore:
             if window is not None:
                 self._adopt_until_s = k * self.tick_s + window
 
-    # -- navigation: MHE (§2.4) and current observer (§2.5) ------------------------------------------
+    # -- navigation: MHE and current observer (vehicle/estimation) ------------------------------------
     def _build_estimators(self, sc: Scenario, v) -> None:
         self.mhe = None
         self.mhe_ticks = 0
@@ -155,7 +159,7 @@ class VehicleCore:
                                            r_max=v.inputs.r_max_radps))
             self.mhe_ticks = round(v.mhe.step_s / sc.time.tick_s)
         self.sway = None
-        self.v_hat = 0.0  # sway estimate (0 where none exists, SPEC §2.1)
+        self.v_hat = 0.0  # sway estimate (0 where none exists: the FLC's (0, v_r) term is then 0)
         if v.observer.enabled and v.observer.sway is SwayEstimate.MODEL:
             from vehicle.estimation.sway import SwayModel
 
@@ -238,7 +242,7 @@ class VehicleCore:
         return eta + dt * np.array([nu[0] * c + self.current_hat[0], nu[0] * s + self.current_hat[1], nu[1]])
 
     def gamma_dot(self, gamma: float) -> float:
-        """γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6) (+ v_γ for lmpc-vt, SPEC §2.2 decision (3))."""
+        """γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6) (+ v_γ for lmpc-vt: the optimised change of the target's speed)."""
         return float(self.speed.gamma_dot(self.path, gamma)) + self.u_c + self.v_gamma
 
     def _advance_gamma(self) -> None:

@@ -1,4 +1,4 @@
-"""Feedback-linearising reference law of the outer loop (thesis (4.3)–(4.22), SPEC §2.1).
+"""Feedback-linearising reference law of the outer loop (thesis (4.3)–(4.22); docs/model.md §FLC).
 
 In the vehicle process the outer loop (this FLC, or the MPC/L-MPC of ``vehicle/control/mpc.py``) turns
 the estimated pose, the current estimate and the virtual target γ into the commanded speeds
@@ -15,7 +15,8 @@ and the reference law (4.15)
     ū_d = Δ⁻¹ [−K_k tanh(ε) − (0, v_r) − R(ψ)ᵀ v_c + R(ψ)ᵀ ∂p_ref/∂γ γ̇]
 
 gives V̇ = −εᵀ K_k tanh(ε) (4.21). The applied FLC command is ū_d saturated to the input set U
-(SPEC §2.1 decision), and the saturation is reported.
+(the thesis's FLC runs are saturated too), and the saturation is reported. v_r is the estimated sway
+where one exists, else 0.
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def reference_law(
 def vdot(
     eta: np.ndarray, u: float, r: float, v_r: float, current: tuple[float, float], pt: PathPoint, gains: FLCGains
 ) -> float:
-    """V̇ along the control (u, r) (SPEC §2.2 expression of (4.31))."""
+    """V̇ along the control (u, r): the left side of the contractive constraint (4.31)."""
     e1, e2 = path_error(eta, pt.p_ref)
     eps1, eps2 = e1 - gains.delta, e2
     d1, d2 = _drift(float(eta[2]), v_r, current, pt)
@@ -123,7 +124,7 @@ class OuterInput:
 
 @dataclass
 class OuterOutput:
-    """The command u_d and the telemetry of the step (SPEC §2.2 names)."""
+    """The command u_d and the telemetry of the step (the trace columns of docs/model.md §MPC)."""
 
     u_d: float
     r_d: float

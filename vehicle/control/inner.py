@@ -9,7 +9,7 @@ D(u) = diag(−X_u − X_|u|u |u|, −N_r − N_|r|r |r|), the law
 
 gives M_2 ẽ̇ = −(K_d + D(u)) ẽ (4.43) for ẽ = u − u_d with u_d constant, stable for K_d > 0. Table B1
 prints K_d = diag(−50, −50) in a sign convention where that is stable; here the magnitudes are
-used with the stable sign (SPEC §2.3). Thrust saturation and slew limits belong to the world's
+used with the stable sign (docs/model.md §inner loop). Thrust saturation and slew limits belong to the world's
 actuators, not to this law.
 
 ``coupling = True`` keeps the term (4.42) drops from the thesis's full law (4.41),

@@ -37,7 +37,7 @@ Function of one vector [x̄; p]): the condensed QP data (an SX Function, expande
 subexpressions eliminated: H, q, A and the bounds at x̄, the states eliminated by the linearised gap
 rows, :func:`qp_functions`), the ``ca.conic`` QP (``RTI_QP``, chosen by measurement, docs/decisions.md
 "SQP-RTI") and the point x̄ + Δ with g, f and the violations there; its ``stats()`` are the QP's.
-Checks (SPEC failure policy): non-finite parameters or guess → ``BAD_INPUT`` (never given to
+Checks (the MPC's failure policy, docs/model.md §MPC): non-finite parameters or guess → ``BAD_INPUT`` (never given to
 CasADi); a QP that does not report success → ``SOLVER_ERROR`` (``INFEASIBLE`` if the QP says so,
 ``MAX_ITER`` at its iteration cap); a non-finite result → ``NOT_FINITE``; a result whose bounds or
 strict rows (the linear ones: initial state, contractive row; and the first stage's: gap, obstacles at

@@ -1,13 +1,14 @@
 """Cooperative layer of one vehicle: consensus on the path parameters γ with event-triggered
-communication (thesis ch. 5, SPEC §3). A pure core: no Zenoh, no processes.
+communication (thesis ch. 5; docs/model.md §cooperation). A pure core: no Zenoh, no processes.
 
-Where it sits: in the vehicle process, between the γ packets the channel delivers (``rx(k)``,
-DESIGN §Channel) and the outer loop's virtual-target dynamics γ̇_i = ū_r(γ_i) + ũ_c^i (5.6).
+Where it sits: in the vehicle process, between the γ packets the channel delivers (``rx(k)``, the
+channel's deliveries of tick k; docs/model.md §channel) and the outer loop's virtual-target dynamics
+γ̇_i = ū_r(γ_i) + ũ_c^i (5.6).
 ``VehicleCore`` calls :meth:`Cooperation.step` at every outer-loop step t with its γ_i and the
 packets delivered since the previous step; it gets back the correction speed ũ_c^i to hold until
 the next step, and maybe a broadcast C_i = (t_k, γ_i(t_k), ũ_c^i(t_k)) (+ seq) for its modem.
 
-Per step, in order (Table 5-1 as decided in SPEC §3):
+Per step, in order (Table 5-1, read as the decisions below say):
 
 1. file the received packets C_j into the neighbour estimates (``discard_stale``: drop a packet
    whose seq is not newer than the last one from that sender);
@@ -18,8 +19,9 @@ Per step, in order (Table 5-1 as decided in SPEC §3):
 3. ũ_c^i = −K_ξ tanh(ξ̂_i), ξ̂_i = (γ_i − s_i) − mean_{j∈N_i}(γ̂_j − s_j) (5.4), (5.10) — the
    continuous law (5.7) is the same row of −K_ξ tanh(L_D (γ − s)) with the latest values —
    (optionally through a dead zone of half-width ``deadband`` on ξ̂_i), then bounded so that
-   min_speed_ratio·|ū_r| ≤ σγ̇_i ≤ u_max / |∂p_i/∂γ|, σ = sign(ū_r(γ_i)) (SPEC §3, magnitudes;
-   a path run in decreasing γ, ū_r < 0, is bounded as its mirror image);
+   min_speed_ratio·|ū_r| ≤ σγ̇_i ≤ u_max / |∂p_i/∂γ|, σ = sign(ū_r(γ_i)) (K_ξ acts in
+   γ-units/s: on a circle parametrised by angle that is far beyond a vehicle's speed, so the target is
+   kept reachable; a path run in decreasing γ, ū_r < 0, is bounded as its mirror image);
 4. advance the self-estimate γ̂_i by (5.8); broadcast when |γ_i − γ̂_i| ≥ ε (5.9) (``event``),
    every step (``continuous``), every ``period_s`` (``periodic``), at the first step, or after
    ``max_silence_s`` without a broadcast; on a broadcast the self-estimate restarts from
@@ -27,10 +29,10 @@ Per step, in order (Table 5-1 as decided in SPEC §3):
 
 Decisions (see also ``fleet/scenario/coop.py``):
 
-- ũ_c^i is recomputed at every step from the neighbour estimates (SPEC §3: Table 5-1 taken
-  literally would hold it between events and never reach consensus); what a packet carries, and
+- ũ_c^i is recomputed at every step from the neighbour estimates (Table 5-1 taken literally, with
+  its "≤" where a trigger needs "≥", would hold it between events and never reach consensus); what a packet carries, and
   what every estimate of i holds until the next packet, is ũ_c^i at the broadcast.
-- ``deadband`` (default 0: the SPEC law): with the SPEC law the ETC settles where each vehicle's
+- ``deadband`` (default 0: the law above as it stands): with that law the ETC settles where each vehicle's
   γ_i runs ahead of (or behind) what its neighbours believe by up to ε, so ξ̂_i ≠ 0 and every
   target keeps a common speed bias of up to K_ξ·tanh(ε) (3a, ε = 0.02: the lap takes 13% longer),
   and small differences of the ũ_c^j(t_k) held in the estimates make the gaps creep, so events
@@ -182,7 +184,7 @@ class CoopOutput:
 
 
 class Cooperation:
-    """Consensus + ETC of vehicle ``vid`` (thesis §5.2, SPEC §3); one :meth:`step` per outer step.
+    """Consensus + ETC of vehicle ``vid`` (thesis §5.2); one :meth:`step` per outer step.
 
     ``ids`` are all the scenario's vehicles (the graph is over them); ``path``/``speed`` are this
     vehicle's p_i(γ) and ū_r; ``u_max_mps`` its surge limit (the speed bound's u_max unless
@@ -381,7 +383,7 @@ class Cooperation:
         if cfg.mode is CoopMode.CONTINUOUS:
             return "continuous"
         if cfg.mode is CoopMode.EVENT:
-            if gap >= cfg.epsilon:  # (5.9), SPEC §3: "≥ ε", one configurable number
+            if gap >= cfg.epsilon:  # (5.9) as a trigger: "≥ ε" (the thesis writes ε²), one configurable number
                 return "event"
         elif cfg.mode is CoopMode.PERIODIC:
             if since >= cfg.period_s - _TIME_TOL_S:

@@ -1,4 +1,4 @@
-"""Moving horizon estimator of pose and speeds (thesis §4.3, (4.44)–(4.51); SPEC §2.4).
+"""Moving horizon estimator of pose and speeds (thesis §4.3, (4.44)–(4.51); docs/model.md §MHE).
 
 Where it sits: in the vehicle process, between the sensors and the rest of the vehicle. Every
 ``step_s`` the world's noisy z_η = (x, y, ψ) arrives; :meth:`MHE.step` turns it, together with the
@@ -33,14 +33,15 @@ Conventions and decisions:
 - **Heading branch.** A measured ψ may be wrapped to (−π, π] while the estimate is continuous. Each
   new z_ψ is moved by a multiple of 2π to the branch nearest the predicted heading ψ̂(k−1) + t_s r_M,
   so the window never sees a 2π jump and the cost is the plain quadratic.
-- **Zero variances** ("trusted exactly", SPEC §2.4). Every variance is floored at ``min_sigma2``
-  (default 1e-6), i.e. a zero-variance channel gets the large finite weight 1/min_sigma2 = 1e6
-  instead of being fixed. A finite weight keeps the NLP well posed when a "trusted" sample lies
-  outside U or X (e.g. a speed measurement 1.5 + ε) or disagrees with the no-sway model, and keeps one
-  solver structure for every channel set-up. The price is a residual of about (competing weight /
-  1e6) × disagreement: e.g. 5e-4 rad on exact poses fed with speeds of 0.1 m/s noise.
-- **Command channel weight.** Table B1 prints R* = 0. Read like its Q* (which SPEC §2.4 shows are
-  the weights Q*⁻¹), that is a *zero weight*: the speeds would be free in U and the commands unused;
+- **Zero variances** (a zero variance means the channel is trusted exactly). Every variance is floored
+  at ``min_sigma2`` (default 1e-6), i.e. a zero-variance channel gets the large finite weight
+  1/min_sigma2 = 1e6 instead of being fixed. A finite weight keeps the NLP well posed when a "trusted"
+  sample lies outside U or X (e.g. a speed measurement 1.5 + ε) or disagrees with the no-sway model,
+  and keeps one solver structure for every channel set-up. The price is a residual of about (competing
+  weight / 1e6) × disagreement: e.g. 5e-4 rad on exact poses fed with speeds of 0.1 m/s noise.
+- **Command channel weight.** Table B1 prints R* = 0. Read like its Q* (whose diag(100, 100, 1000)
+  are the weights Q*⁻¹ of σ² = 0.01, 0.01, 0.001), that is a *zero weight*: the speeds would be free
+  in U and the commands unused;
   read as a covariance it is an *infinite* weight, and the MHE would integrate the commands open loop
   (only the window's first pose would be estimated), blind to the inner loop's lag and to any
   current-estimate error. Neither is sensible. A command is not a measurement of the speed; its
@@ -143,7 +144,8 @@ def mhe_weights(
 
 
 def select_velocity(source: VelocityInput, *, z_nu: np.ndarray, u_d: np.ndarray) -> np.ndarray:
-    """u_M = (u_r [m/s], r [rad/s]) from the speed sensors or the held command (SPEC §2.4, §2.5)."""
+    """u_M = (u_r [m/s], r [rad/s]) from the speed sensors or the held command (scenario 4 suppresses the
+    speed sensors: the outer loop's command u_d stands in)."""
     if source is VelocityInput.MEASUREMENT:
         return np.array(z_nu, dtype=float).reshape(2)
     if source is VelocityInput.COMMAND:

@@ -7,8 +7,8 @@ loop's command when the speed sensors are suppressed) and the thrust τ = (τ_u,
 inner loop applied over the interval that just ended, and returns η̂, ν̂_r = (û_r, v̂_r, r̂) and
 ĉ = (v̂_cx, v̂_cy), which the core hands to the outer loop (``OuterInput.eta``, ``.v_r``, ``.current``).
 This is the thesis's future work (§7.2: "an ocean current state observer fully integrated in the
-MHE framework", "arrival cost approximations in the MHE") as SPEC §6 "Estimation with sway and
-current" words it. Pure CasADi/numpy: no I/O.
+MHE framework", "arrival cost approximations in the MHE"): the thesis's kinematic MHE and separate
+observer read Mares' sideslip as current (docs/model.md §MHE). Pure CasADi/numpy: no I/O.
 
 State and model (nominal Table B2/B3 parameters; the plant's (3.18)–(3.26))::
 
@@ -142,7 +142,7 @@ def discrete_model(params: HydroParams, step_s: float, *, sway_kinematics: bool 
 
 class ActuatorModel:
     """The vehicle's own model of its actuators: the slew limit then saturation of ``world/plant.py``
-    (SPEC §1), per plant substep, from the scenario's ``[vehicles.actuator]``. Gives the mean τ
+    (docs/model.md §plant), per plant substep, from the scenario's ``[vehicles.actuator]``. Gives the mean τ
     applied over a tick, the τ the MHE's model is driven by. (A copy of the world's limiter: the
     vehicle may not import the world; ``tests/test_mhe_nav.py`` checks the two agree.)"""
 

@@ -1,4 +1,4 @@
-"""Ocean-current state observer (thesis §4.4, (4.52)–(4.58); SPEC §2.5).
+"""Ocean-current state observer (thesis §4.4, (4.52)–(4.58); docs/model.md §observer).
 
 Where it sits: in the vehicle process, after the MHE (``vehicle/estimation/mhe.py``). At every estimator
 sample it takes the position p (the MHE's estimate, or the raw measurement), the heading ψ and the
@@ -54,7 +54,7 @@ estimates, 0.2 m/s current, scenario-4 noise, 4 seeds; ``bench/bench_mhe_core.py
   0.29–0.36 m/s RMS per axis MHE-fed against 0.14–0.16 m/s measurement-fed; with the arrival cost
   0.6 m/s, and at t_s = 0.2 s, N = 5 divergence (4 m/s). Default: the raw measurement.
 - **Gains.** Table B1's K_p = K_c = I (ω_n = 1 rad/s, ζ = 0.5, below 10 % in 4.8 s) are the default,
-  as SPEC §2.5 fixes them, but with them the current estimate is noisier than the current
+  as the thesis has them, but with them the current estimate is noisier than the current
   (0.14–0.27 m/s RMS) and one run in four lost its virtual target (the FLC's loop fell into a
   bang-bang oscillation, 13 m behind). K_c = 0.25 (ω_n = 0.5 rad/s, ζ = 1, below 10 % in 7.8 s, 4×
   less noise std) gave 0.08–0.10 m/s, no lost run, and MHE position RMSEs 0.28–0.45× raw

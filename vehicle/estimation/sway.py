@@ -1,6 +1,6 @@
 """Model-based sway estimate: the sway row of the nominal 3-DOF model driven by measured (u, r).
 
-Where it sits: in the vehicle process beside the current observer (SPEC §2.5), when
+Where it sits: in the vehicle process beside the current observer (``vehicle/estimation/observer.py``), when
 ``observer.sway = "model"``. The sensors measure (u_r, r) only; the observer (4.52) assumes
 v_r = (u_r, 0), so any sideslip of the vehicle is read as current. From the second row of
 M ν̇_r + C(ν_r) ν_r + D(ν_r) ν_r = τ with τ_v = 0 (no sway thrust; the small M coupling Y_ṙ ṙ is

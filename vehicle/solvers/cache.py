@@ -1,6 +1,6 @@
 """Compiled solvers, cached on disk: the NLP functions a solver evaluates, as C built once by gcc.
 
-Where it sits: between the OCP/MHE builders (vehicle/control/mpc.py, vehicle/estimation/mhe.py,
+Where it sits: between the solvers' builders (vehicle/control/runner.py, rti.py, vehicle/estimation/mhe.py,
 vehicle/estimation/mhe_nav.py) and CasADi. :func:`nlpsol` takes the same arguments as
 ``casadi.nlpsol``; it builds the symbolic solver, generates C for the functions that solver
 evaluates (``generate_dependencies``: the objective, constraints, their gradient, Jacobian and
