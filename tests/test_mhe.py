@@ -12,9 +12,10 @@ import math
 import numpy as np
 import pytest
 
+from fleet.model.angles import wrap_to_pi
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from fleet.scenario.schema import FieldError, ScenarioError, build
-from vehicle.estimation.mhe import MHE, euler_step, mhe_weights, select_velocity, unwrap_near, wrap_to_pi
+from vehicle.estimation.mhe import MHE, euler_step, mhe_weights, select_velocity
 
 SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 (SPEC §1) [m², m², rad²]
 
@@ -172,14 +173,6 @@ def test_heading_crossing_pi_has_no_jumps():
     zw[:, 2] = [wrap_to_pi(a) for a in zw[:, 2]]
     est = run(m, zw, nu)
     assert np.max(np.abs(est[:, 2] - eta[:, 2])) < 0.01  # Euler vs exact circle only
-
-
-def test_angle_helpers():
-    assert wrap_to_pi(math.pi) == pytest.approx(math.pi)
-    assert wrap_to_pi(-math.pi) == pytest.approx(math.pi)
-    assert wrap_to_pi(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
-    assert unwrap_near(-3.1, 3.1) == pytest.approx(-3.1 + 2 * math.pi)
-    assert unwrap_near(0.2, 4 * math.pi) == pytest.approx(4 * math.pi + 0.2)
 
 
 # -- solvers -------------------------------------------------------------------------------------

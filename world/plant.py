@@ -40,6 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from fleet.model.angles import wrap_to_pi
 from fleet.model.vehicles import HydroParams
 
 _State = tuple[float, float, float, float, float, float]
@@ -421,8 +422,7 @@ class Plant:
     @property
     def psi_wrapped(self) -> float:
         """Heading wrapped to (−π, π] [rad]."""
-        psi = self._s[2]
-        return math.atan2(math.sin(psi), math.cos(psi))
+        return wrap_to_pi(self._s[2])
 
     @property
     def nu_r(self) -> np.ndarray:

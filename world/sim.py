@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from fleet.bus.messages import Meas, Truth, VehicleTruth
+from fleet.model.angles import wrap_to_pi
 from fleet.scenario.config import Scenario, VehicleConfig
 from world.plant import ActuatorLimits, Plant
 from world.sensors import SensorNoise, Sensors, rng_for
@@ -93,7 +94,7 @@ class World:
         z_eta, z_nu = self.sensors[vid].measure(p.eta, p.nu_r)
         return Meas(
             k=self.k, vid=vid, x_m=float(z_eta[0]), y_m=float(z_eta[1]),
-            psi_rad=math.atan2(math.sin(z_eta[2]), math.cos(z_eta[2])),  # a compass reads (−π, π]
+            psi_rad=wrap_to_pi(z_eta[2]),  # a compass reads (−π, π]
             u_mps=float(z_nu[0]), r_radps=float(z_nu[1]),
         )  # fmt: skip
 

@@ -38,6 +38,8 @@ from typing import Any
 
 import numpy as np
 
+from fleet.model.angles import wrap_to_pi
+
 log = logging.getLogger("report")
 
 DPI = 120
@@ -201,10 +203,6 @@ def _colours(run: RunData) -> dict[str, str]:
             extra += 1
         out[vid] = pal[index[vid] % len(pal)]
     return out
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
 
 
 def _gamma_unit(run: RunData) -> str:
@@ -711,7 +709,7 @@ def fig_estimates(run: RunData, Figure: Any) -> Any | None:
         add(pos, vid, "x", err("x_hat", s["x"]), err("x_meas", s["x"]), "-")
         add(pos, vid, "y", err("y_hat", s["y"]), err("y_meas", s["y"]), "--")
         dh, dm = err("psi_hat", s["psi"]), err("psi_meas", s["psi"])
-        add(head, vid, "ψ", None if dh is None else _wrap(dh), None if dm is None else _wrap(dm), "-")
+        add(head, vid, "ψ", None if dh is None else wrap_to_pi(dh), None if dm is None else wrap_to_pi(dm), "-")
         u_r = _true_relative_surge(run, vid)
         add(surge, vid, "u_r", err("u_hat", u_r), err("u_meas", u_r) if run.col(vid, "u_hat") is not None else None,
             "-")

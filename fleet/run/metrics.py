@@ -15,6 +15,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from fleet.model.angles import wrap_to_pi
 from fleet.model.paths import NominalFlow, Path, SpeedProfile
 from fleet.scenario.coop import connected_components
 
@@ -149,10 +150,6 @@ def vehicle_metrics(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
     return out
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
 def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[float]) -> dict[str, float]:
     """Estimator quality against the truth: position and heading RMSE of the estimate the outer loop
     used and of the raw measurement, and the current observer's error (SPEC §2.4–2.5)."""
@@ -165,7 +162,7 @@ def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[f
         if sel.any():
             dx = x_s[sel] - truth["x"][sel]
             dy = column(rows, f"y_{suffix}")[0][sel] - truth["y"][sel]
-            dpsi = _wrap(column(rows, f"psi_{suffix}")[0][sel] - truth["psi"][sel])
+            dpsi = wrap_to_pi(column(rows, f"psi_{suffix}")[0][sel] - truth["psi"][sel])
             out[f"{name}_rmse_xy_m"] = float(np.sqrt(np.mean(dx**2 + dy**2)))
             out[f"{name}_rmse_psi_rad"] = float(np.sqrt(np.mean(dpsi**2)))
     cx, has_c = column(rows, "cx_hat")

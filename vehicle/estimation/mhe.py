@@ -31,8 +31,9 @@ Conventions and decisions:
   no ν(k)). With one sample only: z_η(k) itself and u_M saturated to U. ψ̂ is continuous (never
   wrapped); wrap it where a wrapped angle is needed.
 - **Heading branch.** A measured ψ may be wrapped to (−π, π] while the estimate is continuous. Each
-  new z_ψ is moved by a multiple of 2π to the branch nearest the predicted heading ψ̂(k−1) + t_s r_M,
-  so the window never sees a 2π jump and the cost is the plain quadratic.
+  new z_ψ is moved by a multiple of 2π to the branch nearest the predicted heading ψ̂(k−1) + t_s r_M
+  (:func:`fleet.model.angles.unwrap_near`), so the window never sees a 2π jump and the cost is the
+  plain quadratic.
 - **Zero variances** (a zero variance means the channel is trusted exactly). Every variance is floored
   at ``min_sigma2`` (default 1e-6), i.e. a zero-variance channel gets the large finite weight
   1/min_sigma2 = 1e6 instead of being fixed. A finite weight keeps the NLP well posed when a "trusted"
@@ -93,6 +94,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from fleet.model.angles import unwrap_near
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from vehicle.control.flc import InputSet
 from vehicle.solvers import cache as solver_cache
@@ -103,21 +105,8 @@ _NU = 2  # ν = (u, r)
 
 
 # --------------------------------------------------------------------------------------------
-# Angles, weights, model
+# Weights, model
 # --------------------------------------------------------------------------------------------
-
-
-def wrap_to_pi(angle: float) -> float:
-    """The angle in (−π, π]."""
-    a = math.fmod(angle + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
-
-
-def unwrap_near(angle: float, reference: float) -> float:
-    """``angle`` moved by a multiple of 2π to the branch nearest ``reference``."""
-    return reference + wrap_to_pi(angle - reference)
 
 
 def mhe_weights(

@@ -73,6 +73,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from fleet.model.angles import unwrap_near
 from fleet.model.vehicles import HydroParams
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from vehicle.solvers import cache as solver_cache
@@ -84,10 +85,6 @@ NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
 NZ = 5  # measured (x, y, ψ, u_r, r)
 NT = 2  # τ = (τ_u, τ_r)
 _H_ROWS = (0, 1, 2, 3, 5)  # h(x) = (x, y, ψ, u_r, r)
-
-
-def wrap_to_pi(angle: float) -> float:
-    return math.atan2(math.sin(angle), math.cos(angle))
 
 
 # --------------------------------------------------------------------------------------------
@@ -537,7 +534,7 @@ class NavMHE:
             return self.estimate  # type: ignore[return-value]
 
         x_pred = self.predict(self._estimate, tau)
-        z[2] = x_pred[2] + wrap_to_pi(z[2] - x_pred[2])  # heading branch nearest the prediction
+        z[2] = unwrap_near(z[2], x_pred[2])  # heading branch nearest the prediction
         if len(self._z) == self.n_max + 1:
             if self.cfg.arrival_cost:
                 self._absorb(self._z[0], self._tau[0])
