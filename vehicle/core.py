@@ -5,12 +5,16 @@ vehicle's sensor readings and the γ packets the channel delivered; it returns t
 to hold over [t_k, t_{k+1}), the packets to hand the modem, and (at outer-loop steps) telemetry.
 Per tick, in order (thesis Fig. 4-2):
 
-    measurements ─▶ estimator (MHE, §2.4) ─▶ current observer (§2.5) ─▶ outer loop (FLC / MPC /
-    L-MPC, every t_s) ─▶ inner loop (every tick, (4.43)) ─▶ τ;      γ̇ = u_ref(γ) + ũ_c (4.28)
+    measurements ─▶ estimator (MHE (4.44)–(4.51)) ─▶ current observer ((4.52)–(4.58)) ─▶ outer loop
+    (FLC / MPC / L-MPC, every t_s) ─▶ inner loop (every tick, (4.43)) ─▶ τ;   γ̇ = u_ref(γ) + ũ_c (4.28)
 
-With ``mhe.model = "dynamic"`` the first two stages are one: the sway-aware MHE
-(``vehicle/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ this core
-applied (through its own actuator model), and no observer runs.
+The stages live by role: the estimators in ``vehicle/estimation/`` (``mhe.py``, ``observer.py``,
+``sway.py``), the outer and inner loops in ``vehicle/control/`` (``flc.py``, ``mpc.py`` with its OCP
+and solver instances, ``inner.py``), what the vehicle shares with its neighbours in
+``vehicle/cooperation/`` (``consensus.py``: ũ_c and the γ packets; ``collision.py``: the shared
+plans). With ``mhe.model = "dynamic"`` the first two stages are one: the sway-aware MHE
+(``vehicle/estimation/mhe_nav.py``) estimates η, ν_r and the current from the measurements and the τ
+this core applied (through its own actuator model), and no observer runs.
 
 Each stage is an object with one ``step`` method, built once here from the scenario.
 """
@@ -25,9 +29,9 @@ import numpy as np
 from fleet.bus.messages import Delivered, DeliveredTrajectory, Meas, Packet, TrajectoryPacket
 from fleet.scenario.config import Controller, Scenario
 from fleet.scenario.estimation import MHEModel, PositionInput, SwayEstimate, VelocityInput
-from vehicle.coop import Cooperation
-from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
-from vehicle.inner import InnerLoop
+from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
+from vehicle.control.inner import InnerLoop
+from vehicle.cooperation.consensus import Cooperation
 
 
 def build_outer_loop(sc: Scenario, vid: str):
@@ -38,7 +42,7 @@ def build_outer_loop(sc: Scenario, vid: str):
     inputs = InputSet(u_min=v.inputs.u_min_mps, u_max=v.inputs.u_max_mps, r_max=v.inputs.r_max_radps)
     if v.controller is Controller.FLC:
         return FLC(path=path, speed=speed, gains=gains, inputs=inputs)
-    from vehicle.mpc import MPC  # CasADi is loaded only by vehicles that need it
+    from vehicle.control.mpc import MPC  # CasADi is loaded only by vehicles that need it
 
     obstacles = [(o.center[0], o.center[1], o.radius) for o in sc.obstacles]
     return MPC(path=path, speed=speed, gains=gains, inputs=inputs, cfg=v.mpc, obstacles=obstacles,
@@ -83,9 +87,9 @@ class VehicleCore:
         self._is_mpc = v.controller is not Controller.FLC
         self.eta_hat: np.ndarray | None = None  # the pose estimate of the last step (dead reckoning)
         self._adopt_until_s: float | None = None  # rejoining: take γ from the neighbours until then
-        self.neighbour_plans = self.plan_trigger = None  # collision avoidance (vehicle/collision.py)
+        self.neighbour_plans = self.plan_trigger = None  # collision avoidance (vehicle/cooperation/collision.py)
         if sc.collision.enabled and self._is_mpc:
-            from vehicle.collision import NeighbourPlans, PlanTrigger
+            from vehicle.cooperation.collision import NeighbourPlans, PlanTrigger
 
             ts = sc.time.control_step_s
             self.neighbour_plans = NeighbourPlans(
@@ -103,7 +107,7 @@ class VehicleCore:
         p = (meas.x_m, meas.y_m)
         self.gamma = float(self.path.closest_gamma(p, self.cfg.gamma0))
         if self.observer is not None:
-            from vehicle.observer import CurrentObserver
+            from vehicle.estimation.observer import CurrentObserver
 
             self.observer = CurrentObserver(self.cfg.observer, p0=p, dt_s=self.tick_s)
         if self.coop is not None:
@@ -113,7 +117,7 @@ class VehicleCore:
             if window is not None:
                 self._adopt_until_s = k * self.tick_s + window
 
-    # -- navigation: MHE (§2.4) and current observer (§2.5) ------------------------------------------
+    # -- navigation: MHE and current observer (vehicle/estimation) ------------------------------------
     def _build_estimators(self, sc: Scenario, v) -> None:
         self.mhe = None
         self.mhe_ticks = 0
@@ -126,7 +130,7 @@ class VehicleCore:
         self._shadow_tel: dict[str, float] = {}
         self._tau_applied: list[np.ndarray] = []  # mean τ of each tick since the last MHE sample
         if v.mhe.enabled and v.mhe.model is MHEModel.DYNAMIC:
-            from vehicle.mhe_nav import ActuatorModel, NavMHE
+            from vehicle.estimation.mhe_nav import ActuatorModel, NavMHE
 
             s = v.sensors
             kw = dict(params=v.model.params, sigma2_eta=(s.sigma2_x_m2, s.sigma2_y_m2, s.sigma2_psi_rad2),
@@ -146,7 +150,7 @@ class VehicleCore:
             self.v_hat = 0.0
             return
         if v.mhe.enabled:
-            from vehicle.mhe import MHE  # CasADi only where it is needed
+            from vehicle.estimation.mhe import MHE  # CasADi only where it is needed
 
             s = v.sensors
             self.mhe = MHE(v.mhe, sigma2_eta=(s.sigma2_x_m2, s.sigma2_y_m2, s.sigma2_psi_rad2),
@@ -155,14 +159,14 @@ class VehicleCore:
                                            r_max=v.inputs.r_max_radps))
             self.mhe_ticks = round(v.mhe.step_s / sc.time.tick_s)
         self.sway = None
-        self.v_hat = 0.0  # sway estimate (0 where none exists, SPEC §2.1)
+        self.v_hat = 0.0  # sway estimate (0 where none exists: the FLC's (0, v_r) term is then 0)
         if v.observer.enabled and v.observer.sway is SwayEstimate.MODEL:
-            from vehicle.sway import SwayModel
+            from vehicle.estimation.sway import SwayModel
 
             self.sway = SwayModel(v.model.params)
         self.observer = None
         if v.observer.enabled:
-            from vehicle.observer import CurrentObserver
+            from vehicle.estimation.observer import CurrentObserver
 
             self.observer = CurrentObserver(v.observer, p0=v.start[:2], dt_s=sc.time.tick_s)
             self.current_hat = tuple(float(c) for c in v.observer.c0_mps)
@@ -238,7 +242,7 @@ class VehicleCore:
         return eta + dt * np.array([nu[0] * c + self.current_hat[0], nu[0] * s + self.current_hat[1], nu[1]])
 
     def gamma_dot(self, gamma: float) -> float:
-        """γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6) (+ v_γ for lmpc-vt, SPEC §2.2 decision (3))."""
+        """γ̇ = u_ref(γ) + ũ_c (4.28)/(5.6) (+ v_γ for lmpc-vt: the optimised change of the target's speed)."""
         return float(self.speed.gamma_dot(self.path, gamma)) + self.u_c + self.v_gamma
 
     def _advance_gamma(self) -> None:

@@ -1,14 +1,14 @@
 """Sway-aware moving horizon estimator: pose, relative velocities and the current in one MHE.
 
-Where it sits: in the vehicle process, in place of the thesis's MHE (``vehicle/mhe.py``) *and* its
-current observer (``vehicle/observer.py``) when ``vehicles.<id>.mhe.model = "dynamic"``. Every
+Where it sits: in the vehicle process, in place of the thesis's MHE (``vehicle/estimation/mhe.py``) *and* its
+current observer (``vehicle/estimation/observer.py``) when ``vehicles.<id>.mhe.model = "dynamic"``. Every
 ``step_s`` it takes the noisy pose z_η, the velocity sample u_M = (u, r) (speed sensors, or the outer
 loop's command when the speed sensors are suppressed) and the thrust τ = (τ_u, τ_r) the vehicle's own
 inner loop applied over the interval that just ended, and returns η̂, ν̂_r = (û_r, v̂_r, r̂) and
 ĉ = (v̂_cx, v̂_cy), which the core hands to the outer loop (``OuterInput.eta``, ``.v_r``, ``.current``).
 This is the thesis's future work (§7.2: "an ocean current state observer fully integrated in the
-MHE framework", "arrival cost approximations in the MHE") as SPEC §6 "Estimation with sway and
-current" words it. Pure CasADi/numpy: no I/O.
+MHE framework", "arrival cost approximations in the MHE"): the thesis's kinematic MHE and separate
+observer read Mares' sideslip as current (docs/model.md §MHE). Pure CasADi/numpy: no I/O.
 
 State and model (nominal Table B2/B3 parameters; the plant's (3.18)–(3.26))::
 
@@ -43,7 +43,7 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   (m − Y_v̇ − m + X_u̇) u v of a turning Mares (~4 N m) holds r about 0.07 rad/s off r_d against the
   inner loop's K_d = 50. Measured on the simulated circle of ``tests/test_mhe_nav.py`` (after a hard
   turn, current walk 1e-6 per step): mean current error 0.023 m/s with the commands weighted as in
-  ``vehicle/mhe.py``, 0.010 without; sway bias 0.018 against 0.002 m/s.
+  ``vehicle/estimation/mhe.py``, 0.010 without; sway bias 0.018 against 0.002 m/s.
 - **Current in the state**, a random walk with a small ``current_sigma2`` per step: the current
   changes only slowly, so a transient sideslip (an approach turn at r = 0.5 rad/s) goes to v_r
   (fast, through w_v), not to ĉ — the mechanism that made the thesis's observer lose AUV2.
@@ -54,7 +54,7 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   current from ``observer.c0_mps``) with wide variances. Without the arrival cost the current rests
   on one window of data (1 s): ``tests/test_mhe_nav.py`` shows the difference.
 - **Heading branch**, **variance floor** (of the measurement variances; the process variances are
-  used as given) and the timing of u_M are those of ``vehicle/mhe.py``.
+  used as given) and the timing of u_M are those of ``vehicle/estimation/mhe.py``.
 - **Solver**: Gauss-Newton on the condensed window (:class:`GaussNewtonWindow`, the default with the
   arrival cost), or fatrop on the structure above (gap rows first); IPOPT as the reference.
   Status checked at every solve; on failure the output is the model's one-step prediction of the
@@ -73,20 +73,18 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from fleet.model.angles import unwrap_near
 from fleet.model.vehicles import HydroParams
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
-from vehicle import solver_cache
-from vehicle.buffered import Buffered
+from vehicle.solvers import cache as solver_cache
+from vehicle.solvers.buffered import Buffered
+from vehicle.solvers.options import mhe_plugin, nlpsol_options
 
 NX = 8  # (x, y, ψ, u_r, v_r, r, v_cx, v_cy)
 NW = 5  # process noise on (u_r, v_r, r, v_cx, v_cy)
 NZ = 5  # measured (x, y, ψ, u_r, r)
 NT = 2  # τ = (τ_u, τ_r)
 _H_ROWS = (0, 1, 2, 3, 5)  # h(x) = (x, y, ψ, u_r, r)
-
-
-def wrap_to_pi(angle: float) -> float:
-    return math.atan2(math.sin(angle), math.cos(angle))
 
 
 # --------------------------------------------------------------------------------------------
@@ -141,7 +139,7 @@ def discrete_model(params: HydroParams, step_s: float, *, sway_kinematics: bool 
 
 class ActuatorModel:
     """The vehicle's own model of its actuators: the slew limit then saturation of ``world/plant.py``
-    (SPEC §1), per plant substep, from the scenario's ``[vehicles.actuator]``. Gives the mean τ
+    (docs/model.md §plant), per plant substep, from the scenario's ``[vehicles.actuator]``. Gives the mean τ
     applied over a tick, the τ the MHE's model is driven by. (A copy of the world's limiter: the
     vehicle may not import the world; ``tests/test_mhe_nav.py`` checks the two agree.)"""
 
@@ -185,23 +183,6 @@ class _Window:
     ubg: np.ndarray
 
 
-def _options(kind: MHESolver, n: int, tol: float, max_iter: int) -> tuple[str, dict[str, Any]]:
-    common: dict[str, Any] = {"expand": True, "print_time": False}
-    if kind is MHESolver.FATROP:
-        # no inequalities: the barrier is idle, and a small initial μ saves fatrop ~35 % (measured)
-        return "fatrop", {**common, "structure_detection": "auto", "equality": [True] * (NX * n),
-                          "fatrop": {"print_level": 0, "tol": tol, "max_iter": max_iter, "mu_init": 1e-6}}
-    if kind is MHESolver.IPOPT:
-        return "ipopt", {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter}}
-    if kind is MHESolver.SQP_QRQP:
-        return "sqpmethod", {**common, "qpsol": "qrqp", "convexify_strategy": "eigen-clip",
-                             "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False,
-                                               "error_on_fail": False},
-                             "print_header": False, "print_iteration": False, "print_status": False,
-                             "tol_pr": tol, "tol_du": tol, "max_iter": max_iter}
-    raise ValueError(f"unknown MHE solver {kind!r}")  # pragma: no cover
-
-
 def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray, kind: MHESolver, tol: float,
                  max_iter: int) -> _Window:
     """The NLP for n ≥ 1 intervals. x = [x_0, w_0, x_1, w_1, …, x_n]; p = [z (5×(n+1)), τ (2×n), x̄, P⁻¹]."""
@@ -225,7 +206,9 @@ def build_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarra
             gap.append(xs[i + 1] - f_disc(xs[i], tau[:, i]) - ca.mtimes(g_mat, ws[i]))
     nlp = {"x": ca.vertcat(*dec), "p": ca.vertcat(ca.vec(z), ca.vec(tau), x_bar, ca.vec(p_inv)),
            "f": cost, "g": ca.vertcat(*gap)}
-    plugin, opts = _options(kind, n, tol, max_iter)
+    plugin = mhe_plugin(kind)
+    # no inequalities: the barrier is idle, and a small initial μ saves fatrop ~35 % (measured)
+    opts = nlpsol_options(plugin, tol=tol, max_iter=max_iter, equality=[True] * (NX * n), fatrop_mu_init=1e-6)
     solver = solver_cache.nlpsol(f"mhe_nav_{kind.name.lower()}_{n}", plugin, nlp, opts)  # compiled C, cached
     zeros = np.zeros(NX * n)
     return _Window(n=n, solver=solver, lbg=zeros, ubg=zeros)
@@ -440,7 +423,7 @@ class NavMHE:
     Args:
         cfg: the vehicle's ``[vehicles.mhe]`` (``model = "dynamic"``).
         params: the *nominal* hydrodynamic parameters (never the sampled true plant's).
-        sigma2_eta, sigma2_nu: sensor variances as for :class:`vehicle.mhe.MHE`.
+        sigma2_eta, sigma2_nu: sensor variances as for :class:`vehicle.estimation.mhe.MHE`.
         sway_kinematics: the plant key ``plant.sway_kinematics`` (the vehicle models its own physics).
         nu0: (u_r, v_r, r) at the start [m/s, m/s, rad/s]; c0: the prior current [m/s].
         solver: overrides ``cfg.resolved_solver`` (e.g. IPOPT as a shadow in a benchmark).
@@ -531,7 +514,7 @@ class NavMHE:
 
     # -- one sample ---------------------------------------------------------------------------
     def step(self, z_eta, u_M, tau) -> NavEstimate:
-        """One sample: z_η = (x, y, ψ) now, u_M = (u, r) (see ``vehicle/mhe.py`` for its timing), τ =
+        """One sample: z_η = (x, y, ψ) now, u_M = (u, r) (see ``vehicle/estimation/mhe.py`` for its timing), τ =
         (τ_u [N], τ_r [N m]) applied over the interval that ended now (its mean)."""
         z_eta = np.asarray(z_eta, float).reshape(-1)
         u_m = np.asarray(u_M, float).reshape(-1)
@@ -551,7 +534,7 @@ class NavMHE:
             return self.estimate  # type: ignore[return-value]
 
         x_pred = self.predict(self._estimate, tau)
-        z[2] = x_pred[2] + wrap_to_pi(z[2] - x_pred[2])  # heading branch nearest the prediction
+        z[2] = unwrap_near(z[2], x_pred[2])  # heading branch nearest the prediction
         if len(self._z) == self.n_max + 1:
             if self.cfg.arrival_cost:
                 self._absorb(self._z[0], self._tau[0])

@@ -1,10 +1,10 @@
-"""Moving horizon estimator of pose and speeds (thesis §4.3, (4.44)–(4.51); SPEC §2.4).
+"""Moving horizon estimator of pose and speeds (thesis §4.3, (4.44)–(4.51); docs/model.md §MHE).
 
 Where it sits: in the vehicle process, between the sensors and the rest of the vehicle. Every
 ``step_s`` the world's noisy z_η = (x, y, ψ) arrives; :meth:`MHE.step` turns it, together with the
 velocity sample u_M = (u_r, r) (the speed sensors z_ν, or the outer loop's command u_d when the speed
 sensors are suppressed, thesis Fig. 6-1) and the current estimate v̂_c of the ocean current observer
-(``vehicle/observer.py``), into the estimate (x̂, ŷ, ψ̂, û, r̂) at the newest sample. That estimate
+(``vehicle/estimation/observer.py``), into the estimate (x̂, ŷ, ψ̂, û, r̂) at the newest sample. That estimate
 feeds the current observer and the outer loop (FLC / L-MPC). Pure CasADi/numpy: no I/O, no clock
 other than the CPU-time telemetry.
 
@@ -31,16 +31,18 @@ Conventions and decisions:
   no ν(k)). With one sample only: z_η(k) itself and u_M saturated to U. ψ̂ is continuous (never
   wrapped); wrap it where a wrapped angle is needed.
 - **Heading branch.** A measured ψ may be wrapped to (−π, π] while the estimate is continuous. Each
-  new z_ψ is moved by a multiple of 2π to the branch nearest the predicted heading ψ̂(k−1) + t_s r_M,
-  so the window never sees a 2π jump and the cost is the plain quadratic.
-- **Zero variances** ("trusted exactly", SPEC §2.4). Every variance is floored at ``min_sigma2``
-  (default 1e-6), i.e. a zero-variance channel gets the large finite weight 1/min_sigma2 = 1e6
-  instead of being fixed. A finite weight keeps the NLP well posed when a "trusted" sample lies
-  outside U or X (e.g. a speed measurement 1.5 + ε) or disagrees with the no-sway model, and keeps one
-  solver structure for every channel set-up. The price is a residual of about (competing weight /
-  1e6) × disagreement: e.g. 5e-4 rad on exact poses fed with speeds of 0.1 m/s noise.
-- **Command channel weight.** Table B1 prints R* = 0. Read like its Q* (which SPEC §2.4 shows are
-  the weights Q*⁻¹), that is a *zero weight*: the speeds would be free in U and the commands unused;
+  new z_ψ is moved by a multiple of 2π to the branch nearest the predicted heading ψ̂(k−1) + t_s r_M
+  (:func:`fleet.model.angles.unwrap_near`), so the window never sees a 2π jump and the cost is the
+  plain quadratic.
+- **Zero variances** (a zero variance means the channel is trusted exactly). Every variance is floored
+  at ``min_sigma2`` (default 1e-6), i.e. a zero-variance channel gets the large finite weight
+  1/min_sigma2 = 1e6 instead of being fixed. A finite weight keeps the NLP well posed when a "trusted"
+  sample lies outside U or X (e.g. a speed measurement 1.5 + ε) or disagrees with the no-sway model,
+  and keeps one solver structure for every channel set-up. The price is a residual of about (competing
+  weight / 1e6) × disagreement: e.g. 5e-4 rad on exact poses fed with speeds of 0.1 m/s noise.
+- **Command channel weight.** Table B1 prints R* = 0. Read like its Q* (whose diag(100, 100, 1000)
+  are the weights Q*⁻¹ of σ² = 0.01, 0.01, 0.001), that is a *zero weight*: the speeds would be free
+  in U and the commands unused;
   read as a covariance it is an *infinite* weight, and the MHE would integrate the commands open loop
   (only the window's first pose would be estimated), blind to the inner loop's lag and to any
   current-estimate error. Neither is sensible. A command is not a measurement of the speed; its
@@ -74,7 +76,7 @@ Conventions and decisions:
       c_hat = observer.step(z_eta[:2], est[2], u_M[0], cfg.step_s)           # v̂_c for the next one
 
   The observer takes the *measured* position by default: feeding it the MHE's output, which was
-  computed with v̂_c, closes an unstable estimator loop (``vehicle/observer.py``).
+  computed with v̂_c, closes an unstable estimator loop (``vehicle/estimation/observer.py``).
 
 - **Solvers.** One solver per window length 1 … N_MHE, all built at construction (nothing is built
   in the loop), SX-expanded. ``fatrop`` (default) or ``sqpmethod`` + ``qrqp``; IPOPT as the
@@ -88,35 +90,23 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
 
 import casadi as ca
 import numpy as np
 
+from fleet.model.angles import unwrap_near
 from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
-from vehicle import solver_cache
-from vehicle.flc import InputSet
+from vehicle.control.flc import InputSet
+from vehicle.solvers import cache as solver_cache
+from vehicle.solvers.options import mhe_plugin, nlpsol_options
 
 _NX = 3  # η = (x, y, ψ)
 _NU = 2  # ν = (u, r)
 
 
 # --------------------------------------------------------------------------------------------
-# Angles, weights, model
+# Weights, model
 # --------------------------------------------------------------------------------------------
-
-
-def wrap_to_pi(angle: float) -> float:
-    """The angle in (−π, π]."""
-    a = math.fmod(angle + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
-
-
-def unwrap_near(angle: float, reference: float) -> float:
-    """``angle`` moved by a multiple of 2π to the branch nearest ``reference``."""
-    return reference + wrap_to_pi(angle - reference)
 
 
 def mhe_weights(
@@ -143,7 +133,8 @@ def mhe_weights(
 
 
 def select_velocity(source: VelocityInput, *, z_nu: np.ndarray, u_d: np.ndarray) -> np.ndarray:
-    """u_M = (u_r [m/s], r [rad/s]) from the speed sensors or the held command (SPEC §2.4, §2.5)."""
+    """u_M = (u_r [m/s], r [rad/s]) from the speed sensors or the held command (scenario 4 suppresses the
+    speed sensors: the outer loop's command u_d stands in)."""
     if source is VelocityInput.MEASUREMENT:
         return np.array(z_nu, dtype=float).reshape(2)
     if source is VelocityInput.COMMAND:
@@ -186,33 +177,6 @@ class _WindowSolver:
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
-
-
-def _solver_options(kind: MHESolver, n: int, tol: float, max_iter: int) -> tuple[str, dict[str, Any]]:
-    common: dict[str, Any] = {"expand": True, "print_time": False}
-    if kind is MHESolver.FATROP:
-        return "fatrop", {
-            **common,
-            "structure_detection": "auto",
-            "equality": [True] * (_NX * n),
-            "fatrop": {"print_level": 0, "tol": tol, "max_iter": max_iter},
-        }
-    if kind is MHESolver.SQP_QRQP:
-        return "sqpmethod", {
-            **common,
-            "qpsol": "qrqp",
-            "qpsol_options": {"print_iter": False, "print_header": False, "print_info": False, "error_on_fail": False},
-            "convexify_strategy": "eigen-clip",
-            "print_header": False,
-            "print_iteration": False,
-            "print_status": False,
-            "tol_pr": tol,
-            "tol_du": tol,
-            "max_iter": max_iter,
-        }
-    if kind is MHESolver.IPOPT:
-        return "ipopt", {**common, "ipopt": {"print_level": 0, "sb": "yes", "tol": tol, "max_iter": max_iter}}
-    raise ValueError(f"unknown MHE solver {kind!r}")  # pragma: no cover
 
 
 def build_window_solver(
@@ -269,7 +233,8 @@ def build_window_solver(
         "f": cost,
         "g": ca.vertcat(*gap),
     }
-    plugin, opts = _solver_options(kind, n, tol, max_iter)
+    plugin = mhe_plugin(kind)
+    opts = nlpsol_options(plugin, tol=tol, max_iter=max_iter, equality=[True] * (_NX * n))
     solver = solver_cache.nlpsol(f"mhe_{kind.name.lower()}_{n}", plugin, nlp, opts)  # compiled C, cached
 
     if position_box_m is None:
