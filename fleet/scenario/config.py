@@ -8,14 +8,16 @@ read the same numbers. ``docs/scenarios.md`` documents every key.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import enum
 import importlib.resources
 import math
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from fleet.model.paths import Circle, Line, Path, Sinusoid, SpeedProfile, UTurn
 from fleet.model.vehicles import VehicleModel
@@ -23,10 +25,14 @@ from fleet.scenario.channel import ChannelConfig
 from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.coop import CooperationConfig
 from fleet.scenario.estimation import MHEConfig, ObserverConfig
+from fleet.scenario.extends import EXTENDS, REMOVE, merge_scenario, remove_keys
 from fleet.scenario.faults import FaultsConfig
 from fleet.scenario.groups import expand
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError, ScenarioError, build, check_safe_name, dumps_toml, to_plain
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -434,12 +440,40 @@ def bundled_names() -> list[str]:
 
 
 def bundled_description(name: str) -> str:
-    raw = tomllib.loads(importlib.resources.files("scenarios").joinpath(f"{name}.toml").read_text())
-    return str(raw.get("scenario", {}).get("description", ""))
+    meta = read_raw(name)[0].get("scenario", {})
+    return str(meta.get("description", "")) if isinstance(meta, dict) else ""
 
 
-def read_raw(spec: str) -> tuple[dict[str, Any], str]:
-    """The raw TOML tables of a bundled scenario name or a file path, and a name for errors."""
+def _bundled_dir() -> Traversable:
+    return importlib.resources.files("scenarios")
+
+
+def _read_toml(file: Traversable | FsPath, label: str) -> dict[str, Any]:
+    try:
+        text = file.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        bad = exc.object[exc.start:exc.start + 1]
+        raise ScenarioError(label, "", f"not UTF-8 text (byte {exc.start}: {bad!r})") from None
+    except OSError as exc:
+        raise ScenarioError(label, "", f"cannot read the file ({exc.strerror or exc})") from None
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(label, "", f"invalid TOML: {exc}") from None
+
+
+@dataclass(frozen=True)
+class _Source:
+    """One scenario file: ``label`` names it in errors, ``folder`` is where the paths in its
+    ``extends`` start, ``identity`` tells two routes to one file apart from two files (cycles)."""
+
+    label: str
+    folder: Traversable | FsPath
+    identity: str
+
+
+def _open_spec(spec: str) -> tuple[dict[str, Any], _Source]:
+    """The raw tables of a bundled scenario name or a file path as given on the command line."""
     p = FsPath(spec)
     # a file path; a folder that happens to share a bundled scenario's name (a run folder "1b/") is not one
     if "\0" in spec:
@@ -447,23 +481,73 @@ def read_raw(spec: str) -> tuple[dict[str, Any], str]:
     if spec.endswith(".toml") or p.is_file() or (p.exists() and not (p.is_dir() and spec in bundled_names())):
         if not p.is_file():
             raise ScenarioError(spec, "", "no such scenario file")
-        try:
-            text, label = p.read_text(encoding="utf-8"), str(p)
-        except UnicodeDecodeError as exc:
-            bad = exc.object[exc.start:exc.start + 1]
-            raise ScenarioError(str(p), "", f"not UTF-8 text (byte {exc.start}: {bad!r})") from None
-        except OSError as exc:
-            raise ScenarioError(str(p), "", f"cannot read the file ({exc.strerror or exc})") from None
-    else:
-        res = importlib.resources.files("scenarios").joinpath(f"{spec}.toml")
-        if not res.is_file():
+        return _read_toml(p, str(p)), _Source(str(p), p.parent, os.path.realpath(p))
+    if spec not in bundled_names():
+        names = ", ".join(bundled_names())
+        raise ScenarioError(spec, "", f"not a bundled scenario (bundled: {names}) nor a .toml file")
+    return _open_bundled(f"{spec}.toml")
+
+
+def _open_bundled(file_name: str) -> tuple[dict[str, Any], _Source]:
+    label = f"scenarios/{file_name}"
+    return _read_toml(_bundled_dir().joinpath(file_name), label), _Source(label, _bundled_dir(), label)
+
+
+def _open_base(value: Any, source: _Source) -> tuple[dict[str, Any], _Source]:
+    """The file named by ``scenario.extends = value`` of ``source``: a path ending in ``.toml``
+    (relative to ``source``'s folder, or absolute), else a bundled scenario's name."""
+    key = f"scenario.{EXTENDS}"
+    if not isinstance(value, str) or not value or "\0" in value:
+        raise ScenarioError(source.label, key, f"expected a bundled scenario name or a .toml file, got {value!r}")
+    if not value.endswith(".toml"):
+        if value not in bundled_names():
             names = ", ".join(bundled_names())
-            raise ScenarioError(spec, "", f"not a bundled scenario (bundled: {names}) nor a .toml file")
-        text, label = res.read_text(encoding="utf-8"), f"scenarios/{spec}.toml"
-    try:
-        return tomllib.loads(text), label
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(label, "", f"invalid TOML: {exc}") from None
+            raise ScenarioError(source.label, key, f"{value!r} is not a bundled scenario (bundled: {names}) "
+                                "nor a .toml file")
+        return _open_bundled(f"{value}.toml")
+    if isinstance(source.folder, FsPath):
+        path = FsPath(os.path.normpath(source.folder / value))  # an absolute value stays absolute
+        if not path.is_file():
+            raise ScenarioError(source.label, key, f"no such scenario file {str(path)!r}")
+        return _read_toml(path, str(path)), _Source(str(path), path.parent, os.path.realpath(path))
+    if "/" in value or not source.folder.joinpath(value).is_file():  # a bundled file: a sibling only
+        raise ScenarioError(source.label, key, f"no bundled scenario file {value!r}")
+    return _open_bundled(value)
+
+
+def _resolve(raw: dict[str, Any], source: _Source, chain: tuple[_Source, ...]) -> list[tuple[dict[str, Any], str]]:
+    """``raw`` with its ``extends`` resolved: [(tables, label)] of this file and of each base
+    below it (each merged as far as that file), this file first."""
+    meta = raw.get("scenario")
+    if not isinstance(meta, dict) or (EXTENDS not in meta and REMOVE not in meta):
+        return [(raw, source.label)]
+    if EXTENDS not in meta:
+        raise ScenarioError(source.label, f"scenario.{REMOVE}", f"only in a file that extends another "
+                            f"(scenario.{EXTENDS})")
+    base_raw, base = _open_base(meta.pop(EXTENDS), source)
+    removals = meta.pop(REMOVE, [])
+    chain = (*chain, source)
+    seen = [s.identity for s in chain]
+    if base.identity in seen:
+        files = " -> ".join([s.label for s in chain[seen.index(base.identity):]] + [base.label])
+        raise ScenarioError(source.label, f"scenario.{EXTENDS}", f"extends itself through a cycle: {files}")
+    below = _resolve(base_raw, base, chain)
+    merged = copy.deepcopy(below[0][0])
+    remove_keys(merged, removals, label=source.label, base_label=base.label)
+    return [(merge_scenario(merged, raw, source.label), source.label), *below]
+
+
+def read_chain(spec: str) -> list[tuple[dict[str, Any], str]]:
+    """The raw tables of a bundled scenario name or a file path with ``extends`` resolved, and a
+    name for errors; then the same for each base it extends (docs/scenarios.md "Extending a scenario")."""
+    raw, source = _open_spec(spec)
+    return _resolve(raw, source, ())
+
+
+def read_raw(spec: str) -> tuple[dict[str, Any], str]:
+    """The raw TOML tables of a bundled scenario name or a file path (``extends`` resolved), and a
+    name for errors."""
+    return read_chain(spec)[0]
 
 
 def parse_value(text: str) -> Any:
@@ -512,7 +596,38 @@ def load_scenario(
     controller: str | None = None,
 ) -> Scenario:
     """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason."""
-    raw, label = read_raw(spec)
+    chain = read_chain(spec)
+    raw, label = chain[0]
+    try:
+        return _build(raw, label, overrides=overrides, seed=seed, duration_s=duration_s, controller=controller)
+    except ScenarioError as exc:
+        raise _blame(exc, chain) from None
+
+
+def _blame(exc: ScenarioError, chain: list[tuple[dict[str, Any], str]]) -> ScenarioError:
+    """An error of a file that extends others, on the deepest file of its chain that has it alone:
+    a key a base gets wrong is reported on that base, one the extension makes wrong on the extension."""
+    if exc.file != chain[0][1]:  # an error of an option (--controller), not of the file
+        return exc
+    for raw, label in reversed(chain[1:]):
+        try:
+            _build(raw, label)
+        except ScenarioError as alone:
+            if (alone.key, alone.reason) == (exc.key, exc.reason):
+                return alone
+    return exc
+
+
+def _build(
+    raw: dict[str, Any],
+    label: str,
+    *,
+    overrides: tuple[tuple[str, Any], ...] = (),
+    seed: int | None = None,
+    duration_s: float | None = None,
+    controller: str | None = None,
+) -> Scenario:
+    """The raw tables of one resolved file (changed in place) with the overrides, as a Scenario."""
     # [defaults.vehicle] and [[vehicle_groups]] into plain [[vehicles]]
     expand(raw, label, vehicle_keys=frozenset(f.name for f in dataclasses.fields(VehicleConfig)))
     for key, value in overrides:
