@@ -2,11 +2,13 @@
 
 Each merge rule is checked against a hand-written single file that says the same (a second route
 to the same scenario); chains, cycles and every bad ``extends`` / ``remove`` end in one line with
-the file and the key; ``fleet show`` of an extending file loads back to itself.
+the file and the key; ``fleet show`` of an extending file loads back to itself; the bundled files
+that extend repeat nothing of their base (dropping any key they set changes the scenario).
 """
 
 from __future__ import annotations
 
+import copy
 import re
 import subprocess
 import sys
@@ -322,3 +324,74 @@ def test_bad_extends_through_the_cli_is_one_line_and_exit_2(tmp_path):
     assert res.returncode == 2 and res.stdout == ""
     assert res.stderr == (f"fleet: error: {spec}: scenario.extends: 'nosuch' is not a bundled scenario (bundled: "
                           f"{', '.join(bundled_names())}) nor a .toml file\n")
+
+
+# -- the bundled files -------------------------------------------------------------------------
+EXTENDING = [n for n in bundled_names() if "extends" in tomllib.loads(
+    (Path(__file__).parents[1] / "scenarios" / f"{n}.toml").read_text(encoding="utf-8"))["scenario"]]
+
+
+def _leaves(table: dict, prefix: tuple = ()) -> list[tuple]:
+    """The key paths an extending file sets: leaves of its tables, a [[vehicles]] entry's keys
+    (by index), every other array whole."""
+    out = []
+    for key, value in table.items():
+        if isinstance(value, dict):
+            out += _leaves(value, (*prefix, key))
+        elif key in ("vehicles", "vehicle_groups") and not prefix:
+            for i, entry in enumerate(value):
+                out += [(key, i, *p) for p in _leaves(entry) if p != ("id",)]
+        elif (*prefix, key) != ("scenario", "extends"):
+            out.append((*prefix, key))
+    return out
+
+
+def _without(raw: dict, path: tuple) -> dict:
+    out = copy.deepcopy(raw)
+    table = out
+    for part in path[:-1]:
+        table = table[part]
+    del table[path[-1]]
+    return out
+
+
+def test_several_bundled_scenarios_extend_another():
+    assert {"2a", "3a-cw", "3a-modem", "4-current", "4a-ii", "5", "5-lost", "6c", "scale-16"} <= set(EXTENDING)
+
+
+@pytest.mark.parametrize("name", EXTENDING)
+def test_a_bundled_extension_repeats_nothing_of_its_base(tmp_path, name):
+    """Every key a bundled extending file sets matters: without it the scenario is another (or invalid)."""
+    import tomli_w
+
+    own = tomllib.loads((Path(__file__).parents[1] / "scenarios" / f"{name}.toml").read_text(encoding="utf-8"))
+    base = own["scenario"]["extends"]
+    assert not base.endswith(".toml")  # bundled files extend bundled names
+    resolved = dump_scenario(load_scenario(name))
+    paths = _leaves(own)
+    assert paths
+    for path in paths:
+        spec = write(tmp_path, f"{name}.toml", tomli_w.dumps(_without(own, path)))
+        try:
+            other = dump_scenario(load_scenario(spec))
+        except ScenarioError:
+            continue
+        assert other != resolved, f"{name}: {'.'.join(map(str, path))} repeats {base}'s value"
+
+
+def test_5_lost_is_5_with_the_fault_and_its_cooperation_keys():
+    own = tomllib.loads((Path(__file__).parents[1] / "scenarios" / "5-lost.toml").read_text(encoding="utf-8"))
+    assert own["scenario"]["extends"] == "5"
+    assert set(own) == {"scenario", "faults", "cooperation", "defaults"}
+    lost, five = load_scenario("5-lost"), load_scenario("5")
+    assert lost.faults.events[0].vehicle == "auv3" and five.faults.events == ()
+    assert (lost.cooperation.max_silence_s, lost.cooperation.neighbour_timeout_s) == (5.0, 15.0)
+    assert lost.obstacles == five.obstacles and lost.cooperation.formation == five.cooperation.formation
+    assert [v.mhe for v in lost.vehicles] == [v.mhe for v in five.vehicles]
+
+
+def test_list_shows_the_description_of_every_bundled_file(capsys):
+    assert cli.main(["list"]) == 0
+    rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert rows["5-lost"] == "as 5, AUV3 crashes at 120 s: the other two keep their formation to the end"
+    assert all(rows[n] == load_scenario(n).scenario.description for n in bundled_names())
