@@ -1,14 +1,16 @@
-"""Scenarios that extend another (fleet/scenario/extends.py).
+"""Scenarios that extend another (fleet/scenario/extends.py) and ``fleet new`` (fleet/scenario/template.py).
 
 Each merge rule is checked against a hand-written single file that says the same (a second route
 to the same scenario); chains, cycles and every bad ``extends`` / ``remove`` end in one line with
 the file and the key; ``fleet show`` of an extending file loads back to itself; the bundled files
-that extend repeat nothing of their base (dropping any key they set changes the scenario).
+that extend repeat nothing of their base (dropping any key they set changes the scenario); the file
+``fleet new`` writes loads as its base, also with every commented key uncommented.
 """
 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import re
 import subprocess
 import sys
@@ -20,6 +22,7 @@ from procs import fleet_cmd
 from fleet import cli
 from fleet.scenario.config import bundled_names, dump_scenario, load_scenario
 from fleet.scenario.schema import ScenarioError
+from fleet.scenario.template import write_new
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -395,3 +398,55 @@ def test_list_shows_the_description_of_every_bundled_file(capsys):
     rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
     assert rows["5-lost"] == "as 5, AUV3 crashes at 120 s: the other two keep their formation to the end"
     assert all(rows[n] == load_scenario(n).scenario.description for n in bundled_names())
+
+
+# -- fleet new ---------------------------------------------------------------------------------
+SETTING = re.compile(r"^# (\[\[?[a-z_.]+\]\]?(\s|$)|[a-z_0-9]+ = )")
+
+
+def _uncommented(text: str) -> str:
+    """The file with every commented setting (``# key = value``, ``# [table]``) uncommented."""
+    return "\n".join(line[2:] if SETTING.match(line) else line for line in text.splitlines()) + "\n"
+
+
+def _as_base(spec: str, base: str) -> None:
+    """``spec`` resolves as ``base`` but for its name and description."""
+    sc, b = load_scenario(spec), load_scenario(base)
+    assert sc.scenario.name != b.scenario.name and sc.scenario.description != b.scenario.description
+    renamed = dataclasses.replace(sc.scenario, name=b.scenario.name, description=b.scenario.description)
+    assert dataclasses.replace(sc, scenario=renamed) == b
+
+
+@pytest.mark.parametrize("base", bundled_names())
+def test_new_writes_a_commented_file_that_loads_as_its_base(tmp_path, monkeypatch, base):
+    monkeypatch.chdir(tmp_path)
+    path = write_new("mine", base=base)
+    assert path == Path("mine.toml")
+    text = path.read_text(encoding="utf-8")
+    assert len(text.splitlines()) < 80
+    raw = tomllib.loads(text)
+    assert raw == {"scenario": {"extends": base, "name": "mine", "description": f"{base}, changed"}}
+    _as_base("mine.toml", base)
+    settings = [line for line in text.splitlines() if SETTING.match(line)]
+    assert len(settings) > 15 and all("# " in line[2:] or line.startswith("# [") or "id = " in line
+                                      for line in settings)  # each key with its meaning
+    write(tmp_path, "all.toml", _uncommented(text))  # every key shown is the base's value
+    _as_base("all.toml", base)
+
+
+def test_new_changes_a_value_where_the_file_says(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    text = write_new("fast", base="3a").read_text(encoding="utf-8")
+    text = _uncommented(text).replace("horizon = 10", "horizon = 7").replace("duration_s = 270.0", "duration_s = 9.0")
+    sc = load_scenario(write(tmp_path, "fast.toml", text))
+    assert sc.scenario.duration_s == 9.0 and sc.vehicle("auv1").mpc.horizon == 7
+    assert load_scenario("fast.toml").vehicle("asc1").mpc.horizon == 10  # only the vehicle shown changed
+
+
+def test_new_from_a_file_extends_it_by_its_relative_path(tmp_path, monkeypatch):
+    write(tmp_path, "lib/base.toml", BASE)
+    (tmp_path / "work" / "sub").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path / "work")
+    path = write_new("sub/mine.toml", base="../lib/base.toml")
+    assert tomllib.loads(path.read_text())["scenario"]["extends"] == "../../lib/base.toml"
+    _as_base("sub/mine.toml", "../lib/base.toml")
