@@ -9,6 +9,7 @@
     fleet report DIR [--out DIR]                the thesis's figures (PNG) from a run, compare, sweep or
                                                 sensitivity folder
     fleet show SCENARIO [--set …]               print the resolved scenario
+    fleet new NAME --from SCENARIO              write NAME.toml: a short commented file extending SCENARIO
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
@@ -86,6 +87,14 @@ def cmd_show(args: argparse.Namespace) -> int:
     from fleet.scenario.config import dump_scenario
 
     print(dump_scenario(_load(args)), end="")
+    return 0
+
+
+def cmd_new(args: argparse.Namespace) -> int:
+    from fleet.scenario.template import write_new
+
+    path = write_new(args.name, base=args.base)
+    print(f"{path}: extends {args.base}; `fleet show {path}` prints it resolved, `fleet run {path}` runs it")
     return 0
 
 
@@ -540,6 +549,12 @@ def build_parser() -> argparse.ArgumentParser:
     p_show = sub.add_parser("show", help="print the resolved scenario")
     scenario_args(p_show)
     p_show.set_defaults(func=cmd_show)
+
+    p_new = sub.add_parser("new", help="write NAME.toml, a short commented scenario that extends another")
+    p_new.add_argument("name", help="the new scenario's name (NAME.toml is written, never overwritten)")
+    p_new.add_argument("--from", dest="base", required=True, metavar="SCENARIO",
+                       help="the scenario it extends: a bundled name (fleet list) or a .toml file")
+    p_new.set_defaults(func=cmd_new)
     # more commands live in their own modules, each with add_commands(sub, scenario_args)
     for name in EXTENSIONS:
         try:

@@ -450,3 +450,29 @@ def test_new_from_a_file_extends_it_by_its_relative_path(tmp_path, monkeypatch):
     path = write_new("sub/mine.toml", base="../lib/base.toml")
     assert tomllib.loads(path.read_text())["scenario"]["extends"] == "../../lib/base.toml"
     _as_base("sub/mine.toml", "../lib/base.toml")
+
+
+def test_new_refuses_to_overwrite_and_bad_names(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "mine.toml").write_text("keep me\n")
+    assert cli.main(["new", "mine", "--from", "3a"]) == 2
+    err = capsys.readouterr().err
+    assert err == "fleet: error: mine.toml: exists: not overwritten (choose another name, or remove the file)\n"
+    assert (tmp_path / "mine.toml").read_text() == "keep me\n"
+    assert cli.main(["new", "my file", "--from", "3a"]) == 2
+    assert capsys.readouterr().err.startswith("fleet: error: my file.toml: scenario.name: must be a non-empty name")
+    assert cli.main(["new", "other", "--from", "nosuch"]) == 2
+    assert capsys.readouterr().err.startswith("fleet: error: nosuch: not a bundled scenario")
+    assert not (tmp_path / "other.toml").exists() and not (tmp_path / "my file.toml").exists()
+
+
+def test_new_through_the_cli_writes_a_file_fleet_show_loads(tmp_path):
+    res = subprocess.run(fleet_cmd("new", "survey", "--from", "3a"), cwd=tmp_path, capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 0 and res.stderr == "" and "survey.toml" in res.stdout
+    show = subprocess.run(fleet_cmd("show", "survey.toml"), cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    assert show.returncode == 0 and tomllib.loads(show.stdout)["scenario"]["name"] == "survey"
+    again = subprocess.run(fleet_cmd("new", "survey", "--from", "1a"), cwd=tmp_path, capture_output=True, text=True,
+                           timeout=60)
+    assert again.returncode == 2 and len(again.stderr.splitlines()) == 1 and "Traceback" not in again.stderr
+    assert tomllib.loads((tmp_path / "survey.toml").read_text())["scenario"]["extends"] == "3a"
