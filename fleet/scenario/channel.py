@@ -1,4 +1,4 @@
-"""Scenario section ``[channel]``: the acoustic-channel emulator's configuration (DESIGN §Channel).
+"""Scenario section ``[channel]``: the acoustic-channel emulator's configuration (docs/model.md#channel).
 
 Read by the channel process (``channel/``, whose pure core is ``channel/model.py``); validated by
 the launcher with the rest of the scenario. ``docs/scenarios.md`` documents each key.
@@ -190,13 +190,13 @@ LINK_KEYS: tuple[str, ...] = tuple(f.name for f in fields(LinkOverride))
 
 @dataclass(frozen=True)
 class ChannelConfig:
-    """Impairments of the γ-message link (DESIGN §Channel). Keys scripted against keep their names.
+    """Impairments of the γ-message link (docs/model.md#channel). Keys scripted against keep their names.
 
     Defaults: the ideal link of the thesis (propagation delay only). ``bitrate_bps`` None or 0
     means no airtime; ``max_frame_bytes``, ``max_range_m``, ``tx_queue_max`` None mean no limit.
     """
 
-    sound_speed_mps: float = 1500.0  # c [m/s] (FIELD-NOTES: Mackenzie 1981 gives 1539 m/s at 27 °C)
+    sound_speed_mps: float = 1500.0  # c [m/s] (Mackenzie 1981 gives 1539 m/s at 27 °C)
     bitrate_bps: float | None = None  # modem bit rate; None/0 = no airtime (ideal link)
     preamble_s: float = 0.0  # airtime added to every frame [s] (UnetStack example: 0.005)
     header_bytes: int = 0  # bytes the modem adds to each payload (frame = payload + header)

@@ -1,4 +1,4 @@
-"""Scenario section ``[collision]``: inter-vehicle collision avoidance (issue 15, thesis §1.4.2, §7.2).
+"""Scenario section ``[collision]``: inter-vehicle collision avoidance (thesis §1.4.2, §7.2).
 
 Read by the vehicle processes (``vehicle/collision.py``: the neighbour-plan store and the send
 trigger; ``vehicle/mpc.py``: the separation constraints of the OCP) and validated by the launcher with

@@ -1,9 +1,10 @@
 """The scenario: every number a run depends on, loaded from TOML into frozen, validated sections.
 
-The launcher loads and validates the scenario (bundled name or file), applies the CLI overrides
-(``--seed``, ``--duration``, ``--controller``, ``--set KEY=VALUE``), writes the resolved file to
-the run folder and hands *that* file to every process, so all processes of a run, on any host,
-read the same numbers. ``docs/scenarios.md`` documents every key.
+The launcher loads the scenario (a bundled name or a file, with the bases it ``extends`` merged
+in: ``fleet/scenario/extends.py``), applies the CLI overrides (``--seed``, ``--duration``,
+``--controller``, ``--set KEY=VALUE``), validates it, writes the resolved file to the run folder
+and hands *that* file to every process, so all processes of a run, on any host, read the same
+numbers. ``docs/scenarios.md`` documents every key.
 """
 
 from __future__ import annotations
@@ -41,12 +42,12 @@ else:  # pragma: no cover
 
 
 class Controller(enum.Enum):
-    """Outer-loop path-following law (SPEC §2)."""
+    """Outer-loop path-following law (docs/model.md#flc, #mpc)."""
 
     FLC = "flc"  # feedback-linearising reference law (4.15), saturated to U
     MPC = "mpc"  # receding horizon, no contractive constraint
     LMPC = "lmpc"  # with the contractive constraint against the saturated reference law
-    LMPC_VT = "lmpc-vt"  # L-MPC with a bounded virtual-target speed (SPEC §2.2 decision (3))
+    LMPC_VT = "lmpc-vt"  # L-MPC with a bounded virtual-target speed (docs/model.md#mpc)
 
 
 @dataclass(frozen=True)
@@ -66,10 +67,10 @@ class ScenarioMeta:
 
 @dataclass(frozen=True)
 class TimeConfig:
-    """Time grids (DESIGN §Time). All rates are integer multiples of ``tick_s``."""
+    """Time grids (docs/scenarios.md "[time]"). All rates are integer multiples of ``tick_s``."""
 
     tick_s: float = 0.05  # bus tick: one lockstep exchange; the inner loop runs every tick
-    plant_step_s: float = 0.01  # RK4 step of the world (SPEC §1)
+    plant_step_s: float = 0.01  # RK4 step of the world (docs/model.md#plant)
     control_step_s: float = 0.2  # outer loop t_s (Table 6-3)
 
     def validate(self) -> None:
@@ -112,14 +113,14 @@ def _is_multiple(a: float, b: float) -> bool:
 
 @dataclass(frozen=True)
 class CurrentConfig:
-    """Constant irrotational ocean current in {I} (SPEC §1: towards −x unless stated)."""
+    """Constant irrotational ocean current in {I} (docs/model.md#plant)."""
 
     velocity_mps: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """The true plant's model options (SPEC §1, §6 "Plant sway"); read by the world (``world/plant.py``)
+    """The true plant's model options (docs/model.md#plant); read by the world (``world/plant.py``)
     and by the vehicles' model-based estimator (``vehicle/mhe_nav.py``), which models its own physics.
 
     ``sway_kinematics``: true (default, realistic) keeps the relative sway in the kinematics,
@@ -252,7 +253,7 @@ class FLCConfig:
 
 @dataclass(frozen=True)
 class InnerLoopConfig:
-    """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (SPEC §2.3)."""
+    """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (docs/model.md#inner-loop)."""
 
     kd: tuple[float, float] = (50.0, 50.0)
     # true: keep (4.41)'s C(ν)ν and sway–yaw damping terms with the sway estimate v̂ (vehicle/inner.py)
@@ -265,7 +266,7 @@ class InnerLoopConfig:
 
 @dataclass(frozen=True)
 class ActuatorConfig:
-    """Thrust saturation and optional slew limits of the world's actuators (SPEC §1).
+    """Thrust saturation and optional slew limits of the world's actuators (docs/model.md#plant).
 
     The thesis gives no thrust limits. The defaults are wide enough that neither vehicle saturates in
     steady motion (Mares' Munk moment (m − Y_v̇ − m + X_u̇)·u·v reaches ~20 N m in a tight turn, so a
@@ -290,7 +291,7 @@ class ActuatorConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Measurement noise variances (SPEC §1); zero means exact."""
+    """Measurement noise variances (docs/model.md#plant); zero means exact."""
 
     sigma2_x_m2: float = 0.0
     sigma2_y_m2: float = 0.0

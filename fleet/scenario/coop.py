@@ -1,10 +1,10 @@
-"""Scenario section ``[cooperation]``: the consensus layer on the path parameters γ (SPEC §3).
+"""Scenario section ``[cooperation]``: the consensus layer on the path parameters γ (docs/model.md#cooperation).
 
 Read by every vehicle process (its pure core is ``vehicle/coop.py``) and by the recorder/report
 (the formation pattern s_i(γ) to draw); validated by the launcher with the rest of the scenario.
 ``docs/scenarios.md`` documents each key.
 
-The defaults are the thesis's variant (thesis §5.2, Table 5-1 as decided in SPEC §3): event-
+The defaults are the thesis's variant (thesis §5.2, Table 5-1; docs/model.md#cooperation): event-
 triggered communication with ε = 0.01, K_ξ = 0.5, a complete graph, no formation offsets, and
 every robust-exchange switch off. Cooperation itself is off unless ``enabled``.
 
@@ -19,7 +19,7 @@ Decisions recorded here (also in ``vehicle/coop.py``):
   itself on γ_i, by its neighbours on their estimate γ̂_i): memoryless, so every vehicle computes
   the same s_j from the same γ̂_j with no extra state and no extra packet field; with the speed
   bound σγ̇_i ≥ 0 below it cannot chatter at a switch. Offsets must name every vehicle.
-- Speed bound (SPEC §3 decision on magnitudes): ũ_c is clipped so that the virtual target stays
+- Speed bound (docs/model.md#cooperation): ũ_c is clipped so that the virtual target stays
   reachable and never runs backwards, ``min_speed_ratio``·|ū_r(γ_i)| ≤ σγ̇_i ≤ u_max / |∂p_i/∂γ|
   with σ = sign(ū_r(γ_i)) (a speed assignment may have either sign: ū_r < 0 runs the path in
   decreasing γ, e.g. a circle clockwise), u_max = ``target_speed_max_mps`` or, when absent, the
@@ -94,11 +94,11 @@ def connected_components(ids: Sequence[str], edges: Sequence[tuple[str, str]]) -
 
 @dataclass(frozen=True)
 class CooperationConfig:
-    """The cooperative controller (thesis ch. 5, SPEC §3). Off unless ``enabled``.
+    """The cooperative controller (thesis ch. 5, docs/model.md#cooperation). Off unless ``enabled``.
 
     ``k_xi`` is K_ξ [γ-units/s] of (5.7)/(5.10); ``epsilon`` the ETC threshold on |γ_i − γ̂_i|
     [γ-units] of (5.9) (the thesis writes ε²; one number here); ``deadband`` [γ-units] an optional
-    dead zone on ξ̂_i in the law (0: SPEC §3's law; ≈ ε/2 removes the ETC's residual speed bias
+    dead zone on ξ̂_i in the law (0: the thesis's law; ≈ ε/2 removes the ETC's residual speed bias
     and its late events, see ``vehicle/coop.py``); ``period_s`` the broadcast period
     of the ``periodic`` mode (required there, ignored by the other modes so ``--set
     cooperation.mode=…`` can switch). Robust-exchange switches (default off = the thesis's plain
@@ -154,7 +154,7 @@ class CooperationConfig:
         if self.target_speed_max_mps is not None and not self.target_speed_max_mps > 0:
             raise FieldError("target_speed_max_mps", "must be positive (omit it to use the vehicle's u_max_mps)")
         if not self.deadband >= 0:
-            raise FieldError("deadband", "cannot be negative (0 = the SPEC law, no dead zone)")
+            raise FieldError("deadband", "cannot be negative (0 = the thesis's law, no dead zone)")
         if not 0.0 <= self.min_speed_ratio <= 1.0:
             raise FieldError("min_speed_ratio", "must be within [0, 1] (σγ̇_i ≥ ratio·|ū_r(γ_i)|)")
         seen: dict[tuple[str, str], int] = {}

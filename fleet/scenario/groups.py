@@ -1,4 +1,4 @@
-"""Many vehicles without copy-paste: ``[defaults.vehicle]`` and ``[[vehicle_groups]]`` (issue 13).
+"""Many vehicles without copy-paste: ``[defaults.vehicle]`` and ``[[vehicle_groups]]``.
 
 Sits between the TOML file and the schema: :func:`expand` rewrites the raw tables of a scenario
 into plain ``[[vehicles]]`` before the CLI overrides and :func:`fleet.scenario.schema.build` see

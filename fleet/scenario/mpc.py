@@ -1,4 +1,4 @@
-"""Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (SPEC §2.2, Table B1, 6-3).
+"""Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (docs/model.md#mpc, Tables B1, 6-3).
 
 Read by the vehicle process's MPC/L-MPC builder (``vehicle/mpc.py``); validated by the launcher.
 The control step t_s is not here: it is ``time.control_step_s`` of the scenario (Table 6-3).
@@ -35,7 +35,7 @@ class MPCConfig:
     0.5 m (absorbs the sway and the Euler error of the prediction model against the 3-DOF plant);
     a predicted position must keep (x − c_x)² + (y − c_y)² ≥ (radius + vehicle_radius_m +
     obstacle_margin_m)². ``slack_weight`` ρ = 1e5 of the exact penalty ρ·s + s² on the
-    contractive constraint (SPEC §2.2 decision (2)).
+    contractive constraint (docs/model.md#mpc).
     """
 
     horizon: int = 10  # N (Table 6-3)
@@ -49,7 +49,7 @@ class MPCConfig:
     # in time makes the run depend on the machine's speed and load (the trace would no longer be
     # reproducible); max_iter is the deterministic budget. Set it for real-time experiments.
     budget_ms: float | None = None
-    tol: float = 1e-6  # NLP tolerance, the same for every solver (FIELD-NOTES: fatrop at 1e-8 fails)
+    tol: float = 1e-6  # NLP tolerance, the same for every solver (fatrop fails at 1e-8)
     max_iter: int = 100  # iteration cap of the NLP solver (tiny values force failures in tests)
     retry_cold: bool = True  # a failed warm-started solve is repeated once from the cold guess (in budget)
     vt_max_mps: float = 1.0  # L-MPC-VT: |v_γ|·|∂p/∂γ| ≤ this: the target's speed may change by ±1 m/s

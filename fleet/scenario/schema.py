@@ -2,10 +2,10 @@
 
 ``build(cls, table, key=..., file=...)`` turns a TOML table into the frozen dataclass ``cls``,
 checking every value against the field's type hint and rejecting unknown keys, so a bad scenario
-fails before anything starts with one line: ``FILE: KEY: REASON`` (DESIGN §Faults). Sections of
-the scenario declare themselves as plain frozen dataclasses (``fleet/scenario/config.py`` and the
-other modules of ``fleet/scenario/``); a ``validate()`` method on a section may raise
-:class:`FieldError` for checks that span fields.
+fails before anything starts with one line: ``FILE: KEY: REASON`` (docs/scenarios.md "Validation
+and error messages"). Sections of the scenario declare themselves as plain frozen dataclasses
+(``fleet/scenario/config.py`` and the other modules of ``fleet/scenario/``); a ``validate()``
+method on a section may raise :class:`FieldError` for checks that span fields.
 """
 
 from __future__ import annotations
@@ -132,7 +132,7 @@ def _convert(tp: Any, value: Any, key: str, file: str) -> Any:
 @functools.cache
 def _hints(cls: type) -> dict[str, Any]:
     """``get_type_hints(cls)``, once per class: evaluating the string annotations was three
-    quarters of loading a 64-vehicle scenario, which every process of a run does (issue 13)."""
+    quarters of loading a 64-vehicle scenario, which every process of a run does."""
     return get_type_hints(cls)
 
 
