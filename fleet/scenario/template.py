@@ -85,16 +85,17 @@ def _vehicle(v: VehicleConfig) -> list[str]:
     ]
 
 
-def template_text(name: str, *, extends: str, base: Scenario, raw: dict[str, Any]) -> str:
-    """The commented file ``name`` that extends ``extends``, whose resolved scenario is ``base``
+def template_text(path: Path, *, extends: str, base: Scenario, raw: dict[str, Any]) -> str:
+    """The commented file ``path`` that extends ``extends``, whose resolved scenario is ``base``
     (``raw``: its raw tables, for the vehicles and groups it lists)."""
+    name = path.name[:-len(".toml")]
     title = base.scenario.name
     plain = to_plain(base)
     lines = [
         f"# {name}: a scenario that starts from {title} and changes what this file sets; as written, it is",
         f"# {title} under another name. Uncomment a line to change its key (the values shown are {title}'s).",
-        f"#   fleet show {name}.toml    the resolved scenario: every key, {title}'s and this file's merged",
-        f"#   fleet run {name}.toml     run it",
+        f"#   fleet show {path}    the resolved scenario: every key, {title}'s and this file's merged",
+        f"#   fleet run {path}     run it",
         "# Tables merge key by key; a [[vehicles]] entry changes the vehicle of its id (a new id adds one);",
         f"# other arrays ([[obstacles]], formation patterns) replace {title}'s whole. Every key, its unit and",
         "# the merge rules: docs/scenarios.md.",
@@ -149,7 +150,7 @@ def write_new(target: str, *, base: str) -> Path:
     else:
         raise ScenarioError("--from", base, "a base file must end in .toml (extends tells a file from a bundled "
                             "scenario's name by it)")
-    text = template_text(name, extends=extends, base=sc, raw=raw)
+    text = template_text(path, extends=extends, base=sc, raw=raw)
     try:
         with path.open("x", encoding="utf-8") as f:
             f.write(text)
