@@ -11,6 +11,7 @@
     fleet show SCENARIO [--set …]               print the resolved scenario
     fleet sweep | sensitivity SCENARIO …        batches of runs (fleet/analysis/experiments.py)
     fleet view DIR [--web]                      replay recorded runs (fleet/run/viewer.py)
+    fleet new NAME --from SCENARIO              write NAME.toml: a short commented file extending SCENARIO
     fleet export RUN [--format mcap] [--out FILE]   the run as an MCAP file of ROS 2 messages (extra export)
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
@@ -123,6 +124,22 @@ def cmd_show(opts: ScenarioOptions) -> int:
     from fleet.scenario.config import dump_scenario
 
     print(dump_scenario(opts.load()), end="")
+    return 0
+
+
+@dataclass(frozen=True)
+class NewOptions:
+    """``fleet new NAME --from SCENARIO``."""
+
+    name: str
+    base: str
+
+
+def cmd_new(opts: NewOptions) -> int:
+    from fleet.scenario.template import write_new
+
+    path = write_new(opts.name, base=opts.base)
+    print(f"{path}: extends {opts.base}; `fleet show {path}` prints it resolved, `fleet run {path}` runs it")
     return 0
 
 
@@ -605,6 +622,13 @@ def _add_show(sub: Any) -> None:
     _scenario_arguments(sub.add_parser("show", help="print the resolved scenario"))
 
 
+def _add_new(sub: Any) -> None:
+    p = sub.add_parser("new", help="write NAME.toml, a short commented scenario that extends another")
+    p.add_argument("name", help="the new scenario's name (NAME.toml is written, never overwritten)")
+    p.add_argument("--from", dest="base", required=True, metavar="SCENARIO",
+                   help="the scenario it extends: a bundled name (fleet list) or a .toml file")
+
+
 def _batch_arguments(p: argparse.ArgumentParser) -> None:
     """How a batch runs its fleets: sweep, sensitivity."""
     p.add_argument("--jobs", type=int, default=None, metavar="J",
@@ -686,6 +710,7 @@ COMMANDS: dict[str, Command] = {
     "compare": Command(_add_compare, _compare_options, cmd_compare),
     "report": Command(_add_report, lambda a: ReportOptions(dir=a.dir, out=a.out), cmd_report),
     "show": Command(_add_show, _scenario_options, cmd_show),
+    "new": Command(_add_new, lambda a: NewOptions(name=a.name, base=a.base), cmd_new),
     "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
     "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, web=a.web, web_port=a.web_port),
