@@ -1,4 +1,4 @@
-"""Scenario section ``[channel]``: the acoustic-channel emulator's configuration (docs/model.md#channel).
+"""Scenario section ``[channel]``: the acoustic-channel emulator's configuration (docs/model.md#acoustic-channel).
 
 Read by the channel process (``channel/``, whose pure core is ``channel/model.py``); validated by
 the launcher with the rest of the scenario. ``docs/scenarios.md`` documents each key.
@@ -190,7 +190,7 @@ LINK_KEYS: tuple[str, ...] = tuple(f.name for f in fields(LinkOverride))
 
 @dataclass(frozen=True)
 class ChannelConfig:
-    """Impairments of the γ-message link (docs/model.md#channel). Keys scripted against keep their names.
+    """Impairments of the γ-message link (docs/model.md#acoustic-channel). Keys scripted against keep their names.
 
     Defaults: the ideal link of the thesis (propagation delay only). ``bitrate_bps`` None or 0
     means no airtime; ``max_frame_bytes``, ``max_range_m``, ``tx_queue_max`` None mean no limit.

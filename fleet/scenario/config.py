@@ -42,12 +42,12 @@ else:  # pragma: no cover
 
 
 class Controller(enum.Enum):
-    """Outer-loop path-following law (docs/model.md#flc, #mpc)."""
+    """Outer-loop path-following law (docs/model.md#reference-law-flc, #mpc)."""
 
     FLC = "flc"  # feedback-linearising reference law (4.15), saturated to U
     MPC = "mpc"  # receding horizon, no contractive constraint
     LMPC = "lmpc"  # with the contractive constraint against the saturated reference law
-    LMPC_VT = "lmpc-vt"  # L-MPC with a bounded virtual-target speed (docs/model.md#mpc)
+    LMPC_VT = "lmpc-vt"  # L-MPC with a bounded virtual-target speed (docs/model.md#mpc-and-l-mpc)
 
 
 @dataclass(frozen=True)

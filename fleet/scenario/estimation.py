@@ -1,4 +1,4 @@
-"""Scenario sections ``[vehicles.mhe]`` and ``[vehicles.observer]`` (docs/model.md#mhe, #observer).
+"""Scenario sections ``[vehicles.mhe]`` and ``[vehicles.observer]`` (docs/model.md#moving-horizon-estimator, #observer).
 
 Read by the vehicle process's estimators (``vehicle/mhe.py``, ``vehicle/observer.py``); validated
 by the launcher with the rest of the scenario. The measurement variances themselves are not here:
@@ -19,14 +19,14 @@ MAX_ITER = 10_000  # an iteration cap beyond this is no cap
 
 
 class VelocityInput(enum.Enum):
-    """Where an estimator takes the vehicle's speeds u_M = (u_r, r) from (docs/model.md#mhe, #observer)."""
+    """Where an estimator takes the vehicle's speeds u_M = (u_r, r) from (docs/model.md#moving-horizon-estimator, #observer)."""
 
     MEASUREMENT = "measurement"  # the speed sensors z_ν (scenario 5)
     COMMAND = "command"  # the outer loop's command u_d, "speed sensors suppressed" (scenario 4, Fig. 6-1)
 
 
 class PositionInput(enum.Enum):
-    """Which position the current observer is fed with (docs/model.md#observer)."""
+    """Which position the current observer is fed with (docs/model.md#current-observer)."""
 
     MEASUREMENT = "measurement"  # the raw z_η (default)
     MHE = "mhe"  # the MHE's estimate, as in the thesis (the measurement where the MHE is off)
@@ -66,7 +66,7 @@ class MHEConfig:
     ``command_sigma2_nu`` is the *assumed* variance of (u − u_d, r − r_d) [(m/s)², (rad/s)²] used as
     R* when ``velocity_input = "command"`` (the commands are not measurements, their error is the
     inner loop's tracking error; see ``vehicle/mhe.py``). ``min_sigma2`` floors every variance, so a
-    zero variance ("trusted exactly", docs/model.md#mhe) becomes the large finite weight 1/min_sigma2.
+    zero variance ("trusted exactly", docs/model.md#moving-horizon-estimator) becomes the large finite weight 1/min_sigma2.
     ``arrival_cost`` adds an EKF-propagated prior on the first state of a full window;
     ``arrival_process_sigma2`` [m², m², rad²] per MHE step is the model-error covariance added in
     that propagation (sway, inner-loop lag, current error, Euler). ``position_box_m`` =

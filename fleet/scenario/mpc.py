@@ -1,4 +1,4 @@
-"""Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (docs/model.md#mpc, Tables B1, 6-3).
+"""Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (docs/model.md#mpc-and-l-mpc, Tables B1, 6-3).
 
 Read by the vehicle process's MPC/L-MPC builder (``vehicle/mpc.py``); validated by the launcher.
 The control step t_s is not here: it is ``time.control_step_s`` of the scenario (Table 6-3).
@@ -35,7 +35,7 @@ class MPCConfig:
     0.5 m (absorbs the sway and the Euler error of the prediction model against the 3-DOF plant);
     a predicted position must keep (x − c_x)² + (y − c_y)² ≥ (radius + vehicle_radius_m +
     obstacle_margin_m)². ``slack_weight`` ρ = 1e5 of the exact penalty ρ·s + s² on the
-    contractive constraint (docs/model.md#mpc).
+    contractive constraint (docs/model.md#mpc-and-l-mpc).
     """
 
     horizon: int = 10  # N (Table 6-3)
