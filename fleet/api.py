@@ -9,6 +9,7 @@
     r.report()       # the figures of ``fleet report`` (PNG paths)
     r.verdict_line   # "verdict: ok", or what failed (run() prints it, as ``fleet run`` does)
     api.run("1b", check=True)  # raises MissionError when the run or its mission verdict fails
+    r.to_mcap()      # the run as an MCAP file of ROS 2 messages (``fleet export``, extra ``export``)
     api.load_run("runs/1b-…")  # the same object from a folder written earlier (by the CLI too)
 
 Where it sits: on top of the layers, beside ``fleet/cli.py`` (tests/test_layout.py). :func:`run`
@@ -17,7 +18,8 @@ overrides) and calls the same launcher, :class:`fleet.run.launcher.Fleet`: every
 processes over real Zenoh, and the same scenario and seed give the same byte-identical trace.csv
 as the command line. The launcher installs SIGINT/SIGTERM handlers, so :func:`run` must be called
 from the main thread (a notebook's cells are). pandas is the optional extra ``api``
-(``.venv/bin/pip install '.[api]'`` from the source folder); it is imported on first use, not at import of this module.
+(``.venv/bin/pip install '.[api]'`` from the source folder); it is imported on first use, not at
+import of this module.
 """
 
 from __future__ import annotations
@@ -114,6 +116,13 @@ class Run:
         from fleet.analysis.report import make_report
 
         return make_report(self.dir, Path(out) if out is not None else None)
+
+    def to_mcap(self, path: str | Path | None = None) -> Path:
+        """The run as one MCAP file of ROS 2 messages, as ``fleet export`` (default ``DIR/run.mcap``); its path.
+        Needs the extra ``export``; raises :class:`fleet.run.export.ExportError` for a folder it cannot read."""
+        from fleet.run.export import export_mcap
+
+        return export_mcap(self.dir, path)
 
     def __repr__(self) -> str:
         return (f"Run({str(self.dir)!r}, status={self.status!r}, vehicles={self.vehicle_ids}, "

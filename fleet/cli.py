@@ -11,6 +11,8 @@
     fleet show SCENARIO [--set …]               print the resolved scenario
     fleet sweep | sensitivity SCENARIO …        batches of runs (fleet/analysis/experiments.py)
     fleet view DIR [--view [native|web]]        replay recorded runs (fleet/run/viewer.py)
+    fleet new NAME --from SCENARIO              write NAME.toml: a short commented file extending SCENARIO
+    fleet export RUN [--format mcap] [--out FILE]   the run as an MCAP file of ROS 2 messages (extra export)
     fleet --version | [-v|-q]… | --log-level LEVEL   before any command: version; the log level of the
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
@@ -50,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.analysis import experiments
-from fleet.run import hints
+from fleet.run import export, hints
 from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
 from fleet.run.metrics import verdict_line, verdict_passed
@@ -125,6 +127,22 @@ def cmd_show(opts: ScenarioOptions) -> int:
     from fleet.scenario.config import dump_scenario
 
     print(dump_scenario(opts.load()), end="")
+    return 0
+
+
+@dataclass(frozen=True)
+class NewOptions:
+    """``fleet new NAME --from SCENARIO``."""
+
+    name: str
+    base: str
+
+
+def cmd_new(opts: NewOptions) -> int:
+    from fleet.scenario.template import write_new
+
+    path = write_new(opts.name, base=opts.base)
+    print(f"{path}: extends {opts.base}; `fleet show {path}` prints it resolved, `fleet run {path}` runs it")
     return 0
 
 
@@ -685,6 +703,13 @@ def _add_show(sub: Any) -> None:
     _scenario_arguments(sub.add_parser("show", help="print the resolved scenario"))
 
 
+def _add_new(sub: Any) -> None:
+    p = sub.add_parser("new", help="write NAME.toml, a short commented scenario that extends another")
+    p.add_argument("name", help="the new scenario's name (NAME.toml is written, never overwritten)")
+    p.add_argument("--from", dest="base", required=True, metavar="SCENARIO",
+                   help="the scenario it extends: a bundled name (fleet list) or a .toml file")
+
+
 def _batch_arguments(p: argparse.ArgumentParser) -> None:
     """How a batch runs its fleets: sweep, sensitivity."""
     p.add_argument("--jobs", type=int, default=None, metavar="J",
@@ -754,17 +779,30 @@ def _add_view(sub: Any) -> None:
     _web_port_argument(p, "with --view native")
 
 
+def _add_export(sub: Any) -> None:
+    p = sub.add_parser("export", help="write a run folder as an MCAP file of ROS 2 messages (Foxglove, ros2 bag, "
+                       "PlotJuggler)", description="Write RUN's trace, packet fates, metrics and scenario as one "
+                       "MCAP file with ROS 2 messages (CDR, schemas embedded); docs/outputs.md \"MCAP export\". "
+                       "Needs the extra export: .venv/bin/pip install '.[export]'.")
+    p.add_argument("dir", metavar="RUN", help="a run folder (fleet run)")
+    p.add_argument("--format", default="mcap", choices=("mcap",), help="the file format (mcap, the default)")
+    p.add_argument("--out", default=None, metavar="FILE", help="the file to write (default RUN/run.mcap)")
+
+
 COMMANDS: dict[str, Command] = {
     "list": Command(_add_list, lambda a: None, cmd_list),
     "run": Command(_add_run, _run_options, cmd_run),
     "compare": Command(_add_compare, _compare_options, cmd_compare),
     "report": Command(_add_report, lambda a: ReportOptions(dir=a.dir, out=a.out), cmd_report),
     "show": Command(_add_show, _scenario_options, cmd_show),
+    "new": Command(_add_new, lambda a: NewOptions(name=a.name, base=a.base), cmd_new),
     "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
     "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, view=a.view or "auto",
                                                              web_port=_web_port(a, a.view or "auto")),
                     viewers.cmd_view),
+    "export": Command(_add_export, lambda a: export.ExportOptions(dir=a.dir, out=a.out, format=a.format),
+                      export.cmd_export),
 }
 
 

@@ -26,7 +26,7 @@ from fleet.run.metrics import (
     verdict_line,
 )
 from fleet.scenario.coop import CooperationConfig, CoopMode, FormationPattern
-from vehicle.coop import Cooperation, NominalFlow
+from vehicle.cooperation.consensus import Cooperation, NominalFlow
 
 IDS = ["auv1", "asc1"]
 RATE = -0.02  # rad/s, decreasing γ (clockwise)
