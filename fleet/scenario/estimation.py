@@ -19,7 +19,8 @@ MAX_ITER = 10_000  # an iteration cap beyond this is no cap
 
 
 class VelocityInput(enum.Enum):
-    """Where an estimator takes the vehicle's speeds u_M = (u_r, r) from (docs/model.md#moving-horizon-estimator, #observer)."""
+    """Where an estimator takes the vehicle's speeds u_M = (u_r, r) from
+    (docs/model.md#moving-horizon-estimator, #current-observer)."""
 
     MEASUREMENT = "measurement"  # the speed sensors z_ν (scenario 5)
     COMMAND = "command"  # the outer loop's command u_d, "speed sensors suppressed" (scenario 4, Fig. 6-1)
@@ -65,8 +66,9 @@ class MHEConfig:
     z_M(k − N_MHE … k) and the N_MHE velocity samples u_M(k − N_MHE … k − 1) between them.
     ``command_sigma2_nu`` is the *assumed* variance of (u − u_d, r − r_d) [(m/s)², (rad/s)²] used as
     R* when ``velocity_input = "command"`` (the commands are not measurements, their error is the
-    inner loop's tracking error; see ``vehicle/mhe.py``). ``min_sigma2`` floors every variance, so a
-    zero variance ("trusted exactly", docs/model.md#moving-horizon-estimator) becomes the large finite weight 1/min_sigma2.
+    inner loop's tracking error; see ``vehicle/estimation/mhe.py``). ``min_sigma2`` floors every
+    variance, so a zero variance ("trusted exactly", docs/model.md#moving-horizon-estimator) becomes
+    the large finite weight 1/min_sigma2.
     ``arrival_cost`` adds an EKF-propagated prior on the first state of a full window;
     ``arrival_process_sigma2`` [m², m², rad²] per MHE step is the model-error covariance added in
     that propagation (sway, inner-loop lag, current error, Euler). ``position_box_m`` =
