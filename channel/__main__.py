@@ -46,10 +46,10 @@ from fleet.bus.messages import (
     Truth,
     TxBatch,
 )
+from fleet.bus.options import SessionOptions, add_session_arguments
 from fleet.bus.session import (
     FORGED,
     Mailbox,
-    add_bus_arguments,
     install_stop_handlers,
     linger_until_gone,
     open_session,
@@ -110,7 +110,7 @@ def _cut_detail(f, cut: dict[str, str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m channel", description=__doc__.splitlines()[0])
-    add_bus_arguments(ap)
+    add_session_arguments(ap)
     args = ap.parse_args(argv)
     setup_logging(args.log_level)
     sc = read_scenario_arg(args.scenario)
@@ -160,7 +160,8 @@ def main(argv: list[str] | None = None) -> int:
             return FORGED  # no vehicle of this run, a tick it cannot be at, or a second batch
         return ("tx", m.k, m.vid)
 
-    with open_session(args, "channel", lease_s=faults.lease_s) as session:
+    opts = dataclasses.replace(SessionOptions.from_args(args), lease_s=faults.lease_s)
+    with open_session(opts, "channel") as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.truth, file_truth, Truth)

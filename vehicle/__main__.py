@@ -35,11 +35,11 @@ import numpy as np
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Finished, Meas, Message, RxBatch, Telemetry, TxBatch
+from fleet.bus.options import SessionOptions, add_session_arguments
 from fleet.bus.session import (
     FORGED,
     TRACE,
     Mailbox,
-    add_bus_arguments,
     die,
     install_stop_handlers,
     linger_until_gone,
@@ -91,7 +91,7 @@ def _xy_pairs(points: Any) -> tuple[tuple[float, float], ...]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m vehicle", description=__doc__.splitlines()[0])
     ap.add_argument("--id", required=True, help="vehicle id (as in the scenario's [[vehicles]] table)")
-    add_bus_arguments(ap)
+    add_session_arguments(ap)
     ap.add_argument("--start-timeout", type=float, default=60.0)
     ap.add_argument("--rejoin", action="store_true",
                     help="a restarted vehicle: join the running lockstep at the first tick the world sends")
@@ -129,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     def fault(kind: FaultKind, k: int) -> bool:
         return faults.active(vid, kind, k, tick_s)
 
-    with open_session(args, "vehicle", lease_s=faults.lease_s) as session:
+    opts = dataclasses.replace(SessionOptions.from_args(args), lease_s=faults.lease_s)
+    with open_session(opts, "vehicle") as session:
         mb.watch_liveliness(session, keys)
         mb.watch_control(session, keys)
         mb.subscribe(session, keys.meas(vid), file_meas, Meas)

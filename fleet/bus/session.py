@@ -1,12 +1,12 @@
-"""The thin transport shell every process shares: Zenoh session, publishers, a lockstep mailbox.
+"""The transport every process shares: the Zenoh session, publishers, the lockstep mailbox.
 
-Each process's ``__main__`` opens one session with :func:`open_session` (peer mode, multicast
-scouting off, explicit endpoints: loopback by default, any hosts with ``--connect``/``--listen``),
-declares its liveliness token, and subscribes through a :class:`Mailbox`: Zenoh callbacks only
-decode and file messages by (kind, key); the main thread waits on a condition with a deadline
-(DESIGN §Messages). Malformed payloads are counted and dropped. Publishers are reliable with
-congestion control BLOCK, so nothing a run records is dropped (FIELD-NOTES: DROP lost ~25% of a
-burst).
+Each process (:class:`fleet.bus.node.Node`) opens one session with :func:`open_session` from its
+:class:`fleet.bus.options.SessionOptions` (multicast scouting off, explicit endpoints: loopback by
+default, any hosts with ``--connect``/``--listen``), subscribes through a :class:`Mailbox`, then
+declares its liveliness token: Zenoh callbacks only decode and file messages by (kind, key); the
+main thread waits on a condition with a deadline. Malformed payloads are counted and dropped.
+Publishers are reliable with congestion control BLOCK, so nothing a run records is dropped
+(congestion control DROP loses messages of a burst).
 
 Trust (docs/keys.md §Trust, docs/decisions.md): the world's session is a Zenoh *router* that
 accepts only clients proving a per-role password (``transport/auth/usrpwd``, the run's dictionary
@@ -19,7 +19,6 @@ callback); what fails is dropped and counted (``forged``).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import functools
 import hashlib
@@ -39,6 +38,7 @@ import zenoh
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Control, Message, MessageError, decode
+from fleet.bus.options import SessionOptions
 
 log = logging.getLogger("fleet.bus")
 
@@ -47,7 +47,7 @@ def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | No
                  role: str | None = None, credentials: dict[str, Any] | None = None,
                  acl: dict[str, Any] | None = None, lease_s: float | None = None) -> zenoh.Config:
     """The world (``role="world"``) is a router listening on ``listen``; every other session is a
-    client of it (``connect``). No multicast scouting (JSON5 values, FIELD-NOTES). ``credentials``:
+    client of it (``connect``). No multicast scouting (values are JSON5). ``credentials``:
     a client's ``user``/``password``, or the router's ``dictionary_file``; ``acl``: the router's
     access control (:func:`acl_config`).
 
@@ -260,34 +260,19 @@ def _is_loopback(endpoint: str) -> bool:
     return host.startswith("127.") or host in ("localhost", "[::1]")
 
 
-def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
-    """The options every process kind shares (so a fleet can span hosts: docs/multi-host.md)."""
-    parser.add_argument("--run-id", required=True, help="run id: every key lives under cpf/<run-id>/")
-    parser.add_argument("--scenario", required=True, help="resolved scenario .toml (the run folder's scenario.toml)")
-    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to connect to, e.g. tcp/10.0.0.5:7447 (repeatable)")
-    parser.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                        help="Zenoh endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    parser.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file to start from")
-    parser.add_argument("--credentials", default=None, metavar="FILE",
-                        help="this process's bus credentials (0600 JSON written by fleet run: docs/keys.md §Trust); "
-                             "without it the bus is unauthenticated")
-    parser.add_argument("--log-level", default="WARNING", help="Python log level (DEBUG, INFO, WARNING …)")
-
-
 @contextlib.contextmanager
-def open_session(args: argparse.Namespace, role: str | None = None,
-                 vehicle_ids: list[str] | None = None, lease_s: float | None = None) -> Iterator[zenoh.Session]:
-    """The process's session; the world's (``role="world"``) enforces the run's access control
-    when it has credentials (``vehicle_ids``: the scenario's); ``lease_s``: :func:`zenoh_config`."""
-    creds = read_credentials(args.credentials) if getattr(args, "credentials", None) else None
-    acl = acl_config(Keys(args.run_id), list(vehicle_ids or ())) if creds and role == "world" else None
-    cfg = zenoh_config(listen=args.listen, connect=args.connect, config_file=args.zenoh_config, role=role,
-                       credentials=creds, acl=acl, lease_s=lease_s)
+def open_session(opts: SessionOptions, role: str | None = None,
+                 vehicle_ids: list[str] | tuple[str, ...] = ()) -> Iterator[zenoh.Session]:
+    """The process's session (:func:`zenoh_config` from ``opts``); the world's (``role="world"``)
+    enforces the run's access control when it has credentials (``vehicle_ids``: the scenario's)."""
+    creds = read_credentials(opts.credentials) if opts.credentials else None
+    acl = acl_config(Keys(opts.run_id), list(vehicle_ids)) if creds and role == "world" else None
+    cfg = zenoh_config(listen=list(opts.listen), connect=list(opts.connect), config_file=opts.zenoh_config,
+                       role=role, credentials=creds, acl=acl, lease_s=opts.lease_s)
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:  # refused credentials, an unreachable world: one line, exit 2
-        die(f"cannot open the bus ({', '.join(args.connect or args.listen)}): {str(exc).split(' at ')[0]}")
+        die(f"cannot open the bus ({', '.join(opts.connect or opts.listen)}): {str(exc).split(' at ')[0]}")
     with session:
         yield session
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import functools
 import json
 import logging
@@ -38,9 +39,9 @@ import numpy as np
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
+from fleet.bus.options import SessionOptions, add_session_arguments
 from fleet.bus.session import (
     Mailbox,
-    add_bus_arguments,
     die,
     install_stop_handlers,
     open_session,
@@ -499,7 +500,7 @@ class RunRecorder:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fleet.run.recorder", description=__doc__.splitlines()[0])
-    add_bus_arguments(ap)
+    add_session_arguments(ap)
     ap.add_argument("--out", required=True, help="run folder")
     ap.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
     ap.add_argument("--viewer-url", default=None, metavar="URL",
@@ -519,7 +520,8 @@ def main(argv: list[str] | None = None) -> int:
     expected = {("world", "world"), ("channel", "channel")} | {("vehicle", vid) for vid in sc.vehicle_ids}
     t0 = time.perf_counter()
     status, reason = "completed", ""
-    with open_session(args, "recorder", lease_s=sc.faults.lease_s) as session:
+    opts = dataclasses.replace(SessionOptions.from_args(args), lease_s=sc.faults.lease_s)
+    with open_session(opts, "recorder") as session:
         mb.watch_liveliness(session, keys, expected | {("recorder", "recorder")})
         for key, kind in ((keys.truth, Truth), (keys.telemetry_all, Telemetry), (keys.events, ChannelEvents),
                           (keys.control, Control), (keys.finished_all, Finished)):  # one message type per key
