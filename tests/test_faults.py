@@ -16,8 +16,8 @@ from fleet.scenario.config import load_scenario
 from fleet.scenario.coop import CooperationConfig, CoopMode, connected_components
 from fleet.scenario.faults import FaultKind
 from fleet.scenario.schema import ScenarioError
-from vehicle.__main__ import dead_reckon
 from vehicle.coop import Cooperation
+from vehicle.node import dead_reckon
 from world.plant import Plant
 from world.sim import World, _limits
 

@@ -1,7 +1,7 @@
-"""The vehicle fork server (fleet/run/forkserver.py): a child runs MODULE.__main__.main(argv) as
-``python -m MODULE ARGS`` would — its exit code, its output in its log, its command line, its own
-session — and its exit is reported to the launcher's handle. Uses a tiny stand-in module, not the
-vehicle, so it takes a second."""
+"""The vehicle fork server (fleet/run/forkserver.py): a child runs MODULE.__main__'s
+``main(parse_args(argv))`` as ``python -m MODULE ARGS`` would — its exit code, its output in its
+log, its command line, its own session — and its exit is reported to the launcher's handle. Uses
+a tiny stand-in module, not the vehicle, so it takes a second."""
 
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from fleet.run.forkserver import ForkServer
 
 MODULE = '''
 import os, sys, time
+def parse_args(argv):  # as every process kind's entry point: the command line into its conf
+    return list(argv)
 def main(argv):
     print("args", " ".join(argv), "sid", os.getsid(0) == os.getpid(), flush=True)
     print("cmdline", open("/proc/self/cmdline", "rb").read().rstrip(b"\\0").replace(b"\\0", b" ").decode())

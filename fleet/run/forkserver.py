@@ -5,9 +5,9 @@ imports ``vehicle.__main__`` and what it imports lazily (``--preload``: numpy, C
 plug-ins, Zenoh, the scenario schema: ~0.7 s of CPU per process, most of a vehicle's start-up),
 loads the run's scenario once (``--scenario``: 0.3 s of CPU at 64 vehicles), and then reads
 requests on stdin, one JSON line each: ``{"name", "args", "log"}``. For each it forks a child
-that starts a new session, sends its output to ``log``, and runs ``vehicle.__main__.main(args)``
-exactly as ``python -m vehicle ARGS`` would; the exit code is the process's. Every child is still
-its own OS process with its own Zenoh session (nothing is open before the fork: the server opens
+that starts a new session, sends its output to ``log``, and runs ``main(parse_args(args))`` of
+``vehicle.__main__`` exactly as ``python -m vehicle ARGS`` would; the exit code is the process's.
+Every child is still its own OS process with its own Zenoh session (nothing is open before the fork: the server opens
 no session and starts no thread), so one process per vehicle stays and the computation is the same.
 Memory pages of the imported code are shared copy-on-write between the vehicles.
 
@@ -105,7 +105,11 @@ MODULE = ""
 def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "", precompile: str = "") -> int:
     global MODULE
     MODULE = module
-    entry = importlib.import_module(f"{module}.__main__").main
+    entry_module = importlib.import_module(f"{module}.__main__")
+
+    def entry(argv: list[str]) -> int:  # what ``python -m MODULE ARGV`` runs
+        return entry_module.main(entry_module.parse_args(argv))
+
     for name in preload:  # what the process imports lazily (vehicle.mpc: CasADi and the OCP code)
         importlib.import_module(name)
     if scenario:  # the run's resolved scenario, parsed once for every vehicle (read_scenario_arg's cache)
@@ -278,7 +282,7 @@ class ForkServer:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m fleet.run.forkserver", description=__doc__.splitlines()[0])
-    ap.add_argument("--module", required=True, help="the process kind whose __main__.main(argv) children run")
+    ap.add_argument("--module", required=True, help="the process kind whose __main__ the children run")
     ap.add_argument("--scenario", default="", help="the run's resolved scenario file, loaded before forking")
     ap.add_argument("--preload", default="", help="comma-separated modules to import before forking")
     ap.add_argument("--precompile", default="", metavar="MODULE:FUNCTION",
