@@ -2,6 +2,9 @@
 
 ``python -m fleet.run.recorder --run-id ID --scenario FILE --out DIR [--connect …]``
 
+Where it sits: :class:`RecorderNode` is the process (a :class:`fleet.bus.node.Node`: session,
+mailbox, loop, end), :class:`RunRecorder` its pure part (messages in, files out; no Zenoh).
+
 It joins the world's Truth(k) with each vehicle's Telemetry(k) into ``trace.csv`` rows, written
 in (tick, vehicle) order as soon as a tick is complete, ``timing.csv`` for wall-clock columns,
 ``events.csv`` for packet fates, ``run.rrd`` (rerun) and, at the end, ``metrics.json``. Files are
@@ -23,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import functools
 import json
 import logging
@@ -32,22 +34,16 @@ import re
 import sys
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from fleet.bus.keys import Keys
 from fleet.bus.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
+from fleet.bus.node import RECORDER, WORLD, End, Node, load_scenario_of, run_processes
 from fleet.bus.options import SessionOptions, add_session_arguments
-from fleet.bus.session import (
-    Mailbox,
-    die,
-    install_stop_handlers,
-    open_session,
-    read_scenario_arg,
-    setup_logging,
-)
+from fleet.bus.session import die
 from fleet.run.metrics import (
     agreement_verdict,
     assigned_progress,
@@ -498,7 +494,105 @@ class RunRecorder:
         return metrics
 
 
-def main(argv: list[str] | None = None) -> int:
+RECORDER_WAKE_S = 0.2  # the loop looks at its end conditions at least this often
+
+
+@dataclass(frozen=True)
+class RecorderConf:
+    """The recorder process's options: its session; ``out``: the run folder it writes; ``rrd``:
+    write ``run.rrd``; ``viewer_url``: also stream to the rerun viewer listening there;
+    ``grace_s``: how long to wait for the goodbyes after ``Control(done)``."""
+
+    session: SessionOptions
+    out: str
+    rrd: bool = True
+    viewer_url: str | None = None
+    grace_s: float = 15.0
+
+
+class RecorderNode(Node[list[Message], None]):
+    """The run's sink: it hears Truth, Telemetry, ChannelEvents, Control and Finished as streams
+    and hands them to :class:`RunRecorder`. Its loop's unit is a wake-up (the messages in since
+    the last, at least every :data:`RECORDER_WAKE_S`), not a tick; it says no goodbye and stays
+    for no one: the others stay for it."""
+
+    role = "recorder"
+    knows_run = True  # it acts on the world's loss
+    says_goodbye = False
+    lingers = False
+
+    def __init__(self, conf: RecorderConf, sc: Scenario) -> None:
+        super().__init__(conf.session, sc, "recorder")
+        self.conf = conf
+        self.rec = RunRecorder(sc, Path(conf.out), run_id=conf.session.run_id, rrd=conf.rrd,
+                               viewer_url=conf.viewer_url)
+        self.messages: deque[Message] = deque()
+        self.expected = run_processes(sc) - {RECORDER}  # whose goodbyes the end waits for
+        self.status, self.reason = "completed", ""
+        self.end_deadline: float | None = None
+        self.started = False  # Truth(0) came: the lockstep began
+        self.world_lost_at: float | None = None
+        self.t0 = time.perf_counter()
+
+    def declare(self) -> None:
+        for key, kind in ((self.keys.truth, Truth), (self.keys.telemetry_all, Telemetry),
+                          (self.keys.events, ChannelEvents), (self.keys.control, Control),
+                          (self.keys.finished_all, Finished)):  # one message type per key
+            self.stream(key, kind, self.messages.append)
+
+    def ready(self, k: int) -> bool:
+        return bool(self.messages)
+
+    def deadline(self, k: int) -> float:
+        return time.monotonic() + RECORDER_WAKE_S
+
+    def woken(self, k: int, ok: bool) -> bool:
+        return True  # a stop signal too: what came is handled first
+
+    def take(self, k: int) -> list[Message]:
+        with self.mb.cond:
+            return [self.messages.popleft() for _ in range(len(self.messages))]
+
+    def step(self, k: int, inputs: list[Message]) -> End | None:
+        rec = self.rec
+        for msg in inputs:
+            if isinstance(msg, Truth) and msg.k == 0:
+                self.started = True
+            rec.handle(msg)
+        if rec.control is not None and self.end_deadline is None:
+            grace = self.conf.grace_s if rec.control.kind == "done" else 3.0
+            self.end_deadline = time.monotonic() + grace
+            if rec.control.kind == "abort":
+                self.status, self.reason = "aborted", rec.control.reason
+        if self.mb.stopped:
+            self.status, self.reason = "interrupted", self.mb.stop_reason
+            return self.ended()
+        if self.end_deadline is not None and (rec.complete(self.expected) or time.monotonic() > self.end_deadline):
+            if not rec.complete(self.expected) and self.status == "completed":
+                self.reason = f"incomplete at the end: {', '.join(rec.missing(self.expected))}"
+            return self.ended()
+        if self.started and WORLD in self.mb.lost and rec.control is None:
+            if self.world_lost_at is None:
+                self.world_lost_at = time.monotonic()  # its last messages may still be on the way
+            elif time.monotonic() - self.world_lost_at > 2.0:
+                self.status, self.reason = "failed", "world process lost"
+                return self.ended()
+        return None
+
+    def ended(self) -> End:
+        return End(0 if self.status == "completed" else 1, self.reason)
+
+    def goodbye(self, end: End) -> None:
+        wall = time.perf_counter() - self.t0
+        with self.mb.cond:
+            for msg in [self.messages.popleft() for _ in range(len(self.messages))]:
+                self.rec.handle(msg)
+        self.rec.own_malformed = self.mb.malformed
+        self.rec.own_forged += self.mb.forged
+        self.rec.finalize(status=self.status, reason=self.reason, wall_time_s=wall)
+
+
+def parse_args(argv: list[str] | None = None) -> RecorderConf:
     ap = argparse.ArgumentParser(prog="python -m fleet.run.recorder", description=__doc__.splitlines()[0])
     add_session_arguments(ap)
     ap.add_argument("--out", required=True, help="run folder")
@@ -507,66 +601,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="also stream to the rerun viewer listening at URL (rerun+http://HOST:PORT/proxy)")
     ap.add_argument("--grace", type=float, default=15.0, help="seconds to wait for goodbyes after the end")
     args = ap.parse_args(argv)
-    setup_logging(args.log_level)
-    if args.viewer_url is not None and not VIEWER_URL.fullmatch(args.viewer_url):
-        die(f"--viewer-url: {args.viewer_url}: expected rerun+http://HOST:PORT/proxy (or rerun://, rerun+https://)")
-    sc = read_scenario_arg(args.scenario)
-    keys = Keys(args.run_id)
-    rec = RunRecorder(sc, Path(args.out), run_id=args.run_id, rrd=not args.no_rrd,
-                      viewer_url=args.viewer_url)
-    inbox: deque[Message] = deque()
-    mb = Mailbox(keys)
-    install_stop_handlers(mb)
-    expected = {("world", "world"), ("channel", "channel")} | {("vehicle", vid) for vid in sc.vehicle_ids}
-    t0 = time.perf_counter()
-    status, reason = "completed", ""
-    opts = dataclasses.replace(SessionOptions.from_args(args), lease_s=sc.faults.lease_s)
-    with open_session(opts, "recorder") as session:
-        mb.watch_liveliness(session, keys, expected | {("recorder", "recorder")})
-        for key, kind in ((keys.truth, Truth), (keys.telemetry_all, Telemetry), (keys.events, ChannelEvents),
-                          (keys.control, Control), (keys.finished_all, Finished)):  # one message type per key
-            mb.subscribe_stream(session, key, kind, inbox.append)
-        token = session.liveliness().declare_token(keys.alive("recorder", "recorder"))
-        end_deadline = None
-        started = False
-        world_lost_at = None
-        while True:
-            with mb.cond:
-                if not inbox and not mb.stopped:
-                    mb.cond.wait(0.2)
-                batch = [inbox.popleft() for _ in range(len(inbox))]
-            for msg in batch:
-                if isinstance(msg, Truth) and msg.k == 0:
-                    started = True
-                rec.handle(msg)
-            if rec.control is not None and end_deadline is None:
-                grace = args.grace if rec.control.kind == "done" else 3.0
-                end_deadline = time.monotonic() + grace
-                if rec.control.kind == "abort":
-                    status, reason = "aborted", rec.control.reason
-            if mb.stopped:
-                status, reason = "interrupted", mb.stop_reason
-                break
-            if end_deadline is not None and (rec.complete(expected) or time.monotonic() > end_deadline):
-                if not rec.complete(expected) and status == "completed":
-                    reason = f"incomplete at the end: {', '.join(rec.missing(expected))}"
-                break
-            if started and ("world", "world") in mb.lost and rec.control is None:
-                if world_lost_at is None:
-                    world_lost_at = time.monotonic()  # its last messages may still be on the way
-                elif time.monotonic() - world_lost_at > 2.0:
-                    status, reason = "failed", "world process lost"
-                    break
-        wall = time.perf_counter() - t0
-        with mb.cond:
-            for msg in [inbox.popleft() for _ in range(len(inbox))]:
-                rec.handle(msg)
-        rec.own_malformed = mb.malformed
-        rec.own_forged += mb.forged
-        rec.finalize(status=status, reason=reason, wall_time_s=wall)
-        token.undeclare()
-    return 0 if status == "completed" else 1
+    return RecorderConf(session=SessionOptions.from_args(args), out=args.out, rrd=not args.no_rrd,
+                        viewer_url=args.viewer_url, grace_s=args.grace)
+
+
+def main(conf: RecorderConf) -> int:
+    if conf.viewer_url is not None and not VIEWER_URL.fullmatch(conf.viewer_url):
+        die(f"--viewer-url: {conf.viewer_url}: expected rerun+http://HOST:PORT/proxy (or rerun://, rerun+https://)")
+    sc = load_scenario_of(conf.session)
+    return RecorderNode(conf, sc).run()
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(parse_args()))
