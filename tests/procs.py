@@ -73,3 +73,12 @@ def assert_batch_interrupted(proc, stdout: str, stderr: str, rows: list[dict]) -
     assert rows[0]["status"] == "aborted" and rows[0]["exit_code"] == "1", rows[0]
     assert "interrupted" in rows[0]["reason"]
     assert rows[1]["status"] == "not_started"
+
+
+def entry_point(module: str):
+    """The module holding ``parse_args`` and ``main`` of ``python -m MODULE`` (a package's ``__main__``)."""
+    import importlib
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    return importlib.import_module(f"{module}.__main__" if spec.submodule_search_locations else module)

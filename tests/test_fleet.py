@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from procs import processes_mentioning, wait_for
+from procs import entry_point, processes_mentioning, wait_for
 
 from fleet.bus.session import zenoh_config
 
@@ -292,3 +292,51 @@ def test_a_closed_pipe_ends_fleet_list_without_a_traceback():
     finally:
         os.close(w)
     assert p.returncode == 1 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+
+
+
+def test_every_child_parses_back_what_the_local_placement_meant(tmp_path, monkeypatch):
+    """The launch plan placed on this host, without starting it: each child's own parser (its
+    entry point's ``parse_args``, not the launcher's rendering) gives back the session options the
+    placement built — endpoints, its own credential file, the scenario — and the plan's options."""
+    from fleet.run.launcher import Fleet, LocalPlacement, launch_plan
+    from fleet.scenario.config import load_scenario
+
+    monkeypatch.setenv("FLEET_FORKSERVER", "0")  # no fork server to start: nothing runs
+    sc = load_scenario("3a")
+    out = tmp_path / "run"
+    out.mkdir()
+    url = "rerun+http://127.0.0.1:9876/proxy"
+    fleet = Fleet(sc, out, log_level="INFO", realtime=2.0, rrd=False, viewer_url=url, start_timeout_s=12.0)
+    place = LocalPlacement(fleet, out / "scenario.toml")
+    place.prepare()
+    try:
+        plan = launch_plan(sc, recorder_out=place.recorder_out, realtime=2.0, start_timeout_s=12.0, rrd=False,
+                           viewer_url=url)
+        assert [s.name for s in plan] == ["world", "recorder", "channel", *(f"vehicle-{v}" for v in sc.vehicle_ids)]
+        confs = {}
+        for spec in plan:
+            opts = place.session(spec)
+            conf = entry_point(spec.module).parse_args([*spec.args, *opts.argv()])
+            assert conf.session == opts, spec.name
+            assert (conf.session.run_id, conf.session.scenario, conf.session.log_level) == \
+                (fleet.run_id, str(out / "scenario.toml"), "INFO")
+            own = json.loads(Path(conf.session.credentials).read_text())  # its own file, none other
+            assert own == {"dictionary_file": str(out / "credentials" / "users")} if spec.role == "world" \
+                else own["user"] == f"{spec.role}/{spec.pid}"
+            endpoint = f"tcp/127.0.0.1:{place.port}"
+            assert (conf.session.listen, conf.session.connect) == \
+                (((endpoint,), ()) if spec.role == "world" else ((), (endpoint,)))
+            confs[spec.name] = conf
+        w, r = confs["world"], confs["recorder"]
+        assert (w.realtime, w.start_timeout_s) == (2.0, 12.0)
+        assert (r.out, r.rrd, r.viewer_url) == (str(out), False, url)
+        for vid in sc.vehicle_ids:
+            v = confs[f"vehicle-{vid}"]
+            assert (v.vid, v.rejoin) == (vid, False)
+            again = next(s for s in plan if s.name == f"vehicle-{vid}").rejoining()
+            conf = entry_point(again.module).parse_args([*again.args, *place.session(again).argv()])
+            assert (again.name, conf.vid, conf.rejoin) == (f"vehicle-{vid}-rejoin", vid, True)
+    finally:
+        place.close()
+    assert not (out / "credentials").exists()  # the run's secret goes with the placement

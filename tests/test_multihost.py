@@ -32,7 +32,7 @@ from pathlib import Path
 
 import pytest
 from netns import A_W, W_A, W_B, Hosts, require
-from procs import fleet_cmd, processes_mentioning, wait_for
+from procs import entry_point, fleet_cmd, processes_mentioning, wait_for
 
 SCENARIO = ["3a", "--duration", "10", "--seed", "7", "--no-rrd"]
 RELAY = Path(__file__).with_name("netrelay.py")
@@ -463,3 +463,52 @@ def test_fetch_waits_for_the_recorder_copies_byte_for_byte_and_removes(tmp_path:
         for cmd in ("remove", "fetch"):
             assert remote_main([cmd, bad]) == 2
     assert (tmp_path / "host-disk").is_dir()
+
+
+def test_every_remote_child_parses_back_what_the_hosts_placement_meant(tmp_path: Path):
+    """The launch plan placed on hosts, without starting it: each process's own parser gives back
+    the session options the placement built (TLS off the world's host, loopback on it, its files
+    by ``@DIR@``), and the files it ships carry that process's credentials only."""
+    from fleet.run.hosts import load_hosts
+    from fleet.run.launcher import Fleet, HostsPlacement, launch_plan
+    from fleet.scenario.config import load_scenario
+
+    sc = load_scenario("3a")
+    f = tmp_path / "hosts.toml"
+    f.write_text(textwrap.dedent("""\
+        [hosts.here]
+        prefix = []
+        roles = ["world", "recorder", "channel"]
+        vehicles = ["asc1"]
+        listen = ["192.0.2.1"]
+
+        [hosts.boat]
+        vehicles = ["auv1", "auv2"]
+        """))
+    plan = load_hosts(str(f), list(sc.vehicle_ids))
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "scenario.toml").write_text("[scenario]\n")
+    fleet = Fleet(sc, out, hosts=plan)
+    place = HostsPlacement(fleet, out / "scenario.toml", plan)
+    place.prepare()
+    try:
+        for spec in launch_plan(sc, recorder_out=place.recorder_out):
+            opts = place.session(spec)
+            conf = entry_point(spec.module).parse_args([*spec.args, *opts.argv()])
+            assert conf.session == opts
+            assert conf.session.scenario == "@DIR@/scenario.toml"
+            assert conf.session.credentials == "@DIR@/credentials.json"
+            host = plan.host_of(spec.role, spec.pid)
+            if spec.role == "world":
+                assert conf.session.listen == ("tcp/127.0.0.1:7447", "tls/192.0.2.1:7447") and not conf.session.connect
+            else:
+                assert conf.session.connect == ((plan.world_endpoint(host),)) and not conf.session.listen
+                assert conf.session.connect[0].startswith("tcp/127.0.0.1" if host.name == "here" else "tls/")
+            shipped_host, files = place.placed[spec.name]
+            assert shipped_host is host and files["scenario.toml"] == "[scenario]\n"
+            assert json.loads(files["credentials.json"])["user" if spec.role != "world" else "dictionary_file"] == \
+                (f"{spec.role}/{spec.pid}" if spec.role != "world" else "@DIR@/users")
+        assert place.recorder_out == str(out.resolve())  # a recorder on a host with no prefix: this folder
+    finally:
+        place.close()

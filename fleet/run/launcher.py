@@ -1,8 +1,12 @@
 """Launcher: starts one run's processes on this host, watches them, and reaps every one.
 
-Called by ``fleet run``. It writes the resolved scenario to the run folder, starts the world
-(listening on a free loopback port), then the recorder, the channel and one process per vehicle
-(connecting to the world), each a real OS process in its own session with its log in
+Called by ``fleet run``. It writes the resolved scenario to the run folder and builds the run's
+launch plan (:func:`launch_plan`: one :class:`ProcessSpec` per process, in start order — the
+world, the recorder, the channel, one per vehicle — with its module and its own arguments); a
+placement gives each its session options and starts it: :class:`LocalPlacement` on this host (the
+world listening on a free loopback port, the others connecting to it, the vehicles forks of one
+pre-imported interpreter), :class:`HostsPlacement` on the hosts of ``fleet run --hosts``
+(fleet/run/hosts.py). Each child is a real OS process in its own session with its log in
 ``logs/``. The run ends when the world is done; a child that dies early, Ctrl-C or SIGTERM ends
 it with a reason: that of the first failure in time (:func:`first_failure`), with its process,
 tick and cause — except a vehicle under ``faults.on_vehicle_loss = "continue"`` (the default): the
@@ -24,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import dataclasses
 import json
 import math
 import os
@@ -41,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fleet.bus.options import SessionOptions
 from fleet.bus.session import TICK_MARK, TLS_FILES, write_credentials, write_tls
 from fleet.run.forkserver import ForkServer
 from fleet.run.hosts import Host, HostPlan, fetch_folder
@@ -155,6 +161,194 @@ class RunResult:
     metrics: dict = field(default_factory=dict)
 
 
+# -- the launch plan: every process of a run, wherever it runs -------------------------------------
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One process of a run: ``name`` (its child and log name: ``world``, ``recorder``,
+    ``channel``, ``vehicle-<id>``), ``role`` and ``pid`` (its bus user and liveliness token), the
+    ``module`` it runs (``python -m MODULE``) and its own ``args``. Its session options (endpoints,
+    credentials, the scenario file's path) come from the placement that starts it."""
+
+    name: str
+    role: str
+    pid: str
+    module: str
+    args: tuple[str, ...] = ()
+
+    def rejoining(self) -> ProcessSpec:
+        """The same vehicle restarted into the running lockstep (``--restart-lost``)."""
+        return dataclasses.replace(self, name=f"{self.name}-rejoin", args=(*self.args, "--rejoin"))
+
+
+def launch_plan(sc: Scenario, *, recorder_out: str, realtime: float = 0.0, start_timeout_s: float = 60.0,
+                rrd: bool = True, viewer_url: str | None = None) -> list[ProcessSpec]:
+    """The processes of a run, in the order they start: the world (the bus's router), the
+    recorder, the channel, then one per vehicle. ``recorder_out``: the folder the recorder writes
+    (its placement's)."""
+    world = ["--start-timeout", str(start_timeout_s), *(["--realtime", str(realtime)] if realtime > 0 else [])]
+    recorder = ["--out", recorder_out, *([] if rrd else ["--no-rrd"]),
+                *(["--viewer-url", viewer_url] if viewer_url else [])]
+    return [ProcessSpec("world", "world", "world", "world", tuple(world)),
+            ProcessSpec("recorder", "recorder", "recorder", "fleet.run.recorder", tuple(recorder)),
+            ProcessSpec("channel", "channel", "channel", "channel"),
+            *(ProcessSpec(f"vehicle-{v.id}", "vehicle", v.id, "vehicle", ("--id", v.id)) for v in sc.vehicles)]
+
+
+class LocalPlacement:
+    """Every process on this host: the world listens on a free loopback port, the others connect to
+    it; each gets the path of its own credential file; the vehicles are forks of one pre-imported
+    interpreter (fleet/run/forkserver.py; ``FLEET_FORKSERVER=0``: each its own interpreter)."""
+
+    def __init__(self, fleet: Fleet, scenario_file: Path) -> None:
+        self.fleet = fleet
+        self.scenario_file = scenario_file
+        self.recorder_out = str(fleet.out)
+        self.remote_out: str | None = None
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.creds: dict[tuple[str, str], Path] = {}
+        self.forks: ForkServer | None = None
+
+    def prepare(self) -> None:
+        f = self.fleet
+        bus_json = os.open(f.out / "bus.json", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.fchmod(bus_json, 0o600)  # the endpoint is the owner's business only
+        with os.fdopen(bus_json, "w") as fh:
+            fh.write(json.dumps({"run_id": f.run_id, "endpoint": self.endpoint}) + "\n")
+        if f.auth:
+            self.creds = write_credentials(f.out / "credentials", secrets.token_bytes(32), list(f.sc.vehicle_ids))
+        if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
+            (f.out / "logs").mkdir(parents=True, exist_ok=True)
+            parent = os.getpid()
+            cache = os.environ.get("CPF_SOLVER_CACHE", "").strip().lower()
+            compiling = bool(cache) and cache not in SOLVER_CACHE_OFF
+            self.forks = ForkServer("vehicle", child_env(), f.out / "logs" / "forkserver.log",
+                                    preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD,
+                                    scenario=self.scenario_file, precompile=PRECOMPILE if compiling else "")
+            if compiling:  # every vehicle's solvers in the cache before the world's start timeout runs
+                self.forks.wait_ready(PRECOMPILE_TIMEOUT_S)
+
+    def session(self, spec: ProcessSpec) -> SessionOptions:
+        world = spec.role == "world"
+        cred = self.creds.get((spec.role, spec.pid))  # a path on the command line, never the secret
+        return SessionOptions(run_id=self.fleet.run_id, scenario=str(self.scenario_file),
+                              connect=() if world else (self.endpoint,), listen=(self.endpoint,) if world else (),
+                              credentials=None if cred is None else str(cred), log_level=self.fleet.log_level)
+
+    def popen(self, name: str, args: list[str], log_path: Path) -> Any:
+        parent = os.getpid()
+        if self.forks is not None and args[:2] == ["-m", "vehicle"]:
+            return self.forks.spawn(name, args[2:], log_path)
+        with open(log_path, "wb") as log_f:
+            return subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
+                                    preexec_fn=lambda: _die_with_parent(parent))
+
+    def started(self, spec: ProcessSpec, child: Child) -> None:
+        """After the world: its port open before anyone connects (at once if it died: with why)."""
+        if spec.role != "world":
+            return
+        if not wait_port(self.port, time.monotonic() + 30.0, alive=lambda: child.exited() is None):
+            if child.exited() is not None:  # it died during start-up: say so at once, with why
+                raise RuntimeError(f"world {_exit_text(child.exited())} during start-up: "
+                                   f"{_last_line(child.log)} (log: {child.log})")
+            raise RuntimeError(f"the world process did not open {self.endpoint} (see {child.log})")
+
+    def stop(self) -> None:
+        """Before the reap: nothing (the children are signalled directly)."""
+
+    def close(self) -> str:
+        """After the reap: the fork server goes, the run's secret dies with its folder."""
+        if self.forks is not None:
+            self.forks.close()
+        shutil.rmtree(self.fleet.out / "credentials", ignore_errors=True)
+        return ""
+
+    def annotate(self, launcher: dict[str, Any]) -> None:
+        """Nothing to add to metrics.json's ``launcher``."""
+
+
+class HostsPlacement:
+    """``fleet run --hosts``: every process through its host's command prefix
+    (``PREFIX… python -m fleet.run.remote MODULE …``), its files on standard input (kept open:
+    its end stops the process). The world listens on loopback TCP (its host's processes) and on
+    TLS at each of its host's addresses; every other host's processes connect over TLS with mutual
+    authentication (certificates made for this run, or the user's ``tls_dir``) and their per-role
+    usrpwd credentials."""
+
+    def __init__(self, fleet: Fleet, scenario_file: Path, plan: HostPlan) -> None:
+        self.fleet = fleet
+        self.plan = plan
+        self.scenario_text = scenario_file.read_text(encoding="utf-8")
+        self.remote_out = plan.recorder_dir(fleet.run_id)  # a non-shared recorder host's run folder
+        self.recorder_out = self.remote_out or str(fleet.out.resolve())
+        self.placed: dict[str, tuple[Host, dict[str, str]]] = {}  # child name → its host, its stdin files
+
+    def prepare(self) -> None:
+        f, plan = self.fleet, self.plan
+        self.creds = write_credentials(f.out / "credentials", secrets.token_bytes(32), list(f.sc.vehicle_ids))
+        tls_dir = plan.tls_dir or write_tls(f.out / "credentials" / "tls", plan.tls_names())
+        self.tls = {name: (tls_dir / name).read_text() for name in TLS_FILES}
+        with open(f.out / "bus.json", "w") as fh:  # the recorder's host shares this folder
+            os.fchmod(fh.fileno(), 0o600)
+            fh.write(json.dumps({"run_id": f.run_id, "endpoint": plan.world_endpoint(plan.world),
+                                 "listen": plan.listen_endpoints(), "hosts": plan.path}) + "\n")
+
+    def session(self, spec: ProcessSpec) -> SessionOptions:
+        host = self.plan.host_of(spec.role, spec.pid)
+        own = json.loads(self.creds[(spec.role, spec.pid)].read_text())
+        files = {"scenario.toml": self.scenario_text}
+        world = spec.role == "world"
+        if world:
+            files["users"] = (self.fleet.out / "credentials" / "users").read_text()
+            own["dictionary_file"] = "@DIR@/users"
+            keep = ("ca.pem", "router.pem", "router-key.pem")
+        else:
+            keep = ("ca.pem", "client.pem", "client-key.pem")
+        files.update({name: self.tls[name] for name in keep})
+        own["tls"] = {"dir": "@DIR@"}
+        files["credentials.json"] = json.dumps(own) + "\n"
+        self.placed[spec.name] = (host, files)
+        return SessionOptions(run_id=self.fleet.run_id, scenario="@DIR@/scenario.toml",
+                              connect=() if world else (self.plan.world_endpoint(host),),
+                              listen=tuple(self.plan.listen_endpoints()) if world else (),
+                              credentials="@DIR@/credentials.json", log_level=self.fleet.log_level)
+
+    def popen(self, name: str, args: list[str], log_path: Path) -> Any:
+        host, files = self.placed[name]
+        parent = os.getpid()
+        with open(log_path, "wb") as log_f:
+            proc = subprocess.Popen(host.command(args[1:]), stdout=log_f, stderr=subprocess.STDOUT,
+                                    stdin=subprocess.PIPE, env=child_env(), start_new_session=True,
+                                    preexec_fn=lambda: _die_with_parent(parent))
+        assert proc.stdin is not None
+        with contextlib.suppress(OSError):
+            proc.stdin.write((json.dumps({"files": files}) + "\n").encode())
+            proc.stdin.flush()
+        return proc
+
+    def started(self, spec: ProcessSpec, child: Child) -> None:
+        """Nothing to wait for: the clients retry until the world's router is up."""
+
+    def stop(self) -> None:
+        """Before the reap: the end of stdin stops a remote process whose prefix outlives it."""
+        for c in self.fleet.children:
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                c.proc.stdin.close()
+
+    def close(self) -> str:
+        """After the reap: the secret's folder goes; a remote recorder's files come home (ended,
+        failed or interrupted); "" or why they could not."""
+        shutil.rmtree(self.fleet.out / "credentials", ignore_errors=True)
+        if self.remote_out is None:
+            return ""
+        return fetch_folder(self.plan.host_of("recorder", "recorder"), self.remote_out, self.fleet.out,
+                            self.fleet.out / "logs" / "recorder-fetch.log")
+
+    def annotate(self, launcher: dict[str, Any]) -> None:
+        launcher["hosts"] = {h.name: [*h.roles, *(f"vehicle-{v}" for v in h.vehicles)] for h in self.plan.hosts}
+
+
 class Fleet:
     def __init__(self, sc: Scenario, out: Path, *, realtime: float = 0.0, run_id: str | None = None,
                  log_level: str = "WARNING", rrd: bool = True, start_timeout_s: float = 60.0,
@@ -162,8 +356,6 @@ class Fleet:
                  auth: bool = True, hosts: HostPlan | None = None) -> None:
         self.sc, self.out = sc, out
         self.hosts = hosts  # fleet run --hosts: where each process runs (fleet/run/hosts.py)
-        self._placed: dict[str, tuple[Host, dict[str, str]]] = {}  # child name → its host, its stdin files
-        self._remote_out: str | None = None  # a non-shared recorder host's run folder (copied back at the end)
         self.claimed = claimed  # the caller already holds the run folder (claim_run_folder)
         self.realtime = realtime
         self.run_id = run_id or uuid.uuid4().hex[:12]
@@ -177,25 +369,24 @@ class Fleet:
         self.stop_t: float | None = None  # when the launcher was asked to stop (SIGINT/SIGTERM)
         self.signalled: dict[str, float] = {}  # child name → when the launcher first signalled it
         self.restart_lost = restart_lost
-        self._vehicle_args: dict[str, tuple[str, list[str]]] = {}  # child name → (vehicle id, arguments)
-        self._forks: ForkServer | None = None  # vehicles are forks of one pre-imported interpreter
+        self._placement: LocalPlacement | HostsPlacement | None = None
+        self._remote_out: str | None = None  # a non-shared recorder host's run folder (copied back at the end)
+        self._specs: dict[str, ProcessSpec] = {}  # child name → what it runs
         self.lost: list[str] = []  # vehicle processes that died during the run (continue mode)
 
+    def _start(self, spec: ProcessSpec) -> Child:
+        """Start ``spec`` where its placement puts it."""
+        assert self._placement is not None
+        self._specs[spec.name] = spec
+        return self._spawn(spec.name, ["-m", spec.module, *spec.args, *self._placement.session(spec).argv()])
+
     def _spawn(self, name: str, args: list[str]) -> Child:
-        if name in self._placed or name.removesuffix("-rejoin") in self._placed:
-            return self._spawn_on_host(name, args)
+        """Start the child ``name`` running ``python ARGS`` (``-m MODULE …``) through the placement."""
+        assert self._placement is not None
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         log_path = logs / f"{name}.log"
-        parent = os.getpid()
-        if self._forks is not None and args[:2] == ["-m", "vehicle"]:
-            proc: Any = self._forks.spawn(name, args[2:], log_path)
-        else:
-            with open(log_path, "wb") as log_f:
-                proc = subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
-                                        stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
-                                        preexec_fn=lambda: _die_with_parent(parent))
-        child = Child(name, proc, log_path)
+        child = Child(name, self._placement.popen(name, args, log_path), log_path)
         threading.Thread(target=child.wait_exit, name=f"wait-{name}", daemon=True).start()
         self.children.append(child)
         return child
@@ -232,182 +423,40 @@ class Fleet:
         self.stop_t = self.stop_t or time.monotonic()
 
     def run(self) -> RunResult:
-        """Run the fleet (:class:`RunFolderError` if the run folder is not this run's to take)."""
+        """Run the fleet (:class:`RunFolderError` if the run folder is not this run's to take): the
+        launch plan, placed on this host or on the hosts of ``hosts``."""
         if not self.claimed:
             claim_run_folder(self.out)
             self.claimed = True
         scenario_file = self.out / "scenario.toml"
         scenario_file.write_text(dump_scenario(self.sc), encoding="utf-8")
-        if self.hosts is not None:
-            self.launch_unix_s = time.time()  # startup_s: the hosts share this clock in the tests (NTP elsewhere)
-            return self._run_on_hosts(scenario_file)
-        port = free_port()
-        endpoint = f"tcp/127.0.0.1:{port}"
-        bus_json = os.open(self.out / "bus.json", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        os.fchmod(bus_json, 0o600)  # the endpoint is the owner's business only
-        with os.fdopen(bus_json, "w") as f:
-            f.write(json.dumps({"run_id": self.run_id, "endpoint": endpoint}) + "\n")
-        creds = write_credentials(self.out / "credentials", secrets.token_bytes(32), list(self.sc.vehicle_ids)) \
-            if self.auth else {}
-
-        def own(role: str, pid: str) -> list[str]:  # a path on the command line, never the secret
-            return ["--credentials", str(creds[(role, pid)])] if creds else []
-
-        common = ["--run-id", self.run_id, "--scenario", str(scenario_file), "--log-level", self.log_level]
+        self.launch_unix_s = time.time()  # startup_s (across hosts: their clocks agree, NTP)
         t0 = time.perf_counter()
-        self.launch_unix_s = time.time()
+        placement = self._placement = LocalPlacement(self, scenario_file) if self.hosts is None \
+            else HostsPlacement(self, scenario_file, self.hosts)
+        self._remote_out = placement.remote_out
         old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
         reason, code = "", 0
         try:
-            if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
-                (self.out / "logs").mkdir(parents=True, exist_ok=True)
-                parent = os.getpid()
-                cache = os.environ.get("CPF_SOLVER_CACHE", "").strip().lower()
-                compiling = bool(cache) and cache not in SOLVER_CACHE_OFF
-                self._forks = ForkServer("vehicle", child_env(), self.out / "logs" / "forkserver.log",
-                                         preexec=lambda: _die_with_parent(parent), preload=VEHICLE_PRELOAD,
-                                         scenario=scenario_file, precompile=PRECOMPILE if compiling else "")
-                if compiling:  # every vehicle's solvers in the cache before the world's start timeout runs
-                    self._forks.wait_ready(PRECOMPILE_TIMEOUT_S)
-            world_args = ["-m", "world", *common, *own("world", "world"), "--listen", endpoint,
-                          "--start-timeout", str(self.start_timeout_s)]
-            if self.realtime > 0:
-                world_args += ["--realtime", str(self.realtime)]
-            world = self._spawn("world", world_args)
-            if not wait_port(port, time.monotonic() + 30.0, alive=lambda: world.exited() is None):
-                if world.exited() is not None:  # it died during start-up: say so at once, with why
-                    raise RuntimeError(f"world {_exit_text(world.exited())} during start-up: "
-                                       f"{_last_line(world.log)} (log: {world.log})")
-                raise RuntimeError(f"the world process did not open {endpoint} (see {world.log})")
-            connect = ["--connect", endpoint]
-            rec_args = ["-m", "fleet.run.recorder", *common, *connect, *own("recorder", "recorder"),
-                        "--out", str(self.out)]
-            if not self.rrd:
-                rec_args.append("--no-rrd")
-            if self.viewer_url:
-                rec_args += ["--viewer-url", self.viewer_url]
-            recorder = self._spawn("recorder", rec_args)
-            self._spawn("channel", ["-m", "channel", *common, *connect, *own("channel", "channel")])
-            for v in self.sc.vehicles:
-                v_args = ["-m", "vehicle", "--id", v.id, *common, *connect, *own("vehicle", v.id)]
-                self._vehicle_args[f"vehicle-{v.id}"] = (v.id, v_args)
-                self._spawn(f"vehicle-{v.id}", v_args)
-            reason, code = self._watch(world, recorder)
+            placement.prepare()
+            started: dict[str, Child] = {}
+            for spec in launch_plan(self.sc, recorder_out=placement.recorder_out, realtime=self.realtime,
+                                    start_timeout_s=self.start_timeout_s, rrd=self.rrd, viewer_url=self.viewer_url):
+                started[spec.name] = child = self._start(spec)
+                placement.started(spec, child)
+            reason, code = self._watch(started["world"], started["recorder"])
         except RuntimeError as exc:
             reason, code = str(exc), 1
         finally:
+            placement.stop()
             self._reap()
-            if self._forks is not None:
-                self._forks.close()
-            shutil.rmtree(self.out / "credentials", ignore_errors=True)  # the run's secret dies with it
+            failed = placement.close()
+            if failed:
+                reason, code = (f"{reason}; {failed}" if reason else failed), 1
             for s, h in old.items():
                 signal.signal(s, h)
         wall = time.perf_counter() - t0
         metrics = self._annotate(code, reason, wall)
-        return RunResult(exit_code=code, reason=reason, out=self.out, metrics=metrics)
-
-    # -- fleet run --hosts: every process through its host's command prefix ------------------------
-    def _spawn_on_host(self, name: str, args: list[str]) -> Child:
-        """Start ``args`` (``-m MODULE …``) on its host: ``PREFIX… python -m fleet.run.remote
-        MODULE …``, its files on standard input (kept open: its end stops the process)."""
-        host, files = self._placed[name.removesuffix("-rejoin")]
-        logs = self.out / "logs"
-        logs.mkdir(parents=True, exist_ok=True)
-        log_path = logs / f"{name}.log"
-        parent = os.getpid()
-        with open(log_path, "wb") as log_f:
-            proc = subprocess.Popen(host.command(args[1:]), stdout=log_f, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.PIPE, env=child_env(), start_new_session=True,
-                                    preexec_fn=lambda: _die_with_parent(parent))
-        assert proc.stdin is not None
-        with contextlib.suppress(OSError):
-            proc.stdin.write((json.dumps({"files": files}) + "\n").encode())
-            proc.stdin.flush()
-        child = Child(name, proc, log_path)
-        threading.Thread(target=child.wait_exit, name=f"wait-{name}", daemon=True).start()
-        self.children.append(child)
-        return child
-
-    def _run_on_hosts(self, scenario_file: Path) -> RunResult:
-        """The run across the hosts of ``self.hosts``: the world listens on loopback TCP (its
-        host's processes) and on TLS at each of its host's addresses; every other host's
-        processes connect over TLS with mutual authentication (certificates made for this run,
-        or the user's ``tls_dir``) and their per-role usrpwd credentials, shipped on stdin."""
-        plan = self.hosts
-        assert plan is not None
-        creds = write_credentials(self.out / "credentials", secrets.token_bytes(32), list(self.sc.vehicle_ids))
-        tls_dir = plan.tls_dir or write_tls(self.out / "credentials" / "tls", plan.tls_names())
-        tls = {f: (tls_dir / f).read_text() for f in TLS_FILES}
-        scenario_text = scenario_file.read_text(encoding="utf-8")
-        endpoint = plan.world_endpoint(plan.world)
-        with open(self.out / "bus.json", "w") as f:  # the recorder's host shares this folder
-            os.fchmod(f.fileno(), 0o600)
-            f.write(json.dumps({"run_id": self.run_id, "endpoint": endpoint,
-                                "listen": plan.listen_endpoints(), "hosts": plan.path}) + "\n")
-
-        def place(name: str, role: str, pid: str) -> list[str]:
-            host = plan.host_of(role, pid)
-            own = json.loads(creds[(role, pid)].read_text())
-            files = {"scenario.toml": scenario_text}
-            if role == "world":
-                files["users"] = (self.out / "credentials" / "users").read_text()
-                own["dictionary_file"] = "@DIR@/users"
-                keep = ("ca.pem", "router.pem", "router-key.pem")
-            else:
-                keep = ("ca.pem", "client.pem", "client-key.pem")
-            files.update({f: tls[f] for f in keep})
-            own["tls"] = {"dir": "@DIR@"}
-            files["credentials.json"] = json.dumps(own) + "\n"
-            self._placed[name] = (host, files)
-            connect = [] if role == "world" else ["--connect", plan.world_endpoint(host)]
-            return [*connect, "--credentials", "@DIR@/credentials.json"]
-
-        common = ["--run-id", self.run_id, "--scenario", "@DIR@/scenario.toml", "--log-level", self.log_level]
-        t0 = time.perf_counter()
-        old = {s: signal.signal(s, self._request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
-        reason, code = "", 0
-        try:
-            world_args = ["-m", "world", *common, *place("world", "world", "world"),
-                          *(a for e in plan.listen_endpoints() for a in ("--listen", e)),
-                          "--start-timeout", str(self.start_timeout_s)]
-            if self.realtime > 0:
-                world_args += ["--realtime", str(self.realtime)]
-            world = self._spawn("world", world_args)
-            self._remote_out = plan.recorder_dir(self.run_id)
-            rec_args = ["-m", "fleet.run.recorder", *common, *place("recorder", "recorder", "recorder"),
-                        "--out", self._remote_out or str(self.out.resolve())]
-            if not self.rrd:
-                rec_args.append("--no-rrd")
-            if self.viewer_url:
-                rec_args += ["--viewer-url", self.viewer_url]
-            recorder = self._spawn("recorder", rec_args)
-            self._spawn("channel", ["-m", "channel", *common, *place("channel", "channel", "channel")])
-            for v in self.sc.vehicles:
-                name = f"vehicle-{v.id}"
-                v_args = ["-m", "vehicle", "--id", v.id, *common, *place(name, "vehicle", v.id)]
-                self._vehicle_args[name] = (v.id, v_args)
-                self._spawn(name, v_args)
-            reason, code = self._watch(world, recorder)
-        except RuntimeError as exc:
-            reason, code = str(exc), 1
-        finally:
-            for c in self.children:  # the end of stdin stops a remote process whose prefix outlives it
-                with contextlib.suppress(OSError, ValueError):
-                    c.proc.stdin.close()
-            self._reap()
-            shutil.rmtree(self.out / "credentials", ignore_errors=True)
-            if self._remote_out is not None:  # ended, failed or interrupted: the recorder's files come home
-                failed = fetch_folder(plan.host_of("recorder", "recorder"), self._remote_out, self.out,
-                                      self.out / "logs" / "recorder-fetch.log")
-                if failed:
-                    reason, code = (f"{reason}; {failed}" if reason else failed), 1
-            for s, h in old.items():
-                signal.signal(s, h)
-        wall = time.perf_counter() - t0
-        metrics = self._annotate(code, reason, wall)
-        metrics.setdefault("launcher", {})["hosts"] = {h.name: [*h.roles, *(f"vehicle-{v}" for v in h.vehicles)]
-                                                       for h in plan.hosts}
-        (self.out / "metrics.json").write_text(json.dumps(metrics, indent=2, sort_keys=True) + "\n")
         return RunResult(exit_code=code, reason=reason, out=self.out, metrics=metrics)
 
     def _watch(self, world: Child, recorder: Child) -> tuple[str, int]:
@@ -424,9 +473,9 @@ class Fleet:
             for c in list(self.children):
                 rc = c.exited()
                 if rc not in (None, 0) and not failure and c is not world:
-                    if rc == ABORTED_EXIT_CODE and c.name in self._vehicle_args:
+                    if rc == ABORTED_EXIT_CODE and self._is_vehicle(c):
                         continue  # it left because the world aborted the run: the world says why
-                    if survive and c.name in self._vehicle_args and self._lockstep_started():
+                    if survive and self._is_vehicle(c) and self._lockstep_started():
                         self._vehicle_lost(c, rc)
                         continue  # before the first tick is recorded a death is a start-up failure
                     failure = f"{c.name} exited with code {rc} (log: {c.log})"
@@ -474,11 +523,12 @@ class Fleet:
         if c.name in self.lost:
             return
         self.lost.append(c.name)
-        vid, v_args = self._vehicle_args[c.name]
         if self.restart_lost and not c.name.endswith("-rejoin"):
-            name = f"vehicle-{vid}-rejoin"
-            self._vehicle_args[name] = (vid, [*v_args, "--rejoin"])
-            self._spawn(name, [*v_args, "--rejoin"])
+            self._start(self._specs[c.name].rejoining())
+
+    def _is_vehicle(self, c: Child) -> bool:
+        spec = self._specs.get(c.name)
+        return spec is not None and spec.role == "vehicle"
 
     def _startup_s(self) -> float | None:
         """Seconds from the launch to the world's tick 0 (the line it logs when the lockstep begins)."""
@@ -507,10 +557,12 @@ class Fleet:
             "processes": {c.name: c.proc.returncode for c in self.children},
         }
         startup = self._startup_s()
-        if startup is not None:  # launch → tick 0 (issue 13); absent when the lockstep never began
+        if startup is not None:  # launch → tick 0; absent when the lockstep never began
             metrics["startup_s"] = metrics["launcher"]["startup_s"] = startup
         if self.lost:
             metrics["launcher"]["lost_processes"] = list(self.lost)
+        if self._placement is not None:
+            self._placement.annotate(metrics["launcher"])
         if code != 0 and metrics.get("status") == "completed":
             metrics["status"] = "failed"
             metrics["reason"] = reason
