@@ -82,3 +82,24 @@ def entry_point(module: str):
 
     spec = importlib.util.find_spec(module)
     return importlib.import_module(f"{module}.__main__" if spec.submodule_search_locations else module)
+
+
+DECOY = 'raise SystemExit("DECOY {name}: the code of the folder the run was started from ran")\n'
+
+
+def decoy_folder(root: Path) -> Path:
+    """A folder holding ``world/``, ``vehicle/``, ``channel/`` and ``fleet/`` packages that fail
+    loudly when imported: a process that has it first on its module path runs the wrong code."""
+    for name in ("world", "vehicle", "channel", "fleet"):
+        pkg = root / name
+        pkg.mkdir(parents=True)
+        for module in ("__init__.py", "__main__.py"):
+            (pkg / module).write_text(DECOY.format(name=name))
+    return root
+
+
+def installed_fleet() -> list[str]:
+    """The ``fleet`` command of this environment as a user runs it: its console script (its own
+    folder, not the current one, first on its path), else ``python -P -m fleet``."""
+    script = Path(sys.executable).with_name("fleet")
+    return [str(script)] if script.is_file() else [sys.executable, "-P", "-m", "fleet"]

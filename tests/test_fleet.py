@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from procs import entry_point, processes_mentioning, wait_for
+from procs import decoy_folder, entry_point, installed_fleet, processes_mentioning, wait_for
 
 from fleet.bus.session import zenoh_config
 
@@ -340,3 +340,21 @@ def test_every_child_parses_back_what_the_local_placement_meant(tmp_path, monkey
     finally:
         place.close()
     assert not (out / "credentials").exists()  # the run's secret goes with the placement
+
+
+@pytest.mark.parametrize("forks", ["1", "0"], ids=["forked-vehicles", "exec-vehicles"])
+def test_a_run_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path, forks):
+    """Started from a folder holding decoy world/, vehicle/, channel/ and fleet/ packages, a run
+    completes with the fleet's own code: no child (fork server included) has the current folder
+    on its module path."""
+    decoys = decoy_folder(tmp_path / "decoys")
+    out = tmp_path / "run"
+    res = subprocess.run([*installed_fleet(), "run", "1b", "--duration", "2", "--out", str(out), "--no-rrd", "-q"],
+                         cwd=decoys, env={**os.environ, "FLEET_FORKSERVER": forks}, capture_output=True, text=True,
+                         timeout=150)
+    logs = "".join(p.read_text(errors="replace") for p in sorted((out / "logs").glob("*.log")))
+    assert "DECOY" not in res.stderr + logs, res.stderr + logs
+    assert res.returncode == 0, res.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["ticks"] == 40, m.get("reason")
+    assert set(m["launcher"]["processes"]) == {"world", "recorder", "channel", "vehicle-asc1"}

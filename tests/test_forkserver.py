@@ -54,7 +54,7 @@ def test_children_run_main_with_their_exit_code_output_and_command_line(server):
         assert kids[name].wait(timeout=30) == code, name
         log = (tmp / f"{name}.log").read_text()
         assert f"args {' '.join(args)} sid True" in log  # its own session, its own log
-        assert f"-m standin {' '.join(args)}" in log  # /proc/PID/cmdline as if exec'd
+        assert f"-P -m standin {' '.join(args)}" in log  # /proc/PID/cmdline as if exec'd (-P: no cwd on the path)
     assert "error: a one-line reason" in (tmp / "die.log").read_text()
     assert "ValueError: boom" in (tmp / "boom.log").read_text()
     assert len({k.pid for k in kids.values()}) == 4 and fs.proc.pid not in {k.pid for k in kids.values()}

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import pytest
 from netns import A_W, W_A, W_B, Hosts, require
-from procs import entry_point, fleet_cmd, processes_mentioning, wait_for
+from procs import decoy_folder, entry_point, fleet_cmd, installed_fleet, processes_mentioning, wait_for
 
 SCENARIO = ["3a", "--duration", "10", "--seed", "7", "--no-rrd"]
 RELAY = Path(__file__).with_name("netrelay.py")
@@ -251,6 +251,25 @@ def test_link_cut_for_two_seconds_same_trace(hosts: Hosts, single_host: Path, tm
 
 @pytest.mark.netns
 @pytest.mark.timeout(600)
+def test_every_host_runs_the_installed_code_from_a_folder_of_decoys(hosts: Hosts, single_host: Path, tmp_path: Path):
+    """Started from a folder holding decoy world/, vehicle/, channel/ and fleet/ packages (each
+    host's processes start in that folder too: ``ip netns exec`` keeps it), every process on every
+    host runs the installed fleet: the single-host run's trace."""
+    decoys = decoy_folder(tmp_path / "decoys")
+    out = tmp_path / "run"
+    proc = subprocess.Popen([*installed_fleet(), "run", *SCENARIO, "--hosts", str(hosts_file(tmp_path / "hosts.toml",
+                                                                                             hosts)),
+                             "--out", str(out), "-q"], cwd=decoys, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+    text = finish(proc, hosts)
+    logs = "".join(p.read_text(errors="replace") for p in sorted((out / "logs").glob("*.log")))
+    assert "DECOY" not in text + logs, text + logs
+    assert proc.returncode == 0, text
+    assert_same_run(out, single_host)
+
+
+@pytest.mark.netns
+@pytest.mark.timeout(600)
 def test_ctrl_c_reaps_every_host(hosts: Hosts, single_host: Path, tmp_path: Path):
     """Ctrl-C mid-run, the recorder writing on a "disk" of w's own (not shared with the launcher):
     every host reaped, and what was recorded up to the interruption copied back."""
@@ -396,7 +415,7 @@ def test_hosts_file_ssh_by_default_and_checked(tmp_path: Path):
     assert boat.prefix == ["ssh", "-T", "-o", "BatchMode=yes", "boat 1"]
     args = ["vehicle", "--id", "auv1", "--scenario", "@DIR@/scenario.toml", "--note", "it's; $(not run)"]
     cmd = boat.command(args)
-    assert cmd[:-1] == boat.prefix and shlex.split(cmd[-1]) == ["python3", "-m", "fleet.run.remote", *args]
+    assert cmd[:-1] == boat.prefix and shlex.split(cmd[-1]) == ["python3", "-P", "-m", "fleet.run.remote", *args]
     assert plan.world_endpoint(boat) == "tls/192.0.2.1:7447"  # off the world's host: TLS
     assert plan.world_endpoint(plan.world) == "tcp/127.0.0.1:7447"  # on it: loopback
     assert plan.listen_endpoints() == ["tcp/127.0.0.1:7447", "tls/192.0.2.1:7447"]

@@ -82,7 +82,7 @@ def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
         sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
         sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
         sys.argv = [sys.argv[0], *args]
-        set_cmdline([sys.executable, "-m", MODULE, *args])
+        set_cmdline([sys.executable, "-P", "-m", MODULE, *args])
         try:
             code = entry(args) or 0
         except SystemExit as exc:
@@ -206,7 +206,8 @@ class ForkServer:
     def __init__(self, module: str, env: dict[str, str], log: Path, preexec: Any = None,
                  preload: tuple[str, ...] = (), scenario: Path | None = None, precompile: str = "") -> None:
         self._log = open(log, "wb")  # noqa: SIM115  (the server's own errors)
-        cmd = [sys.executable, "-m", "fleet.run.forkserver", "--module", module, "--preload", ",".join(preload),
+        # -P: the current folder is not on the server's module path (nor, forked, on its children's)
+        cmd = [sys.executable, "-P", "-m", "fleet.run.forkserver", "--module", module, "--preload", ",".join(preload),
                *(["--scenario", str(scenario)] if scenario is not None else []),
                *(["--precompile", precompile] if precompile else []),
                "--room", "." * ROOM]

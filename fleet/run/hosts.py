@@ -1,13 +1,13 @@
 """``fleet run --hosts FILE``: which host runs which processes, and how the launcher reaches it.
 
 Where it sits: read by ``fleet run`` before the fleet starts; :class:`fleet.run.launcher.Fleet`
-then starts every process as ``PREFIX… PYTHON -m fleet.run.remote MODULE ARGS…`` (the prefix is
+then starts every process as ``PREFIX… PYTHON -P -m fleet.run.remote MODULE ARGS…`` (the prefix is
 ``ssh HOST`` by default, ``ip netns exec NS`` in the tests) and hands it its files (the resolved
 scenario, its own credentials, the TLS certificates) on standard input, never on a command line
 (:mod:`fleet.run.remote`). The file (TOML, docs/multi-host.md)::
 
     port = 7447                      # the world's port on its host (default 7447)
-    python = "python3"               # the interpreter on the hosts (default: each host's python3)
+    python = "python3"               # the interpreter on the hosts, Python >= 3.11 (default: python3)
 
     [hosts.w]                        # one table per host, any name
     prefix = ["ip", "netns", "exec", "cpf-w"]   # default ["ssh", "-T", "-o", "BatchMode=yes", NAME]
@@ -30,7 +30,7 @@ The recorder writes the run folder: on a ``shared`` host (same path, e.g. NFS) o
 empty prefix (this machine) straight into the launcher's folder; on any other host into a fresh
 folder ``WORKDIR/cpf-fleet-run-RUNID`` there, which the launcher copies back through the host's
 prefix when the run ends, fails or is interrupted (:func:`fetch_folder`: a tar stream from
-``python -m fleet.run.remote fetch DIR`` on the host, then ``… remove DIR``). Bad input:
+``python -P -m fleet.run.remote fetch DIR`` on the host, then ``… remove DIR``). Bad input:
 :class:`HostsError` (file, key, reason; exit 2).
 """
 
@@ -40,18 +40,14 @@ import contextlib
 import ipaddress
 import shlex
 import subprocess
-import sys
 import tarfile
 import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fleet.scenario.schema import ScenarioError
+import tomllib
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from fleet.scenario.schema import ScenarioError
 
 ROLES = ("world", "recorder", "channel")
 DEFAULT_PORT = 7447
@@ -77,8 +73,9 @@ class Host:
     workdir: str | None = None  # where a non-shared recorder writes the run on this host (default: its temp folder)
 
     def command(self, args: list[str]) -> list[str]:
-        """The local command that runs ``python -m fleet.run.remote ARGS…`` on this host."""
-        inner = [self.python, "-m", "fleet.run.remote", *args]
+        """The local command that runs ``python -P -m fleet.run.remote ARGS…`` on this host (``-P``:
+        the folder the process starts in is not on its module path: the host's installed fleet runs)."""
+        inner = [self.python, "-P", "-m", "fleet.run.remote", *args]
         if self.prefix[:1] == ["ssh"]:  # ssh joins its arguments into one remote shell line
             return [*self.prefix, shlex.join(inner)]
         return [*self.prefix, *inner]

@@ -7,7 +7,9 @@ placement gives each its session options and starts it: :class:`LocalPlacement` 
 world listening on a free loopback port, the others connecting to it, the vehicles forks of one
 pre-imported interpreter), :class:`HostsPlacement` on the hosts of ``fleet run --hosts``
 (fleet/run/hosts.py). Each child is a real OS process in its own session with its log in
-``logs/``. The run ends when the world is done; a child that dies early, Ctrl-C or SIGTERM ends
+``logs/``, its interpreter started with ``-P``: the folder the run is started from is not on its
+module path, so a ``world/`` (or ``fleet/`` …) package there cannot stand in for the fleet's own
+code. The run ends when the world is done; a child that dies early, Ctrl-C or SIGTERM ends
 it with a reason: that of the first failure in time (:func:`first_failure`), with its process,
 tick and cause — except a vehicle under ``faults.on_vehicle_loss = "continue"`` (the default): the
 world holds its plant and the run goes on; with ``restart_lost`` (``fleet run --restart-lost``) it
@@ -197,7 +199,8 @@ def launch_plan(sc: Scenario, *, recorder_out: str, realtime: float = 0.0, start
 class LocalPlacement:
     """Every process on this host: the world listens on a free loopback port, the others connect to
     it; each gets the path of its own credential file; the vehicles are forks of one pre-imported
-    interpreter (fleet/run/forkserver.py; ``FLEET_FORKSERVER=0``: each its own interpreter)."""
+    interpreter (fleet/run/forkserver.py; ``FLEET_FORKSERVER=0``: each its own interpreter); every
+    interpreter is ``python -P``."""
 
     def __init__(self, fleet: Fleet, scenario_file: Path) -> None:
         self.fleet = fleet
@@ -240,7 +243,7 @@ class LocalPlacement:
         if self.forks is not None and args[:2] == ["-m", "vehicle"]:
             return self.forks.spawn(name, args[2:], log_path)
         with open(log_path, "wb") as log_f:
-            return subprocess.Popen([sys.executable, *args], stdout=log_f, stderr=subprocess.STDOUT,
+            return subprocess.Popen([sys.executable, "-P", *args], stdout=log_f, stderr=subprocess.STDOUT,
                                     stdin=subprocess.DEVNULL, env=child_env(), start_new_session=True,
                                     preexec_fn=lambda: _die_with_parent(parent))
 
@@ -270,7 +273,7 @@ class LocalPlacement:
 
 class HostsPlacement:
     """``fleet run --hosts``: every process through its host's command prefix
-    (``PREFIX… python -m fleet.run.remote MODULE …``), its files on standard input (kept open:
+    (``PREFIX… python -P -m fleet.run.remote MODULE …``), its files on standard input (kept open:
     its end stops the process). The world listens on loopback TCP (its host's processes) and on
     TLS at each of its host's addresses; every other host's processes connect over TLS with mutual
     authentication (certificates made for this run, or the user's ``tls_dir``) and their per-role

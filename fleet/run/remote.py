@@ -1,4 +1,4 @@
-"""``python -m fleet.run.remote MODULE ARGS…``: one fleet process on another host, started by
+"""``python -P -m fleet.run.remote MODULE ARGS…``: one fleet process on another host, started by
 ``fleet run --hosts`` through the host's command prefix (fleet/run/hosts.py).
 
 Standard input carries, as its first line, a JSON object ``{"files": {NAME: TEXT}}``: the
