@@ -138,7 +138,6 @@ class ChannelNode(Node[ChannelInputs, ChannelOutputs]):
         super().__init__(conf.session, sc, "channel", start_timeout_s=conf.start_timeout_s)
         self.ids = list(sc.vehicle_ids)
         self.tick_s = sc.time.tick_s
-        self.model = ChannelModel(sc.channel, seed=sc.scenario.seed, nodes=self.ids, tick_s=self.tick_s)
         self.counts = {"packets_in": 0, "deliveries": 0, "bad_payloads": 0, "fates_sent": 0}
         self.in_flight: dict[tuple[str, int], Packet | TrajectoryPacket] = {}  # what each frame on the medium is
         # the model's seq per source: a γ packet keeps its own (so a run without trajectory packets is as
@@ -151,6 +150,9 @@ class ChannelNode(Node[ChannelInputs, ChannelOutputs]):
         # ticks 0 … K−1 step the medium; the vehicles' last batch (K−1) goes to the end (goodbye), after the
         # world's "done", whether or not it came before it (the same events.csv whatever the timing)
         self.last = sc.ticks
+
+    def build(self) -> None:
+        self.model = ChannelModel(self.sc.channel, seed=self.sc.scenario.seed, nodes=self.ids, tick_s=self.tick_s)
 
     # -- bus ----------------------------------------------------------------------------------------
     def declare(self) -> None:

@@ -121,7 +121,6 @@ class VehicleNode(Node[VehicleInputs, VehicleOutputs]):
         super().__init__(conf.session, sc, conf.vid, start_timeout_s=conf.start_timeout_s)
         self.vid = conf.vid
         self.trace_name = f"vehicle-{conf.vid}"
-        self.core = VehicleCore(sc, conf.vid)  # builds every solver once, before the run starts
         self.acoustic = sc.acoustic  # no modem in the run: no TxBatch to send, no RxBatch to wait for
         self.tick_s = sc.time.tick_s
         self.crash_k = sc.faults.crash_tick(conf.vid, self.tick_s)
@@ -131,6 +130,9 @@ class VehicleNode(Node[VehicleInputs, VehicleOutputs]):
         self.last_tau = (0.0, 0.0)
         self.held_tau: tuple[float, float] | None = None
         self.step_cpu_s = 0.0  # CPU time of core.step (its solver threads included) since the last telemetry
+
+    def build(self) -> None:
+        self.core = VehicleCore(self.sc, self.vid)  # every solver, once, before the run starts
 
     def fault(self, kind: FaultKind, k: int) -> bool:
         return self.sc.faults.active(self.vid, kind, k, self.tick_s)
@@ -180,7 +182,6 @@ class VehicleNode(Node[VehicleInputs, VehicleOutputs]):
         return self.inputs_in(k) or self.told_to_end() or (("meas", k) not in self.mb.slots and bool(self.ahead(k)))
 
     def take(self, k: int) -> VehicleInputs | End:
-        TRACE.mark("vehicle_woke", k)
         if not self.joining and ("meas", k) not in self.mb.slots and self.ahead(k):  # Meas come in order
             self.joining = True  # dropped and re-admitted: the world is ahead of this process
             log.warning("the world is at tick %d, this vehicle at %d: rejoining", self.ahead(k)[0], k)

@@ -66,7 +66,6 @@ class WorldNode(Node[dict[str, Thrust], None]):
     def __init__(self, conf: WorldConf, sc: Scenario) -> None:
         super().__init__(conf.session, sc, "world", start_timeout_s=conf.start_timeout_s)
         self.conf = conf
-        self.world = World(sc)
         self.ids = list(sc.vehicle_ids)
         self.n_ticks = sc.ticks
         self.faults = sc.faults
@@ -83,6 +82,9 @@ class WorldNode(Node[dict[str, Thrust], None]):
         self.period_s = sc.time.tick_s / conf.realtime if self.pace else 0.0
         self.wall0 = 0.0  # time.monotonic() of tick 0 (the realtime schedule)
         self.t_start = 0.0  # time.perf_counter() from which lockstep_wall_s counts
+
+    def build(self) -> None:
+        self.world = World(self.sc)
 
     # -- bus ----------------------------------------------------------------------------------------
     def declare(self) -> None:
@@ -200,7 +202,6 @@ class WorldNode(Node[dict[str, Thrust], None]):
             self.pending.update(gone)  # held from k + 1; its Cmd(k), if it came, is still applied
             if self.waited(k):
                 return False  # the others' commands
-        TRACE.mark("world_woke", k)
         if not ok and not self.pace and self.waited(k):
             return self.abort(f"stalled: no command for tick {k} from {', '.join(self.waited(k))}", k)
         return True

@@ -8,7 +8,8 @@ then ``main(conf)``) and its pure core (``World``, ``VehicleCore``, ``ChannelMod
 hears, what it says and what one tick is; the node runs it, always in this order
 (:meth:`Node.run`):
 
-1. the kind's ``__init__``: the pure core, built from the scenario (solvers and all);
+1. :meth:`Node.build`: the kind's pure core, built from the scenario (solvers and all: the slow
+   part of a start-up);
 2. SIGINT/SIGTERM handlers (they end the loop at its next wait, without a traceback), then the
    session: authenticated, with the scenario's lease (:func:`fleet.bus.session.open_session`);
 3. the declarations: the liveliness watch (of the run's own processes only, for a kind that acts
@@ -21,8 +22,9 @@ hears, what it says and what one tick is; the node runs it, always in this order
 5. :meth:`Node.start` (the world waits there for every process's token);
 6. ticks, each :meth:`Node.tick`, until one returns an :class:`End`: open the tick
    (:meth:`open_tick`), wait until its inputs are complete or something ends it (:meth:`ready`,
-   with :meth:`deadline`, judged by :meth:`woken`), take them out of the mailbox (:meth:`take`),
-   the kind's pure step (:meth:`step`), publish what it gave (:meth:`publish`), then k + 1;
+   with :meth:`deadline`, judged by :meth:`woken`; then the tick trace's ``<role>_woke``), take
+   them out of the mailbox (:meth:`take`), the kind's pure step (:meth:`step`), publish what it
+   gave (:meth:`publish`), then k + 1;
 7. the end (:meth:`Node.finish`): the tick trace (``CPF_TICK_TRACE``), the kind's last words
    (:meth:`goodbye`), ``Finished`` with its counters (:meth:`stats`), the token undeclared and a
    stay until the recorder has left (what was published reaches it before the session closes).
@@ -124,6 +126,7 @@ class Node(Generic[In, Out]):
         self.mb = Mailbox(self.keys)
         self.start_timeout_s = start_timeout_s
         self.k = 0  # the tick the loop is at (filing callbacks read it)
+        self._woke = f"{self.role}_woke"  # the tick trace's event when a tick's wait is over
         self.session: zenoh.Session | None = None
         self._matched: list[zenoh.Publisher] = []
         self._finished: zenoh.Publisher | None = None
@@ -150,6 +153,9 @@ class Node(Generic[In, Out]):
         return pub
 
     # -- hooks ------------------------------------------------------------------------------------
+    def build(self) -> None:
+        """Build the kind's pure core from :attr:`sc` (before the session: nothing is on the bus yet)."""
+
     def declare(self) -> None:
         """Subscribe to the kind's inputs and declare its outputs (:meth:`inbox`, :meth:`output`)."""
 
@@ -218,7 +224,8 @@ class Node(Generic[In, Out]):
 
     # -- the one loop ------------------------------------------------------------------------------
     def run(self) -> int:
-        """The process, from its session to its end; its exit code."""
+        """The process, from its core to its end; its exit code."""
+        self.build()
         install_stop_handlers(self.mb)
         with open_session(self.options, self.role, self.sc.vehicle_ids) as session:
             self.session = session
@@ -251,6 +258,7 @@ class Node(Generic[In, Out]):
                 return verdict
             if verdict:
                 break
+        TRACE.mark(self._woke, k)
         inputs = self.take(k)
         if isinstance(inputs, End):
             return inputs

@@ -524,14 +524,17 @@ class RecorderNode(Node[list[Message], None]):
     def __init__(self, conf: RecorderConf, sc: Scenario) -> None:
         super().__init__(conf.session, sc, "recorder")
         self.conf = conf
-        self.rec = RunRecorder(sc, Path(conf.out), run_id=conf.session.run_id, rrd=conf.rrd,
-                               viewer_url=conf.viewer_url)
         self.messages: deque[Message] = deque()
         self.expected = run_processes(sc) - {RECORDER}  # whose goodbyes the end waits for
         self.status, self.reason = "completed", ""
         self.end_deadline: float | None = None
         self.started = False  # Truth(0) came: the lockstep began
         self.world_lost_at: float | None = None
+        self.t0 = 0.0  # time.perf_counter() from which wall_time_s counts
+
+    def build(self) -> None:
+        self.rec = RunRecorder(self.sc, Path(self.conf.out), run_id=self.conf.session.run_id, rrd=self.conf.rrd,
+                               viewer_url=self.conf.viewer_url)  # the run folder's files, their headers written
         self.t0 = time.perf_counter()
 
     def declare(self) -> None:
