@@ -1,7 +1,7 @@
 """Acoustic-channel emulator, pure core (DESIGN §Channel, §Time): numpy only, no Zenoh.
 
 Where it sits: vehicles publish ``tx(k)`` batches of γ packets → the channel process
-(``channel/__main__.py``) hands each packet to :meth:`ChannelModel.transmit`, then at tick k+1
+(``channel/node.py``) hands each packet to :meth:`ChannelModel.transmit`, then at tick k+1
 calls :meth:`ChannelModel.step` with the true positions at t_{k+1} → ``rx(k+1)`` batches
 (:class:`Delivery`) to the receivers and :class:`Fate` events to the recorder. At the end of a
 run :meth:`ChannelModel.flush` gives the fates of whatever is still in flight.

@@ -1,12 +1,12 @@
 """The world's pure core: all true plants, the current, the sensors and the obstacles of a run.
 
-Where it sits: ``world/__main__.py`` drives it once per bus tick k — :meth:`World.truth` and
+Where it sits: ``world/node.py`` (the world process) drives it once per bus tick k — :meth:`World.truth` and
 :meth:`World.measure` are published, the vehicles' thrust commands come back, and
 :meth:`World.step` integrates every plant over [t_k, t_{k+1}) with τ held (zero-order hold). The
 world owns the integer tick; t = k·tick_s is never accumulated. No I/O here.
 
 A lost vehicle (its process died, its liveliness is gone or its scheduled crash came: the lockstep in
-``world/__main__.py`` decides) is in :attr:`World.lost`: its plant is held at zero thrust — it drifts
+``world/node.py`` decides) is in :attr:`World.lost`: its plant is held at zero thrust — it drifts
 with the current and keeps its momentum — and its truth rows carry ``lost = True``.
 """
 

@@ -1,6 +1,6 @@
 """Every message on the bus: typed, frozen dataclasses over msgpack, with a schema version.
 
-Data flow of one tick k (DESIGN §Time, docs/architecture.md):
+Data flow of one tick k (docs/architecture.md §One tick):
 
     world ──Truth(k)──────────────▶ channel, recorder
     world ──Meas(k)───────────────▶ vehicle i
@@ -13,7 +13,7 @@ Data flow of one tick k (DESIGN §Time, docs/architecture.md):
 
 ``encode()`` gives bytes; ``decode(data)`` returns the message or raises :class:`MessageError`
 (unknown type, wrong version, missing or mistyped field): the receiving process counts and drops
-it, never crashes (DESIGN §Messages).
+it, never crashes.
 """
 
 from __future__ import annotations
@@ -271,7 +271,7 @@ class Truth(Message):
 
 @dataclass(frozen=True)
 class Meas(Message):
-    """Sensor readings of one vehicle at t_k: z_η = η + n_η, z_ν = (u_r, r) + n_ν (SPEC §1)."""
+    """Sensor readings of one vehicle at t_k: z_η = η + n_η, z_ν = (u_r, r) + n_ν (docs/model.md §Sensors)."""
 
     TYPE: ClassVar[str] = "meas"
     k: int
@@ -317,7 +317,7 @@ TRAJ_STEP_QUANTUM_M = 0.01  # the finest quantum; coarser (a multiple) when a st
 
 @dataclass(frozen=True)
 class TrajectoryPacket(Message):
-    """A vehicle's predicted positions p_0 … p_N at t_0, t_0 + t_s, … (issue 15: collision avoidance),
+    """A vehicle's predicted positions p_0 … p_N at t_0, t_0 + t_s, … (collision avoidance),
     as the modem sends them: quantised, relative to the reference point p_0 (float32), time-stamped.
 
     ``steps`` holds the N steps p_k − p_{k−1} in quanta of ``quantum_m`` (int8 pairs), accumulated from
@@ -430,7 +430,7 @@ class RxBatch(Message):
 
 @dataclass(frozen=True)
 class PacketFate(Message):
-    """What became of one packet at one receiver (DESIGN §Channel)."""
+    """What became of one packet at one receiver (docs/model.md §Acoustic channel)."""
 
     TYPE: ClassVar[str] = "fate"
     src: str

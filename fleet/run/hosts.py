@@ -218,7 +218,7 @@ def fetch_folder(host: Host, remote_dir: str, dest: Path, log_path: Path) -> str
     """Copy a remote recorder's folder back into ``dest`` and remove it there; "" when done, else
     why not (the folder then stays on the host, and the reason says where).
 
-    ``PREFIX… python -m fleet.run.remote fetch DIR`` waits until the recorder that writes DIR has
+    ``PREFIX… python -P -m fleet.run.remote fetch DIR`` waits until the recorder that writes DIR has
     ended (it holds a lock on DIR for as long as it runs), then writes DIR as a tar stream to its
     standard output; only regular files and folders inside ``dest`` are taken. Once every byte is
     in, ``… remove DIR`` deletes the remote copy."""

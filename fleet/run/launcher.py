@@ -573,7 +573,7 @@ class Fleet:
         return metrics
 
 
-WORLD_ABORT = re.compile(r"world: run aborted at tick (\d+): (.*)")  # world/__main__.py's last words
+WORLD_ABORT = re.compile(r"world: run aborted at tick (\d+): (.*)")  # world/node.py's last words (WorldNode.goodbye)
 LOST = re.compile(r"(world|recorder|channel|vehicle) (\S+) disappeared")
 ROLE_CHILD = {"world": "world", "recorder": "recorder", "channel": "channel"}  # role → child name (vehicle-ID)
 

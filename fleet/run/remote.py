@@ -13,7 +13,7 @@ SIGKILL after a grace period, so nothing outlives the run on any host.
 A recorder whose ``--out`` is a folder of its host (``WORKDIR/cpf-fleet-run-RUNID``: a host
 that does not share the launcher's files) makes that folder (it must be new, 0700) and holds a
 lock on it for as long as it runs. After the run the launcher copies it back through the same
-prefix: ``python -m fleet.run.remote fetch DIR`` waits for that lock (the recorder has ended, or
+prefix: ``python -P -m fleet.run.remote fetch DIR`` waits for that lock (the recorder has ended, or
 was killed) and writes DIR as a tar stream to standard output; ``… remove DIR`` deletes it.
 ``@TMP@`` in ARGS stands for this host's temp folder.
 """
