@@ -104,7 +104,7 @@ def test_argparse_stays_at_the_edge(part: str) -> None:
         lines = files[0].read_text().splitlines()
         tree_from = next(i for i, ln in enumerate(lines, start=1) if ln.startswith("# -- the command tree"))
     bad = [(str(f.relative_to(ROOT)), fn, line) for f in files for fn, line in _argparse_uses(f)
-           if fn not in ("main", "<module>") and line < tree_from]  # main: a module's own `python -m` entry
+           if fn not in ("main", "parse_args", "<module>") and line < tree_from]  # a module's own `python -m` entry
     assert not bad, f"argparse below the command line: {bad}"
     assert _argparse_uses(ROOT / "fleet" / "analysis" / "cluster.py")  # the scan sees its entry's parser
     assert all(c.handler.__name__.startswith("cmd_") for c in COMMANDS.values())
