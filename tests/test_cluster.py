@@ -193,16 +193,16 @@ def test_dask_commands_carry_their_options_and_the_certificates():
     tls = Path("/c")
     certs = ["--tls-ca-file", "/c/ca.pem", "--tls-cert", "/c/node.pem", "--tls-key", "/c/node-key.pem"]
     scheduler = dask_command(SchedulerOptions(host="10.0.0.5", port=9000), tls)
-    assert scheduler == [sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host",
+    assert scheduler == [sys.executable, "-P", "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host",
                          "10.0.0.5", "--port", "9000", "--no-dashboard", *certs]
     worker = dask_command(WorkerOptions(address="tls://10.0.0.5:9000", nthreads=2), tls)
-    assert worker == [sys.executable, "-m", "distributed.cli.dask_worker", "tls://10.0.0.5:9000", "--nthreads", "2",
-                      "--nworkers", "1", "--no-dashboard", *certs]
+    assert worker == [sys.executable, "-P", "-m", "distributed.cli.dask_worker", "tls://10.0.0.5:9000",
+                      "--nthreads", "2", "--nworkers", "1", "--no-dashboard", *certs]
     listening = dask_command(WorkerOptions(address="tls://10.0.0.5:9000", host="10.0.0.7"), tls)
-    assert listening == [*worker[:5], "1", *worker[6:], "--host", "10.0.0.7"]
+    assert listening == [*worker[:6], "1", *worker[7:], "--host", "10.0.0.7"]
     for cmd in (scheduler, listening):
-        usage = subprocess.run([*cmd[:3], "--help"], capture_output=True, text=True, timeout=60).stdout
-        assert all(opt in usage for opt in cmd[3:] if opt.startswith("--")), cmd
+        usage = subprocess.run([*cmd[:4], "--help"], capture_output=True, text=True, timeout=60).stdout
+        assert all(opt in usage for opt in cmd[4:] if opt.startswith("--")), cmd
 
 
 @pytest.mark.netns

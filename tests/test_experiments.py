@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from procs import SWEEP_1B, assert_batch_interrupted, interrupt_when
+from procs import SWEEP_1B, assert_batch_interrupted, decoy_folder, installed_fleet, interrupt_when
 
 from fleet.analysis import experiments
 from fleet.analysis.experiments import flatten_metrics, parse_grid, read_samples, split_values
@@ -113,6 +113,21 @@ def test_sweep_1b_two_delays_in_parallel(sweep_1b) -> None:
         assert not (run_dir / "run.rrd").exists()  # batches default to --no-rrd
     assert (out / "sweep.json").is_file() and (out / "summary.md").is_file()
     assert (out / "sweep.png").is_file() == HAVE_MPL
+
+
+def test_a_batch_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path: Path) -> None:
+    """Each run of a batch is started without the current folder on its module path: from a folder
+    of decoy world/, vehicle/, channel/ and fleet/ packages, a sweep's run completes."""
+    decoys = decoy_folder(tmp_path / "decoys")
+    out = tmp_path / "sweep"
+    res = subprocess.run([*installed_fleet(), "-q", "sweep", "1b", "--duration", "2", "--grid",
+                          "channel.extra_delay_s=0", "--jobs", "1", "--out", str(out)],
+                         cwd=decoys, capture_output=True, text=True, timeout=150)
+    logs = "".join(p.read_text(errors="replace") for p in sorted(out.rglob("*.log")))
+    assert "DECOY" not in res.stderr + logs, res.stderr + logs
+    assert res.returncode == 0, res.stderr
+    (run,) = (out / "runs").iterdir()
+    assert json.loads((run / "metrics.json").read_text())["status"] == "completed"
 
 
 def test_sweep_bad_input_starts_nothing(tmp_path: Path) -> None:

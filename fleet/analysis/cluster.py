@@ -152,8 +152,8 @@ def run_on_worker(argv: list[str], scenario_text: str | None, stop_name: str, ki
         out, log_path = tmp / "run", tmp / "run.log"
         t0 = time.monotonic()
         with open(log_path, "wb") as log_f:
-            proc = subprocess.Popen([sys.executable, "-c", child, str(os.getpid()), "run", *argv, "--out", str(out)],
-                                    stdout=log_f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            cmd = [sys.executable, "-P", "-c", child, str(os.getpid()), "run", *argv, "--out", str(out)]
+            proc = subprocess.Popen(cmd, stdout=log_f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     start_new_session=True)
         timed_out, interrupted, kill_at = False, False, float("inf")
         while True:
@@ -277,9 +277,9 @@ def dask_command(node: SchedulerOptions | WorkerOptions, tls_dir: Path) -> list[
     tls = ["--tls-ca-file", str(tls_dir / "ca.pem"), "--tls-cert", str(tls_dir / "node.pem"),
            "--tls-key", str(tls_dir / "node-key.pem")]
     if isinstance(node, SchedulerOptions):
-        return [sys.executable, "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host", node.host,
+        return [sys.executable, "-P", "-m", "distributed.cli.dask_scheduler", "--protocol", "tls", "--host", node.host,
                 "--port", str(node.port), "--no-dashboard", *tls]
-    cmd = [sys.executable, "-m", "distributed.cli.dask_worker", node.address, "--nthreads", str(node.nthreads),
+    cmd = [sys.executable, "-P", "-m", "distributed.cli.dask_worker", node.address, "--nthreads", str(node.nthreads),
            "--nworkers", "1", "--no-dashboard", *tls]
     return cmd + (["--host", node.host] if node.host else [])
 

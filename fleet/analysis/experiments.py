@@ -397,7 +397,7 @@ class BatchRunner:
                 shutil.rmtree(run_dir)
         if self.cluster is not None:
             return self._execute_on_cluster(spec, run_dir, log_path, t0)
-        cmd = [sys.executable, "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
+        cmd = [sys.executable, "-P", "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
         try:
             with self._lock:  # so that an interrupt either sees this run in _running or stops it here
                 if self._stop.is_set():
