@@ -158,7 +158,7 @@ def closed_loop(
     "plant" (``world.plant.Plant`` of the Medusa with the inner loop every ``tick_s``)."""
     ts = mpc.control_step_s
     steps = round((case.duration_s if duration_s is None else duration_s) / ts)
-    log = RunLog(case.name, mpc.variant.value, mpc.cfg.solver, mpc.shadow.name if mpc.shadow else None, plant)
+    log = RunLog(case.name, mpc.variant.value, mpc.solver_name, mpc.shadow.name if mpc.shadow else None, plant)
     radius = mpc.cfg.vehicle_radius_m
     gamma = case.gamma0
     h = 0.01

@@ -71,7 +71,8 @@ class RunOptions:
 
     ``out``: the run folder (None: ``runs/<name>-<time>-s<seed>``); ``realtime``: pace to that
     factor of wall clock (None: as fast as it goes); ``rrd``: write run.rrd; ``compile``: compile
-    the solvers (``CPF_SOLVER_CACHE=on``); ``hosts``: the hosts file of a multi-host run;
+    the solvers (True: ``--compile``; False: ``--no-compile``, ``CPF_SOLVER_CACHE=off``; None: the default,
+    compiled unless ``CPF_SOLVER_CACHE=off``); ``hosts``: the hosts file of a multi-host run;
     ``restart_lost``: restart a lost vehicle once; ``view``: a live viewer (``auto``, ``native``,
     ``web``; None: none) on ``web_port``, stopped at the end with ``close_viewer``; ``strict``:
     exit 3 when the verdict fails; ``log_level``: of the run's processes; ``quiet``: no progress
@@ -81,7 +82,7 @@ class RunOptions:
     out: str | None = None
     realtime: float | None = None
     rrd: bool = True
-    compile: bool = False
+    compile: bool | None = None
     hosts: str | None = None
     restart_lost: bool = False
     view: str | None = None
@@ -414,13 +415,47 @@ def claim_out(out_text: str | None, sc) -> tuple[Path, bool]:
     raise ScenarioError("--out", str(Path("runs") / stem), "999 runs already started in this second")
 
 
+def compile_setting(compile_: bool | None) -> None:
+    """``--compile`` / ``--no-compile`` into ``CPF_SOLVER_CACHE``, which every process of the run reads
+    (vehicle/solvers/cache.py): ``--no-compile`` sets ``off``; ``--compile`` sets ``on`` (the default cache)
+    unless the variable names a directory; unset, the variable is left as it is."""
+    from fleet.run.launcher import SOLVER_CACHE_OFF
+
+    val = os.environ.get("CPF_SOLVER_CACHE", "").strip()
+    if compile_ is False:
+        os.environ["CPF_SOLVER_CACHE"] = "off"
+    elif compile_ and (not val or val.lower() in SOLVER_CACHE_OFF):
+        os.environ["CPF_SOLVER_CACHE"] = "on"
+
+
+def compile_solvers(sc, *, quiet: bool) -> None:
+    """Before the fleet starts: the solvers of the scenario's vehicles built into the cache where it lacks
+    them, by ``python -m vehicle.precompile`` (its lines on this terminal: one per library compiled and the
+    time the whole took; nothing when the cache has them all, compilation is off or the scenario has no
+    solvers). A failure there is not this run's: each vehicle then builds (or reports) its own."""
+    import subprocess
+    import tempfile
+
+    from fleet.run.launcher import SOLVER_CACHE_OFF
+    from fleet.scenario.config import dump_scenario
+
+    if os.environ.get("CPF_SOLVER_CACHE", "").strip().lower() in SOLVER_CACHE_OFF:
+        return
+    if all(v.controller.value == "flc" and not v.mhe.enabled for v in sc.vehicles):
+        return
+    with tempfile.TemporaryDirectory(prefix="cpf-precompile-") as tmp:
+        path = Path(tmp) / "scenario.toml"
+        path.write_text(dump_scenario(sc), encoding="utf-8")  # the text the launcher writes: one stamp for both
+        subprocess.run([sys.executable, "-P", "-m", "vehicle.precompile", str(path), *(["-q"] if quiet else [])],
+                       check=False, stdin=subprocess.DEVNULL)
+
+
 def cmd_run(opts: RunOptions) -> int:
     """``fleet run``: one fleet, its progress, its summary and verdict; the exit code."""
     from fleet.run.launcher import Fleet
 
     check_run_options(opts)
-    if opts.compile and not os.environ.get("CPF_SOLVER_CACHE", "").strip():
-        os.environ["CPF_SOLVER_CACHE"] = "on"  # read by vehicle/solver_cache.py in every vehicle process
+    compile_setting(opts.compile)
     sc = opts.scenario.load()
     hosts = None
     if opts.hosts:  # before the run folder: a bad hosts file writes nothing
@@ -440,6 +475,8 @@ def cmd_run(opts: RunOptions) -> int:
     if not quiet:
         print(f"fleet: running {sc.scenario.name} ({len(sc.vehicles)} vehicle(s), {sc.scenario.duration_s:g} s "
               f"simulated) → {out}", flush=True)
+    if hosts is None:  # the solvers this host's vehicles use, compiled now (with progress) if the cache lacks them
+        compile_solvers(sc, quiet=quiet)
     progress = RunProgress(out, sc.ticks * sc.time.tick_s, mode=progress_mode(quiet))
     try:
         fleet = Fleet(sc, out, realtime=opts.realtime or 0.0, log_level=opts.log_level, rrd=opts.rrd,
@@ -648,9 +685,10 @@ def _add_run(sub: Any) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<name>-<time>-s<seed>)")
     p.add_argument("--realtime", type=float, default=None, metavar="F", help="pace the run to F × wall clock")
     p.add_argument("--no-rrd", action="store_true", help="do not write run.rrd")
-    p.add_argument("--compile", action="store_true",
-                   help="compile the solvers' NLP functions with gcc, once, cached on disk (sets "
-                   "CPF_SOLVER_CACHE=on; the first run with a new problem waits for gcc, docs/scenarios.md)")
+    p.add_argument("--compile", action=argparse.BooleanOptionalAction, default=None,
+                   help="compile the solvers with gcc, once, cached on disk (the default where a C compiler "
+                   "works: the first run of a new problem waits for gcc and says so); --no-compile runs them "
+                   "uncompiled (CPF_SOLVER_CACHE=off; docs/scenarios.md)")
     p.add_argument("--hosts", default=None, metavar="FILE",
                    help="run the processes on several hosts, as FILE says (docs/multi-host.md)")
     p.add_argument("--restart-lost", action="store_true",
@@ -867,6 +905,7 @@ def main(argv: list[str] | None = None) -> int:
         logging.basicConfig(level=getattr(logging, args.log_level), format="fleet: %(name)s: %(levelname)s: "
                             "%(message)s")
     command = COMMANDS[args.command]
+    compile_setting(getattr(args, "compile", None))  # the runs of every command (compare, sweep …) compile
     try:
         return command.handler(command.options(args))
     except ScenarioError as exc:

@@ -11,9 +11,16 @@ from dataclasses import dataclass
 
 from fleet.scenario.schema import FieldError
 
-# NLP solvers the builder knows (``vehicle.mpc.make_runner`` maps them to CasADi plugins and options);
-# "rti" is the real-time iteration of vehicle/rti.py (one Gauss-Newton QP per step, not converged)
+# NLP solvers the builder knows (``vehicle.control.mpc.make_runner`` maps them to CasADi plugins and options);
+# "rti" is the real-time iteration of vehicle/control/rti.py (one Gauss-Newton QP per step, not converged)
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod", "rti")
+# the outer loops (``controller``) whose OCP the real-time iteration is the default solver of: those it was
+# validated for against fatrop, closed loop, on every bundled scenario (tracking, clearance and the
+# contractive bound within 5 %: bench/rti_validation.py, docs/decisions.md "SQP-RTI by default"), with the
+# kinematic prediction model and without separation rows; fatrop everywhere else
+RTI_CONTROLLERS: tuple[str, ...] = ()
+# the CPU cap of one NLP solve when ``solve_cap_ms`` is unset [ms] (the RTI's default: none, see cap_ms)
+NLP_SOLVE_CAP_MS = 2000.0
 # prediction models: the thesis's (4.24) without sway, with the estimated sway v̂_r held, or with v
 # a fifth state from v̂_r, propagated by the nominal sway row of the 3-DOF model
 MODEL_NAMES: tuple[str, ...] = ("kinematic", "sway", "sway-model")
@@ -41,7 +48,7 @@ class MPCConfig:
     horizon: int = 10  # N (Table 6-3)
     q: tuple[float, float, float] = (2.0, 2.0, 0.1)  # Q on (x, y, ψ) (Table B1)
     r: tuple[float, float] = (1.0, 0.5)  # R on (u, r) (Table B1)
-    solver: str = "fatrop"  # one of SOLVER_NAMES; "ipopt" is the thesis's reference
+    solver: str | None = None  # one of SOLVER_NAMES ("ipopt" is the thesis's reference); unset: resolved_solver
     obstacle_margin_m: float = 0.5  # extra clearance beyond the vehicle radius [m]
     vehicle_radius_m: float = 0.5  # radius of the circle enclosing the hull [m]
     slack_weight: float = 1e5  # ρ of the contractive constraint's slack penalty ρ·s + s²
@@ -69,8 +76,30 @@ class MPCConfig:
     # grow with the distance to the target (fatrop never returns at ~1e4 m otherwise); 0 = (4.32) as is
     error_bound_m: float = 250.0
     # hard cap on one solve's CPU time [ms]: the solve runs in a worker thread and is abandoned beyond
-    # it (the FLC law is applied, the solver instance is not used again); 0 = no cap, solve in the caller
-    solve_cap_ms: float = 2000.0
+    # it (the FLC law is applied, the solver instance is not used again); 0 = no cap, solve in the caller;
+    # unset: cap_ms (2000 for the NLP solvers, none for the RTI)
+    solve_cap_ms: float | None = None
+
+    def resolved_solver(self, controller: str, *, separation: bool = False) -> str:
+        """``solver``, or when unset: ``"rti"`` for the outer loops of :data:`RTI_CONTROLLERS` with the
+        kinematic prediction model and no separation rows (``separation``: collision avoidance's rows are
+        in the OCP), where the real-time iteration was validated against fatrop; ``"fatrop"`` otherwise
+        (the plain MPC, the sway prediction models, collision avoidance: docs/decisions.md)."""
+        if self.solver is not None:
+            return self.solver
+        if controller in RTI_CONTROLLERS and self.model == "kinematic" and not separation:
+            return "rti"
+        return "fatrop"
+
+    def cap_ms(self, solver: str) -> float:
+        """The CPU cap of one solve by ``solver`` [ms] (0: none, the solve runs in the caller's thread):
+        ``solve_cap_ms``, or when unset 2000 for an NLP solver (nothing bounds fatrop's iterations in time:
+        docs/decisions.md "A cap outside the solver") and none for the RTI, whose work per step is bounded
+        (at most ``RTI_COLD_QPS`` QPs, each within daqp's iteration limit) and whose worker thread cost
+        ~0.5 ms of CPU per step in wake-ups on a loaded machine (docs/benchmarks.md)."""
+        if self.solve_cap_ms is not None:
+            return self.solve_cap_ms
+        return 0.0 if solver == "rti" else NLP_SOLVE_CAP_MS
 
     def validate(self) -> None:
         if self.horizon < 1:
@@ -82,7 +111,7 @@ class MPCConfig:
             raise FieldError("q", "Q = diag(q_x, q_y, q_ψ) needs three non-negative weights")
         if len(self.r) != 2 or min(self.r) < 0:
             raise FieldError("r", "R = diag(r_u, r_r) needs two non-negative weights")
-        if self.solver not in SOLVER_NAMES:
+        if self.solver is not None and self.solver not in SOLVER_NAMES:
             raise FieldError("solver", f"unknown solver {self.solver!r} (choose from {', '.join(SOLVER_NAMES)})")
         for name in ("obstacle_margin_m", "vehicle_radius_m"):
             if getattr(self, name) < 0:
@@ -112,5 +141,5 @@ class MPCConfig:
             raise FieldError("guess", f"unknown initial guess {self.guess!r} (choose from {', '.join(GUESS_NAMES)})")
         if not (self.error_bound_m >= 0 and math.isfinite(self.error_bound_m)):
             raise FieldError("error_bound_m", "must be a length ≥ 0 [m] (0: the plain quadratic cost)")
-        if not (self.solve_cap_ms >= 0 and math.isfinite(self.solve_cap_ms)):
+        if self.solve_cap_ms is not None and not (self.solve_cap_ms >= 0 and math.isfinite(self.solve_cap_ms)):
             raise FieldError("solve_cap_ms", "must be a number of milliseconds ≥ 0 (0: no cap)")

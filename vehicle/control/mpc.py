@@ -11,8 +11,9 @@ solves, checks and applies the first control. No I/O; the solves are timed by th
 thread that runs them, and with ``solve_cap_ms`` > 0 they run in one worker thread per solver
 instance (``vehicle/solvers/capped.py``).
 
-Solvers (``MPCConfig.solver``, instances of ``vehicle/control/runner.py``): ``"fatrop"`` (default:
-structure-exploiting interior point on the OCP's stage-wise layout), ``"ipopt"`` (the thesis's
+Solvers (``MPCConfig.solver``, instances of ``vehicle/control/runner.py``; unset:
+:meth:`~fleet.scenario.mpc.MPCConfig.resolved_solver`, the default of the outer loop): ``"fatrop"``
+(structure-exploiting interior point on the OCP's stage-wise layout), ``"ipopt"`` (the thesis's
 reference, MUMPS, warm-started in primal and dual variables), ``"sqpmethod"`` (SQP with qrqp and
 eigen-clip convexification; listed for comparison, it fails more often) and ``"rti"`` (not an NLP
 solver: one Gauss-Newton QP per step from the shifted previous solution, the real-time iteration of
@@ -150,7 +151,9 @@ class MPC:
         # collision avoidance: the neighbour slots' parameters of the next step (all off until set_neighbours)
         self.sep_params = np.zeros(3 * self.ocp.n_sep * cfg.horizon)
         self.hydro = hydro
-        self.solver = make_runner(cfg.solver, self.ocp, cfg)
+        # the primary solver: the scenario's, or the validated default of this outer loop (MPCConfig.resolved_solver)
+        self.solver_name = cfg.resolved_solver(variant.value, separation=self.ocp.n_sep > 0)
+        self.solver = make_runner(self.solver_name, self.ocp, cfg)
         self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
         self.shadow = make_runner(shadow_solver, self.ocp, cfg) if shadow_solver else None
         self._sigma = np.full(len(self.obstacles), np.nan)  # detour side per obstacle, latched when near

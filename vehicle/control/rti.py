@@ -223,7 +223,8 @@ class RTIRunner(OCPRunner):
         self.dead = False
         self.worst_tail_violation = 0.0  # the largest tail-row violation of an accepted step
         self.qp_failures = 0  # QPs that did not report success (each one a fallback or a cold retry)
-        self.call = CappedCall(cfg.solve_cap_ms)  # the capped worker thread when solve_cap_ms > 0
+        # in the caller's thread unless mpc.solve_cap_ms asks for a cap (MPCConfig.cap_ms: the RTI's work is bounded)
+        self.call = CappedCall(cfg.cap_ms(self.name))
 
     def _qp_step(self, p: np.ndarray, xbar: np.ndarray) -> tuple[Any, ...]:
         """The condensed QP at x̄: (x̄ + Δ, g and f there, violations (bounds, linear, nonlinear rows), λ_u,

@@ -4,11 +4,12 @@ Where it sits: between the MPC outer loop (``vehicle/control/mpc.py``, which bui
 solver name: the primary ``mpc.solver`` and the optional ``mpc.shadow_solver``) and CasADi. An instance
 solves the OCP of ``vehicle/control/ocp.py`` at one step's parameters from a guess, times the call in
 thread CPU time (``vehicle/solvers/capped.py``: in a worker thread under the CPU cap
-``mpc.solve_cap_ms`` when it is > 0), classifies the outcome (:class:`SolveStatus`) and keeps the last
-good solution as the next warm start (``prev``). :class:`SolverRunner` is a converged NLP solver
-(fatrop, IPOPT, sqpmethod; compiled by ``vehicle/solvers/cache.py`` when that is on); the real-time
-iteration (``vehicle/control/rti.py``) is the other kind, on the same :class:`OCPRunner` base. The
-failure policy itself (retry cold, fall back to the FLC law) is the outer loop's.
+``mpc.solve_cap_ms`` when it is > 0: by default 2 s for an NLP solver), classifies the outcome
+(:class:`SolveStatus`) and keeps the last good solution as the next warm start (``prev``).
+:class:`SolverRunner` is a converged NLP solver (fatrop, IPOPT, sqpmethod; compiled by
+``vehicle/solvers/cache.py`` when that is on); the real-time iteration (``vehicle/control/rti.py``) is the
+other kind, on the same :class:`OCPRunner` base. The failure policy itself (retry cold, fall back to the
+FLC law) is the outer loop's.
 """
 
 from __future__ import annotations
@@ -79,7 +80,7 @@ class OCPRunner:
     """What every solver instance of an :class:`OCP` shares (:class:`SolverRunner`,
     ``vehicle.control.rti.RTIRunner``): the failed result, the refusal of a retired instance and of
     non-finite input, and the timed call (``vehicle/solvers/capped.py``: in a worker thread under the
-    CPU cap when ``cfg.solve_cap_ms`` > 0). Subclasses set ``ocp``, ``cfg``, ``dead`` and ``call``
+    CPU cap when ``cfg.cap_ms(name)`` > 0). Subclasses set ``ocp``, ``cfg``, ``dead`` and ``call``
     (a :class:`~vehicle.solvers.capped.CappedCall`)."""
 
     ocp: OCP
@@ -116,16 +117,15 @@ class OCPRunner:
             return self.call(fn)
         except TimeoutError:
             self.dead = True
-            return self.failed(SolveStatus.CAPPED, self.cfg.solve_cap_ms, "solve abandoned at the CPU cap")
+            return self.failed(SolveStatus.CAPPED, self.call.cap_ms, "solve abandoned at the CPU cap")
 
 
 class SolverRunner(OCPRunner):
     """A CasADi ``nlpsol`` over an :class:`OCP` with its own warm start (shifted previous solution).
 
-    With ``cfg.solve_cap_ms`` > 0 every solve runs in a worker thread (``vehicle/solvers/capped.py``); a
-    solve past the
-    cap returns ``CAPPED`` and retires the instance (``dead``: every later call returns ``CAPPED``
-    at once, the outer loop falls back to the FLC law)."""
+    With ``cfg.cap_ms(name)`` > 0 (the default: 2 s) every solve runs in a worker thread
+    (``vehicle/solvers/capped.py``); a solve past the cap returns ``CAPPED`` and retires the instance
+    (``dead``: every later call returns ``CAPPED`` at once, the outer loop falls back to the FLC law)."""
 
     def __init__(self, name: str, ocp: OCP, cfg: MPCConfig) -> None:
         opts = _solver_options(name, ocp, cfg)
@@ -138,7 +138,7 @@ class SolverRunner(OCPRunner):
         }
         self.prev: SolveResult | None = None  # last successful result (the warm start source)
         self.dead = False  # a solve overran the cap: this instance is never called again
-        self.call = CappedCall(cfg.solve_cap_ms)  # the capped worker thread when solve_cap_ms > 0
+        self.call = CappedCall(cfg.cap_ms(name))  # the capped worker thread when the cap is > 0
 
     def solve(
         self,

@@ -10,9 +10,10 @@ plugin, "<library>.so", opts)``: the same solver over compiled functions (fatrop
 which the library carries). :func:`compiled` does the same for any CasADi Function
 (``casadi.external`` of the library, the name used at generation).
 
-Off unless asked for: ``CPF_SOLVER_CACHE=DIR`` compiles into DIR, ``CPF_SOLVER_CACHE=on`` (or
-``fleet run --compile``) into ``$XDG_CACHE_HOME/cpf-fleet/solvers`` (``~/.cache/…``); unset or
-``off`` runs the solvers uncompiled (docs/decisions.md "Compiled solvers"). An entry is
+``CPF_SOLVER_CACHE=on`` (``fleet run --compile``) compiles into ``$XDG_CACHE_HOME/cpf-fleet/solvers``
+(``~/.cache/…``), ``CPF_SOLVER_CACHE=DIR`` into DIR; ``CPF_SOLVER_CACHE=off`` (``fleet run --no-compile``)
+runs the solvers uncompiled, and so does an unset variable unless :data:`COMPILE_BY_DEFAULT`
+(docs/decisions.md "Compiled solvers"). An entry is
 ``<name>-<key>.so`` with its SHA-256 in ``<name>-<key>.sha256``; the key hashes the problem (the
 serialized CasADi oracle, the plug-in, its options and the name: what the generated C is made of),
 the CasADi version, the compiler's ``--version`` line and the flags. A library is written under a
@@ -21,8 +22,9 @@ temporary name and renamed into place; concurrent processes asking for one key t
 ``os.cpu_count()`` compilations run at once on a machine (``slot-<i>.lock``). A library whose
 digest does not match (truncated, corrupted) is rebuilt. No compiler (``$CC``, default ``gcc``),
 a failed compilation or a library CasADi cannot load: the uncompiled solver, with one warning
-line on stderr per process, never a failed run. The compiled code runs the same operations in
-the same order as CasADi's SX virtual machine (gcc without ``-ffast-math``, no FMA on the x86-64
+line on stderr per process, never a failed run. Each library built is reported to the function
+:func:`set_reporter` names (the precompile's progress lines). The compiled code runs the same
+operations in the same order as CasADi's SX virtual machine (gcc without ``-ffast-math``, no FMA on the x86-64
 baseline): the iterates are bit-identical in the runs measured (docs/decisions.md).
 """
 
@@ -40,13 +42,16 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import casadi as ca
+if TYPE_CHECKING:
+    import casadi as ca
 
 ENV_DIR = "CPF_SOLVER_CACHE"
 OFF_VALUES = frozenset({"off", "0", "false", "no", "none"})
 ON_VALUES = frozenset({"on", "1", "true", "yes"})  # the default folder
+# CPF_SOLVER_CACHE unset or empty: compiled into the default folder (True) or uncompiled (False)
+COMPILE_BY_DEFAULT = False
 # -O1: the same solve time as -O2/-O3 within the noise (fatrop L-MPC median, docs/benchmarks.md)
 # at about half gcc's time on the Hessian of the L-MPC (the largest function: ~8000 lines of C)
 CFLAGS = ("-O1", "-fPIC", "-shared")
@@ -55,14 +60,17 @@ LIBS = ("-lm",)
 _warned = False
 _compiler_ids: dict[str, str | None] = {}
 _used: list[str] = []  # the libraries this process got from the cache (precompile's stamp lists them)
+_built: list[tuple[str, float]] = []  # the libraries this process compiled, with gcc's wall time [s]
+_reporter: Callable[[str, float], None] | None = None
 
 
 def cache_dir() -> Path | None:
-    """The cache directory, or None when compilation is off (``CPF_SOLVER_CACHE`` unset or ``off``)."""
+    """The cache directory (``CPF_SOLVER_CACHE`` unset or ``on``: the default folder; a path: that
+    folder), or None when compilation is off (``CPF_SOLVER_CACHE=off``)."""
     val = (os.environ.get(ENV_DIR) or "").strip()
-    if not val or val.lower() in OFF_VALUES:
+    if val.lower() in OFF_VALUES or (not val and not COMPILE_BY_DEFAULT):
         return None
-    if val.lower() not in ON_VALUES:
+    if val and val.lower() not in ON_VALUES:
         return Path(val).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "cpf-fleet" / "solvers"
@@ -82,8 +90,26 @@ def libraries_used() -> list[str]:
     return list(_used)
 
 
+def libraries_built() -> list[tuple[str, float]]:
+    """(file name, gcc's wall time [s]) of every library this process compiled since :func:`forget_used`."""
+    return list(_built)
+
+
 def forget_used() -> None:
     del _used[:]
+    del _built[:]
+
+
+def set_reporter(fn: Callable[[str, float], None] | None) -> None:
+    """``fn(file name, seconds)`` is called after every library this process compiles (None: nobody)."""
+    global _reporter
+    _reporter = fn
+
+
+def compiler_missing() -> str | None:
+    """Why nothing can be compiled here (no working ``$CC``), or None."""
+    cc, ident = _compiler()
+    return None if ident is not None else f"no working C compiler ({cc!r})"
 
 
 def warn_once(reason: str) -> None:
@@ -109,10 +135,17 @@ def _compiler() -> tuple[str, str | None]:
     return cc, _compiler_ids[cc]
 
 
+def _casadi_version() -> str:
+    """CasADi's version, read from its installed metadata (a warm precompile imports no CasADi)."""
+    import importlib.metadata
+
+    return importlib.metadata.version("casadi")
+
+
 def key_of(*parts: str) -> str:
     """The cache key: SHA-256 over the problem's parts, the CasADi version, the compiler and its flags."""
     h = hashlib.sha256()
-    for part in (*parts, ca.__version__, _compiler()[1] or "", " ".join(CFLAGS + LIBS)):
+    for part in (*parts, _casadi_version(), _compiler()[1] or "", " ".join(CFLAGS + LIBS)):
         h.update(part.encode())
         h.update(b"\0")
     return h.hexdigest()[:32]
@@ -188,6 +221,7 @@ def library(key_parts: tuple[str, ...], stem: str, source: Callable[[], str]) ->
     with _flock(lib.with_suffix(".lock")):
         if valid(lib):  # another process compiled it while this one waited
             return lib
+        t0 = time.monotonic()  # the code generation and gcc: what a first run waits for
         try:
             code = source()
         except RuntimeError as exc:
@@ -212,10 +246,15 @@ def library(key_parts: tuple[str, ...], stem: str, source: Callable[[], str]) ->
             tmp_digest.write_text(_digest(out) + "\n")
             os.replace(tmp_digest, lib.with_suffix(".sha256"))  # the digest first: readers check the library
             os.replace(out, lib)
+            _built.append((lib.name, time.monotonic() - t0))
+            if _reporter is not None:
+                _reporter(lib.name, time.monotonic() - t0)
     return lib
 
 
 def _source(file_name: str, functions: list[ca.Function]) -> str:
+    import casadi as ca
+
     cg = ca.CodeGenerator(file_name, {})
     for fn in functions:
         cg.add(fn)
@@ -229,6 +268,8 @@ def nlpsol(name: str, plugin: str, nlp: dict[str, Any], opts: dict[str, Any]) ->
     The key is the problem itself (the serialized oracle (x, p) -> (f, g), the plug-in, the options
     and the name), which determines the generated C: a warm start neither builds the symbolic solver
     nor generates C (8 ms in place of ~0.6 s for the L-MPC)."""
+    import casadi as ca
+
     if not enabled():
         return ca.nlpsol(name, plugin, nlp, opts)
     built: list[ca.Function] = []
@@ -256,6 +297,8 @@ def nlpsol(name: str, plugin: str, nlp: dict[str, Any], opts: dict[str, Any]) ->
 def compiled(fn: ca.Function) -> ca.Function:
     """A CasADi Function as compiled C (``casadi.external`` of the cached library, under the name it
     was generated with); ``fn`` itself when compilation is off or fails."""
+    import casadi as ca
+
     if not enabled():
         return fn
     name = fn.name()

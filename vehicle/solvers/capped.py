@@ -3,8 +3,9 @@
 Where it sits: under the receding-horizon loop's solver instances (``vehicle/control/runner.py``: the
 NLP solvers and the real-time iteration of ``vehicle/control/rti.py``). Every solve is timed by the CPU
 clock of the thread that runs it (``time.thread_time``: a loaded machine does not make a solve look
-slow). With ``mpc.solve_cap_ms`` = 0 (the default) the solve runs in the caller's thread and nothing
-here starts a thread. With a cap > 0 every solve runs in one daemon worker thread per solver instance
+slow). With no cap (``mpc.solve_cap_ms`` = 0; the RTI's default, ``MPCConfig.cap_ms``) the solve runs
+in the caller's thread and nothing here starts a thread. With a cap > 0 (the NLP solvers' default: 2 s)
+every solve runs in one daemon worker thread per solver instance
 (:class:`CappedWorker`) while the caller waits, watching that thread's CPU clock every 20 ms; past the
 cap the caller stops waiting (``TimeoutError``) and the instance must not be used again: nothing inside
 fatrop can be trusted to stop a solve (measured: it loops in its search-direction computation at ~1e4 m
