@@ -16,7 +16,14 @@ from fleet.scenario.config import load_scenario
 from fleet.scenario.estimation import MHEConfig, MHEModel, MHESolver, VelocityInput
 from fleet.scenario.schema import ScenarioError
 from vehicle.control.inner import InnerLoop
-from vehicle.estimation.mhe_nav import ActuatorModel, NavMHE, discrete_model, gauss_newton_step, model_rhs
+from vehicle.estimation.mhe_nav import (
+    ActuatorModel,
+    NavMHE,
+    discrete_model,
+    gauss_newton_step,
+    model_rhs,
+    rti_window,
+)
 from world.plant import ActuatorLimits, Plant, derivatives
 
 SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 [m², m², rad²]
@@ -198,6 +205,63 @@ def test_riccati_step_is_the_dense_gauss_newton_step(n, speeds_measured):
         assert v[0] == pytest.approx(rv @ rv + e0 @ p_inv @ e0 + ww @ thv[8:] ** 2, rel=1e-12)
         np.testing.assert_allclose(d, d_ref, rtol=1e-7, atol=1e-9 * np.max(np.abs(d_ref)))
         assert lam2[0] == pytest.approx(-grad @ d_ref, rel=1e-7)
+
+
+def test_the_real_time_iteration_follows_the_converged_window():
+    """One Gauss-Newton step per sample (solver = "rti") against the window iterated to λ² ≤ 1e-6 on the
+    same samples: the estimates within a few mm (mm/s), their errors against the truth the same to 1 %."""
+    run = simulate(dyn_cfg(solver=MHESolver.RTI), seconds=80.0, extra=(MHESolver.GAUSS_NEWTON,))
+    rti, gn = run["est"][None], run["est"][MHESolver.GAUSS_NEWTON]
+    assert run["mhe"][None].kind is MHESolver.RTI and run["mhe"][None].failures == 0
+    assert np.max(np.abs(rti - gn)) < 5e-3  # m, rad, m/s; the position noise is σ = 0.32 m
+    e_rti, e_gn = errors(run), errors(run, MHESolver.GAUSS_NEWTON)
+    for key in ("current", "sway", "pos"):
+        rms = [np.sqrt(np.mean(e[key] ** 2)) for e in (e_rti, e_gn)]
+        assert rms[0] == pytest.approx(rms[1], rel=0.01), key
+
+
+@pytest.mark.parametrize("absorb", [False, True])
+def test_the_real_time_iteration_is_the_ekf_and_one_gauss_newton_step(absorb):
+    """The one function of a sample against a second code path: the arrival cost's EKF in numpy (as
+    NavMHE._absorb computes it), the Riccati step of gauss_newton_step, the rollout by F."""
+    n, f = 4, discrete_model(MARES, 0.1)
+    w_z = np.array([10.0, 10.0, 100.0, 0.0, 0.0])  # speeds not measured (4b)
+    w_w = 1.0 / np.array([1e-4, 1e-4, 1e-4, 1e-7, 1e-7])
+    fn = rti_window(n, f, w_z=w_z, w_w=w_w, absorb=absorb)
+    step = gauss_newton_step(n, f, w_z=w_z, w_w=w_w)
+    xs, ts = ca.SX.sym("x", 8), ca.SX.sym("t", 2)
+    jac = ca.Function("A", [xs, ts], [ca.jacobian(f(xs, ts), xs)])
+    rng = np.random.default_rng(5)
+    th = rng.normal(size=8 + 5 * n) * 0.05
+    th[3] = 1.0
+    z, tau = rng.normal(size=(5, n + 1)), rng.normal(size=(2, n)) * 5.0
+    m = rng.normal(size=8)
+    a = rng.normal(size=(8, 8))
+    p = a @ a.T + np.eye(8)
+    z_old, tau_old = rng.normal(size=5), rng.normal(size=2)
+    args = [th, z, tau, m, p] + ([z_old, tau_old] if absorb else [])
+    th_new, x_new, m_new, p_new, lam2 = (np.asarray(v) for v in fn(*args))
+    if absorb:  # the EKF: update with the leaving sample, predict through F with its τ
+        h = np.eye(8)[[0, 1, 2]]
+        r = np.diag(1.0 / w_z[:3])
+        k = np.linalg.solve(h @ p @ h.T + r, h @ p).T
+        mu = m + k @ (z_old[:3] - h @ m)
+        pu = (np.eye(8) - k @ h) @ p
+        aa = np.asarray(jac(mu, tau_old))
+        g = np.vstack([np.zeros((3, 5)), np.eye(5)])
+        m, p = np.asarray(f(mu, tau_old)).ravel(), aa @ pu @ aa.T + g @ np.diag(1.0 / w_w) @ g.T
+        p = 0.5 * (p + p.T)
+    np.testing.assert_allclose(m_new.ravel(), m, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(p_new, p, rtol=1e-9, atol=1e-12)
+    _, d, lam2_ref = (np.asarray(v).ravel() for v in step(th, z, tau, m, np.linalg.inv(p)))
+    np.testing.assert_allclose(th_new.ravel(), th + d, rtol=1e-9, atol=1e-12)
+    assert lam2[0, 0] == pytest.approx(lam2_ref[0], rel=1e-9)
+    x = th_new.ravel()[:8]
+    for i in range(n + 1):  # the states rolled out at the new point
+        np.testing.assert_allclose(x_new[:, i], x, rtol=1e-9, atol=1e-12)
+        if i < n:
+            w = th_new.ravel()[8 + 5 * i:13 + 5 * i]
+            x = np.asarray(f(x, tau[:, i])).ravel() + np.concatenate([np.zeros(3), w])
 
 
 def test_gauss_newton_is_the_default_where_it_applies():

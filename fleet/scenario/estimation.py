@@ -51,7 +51,8 @@ class MHESolver(enum.Enum):
     FATROP = "fatrop"  # structure-exploiting interior point (default of the kinematic MHE; ~0.3 ms for N = 10)
     SQP_QRQP = "sqp-qrqp"  # sqpmethod, exact Hessian clipped to PD ('eigen-clip'), qrqp QPs
     IPOPT = "ipopt"  # the thesis's reference/baseline (MUMPS)
-    GAUSS_NEWTON = "gauss-newton"  # model = "dynamic" + arrival cost (its default): condensed GN, Riccati steps
+    GAUSS_NEWTON = "gauss-newton"  # model = "dynamic" + arrival cost: condensed GN, Riccati steps, iterated to tol
+    RTI = "rti"  # model = "dynamic" + arrival cost: ONE Gauss-Newton step per sample (the real-time iteration)
 
 
 def _positive(value: float) -> bool:
@@ -116,11 +117,12 @@ class MHEConfig:
 
     def validate(self) -> None:
         for name in ("solver", "shadow_solver"):
-            if getattr(self, name) is MHESolver.GAUSS_NEWTON:
+            kind = getattr(self, name)
+            if kind in (MHESolver.GAUSS_NEWTON, MHESolver.RTI):
                 if self.model is not MHEModel.DYNAMIC:
-                    raise FieldError(name, '"gauss-newton" needs model = "dynamic" (the kinematic MHE has bounds)')
+                    raise FieldError(name, f'"{kind.value}" needs model = "dynamic" (the kinematic MHE has bounds)')
                 if not self.arrival_cost:
-                    raise FieldError(name, '"gauss-newton" needs arrival_cost = true (without it the window '
+                    raise FieldError(name, f'"{kind.value}" needs arrival_cost = true (without it the window '
                                            'does not observe the current well enough for Gauss-Newton)')
         if not all(_positive(v) for v in self.process_sigma2_nu):
             raise FieldError("process_sigma2_nu", "variances must be positive")

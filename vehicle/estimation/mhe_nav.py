@@ -374,6 +374,115 @@ class GaussNewtonWindow:
         return ok and bool(np.all(np.isfinite(out))), status, out
 
 
+def rti_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray, absorb: bool) -> ca.Function:
+    """One sample of the real-time iteration of the window (``solver = "rti"``) as ONE CasADi function:
+    with ``absorb`` (the window full and sliding) the arrival cost's EKF first takes the leaving sample
+    into the prior (x̄, P) of the window's first state (the measurement update with z_old, the prediction
+    through F with τ_old: :meth:`NavMHE._absorb`'s arithmetic), then ONE Gauss-Newton step of the
+    condensed window (:func:`gauss_newton_step`) is taken in full from the warm start θ and the states
+    are rolled out at θ + d::
+
+        absorb:  (θ, z, τ, x̄, P, z_old, τ_old) ↦ (θ + d, X(θ + d), x̄', P', λ²)
+        else:    (θ, z, τ, x̄, P)               ↦ (θ + d, X(θ + d), x̄,  P,  λ²)
+
+    X is NX × (n + 1) (the states of the window), λ² the Newton decrement at θ (the decrease the step
+    predicts, χ² units). P⁻¹ and the EKF's gain are LDLᵀ solves (P and S are symmetric positive definite)."""
+    nth = NX + NW * n
+    rows = [j for j in range(NZ) if w_z[j] > 0]
+    hsel = np.eye(NX)[[_H_ROWS[j] for j in rows]]
+    r_cov = ca.DM(np.diag(1.0 / np.asarray(w_z, float)[rows]))
+    g_q_g = ca.DM(np.vstack([np.zeros((3, NW)), np.eye(NW)]) @ np.diag(1.0 / np.asarray(w_w, float))
+                  @ np.vstack([np.zeros((3, NW)), np.eye(NW)]).T)
+    step = gauss_newton_step(n, f_disc, w_z=w_z, w_w=w_w)
+    x, t = ca.SX.sym("x", NX), ca.SX.sym("tau", NT)
+    fx = f_disc(x, t)
+    f_and_a = ca.Function("F_A_ekf", [x, t], [fx, ca.jacobian(fx, x)])
+    th, z, tau = ca.MX.sym("theta", nth), ca.MX.sym("z", NZ, n + 1), ca.MX.sym("tau", NT, n)
+    x_bar, p_cov = ca.MX.sym("x_bar", NX), ca.MX.sym("P", NX, NX)
+    ins = [th, z, tau, x_bar, p_cov]
+    if absorb:
+        z_old, tau_old = ca.MX.sym("z_old", NZ), ca.MX.sym("tau_old", NT)
+        ins += [z_old, tau_old]
+        h = ca.DM(hsel)
+        hp = ca.mtimes(h, p_cov)
+        k_gain = ca.solve(ca.mtimes(hp, h.T) + r_cov, hp, "ldl").T
+        m = x_bar + ca.mtimes(k_gain, z_old[rows] - ca.mtimes(h, x_bar))
+        p_upd = p_cov - ca.mtimes(k_gain, hp)
+        m_next, a_mat = f_and_a(m, tau_old)
+        p_next = ca.mtimes(ca.mtimes(a_mat, p_upd), a_mat.T) + g_q_g
+        x_bar, p_cov = m_next, 0.5 * (p_next + p_next.T)
+    p_inv = ca.solve(p_cov, ca.DM.eye(NX), "ldl")
+    _, d, lam2 = step(th, z, tau, x_bar, p_inv)
+    th_new = th + d
+    g_mat = ca.DM(np.vstack([np.zeros((3, NW)), np.eye(NW)]))
+    xs = [th_new[:NX]]
+    for i in range(n):
+        xs.append(f_disc(xs[i], tau[:, i]) + ca.mtimes(g_mat, th_new[NX + NW * i:NX + NW * (i + 1)]))
+    name = f"mhe_nav_rti_{n}" + ("_sliding" if absorb else "")
+    return ca.Function(name, ins, [th_new, ca.horzcat(*xs), x_bar, p_cov, lam2])
+
+
+class RTIWindows:
+    """The real-time iteration of the sway-aware window (``solver = "rti"``): per sample ONE call of
+    :func:`rti_window` through a ``FunctionBuffer`` on numpy arrays — the arrival cost's EKF, one full
+    Gauss-Newton step from the shifted previous solution, the states at the new point — where
+    ``"gauss-newton"`` iterates the step with a line search until λ² ≤ ``tol`` (two or three calls and a
+    rollout per sample) and runs the EKF in numpy. The function of the full, sliding window (every sample
+    after the first N) is compiled (``vehicle/solvers/cache.py``); those of the growing window (the first
+    N samples, one each) are built when first needed and evaluated by CasADi's virtual machine.
+
+    A warm-started window is already near its minimiser: Gauss-Newton contracts the remaining error by
+    ~10⁻³ per step on this problem (docs/decisions.md "Gauss-Newton with Riccati steps"), and the next
+    sample's step continues from this one's point (the iteration runs over the samples, as the L-MPC's
+    real-time iteration runs over its steps). Validated against the converged Gauss-Newton in closed
+    loop over 4b and 5 (docs/benchmarks.md "Sway-aware MHE"). A step fails (the estimator's fallback)
+    when its numbers are not finite or λ² < 0 (no descent: the window does not observe the state)."""
+
+    def __init__(self, n_max: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray) -> None:
+        self.n_max, self.f, self.w_z, self.w_w = n_max, f_disc, w_z, w_w
+        self._calls: dict[tuple[int, bool], tuple[Any, ...]] = {}
+        self._call(n_max, True)  # the steady state's function, compiled (built at construction: precompiled)
+
+    def _call(self, n: int, absorb: bool) -> tuple[Any, ...]:
+        key = (n, absorb)
+        if key not in self._calls:
+            fn = rti_window(n, self.f, w_z=self.w_z, w_w=self.w_w, absorb=absorb)
+            if key == (self.n_max, True):
+                fn = solver_cache.compiled(fn)
+            nth = NX + NW * n
+            ins = [np.zeros(nth), np.zeros(NZ * (n + 1)), np.zeros(NT * n), np.zeros(NX), np.zeros(NX * NX)]
+            if absorb:
+                ins += [np.zeros(NZ), np.zeros(NT)]
+            outs = [np.zeros(nth), np.zeros((n + 1, NX)), np.zeros(NX), np.zeros((NX, NX)), np.zeros(1)]
+            buf, ev = fn.buffer()
+            for i, a in enumerate(ins):
+                buf.set_arg(i, memoryview(a))
+            for i, r in enumerate(outs):
+                buf.set_res(i, memoryview(r))  # (n + 1, 8) C-order receives the 8 × (n + 1) column-major states
+            self._calls[key] = (buf, ev, ins, outs)
+        return self._calls[key]
+
+    def step(self, theta: np.ndarray, z: np.ndarray, tau: np.ndarray, x_bar: np.ndarray, p_cov: np.ndarray,
+             z_old: np.ndarray | None = None, tau_old: np.ndarray | None = None) -> tuple[Any, ...]:
+        """One sample: ``z`` (n + 1, NZ) and ``tau`` (n, NT) the window's samples (rows in time order),
+        (x̄, P) the prior before the leaving sample (``z_old``, ``tau_old``; None while the window grows).
+        Returns (ok, θ + d, states (n + 1, NX), x̄', P') — new arrays."""
+        n = tau.shape[0]
+        buf, ev, ins, outs = self._call(n, z_old is not None)
+        ins[0][:] = theta
+        ins[1][:] = z.reshape(-1)  # (n + 1, NZ) C-order = NZ × (n + 1) column-major
+        ins[2][:] = tau.reshape(-1)
+        ins[3][:] = x_bar
+        ins[4][:] = p_cov.reshape(-1)  # symmetric: either order
+        if z_old is not None:
+            ins[5][:] = z_old
+            ins[6][:] = tau_old
+        ev()
+        th, xs, xb, pc, lam2 = outs
+        ok = buf.ret() == 0 and bool(lam2[0] >= 0.0) and math.isfinite(float(th.sum() + xs.sum() + pc.sum()))
+        return ok, th.copy(), xs.copy(), xb.copy(), pc.copy()
+
+
 def _pack(states: np.ndarray, noises: np.ndarray) -> np.ndarray:
     n = noises.shape[0]
     body = np.hstack([states[:n], noises]).reshape(-1)
@@ -450,8 +559,12 @@ class NavMHE:
         xs, ts = ca.SX.sym("x", NX), ca.SX.sym("t", NT)
         self._jac = ca.Function("A_nav", [xs, ts], [ca.jacobian(self.F(xs, ts), xs)])
         self._F_np, self._jac_np = Buffered(self.F), Buffered(self._jac)  # the same on numpy buffers
-        if self.kind is MHESolver.GAUSS_NEWTON:
-            self._windows: dict[int, Any] = {
+        self._rti: RTIWindows | None = None
+        if self.kind is MHESolver.RTI:
+            self._rti = RTIWindows(self.n_max, self.F, w_z=self.w_z, w_w=self.w_w)
+            self._windows: dict[int, Any] = {}
+        elif self.kind is MHESolver.GAUSS_NEWTON:
+            self._windows = {
                 n: GaussNewtonWindow(n, self.F, w_z=self.w_z, w_w=self.w_w, tol=cfg.tol, max_iter=cfg.max_iter)
                 for n in range(1, self.n_max + 1)}
         else:
@@ -535,6 +648,8 @@ class NavMHE:
 
         x_pred = self.predict(self._estimate, tau)
         z[2] = unwrap_near(z[2], x_pred[2])  # heading branch nearest the prediction
+        if self._rti is not None:
+            return self._step_rti(z, tau, x_pred)
         if len(self._z) == self.n_max + 1:
             if self.cfg.arrival_cost:
                 self._absorb(self._z[0], self._tau[0])
@@ -565,6 +680,37 @@ class NavMHE:
             self._guess_x = np.vstack([states[:-1], x_pred[None, :]])
             self._guess_w = np.zeros((n, NW))
         self.last_ok, self.last_status = ok, status
+        return self.estimate  # type: ignore[return-value]
+
+    def _step_rti(self, z: np.ndarray, tau: np.ndarray, x_pred: np.ndarray) -> NavEstimate:
+        """One sample by the real-time iteration (:class:`RTIWindows`): the warm start θ is the previous
+        solution's first state and noises, shifted by one sample when the window slides, with a zero
+        noise for the new interval; the EKF of the arrival cost and the step are one call."""
+        assert self._rti is not None and self._guess_x is not None and self._guess_w is not None
+        assert self._prior_mean is not None and self._prior_cov is not None  # "rti" needs the arrival cost
+        sliding = len(self._z) == self.n_max + 1
+        z_old, tau_old = (self._z[0], self._tau[0]) if sliding else (None, None)
+        self._z.append(z)
+        self._tau.append(tau)
+        n = len(self._tau)
+        first = 1 if sliding else 0
+        theta = np.concatenate([self._guess_x[first], self._guess_w[first:].reshape(-1), np.zeros(NW)])
+        t0 = time.thread_time()
+        ok, th, xs, x_bar, p_cov = self._rti.step(theta, np.asarray(self._z), np.asarray(self._tau),
+                                                  self._prior_mean, self._prior_cov, z_old, tau_old)
+        self.last_solve_ms = (time.thread_time() - t0) * 1e3
+        self.solves += 1
+        if np.all(np.isfinite(p_cov)) and np.all(np.isfinite(x_bar)):
+            self._prior_mean, self._prior_cov = x_bar, p_cov
+        if ok:
+            self._guess_x, self._guess_w = xs, th[NX:].reshape(n, NW)
+            self._estimate = xs[-1].copy()
+        else:  # documented fallback: the model's prediction, and a warm start from it
+            self.failures += 1
+            self._estimate = x_pred
+            self._guess_x = np.vstack([self._guess_x, x_pred[None, :]])[-(n + 1):]
+            self._guess_w = np.zeros((n, NW))
+        self.last_ok, self.last_status = ok, "RTI_Step" if ok else "Not_Descent"
         return self.estimate  # type: ignore[return-value]
 
     def _solve(self, w: _Window | GaussNewtonWindow, x0: np.ndarray,
