@@ -1,11 +1,14 @@
 """The real-time iteration against fatrop, closed loop, on every bundled scenario and outer loop the RTI is the
 default solver for: tracking, clearance and the contractive bound within 5 %.
 
-    python -m bench.rti_validation [--cases 1b,5,1b-mpc] [--out DIR] [--jobs 1] [--reuse]
+    python -m bench.rti_validation [--cases 1b,5,1b-mpc] [--seeds 5] [--out DIR] [--jobs 1] [--reuse]
 
-Each case is two real fleet runs of the same scenario and seed, compiled (``--compile``), one with
-``--solver rti`` and one with ``--solver fatrop`` (the converged solver the RTI replaces). Per vehicle it
-compares, from metrics.json and trace.csv (``bench/bench_solvers.py``'s ``tracking``):
+Each case is real fleet runs of the same scenario and seeds, compiled (``--compile``), with ``--solver rti``
+and with ``--solver fatrop`` (the converged solver the RTI replaces): seed 1, and for the scenarios with
+noisy sensors (``NOISY``: the estimators' scenarios) seeds 1 … ``--seeds`` (default 5), whose median per
+metric (the sum for the step counts) is compared, since one noise-driven excursion past the settle
+threshold moves a settle time by seconds. Per vehicle it compares, from metrics.json and trace.csv
+(``bench/bench_solvers.py``'s ``tracking``):
 
 - tracking: the settle time (``converge_time_s``), the final and the RMS cross-track error and the largest
   cross-track error over the last 10 % of the run;
@@ -29,6 +32,8 @@ import argparse
 import concurrent.futures
 import json
 import math
+import shutil
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -44,7 +49,8 @@ CASES: dict[str, list[str]] = {
     "1b-lmpc-vt": ["1b", "--controller", "lmpc-vt"],
     **{f"{name}-mpc": [name, "--controller", "mpc"] for name in ("1a", "1b", "2a", "2b")},  # fleet compare's MPC
 }
-SEED = "1"
+NOISY = frozenset({"4a-i", "4a-ii", "4b", "5", "5-lost", "5-lmpc"})  # cases with noisy sensors: several seeds
+COUNTS = frozenset({"vdot_above_bound_steps", "fallbacks"})  # summed over the seeds (the others: median)
 REL_TOL = 0.05
 # (metric, lower is better?, absolute resolution): a difference within max(REL_TOL·|fatrop|, resolution) passes
 CONTROL_STEP = "control step"
@@ -60,12 +66,23 @@ FLOORS: dict[str, tuple[bool, float | str]] = {
 }
 
 
-def run(args: list[str], solver: str, out: Path) -> None:
+def run(args: list[str], solver: str, seed: int, out: Path) -> None:
     cmd = [sys.executable, "-m", "fleet", "-q", "run", *args, "--solver", solver, "--compile", "--no-rrd",
-           "--seed", SEED, "--out", str(out)]
+           "--seed", str(seed), "--out", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)}: exit {res.returncode}: {res.stderr.strip()[-400:]}")
+
+
+def completed(out: Path) -> bool:
+    """A run folder of a completed run (an interrupted or failed one is run again, from an empty folder)."""
+    try:
+        if json.loads((out / "metrics.json").read_text())["status"] == "completed":
+            return True
+    except (OSError, ValueError, KeyError):
+        pass
+    shutil.rmtree(out, ignore_errors=True)
+    return False
 
 
 def per_vehicle(out: Path) -> dict[str, dict[str, float | None]]:
@@ -79,6 +96,18 @@ def per_vehicle(out: Path) -> dict[str, dict[str, float | None]]:
     return tr
 
 
+def over_seeds(runs: list[dict[str, dict]]) -> dict[str, dict]:
+    """Per vehicle, each metric's median over the seeds' runs (the step counts summed)."""
+    out: dict[str, dict] = {}
+    for vid in runs[0]:
+        row: dict = {"controller": runs[0][vid].get("controller")}
+        for key in (*FLOORS, "solve_ms_p50"):
+            vals = [r[vid].get(key) for r in runs if r[vid].get(key) is not None]
+            row[key] = None if not vals else float(sum(vals)) if key in COUNTS else float(statistics.median(vals))
+        out[vid] = row
+    return out
+
+
 def judge(rti: float | None, fatrop: float | None, lower_better: bool, floor: float) -> tuple[bool, float | None]:
     """(passes, RTI's excess over fatrop in the metric's worse direction)."""
     if rti is None or fatrop is None or (isinstance(fatrop, float) and math.isnan(fatrop)):
@@ -87,9 +116,10 @@ def judge(rti: float | None, fatrop: float | None, lower_better: bool, floor: fl
     return worse <= max(REL_TOL * abs(fatrop), floor) + 1e-12, worse
 
 
-def compare(case_dir: Path, control_step_s: float) -> dict:
-    got = {s: per_vehicle(case_dir / s) for s in ("rti", "fatrop")}
-    verdicts = {s: json.loads((case_dir / s / "metrics.json").read_text())["verdict"]["ok"] for s in got}
+def compare(case_dir: Path, seeds: list[int], control_step_s: float) -> dict:
+    got = {s: over_seeds([per_vehicle(case_dir / s / f"s{k}") for k in seeds]) for s in ("rti", "fatrop")}
+    verdicts = {s: all(json.loads((case_dir / s / f"s{k}" / "metrics.json").read_text())["verdict"]["ok"]
+                       for k in seeds) for s in got}
     rows, ok = {}, True
     for vid, f_row in got["fatrop"].items():
         r_row = got["rti"][vid]
@@ -102,7 +132,7 @@ def compare(case_dir: Path, control_step_s: float) -> dict:
         checks["solve_ms_p50"] = {"rti": r_row.get("solve_ms_p50"), "fatrop": f_row.get("solve_ms_p50")}
         rows[vid] = {"controller": f_row.get("controller"), "checks": checks}
     verdict_ok = verdicts["rti"] or not verdicts["fatrop"]
-    return {"vehicles": rows, "verdict": verdicts, "pass": ok and verdict_ok}
+    return {"seeds": seeds, "vehicles": rows, "verdict": verdicts, "pass": ok and verdict_ok}
 
 
 def control_step_of(args: list[str]) -> float:
@@ -116,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", default="", help=f"comma-separated (default all: {', '.join(CASES)})")
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "rti-validation"))
     ap.add_argument("--jobs", type=int, default=1, help="fleet runs at a time")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds 1 … N of the cases with noisy sensors (NOISY)")
     ap.add_argument("--reuse", action="store_true", help="judge the run folders already under --out")
     a = ap.parse_args(argv)
     names = [n for n in a.cases.split(",") if n] or list(CASES)
@@ -123,17 +154,22 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         ap.error(f"unknown case(s) {', '.join(unknown)}; known: {', '.join(CASES)}")
     root = Path(a.out)
+    seeds = {n: list(range(1, a.seeds + 1)) if n in NOISY else [1] for n in names}
     if not a.reuse:
         root.mkdir(parents=True, exist_ok=True)
-        jobs = [(n, s) for n in names for s in ("rti", "fatrop") if not (root / n / s / "metrics.json").exists()]
+        jobs = [(n, s, k) for n in names for k in seeds[n] for s in ("rti", "fatrop")
+                if not completed(root / n / s / f"s{k}")]
         with concurrent.futures.ThreadPoolExecutor(max_workers=a.jobs) as pool:
-            for fut in [pool.submit(run, CASES[n], s, root / n / s) for n, s in jobs]:
-                fut.result()
-    result = {n: compare(root / n, control_step_of(CASES[n])) for n in names}
+            futures = [pool.submit(run, CASES[n], s, k, root / n / s / f"s{k}") for n, s, k in jobs]
+        failed = [str(f.exception()) for f in futures if f.exception() is not None]
+        if failed:
+            print("\n".join(failed), file=sys.stderr)
+            return 1
+    result = {n: compare(root / n, seeds[n], control_step_of(CASES[n])) for n in names}
     (root / "validation.json").write_text(json.dumps(result, indent=1) + "\n")
     for n, res in result.items():
-        print(f"{n}: {'pass' if res['pass'] else 'FAIL'} (verdict rti {res['verdict']['rti']}, "
-              f"fatrop {res['verdict']['fatrop']})")
+        print(f"{n}: {'pass' if res['pass'] else 'FAIL'} (seeds {','.join(map(str, res['seeds']))}; verdict rti "
+              f"{res['verdict']['rti']}, fatrop {res['verdict']['fatrop']})")
         for vid, row in res["vehicles"].items():
             cells = []
             for key, c in row["checks"].items():
