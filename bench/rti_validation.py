@@ -1,7 +1,7 @@
 """The real-time iteration against fatrop, closed loop, on every bundled scenario and outer loop the RTI is the
 default solver for: tracking, clearance and the contractive bound within 5 %.
 
-    python -m bench.rti_validation [--cases 1b,5,1b-mpc] [--seeds 5] [--out DIR] [--jobs 1] [--reuse]
+    python -m bench.rti_validation [--cases 1b,5,1b-mpc] [--seeds 5] [--out DIR] [--jobs 1] [--reuse] [--set K=V]
 
 Each case is real fleet runs of the same scenario and seeds, compiled (``--compile``), with ``--solver rti``
 and with ``--solver fatrop`` (the converged solver the RTI replaces): seed 1, and for the scenarios with
@@ -66,9 +66,9 @@ FLOORS: dict[str, tuple[bool, float | str]] = {
 }
 
 
-def run(args: list[str], solver: str, seed: int, out: Path) -> None:
-    cmd = [sys.executable, "-m", "fleet", "-q", "run", *args, "--solver", solver, "--compile", "--no-rrd",
-           "--seed", str(seed), "--out", str(out)]
+def run(args: list[str], solver: str, seed: int, out: Path, sets: list[str] = ()) -> None:
+    cmd = [sys.executable, "-m", "fleet", "-q", "run", *args, *(a for kv in sets for a in ("--set", kv)),
+           "--solver", solver, "--compile", "--no-rrd", "--seed", str(seed), "--out", str(out)]
     res = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if res.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)}: exit {res.returncode}: {res.stderr.strip()[-400:]}")
@@ -148,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=1, help="fleet runs at a time")
     ap.add_argument("--seeds", type=int, default=5, help="seeds 1 … N of the cases with noisy sensors (NOISY)")
     ap.add_argument("--reuse", action="store_true", help="judge the run folders already under --out")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override of "
+                    "every run (both solvers), e.g. vehicles.auv2.mhe.solver=\"rti\"")
     a = ap.parse_args(argv)
     names = [n for n in a.cases.split(",") if n] or list(CASES)
     unknown = [n for n in names if n not in CASES]
@@ -160,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [(n, s, k) for n in names for k in seeds[n] for s in ("rti", "fatrop")
                 if not completed(root / n / s / f"s{k}")]
         with concurrent.futures.ThreadPoolExecutor(max_workers=a.jobs) as pool:
-            futures = [pool.submit(run, CASES[n], s, k, root / n / s / f"s{k}") for n, s, k in jobs]
+            futures = [pool.submit(run, CASES[n], s, k, root / n / s / f"s{k}", a.set) for n, s, k in jobs]
         failed = [str(f.exception()) for f in futures if f.exception() is not None]
         if failed:
             print("\n".join(failed), file=sys.stderr)

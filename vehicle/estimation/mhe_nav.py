@@ -382,11 +382,12 @@ def rti_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray,
     condensed window (:func:`gauss_newton_step`) is taken in full from the warm start θ and the states
     are rolled out at θ + d::
 
-        absorb:  (θ, z, τ, x̄, P, z_old, τ_old) ↦ (θ + d, X(θ + d), x̄', P', λ²)
-        else:    (θ, z, τ, x̄, P)               ↦ (θ + d, X(θ + d), x̄,  P,  λ²)
+        absorb:  (θ, z, τ, x̄, P, z_old, τ_old) ↦ (θ + d, X(θ + d), x̄', P', (λ², Σ))
+        else:    (θ, z, τ, x̄, P)               ↦ (θ + d, X(θ + d), x̄,  P,  (λ², Σ))
 
     X is NX × (n + 1) (the states of the window), λ² the Newton decrement at θ (the decrease the step
-    predicts, χ² units). P⁻¹ and the EKF's gain are LDLᵀ solves (P and S are symmetric positive definite)."""
+    predicts, χ² units), Σ the sum of every output number (not finite if one of them is not). P⁻¹ and the
+    EKF's gain are LDLᵀ solves (P and S are symmetric positive definite)."""
     nth = NX + NW * n
     rows = [j for j in range(NZ) if w_z[j] > 0]
     hsel = np.eye(NX)[[_H_ROWS[j] for j in rows]]
@@ -418,8 +419,11 @@ def rti_window(n: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray,
     xs = [th_new[:NX]]
     for i in range(n):
         xs.append(f_disc(xs[i], tau[:, i]) + ca.mtimes(g_mat, th_new[NX + NW * i:NX + NW * (i + 1)]))
+    x_mat = ca.horzcat(*xs)
+    # one number that is NaN or inf when any output is: the caller's finiteness test in one comparison
+    check = lam2 + ca.sum1(th_new) + ca.sum1(ca.vec(x_mat)) + ca.sum1(x_bar) + ca.sum1(ca.vec(p_cov))
     name = f"mhe_nav_rti_{n}" + ("_sliding" if absorb else "")
-    return ca.Function(name, ins, [th_new, ca.horzcat(*xs), x_bar, p_cov, lam2])
+    return ca.Function(name, ins, [th_new, x_mat, x_bar, p_cov, ca.vertcat(lam2, check)])
 
 
 class RTIWindows:
@@ -453,7 +457,7 @@ class RTIWindows:
             ins = [np.zeros(nth), np.zeros(NZ * (n + 1)), np.zeros(NT * n), np.zeros(NX), np.zeros(NX * NX)]
             if absorb:
                 ins += [np.zeros(NZ), np.zeros(NT)]
-            outs = [np.zeros(nth), np.zeros((n + 1, NX)), np.zeros(NX), np.zeros((NX, NX)), np.zeros(1)]
+            outs = [np.zeros(nth), np.zeros((n + 1, NX)), np.zeros(NX), np.zeros((NX, NX)), np.zeros(2)]
             buf, ev = fn.buffer()
             for i, a in enumerate(ins):
                 buf.set_arg(i, memoryview(a))
@@ -466,20 +470,19 @@ class RTIWindows:
              z_old: np.ndarray | None = None, tau_old: np.ndarray | None = None) -> tuple[Any, ...]:
         """One sample: ``z`` (n + 1, NZ) and ``tau`` (n, NT) the window's samples (rows in time order),
         (x̄, P) the prior before the leaving sample (``z_old``, ``tau_old``; None while the window grows).
-        Returns (ok, θ + d, states (n + 1, NX), x̄', P') — new arrays."""
-        n = tau.shape[0]
-        buf, ev, ins, outs = self._call(n, z_old is not None)
+        Returns (ok: every number finite and λ² ≥ 0, θ + d, states (n + 1, NX), x̄', P') — new arrays."""
+        buf, ev, ins, outs = self._call(tau.shape[0], z_old is not None)
         ins[0][:] = theta
-        ins[1][:] = z.reshape(-1)  # (n + 1, NZ) C-order = NZ × (n + 1) column-major
-        ins[2][:] = tau.reshape(-1)
+        ins[1].reshape(z.shape)[:] = z  # (n + 1, NZ) C-order = NZ × (n + 1) column-major
+        ins[2].reshape(tau.shape)[:] = tau
         ins[3][:] = x_bar
-        ins[4][:] = p_cov.reshape(-1)  # symmetric: either order
+        ins[4].reshape(p_cov.shape)[:] = p_cov  # symmetric: either order
         if z_old is not None:
             ins[5][:] = z_old
             ins[6][:] = tau_old
         ev()
-        th, xs, xb, pc, lam2 = outs
-        ok = buf.ret() == 0 and bool(lam2[0] >= 0.0) and math.isfinite(float(th.sum() + xs.sum() + pc.sum()))
+        th, xs, xb, pc, (lam2, check) = outs
+        ok = lam2 >= 0.0 and math.isfinite(check) and buf.ret() == 0
         return ok, th.copy(), xs.copy(), xb.copy(), pc.copy()
 
 
@@ -634,9 +637,9 @@ class NavMHE:
         tau = np.asarray(tau, float).reshape(-1)
         if z_eta.shape != (3,) or u_m.shape != (2,) or tau.shape != (NT,):
             raise ValueError(f"need z_eta (3,), u_M (2,), tau (2,); got {z_eta.shape}, {u_m.shape}, {tau.shape}")
-        if not (np.all(np.isfinite(z_eta)) and np.all(np.isfinite(u_m)) and np.all(np.isfinite(tau))):
-            raise ValueError("z_eta, u_M and tau must be finite")
         z = np.concatenate([z_eta, u_m])
+        if not (np.isfinite(z).all() and np.isfinite(tau).all()):
+            raise ValueError("z_eta, u_M and tau must be finite")
         if self._estimate is None:
             self._initial_prior(z)
             self._z.append(z)
@@ -700,7 +703,7 @@ class NavMHE:
                                                   self._prior_mean, self._prior_cov, z_old, tau_old)
         self.last_solve_ms = (time.thread_time() - t0) * 1e3
         self.solves += 1
-        if np.all(np.isfinite(p_cov)) and np.all(np.isfinite(x_bar)):
+        if ok or (np.isfinite(p_cov).all() and np.isfinite(x_bar).all()):  # the prior has taken the sample
             self._prior_mean, self._prior_cov = x_bar, p_cov
         if ok:
             self._guess_x, self._guess_w = xs, th[NX:].reshape(n, NW)
