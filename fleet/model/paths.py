@@ -287,7 +287,7 @@ class SpeedProfile:
 # -- the nominal flow γ̇ = ū_r(γ) + c, c constant -------------------------------------------------
 class NominalFlow:
     """Flow of γ̇ = ū_r(γ) + c with c held constant: the cooperative layer's estimates (5.8)
-    (``vehicle/coop.py``) and, with c = 0, the assigned progress of a virtual target that the
+    (``vehicle/cooperation/consensus.py``) and, with c = 0, the assigned progress of a virtual target that the
     recorder's mission verdict measures against (``fleet/run/metrics.py``).
 
     Exact for a piecewise-constant γ-rate profile (``SpeedProfile.unit == "gamma_rate"``): the

@@ -1,6 +1,6 @@
 """Scenario section ``[cooperation]``: the consensus layer on the path parameters γ (docs/model.md#cooperation).
 
-Read by every vehicle process (its pure core is ``vehicle/coop.py``) and by the recorder/report
+Read by every vehicle process (its pure core is ``vehicle/cooperation/consensus.py``) and by the recorder/report
 (the formation pattern s_i(γ) to draw); validated by the launcher with the rest of the scenario.
 ``docs/scenarios.md`` documents each key.
 
@@ -8,7 +8,7 @@ The defaults are the thesis's variant (thesis §5.2, Table 5-1; docs/model.md#co
 triggered communication with ε = 0.01, K_ξ = 0.5, a complete graph, no formation offsets, and
 every robust-exchange switch off. Cooperation itself is off unless ``enabled``.
 
-Decisions recorded here (also in ``vehicle/coop.py``):
+Decisions recorded here (also in ``vehicle/cooperation/consensus.py``):
 
 - ``edges`` is the undirected communication graph G (thesis §5.1, App. A2); empty means the
   complete graph over the scenario's vehicles (Tables 6-4, 6-5). It must be connected, or no
@@ -99,7 +99,7 @@ class CooperationConfig:
     ``k_xi`` is K_ξ [γ-units/s] of (5.7)/(5.10); ``epsilon`` the ETC threshold on |γ_i − γ̂_i|
     [γ-units] of (5.9) (the thesis writes ε²; one number here); ``deadband`` [γ-units] an optional
     dead zone on ξ̂_i in the law (0: the thesis's law; ≈ ε/2 removes the ETC's residual speed bias
-    and its late events, see ``vehicle/coop.py``); ``period_s`` the broadcast period
+    and its late events, see ``vehicle/cooperation/consensus.py``); ``period_s`` the broadcast period
     of the ``periodic`` mode (required there, ignored by the other modes so ``--set
     cooperation.mode=…`` can switch). Robust-exchange switches (default off = the thesis's plain
     receiver, which takes a packet as fresh at its arrival): ``compensate_delay`` integrates a
@@ -200,7 +200,7 @@ class CooperationConfig:
                 reason = f"no offset for {', '.join(missing)} (give every vehicle one)"
                 raise FieldError(f"cooperation.formation[{k}].offsets", reason)
 
-    # -- conveniences (used by vehicle/coop.py and the report) -------------------------------
+    # -- conveniences (used by vehicle/cooperation/consensus.py and the report) -------------------------------
     def neighbours(self, ids: Sequence[str]) -> dict[str, tuple[str, ...]]:
         """N_i for every vehicle (sorted ids); the complete graph when ``edges`` is empty."""
         return neighbour_sets(ids, self.edges)
