@@ -1,4 +1,4 @@
-"""Acoustic-channel emulator, pure core (DESIGN §Channel, §Time): numpy only, no Zenoh.
+"""Acoustic-channel emulator, pure core (docs/model.md#acoustic-channel, #time): numpy only, no Zenoh.
 
 Where it sits: vehicles publish ``tx(k)`` batches of γ packets → the channel process
 (``channel/node.py``) hands each packet to :meth:`ChannelModel.transmit`, then at tick k+1

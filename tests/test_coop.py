@@ -1,4 +1,5 @@
-"""The cooperative layer's pure core (vehicle/cooperation/consensus.py, fleet/scenario/coop.py; thesis ch. 5, SPEC §3).
+"""The cooperative layer's pure core (vehicle/cooperation/consensus.py, fleet/scenario/coop.py; thesis ch. 5,
+docs/model.md#cooperation).
 
 Virtual targets alone: n targets γ̇_i = ū_r(γ_i) + ũ_c^i (5.6), ũ_c held over a step, packets
 carried by a small in-test channel (fixed delay, delivered at the first step after arrival, never
@@ -28,7 +29,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-# scenario 3a (Table 6-4, SPEC §4): AUV1 R30, ASC1 R35, AUV2 R40; ū_r 0.020 then 0.033 rad/s
+# scenario 3a (Table 6-4, docs/model.md#scenarios): AUV1 R30, ASC1 R35, AUV2 R40; ū_r 0.020 then 0.033 rad/s
 IDS_3A = ["auv1", "asc1", "auv2"]
 RADII_3A = {"auv1": 30.0, "asc1": 35.0, "auv2": 40.0}
 SPEED_3A = SpeedProfile(unit="gamma_rate", breakpoints=(math.pi,), values=(0.020, 0.033))
@@ -119,7 +120,7 @@ def cfg_3a(**kw) -> CooperationConfig:
 
 
 def run_3a_lap(cfg: CooperationConfig, **kw) -> Run:
-    """One lap of 3a: until the middle vehicle's γ reaches 2π (SPEC §4)."""
+    """One lap of 3a: until the middle vehicle's γ reaches 2π (docs/model.md#scenarios)."""
     return simulate(
         cfg, ids=IDS_3A, paths=circles_3a(), speed=SPEED_3A, gamma0=dict.fromkeys(IDS_3A, 0.0),
         until_gamma=("asc1", 2.0 * math.pi), **kw,
@@ -351,7 +352,7 @@ def test_no_message_after_consensus_with_a_constant_speed_profile():
     assert max(abs(run.out[k][v].u_c) for k in tail for v in IDS_3A) < 1e-12  # ũ_c → 0: γ̇_i → ū_r
     assert spread(run.gamma[-1].values()) < eps
 
-    # the SPEC law as it stands: agreement too, but the held ũ_c^j(t_k) make the gaps creep, so a
+    # the law without a dead zone: agreement too, but the held ũ_c^j(t_k) make the gaps creep, so a
     # few events recur at (at least) doubling intervals — messages fade out rather than stop
     run = go(CooperationConfig(enabled=True, epsilon=eps))
     assert spread(run.gamma[-1].values()) < eps
@@ -391,7 +392,7 @@ def test_etc_needs_far_fewer_broadcasts_than_periodic_for_comparable_agreement(c
         match = max((p for p in PERIODS_S if rows[f"periodic {p:g} s"][2] <= worst), default=None)
         assert match is not None
         assert 3 * n < rows[f"periodic {match:g} s"][0], (eps, match)  # far fewer messages
-        assert 20 <= n <= 120 and worst < 1.5 * eps  # SPEC §3: 25–120 per lap, agreement ~1e-3 rad
+        assert 20 <= n <= 120 and worst < 1.5 * eps  # 25–120 per lap, agreement ~1e-3 rad (decisions.md)
     assert rows["continuous"][0] > 3000  # a packet every 0.2 s from each of the three
 
 

@@ -97,7 +97,7 @@ def test_short_run_converges_and_writes_every_file(tmp_path, controller):
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"
     assert m["ticks"] == 400 and m["sim_time_s"] == pytest.approx(20.0)
-    # launch → tick 0 (issue 13): within the run, before the 400 ticks that followed it
+    # launch → tick 0: within the run, before the 400 ticks that followed it
     assert 0.0 < m["startup_s"] == m["launcher"]["startup_s"] < m["launcher"]["wall_time_s"] - m["lockstep_wall_s"]
     v = m["vehicles"]["asc1"]
     assert v["controller"] == controller

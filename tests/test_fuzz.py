@@ -1,4 +1,4 @@
-"""Property-based fuzzing of the bad-input contract (issue 12, item 8; docs/reliability.md).
+"""Property-based fuzzing of the bad-input contract (docs/reliability.md).
 
 Scenario files (bundled scenarios with keys set to arbitrary values, deleted or invented, and raw
 byte mutations of their text) and ``--set`` values go through ``fleet show`` in process: every

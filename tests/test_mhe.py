@@ -1,4 +1,4 @@
-"""Moving horizon estimator (vehicle/estimation/mhe.py, thesis (4.44)–(4.51), SPEC §2.4).
+"""Moving horizon estimator (vehicle/estimation/mhe.py, thesis (4.44)–(4.51), docs/model.md#moving-horizon-estimator).
 
 Independent answers: trajectories generated here (exact Euler model or an exact circle), seeded
 noise, RMSE against the raw measurement, and IPOPT as the reference for the fast solvers.
@@ -17,7 +17,7 @@ from fleet.scenario.estimation import MHEConfig, MHESolver, VelocityInput
 from fleet.scenario.schema import FieldError, ScenarioError, build
 from vehicle.estimation.mhe import MHE, euler_step, mhe_weights, select_velocity
 
-SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 (SPEC §1) [m², m², rad²]
+SIGMA2_ETA = (0.1, 0.1, 0.01)  # scenario 4 (docs/model.md#plant) [m², m², rad²]
 
 
 def circle_truth(n: int, dt: float, *, radius: float = 30.0, speed: float = 1.0, psi0: float = math.pi / 2):
@@ -100,7 +100,7 @@ def test_noisy_circle_beats_raw(noisy_circle, window):
     assert m.failures == 0
     assert np.all(ratio < 0.6), ratio
     sigma_xy = math.sqrt(SIGMA2_ETA[0])
-    assert np.all(rmse(est[s, :2], eta[s, :2]) < 0.5 * sigma_xy)  # SPEC aim: below half of σ
+    assert np.all(rmse(est[s, :2], eta[s, :2]) < 0.5 * sigma_xy)  # the aim: below half of σ
 
 
 def test_arrival_cost_improves_synthetic_rmse(noisy_circle):

@@ -1,5 +1,5 @@
-"""Ocean-current observer (vehicle/estimation/observer.py, thesis (4.52)–(4.58), SPEC §2.5), and the
-MHE + observer chain fed by commands or by speed measurements.
+"""Ocean-current observer (vehicle/estimation/observer.py, thesis (4.52)–(4.58),
+docs/model.md#current-observer), and the MHE + observer chain fed by commands or by speed measurements.
 
 Independent answers: the closed-form e^{At} of the 2×2 error system (4.57)–(4.58) (Sylvester's
 formula, not the observer's series), its H2 norm for the noise level, and trajectories made here.

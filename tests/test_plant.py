@@ -30,7 +30,7 @@ VEHICLES = pytest.mark.parametrize("p", [MEDUSA, MARES], ids=["medusa", "mares"]
 FREE = ActuatorLimits.unlimited()
 
 
-# ---- independent matrix implementation, written from SPEC §1 -----------------------------------
+# ---- independent matrix implementation, written from docs/model.md#dynamics -----------------------------------
 
 
 def _J(psi: float) -> np.ndarray:
@@ -395,7 +395,7 @@ def test_negative_variance_is_rejected() -> None:
         SensorNoise(sigma2_psi_rad2=-0.1)
 
 
-# ---- plant.sway_kinematics (SPEC §6 "Plant sway") ------------------------------------------------
+# ---- plant.sway_kinematics (docs/model.md#kinematics-and-sway) ------------------------------------------------
 
 
 @VEHICLES

@@ -1,6 +1,6 @@
 """Tests of the real-time iteration ``mpc.solver = "rti"`` (vehicle/control/rti.py) against a second code path:
 the converged solver fatrop on the same step problems, the NLP's own cost for the least-squares
-residuals, a numpy check of the violations, the SPEC's fallback policy on real QP failures and NaN
+residuals, a numpy check of the violations, the fallback policy (docs/model.md#fallback) on real QP failures and NaN
 input, and a short fleet run over real processes repeated byte for byte."""
 
 from __future__ import annotations
@@ -173,7 +173,7 @@ def test_a_cold_start_converges_and_takes_the_better_basin():
     assert single.iterations <= 4
 
 
-# ---- with the separation rows of two neighbours ([collision], issue 15) ---------------------------------
+# ---- with the separation rows of two neighbours ([collision]) ---------------------------------
 
 ALONG_X = Line(origin=(0.0, 0.0), direction=(1.0, 0.0))
 N_SEP = 10  # the default horizon

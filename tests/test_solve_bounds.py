@@ -147,7 +147,8 @@ def test_far_off_fleet_run_completes_with_its_fallbacks_counted(tmp_path, far):
 
 @pytest.mark.slow
 def test_capped_solve_falls_back_and_the_run_goes_on(tmp_path):
-    # the thesis's unbounded quadratic cost at 1e4 m: fatrop does not return (FIELD-NOTES); the cap ends it
+    # the thesis's unbounded quadratic cost at 1e4 m: fatrop does not return
+    # (docs/decisions.md#a-bounded-position-cost); the cap ends it
     out = tmp_path / "capped"
     res = fleet_run(out, "vehicles.asc1.start=[1e4, 35.0, 0.0]", "vehicles.asc1.mpc.error_bound_m=0",
                     "vehicles.asc1.mpc.solve_cap_ms=300")

@@ -2,12 +2,12 @@
 fleets (marked slow: one ``fleet compare`` of FLC, MPC and L-MPC per scenario, shared by every test of
 the scenario; ~3 min on 2 cores).
 
-The shape the thesis reports (SPEC §5) is checked on the metrics of the run folders (compare.csv); the
-ranking from each run's trace.csv alone (recomputed here): the cross-track settle time (the time after
-which the distance to the path stays below 0.5 m), the approach time (the first time below 0.5 m), and
-the longest stretch in which the outer loop commands u_d < 0.05 m/s and |r_d| < r_max/2 while the
-vehicle is more than 2 m from its path and no obstacle is within 10 m (waiting for the target instead
-of heading for the path; turning in place at speed is allowed).
+The shape the thesis reports (docs/model.md#what-the-thesis-reports) is checked on the metrics of the run
+folders (compare.csv); the ranking from each run's trace.csv alone (recomputed here): the cross-track
+settle time (the time after which the distance to the path stays below 0.5 m), the approach time (the
+first time below 0.5 m), and the longest stretch in which the outer loop commands u_d < 0.05 m/s and
+|r_d| < r_max/2 while the vehicle is more than 2 m from its path and no obstacle is within 10 m
+(waiting for the target instead of heading for the path; turning in place at speed is allowed).
 """
 
 from __future__ import annotations
@@ -111,7 +111,7 @@ def test_scenario_1_receding_horizon_beats_flc(tmp_path_factory, scenario):
     # never needed the fallback
     assert m["lmpc"]["vdot_above_bound_steps"] == 0
     assert m["lmpc"]["fallbacks"] == 0
-    # the L-MPC ends about |δ| = 0.2 m behind its target, the MPC on it (SPEC §2.2)
+    # the L-MPC ends about |δ| = 0.2 m behind its target, the MPC on it (docs/model.md#contractive-constraint)
     assert m["lmpc"]["position_error_final_m"] == pytest.approx(0.2, abs=0.05)
     assert m["mpc"]["position_error_final_m"] < 0.05
 

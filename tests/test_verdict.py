@@ -4,7 +4,7 @@ progress reader — all pure, no processes.
 
 The rows are made here from the definitions (a vehicle on a circle, its target at the nominal
 speed), each failure reason is triggered alone, and the frozen-target bug of the cooperative
-layer (the speed bound of a negative ū_r, issue 11) is replayed with the old bound to show that
+layer (the speed bound of a negative ū_r, since fixed) is replayed with the old bound to show that
 the verdict catches it.
 """
 
@@ -158,7 +158,7 @@ def test_assigned_progress_is_the_integral_of_the_nominal_speed():
 
 
 def _freezing_bounds(self, gamma):
-    """The speed bound of main before issue 11: min_speed_ratio·ū_r ≤ γ̇ ≤ u_max/|∂p/∂γ| taken
+    """The speed bound before it was made sign-aware: min_speed_ratio·ū_r ≤ γ̇ ≤ u_max/|∂p/∂γ| taken
     literally, so for ū_r < 0 it forces γ̇ ≥ 0."""
     u_r = self._flows[self.vid].u_r(gamma)
     norm = float(self.path.tangent_norm(gamma))
@@ -200,7 +200,7 @@ def targets_rows(monkeypatch=None) -> dict[str, list[dict[str, float]]]:
 
 
 def test_frozen_targets_fail_the_verdict_on_progress(monkeypatch):
-    """Would have caught issue 11: with main's old bound the targets of a clockwise run freeze and
+    """Catches the frozen-target bug: with the old bound the targets of a clockwise run freeze and
     the verdict fails on the progress criterion; with the sign-aware bound the same run passes."""
     fixed = targets_rows()
     assert verdict(fixed)["ok"], verdict(fixed)

@@ -1,4 +1,4 @@
-"""The true plant: 3-DOF (surge, sway, yaw) vehicle dynamics with an ocean current (SPEC §1).
+"""The true plant: 3-DOF (surge, sway, yaw) vehicle dynamics with an ocean current (docs/model.md#plant).
 
 Where it sits: the world process owns one :class:`Plant` per vehicle. Between two control
 commands it holds τ constant (zero-order hold) and integrates the plant with classical RK4 at a
@@ -9,7 +9,7 @@ sensors (``world.sensors``) and the logs. Pure numpy/float code: no I/O, no rand
 Thesis equations (3.18)–(3.26), written in velocities relative to the water ν_r = ν − ν_c:
 
 - kinematics (3.26): η̇ = J(ψ) ν_r + (v_cx, v_cy, 0), J(ψ) = [[c, −s, 0], [s, c, 0], [0, 0, 1]];
-  with ``sway_kinematics = False`` (scenario key ``plant.sway_kinematics``, SPEC §6 "Plant sway")
+  with ``sway_kinematics = False`` (scenario key ``plant.sway_kinematics``, docs/model.md#kinematics-and-sway)
   (3.26) is read as the thesis prints it, "0 + v_c": η̇ = J(ψ) (u_r, 0, r) + (v_cx, v_cy, 0) — the
   sway v_r still evolves in the dynamics (and couples into surge and yaw) but moves nothing;
 - kinetics (3.18)–(3.23): M ν̇_r + C(ν_r) ν_r + D(ν_r) ν_r = τ, τ = (τ_u, 0, τ_r)
@@ -23,7 +23,7 @@ The matrix functions are the readable reference; the integrator uses the same eq
 products written out by hand on Python floats (:func:`derivatives` is checked against the matrix
 form in ``tests/test_plant.py``), because it runs 4·100 times per simulated second per vehicle.
 
-Actuator decision (SPEC §1, scenario 5): the slew limiter works like Simulink's rate-limiter
+Actuator decision (docs/model.md#actuators): the slew limiter works like Simulink's rate-limiter
 block, evaluated once per plant substep h: τ_k = τ_{k−1} + clip(τ_cmd − τ_{k−1}, −R h, R h), then
 saturation. The limiter's memory is the *applied* (saturated) τ, i.e. the physical thrust, so there
 is no wind-up when the command sits beyond a saturation limit (for an in-range memory this equals
@@ -261,7 +261,7 @@ def rk4_step(
 
 @dataclass(frozen=True)
 class ActuatorLimits:
-    """Saturation and optional slew-rate limits on τ (SPEC §1, scenario 5).
+    """Saturation and optional slew-rate limits on τ (docs/model.md#actuators).
 
     ``tau_u_min_n ≤ τ_u ≤ tau_u_max_n`` [N], ``|τ_r| ≤ tau_r_max_nm`` [N m]; the rates are
     |dτ_u/dt| ≤ ``tau_u_rate_n_per_s`` [N/s] and |dτ_r/dt| ≤ ``tau_r_rate_nm_per_s`` [N m/s],
@@ -307,11 +307,11 @@ def _slew(prev: float, cmd: float, rate: float | None, h: float) -> float:
 
 
 class Plant:
-    """One vehicle's true dynamics, integrated with RK4 at a fixed step (SPEC §1).
+    """One vehicle's true dynamics, integrated with RK4 at a fixed step (docs/model.md#plant).
 
     Deterministic. Time is kept as an integer number of substeps (:attr:`substeps`).
     ``sway_kinematics = False`` integrates (3.26) as the thesis prints it (no v_r in η̇; module
-    docstring); the default keeps the relative sway (SPEC §1, §6).
+    docstring); the default keeps the relative sway (docs/model.md#plant, #kinematics-and-sway).
     """
 
     def __init__(

@@ -1,4 +1,4 @@
-"""Noisy measurements of the true plant (SPEC §1, Sensors) and seeded random streams.
+"""Noisy measurements of the true plant (docs/model.md#sensors) and seeded random streams.
 
 Where it sits: the world process samples each vehicle's :class:`world.plant.Plant` at the
 measurement instants and passes (η, ν_r) through that vehicle's :class:`Sensors`; the vehicle's
@@ -35,7 +35,7 @@ _N_CHANNELS = 5  # x, y, ψ, u_r, r
 
 @dataclass(frozen=True)
 class SensorNoise:
-    """Variances of the measurement noise (SPEC §1); 0.0 means the channel is exact."""
+    """Variances of the measurement noise (docs/model.md#plant); 0.0 means the channel is exact."""
 
     sigma2_x_m2: float = 0.0
     sigma2_y_m2: float = 0.0

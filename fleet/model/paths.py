@@ -1,4 +1,5 @@
-"""Reference paths p_ref(γ) and speed assignments u_ref(γ) (thesis §4.1, SPEC §2 and §4).
+"""Reference paths p_ref(γ) and speed assignments u_ref(γ) (thesis §4.1;
+docs/model.md#paths-and-virtual-targets, #scenarios).
 
 Used by the vehicles (guidance: FLC, MPC, cooperative layer), by the world (nothing but the
 obstacles) and by the recorder (cross-track error metrics), so it lives in ``fleet``.

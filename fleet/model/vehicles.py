@@ -1,9 +1,9 @@
 """Hydrodynamic parameters of the two vehicle classes of the thesis (Tables B2 and B3).
 
-Shared by the world (the true plant, SPEC §1) and the vehicles (the nominal model of the inner
-loop, SPEC §2.3), so it lives in ``fleet``. Symbols follow Fossen / the thesis: ``Xu_dot`` is
+Shared by the world (the true plant, docs/model.md#plant) and the vehicles (the nominal model of the inner
+loop, docs/model.md#inner-loop), so it lives in ``fleet``. Symbols follow Fossen / the thesis: ``Xu_dot`` is
 X_u̇ [kg], ``Xuu`` is X_|u|u [kg/m], ``Nrr`` is N_|r|r [kg·m²], and so on. Table B2 supersedes the
-typo'd Table 3-4 (SPEC §1). Y_r = N_v = 0 for both vehicles.
+typo'd Table 3-4 (docs/model.md#plant). Y_r = N_v = 0 for both vehicles.
 """
 
 from __future__ import annotations
