@@ -30,7 +30,7 @@ DEFAULTS = """
 model = "mares"
 controller = "mpc"
 speed = { mps = 1.0 }
-[defaults.vehicle.control.mpc]
+[defaults.vehicle.mpc]
 horizon = 7
 """
 
@@ -101,9 +101,9 @@ mpc = { shadow_solver = "ipopt" }
 
 
 def test_defaults_merge_tables_and_vehicles_override(tmp_path):
-    sc = load_scenario(write(tmp_path, DEFAULTS.replace("[defaults.vehicle.control.mpc]", """\
+    sc = load_scenario(write(tmp_path, DEFAULTS.replace("[defaults.vehicle.mpc]", """\
 path = { type = "circle", center = [0.0, 0.0], radius = 10.0 }
-[defaults.vehicle.control.mpc]""") + """
+[defaults.vehicle.mpc]""") + """
 [[vehicles]]
 id = "a"
 start = [0.0, 0.0, 0.0]
