@@ -1,4 +1,4 @@
-"""Cost of the separation constraints (issue 15, item 5): the L-MPC of scenario 6b with two neighbours'
+"""Cost of the separation constraints: the L-MPC of scenario 6b with two neighbours'
 constraints against the same OCP without them, solved on identical inputs in the same run.
 
     python bench/bench_collision.py [--repeats 5] [--scenario 6b] [--duration 30] [--solver fatrop|rti|…]

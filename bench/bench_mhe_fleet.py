@@ -6,7 +6,7 @@ fatrop before; ``--mhe-solver`` overrides it; applied) and again with IPOPT
 (warm-started from its own previous solution, not applied), and logs both CPU times (thread time
 of the solver call) to ``timing.csv`` (``mhe_ms``, ``mhe_shadow_ms``) with the largest state
 difference between the two (``shadow_mhe_dx``). Prints medians, p95, the ratio and the agreement.
-Not a timed test (FIELD-NOTES: wall and CPU time on the shared VM vary 3–10×; the ratio in one run
+Not a timed test (wall and CPU time on the shared VM vary 3–10×; the ratio in one run
 is the meaningful number).
 
 ``--lmpc`` also sets ``vehicles.*.mpc.shadow_solver = "ipopt"``: every vehicle's L-MPC step is solved

@@ -1,4 +1,4 @@
-"""Peak resident memory of the recorder process against the run's duration (issue 12, item 7).
+"""Peak resident memory of the recorder process against the run's duration.
 
     python bench/bench_recorder_memory.py [--scenario 5] [--factors 1,10] [--controller NAME] [--no-rrd]
 

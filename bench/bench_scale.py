@@ -1,5 +1,5 @@
 """Scale: N Mares with the L-MPC, ETC consensus on a ring (scenarios/scale-64.toml with its group's
-count set to N), whole fleet runs over Zenoh, one OS process per vehicle (issue 13, item 1).
+count set to N), whole fleet runs over Zenoh, one OS process per vehicle.
 
     python bench/bench_scale.py [--n 1,4,16,32,64] [--duration 10] [--py-spy DIR] [--output scale.json]
                                 [--compile] [--set KEY=VALUE]…

@@ -1,4 +1,4 @@
-"""Quick in-process model of the virtual targets alone (SPEC §3): n targets γ̇_i = ū_r(γ_i) + ũ_c^i
+"""Quick in-process model of the virtual targets alone (docs/model.md#cooperation): n targets γ̇_i = ū_r(γ_i) + ũ_c^i
 (5.6), each with its own ``vehicle.cooperation.consensus.Cooperation``, exchanging γ packets over an ideal channel
 with a fixed delay (no vehicles, no MPC, no Zenoh). Scenario 3a's schedule by default: circles
 R = 30, 35, 40 m (AUV1, ASC1, AUV2), ū_r = 0.020 rad/s, then 0.033 rad/s from γ ≥ π; offsets

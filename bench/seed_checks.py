@@ -1,4 +1,4 @@
-"""Seed checks of scenarios 4b and 5 (issue 11, item 3): real fleet runs, one table.
+"""Seed checks of scenarios 4b and 5: real fleet runs, one table.
 
 For every seed (default 1–10) of each scenario it runs ``fleet sweep SCENARIO --seeds K`` (real
 processes over Zenoh, ``--jobs`` at a time), then reads each run's ``trace.csv`` and prints, per

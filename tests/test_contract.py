@@ -1,4 +1,4 @@
-"""Issue 12, items 5–8: failures name their cause, no orphan ever, bounded recorder memory, the
+"""The failure contracts: failures name their cause, no orphan ever, bounded recorder memory, the
 bad-input contract (docs/reliability.md holds the table of every case; ``contract_cases.py`` is
 the one list both the table and these tests come from).
 

@@ -4,6 +4,7 @@ to a file of the repository and, with a #fragment, to a heading of that page (Gi
 from __future__ import annotations
 
 import re
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -58,3 +59,22 @@ def test_every_relative_link_resolves(page: Path) -> None:
         elif fragment and dest.suffix == ".md" and fragment not in anchors(dest):
             broken.append(f"{page.name}:{line}: no heading #{fragment} in {dest.name}")
     assert not broken, "\n".join(broken)
+
+
+OUTSIDE = re.compile(r"\bSPEC\b(?! ?=)|FIELD[-_]NOTES|DESIGN\.md|STYLE\.md|\.\./shared|\b[Ii]ssue #?\d+")
+SOURCES = sorted(ROOT / f for f in subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                                                  check=True).stdout.split()
+                 if Path(f).suffix in {".py", ".md", ".toml", ".msg", ".ipynb"} and f != "CHANGELOG.md")
+
+
+def test_docs_and_sources_cite_only_the_repository():
+    """A reader has only the repository: no file cites design notes that live outside it, nor the
+    development history by issue number (that history is CHANGELOG.md's, by date)."""
+    hits = []
+    for p in SOURCES:
+        if p == Path(__file__).resolve():
+            continue
+        for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
+            if OUTSIDE.search(line):
+                hits.append(f"{p.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
+    assert not hits, "\n".join(hits)

@@ -448,7 +448,7 @@ def _symlog_axis(ax: Any, values: np.ndarray) -> None:
 
 def fig_vdot(run: RunData, Figure: Any) -> Any | None:
     """V̇ of the applied control against the contractive bound the OCP enforced (4.31) (at the
-    saturated reference control, SPEC §2.2 decision (1)) and the FLC's own bound (4.21); one panel
+    saturated reference control, docs/model.md#contractive-constraint) and the FLC's own bound (4.21); one panel
     per vehicle, the legend below the panels (it is the same for each)."""
     colours = _colours(run)
     have = [vid for vid in run.ids if run.col(vid, "vdot") is not None]

@@ -152,7 +152,8 @@ def vehicle_metrics(rows: Sequence[Mapping[str, float]]) -> dict[str, float]:
 
 def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[float]) -> dict[str, float]:
     """Estimator quality against the truth: position and heading RMSE of the estimate the outer loop
-    used and of the raw measurement, and the current observer's error (SPEC §2.4–2.5)."""
+    used and of the raw measurement, and the current observer's error (docs/model.md,
+    #moving-horizon-estimator and #current-observer)."""
     out: dict[str, float] = {}
     truth = {k: column(rows, k)[0] for k in ("x", "y", "psi")}
     has_x = column(rows, "x")[1]
@@ -179,7 +180,7 @@ def estimation_metrics(rows: Sequence[dict[str, float]], current_mps: Sequence[f
 
 def formation_metrics(ticks: Sequence[tuple[float, float, float, float]] | np.ndarray,
                       sim_time_s: float) -> dict[str, float]:
-    """Cooperation (SPEC §3) from per-tick (t, max pairwise γ error, min separation, broadcasts):
+    """Cooperation (docs/model.md#cooperation) from per-tick (t, max pairwise γ error, min separation, broadcasts):
     a sequence of 4-tuples or an (n, 4) array."""
     if len(ticks) == 0:
         return {}

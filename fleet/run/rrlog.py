@@ -18,7 +18,7 @@ order, as in ``fleet report``).
     world/target/<vid>     Points2D p_ref(γ)
     world/links/<src>/<dst> LineStrips2D src → dst while a packet's fate is fresh (green delivered,
                            red lost), cleared LINK_HOLD_S later
-    plots/gamma/<vid>      Scalars γ − s (path parameter less its formation offset, SPEC §3)
+    plots/gamma/<vid>      Scalars γ − s (path parameter less its formation offset, docs/model.md#cooperation)
     plots/u_c/<vid>        Scalars ũ_c
     plots/error/<vid>      Scalars |p − p_ref(γ)|; plots/cross_track/<vid> the distance to the path
     plots/vdot/<vid>       Scalars V̇; plots/vdot_bound/<vid> the enforced bound

@@ -54,7 +54,7 @@ TRACE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("cy_hat", "m/s, estimated current y (observer)"),
     ("lyapunov", "m², V = ½|e − δ_vec|²"),
     ("vdot", "m²/s, V̇ of the applied control"),
-    ("vdot_bound", "m²/s, the bound the outer loop enforced (SPEC §2.2 decision (1))"),
+    ("vdot_bound", "m²/s, the bound the outer loop enforced (docs/model.md#contractive-constraint)"),
     ("vdot_ref", "m²/s, the FLC bound −εᵀK_k tanh ε (4.21)"),
     ("saturated", "1 if the unsaturated reference law ū_d lies outside U"),
     ("u_bar", "m/s, unsaturated reference law surge"),
