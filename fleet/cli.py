@@ -420,7 +420,7 @@ def cmd_run(opts: RunOptions) -> int:
 
     check_run_options(opts)
     if opts.compile and not os.environ.get("CPF_SOLVER_CACHE", "").strip():
-        os.environ["CPF_SOLVER_CACHE"] = "on"  # read by vehicle/solver_cache.py in every vehicle process
+        os.environ["CPF_SOLVER_CACHE"] = "on"  # read by vehicle/solvers/cache.py in every vehicle process
     sc = opts.scenario.load()
     hosts = None
     if opts.hosts:  # before the run folder: a bad hosts file writes nothing

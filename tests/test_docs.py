@@ -78,3 +78,16 @@ def test_docs_and_sources_cite_only_the_repository():
             if OUTSIDE.search(line):
                 hits.append(f"{p.relative_to(ROOT)}:{n}: {line.strip()[:100]}")
     assert not hits, "\n".join(hits)
+
+
+TOP = "fleet|vehicle|world|channel|bench|scripts|tests|scenarios|docs"
+REPO_PATH = re.compile(rf"(?<![\w/.])((?:{TOP})/[\w/.-]+\.(?:py|toml|msg|md))")
+
+
+def test_every_repository_path_named_in_docs_and_sources_exists():
+    """A module moved is a module renamed everywhere: every repository path a tracked file names
+    (``vehicle/control/rti.py``, ``docs/model.md``) is a file of the repository."""
+    missing = [f"{p.relative_to(ROOT)}:{n}: {path}" for p in [*SOURCES, ROOT / "README.md"]
+               for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
+               for path in REPO_PATH.findall(line) if not (ROOT / path).exists()]
+    assert not missing, "\n".join(missing)

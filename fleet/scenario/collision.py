@@ -1,7 +1,7 @@
 """Scenario section ``[collision]``: inter-vehicle collision avoidance (thesis §1.4.2, §7.2).
 
-Read by the vehicle processes (``vehicle/collision.py``: the neighbour-plan store and the send
-trigger; ``vehicle/mpc.py``: the separation constraints of the OCP) and validated by the launcher with
+Read by the vehicle processes (``vehicle/cooperation/collision.py``: the neighbour-plan store and the send
+trigger; ``vehicle/control/separation.py``: the separation constraints of the OCP) and validated by the launcher with
 the rest of the scenario. Off by default: the thesis's scenarios do not have it.
 ``docs/scenarios.md`` documents each key, ``docs/decisions.md`` ("Collision avoidance") the choices.
 

@@ -126,7 +126,7 @@ class CurrentConfig:
 @dataclass(frozen=True)
 class PlantConfig:
     """The true plant's model options (docs/model.md#plant); read by the world (``world/plant.py``)
-    and by the vehicles' model-based estimator (``vehicle/mhe_nav.py``), which models its own physics.
+    and by the vehicles' model-based estimator (``vehicle/estimation/mhe_nav.py``), which models its own physics.
 
     ``sway_kinematics``: true (default, realistic) keeps the relative sway in the kinematics,
     η̇ = J(ψ) ν_r + v_c; false reads the thesis's (3.26) literally, η̇ = J(ψ)(u_r, 0, r) + v_c ("0 + v_c";
@@ -261,7 +261,7 @@ class InnerLoopConfig:
     """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (docs/model.md#inner-loop)."""
 
     kd: tuple[float, float] = (50.0, 50.0)
-    # true: keep (4.41)'s C(ν)ν and sway–yaw damping terms with the sway estimate v̂ (vehicle/inner.py)
+    # true: keep (4.41)'s C(ν)ν and sway–yaw damping terms with the sway estimate v̂ (vehicle/control/inner.py)
     coupling: bool = False
 
     def validate(self) -> None:

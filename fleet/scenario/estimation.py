@@ -1,6 +1,6 @@
 """Scenario sections ``[vehicles.mhe]`` and ``[vehicles.observer]`` (docs/model.md#moving-horizon-estimator, #observer).
 
-Read by the vehicle process's estimators (``vehicle/mhe.py``, ``vehicle/observer.py``); validated
+Read by the vehicle process's estimators (``vehicle/estimation/mhe.py``, ``vehicle/estimation/observer.py``); validated
 by the launcher with the rest of the scenario. The measurement variances themselves are not here:
 they are the scenario's ``[vehicles.sensors]`` (the same numbers the world uses to make the noise,
 so the MHE's Q*, R* (4.45), (4.47) are the true covariances, as in the thesis).
@@ -42,7 +42,7 @@ class MHEModel(enum.Enum):
     """Which MHE a vehicle runs (``vehicles.<id>.mhe.model``; docs/decisions.md "A sway-aware MHE")."""
 
     KINEMATIC = "kinematic"  # the thesis's MHE (4.44)–(4.51) + the separate observer (4.52)–(4.58)
-    DYNAMIC = "dynamic"  # η, ν_r = (u_r, v_r, r) and the current in one MHE on the 3-DOF model (vehicle/mhe_nav.py)
+    DYNAMIC = "dynamic"  # η, ν_r and the current in one MHE on the 3-DOF model (vehicle/estimation/mhe_nav.py)
 
 
 class MHESolver(enum.Enum):
@@ -74,7 +74,7 @@ class MHEConfig:
     that propagation (sway, inner-loop lag, current error, Euler). ``position_box_m`` =
     (x_min, x_max, y_min, y_max) is an optional state set X (4.50); none by default.
 
-    ``model = "dynamic"`` (``vehicle/mhe_nav.py``) estimates η, ν_r = (u_r, v_r, r) and the current
+    ``model = "dynamic"`` (``vehicle/estimation/mhe_nav.py``) estimates η, ν_r = (u_r, v_r, r) and the current
     on the nominal 3-DOF model with τ as input, and replaces the observer (``[vehicles.observer]``
     is then not used). Its own keys: ``process_sigma2_nu`` [(m/s)², (m/s)², (rad/s)²] per MHE step,
     the variance of the model error on (u_r, v_r, r); ``current_sigma2`` [(m/s)²] per step, the
@@ -107,7 +107,7 @@ class MHEConfig:
     @property
     def resolved_solver(self) -> MHESolver:
         """``solver``, or when unset: Gauss-Newton for the sway-aware MHE with its arrival cost (an
-        unconstrained least-squares window, ``vehicle/mhe_nav.py``), fatrop otherwise."""
+        unconstrained least-squares window, ``vehicle/estimation/mhe_nav.py``), fatrop otherwise."""
         if self.solver is not None:
             return self.solver
         if self.model is MHEModel.DYNAMIC and self.arrival_cost:
@@ -158,12 +158,12 @@ class ObserverConfig:
     ``position_input`` chooses p: the raw measurement (default) or the MHE's estimate. The thesis
     feeds the MHE's estimate, but that estimate was computed with v̂_c in its model, which closes a
     loop MHE → observer → MHE that hides the current from the observer's innovation and, with a
-    long effective window (e.g. the arrival cost), is unstable (``vehicle/observer.py``).
+    long effective window (e.g. the arrival cost), is unstable (``vehicle/estimation/observer.py``).
     ``velocity_input`` chooses u_r as for the MHE.
     ``sway``: the thesis's observer uses v_r = (u_r, 0); the unmeasured sway then shows up as a
     current (for Mares on R = 30 m at 1 m/s, |v| ≈ 0.1 m/s: half of a 0.2 m/s current). ``"model"``
     adds a sway estimate v̂ integrated from the sway row of the nominal model with the measured
-    (u, r) (``vehicle/sway.py``), used by the observer and as (0, v_r) in the outer loop.
+    (u, r) (``vehicle/estimation/sway.py``), used by the observer and as (0, v_r) in the outer loop.
     """
 
     enabled: bool = False

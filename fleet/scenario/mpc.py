@@ -1,6 +1,6 @@
 """Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (docs/model.md#mpc-and-l-mpc, Tables B1, 6-3).
 
-Read by the vehicle process's MPC/L-MPC builder (``vehicle/mpc.py``); validated by the launcher.
+Read by the vehicle process's MPC/L-MPC builder (``vehicle/control/mpc.py``); validated by the launcher.
 The control step t_s is not here: it is ``time.control_step_s`` of the scenario (Table 6-3).
 """
 
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from fleet.scenario.schema import FieldError
 
 # NLP solvers the builder knows (``vehicle.mpc.make_runner`` maps them to CasADi plugins and options);
-# "rti" is the real-time iteration of vehicle/rti.py (one Gauss-Newton QP per step, not converged)
+# "rti" is the real-time iteration of vehicle/control/rti.py (one Gauss-Newton QP per step, not converged)
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod", "rti")
 # prediction models: the thesis's (4.24) without sway, with the estimated sway v̂_r held, or with v
 # a fifth state from v̂_r, propagated by the nominal sway row of the 3-DOF model
