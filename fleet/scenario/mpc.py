@@ -1,6 +1,6 @@
 """Scenario section ``[vehicles.mpc]``: the receding-horizon outer loop (docs/model.md#mpc-and-l-mpc, Tables B1, 6-3).
 
-Read by the vehicle process's MPC/L-MPC builder (``vehicle/mpc.py``); validated by the launcher.
+Read by the vehicle process's MPC/L-MPC builder (``vehicle/control/mpc.py``); validated by the launcher.
 The control step t_s is not here: it is ``time.control_step_s`` of the scenario (Table 6-3).
 """
 
