@@ -14,10 +14,9 @@ from fleet.scenario.schema import FieldError
 # NLP solvers the builder knows (``vehicle.control.mpc.make_runner`` maps them to CasADi plugins and options);
 # "rti" is the real-time iteration of vehicle/control/rti.py (one Gauss-Newton QP per step, not converged)
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod", "rti")
-# the outer loops (``controller``) whose OCP the real-time iteration is the default solver of: those it was
-# validated for against fatrop, closed loop, on every bundled scenario (tracking, clearance and the
-# contractive bound within 5 %: bench/rti_validation.py, docs/decisions.md "SQP-RTI by default"), with the
-# kinematic prediction model and without separation rows; fatrop everywhere else
+# the outer loops (``controller``) whose OCP the real-time iteration is the default solver of, with the
+# kinematic prediction model and without separation rows; fatrop everywhere else. Empty: none has passed
+# every check yet (docs/decisions.md, "The outer loop's default solver")
 RTI_CONTROLLERS: tuple[str, ...] = ()
 # the CPU cap of one NLP solve when ``solve_cap_ms`` is unset [ms] (the RTI's default: none, see cap_ms)
 NLP_SOLVE_CAP_MS = 2000.0
