@@ -119,6 +119,7 @@ def test_run_prints_its_verdict_and_raises_on_request(tmp_path: Path, capsys: py
     assert r.verdict == json.loads((r.dir / "metrics.json").read_text())["verdict"]
 
 
+@pytest.mark.full
 def test_the_example_notebook_runs(tmp_path: Path) -> None:
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")

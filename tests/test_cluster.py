@@ -72,6 +72,7 @@ def local_cluster():
         yield cluster.scheduler_address
 
 
+@pytest.mark.full
 @pytest.mark.cluster
 def test_sweep_on_a_local_cluster_is_the_local_sweep(local_cluster: str, local_batch: Path, tmp_path: Path):
     out = tmp_path / "sweep"
@@ -84,6 +85,7 @@ def test_sweep_on_a_local_cluster_is_the_local_sweep(local_cluster: str, local_b
     assert all((out / "logs" / f"{row['folder'].split('/')[1]}.log").is_file() for row in summary(out / "summary.csv"))
 
 
+@pytest.mark.full
 @pytest.mark.cluster
 def test_cluster_batch_ctrl_c_stops_the_fleets_on_the_workers(local_cluster: str, tmp_path: Path):
     out = tmp_path / "sweep"

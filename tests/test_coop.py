@@ -149,6 +149,7 @@ def normalised_laplacian(ids: list[str], edges: list[tuple[str, str]]) -> np.nda
     return np.linalg.inv(D) @ (D - A)
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("graph", sorted(GRAPHS))
 def test_continuous_consensus_obeys_normalised_laplacian_and_converges(graph):
     edges = GRAPHS[graph]

@@ -49,6 +49,7 @@ def flc_3a(tmp_path_factory):
     return out, res, json.loads((out / "metrics.json").read_text()), events
 
 
+@pytest.mark.full
 def test_event_triggered_agreement_with_fewer_messages_than_periodic(flc_3a, tmp_path):
     _, _, etc, events = flc_3a
     res = run_3a_flc(tmp_path / "periodic", "--set", 'cooperation.mode="continuous"')
@@ -95,6 +96,7 @@ def test_cooperative_run_is_reproducible(lossy_pair):
     assert outs[0] == outs[1]
 
 
+@pytest.mark.full
 def test_clockwise_3a_agrees_follows_its_paths_and_mirrors_3a(flc_3a, tmp_path):
     """3a-cw (3a mirrored about the x axis: every target runs in decreasing γ, ū_r < 0) with FLC for
     a minute: the fleet agrees on γ, follows its paths, passes its verdict, and its trace is the

@@ -36,6 +36,7 @@ def test_current_observer_converges(tmp_path):
     assert v["cross_track_error_final_m"] < 0.3
 
 
+@pytest.mark.full
 def test_sway_aware_mhe_in_the_fleet(tmp_path):
     """4b's AUV2 runs the sway-aware MHE (mhe.model = "dynamic"): it filters the pose and finds the
     0.2 m/s current by itself (no observer), every window solved."""

@@ -181,6 +181,7 @@ def test_metadata_holds_the_metrics_and_the_files(run_6c, exported):
     assert attachments["scenario.toml"] == (run_6c / "scenario.toml").read_bytes()
 
 
+@pytest.mark.full
 def test_a_second_ros2_reader_opens_the_file_as_a_bag(run_6c, exported):
     from rosbags.highlevel import AnyReader
     from rosbags.rosbag2 import Reader
@@ -276,6 +277,7 @@ def one_error_line(res: subprocess.CompletedProcess) -> str:
     return lines[0]
 
 
+@pytest.mark.full
 def test_a_bad_run_folder_is_one_line_and_exit_2(run_6c, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()

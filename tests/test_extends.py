@@ -466,6 +466,7 @@ def test_new_refuses_to_overwrite_and_bad_names(tmp_path, monkeypatch, capsys):
     assert not (tmp_path / "other.toml").exists() and not (tmp_path / "my file.toml").exists()
 
 
+@pytest.mark.full
 def test_new_through_the_cli_writes_a_file_fleet_show_loads(tmp_path):
     res = subprocess.run(fleet_cmd("new", "survey", "--from", "3a"), cwd=tmp_path, capture_output=True, text=True,
                          timeout=60)

@@ -156,6 +156,7 @@ def test_bad_input_exits_2_with_one_line_and_starts_nothing(tmp_path):
         assert "scenario.duration_s: " in res.stderr and not out.exists() and res.stdout == ""
 
 
+@pytest.mark.full
 def test_killed_vehicle_ends_run_with_reason_and_no_orphans(tmp_path):
     """With faults.on_vehicle_loss = "abort" (the default "continue" survives it: tests/test_faults_fleet.py)."""
     out = tmp_path / "crash"
@@ -204,6 +205,7 @@ def test_sigint_stops_the_fleet_cleanly(tmp_path):
     assert len(rows) > 5 and all(r.count(",") == rows[0].count(",") for r in rows)  # complete lines only
 
 
+@pytest.mark.full
 def test_malformed_messages_are_counted_and_dropped(tmp_path):
     out = tmp_path / "garbage"
     sc = tmp_path / "two.toml"
@@ -237,6 +239,7 @@ def test_malformed_messages_are_counted_and_dropped(tmp_path):
     assert m["malformed_messages"] == 8  # world (cmd), channel (tx), recorder (telemetry), vehicle (rx): 2 each
 
 
+@pytest.mark.full
 def test_verdict_exit_codes_quiet_and_a_terminal(tmp_path):
     """Too short for the vehicle to reach its path (it starts 3 m off): the verdict fails. Without
     --strict the run exits 0 and says so on its last line; with --strict it exits 3; -q prints only
@@ -344,6 +347,7 @@ def test_every_child_parses_back_what_the_local_placement_meant(tmp_path, monkey
     assert not (out / "credentials").exists()  # the run's secret goes with the placement
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("forks", ["1", "0"], ids=["forked-vehicles", "exec-vehicles"])
 def test_a_run_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path, forks):
     """Started from a folder holding decoy world/, vehicle/, channel/ and fleet/ packages, a run

@@ -130,6 +130,7 @@ FUZZ = settings(derandomize=True, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
+@pytest.mark.full
 @settings(FUZZ, max_examples=220)
 @given(mutated())
 def test_fuzzed_scenarios_validate_or_fail_in_one_line(case):
@@ -141,6 +142,7 @@ def test_fuzzed_scenarios_validate_or_fail_in_one_line(case):
     _check(rc, out, err, (str(path),))
 
 
+@pytest.mark.full
 @settings(FUZZ, max_examples=120)
 @given(st.sampled_from(NAMES), st.data())
 def test_fuzzed_set_values_validate_or_fail_in_one_line(name, data):
@@ -157,6 +159,7 @@ def test_fuzzed_set_values_validate_or_fail_in_one_line(name, data):
     _check(rc, out, err, (f"scenarios/{name}.toml", "--set"))
 
 
+@pytest.mark.full
 @settings(FUZZ, max_examples=80)
 @given(st.sampled_from(NAMES), st.data())
 def test_fuzzed_bytes_validate_or_fail_in_one_line(name, data):

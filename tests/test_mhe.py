@@ -178,6 +178,7 @@ def test_heading_crossing_pi_has_no_jumps():
 # -- solvers -------------------------------------------------------------------------------------
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("fast", [MHESolver.FATROP, MHESolver.SQP_QRQP])
 def test_fast_solver_agrees_with_ipopt(noisy_circle, fast):
     dt, _eta, nu, z = noisy_circle

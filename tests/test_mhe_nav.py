@@ -151,6 +151,7 @@ def test_the_hard_turn_goes_to_sway_not_current(with_arrival):
     assert np.max(np.abs(e[:, 4] - x[:, 4])) < 0.06
 
 
+@pytest.mark.full
 def test_the_arrival_cost_matters(with_arrival, without_arrival):
     on, off = errors(with_arrival), errors(without_arrival)
     # one second of noisy positions cannot tell a 0.2 m/s current from noise
@@ -158,6 +159,7 @@ def test_the_arrival_cost_matters(with_arrival, without_arrival):
     assert np.sqrt(np.mean(off["pos"] ** 2)) > np.sqrt(np.mean(on["pos"] ** 2))
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("kind", [MHESolver.GAUSS_NEWTON, MHESolver.FATROP])
 def test_solver_matches_ipopt(kind):
     run = simulate(dyn_cfg(solver=kind), seconds=12.0, extra=(MHESolver.IPOPT,))

@@ -188,6 +188,7 @@ def _unicycle(eta, u, r, h):
     return eta + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("variant", [Controller.MPC, Controller.LMPC])
 def test_2a_closed_loop_never_enters_the_obstacle(variant):
     mpc = make(variant, path=LINE, obstacles=(OBSTACLE_2A,))

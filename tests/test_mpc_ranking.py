@@ -105,6 +105,7 @@ def closed_loop(ctrl, path, start, duration_s=70.0):
     return settle, idle_max
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("path,start", [(CIRCLE, START_1B), (LINE, (55.0, 10.0, -math.pi / 2))], ids=["1b", "1a"])
 def test_closed_loop_mpc_is_no_slower_than_lmpc_which_beats_flc(path, start):
     t_flc, _ = closed_loop(FLC(path=path, speed=ONE_MPS, gains=GAINS, inputs=U), path, start)

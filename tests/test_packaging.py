@@ -43,6 +43,7 @@ def test_python_m_fleet_and_version() -> None:
     assert res.returncode == 0 and set(bundled_names()) <= {ln.split()[0] for ln in res.stdout.splitlines()}
 
 
+@pytest.mark.full
 @pytest.mark.parametrize("level", ["foo", "basic_format", "warn"])
 def test_log_level_outside_the_choices_is_bad_input(level: str) -> None:
     line = one_error_line(fleet_module("--log-level", level, "list"))

@@ -211,6 +211,7 @@ def test_importing_the_module_does_not_import_matplotlib() -> None:
     assert res.returncode == 0, res.stderr
 
 
+@pytest.mark.full
 def test_scenario_that_no_longer_loads_still_draws(run_dir: Path, tmp_path: Path) -> None:
     run = copy_run(run_dir, tmp_path / "r")
     (run / "scenario.toml").write_text("[scenario]\nname = 1\n")
@@ -249,6 +250,7 @@ def fleet_of_two(run_dir: Path, tmp_path: Path) -> Path:
     return run
 
 
+@pytest.mark.full
 def test_fleet_figures(fleet_of_two: Path, tmp_path: Path) -> None:
     with no_warnings():
         written = make_report(fleet_of_two, tmp_path / "fig")
@@ -291,6 +293,7 @@ def test_fleet_figure_contents(fleet_of_two: Path) -> None:
 
 
 # -- fleet compare -----------------------------------------------------------------------------------
+@pytest.mark.full
 def test_compare_folder(run_dir: Path, tmp_path: Path) -> None:
     cmp_dir = tmp_path / "cmp"
     cmp_dir.mkdir()
@@ -413,6 +416,7 @@ def sweep_folder(run_dir: Path, root: Path) -> Path:
     return root
 
 
+@pytest.mark.full
 def test_sweep_folder_figure(run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The per-vehicle columns (auv1.…) are metrics, not parameters: one line through the three
     loss probabilities per panel, titles with units, the worst vehicle's cross-track error."""

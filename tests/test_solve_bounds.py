@@ -165,6 +165,7 @@ def vehicle_cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+@pytest.mark.full
 def test_vehicle_in_a_never_ending_solve_dies_on_sigterm(tmp_path):
     out = tmp_path / "stuck"
     args = [sys.executable, "-m", "fleet.cli", "run", "1b", "--duration", "60", "--out", str(out), "--no-rrd",

@@ -56,6 +56,7 @@ def lmpc(monkeypatch, cache: str) -> MPC:
                control_step_s=0.2, variant=Controller.LMPC)  # fmt: skip
 
 
+@pytest.mark.full
 def test_compiled_lmpc_gives_the_uncompiled_solution(monkeypatch, fleet_runs):
     # the cache the fleet's vehicle compiled 1b's L-MPC into (the same problem: no second gcc run;
     # another problem would be compiled here)

@@ -255,6 +255,7 @@ def test_native_viewer_without_display_is_refused_before_anything_starts(tmp_pat
     assert not out.exists()  # nothing started, nothing written
 
 
+@pytest.mark.full
 def test_the_viewer_stays_open_after_the_run_until_ctrl_c(tmp_path: Path) -> None:
     out, port = tmp_path / "run", free_port()
     proc = subprocess.Popen(fleet_cmd("run", SCENARIO, "--duration", "2", "--out", str(out), "--view", "web",
@@ -283,6 +284,7 @@ def test_the_viewer_stays_open_after_the_run_until_ctrl_c(tmp_path: Path) -> Non
     assert "Traceback" not in proc.stderr.read()
 
 
+@pytest.mark.full
 def test_a_viewer_that_dies_mid_run_costs_the_run_nothing(plain_run: Path, tmp_path: Path) -> None:
     """Killed at the run's first rows, the viewer costs the run nothing: its trace is the plain run's.
 
@@ -353,6 +355,7 @@ def test_web_viewer_takes_a_free_port_when_its_own_is_taken(tmp_path: Path) -> N
 
 
 # -- replay ---------------------------------------------------------------------------------------------
+@pytest.mark.full
 def test_fleet_view_web_replays_a_run_on_its_port(plain_run: Path, tmp_path: Path) -> None:
     port = free_port()
     proc = subprocess.Popen(fleet_cmd("view", str(plain_run), "--view", "web", "--web-port", str(port)), cwd=ROOT,

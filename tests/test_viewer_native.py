@@ -32,7 +32,7 @@ from procs import alive, fleet_cmd, wait_for
 
 from fleet.run.rrlog import PALETTE
 
-pytestmark = pytest.mark.timeout(300)
+pytestmark = [pytest.mark.full, pytest.mark.timeout(300)]
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = "4b"
 VIEWS = {"map (x right, y up) [m]", "γ − s: path parameter less formation offset", "correction speed ũ_c",
