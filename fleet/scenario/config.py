@@ -15,6 +15,7 @@ import enum
 import importlib.resources
 import math
 import os
+import re
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path as FsPath
@@ -30,7 +31,17 @@ from fleet.scenario.extends import EXTENDS, REMOVE, merge_scenario, remove_keys
 from fleet.scenario.faults import FaultsConfig
 from fleet.scenario.groups import expand
 from fleet.scenario.mpc import MPCConfig
-from fleet.scenario.schema import FieldError, ScenarioError, build, check_safe_name, dumps_toml, to_plain
+from fleet.scenario.schema import (
+    MAX_FILE_BYTES,
+    MAX_NESTING,
+    FieldError,
+    ScenarioError,
+    build,
+    check_safe_name,
+    dumps_toml,
+    nesting_depth,
+    to_plain,
+)
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
@@ -455,17 +466,59 @@ def _bundled_dir() -> Traversable:
 
 
 def _read_toml(file: Traversable | FsPath, label: str) -> dict[str, Any]:
+    """One scenario file's tables: its size (at most :data:`MAX_FILE_BYTES`, checked before
+    reading), its text (UTF-8), its nesting (at most :data:`MAX_NESTING`, checked before
+    parsing: the TOML parser recurses), then the parse; any failure one :class:`ScenarioError`."""
     try:
-        text = file.read_text(encoding="utf-8")
+        if isinstance(file, FsPath) and file.stat().st_size > MAX_FILE_BYTES:
+            raise ScenarioError(label, "", f"{file.stat().st_size} bytes: a scenario file holds at most "
+                                f"{MAX_FILE_BYTES} bytes (1 MiB)")
+        with file.open("rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)  # a file growing after the stat, or a bundled one
+    except OSError as exc:
+        raise ScenarioError(label, "", f"cannot read the file ({exc.strerror or exc})") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ScenarioError(label, "", f"more than {MAX_FILE_BYTES} bytes: a scenario file holds at most "
+                            f"{MAX_FILE_BYTES} bytes (1 MiB)")
+    try:
+        text = data.decode("utf-8")
     except UnicodeDecodeError as exc:
         bad = exc.object[exc.start:exc.start + 1]
         raise ScenarioError(label, "", f"not UTF-8 text (byte {exc.start}: {bad!r})") from None
-    except OSError as exc:
-        raise ScenarioError(label, "", f"cannot read the file ({exc.strerror or exc})") from None
+    return _parse_toml(text, label, "")
+
+
+_TOML_OPAQUE = re.compile(r'"""(?:[^\\]|\\.)*?"""|\'\'\'.*?\'\'\'|"(?:[^"\\\n]|\\.)*"|\'[^\'\n]*\'|#[^\n]*', re.S)
+_TOML_BRACKET = re.compile(r"[\[\]{}]")
+
+
+def toml_nesting(text: str) -> int:
+    """How deep the arrays and inline tables of TOML ``text`` are nested (brackets outside strings
+    and comments), without parsing it: ``[[[1]]]`` is 3. A table header ``[a]`` counts 1."""
+    depth = deepest = 0
+    for m in _TOML_BRACKET.finditer(_TOML_OPAQUE.sub("", text)):
+        depth += 1 if m.group() in "[{" else -1
+        if depth > deepest:
+            deepest = depth
+            if deepest > MAX_NESTING:
+                break
+    return deepest
+
+
+def _parse_toml(text: str, label: str, key: str, *, prefix: str = "") -> dict[str, Any]:
+    """``text`` parsed (``prefix`` + text for a ``--set`` value), its nesting checked before and after
+    (dotted keys nest without brackets); errors name ``label`` and ``key``."""
+    if toml_nesting(text) > MAX_NESTING:
+        raise ScenarioError(label, key, f"arrays or tables nested more than {MAX_NESTING} deep")
     try:
-        return tomllib.loads(text)
+        data = tomllib.loads(prefix + text)
     except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(label, "", f"invalid TOML: {exc}") from None
+        raise ScenarioError(label, key, f"invalid TOML: {exc}") from None
+    except RecursionError:  # (the check above makes this unreachable for any file it measured)
+        raise ScenarioError(label, key, f"arrays or tables nested more than {MAX_NESTING} deep") from None
+    if nesting_depth(data) > MAX_NESTING:
+        raise ScenarioError(label, key, f"tables nested more than {MAX_NESTING} deep (dotted keys or headers)")
+    return data
 
 
 @dataclass(frozen=True)
@@ -557,10 +610,13 @@ def read_raw(spec: str) -> tuple[dict[str, Any], str]:
 
 
 def parse_value(text: str) -> Any:
-    """A ``--set`` value: TOML syntax (numbers, booleans, arrays, quoted strings), else a bare string."""
+    """A ``--set`` value: TOML syntax (numbers, booleans, arrays, quoted strings), else a bare string.
+    Nested deeper than :data:`MAX_NESTING`: a :class:`ScenarioError` (of ``--set``)."""
     try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
+        return _parse_toml(text, "--set", "", prefix="v = ")["v"]
+    except ScenarioError as exc:
+        if "nested" in exc.reason:
+            raise
         return text
 
 

@@ -21,13 +21,20 @@ from typing import Any, TypeVar, get_args, get_origin, get_type_hints
 
 T = TypeVar("T")
 
+# caps on what a scenario file may hold (docs/scenarios.md "Validation and error messages"): a file
+# of a few kilobytes is every scenario there is; these refuse hostile ones before they cost anything
+MAX_FILE_BYTES = 1 << 20  # a scenario file (each file of an ``extends`` chain): 1 MiB
+MAX_NESTING = 32  # arrays and tables inside one another (the bundled scenarios: 5)
+MAX_STRING_CHARS = 4096  # any string value or table key (the longest bundled description: ~130)
+
 
 class ScenarioError(Exception):
     """A scenario (or CLI override) that cannot be used, with where and why."""
 
     def __init__(self, file: str, key: str, reason: str) -> None:
         self.file, self.key, self.reason = file, key, reason
-        where = f"{file}: {key}" if key else file
+        shown = key if len(key) <= 200 else f"{key[:100]}…"  # a hostile key of a megabyte: its start
+        where = f"{file}: {shown}" if key else file
         super().__init__(printable(f"{where}: {reason}"))
 
 
@@ -100,6 +107,7 @@ def _convert(tp: Any, value: Any, key: str, file: str) -> Any:
     if tp is str:
         if not isinstance(value, str):
             raise ScenarioError(file, key, f"expected a string, got {value!r}")
+        check_string_length(value, key, file)
         return value
     if isinstance(tp, type) and issubclass(tp, enum.Enum):
         try:
@@ -123,10 +131,36 @@ def _convert(tp: Any, value: Any, key: str, file: str) -> Any:
         k_tp, v_tp = get_args(tp)
         if not isinstance(value, dict):
             raise ScenarioError(file, key, f"expected a table, got {value!r}")
+        for k in value:
+            if isinstance(k, str):
+                check_string_length(k, key, file)
         return types.MappingProxyType(
             {_convert(k_tp, k, key, file): _convert(v_tp, v, _join(key, str(k)), file) for k, v in value.items()}
         )
     raise TypeError(f"unsupported field type {tp!r} at {key}")  # a bug in a schema, not in a file
+
+
+def check_string_length(value: str, key: str, file: str) -> None:
+    """A string value (or key) longer than :data:`MAX_STRING_CHARS` is refused."""
+    if len(value) > MAX_STRING_CHARS:
+        raise ScenarioError(file, key, f"a string of {len(value)} characters (at most {MAX_STRING_CHARS}): "
+                            f"{value[:20]!r}…")
+
+
+def nesting_depth(value: Any) -> int:
+    """How deep arrays and tables are nested in ``value`` (a scalar: 0), without recursion."""
+    deepest, stack = 0, [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict):
+            v = list(v.values())
+        elif not isinstance(v, list | tuple):
+            continue
+        deepest = max(deepest, d + 1)
+        if d + 1 > MAX_NESTING:
+            break
+        stack.extend((x, d + 1) for x in v)
+    return deepest
 
 
 @functools.cache
