@@ -10,13 +10,14 @@ import io
 import json
 import math
 import random
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from fleet.run.folder import RunFileError, RunFolder, TraceTail
+from fleet.run.folder import RunFileError, RunFolder, RunFolderWarning, TraceTail
 from fleet.scenario.config import dump_scenario, load_scenario
 
 TRACE = ("t,k,vehicle,x,u_hat\n"
@@ -34,7 +35,8 @@ def folder_with(tmp_path: Path, **files: str) -> RunFolder:
 
 
 def test_trace_by_vehicle_in_order_of_appearance(tmp_path: Path) -> None:
-    trace = folder_with(tmp_path, trace_csv=TRACE).trace()
+    with pytest.warns(RunFolderWarning, match=r"trace\.csv: its last row is cut short"):
+        trace = folder_with(tmp_path, trace_csv=TRACE).trace()
     assert trace.ids == ("asc1", "asc2")
     a, b = trace.series["asc1"], trace.series["asc2"]
     assert set(a) == {"t", "k", "x", "u_hat"}  # the vehicle column is the key
@@ -73,9 +75,75 @@ def test_metrics(tmp_path: Path) -> None:
 
 def test_events_keep_the_rows_that_name_their_link(tmp_path: Path) -> None:
     assert RunFolder(tmp_path).events() == []
-    folder = folder_with(tmp_path, events_csv="t_sent,src,dst,fate\n0.5,asc1,asc2,lost\n0.7,asc2\n")
-    assert folder.events() == [{"t_sent": "0.5", "src": "asc1", "dst": "asc2", "fate": "lost"}]
-    assert folder.frame("events.csv")["src"].tolist() == ["asc1", "asc2"]  # the frame is the file as it is
+    folder = folder_with(tmp_path, events_csv="t_sent,src,dst,fate\n0.5,asc1,asc2,lost\n0.6,,,lost\n0.7,asc2")
+    with pytest.warns(RunFolderWarning, match="events.csv: its last row is cut short"):
+        assert folder.events() == [{"t_sent": "0.5", "src": "asc1", "dst": "asc2", "fate": "lost"}]
+    with pytest.warns(RunFolderWarning):
+        assert folder.frame("events.csv")["fate"].tolist() == ["lost", "lost"]  # the complete rows, as they are
+
+
+# ---- files cut short: the same answer on every route -------------------------------------------------------
+
+ROWS = "t,k,vehicle,gamma_dot\n" + "".join(f"{0.2 * k:g},{k},asc1,0.{k + 1}25\n" for k in range(6))
+
+
+@pytest.mark.parametrize("cut", [len(ROWS) - 2, len(ROWS) - 4, len(ROWS) - 7])
+def test_a_torn_last_row_is_left_out_on_every_route(tmp_path: Path, cut: int) -> None:
+    """A trace cut inside its last row (a cell cut to ``0.`` reads as 0.0 if trusted): the arrays, the
+    DataFrame and the row iterator all hold the five complete rows, each with a warning naming the file."""
+    folder = folder_with(tmp_path, trace_csv=ROWS[:cut])
+    with pytest.warns(RunFolderWarning, match=r"trace\.csv: its last row is cut short"):
+        series = folder.trace().series["asc1"]
+    with pytest.warns(RunFolderWarning):
+        frame = folder.frame("trace.csv")
+    with pytest.warns(RunFolderWarning):
+        rows = list(folder.rows("trace.csv"))
+    want = [float(f"0.{k + 1}25") for k in range(5)]
+    assert series["gamma_dot"].tolist() == want
+    assert frame["gamma_dot"].tolist() == want
+    assert [float(r["gamma_dot"]) for r in rows] == want
+
+
+def test_a_file_shorter_than_metrics_says_is_warned_of(tmp_path: Path) -> None:
+    folder = folder_with(tmp_path, trace_csv=ROWS, metrics_json=json.dumps({"files": {"trace.csv": {"rows": 12}}}))
+    with pytest.warns(RunFolderWarning, match=r"trace\.csv: 6 rows, the recorder wrote 12"):
+        assert len(folder.trace().series["asc1"]["t"]) == 6
+    with pytest.warns(RunFolderWarning, match="6 rows, the recorder wrote 12"):
+        assert len(folder.frame("trace.csv")) == 6
+    (tmp_path / "metrics.json").write_text(json.dumps({"files": {"trace.csv": {"rows": 6}}}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # all there: not a word
+        folder.trace()
+        folder.frame("trace.csv")
+
+
+def test_an_older_completed_run_whose_trace_stops_short_is_warned_of(tmp_path: Path) -> None:
+    """Without metrics.json's ``files`` (a folder written before it): the rows must reach the end of a
+    completed run to two outer-loop steps."""
+    folder = folder_with(tmp_path, trace_csv=ROWS, metrics_json=json.dumps({"status": "completed", "sim_time_s": 3.0}))
+    with pytest.warns(RunFolderWarning, match=r"the rows end at t = 1 s, the run completed 3 s"):
+        folder.trace()
+    (tmp_path / "metrics.json").write_text(json.dumps({"status": "completed", "sim_time_s": 1.2}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        folder.trace()
+
+
+@pytest.mark.parametrize(("text", "says"), [
+    ("t,k,vehicle\n0,0,a\n0.2,1\n0.4,2,a\n", r"trace\.csv: line 3: 2 cells, the header has 3"),
+    ("t,k,vehicle\n0,0,a\n0.2,1,\"a\n", r"trace\.csv: line \d+: "),
+    (b"t,k,vehicle\n0,0,caf\xe9\n", r"trace\.csv: line \d+: not CSV text"),
+])
+def test_a_malformed_file_names_itself_on_every_route(tmp_path: Path, text: str | bytes, says: str) -> None:
+    path = tmp_path / "trace.csv"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    folder = RunFolder(tmp_path)
+    with pytest.raises(RunFileError, match=says):
+        folder.trace()
+    with pytest.raises(RunFileError, match=r"trace\.csv"):
+        folder.frame("trace.csv")
+    with pytest.raises(RunFileError, match=says):
+        list(folder.rows("trace.csv"))
 
 
 def test_scenario_is_the_resolved_one(tmp_path: Path) -> None:

@@ -2,7 +2,8 @@
 bag tools and PlotJuggler open as they are (docs/outputs.md "MCAP export").
 
 Where it sits: after a run, beside ``fleet report``: it reads only what the run folder holds
-(``trace.csv``, ``events.csv``, ``metrics.json``, ``scenario.toml``; :func:`read_folder`) and writes
+(``trace.csv``, ``events.csv``, ``metrics.json``, ``scenario.toml``; :func:`read_folder`, through
+fleet/run/folder.py like every reader: a torn last row is left out with a warning) and writes
 ``RUN/run.mcap`` (or ``--out FILE``) with the libraries ``mcap`` and ``mcap-ros2-support`` (the
 optional extra ``export``, imported when an export is asked for): they write the records and encode
 every message as CDR from its ``ros2msg`` schema; the schemas are the ``.msg`` definitions shipped
@@ -20,7 +21,6 @@ log time = publish time = header stamp = EPOCH + t, so two exports of one folder
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import math
@@ -31,6 +31,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from fleet.run.folder import RunFileError
+from fleet.run.folder import RunFolder as Folder
 
 log = logging.getLogger("export")
 
@@ -103,14 +106,12 @@ class RunFolder:
     ref_points: dict[str, list[tuple[float, float]]] = field(default_factory=dict)  # (x_ref, y_ref), no scenario
 
     def rows(self) -> Iterator[dict[str, str]]:
-        """trace.csv's rows in file order (tick, then scenario order), cells as text ('' = not available)."""
-        with open(self.dir / "trace.csv", newline="", encoding="utf-8") as f:
-            reader = csv.reader(f)
-            next(reader)
-            n = len(self.header)
-            for rec in reader:
-                if len(rec) == n:  # a run cut mid-write may leave a short last line
-                    yield dict(zip(self.header, rec, strict=True))
+        """trace.csv's rows in file order (tick, then scenario order), cells as text ('' = not
+        available), as fleet/run/folder.py reads them (a torn last row left out, with a warning)."""
+        try:
+            yield from Folder(self.dir).rows("trace.csv")
+        except RunFileError as exc:
+            raise ExportError(str(exc)) from None
 
 
 def read_folder(run_dir: str | Path) -> RunFolder:
@@ -125,10 +126,13 @@ def _read_folder(d: Path) -> RunFolder:
     if not d.is_dir():
         raise ExportError(f"{d}: no such run folder")
     trace = d / "trace.csv"
-    if not trace.is_file():
+    source = Folder(d)
+    if not source.has_trace:
         raise ExportError(f"{d}: no trace.csv here (a run folder of 'fleet run' is needed)")
-    with open(trace, newline="", encoding="utf-8") as f:
-        header = next(csv.reader(f), None)
+    try:
+        header = source.header("trace.csv")
+    except RunFileError as exc:
+        raise ExportError(str(exc)) from None
     if not header or not {"t", "vehicle", "x", "y", "psi"} <= set(header):
         raise ExportError(f"{trace}: not a trace.csv (no header with t, vehicle, x, y, psi)")
     folder = RunFolder(dir=d, vehicle_ids=[], header=header)
@@ -156,15 +160,12 @@ def _read_folder(d: Path) -> RunFolder:
         raise ExportError(f"{trace}: no rows (the run recorded no outer-loop step)")
     order = list(folder.scenario.vehicle_ids) if folder.scenario is not None else []
     folder.vehicle_ids = [v for v in order if v in seen] + [v for v in seen if v not in order]
-    if (d / "metrics.json").is_file():
-        try:
-            folder.metrics = json.loads((d / "metrics.json").read_text(encoding="utf-8"))
-        except ValueError as exc:
-            raise ExportError(f"{d / 'metrics.json'}: not JSON ({exc})") from None
-    if (d / "events.csv").is_file():
-        with open(d / "events.csv", newline="", encoding="utf-8") as f:
-            events = [r for r in csv.DictReader(f) if r.get("src") and r.get("dst") and r.get("t_sent")]
-        folder.events = sorted(events, key=lambda r: _num(r, "t_sent", "events.csv"))
+    try:
+        folder.metrics = source.metrics()
+        events = [r for r in source.events() if r.get("t_sent")]
+    except RunFileError as exc:
+        raise ExportError(str(exc)) from None
+    folder.events = sorted(events, key=lambda r: _num(r, "t_sent", "events.csv"))
     return folder
 
 
