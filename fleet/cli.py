@@ -17,7 +17,9 @@
                                                 run's processes (WARNING; -v INFO, -vv DEBUG, -q ERROR)
 
 Exit codes: 0 success, 1 the run failed, 2 bad input (one line: file, key, reason; nothing started),
-3 the mission verdict failed (``fleet run --strict`` only; without it a failed verdict exits 0).
+3 the mission verdict failed (``fleet run --strict`` only; without it a failed verdict exits 0),
+130 interrupted by SIGINT (Ctrl-C), 143 by SIGTERM (``fleet run``: every process stopped within
+seconds, the run folder holding what was recorded up to then; fleet/run/interrupt.py).
 
 ``fleet run`` shows its progress while the fleet runs (read from the files the recorder is writing,
 so the run itself is untouched): one line redrawn in place on a terminal, a line every 10 % on a
@@ -34,6 +36,11 @@ batches and of ``fleet view`` in their modules.
 
 from __future__ import annotations
 
+from fleet.run import interrupt
+
+if __name__ == "__main__":  # python -m fleet.cli: Ctrl-C during the second of imports below is no traceback
+    interrupt.defer()
+
 import argparse
 import contextlib
 import datetime
@@ -46,6 +53,7 @@ import shutil
 import sys
 import threading
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,7 +62,7 @@ from typing import Any
 from fleet.analysis import experiments
 from fleet.run import export, hints
 from fleet.run import viewer as viewers
-from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
+from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFileError, RunFolder, RunFolderWarning, TraceTail
 from fleet.run.metrics import verdict_line, verdict_passed
 from fleet.run.options import ScenarioOptions
 from fleet.scenario.schema import ScenarioError
@@ -428,6 +436,7 @@ def cmd_run(opts: RunOptions) -> int:
 
         hosts = load_hosts(opts.hosts, list(sc.vehicle_ids))
     view = resolve_view(opts.view)
+    interrupt.hold()  # from the claim on, a signal stops the run (the launcher's), it no longer just exits
     out, made = claim_out(opts.out, sc)
     quiet, verbose = opts.quiet, opts.verbose
     viewer = None
@@ -452,7 +461,10 @@ def cmd_run(opts: RunOptions) -> int:
         finally:
             progress.stop(res.metrics.get("sim_time_s") if res is not None else None)
         m = res.metrics
-        if res.exit_code != 0:
+        if fleet.stop_requested and res.reason.startswith("interrupted ("):
+            print(f"fleet: {res.reason}: {interrupted_at(m, sc.ticks, sc.time.tick_s)}; {out} holds what was "
+                  "recorded until then", file=sys.stderr)
+        elif res.exit_code != 0:
             print(f"fleet: run failed: {res.reason or m.get('reason')}", file=sys.stderr)
         if quiet:
             print(f"fleet: {out}")
@@ -472,6 +484,15 @@ def cmd_run(opts: RunOptions) -> int:
     finally:
         if viewer is not None:
             viewer.stop()
+
+
+def interrupted_at(m: dict, ticks: int, tick_s: float) -> str:
+    """How far an interrupted run got: ``stopped at tick 277 of 1200 (13.85 of 60 s)``, or that it
+    stopped before its first tick."""
+    k = m.get("ticks") or 0
+    if not k:
+        return "stopped before its first tick"
+    return f"stopped at tick {k} of {ticks} ({k * tick_s:g} of {ticks * tick_s:g} s)"
 
 
 def _unclaim(out: Path, made: bool) -> None:
@@ -524,9 +545,13 @@ def cmd_report(opts: ReportOptions) -> int:
 
     try:
         written = make_report(Path(opts.dir), Path(opts.out) if opts.out else None)
-    except RuntimeError as exc:
+    except (RuntimeError, RunFileError) as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # the figures cannot be written (a full disk, a folder not ours)
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"fleet: error: cannot write the report: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
     for p in written:
         print(p)
     return 0
@@ -861,20 +886,35 @@ def options_of(argv: list[str]) -> Any:
     return COMMANDS[args.command].options(args)
 
 
+def _show_warning(message: Any, category: type[Warning], filename: str, lineno: int, file: Any = None,
+                  line: str | None = None) -> None:
+    """A reader's warning (a run folder cut short, fleet/run/folder.py) as one line on stderr."""
+    if issubclass(category, RunFolderWarning):
+        print(f"fleet: warning: {message}", file=sys.stderr)
+    else:
+        _default_showwarning(message, category, filename, lineno, file, line)
+
+
+_default_showwarning = warnings.showwarning
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.log_level != DEFAULT_LOG_LEVEL:  # asked for: this process logs at that level too
         logging.basicConfig(level=getattr(logging, args.log_level), format="fleet: %(name)s: %(levelname)s: "
                             "%(message)s")
     command = COMMANDS[args.command]
+    warnings.showwarning = _show_warning
     try:
+        if args.command != "run":  # fleet run's launcher takes the signals over; the others: KeyboardInterrupt
+            interrupt.restore()
         return command.handler(command.options(args))
     except ScenarioError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("fleet: interrupted", file=sys.stderr)
-        return 1
+        return interrupt.exit_code("SIGINT")
     except BrokenPipeError:  # `fleet list | head`: the reader left; say nothing more, no traceback
         with contextlib.suppress(OSError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

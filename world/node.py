@@ -8,6 +8,9 @@ Lockstep (docs/architecture.md §One tick): wait until every expected process ho
 token; then per tick k publish each vehicle's Meas(k) and Truth(k), wait for every vehicle's
 Cmd(k), integrate to k+1. After the last tick publish the final Truth and Control(done). A lost
 token of the channel or the recorder, a stall or a signal ends the run with Control(abort, reason).
+Tick k opens only once the recorder has acknowledged Truth(k − W) (``Ack``, W =
+:func:`fleet.bus.node.ack_window`): a recorder that falls behind, or is paused for less than the
+lease, holds the lockstep back instead of losing what was sent to it.
 
 A lost vehicle (``faults``, docs/decisions.md "Losing a vehicle"): with ``on_vehicle_loss =
 "abort"`` it ends the run as above. By default the world holds its plant at zero thrust and goes on
@@ -27,8 +30,8 @@ from dataclasses import dataclass
 
 import zenoh
 
-from fleet.bus.messages import Cmd, Control, Message
-from fleet.bus.node import WORLD, End, Node, run_processes
+from fleet.bus.messages import Ack, Cmd, Control, Message
+from fleet.bus.node import WORLD, End, Node, ack_window, run_processes
 from fleet.bus.options import SessionOptions
 from fleet.bus.session import FORGED, TICK_MARK, TRACE
 from fleet.scenario.config import Scenario
@@ -80,6 +83,8 @@ class WorldNode(Node[dict[str, Thrust], None]):
         self.pending: set[str] = set()  # noticed lost during this tick: held from the next one
         self.pace = conf.realtime > 0
         self.period_s = sc.time.tick_s / conf.realtime if self.pace else 0.0
+        self.window = ack_window(sc)  # ticks the world may run ahead of the recorder's Ack
+        self.acked = 0  # the newest tick whose Truth the recorder has acknowledged
         self.wall0 = 0.0  # time.monotonic() of tick 0 (the realtime schedule)
         self.t_start = 0.0  # time.perf_counter() from which lockstep_wall_s counts
 
@@ -94,6 +99,11 @@ class WorldNode(Node[dict[str, Thrust], None]):
         self.pub_truth = self.output(self.keys.truth)
         self.pub_meas = {vid: self.output(self.keys.meas(vid)) for vid in self.ids}
         self.pub_control = self.output(self.keys.control, matched=False)
+        self.stream(self.keys.recorder_ack, Ack, self._on_ack)
+
+    def _on_ack(self, m: Message) -> None:
+        assert isinstance(m, Ack)
+        self.acked = max(self.acked, m.k)
 
     def _file_cmd(self, m: Message) -> object:
         assert isinstance(m, Cmd)
@@ -142,7 +152,9 @@ class WorldNode(Node[dict[str, Thrust], None]):
                                self.start_timeout_s)
         if not started:
             missing = sorted(f"{r}/{i}" for r, i in self.expected - self.mb.present)
-            return self.abort(self.mb.stop_reason or f"processes never appeared: {', '.join(missing)}", 0)
+            if self.mb.stopped:
+                return self.abort(f"interrupted ({self.mb.stop_reason})", 0)
+            return self.abort(f"processes never appeared: {', '.join(missing)}", 0)
         self.wall0 = time.monotonic()
         self.t_start = time.perf_counter()
         return None
@@ -151,6 +163,10 @@ class WorldNode(Node[dict[str, Thrust], None]):
         if k == self.n_ticks:
             TRACE.mark("world_top", k)
             return End(0, k=k)
+        if k - self.acked > self.window:
+            end = self.wait_for_recorder(k)
+            if end is not None:
+                return end
         if k in (0, STEADY_FROM_TICK):
             self.mark(k)
         for vid in sorted(self.pending):
@@ -181,6 +197,20 @@ class WorldNode(Node[dict[str, Thrust], None]):
                 self.pub_meas[vid].put(body)
                 TRACE.mark("meas_put_done", k)
         self.pub_truth.put(self.world.truth().encode())
+        return None
+
+    def wait_for_recorder(self, k: int) -> End | None:
+        """Back-pressure: hold tick k until the recorder has acknowledged Truth(k − W) — or it is
+        lost, a signal comes, or ``stall_timeout_s`` passes (an abort each)."""
+        ok = self.mb.wait(lambda: k - self.acked <= self.window or bool(self.other_lost()), self.conf.stall_timeout_s)
+        if self.other_lost():
+            role, pid = self.other_lost()[0]
+            return self.abort(f"{role} {pid} disappeared (process lost)", k)
+        if self.mb.stopped:
+            return self.abort(f"interrupted ({self.mb.stop_reason})", k)
+        if not ok:
+            return self.abort(f"stalled: the recorder has not acknowledged tick {k - self.window} "
+                              f"in {self.conf.stall_timeout_s:g} s", k)
         return None
 
     def ready(self, k: int) -> bool:
@@ -247,7 +277,12 @@ class WorldNode(Node[dict[str, Thrust], None]):
         log.error("aborting run: %s", end.reason)
         self.collect(k, time.perf_counter() - self.t_start)
         self.pub_control.put(Control(kind="abort", k=k, reason=end.reason, stats=self.counters).encode())
-        print(f"world: run aborted at tick {k}: {end.reason}", file=sys.stderr)
+
+    def last_words(self, end: End) -> str | None:
+        """``world: run aborted at tick K: REASON`` (the launcher's ``first_failure`` reads it)."""
+        if end.code == 0:
+            return None
+        return f"world: run aborted at tick {self.k if end.k is None else end.k}: {end.reason}"
 
     def stats(self, end: End) -> dict[str, float]:
         return self.counters

@@ -16,7 +16,8 @@ its own free port and its own processes, and concurrent runs never hear each oth
 :class:`BatchRunner` keeps ``--jobs`` of them going from a thread pool (the work happens in the
 children), shows one progress line on stderr, turns a failed run into a row with its exit
 status, and on Ctrl-C (or SIGTERM) starts nothing new and sends SIGINT to each running
-``fleet run``, whose launcher then aborts its fleet cleanly. Every scenario of a batch is loaded
+``fleet run``, whose launcher then stops its fleet cleanly (the signals are counted by a handler,
+never raised into the thread pool's wait: ``_Stops``). Every scenario of a batch is loaded
 and validated before anything starts (bad input: exit 2, one line, nothing written).
 
 Why children and not ``Fleet(...).run()`` on worker threads: ``Fleet.run`` installs SIGINT and
@@ -319,21 +320,32 @@ class Progress:
             self.drawn = False
 
 
-@contextlib.contextmanager
-def _sigterm_as_interrupt():
-    """SIGTERM stops a batch as Ctrl-C does (only the main thread can install a handler)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
+class _Stops:
+    """Ctrl-C and SIGTERM of a batch, counted by a handler instead of raised as
+    ``KeyboardInterrupt``: the batch's loop looks at :attr:`count` between its waits, so no signal
+    lands inside ``concurrent.futures.wait`` (an exception there can leave a future's lock held
+    and its worker blocked for good). Installed explicitly, so a batch whose parent ignored SIGINT
+    (a background job of a shell without job control) still stops on it. Outside the main thread
+    (no handler can be installed there) nothing changes."""
 
-    def handler(_signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt
+    def __init__(self, first: Any = None) -> None:
+        self.count = 0
+        self.first = first  # called once, in the handler, at the first signal (nothing that takes a lock twice)
+        self._old: dict[int, Any] = {}
 
-    old = signal.signal(signal.SIGTERM, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, old)
+    def _handler(self, _signum: int, _frame: object) -> None:
+        self.count += 1
+        if self.count == 1 and self.first is not None:
+            self.first()
+
+    def __enter__(self) -> _Stops:  # (the runner starts nothing new from the first signal on)
+        if threading.current_thread() is threading.main_thread():
+            self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
 
 
 def _send(proc: subprocess.Popen, sig: int) -> None:
@@ -497,29 +509,26 @@ class BatchRunner:
             failed = sum(1 for o in results.values() if not o.ok and o.status != NOT_STARTED)
             progress.show(len(results), running, failed)
 
-        with _sigterm_as_interrupt(), ThreadPoolExecutor(max_workers=min(self.jobs, max(1, len(specs))),
-                                                         thread_name_prefix="fleet-run") as pool:
+        with _Stops(self._stop.set) as stops, ThreadPoolExecutor(max_workers=min(self.jobs, max(1, len(specs))),
+                                                    thread_name_prefix="fleet-run") as pool:
             pending = {pool.submit(self._execute, s) for s in specs}
             try:
-                while pending:
-                    done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                while pending and not stops.count:
+                    done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
                     collect(done)
                     show()
-            except KeyboardInterrupt:
-                interrupted = True
-                progress.note(f"{self.label}: interrupted: stopping the running fleets "
-                              "(Ctrl-C again to kill them)")
-                self._signal_running(signal.SIGINT)
-                kill_at = time.monotonic() + STOP_GRACE_S
-                while pending:
-                    try:
-                        done, pending = wait(pending, timeout=1.0, return_when=FIRST_COMPLETED)
+                if stops.count:
+                    interrupted = True
+                    progress.note(f"{self.label}: interrupted: stopping the running fleets "
+                                  "(Ctrl-C again to kill them)")
+                    self._signal_running(signal.SIGINT)
+                    kill_at, seen = time.monotonic() + STOP_GRACE_S, stops.count
+                    while pending:
+                        done, pending = wait(pending, timeout=0.25, return_when=FIRST_COMPLETED)
                         collect(done)
-                        if time.monotonic() > kill_at:
+                        if time.monotonic() > kill_at or stops.count > seen:  # a second Ctrl-C: kill them
                             self._signal_running(signal.SIGKILL)
-                    except KeyboardInterrupt:
-                        self._signal_running(signal.SIGKILL)
-                show()
+                    show()
             finally:
                 progress.close()
         return [results[s.index] for s in specs], interrupted

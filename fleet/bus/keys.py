@@ -71,6 +71,11 @@ class Keys:
     def events(self) -> str:
         return f"{self.base}/channel/events"
 
+    # recorder
+    @property
+    def recorder_ack(self) -> str:
+        return f"{self.base}/recorder/ack"
+
     # every process
     def finished(self, role: str, pid: str) -> str:
         return f"{self.base}/finished/{role}/{_check(pid, 'process id')}"

@@ -464,6 +464,15 @@ class Control(Message):
 
 
 @dataclass(frozen=True)
+class Ack(Message):
+    """The recorder's acknowledgement: it has taken in the world's Truth up to tick ``k`` (the
+    world runs at most a window of ticks ahead of it: fleet/bus/node.py :func:`ack_window`)."""
+
+    TYPE: ClassVar[str] = "ack"
+    k: int
+
+
+@dataclass(frozen=True)
 class Finished(Message):
     """A process's goodbye with its counters (malformed messages dropped, deadline misses …)."""
 

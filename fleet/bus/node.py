@@ -9,7 +9,8 @@ hears, what it says and what one tick is; the node runs it, always in this order
 (:meth:`Node.run`):
 
 1. :meth:`Node.build`: the kind's pure core, built from the scenario (solvers and all: the slow
-   part of a start-up);
+   part of a start-up; SIGTERM before the handlers of 2 ends the process at once, silently); an
+   :class:`End` from it (the recorder cannot write its folder) ends the process there;
 2. SIGINT/SIGTERM handlers (they end the loop at its next wait, without a traceback), then the
    session: authenticated, with the scenario's lease (:func:`fleet.bus.session.open_session`);
 3. the declarations: the liveliness watch (of the run's own processes only, for a kind that acts
@@ -25,9 +26,11 @@ hears, what it says and what one tick is; the node runs it, always in this order
    with :meth:`deadline`, judged by :meth:`woken`; then the tick trace's ``<role>_woke``), take
    them out of the mailbox (:meth:`take`), the kind's pure step (:meth:`step`), publish what it
    gave (:meth:`publish`), then k + 1;
-7. the end (:meth:`Node.finish`): the tick trace (``CPF_TICK_TRACE``), the kind's last words
-   (:meth:`goodbye`), ``Finished`` with its counters (:meth:`stats`), the token undeclared and a
-   stay until the recorder has left (what was published reaches it before the session closes).
+7. the end (:meth:`Node.finish`): a non-zero end's one line on stderr (:meth:`last_words`: the
+   launcher reads it, fleet/run/launcher.py), the tick trace (``CPF_TICK_TRACE``), the kind's
+   last messages (:meth:`goodbye`), ``Finished`` with its counters (:meth:`stats`), the token
+   undeclared and a stay until the recorder has left (what was published reaches it before the
+   session closes).
 
 The mailbox (:class:`fleet.bus.session.Mailbox`) is the only state the Zenoh callbacks touch: a
 filing callback (:meth:`inbox`) may read :attr:`Node.k`, the tick the loop is at, to refuse a
@@ -37,6 +40,7 @@ message for a tick it cannot be at (docs/keys.md §Trust).
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -67,6 +71,7 @@ Out = TypeVar("Out")  # what :meth:`Node.step` gives :meth:`Node.publish`: one t
 
 RECORDER = ("recorder", "recorder")
 WORLD = ("world", "world")
+ACK_WINDOW_S = 4.0  # simulated seconds the world may run ahead of what the recorder has taken in
 
 
 @dataclass(frozen=True)
@@ -88,6 +93,15 @@ def load_scenario_of(session: SessionOptions) -> Scenario:
     (a bad file: one line on stderr, exit 2)."""
     setup_logging(session.log_level)
     return read_scenario_arg(session.scenario)
+
+
+def ack_window(sc: Scenario) -> int:
+    """W, in ticks: the world opens tick k only when the recorder has acknowledged Truth(k − W)
+    (``Ack``), so what is on its way to the recorder is bounded and a paused recorder holds the
+    lockstep instead of losing ticks; :data:`ACK_WINDOW_S` of simulated time, at least four
+    outer-loop steps. The recorder acknowledges every W/4 ticks (docs/decisions.md "A stall within
+    the lease costs nothing")."""
+    return max(4 * sc.time.ticks_per_control, round(ACK_WINDOW_S / sc.time.tick_s))
 
 
 def run_processes(sc: Scenario) -> set[tuple[str, str]]:
@@ -126,6 +140,7 @@ class Node(Generic[In, Out]):
         self.mb = Mailbox(self.keys)
         self.start_timeout_s = start_timeout_s
         self.k = 0  # the tick the loop is at (filing callbacks read it)
+        self.label = self.role if pid == self.role else f"{self.role} {pid}"  # its name in its last words
         self._woke = f"{self.role}_woke"  # the tick trace's event when a tick's wait is over
         self.session: zenoh.Session | None = None
         self._matched: list[zenoh.Publisher] = []
@@ -153,8 +168,9 @@ class Node(Generic[In, Out]):
         return pub
 
     # -- hooks ------------------------------------------------------------------------------------
-    def build(self) -> None:
-        """Build the kind's pure core from :attr:`sc` (before the session: nothing is on the bus yet)."""
+    def build(self) -> End | None:
+        """Build the kind's pure core from :attr:`sc` (before the session: nothing is on the bus yet);
+        an End ends the process before it joins the bus."""
 
     def declare(self) -> None:
         """Subscribe to the kind's inputs and declare its outputs (:meth:`inbox`, :meth:`output`)."""
@@ -206,6 +222,13 @@ class Node(Generic[In, Out]):
         """Does this end write the tick trace (``CPF_TICK_TRACE``)?"""
         return True
 
+    def last_words(self, end: End) -> str | None:
+        """The one line a non-zero end leaves on stderr, the last the launcher reads of it (a cause,
+        the world lost, a full disk): ``<role>[ <id>]: <reason>``; None: nothing to say."""
+        if end.code == 0 or not end.reason:
+            return None
+        return end.reason if end.reason.startswith(f"{self.label}: ") else f"{self.label}: {end.reason}"
+
     # -- what the kinds share ---------------------------------------------------------------------
     def told_to_end(self) -> bool:
         """The world said done or abort, or is gone: this tick's inputs may never come."""
@@ -225,7 +248,10 @@ class Node(Generic[In, Out]):
     # -- the one loop ------------------------------------------------------------------------------
     def run(self) -> int:
         """The process, from its core to its end; its exit code."""
-        self.build()
+        end = self.build()
+        if end is not None:
+            self.say(end)
+            return end.code
         install_stop_handlers(self.mb)
         with open_session(self.options, self.role, self.sc.vehicle_ids) as session:
             self.session = session
@@ -270,8 +296,15 @@ class Node(Generic[In, Out]):
         self.k = k + 1
         return None
 
+    def say(self, end: End) -> None:
+        """:meth:`last_words` on stderr, flushed (the launcher may read it before the exit)."""
+        words = self.last_words(end)
+        if words:
+            print(words, file=sys.stderr, flush=True)
+
     def finish(self, end: End) -> None:
-        """The end: trace, last words, Finished, token and the stay for the recorder."""
+        """The end: last words, trace, last messages, Finished, token and the stay for the recorder."""
+        self.say(end)
         if not end.goodbye:
             return
         if self.trace_name is not None and self.saves_trace(end):

@@ -41,6 +41,7 @@ from fleet.bus.messages import Control, Message, MessageError, decode
 from fleet.bus.options import SessionOptions
 
 log = logging.getLogger("fleet.bus")
+BLOCK_BEFORE_CLOSE_S = 5.0  # Zenoh's own wait_before_close: the least a blocked link waits
 
 
 def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None,
@@ -53,12 +54,17 @@ def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | No
 
     ``lease_s``: the transport lease (``transport/link/tx/lease``, ms in Zenoh; its default 10 s):
     how long a silent process stays alive. Zenoh sends ``keep_alive`` (4) keep-alives per lease, a
-    ratio, so it needs no adjustment (the scenario's ``faults.lease_s``)."""
+    ratio, so it needs no adjustment (the scenario's ``faults.lease_s``). A link whose queue is
+    blocked (its reader paused) is closed no sooner than the lease either
+    (``…/congestion_control/block/wait_before_close``, Zenoh's default 5 s): a process paused for
+    less than the lease loses nothing (docs/decisions.md "A stall within the lease costs nothing")."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     router = role == "world"
     cfg.insert_json5("mode", '"router"' if router else '"client"')
     if lease_s is not None:
         cfg.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000.0)))
+        cfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                         str(round(max(lease_s, BLOCK_BEFORE_CLOSE_S) * 1e6)))
     cfg.insert_json5("scouting/multicast/enabled", "false")
     if router and not listen and connect and all(_is_loopback(e) for e in connect):
         listen = ["tcp/127.0.0.1:0"]  # stay on loopback (Zenoh's default listens on every interface)
@@ -230,7 +236,8 @@ def acl_config(keys: Keys, vehicle_ids: list[str]) -> dict[str, Any]:
     own: dict[tuple[str, str], list[str]] = {
         ("channel", "channel"): [f"{b}/channel/rx/*", keys.events, keys.finished("channel", "channel"),
                                  keys.alive("channel", "channel")],
-        ("recorder", "recorder"): [keys.finished("recorder", "recorder"), keys.alive("recorder", "recorder")],
+        ("recorder", "recorder"): [keys.recorder_ack, keys.finished("recorder", "recorder"),
+                                   keys.alive("recorder", "recorder")],
         **{("vehicle", v): [keys.cmd(v), keys.tx(v), keys.telemetry(v), keys.finished("vehicle", v),
                             keys.alive("vehicle", v)] for v in vehicle_ids},
     }

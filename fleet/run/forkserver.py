@@ -5,7 +5,10 @@ imports ``vehicle.__main__`` and what it imports lazily (``--preload``: numpy, C
 plug-ins, Zenoh, the scenario schema: ~0.7 s of CPU per process, most of a vehicle's start-up),
 loads the run's scenario once (``--scenario``: 0.3 s of CPU at 64 vehicles), and then reads
 requests on stdin, one JSON line each: ``{"name", "args", "log"}``. For each it forks a child
-that starts a new session, sends its output to ``log``, and runs ``main(parse_args(args))`` of
+that starts a new session, sends its output to ``log`` — or, with ``--fd-socket N`` (a Unix
+socket the launcher passed), to the pipe whose write end came over that socket with the request
+(``SCM_RIGHTS``): the launcher reads every process's output itself (fleet/run/logtail.py) — and
+runs ``main(parse_args(args))`` of
 ``vehicle.__main__`` exactly as ``python -m vehicle ARGS`` would; the exit code is the process's.
 Every child is still its own OS process with its own Zenoh session (nothing is open before the fork: the server opens
 no session and starts no thread), so one process per vehicle stays and the computation is the same.
@@ -26,6 +29,7 @@ import importlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -62,8 +66,9 @@ def set_cmdline(argv: list[str]) -> bool:
     return True
 
 
-def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
-    """In the forked child: become ``python -m MODULE ARGS`` with output to ``log``; never returns."""
+def _child(entry: Any, args: list[str], log: str, server_pid: int, out_fd: int | None = None) -> None:
+    """In the forked child: become ``python -m MODULE ARGS`` with output to ``out_fd`` (a pipe to
+    the launcher) or else to the file ``log``; never returns."""
     code = 1
     try:
         os.setsid()
@@ -71,7 +76,7 @@ def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGCHLD})  # blocked by the server around fork
         for s in (signal.SIGINT, signal.SIGTERM, signal.SIGCHLD):
             signal.signal(s, signal.SIG_DFL)
-        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644) if out_fd is None else out_fd
         null = os.open(os.devnull, os.O_RDONLY)
         os.dup2(null, 0)
         os.dup2(fd, 1)
@@ -102,7 +107,8 @@ def _child(entry: Any, args: list[str], log: str, server_pid: int) -> None:
 MODULE = ""
 
 
-def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "", precompile: str = "") -> int:
+def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "", precompile: str = "",
+          fd_socket: int | None = None) -> int:
     global MODULE
     MODULE = module
     entry_module = importlib.import_module(f"{module}.__main__")
@@ -153,18 +159,25 @@ def serve(module: str, preload: tuple[str, ...] = (), scenario: str = "", precom
     signal.signal(signal.SIGCHLD, reap)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher stops the children, then closes stdin
     me = os.getpid()
+    fds_in = socket.socket(fileno=fd_socket) if fd_socket is not None else None
     for line in sys.stdin:
         if not line.strip():
             continue
         req = json.loads(line)
+        out_fd = None
+        if fds_in is not None and req.get("pipe"):  # the child's output pipe, sent before the request
+            _msg, fds, _flags, _addr = socket.recv_fds(fds_in, 1, 1)
+            out_fd = fds[0] if fds else None
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGCHLD})
         try:
             pid = os.fork()
             if pid == 0:
-                _child(entry, list(req["args"]), str(req["log"]), me)
+                _child(entry, list(req["args"]), str(req["log"]), me, out_fd)
             children.add(pid)
         finally:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGCHLD})
+            if out_fd is not None:
+                os.close(out_fd)  # the child has it: the launcher sees the pipe's end when the child is gone
         send({"name": req["name"], "pid": pid})
     # stdin closed: the launcher is done; wait for the children still running, reporting them
     signal.signal(signal.SIGCHLD, signal.SIG_DFL)
@@ -204,16 +217,28 @@ class ForkServer:
     """The launcher's side: start the server, ask it for children, hear their exits."""
 
     def __init__(self, module: str, env: dict[str, str], log: Path, preexec: Any = None,
-                 preload: tuple[str, ...] = (), scenario: Path | None = None, precompile: str = "") -> None:
-        self._log = open(log, "wb")  # noqa: SIM115  (the server's own errors)
+                 preload: tuple[str, ...] = (), scenario: Path | None = None, precompile: str = "",
+                 stderr: int | None = None) -> None:
+        """``log``: the server's own log file, or, with ``stderr`` (a pipe's write end), where that
+        output goes instead; then the children's output goes to the pipes :meth:`spawn` is given."""
+        self.log = Path(log)
+        self._log = open(log, "wb") if stderr is None else None  # noqa: SIM115  (the server's own errors)
+        self._fds, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM) if stderr is not None \
+            else (None, None)
         # -P: the current folder is not on the server's module path (nor, forked, on its children's)
         cmd = [sys.executable, "-P", "-m", "fleet.run.forkserver", "--module", module, "--preload", ",".join(preload),
                *(["--scenario", str(scenario)] if scenario is not None else []),
                *(["--precompile", precompile] if precompile else []),
+               *(["--fd-socket", str(theirs.fileno())] if theirs is not None else []),
                "--room", "." * ROOM]
-        self.proc = subprocess.Popen(cmd,
-                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log, env=env,
-                                     start_new_session=True, preexec_fn=preexec, text=True, bufsize=1)
+        try:
+            self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=self._log if stderr is None else stderr, env=env,
+                                         start_new_session=True, preexec_fn=preexec, text=True, bufsize=1,
+                                         pass_fds=() if theirs is None else (theirs.fileno(),))
+        finally:
+            if theirs is not None:
+                theirs.close()
         self._children: dict[int, Adopted] = {}
         self._early: dict[int, int] = {}  # exits heard before the spawn reply was read
         self._replies: list[dict[str, Any]] = []
@@ -250,16 +275,25 @@ class ForkServer:
         timeout passed."""
         return self._ready.wait(timeout_s) and self.proc.poll() is None
 
-    def spawn(self, name: str, args: list[str], log: Path, timeout_s: float = 120.0) -> Adopted:
+    def spawn(self, name: str, args: list[str], log: Path, timeout_s: float = 120.0,
+              out_fd: int | None = None) -> Adopted:
+        """Fork the child ``name`` running ``args``; its output to ``out_fd`` (a pipe's write end,
+        sent to the server; the caller closes its own copy) or, without, to the file ``log``."""
         assert self.proc.stdin is not None
         with self._cond:
-            self.proc.stdin.write(json.dumps({"name": name, "args": args, "log": str(log)}) + "\n")
-            self.proc.stdin.flush()
+            pipe = out_fd is not None and self._fds is not None
+            try:
+                if pipe:
+                    socket.send_fds(self._fds, [b"."], [out_fd])
+                self.proc.stdin.write(json.dumps({"name": name, "args": args, "log": str(log), "pipe": pipe}) + "\n")
+                self.proc.stdin.flush()
+            except OSError:
+                raise RuntimeError(f"the vehicle fork server died (log: {self.log})") from None
             if not self._cond.wait_for(lambda: bool(self._replies), timeout_s):
-                raise RuntimeError(f"the vehicle fork server did not start {name} (log: {self._log.name})")
+                raise RuntimeError(f"the vehicle fork server did not start {name} (log: {self.log})")
             reply = self._replies.pop(0)
             if reply["pid"] is None:
-                raise RuntimeError(f"the vehicle fork server died (log: {self._log.name})")
+                raise RuntimeError(f"the vehicle fork server died (log: {self.log})")
             child = Adopted(int(reply["pid"]))
             self._children[child.pid] = child
             if child.pid in self._early:
@@ -267,7 +301,8 @@ class ForkServer:
         return child
 
     def close(self, timeout_s: float = 10.0) -> None:
-        """No more children; the server exits once its children have (it is killed past the timeout)."""
+        """No more children; the server exits once its children have (it is killed past the
+        timeout, at once with ``timeout_s`` 0: a child it forked then dies with it, PDEATHSIG)."""
         with contextlib.suppress(OSError, ValueError):
             if self.proc.stdin is not None:
                 self.proc.stdin.close()
@@ -278,7 +313,10 @@ class ForkServer:
                 os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait()
         self._reader.join(timeout=5.0)
-        self._log.close()
+        if self._log is not None:
+            self._log.close()
+        if self._fds is not None:
+            self._fds.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -288,9 +326,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--preload", default="", help="comma-separated modules to import before forking")
     ap.add_argument("--precompile", default="", metavar="MODULE:FUNCTION",
                     help="called with the scenario file before the first fork (vehicle.solver_cache:precompile)")
+    ap.add_argument("--fd-socket", type=int, default=None, metavar="N",
+                    help="a Unix socket (inherited descriptor N) over which each child's output pipe comes")
     ap.add_argument("--room", default="", help="padding: room in the command line for the children's (set_cmdline)")
     args = ap.parse_args(argv)
-    return serve(args.module, tuple(m for m in args.preload.split(",") if m), args.scenario, args.precompile)
+    return serve(args.module, tuple(m for m in args.preload.split(",") if m), args.scenario, args.precompile,
+                 args.fd_socket)
 
 
 if __name__ == "__main__":

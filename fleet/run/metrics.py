@@ -286,6 +286,7 @@ def mission_verdict(
     lost_at_end: Sequence[str] = (),
     groups: Sequence[Sequence[str]] | None = None,
     mission_s: float | None = None,
+    min_vehicles: int = 1,
 ) -> dict[str, object]:
     """Did the mission succeed? ``{"ok": bool, "failures": [one line per reason]}`` from the trace rows.
 
@@ -318,11 +319,12 @@ def mission_verdict(
     Lost vehicles (``lost``: vehicle → the time it was lost, docs/decisions.md "Losing a vehicle"):
     one still lost at the end (``lost_at_end``) is judged on nothing; one that rejoined is judged
     on 2 only (it was away: its coverage and its target's progress say nothing) and on 5. The verdict
-    names them (``lost``, and a line each in ``notes``).
+    names them (``lost``, and a line each in ``notes``). Fewer than ``min_vehicles`` left at the end
+    (``faults.min_vehicles``) fails the mission (:func:`fleet_verdict`): an empty fleet never passes.
     """
     lost = dict(lost or {})
+    failures = run_verdict(status, reason) + fleet_verdict(list(rows), lost_at_end, min_vehicles)
     rows = {vid: vrows for vid, vrows in rows.items() if vid not in lost_at_end}
-    failures = run_verdict(status, reason)
     for vid, vrows in rows.items():
         failures += vehicle_verdict(
             vid, vrows, gamma0=gamma0.get(vid, math.nan), assigned=assigned.get(vid, math.nan),
@@ -364,6 +366,21 @@ def short_run_note(duration_s: float | None, mission_s: float | None, *, coopera
 def run_verdict(status: str, reason: str = "") -> list[str]:
     """:func:`mission_verdict`'s check 1 of the run itself: its failure line unless it completed."""
     return [] if status == "completed" else [f"run {status}" + (f": {reason}" if reason else "")]
+
+
+def fleet_verdict(ids: Sequence[str], lost_at_end: Sequence[str], min_vehicles: int = 1) -> list[str]:
+    """:func:`mission_verdict`'s check of the fleet left: at least ``min_vehicles`` (the scenario's
+    ``faults.min_vehicles``) of ``ids`` not lost at the end, else its failure line naming the lost.
+    Judged on the world's flags alone (``lost_at_end``), so a run whose losses are scheduled gets the
+    same verdict whatever the timing of its processes."""
+    left = [v for v in ids if v not in lost_at_end]
+    if len(left) >= min_vehicles:
+        return []
+    gone = ", ".join(v for v in ids if v in lost_at_end)
+    if not left:
+        return [f"no vehicle left: {gone} lost (at least {min_vehicles} needed: faults.min_vehicles)"]
+    return [f"{len(left)} of {len(ids)} vehicles left ({', '.join(left)}; {gone} lost), fewer than "
+            f"faults.min_vehicles = {min_vehicles}"]
 
 
 def vehicle_verdict(

@@ -9,8 +9,14 @@ It joins the world's Truth(k) with each vehicle's Telemetry(k) into ``trace.csv`
 in (tick, vehicle) order as soon as a tick is complete, ``timing.csv`` for wall-clock columns,
 ``events.csv`` for packet fates, ``run.rrd`` (rerun) and, at the end, ``metrics.json``. Files are
 flushed every second and on every exit path (done, abort, lost world, SIGINT/SIGTERM), so what
-happened is on disk whatever ends the run. It ends after every process's Finished message (with
-its sent counters) has arrived, or after a grace period.
+happened is on disk whatever ends the run. The files are written in whole rows only
+(``fleet.run.storage.RowFile``): a row is in the file or not, a full disk stops the run with the
+file named (exit code ``STORAGE_EXIT_CODE``, status ``failed``, reason ``recorder: No space left on
+device (RUN/trace.csv)``) and keeps every complete row, and metrics.json (``files``) says how many
+rows each file holds, so a reader can tell a complete file from one cut short. It acknowledges the
+world's Truth every quarter of the world's window (``Ack``: the world runs at most
+``fleet.bus.node.ack_window`` ticks ahead of it). It ends after every process's Finished message
+(with its sent counters) has arrived, or after a grace period.
 
 Its memory does not grow with the run's duration: what the end-of-run metrics need of every row
 (the metric columns, the timers, the packet fates, the per-tick formation quantities) is spilled to
@@ -25,7 +31,7 @@ telemetry, and the recorder does not wait for its goodbye if it is still lost at
 from __future__ import annotations
 
 import argparse
-import csv
+import errno
 import functools
 import json
 import logging
@@ -40,8 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from fleet.bus.messages import ChannelEvents, Control, Finished, Message, Telemetry, Truth
-from fleet.bus.node import RECORDER, WORLD, End, Node, load_scenario_of, run_processes
+from fleet.bus.messages import Ack, ChannelEvents, Control, Finished, Message, Telemetry, Truth
+from fleet.bus.node import RECORDER, WORLD, End, Node, ack_window, load_scenario_of, run_processes
 from fleet.bus.options import SessionOptions, add_session_arguments
 from fleet.bus.session import die
 from fleet.run.metrics import (
@@ -49,6 +55,7 @@ from fleet.run.metrics import (
     assigned_progress,
     column,
     estimation_metrics,
+    fleet_verdict,
     formation_metrics,
     json_safe,
     last_value,
@@ -60,6 +67,15 @@ from fleet.run.metrics import (
     vehicle_metrics,
     vehicle_verdict,
     verdict_result,
+)
+from fleet.run.storage import (
+    FLUSH_BYTES,
+    STORAGE_EXIT_CODE,
+    RowFile,
+    StorageError,
+    free_bytes,
+    reserve_bytes,
+    write_whole,
 )
 from fleet.run.trace import EVENT_NAMES, METRIC_COLUMNS, TIMING_COLUMNS, Spill, SpilledRows, fmt, trace_names
 from fleet.scenario.config import Scenario
@@ -85,6 +101,7 @@ def release_free_memory() -> None:
 
 
 _malloc_trim = None
+START_BYTES = 64 * 1024  # free at the start beyond the reserve, or the run is refused (a full disk)
 
 
 def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dict[str, float]]:
@@ -132,18 +149,19 @@ class RunRecorder:
         self.tpc = sc.time.ticks_per_control
         self.tick_s = sc.time.tick_s
         out.mkdir(parents=True, exist_ok=True)
-        self._trace_f = open(out / "trace.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
-        self._timing_f = open(out / "timing.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
-        self._events_f = open(out / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
-        self.trace = csv.writer(self._trace_f, lineterminator="\n")
         self.names = trace_names(sc.vehicle_ids, sc.cooperation.enabled)
         self.known = set(self.names)
-        self.trace.writerow(self.names)
+        reserve = reserve_bytes(len(self.ids))  # kept free at every flush: the end of the run needs it
+        # each file whole rows only, its header at once (a run stopped at any moment leaves it)
+        self.trace = RowFile(out / "trace.csv", self.names, reserve=reserve)
+        self.timing = RowFile(out / "timing.csv", TIMING_COLUMNS, reserve=reserve)
+        self.events = RowFile(out / "events.csv", EVENT_NAMES, reserve=reserve)
+        self.files = (self.trace, self.timing, self.events)
+        free, least = free_bytes(out), reserve + START_BYTES
+        if free < least:  # not even room for a short run and its metrics: say so before it starts
+            raise StorageError(errno.ENOSPC, out, detail=f"{free // 1024} KiB free, at least "
+                               f"{least // 1024} KiB needed to record a run of {len(self.ids)} vehicle(s)")
         self.fleet_ticks = Spill(4)  # per control tick: (t, γ error, separation, messages)
-        self.events = csv.writer(self._events_f, lineterminator="\n")
-        self.events.writerow(EVENT_NAMES)
-        self.timing = csv.writer(self._timing_f, lineterminator="\n")
-        self.timing.writerow(TIMING_COLUMNS)
         self.truth: dict[int, Truth] = {}
         self.tel: dict[tuple[int, str], Telemetry] = {}
         self.next_k = 0  # next control tick to write
@@ -167,6 +185,7 @@ class RunRecorder:
         self.rejoined_at: dict[str, int] = {}  # first tick it was back after its (first) loss
         self.own_malformed = 0
         self.own_forged = 0  # messages no process of this run can have sent (docs/keys.md §Trust)
+        self.storage_error: StorageError | None = None  # the first file the device refused
         self._last_flush = time.monotonic()
         self.rr = None
         if rrd or viewer_url:
@@ -239,8 +258,9 @@ class RunRecorder:
                 and all(isinstance(msg.values.get(name), float) for name in ("x_ref", "y_ref")))
 
     def _drain(self) -> None:
-        """Write every complete control tick, in order."""
-        while True:
+        """Write every complete control tick before the last tick K, in order (Truth(K), the final
+        state, is no outer-loop step: no row, even when no vehicle is left to send telemetry)."""
+        while self.next_k < self.sc.ticks:
             k = self.next_k
             tr = self.truth.get(k)
             if tr is None:
@@ -250,7 +270,7 @@ class RunRecorder:
                 break
             self._write_tick(k, tr)
             self.next_k += self.tpc
-        if time.monotonic() - self._last_flush > 1.0:
+        if time.monotonic() - self._last_flush > 1.0 or any(f.pending_bytes > FLUSH_BYTES for f in self.files):
             self.flush()
 
     def _write_tick(self, k: int, tr: Truth | None) -> None:
@@ -327,9 +347,27 @@ class RunRecorder:
             self.timing.writerow([t, k, vid, key, fmt(tel.values[key])])
 
     def flush(self) -> None:
-        for f in (self._trace_f, self._timing_f, self._events_f):
-            f.flush()
+        """Every row written so far into its file, whole (:class:`StorageError` names a file the
+        device refused; the others are still flushed)."""
         self._last_flush = time.monotonic()
+        failed = None
+        for f in self.files:
+            try:
+                f.flush()
+            except StorageError as exc:
+                failed = failed or exc
+        if failed is not None:
+            raise failed
+
+    def close_files(self) -> StorageError | None:
+        """Flush, sync and close the three files; the first storage failure, if any."""
+        failed = next((f.failed for f in self.files if f.failed is not None), None)
+        for f in self.files:
+            try:
+                f.close()
+            except StorageError as exc:
+                failed = failed or exc
+        return failed
 
     # -- end -------------------------------------------------------------------------------------
     def missing(self, expected: set[tuple[str, str]]) -> list[str]:
@@ -358,11 +396,19 @@ class RunRecorder:
         return not self.missing(expected)
 
     def finalize(self, *, status: str, reason: str, wall_time_s: float) -> dict[str, Any]:
+        """The end: the rows still pending written, the files closed, metrics.json written whole
+        (``files``: the rows each CSV holds). A file the device refused makes the run ``failed``
+        with ``recorder: <why> (<file>)`` as its reason (:attr:`storage_error`); metrics.json is
+        then still written if it fits (the recorder kept room for it)."""
         # ticks that never completed (a crash mid-tick) are still written, in order, for every
         # vehicle whose telemetry arrived (the world's final state alone is no outer-loop step)
         pending = sorted({k for k, _ in self.tel})
         for k in pending:
             self._write_tick(k, self.truth.get(k))
+        failed = self.close_files()
+        if failed is not None:
+            self.storage_error = failed
+            status, reason = "failed", f"recorder: {failed}"
         ticks = self.control.k if self.control is not None else (self.final_truth.k if self.final_truth else 0)
         sim_time = ticks * self.tick_s
         metrics: dict[str, Any] = {
@@ -472,7 +518,8 @@ class RunRecorder:
         # the verdict (metrics.mission_verdict, composed here from its parts so that one vehicle's
         # columns are in memory at a time): the run, each vehicle (above), then the agreement, which
         # reads t, k and γ − s of every vehicle
-        failures = run_verdict(status, reason)
+        failures = run_verdict(status, reason) + fleet_verdict(self.ids, sorted(self.lost_now),
+                                                               self.sc.faults.min_vehicles)
         for vid in self.ids:
             failures += judged.get(vid, [])
         if self.sc.cooperation.enabled:
@@ -488,15 +535,16 @@ class RunRecorder:
                                                                      self.sc.scenario.mission_s,
                                                                      cooperative=self.sc.cooperation.enabled,
                                                                      completed=status == "completed"))
-        self.flush()
-        for f in (self._trace_f, self._timing_f, self._events_f):
-            f.close()
+        metrics["files"] = {f.path.name: {"rows": f.rows} for f in self.files}  # a reader checks it has them all
         for spill in [*self.rows.values(), *(s for t in self.timings.values() for s in t.values()),
                       *self.links.values(), self.fleet_ticks]:
             spill.close()
         if self.rr is not None:
             self.rr.close()
-        (self.out / "metrics.json").write_text(json.dumps(json_safe(metrics), indent=2, sort_keys=True) + "\n")
+        try:
+            write_whole(self.out / "metrics.json", json.dumps(json_safe(metrics), indent=2, sort_keys=True) + "\n")
+        except StorageError as exc:
+            self.storage_error = self.storage_error or exc
         return metrics
 
 
@@ -519,8 +567,10 @@ class RecorderConf:
 class RecorderNode(Node[list[Message], None]):
     """The run's sink: it hears Truth, Telemetry, ChannelEvents, Control and Finished as streams
     and hands them to :class:`RunRecorder`. Its loop's unit is a wake-up (the messages in since
-    the last, at least every :data:`RECORDER_WAKE_S`), not a tick; it says no goodbye and stays
-    for no one: the others stay for it."""
+    the last, at least every :data:`RECORDER_WAKE_S`), not a tick; it acknowledges the world's
+    Truth (``Ack``) every quarter of the world's window; it says no goodbye and stays for no one:
+    the others stay for it. A run folder it cannot write (a full disk: :class:`StorageError`) ends
+    it with :data:`STORAGE_EXIT_CODE` and the file named, at its start or at any flush."""
 
     role = "recorder"
     knows_run = True  # it acts on the world's loss
@@ -537,17 +587,26 @@ class RecorderNode(Node[list[Message], None]):
         self.started = False  # Truth(0) came: the lockstep began
         self.world_lost_at: float | None = None
         self.t0 = 0.0  # time.perf_counter() from which wall_time_s counts
+        self.ack_every = max(1, ack_window(sc) // 4)
+        self.acked = 0  # the tick of the last Ack sent
 
-    def build(self) -> None:
-        self.rec = RunRecorder(self.sc, Path(self.conf.out), run_id=self.conf.session.run_id, rrd=self.conf.rrd,
-                               viewer_url=self.conf.viewer_url)  # the run folder's files, their headers written
+    def build(self) -> End | None:
+        try:  # the run folder's files, their headers written; room on the device checked
+            self.rec = RunRecorder(self.sc, Path(self.conf.out), run_id=self.conf.session.run_id, rrd=self.conf.rrd,
+                                   viewer_url=self.conf.viewer_url)
+        except StorageError as exc:
+            return End(STORAGE_EXIT_CODE, f"recorder: {exc}")
+        except OSError as exc:  # a folder it cannot make or open files in
+            return End(STORAGE_EXIT_CODE, f"recorder: {exc.strerror or exc} ({exc.filename or self.conf.out})")
         self.t0 = time.perf_counter()
+        return None
 
     def declare(self) -> None:
         for key, kind in ((self.keys.truth, Truth), (self.keys.telemetry_all, Telemetry),
                           (self.keys.events, ChannelEvents), (self.keys.control, Control),
                           (self.keys.finished_all, Finished)):  # one message type per key
             self.stream(key, kind, self.messages.append)
+        self.pub_ack = self.output(self.keys.recorder_ack)
 
     def ready(self, k: int) -> bool:
         return bool(self.messages)
@@ -564,17 +623,22 @@ class RecorderNode(Node[list[Message], None]):
 
     def step(self, k: int, inputs: list[Message]) -> End | None:
         rec = self.rec
-        for msg in inputs:
-            if isinstance(msg, Truth) and msg.k == 0:
-                self.started = True
-            rec.handle(msg)
+        try:
+            for msg in inputs:
+                if isinstance(msg, Truth) and msg.k == 0:
+                    self.started = True
+                rec.handle(msg)
+        except StorageError as exc:  # a full disk: stop the run, the file named, every whole row kept
+            return self.failed(exc)
+        self.acknowledge()
         if rec.control is not None and self.end_deadline is None:
             grace = self.conf.grace_s if rec.control.kind == "done" else 3.0
             self.end_deadline = time.monotonic() + grace
-            if rec.control.kind == "abort":
-                self.status, self.reason = "aborted", rec.control.reason
+            if rec.control.kind == "abort":  # the world's own interrupt is an interrupt here too
+                status = "interrupted" if rec.control.reason.startswith("interrupted (") else "aborted"
+                self.status, self.reason = status, rec.control.reason
         if self.mb.stopped:
-            self.status, self.reason = "interrupted", self.mb.stop_reason
+            self.status, self.reason = "interrupted", f"interrupted ({self.mb.stop_reason})"
             return self.ended()
         if self.end_deadline is not None and (rec.complete(self.expected) or time.monotonic() > self.end_deadline):
             if not rec.complete(self.expected) and self.status == "completed":
@@ -588,17 +652,46 @@ class RecorderNode(Node[list[Message], None]):
                 return self.ended()
         return None
 
+    def acknowledge(self) -> None:
+        """``Ack(k)`` for the newest Truth taken in, every :attr:`ack_every` ticks (the world waits
+        for it once it is a window ahead)."""
+        truth = self.rec.final_truth
+        if truth is not None and truth.k >= self.acked + self.ack_every:
+            self.acked = truth.k
+            self.pub_ack.put(Ack(k=truth.k).encode())
+
+    def failed(self, exc: StorageError) -> End:
+        self.status, self.reason = "failed", f"recorder: {exc}"
+        return End(STORAGE_EXIT_CODE, self.reason)
+
     def ended(self) -> End:
+        try:  # what is in memory into the files first: a device that refuses it decides the end
+            self.rec.flush()
+        except StorageError as exc:
+            return self.failed(exc)
         return End(0 if self.status == "completed" else 1, self.reason)
 
     def goodbye(self, end: End) -> None:
         wall = time.perf_counter() - self.t0
         with self.mb.cond:
-            for msg in [self.messages.popleft() for _ in range(len(self.messages))]:
+            left = [self.messages.popleft() for _ in range(len(self.messages))]
+        try:
+            for msg in left:
                 self.rec.handle(msg)
+        except StorageError as exc:
+            if self.status != "failed":
+                self.status, self.reason = "failed", f"recorder: {exc}"
         self.rec.own_malformed = self.mb.malformed
         self.rec.own_forged += self.mb.forged
         self.rec.finalize(status=self.status, reason=self.reason, wall_time_s=wall)
+
+    def run(self) -> int:
+        code = super().run()
+        err = getattr(getattr(self, "rec", None), "storage_error", None)
+        if err is not None and code != STORAGE_EXIT_CODE:  # the device refused only at the very end
+            print(f"recorder: {err}", file=sys.stderr, flush=True)
+            return STORAGE_EXIT_CODE
+        return code
 
 
 def parse_args(argv: list[str] | None = None) -> RecorderConf:

@@ -11,6 +11,8 @@ executes its own faults); validated by the launcher with the rest of the scenari
 - ``lease_s``: the Zenoh transport lease [s] of every process (``transport/link/tx/lease``): how
   long a silent peer (a hung process, a cut link) stays alive for the others. Zenoh's own default,
   10 s; a killed process is noticed at once anyway (its TCP links close).
+- ``min_vehicles``: the fewest vehicles that must be left (not lost) at the end for the mission
+  verdict to pass (default 1: a fleet with no vehicle left fails, however the losses came).
 - ``[[faults.events]]``: ``at_s`` (on the tick grid), ``vehicle``, ``kind`` and, except for a crash,
   ``duration_s``. A fault acts on the ticks k with at_s ≤ k·tick_s < at_s + duration_s.
 """
@@ -74,14 +76,20 @@ class FaultEvent:
 class FaultsConfig:
     on_vehicle_loss: OnVehicleLoss = OnVehicleLoss.CONTINUE
     lease_s: float = 10.0
+    min_vehicles: int = 1
     events: tuple[FaultEvent, ...] = ()
 
     def validate(self) -> None:
         if not (self.lease_s >= 0.5 and math.isfinite(self.lease_s)):
             raise FieldError("lease_s", "must be at least 0.5 s (Zenoh sends keep-alives every lease/4)")
+        if self.min_vehicles < 0:
+            raise FieldError("min_vehicles", "cannot be negative")
 
     def check(self, ids: list[str], tick_s: float, duration_s: float) -> None:
         """Checks that need the vehicles and the time grid (keys relative to the scenario root)."""
+        if self.min_vehicles > len(ids):
+            raise FieldError("faults.min_vehicles", f"{self.min_vehicles} is more than the run's {len(ids)} "
+                             "vehicle(s)")
         crashed: dict[str, float] = {}
         for i, e in enumerate(self.events):
             key = f"faults.events[{i}]"
