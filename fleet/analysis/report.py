@@ -32,7 +32,7 @@ import json
 import logging
 import math
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -1171,7 +1171,12 @@ def _save(fig: Any, path: Path, written: list[Path]) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)  # the Agg canvas, whatever backend pyplot may have elsewhere
-    fig.savefig(path, dpi=DPI)
+    try:
+        fig.savefig(path, dpi=DPI)
+    except OSError as exc:  # a full disk: no half-written figure left, the file named
+        with suppress(OSError):
+            path.unlink()
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
     written.append(path)
 
 
