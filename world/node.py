@@ -202,7 +202,10 @@ class WorldNode(Node[dict[str, Thrust], None]):
     def wait_for_recorder(self, k: int) -> End | None:
         """Back-pressure: hold tick k until the recorder has acknowledged Truth(k − W) — or it is
         lost, a signal comes, or ``stall_timeout_s`` passes (an abort each)."""
+        t0 = time.perf_counter()
         ok = self.mb.wait(lambda: k - self.acked <= self.window or bool(self.other_lost()), self.conf.stall_timeout_s)
+        self.counters["recorder_waits"] = self.counters.get("recorder_waits", 0.0) + 1.0
+        self.counters["recorder_wait_s"] = self.counters.get("recorder_wait_s", 0.0) + time.perf_counter() - t0
         if self.other_lost():
             role, pid = self.other_lost()[0]
             return self.abort(f"{role} {pid} disappeared (process lost)", k)
