@@ -478,6 +478,70 @@ def test_first_failure_prefers_a_cause_to_its_consequences(tmp_path):
     assert stopped == "interrupted (SIGINT)"
 
 
+def test_first_failure_tells_an_ending_process_from_a_stalled_one(tmp_path):
+    """Recorded exits and snapshots (no processes): a recorder the world lost while it was still
+    writing metrics.json after a full disk (alive then, exit 5 later) is named by its own words;
+    the same recorder exiting 1 after the launcher's SIGTERM stopped responding. A vehicle that
+    lost the world after the world's abort line says nothing of the world; before it, it does."""
+
+    class P:
+        def __init__(self, rc):
+            self.returncode, self.pid = rc, 0
+
+    def child(name, rc, t, log=""):
+        path = tmp_path / f"{name}-{rc}.log"  # the recorder twice: a log each
+        path.write_text(log)
+        return launcher.Child(name, P(rc), path, exit_t=t)
+
+    world = child("world", 1, 5.0, "world: run aborted at tick 630: recorder recorder disappeared (process lost)\n")
+    full = child("recorder", 5, 7.0, "recorder: No space left on device (RUN/trace.csv)\n")
+    vehicle = child("vehicle-a", 4, 6.0)
+    at_abort = launcher.Snapshot(4.9, "world-abort", "world", {"recorder": "alive but silent", "vehicle-a": "alive"})
+    reason = launcher.first_failure([world, full, vehicle], world, snapshots=[at_abort])
+    assert reason.startswith("recorder: No space left on device (RUN/trace.csv)"), reason
+    assert reason.endswith("the world aborted at tick 630: recorder recorder disappeared (process lost)")
+    paused = child("recorder", 1, 7.0)  # continued and ended by the launcher: a consequence of its stall
+    reason = launcher.first_failure([world, paused, vehicle], world, snapshots=[at_abort],
+                                    signalled={"recorder": 6.5})
+    assert reason.startswith("recorder stopped responding: the world lost it at tick 630 (alive but silent;"), reason
+    lost_after = launcher.Snapshot(5.0, "world-lost", "vehicle-a", {"world": "alive but silent"})
+    reason = launcher.first_failure([world, full, vehicle], world, snapshots=[at_abort, lost_after])
+    assert reason.startswith("recorder: No space left on device"), reason
+    lost_before = launcher.Snapshot(4.0, "world-lost", "vehicle-a", {"world": "stopped (SIGSTOP)"})
+    reason = launcher.first_failure([world, full, vehicle], world, snapshots=[lost_before, at_abort])
+    assert reason.startswith("world stopped responding: vehicle-a lost it (stopped (SIGSTOP);"), reason
+
+
+def test_the_pump_drains_another_pipe_before_a_watch_judges(tmp_path):
+    """Two pipes written in causal order (A, then B) but B's line handled first: the watch on B's
+    line that drains A's pipe first sees A's line, whatever order the selector gives."""
+    from fleet.run.logtail import LogPump, LogTail
+
+    seen: list[str] = []
+    a = LogTail(tmp_path / "a.log", watch={"A aborted": lambda line: seen.append(line)})
+    pump = LogPump()
+    holder: dict[str, LogTail] = {}
+
+    def on_b(line: str) -> None:
+        pump.drain(holder["a"])
+        seen.append(line)
+
+    b = LogTail(tmp_path / "b.log", watch={"lost A": on_b})
+    holder["a"] = a
+    wa, wb = pump.pipe(a), pump.pipe(b)
+    try:
+        wait_for(lambda: len(pump._sel.get_map()) == 3, 10, "both pipes registered")
+        with pump._lock:  # hold the pump between the two writes: both pipes readable in one select
+            os.write(wa, b"A aborted\n")
+            os.write(wb, b"B lost A\n")
+        wait_for(lambda: len(seen) == 2, 10, "both lines")
+    finally:
+        os.close(wa)
+        os.close(wb)
+        pump.close()
+    assert seen == ["A aborted", "B lost A"]
+
+
 # ---- no orphan, ever ------------------------------------------------------------------------------------
 
 

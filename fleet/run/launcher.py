@@ -116,6 +116,9 @@ def claim_run_folder(out: Path) -> bool:
             raise RunFolderError(f"{out} is {what_is(out)}, not a folder")
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
+        except FileExistsError:  # a parent that is not a folder
+            raise RunFolderError(f"{out}: a parent is a file, not a folder") from None
+        try:
             out.mkdir()
             made = True
         except FileExistsError:
@@ -505,6 +508,9 @@ class Fleet:
         return dict.fromkeys(WORLD_GONE_TEXTS, lambda _line: self._snapshot("world-lost", name))
 
     def _snapshot(self, event: str, who: str) -> None:
+        world = next((c for c in self.children if c.name == "world"), None)
+        if event == "world-lost" and world is not None and world.tail is not None and self.pump is not None:
+            self.pump.drain(world.tail)  # its abort line, written before it left, comes first
         states = {c.name: _proc_state(c.proc.pid) for c in [*self.children, *self.helpers] if c.exited() is None}
         self.snapshots.append(Snapshot(time.monotonic(), event, who, states))
 
@@ -869,12 +875,14 @@ def first_failure(children: list[Child], world: Child, *, signalled: dict[str, f
     recorder's :data:`fleet.run.storage.STORAGE_EXIT_CODE` is named by its own last line
     (``recorder: No space left on device (RUN/trace.csv)``). The world's own abort reason (its
     last log line, ``run aborted at tick K: …``) is a cause unless it only names a lost process:
-    then that process's own failure is the cause, or, if it was still running when the world
-    aborted (``snapshots``: what each process was doing then; without one, now), that it stopped
-    responding, with its state then (a paused process, a livelock). A process that lost the world
-    while the world was still running (a paused or hung world) makes that the cause: ``world
-    stopped responding``. The launcher's own stop (Ctrl-C, SIGTERM) is a cause at the time it was
-    asked. Consequences are reported only when no cause is known. Empty if no child failed."""
+    then that process's own failure is the cause (even when it exited after the world gave up on
+    it: a recorder still writing metrics.json after a full disk), or, if it was still running when
+    the world aborted (``snapshots``: what each process was doing then; without one, now), that it
+    stopped responding, with its state then (a paused process, a livelock). A process that lost
+    the world before the world's abort line, while the world was still running (a paused or hung
+    world), makes that the cause: ``world stopped responding``. The launcher's own stop (Ctrl-C,
+    SIGTERM) is a cause at the time it was asked. Consequences are reported only when no cause is
+    known. Empty if no child failed."""
     signalled = signalled or {}
     by_name = {c.name: c for c in children}
     abort_k, abort_reason = None, ""
@@ -890,16 +898,26 @@ def first_failure(children: list[Child], world: Child, *, signalled: dict[str, f
         causes.append((stop_t, stop_reason))
     at_abort = next((snap for snap in snapshots if snap.event == "world-abort"), None)
     for snap in snapshots:  # a process lost the world while the world was still running
+        if snap.event == "world-abort":
+            break  # lost after the world's abort: it was ending, not hung
         state = snap.states.get(world.name)
         if snap.event == "world-lost" and state is not None and state not in GONE_STATES:
             causes.append((snap.t, f"world stopped responding: {snap.who} lost it ({state}; {world.log_text()})"))
             break
+    def own_cause(c: Child | None) -> bool:
+        """Did ``c`` end by its own failure (not the launcher's doing, not the world's abort)?"""
+        rc = c.exited() if c is not None else None
+        if c is None or rc in (None, 0) or c is world:
+            return False
+        t = c.exit_t if c.exit_t is not None else math.inf
+        ours = c.name in signalled and signalled[c.name] <= t
+        return not ours and (rc not in (1, ABORTED_EXIT_CODE) or any(ln.startswith("Traceback") for ln in c.lines()))
+
     for c in children:
         rc = c.exited()
         if rc in (None, 0):
             continue
         t = c.exit_t if c.exit_t is not None else math.inf
-        ours = c.name in signalled and signalled[c.name] <= t
         if c is world and abort_k is not None:
             lost = LOST.search(abort_reason)
             if abort_reason.startswith("interrupted"):
@@ -911,7 +929,9 @@ def first_failure(children: list[Child], world: Child, *, signalled: dict[str, f
                     state = at_abort.states.get(name, "gone")
                 else:
                     state = _proc_state(who.proc.pid) if who is not None and who.exited() is None else "gone"
-                if who is None or state not in GONE_STATES:  # running then: it stopped answering
+                if own_cause(who):  # it failed itself (a full disk) and was still ending when the world gave up
+                    effects.append((t, f"world at tick {abort_k}: {abort_reason}"))
+                elif who is None or state not in GONE_STATES:  # running then: it stopped answering
                     causes.append((t, f"{name} stopped responding: the world lost it at tick {abort_k} "
                                       f"({state}; {who.log_text() if who else 'log: ?'})"))
                 else:
@@ -921,15 +941,11 @@ def first_failure(children: list[Child], world: Child, *, signalled: dict[str, f
             continue
         lines = c.lines()
         last = lines[-1] if lines else ""
-        traceback = any(ln.startswith("Traceback") for ln in lines)
         if rc == STORAGE_EXIT_CODE and last:  # the recorder's own words: "recorder: No space left on device (…)"
             text = f"{last.removeprefix('error: ')} ({c.log_text()})"
         else:
             text = f"{c.name} {_exit_text(rc)}" + (f": {last}" if last else "") + f" ({c.log_text()})"
-        if ours or (rc in (1, ABORTED_EXIT_CODE) and not traceback):
-            effects.append((t, text))
-        else:
-            causes.append((t, text))
+        (causes if own_cause(c) else effects).append((t, text))
     pick = min(causes or effects, default=None, key=lambda e: e[0])
     if pick is None:
         return ""

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import select
 import selectors
 import threading
 from collections.abc import Callable
@@ -141,6 +142,21 @@ class LogPump:
                 self._sel.register(r, selectors.EVENT_READ, tail)
             if stopping and len(self._sel.get_map()) == 1:
                 return
+
+    def drain(self, tail: LogTail) -> None:
+        """Read what ``tail``'s pipe holds now, without waiting (on the pump's thread only: from a
+        watch's callback). A callback that judges one process by another's output calls it first:
+        a line the other wrote before this one is then seen before it, whatever order the select
+        returned the pipes in (the world's abort line before a vehicle's "the world vanished")."""
+        fd = next((key.fd for key in self._sel.get_map().values() if key.data is tail), None)
+        while fd is not None and select.select([fd], [], [], 0)[0]:
+            try:
+                data = os.read(fd, READ_BYTES)
+            except OSError:
+                return
+            if not data:
+                return  # its end: the loop unregisters it
+            tail.feed(data)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Read what is left, until every pipe is at its end or ``timeout_s``; then stop (a pipe a
