@@ -14,6 +14,7 @@ import contextlib
 import copy
 import io
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,7 @@ from procs import fleet_cmd, processes_mentioning
 
 from fleet import cli
 from fleet.scenario.config import dump_scenario, load_scenario, read_raw
+from fleet.scenario.schema import MAX_FILE_BYTES, MAX_NESTING, MAX_STRING_CHARS
 
 pytestmark = pytest.mark.timeout(600)
 NAMES = ("1b", "2a", "3a", "4a-i", "5")
@@ -218,3 +220,57 @@ def test_fuzzed_scenarios_that_validate_run_as_short_fleets(case):
     for log in (out / "logs").glob("*.log") if (out / "logs").is_dir() else ():
         assert "Traceback" not in log.read_text(errors="replace"), log
     assert not processes_mentioning(str(out))
+
+
+# ---- hostile sizes and depths: refused by the caps (fleet/scenario/schema.py), in one short line ----------
+STRING_LENGTHS = (1, 4096, 4097, 100_000, 2_000_000)  # the cap: 4096 characters; 2 M: also past 1 MiB
+DEPTHS = (1, 5, 20, 40, 1000, 10_000, 100_000)  # the cap: 32 (the bundled scenarios: 5)
+FILE_BYTES = (MAX_FILE_BYTES - 1, MAX_FILE_BYTES + 1, 3 * MAX_FILE_BYTES, 8 * MAX_FILE_BYTES)
+
+
+@settings(FUZZ, max_examples=60)
+@given(st.sampled_from(NAMES), st.sampled_from(("string", "array", "inline-table", "dotted", "padding")), st.data())
+def test_fuzzed_sizes_and_depths_are_refused_by_their_caps(name, kind, data):
+    """A bundled file made hostile: its name a string of up to 2 M characters, a key under
+    [scenario] whose value nests arrays or inline tables up to 100 000 deep (or a dotted key as
+    deep), comment lines padding the file to 8 MiB. Within the caps the file is what it was (a
+    name of 4096 characters, a file of 1 MiB: exit 0) or refused for what it is (an unknown key);
+    past a cap it is refused by that cap, in one line of at most 500 characters (the value never
+    echoed), within 5 s (a second on an idle machine; the parser never sees a file past the caps)."""
+    text = RAW_TEXT(name).decode()
+    head = f'name = "{name}"\n'
+    if kind == "string":
+        n = data.draw(st.sampled_from(STRING_LENGTHS))
+        text = text.replace(head, f'name = "{"x" * n}"\n', 1)
+        over = "at most 1048576 bytes" if len(text.encode()) > MAX_FILE_BYTES else \
+            f"at most {MAX_STRING_CHARS}" if n > MAX_STRING_CHARS else None
+    elif kind == "padding":
+        n = data.draw(st.sampled_from(FILE_BYTES))
+        line = "#" * 99 + "\n"
+        pad = n - len(text.encode())
+        text += line * (pad // len(line)) + "#" * (pad % len(line) - 1) + "\n"
+        assert len(text.encode()) == n
+        over = "at most 1048576 bytes" if n > MAX_FILE_BYTES else None
+    else:
+        d = data.draw(st.sampled_from(DEPTHS))
+        value = {"array": "[" * d + "1" + "]" * d, "inline-table": "{a = " * d + "1" + "}" * d}.get(kind)
+        line = f"deep = {value}" if value is not None else "deep" + ".a" * d + " = 1"
+        text = text.replace(head, head + line + "\n", 1)
+        over = "at most 1048576 bytes" if len(text.encode()) > MAX_FILE_BYTES else \
+            f"nested more than {MAX_NESTING} deep" if d + 2 > MAX_NESTING else None
+    FUZZ_DIR.mkdir(exist_ok=True)
+    path = FUZZ_DIR / "hostile.toml"
+    path.write_text(text, encoding="utf-8")
+    t0 = time.monotonic()
+    rc, out, err = _show(["show", str(path)])
+    took = time.monotonic() - t0
+    lines = err.strip().splitlines()
+    assert "Traceback" not in err and took < 5.0, (kind, took)
+    if over is not None:
+        assert rc == 2 and len(lines) == 1 and str(path) in lines[0] and over in lines[0], (kind, err[:300])
+        assert len(lines[0]) <= 500 + len(str(path)), len(lines[0])
+    elif kind in ("string", "padding"):
+        assert rc == 0, err[:300]  # within the caps: the scenario as it was (its name, a comment)
+        _check(rc, out, err, (str(path),))  # and what it prints loads back to itself
+    else:
+        assert rc == 2 and len(lines) == 1 and "unknown key" in lines[0], err[:300]

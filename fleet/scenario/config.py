@@ -505,11 +505,24 @@ def toml_nesting(text: str) -> int:
     return deepest
 
 
+_TOML_NOT_KEY = re.compile(r"[^\w \t.\-]+")  # what ends a (dotted) key: '=', brackets, commas, newlines, …
+
+
+def toml_dots(text: str) -> int:
+    """The most dots of one dotted key (or header) of TOML ``text``, outside strings and comments,
+    without parsing it: ``a.b.c = 1`` is 2. A number has at most one (``1.5``). Linear in the text:
+    the parser takes time quadratic in a key's dots (10 000 of them: most of a minute)."""
+    return max((piece.count(".") for piece in _TOML_NOT_KEY.split(_TOML_OPAQUE.sub("", text))), default=0)
+
+
 def _parse_toml(text: str, label: str, key: str, *, prefix: str = "") -> dict[str, Any]:
-    """``text`` parsed (``prefix`` + text for a ``--set`` value), its nesting checked before and after
-    (dotted keys nest without brackets); errors name ``label`` and ``key``."""
+    """``text`` parsed (``prefix`` + text for a ``--set`` value), its nesting checked before (brackets,
+    and the dots of one key: dotted keys nest without brackets) and after (headers and dotted keys
+    together); errors name ``label`` and ``key``."""
     if toml_nesting(text) > MAX_NESTING:
         raise ScenarioError(label, key, f"arrays or tables nested more than {MAX_NESTING} deep")
+    if toml_dots(text) >= MAX_NESTING:
+        raise ScenarioError(label, key, f"tables nested more than {MAX_NESTING} deep (dotted keys or headers)")
     try:
         data = tomllib.loads(prefix + text)
     except tomllib.TOMLDecodeError as exc:
