@@ -350,3 +350,22 @@ def test_duration_changes_the_run_and_keeps_the_mission():
     assert (by_set.duration_s, by_set.mission_s) == (20.0, None)  # the file's key changed: the mission with it
     kept = load_scenario("4b", overrides=(("scenario.mission_s", 100.0),), duration_s=20.0).scenario
     assert kept.mission_s == 100.0
+
+
+def test_the_fleet_left_passes_exactly_when_enough_vehicles_are_not_lost():
+    """fleet_verdict over every set of lost vehicles of a fleet of four and every faults.min_vehicles
+    0…4: it fails exactly when fewer than min_vehicles are left, naming every lost one (and an
+    empty fleet as such)."""
+    from itertools import combinations
+
+    from fleet.run.metrics import fleet_verdict
+
+    ids = ("auv1", "auv2", "asc1", "asc2")
+    for n_lost in range(len(ids) + 1):
+        for lost in combinations(ids, n_lost):
+            for need in range(len(ids) + 1):
+                failures = fleet_verdict(ids, list(lost), need)
+                assert (failures == []) == (len(ids) - n_lost >= need), (lost, need, failures)
+                if failures:
+                    assert len(failures) == 1 and all(v in failures[0] for v in lost)
+                    assert failures[0].startswith("no vehicle left") == (n_lost == len(ids))
