@@ -47,6 +47,7 @@ class BadInput:
     files: dict[str, bytes] = field(default_factory=dict)
     dirs: tuple[str, ...] = ()
     main_before: str = "ok"  # what main did before this work (for the table): "ok" or what broke
+    links: dict[str, str] = field(default_factory=dict)  # symbolic links to make: name → target
 
 
 def _sc(content: bytes) -> dict[str, bytes]:
@@ -55,6 +56,11 @@ def _sc(content: bytes) -> dict[str, bytes]:
 
 def _with_name(name: str) -> bytes:
     return GOOD.replace('name = "c1"', f"name = {name}").encode()
+
+
+HUGE = GOOD.encode() + b"#" * (2 << 20) + b"\n"  # 2 MiB: past the 1 MiB cap of a scenario file
+DEEP = "[" * 10_000 + "]" * 10_000  # an array nested 10 000 deep: past the cap of 32
+LONG = "x" * 100_000  # a string of 100 000 characters: past the cap of 4096
 
 
 BAD_INPUTS: tuple[BadInput, ...] = (
@@ -86,6 +92,33 @@ BAD_INPUTS: tuple[BadInput, ...] = (
              _sc(b'vehicles = []\n[scenario]\nname = "x"\nduration_s = 1.0\n')),
     BadInput("duration-zero", "duration_s = 0", ("show", SC), (SC, "scenario.duration_s", "positive"),
              _sc(GOOD.replace("duration_s = 2.0", "duration_s = 0.0").encode())),
+    # -- hostile files: refused before they cost anything (the caps of fleet/scenario/schema.py)
+    BadInput("file-huge", "a scenario file of 2 MiB (cap 1 MiB, checked before reading)", ("show", SC),
+             (SC, "at most 1048576 bytes"), _sc(HUGE), main_before="a 50 MB file: no answer in 120 s"),
+    BadInput("file-deep", "an array nested 10 000 deep (cap 32, checked before parsing)", ("show", SC),
+             (SC, "nested more than 32 deep"), _sc(with_lines(f"deep = {DEEP}")),
+             main_before="RecursionError, a 3 000-line traceback"),
+    BadInput("file-deep-tables", "tables nested 100 000 deep by one dotted key (its dots counted before parsing)",
+             ("show", SC), (SC, "nested more than 32 deep"), _sc(with_lines("a" + ".a" * 100_000 + " = 1")),
+             main_before="parsed: 10 000 deep took 49 s (quadratic in the dots)"),
+    BadInput("extends-huge", "a file extending a base of 2 MiB", ("show", SC), ("base.toml", "at most 1048576 bytes"),
+             {SC: b'[scenario]\nextends = "base.toml"\n', "base.toml": HUGE}, main_before="—"),
+    BadInput("extends-deep", "a file extending a base nested 10 000 deep", ("show", SC),
+             ("base.toml", "nested more than 32 deep"),
+             {SC: b'[scenario]\nextends = "base.toml"\n', "base.toml": with_lines(f"deep = {DEEP}")}, main_before="—"),
+    BadInput("string-huge", "a description of 100 000 characters (cap 4096)", ("show", SC),
+             (SC, "scenario.description", "at most 4096"),
+             _sc(GOOD.replace('name = "c1"', f'name = "c1"\ndescription = "{LONG}"').encode()),
+             main_before="a 50 MB description accepted and echoed"),
+    BadInput("key-huge", "an unknown key of 100 000 characters", ("show", SC), (SC, "unknown key"),
+             _sc(with_lines(f"{LONG} = 1")), main_before="an error line of 100 000 characters"),
+    BadInput("set-string-huge", "--set a description of 100 000 characters", ("show", SC, "--set",
+             f"scenario.description={LONG}"), (SC, "scenario.description", "at most 4096"), _sc(GOOD.encode()),
+             main_before="accepted"),
+    BadInput("set-deep", "--set a value nested 10 000 deep", ("show", SC, "--set", f"scenario.description={DEEP}"),
+             ("--set", "nested more than 32 deep"), _sc(GOOD.encode()), main_before="RecursionError traceback"),
+    BadInput("faults-min-vehicles", "faults.min_vehicles above the number of vehicles", ("show", SC),
+             (SC, "faults.min_vehicles", "more than"), _sc(with_lines("[faults]", "min_vehicles = 2")), main_before="—"),
     # -- physics of plant_overrides
     BadInput("plant-mass-zero", "plant_overrides m = 0", ("show", SC), (SC, "plant_overrides.m", "positive"),
              _sc(with_lines(vehicle=("plant_overrides = {m = 0.0}",))), main_before="accepted; world traceback, 30 s"),
@@ -162,6 +195,9 @@ BAD_INPUTS: tuple[BadInput, ...] = (
              {SC: GOOD.encode(), "f": b"x"}, main_before="traceback after 'running'"),
     BadInput("opt-out-unwritable", "--out where no folder can be made (/sys)", ("run", SC, "--out", "/sys/fleet-run"),
              ("--out", "/sys/fleet-run", "cannot create"), _sc(GOOD.encode()), main_before="traceback after 'running'"),
+    BadInput("opt-out-dangling", "--out a dangling symbolic link", ("run", SC, "--out", "ln"),
+             ("--out", "ln", "symbolic link", "does not exist"), _sc(GOOD.encode()), links={"ln": "nowhere/x"},
+             main_before="described as “a file”"),
     BadInput("opt-out-not-empty", "--out a folder with files", ("run", SC, "--out", "d"), ("--out", "d", "not empty"),
              {SC: GOOD.encode(), "d/x": b"x"}),
     BadInput("opt-out-empty-text", "--out ''", ("run", SC, "--out", " "), ("--out", "must name a folder"),
@@ -198,8 +234,8 @@ class Fault:
 
 FAULTS: tuple[Fault, ...] = (
     Fault("recorder-killed", "the recorder killed (SIGKILL) mid-run", "test_contract.py::test_killed_recorder_is_the_reason",
-          "exit 1; reason “recorder was killed by SIGKILL … the world aborted at tick K: recorder recorder disappeared”",
-          "“channel exited with code 1”"),
+          "exit 1; reason “recorder was killed by SIGKILL … the world aborted at tick K: recorder recorder disappeared”; metrics.json `ticks` = K (the world's count)",
+          "“channel exited with code 1”; then “0 tick(s) = 0 s simulated”"),
     Fault("channel-killed", "the channel killed (SIGKILL) mid-run", "test_contract.py::test_killed_channel_is_the_reason",
           "exit 1; reason “channel was killed by SIGKILL …”", "“channel exited with code -9”"),
     Fault("vehicle-paused", "a vehicle paused (SIGSTOP) mid-run", "test_contract.py::test_paused_vehicle_is_the_reason",
@@ -226,7 +262,64 @@ FAULTS: tuple[Fault, ...] = (
     Fault("same-second-default", "two runs started within one second, default folder",
           "test_contract.py::test_default_folders_of_runs_in_one_second_differ",
           "the second gets …-2 (claimed atomically)", "they collided on one folder"),
-    Fault("fuzz", "≥ 300 generated scenario files and --set values (hypothesis)",
+    Fault("all-vehicles-lost", "every vehicle lost (a scheduled crash of each; fewer left than `faults.min_vehicles`)",
+          "test_faults_fleet.py::test_losing_every_vehicle_fails_the_verdict_whatever_the_timing",
+          "the run completes, the verdict fails “no vehicle left: auv1, asc1, auv2 lost …” (`--strict`: exit 3), the same bytes and outcome twice; no row at t = duration",
+          "verdict ok, exit 0 or 1 by timing; a row at t = duration"),
+    Fault("forkserver-killed", "the vehicles' fork server killed (SIGKILL) mid-run",
+          "test_contract.py::test_killed_fork_server_is_the_reason",
+          "exit 1; reason “forkserver was killed by SIGKILL …”; the verdict fails", "exit 0, verdict ok, reason empty"),
+    Fault("disk-full", "`--out` on a 500 KiB tmpfs: the disk fills mid-run",
+          "test_contract.py::test_a_full_disk_is_named_and_tears_no_row",
+          "exit 1; reason “recorder: No space left on device (RUN/trace.csv) …”; every CSV ends with a whole row, as many as metrics.json `files` says",
+          "torn rows; “vehicle-auv1 exited with code 4”"),
+    Fault("disk-full-report", "`fleet report` of that folder, on that full disk",
+          "test_contract.py::test_report_on_a_full_disk_is_one_line",
+          "exit 1, one line “cannot write the report: No space left on device (…png)”; with `--out` elsewhere: the figures, no warning",
+          "an ENOSPC traceback"),
+    Fault("disk-full-at-start", "`--out` on a 120 KiB tmpfs: no room to record a run",
+          "test_contract.py::test_a_disk_too_full_to_start_is_named_at_once",
+          "exit 1 at once; reason “recorder: No space left on device (RUN): … KiB free, at least … KiB needed …”; the CSV headers",
+          "“recorder exited with code 1”, its log empty"),
+    Fault("disk-filled", "the device filled by something else while the run records (its log refused too)",
+          "test_contract.py::test_a_disk_filled_under_the_run_still_names_the_recorder",
+          "exit 1; reason “recorder: No space left on device (RUN/…csv)” from the launcher's memory of its output; whole rows",
+          "—"),
+    Fault("disk-full-wrapper", "a device that refuses a write part-way (ENOSPC, EIO, EDQUOT; any user)",
+          "test_storage.py::test_a_refused_write_keeps_whole_rows_and_names_the_file",
+          "the file cut back to its last whole row, StorageError naming it; the recorder's run `failed`, metrics.json `files` counts the rows",
+          "—"),
+    Fault("recorder-paused-in-lease", "the recorder paused (SIGSTOP) 3 s, lease 5 s",
+          "test_contract.py::test_a_recorder_paused_within_the_lease_costs_nothing",
+          "exit 0, completed, trace.csv byte-identical to an unpaused run (the world waits for the recorder's Ack)",
+          "8 s of 10: once exit 1, the ticks of the stall never recorded"),
+    Fault("recorder-paused", "the recorder paused beyond the lease (2 s)",
+          "test_contract.py::test_a_paused_process_beyond_the_lease_is_the_reason",
+          "exit 1; reason “recorder stopped responding: the world lost it at tick K (stopped (SIGSTOP); …)”",
+          "“vehicle-auv2 exited with code 4”"),
+    Fault("channel-paused", "the channel paused beyond the lease",
+          "test_contract.py::test_a_paused_process_beyond_the_lease_is_the_reason",
+          "exit 1; reason “channel stopped responding: the world lost it at tick K (stopped (SIGSTOP); …)”",
+          "“channel exited with code 1”"),
+    Fault("world-paused", "the world paused beyond the lease",
+          "test_contract.py::test_a_paused_process_beyond_the_lease_is_the_reason",
+          "exit 1; reason “world stopped responding: vehicle-… lost it (stopped (SIGSTOP); …)”",
+          "a vehicle's exit code"),
+    Fault("ctrl-c-any-moment", "Ctrl-C at 0, 0.1, 0.4, 1, 2, 3 s after `fleet`'s first line (its signal handlers; the interpreter's start before it is Python's own), when the folder is claimed (the world's port not open), the world started, the headers written, mid-run",
+          "test_contract.py::test_ctrl_c_at_any_moment_exits_130_within_3_s",
+          "exit 130 within 3 s, no traceback anywhere; before the folder: “nothing was written”; after: every CSV with its header, metrics.json `interrupted`, `reason` = `launcher.reason` = “interrupted (SIGINT)”, `ticks`",
+          "exit 1 ~29 s later, 0-byte CSVs; at 0.4 s a traceback (exit −2)"),
+    Fault("sigterm", "SIGTERM mid-run", "test_contract.py::test_sigterm_exits_143_and_says_so",
+          "exit 143 within 3 s; “interrupted (SIGTERM): stopped at tick K of N …”; whole rows", "exit 1"),
+    Fault("sweep-ctrl-c", "Ctrl-C of `fleet sweep` started with SIGINT ignored (a background job without job control)",
+          "test_experiments.py::test_sweep_ctrl_c_stops_cleanly",
+          "the running fleet interrupted (exit 130), the next `not_started`, exit 1",
+          "SIGINT ignored: the batch ran on, started its second run"),
+    Fault("folder-cut", "a run folder cut: a torn last row, a trace cut in half, a broken metrics.json",
+          "test_contract.py::test_readers_say_a_folder_is_cut_short",
+          "`fleet report`, `load_run`: the whole rows, a warning naming the file (“its last row is cut short”, “N rows, the recorder wrote M”); metrics.json named in the error",
+          "read silently (`0.` as 0.0); a bare JSONDecodeError"),
+    Fault("fuzz", "≥ 300 generated scenario files and --set values (hypothesis), some megabytes long or nested deep",
           "test_fuzz.py::test_fuzzed_scenarios_validate_or_fail_in_one_line",
           "exit 0 or 2, one line, no traceback", "—"),
 )

@@ -41,6 +41,18 @@ def processes_mentioning(*texts: str) -> list[int]:
     return out
 
 
+def catches_sigterm(pid: int) -> bool:
+    """Has ``pid`` a handler of SIGTERM (``SigCgt`` of /proc/PID/status)? A ``fleet`` process has
+    one from its first line on (fleet/run/interrupt.py ``defer``); the interpreter's own start
+    before it catches SIGINT only (as ``KeyboardInterrupt``, a traceback no code of fleet can catch)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return False
+    caught = next((int(ln.split()[1], 16) for ln in status.splitlines() if ln.startswith("SigCgt:")), 0)
+    return bool(caught >> (signal.SIGTERM - 1) & 1)
+
+
 def wait_for(cond, timeout_s: float, what: str):
     """Poll ``cond`` until it returns something true (returned), or fail after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
@@ -66,12 +78,13 @@ def interrupt_when(proc, cond, timeout_s: float, what: str, wait_s: float = 120)
 
 
 def assert_batch_interrupted(proc, stdout: str, stderr: str, rows: list[dict]) -> None:
-    """A batch stopped by Ctrl-C in its first run: exit 1, said so, that run ``aborted`` (its exit
-    code 1, the reason "interrupted"), the next one ``not_started``."""
+    """A batch stopped by Ctrl-C in its first run: exit 1, said so, that run ``interrupted`` (the
+    exit code of a ``fleet run`` stopped by SIGINT, 130; the reason "interrupted (SIGINT)"), the
+    next one ``not_started``."""
     assert proc.returncode == 1, stdout + stderr
     assert "interrupted" in stderr
-    assert rows[0]["status"] == "aborted" and rows[0]["exit_code"] == "1", rows[0]
-    assert "interrupted" in rows[0]["reason"]
+    assert rows[0]["status"] == "interrupted" and rows[0]["exit_code"] == "130", rows[0]
+    assert rows[0]["reason"] == "interrupted (SIGINT)", rows[0]
     assert rows[1]["status"] == "not_started"
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import json
 import math
 import multiprocessing
@@ -21,12 +22,13 @@ import re
 import signal
 import subprocess
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 from contract_cases import BAD_INPUTS, FAULTS, GOOD, BadInput, render_table
-from procs import alive, fleet_cmd, processes_mentioning, wait_for
+from procs import alive, catches_sigterm, fleet_cmd, processes_mentioning, wait_for
 
 from fleet import cli
 from fleet.bus.messages import ChannelEvents, Control, Finished, PacketFate, Telemetry, Truth, VehicleTruth
@@ -55,6 +57,8 @@ def _prepare(case: BadInput, root: Path) -> list[str]:
         (root / name).write_bytes(data)
     for d in case.dirs:
         (root / d).mkdir()
+    for name, target in case.links.items():
+        (root / name).symlink_to(target)
     return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
 
 
@@ -379,6 +383,9 @@ def test_killed_recorder_is_the_reason(tmp_path):
     assert res.returncode == 1
     assert reason.startswith("recorder was killed by SIGKILL"), reason
     assert "the world aborted at tick" in reason and f"fleet: run failed: {reason}" in res.stderr
+    # how far the run got is the world's count (the recorder wrote no metrics): its abort's tick
+    k = int(re.search(r"the world aborted at tick (\d+)", reason).group(1))
+    assert k > 0 and m["ticks"] == k and m["sim_time_s"] == pytest.approx(k * 0.05)
 
 
 def test_killed_channel_is_the_reason(tmp_path):
@@ -608,3 +615,304 @@ def test_streamed_disagreement_equals_the_dict_of_every_tick():
             rows[f"v{v}"] = [{"k": k, "t": k * 0.1, **({"gamma": rng.random()} if rng.random() > 0.1 else {}),
                               **({"gamma_offset": rng.random()} if rng.random() > 0.5 else {})} for k in ks]
         assert metrics.disagreement(rows) == by_dict(rows)
+
+
+# ---- the fork server: supervised like every child -------------------------------------------------------
+
+
+def test_killed_fork_server_is_the_reason(tmp_path):
+    """kill -9 of the vehicles' parent: every vehicle dies with it (PDEATHSIG); its death is the
+    run's failure, named with its status, and the verdict fails on the empty fleet."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_cmd("run", "3a", "--controller", "flc", "--duration", "60", "--out", str(out),
+                                      "--no-rrd", "-q"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        server = wait_for(lambda: [p for p in processes_mentioning(str(out))
+                                   if b"\0fleet.run.forkserver\0" in Path(f"/proc/{p}/cmdline").read_bytes()], 60,
+                          "the fork server")[0]
+        wait_for(lambda: (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 4000, 90,
+                 "the run to be under way")
+        os.kill(server, signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    m = json.loads((out / "metrics.json").read_text())
+    assert proc.returncode == 1, err
+    assert m["launcher"]["reason"].startswith("forkserver was killed by SIGKILL"), m["launcher"]["reason"]
+    assert m["launcher"]["processes"]["forkserver"] == -9
+    assert not m["verdict"]["ok"]
+    assert wait_for(lambda: not processes_mentioning(str(out)), 15, "no orphans") is True
+
+
+# ---- a full disk: named, nothing torn (a real tmpfs as root; tests/test_storage.py: the wrapper) ---------
+
+
+@contextlib.contextmanager
+def small_disk(path: Path, size: str):
+    """A tmpfs of ``size`` mounted at ``path`` (root only: CI runs as root; tests/test_storage.py
+    checks the same contract through a fault-injecting wrapper for any user)."""
+    if os.geteuid() != 0:
+        pytest.skip("a tmpfs needs root (tests/test_storage.py covers this contract through a wrapper)")
+    path.mkdir(parents=True, exist_ok=True)
+    subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], check=True)
+    try:
+        yield path
+    finally:
+        subprocess.run(["umount", "-l", str(path)], check=False)
+
+
+def _whole_rows(out: Path, metrics: dict) -> None:
+    """Every CSV ends with a complete row, each row has the header's cells, and there are as many
+    as metrics.json says the recorder wrote (when it could write metrics.json)."""
+    for name in ("trace.csv", "timing.csv", "events.csv"):
+        data = (out / name).read_bytes()
+        assert data.endswith(b"\n"), name
+        rows = list(csv.reader(io.StringIO(data.decode())))
+        assert rows and all(len(r) == len(rows[0]) for r in rows), name
+        if "files" in metrics:
+            assert len(rows) - 1 == metrics["files"][name]["rows"], name
+
+
+@pytest.fixture(scope="module")
+def full_disk(tmp_path_factory):
+    """``fleet run 3a --duration 60`` into a 500 KiB tmpfs: the recorder runs out of room mid-run."""
+    disk = tmp_path_factory.mktemp("full") / "disk"
+    with small_disk(disk, "500k"):
+        out = disk / "run"
+        res = subprocess.run(fleet_cmd("run", "3a", "--controller", "flc", "--duration", "60", "--out", str(out),
+                                       "--no-rrd"), capture_output=True, text=True, timeout=300)
+        yield out, res
+
+
+def test_a_full_disk_is_named_and_tears_no_row(full_disk):
+    out, res = full_disk
+    m = json.loads((out / "metrics.json").read_text())
+    reason = m["launcher"]["reason"]
+    assert res.returncode == 1, res.stderr
+    assert re.match(rf"recorder: No space left on device \({re.escape(str(out))}/(trace|timing|events)\.csv\)",
+                    reason), reason
+    assert m["status"] == "failed" and m["reason"].startswith("recorder: No space left on device (")
+    assert f"fleet: run failed: {reason}" in res.stderr and "Traceback" not in res.stderr + res.stdout
+    assert "recorder: No space left on device" in (out / "logs" / "recorder.log").read_text()
+    _whole_rows(out, m)
+    assert 0 < m["files"]["trace.csv"]["rows"] < 3 * 300  # part of the run, every row it has whole
+
+
+def test_report_on_a_full_disk_is_one_line(full_disk):
+    out, _ = full_disk
+    res = subprocess.run(fleet_cmd("report", str(out)), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "No space left on device" in lines[0] and str(out) in lines[0], res.stderr
+    from fleet import api
+
+    with warnings.catch_warnings():  # the folder itself reads whole: every row metrics.json counts, no warning
+        warnings.simplefilter("error")
+        run = api.load_run(out)
+    assert len(run.trace) == json.loads((out / "metrics.json").read_text())["files"]["trace.csv"]["rows"] > 0
+
+
+def test_a_disk_too_full_to_start_is_named_at_once(tmp_path):
+    with small_disk(tmp_path / "disk", "120k") as disk:
+        out = disk / "run"
+        t0 = time.monotonic()
+        res = subprocess.run(fleet_cmd("run", "3a", "--controller", "flc", "--duration", "60", "--out", str(out),
+                                       "--no-rrd", "-q"), capture_output=True, text=True, timeout=120)
+        reason = res.stderr.strip().splitlines()[0]
+        assert res.returncode == 1 and time.monotonic() - t0 < 60, res.stderr
+        assert reason.startswith(f"fleet: run failed: recorder: No space left on device ({out}): "), reason
+        for name in ("trace.csv", "timing.csv", "events.csv"):  # the headers all the same
+            assert len((out / name).read_text().splitlines()) == 1
+
+
+def test_a_disk_filled_under_the_run_still_names_the_recorder(tmp_path):
+    """Something else fills the device while the run records (the recorder's room for the end
+    gone, its log file refused): the reason still comes from the recorder's own words, which the
+    launcher kept in memory, and every complete row stays."""
+    with small_disk(tmp_path / "disk", "3m") as disk:
+        out = disk / "run"
+        proc = subprocess.Popen(fleet_cmd("run", "3a", "--controller", "flc", "--duration", "120", "--out", str(out),
+                                          "--no-rrd", "-q"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            wait_for(lambda: (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 20000, 120,
+                     "the run to be under way")
+            filler = disk / "filler"  # every byte the device has left
+            with open(filler, "wb", buffering=0) as f, contextlib.suppress(OSError):
+                while True:
+                    f.write(b"\0" * 65536)
+            _, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        (disk / "filler").unlink()
+        assert proc.returncode == 1, err
+        line = err.strip().splitlines()[0]
+        assert re.match(rf"fleet: run failed: recorder: No space left on device \({re.escape(str(out))}/\w+\.csv\)",
+                        line), err
+        assert "Traceback" not in err
+        log = (out / "logs" / "recorder.log").read_text()
+        # the log file kept the recorder's words, or the reason says it could not (the tail in memory had them)
+        assert "recorder: No space left on device" in log or "incomplete: No space left on device" in line, (log, line)
+        _whole_rows(out, {})
+
+
+# ---- stalls: within the lease they cost nothing, beyond it the stalled process is named -------------------
+
+
+def _stall_run(tmp_path: Path, name: str, role: str, pause_s: float | None, *extra: str):
+    """``fleet run 3a`` (FLC, 30 s) with ``role`` paused (SIGSTOP) once rows flow, for ``pause_s``
+    (None: until the launcher continues it); (result, metrics, trace bytes)."""
+    out = tmp_path / name
+    proc = subprocess.Popen(fleet_cmd("run", "3a", "--controller", "flc", "--duration", "30", "--out", str(out),
+                                      "--no-rrd", "-q", *extra), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    pid = None
+    try:
+        if role:
+            pid = _pid_of(out, role)
+            wait_for(lambda: (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 20000, 90,
+                     "the run to be under way")
+            os.kill(pid, signal.SIGSTOP)
+            if pause_s is not None:
+                time.sleep(pause_s)  # the fault itself: a pause of this length (not a synchronisation)
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGCONT)
+        stdout, stderr = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        if pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+    assert wait_for(lambda: not processes_mentioning(str(out)), 20, "no orphans") is True
+    m = json.loads((out / "metrics.json").read_text())
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), m, (out / "trace.csv").read_bytes()
+
+
+@pytest.mark.slow  # two 30 s runs of 3a, one with a 3 s pause
+def test_a_recorder_paused_within_the_lease_costs_nothing(tmp_path):
+    """3 s of SIGSTOP with a 5 s lease: the world waits for the recorder's acknowledgement (a window
+    of ticks), nothing is lost, the run completes with the trace of an unpaused run, byte for byte."""
+    lease = ("--set", "faults.lease_s=5.0")
+    _, _, clean = _stall_run(tmp_path, "clean", "", None, *lease)
+    res, m, paused = _stall_run(tmp_path, "paused", "recorder", 3.0, *lease)
+    assert res.returncode == 0, res.stderr
+    assert m["status"] == "completed" and m["reason"] == "" and m["files"]["trace.csv"]["rows"] == 3 * 150
+    assert paused == clean
+
+
+@pytest.mark.slow  # the lease, then the launcher's grace for the recorder (8 s) and the reap, each
+@pytest.mark.parametrize("role", ["recorder", "channel", "world"])
+def test_a_paused_process_beyond_the_lease_is_the_reason(tmp_path, role):
+    """Paused (SIGSTOP) for longer than a 2 s lease: the reason names it with its state, whatever it
+    does after the launcher continues it (a vehicle: tests test_paused_vehicle_is_the_reason)."""
+    res, m, _ = _stall_run(tmp_path, role, role, None, "--set", "faults.lease_s=2.0")
+    reason = m["launcher"]["reason"]
+    assert res.returncode == 1, res.stderr
+    if role == "world":
+        assert re.match(r"world stopped responding: (vehicle-\w+|channel|recorder) lost it \(stopped \(SIGSTOP\)",
+                        reason), reason
+    else:
+        assert reason.startswith(f"{role} stopped responding: the world lost it at tick "), reason
+        assert "(stopped (SIGSTOP);" in reason, reason
+
+
+# ---- Ctrl-C at any moment ------------------------------------------------------------------------------------
+
+HEADERS = {"trace.csv": "t,k,vehicle,", "timing.csv": "t,k,vehicle,key,value", "events.csv": "t_sent,"}
+
+
+def _interrupt(tmp_path: Path, when, sig: int = signal.SIGINT) -> tuple[subprocess.CompletedProcess, float, Path]:
+    """``fleet run 3a`` interrupted by ``sig`` once ``when(out)`` holds (or ``when`` seconds after
+    fleet's first line: before it, the interpreter's own start is no code of the project's);
+    (its result, seconds from the signal to its exit, its folder)."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen(fleet_cmd("run", "3a", "--controller", "flc", "--duration", "60", "--out", str(out),
+                                      "--no-rrd", "-q"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        if isinstance(when, float):
+            wait_for(lambda: catches_sigterm(proc.pid), 60, "fleet's first line (its signal handlers)")
+            time.sleep(when)  # the moment of the interrupt itself (not a synchronisation)
+        else:
+            wait_for(lambda: when(out), 120, "the moment")
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr), took, out
+
+
+MOMENTS = {
+    "at once": 0.0, "0.1 s": 0.1, "0.4 s": 0.4, "1 s": 1.0, "2 s": 2.0, "3 s": 3.0,
+    "the folder claimed (before the world's port is open)": lambda out: (out / "scenario.toml").exists(),
+    "the world started": lambda out: (out / "logs" / "world.log").exists(),
+    "the recorder's headers": lambda out: (out / "trace.csv").exists(),
+    "mid-run": lambda out: (out / "trace.csv").exists() and (out / "trace.csv").stat().st_size > 20000,
+}
+
+
+@pytest.mark.parametrize("moment", list(MOMENTS))
+def test_ctrl_c_at_any_moment_exits_130_within_3_s(tmp_path, moment):
+    res, took, out = _interrupt(tmp_path, MOMENTS[moment])
+    assert res.returncode == 130, res.stderr
+    assert took < 3.0, took
+    logs = "".join(p.read_text(errors="replace") for p in (out / "logs").glob("*.log")) if out.exists() else ""
+    assert "Traceback" not in res.stderr + res.stdout + logs
+    assert res.stderr.strip().splitlines()[-1].startswith("fleet: interrupted (SIGINT)"), res.stderr
+    if not (out / "scenario.toml").exists():  # before anything: nothing written, and it says so
+        assert "nothing was written" in res.stderr and not out.exists()
+        return
+    for name, head in HEADERS.items():  # at least the header of every CSV
+        assert (out / name).read_text().startswith(head), name
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "interrupted" and m["reason"] == m["launcher"]["reason"] == "interrupted (SIGINT)", m
+    assert m["launcher"]["exit_code"] == 130 and isinstance(m["ticks"], int)
+    assert f"stopped at tick {m['ticks']} of 1200" in res.stderr or m["ticks"] == 0
+    assert not processes_mentioning(str(out))
+
+
+def test_sigterm_exits_143_and_says_so(tmp_path):
+    res, took, out = _interrupt(tmp_path, MOMENTS["mid-run"], signal.SIGTERM)
+    m = json.loads((out / "metrics.json").read_text())
+    assert res.returncode == 143 and took < 3.0, (res.stderr, took)
+    assert m["status"] == "interrupted" and m["reason"] == m["launcher"]["reason"] == "interrupted (SIGTERM)"
+    assert m["verdict"]["failures"][0] == "run interrupted: interrupted (SIGTERM)"
+    assert 0 < m["ticks"] < 1200 and res.stderr.startswith("fleet: interrupted (SIGTERM): stopped at tick")
+    _whole_rows(out, m)
+
+
+# ---- readers say what is missing -----------------------------------------------------------------------------
+
+
+def test_readers_say_a_folder_is_cut_short(tmp_path):
+    """A real run's folder, cut: the torn last row of trace.csv and a trace cut in half are said (and
+    read as far as they are whole) by fleet report and load_run; a broken metrics.json is named."""
+    from fleet import api
+    from fleet.run.folder import RunFileError, RunFolderWarning
+
+    out = tmp_path / "run"
+    subprocess.run(fleet_cmd("run", "1b", "--controller", "flc", "--duration", "10", "--out", str(out), "--no-rrd",
+                             "-q"), check=True, capture_output=True, timeout=120)
+    trace = (out / "trace.csv").read_bytes()
+    lines = trace.splitlines(keepends=True)
+    (out / "trace.csv").write_bytes(b"".join(lines[:-1]) + lines[-1][:len(lines[-1]) // 2])  # torn last row
+    with pytest.warns(RunFolderWarning, match=r"trace\.csv: its last row is cut short"):
+        run = api.load_run(out)
+    assert len(run.trace) == len(lines) - 2
+    res = subprocess.run(fleet_cmd("report", str(out)), capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "fleet: warning: " in res.stderr and "cut short" in res.stderr, res.stderr
+    (out / "trace.csv").write_bytes(b"".join(lines[:len(lines) // 2]))  # cut in half, on a row
+    with pytest.warns(RunFolderWarning, match=rf"{len(lines) // 2 - 1} rows, the recorder wrote {len(lines) - 1}"):
+        half = api.load_run(out)  # (fleet report prints this warning as the one above: the same reader)
+    assert len(half.trace) == len(lines) // 2 - 1
+    (out / "metrics.json").write_text('{"status": "compl')
+    with pytest.raises(RunFileError, match=r"metrics\.json: not JSON"):
+        api.load_run(out)

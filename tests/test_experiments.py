@@ -11,6 +11,7 @@ import json
 import math
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -150,10 +151,13 @@ def test_sweep_bad_input_starts_nothing(tmp_path: Path) -> None:
 
 
 def test_sweep_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
+    """Started as a background job of a shell without job control (SIGINT inherited as ignored, so
+    Python installs no KeyboardInterrupt of its own), Ctrl-C still stops the batch in its first run."""
     out = tmp_path / "sweep"
     proc = subprocess.Popen([sys.executable, "-m", "fleet.cli", "sweep", "1b", "--duration", "300", "--jobs", "1",
                              "--grid", "channel.extra_delay_s=0,1", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
 
     def ticking() -> bool:  # rows, not just the header (the recorder writes that before the world's tick 0)
         return any(len(p.read_text().splitlines()) > 2 for p in out.glob("runs/000-*/trace.csv"))

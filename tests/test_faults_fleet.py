@@ -91,6 +91,33 @@ def test_scheduled_crash_is_reproducible_flagged_and_the_others_keep_formation(t
     assert m["verdict"]["ok"], m["verdict"]
 
 
+# -- every vehicle lost: an empty fleet never passes ------------------------------------------------------
+@pytest.mark.slow  # three fleets (tests/test_verdict.py: the rule on its own, every case)
+def test_losing_every_vehicle_fails_the_verdict_whatever_the_timing(tmp_path):
+    """Every vehicle's scheduled crash at 3 s of 6: the run completes (the world goes on with the held
+    plants), the verdict fails naming the empty fleet (--strict: exit 3), twice the same bytes and
+    the same outcome, and no row at t = duration (Truth(K), the final state, is no outer-loop step)."""
+    crash = events_arg(*({"at_s": 3.0, "vehicle": v, "kind": "crash"} for v in ("asc1", "auv1", "auv2")))
+    outs = [tmp_path / "a", tmp_path / "b"]
+    results = [run(out, 6, *crash, "--strict") for out in outs]
+    assert [r.returncode for r in results] == [3, 3], [r.stderr for r in results]
+    assert (outs[0] / "trace.csv").read_bytes() == (outs[1] / "trace.csv").read_bytes()
+    m, trace, _ = load(outs[0])
+    assert m["status"] == "completed" and m["degraded"] == ["asc1", "auv1", "auv2"]
+    assert m["verdict"]["ok"] is False
+    assert "no vehicle left: auv1, asc1, auv2 lost (at least 1 needed: faults.min_vehicles)" in m["verdict"]["failures"]
+    assert max(int(r["k"]) for r in trace) < m["ticks"] == 120
+    assert {v: m["launcher"]["processes"][f"vehicle-{v}"] for v in ("asc1", "auv1", "auv2")} == dict.fromkeys(
+        ("asc1", "auv1", "auv2"), 3)
+    # fewer than faults.min_vehicles left fails too: one of three lost, all three required
+    out = tmp_path / "min"
+    res = run(out, 6, *events_arg({"at_s": 3.0, "vehicle": "auv2", "kind": "crash"}), "--set", "faults.min_vehicles=3")
+    m, _, _ = load(out)
+    assert res.returncode == 0 and m["verdict"]["ok"] is False  # without --strict a failed verdict exits 0
+    want = "2 of 3 vehicles left (auv1, asc1; auv2 lost), fewer than faults.min_vehicles = 3"
+    assert want in m["verdict"]["failures"]
+
+
 # -- the other scheduled faults, in one run (one vehicle each) ------------------------------------
 @pytest.fixture(scope="module")
 def faulty(tmp_path_factory):
