@@ -121,8 +121,10 @@ class OCP:
     idx_init: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     idx_contr: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
     # parameter vector p = [ẑ_0 (4; 5 with the sway state), v̂_c (2), v̂_r (1), ũ_c (N), contractive
-    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs), separation (3·n_sep·N: c_x, c_y, R per stage and slot),
-    # the path's offset (2 for a line or a circle, else 0: ``path_offset``)]
+    # (a, b, [d], rhs), R_j² (n_obs), σ_j (n_obs), (λ, cos φ, sin φ) (the reference's lateral offset and
+    # heading turn in an encounter: 3 with separation),
+    # separation (3·n_sep·N: c_x, c_y, R per stage and slot), the path's offset (2 for a line or a circle,
+    # else 0: ``path_offset``)]
     n_contr_coef: int = 0
     n_sep: int = 0  # neighbour slots of the separation constraints (collision avoidance; 0: none)
     idx_s_sep: list[np.ndarray] = field(default_factory=list)  # slack variables s_j,k, k = 0 … N−1
@@ -181,10 +183,18 @@ class OCP:
         sigma: np.ndarray,
         v_r: float = 0.0,
         sep: np.ndarray | None = None,
+        lateral_m: float = 0.0,
+        heading_rad: float = 0.0,
     ) -> np.ndarray:
         sep = np.zeros(3 * self.n_sep * self.n_stages) if sep is None else np.asarray(sep, float)
-        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma, sep,
+        lat = encounter_params(lateral_m, heading_rad) if self.n_sep else []
+        return np.concatenate([z0, np.asarray(current, float), [float(v_r)], u_c, contr, r2_obs, sigma, lat, sep,
                                self.path_offset])
+
+
+def encounter_params(lateral_m: float, heading_rad: float) -> list[float]:
+    """The encounter's parameters of a [collision] OCP: (λ, cos φ, sin φ)."""
+    return [float(lateral_m), math.cos(heading_rad), math.sin(heading_rad)]
 
 
 def sway_rate(p: HydroParams, v: Any, u: Any, r: Any, lib: Any = math) -> Any:
@@ -303,6 +313,7 @@ class _StateCost:
     """ℓ_η of (4.32) at a state's own γ, against the detoured reference, and what is built with it."""
 
     sigma: ca.SX  # the detour sides σ_j, one per obstacle
+    lat: ca.SX  # the encounter's reference shaping (λ [m, + to port of travel], cos φ, sin φ): 3 with [collision]
     offset_sym: ca.SX  # the path's offset as symbols (a parameter of the NLP; 0 entries: none)
     offset: np.ndarray  # … and its value
     cost_p: ca.Function  # ℓ_η(z, σ, offset)
@@ -312,9 +323,11 @@ class _StateCost:
 
 
 def _state_cost(st: _Stage, path: Path, cfg: MPCConfig, *, n_obs: int,
-                detours: list[tuple[float, float, float]]) -> _StateCost:
+                detours: list[tuple[float, float, float]], lateral: bool = False) -> _StateCost:
     """ℓ_η = e_q + q_ψ·2(1 − cos(ψ − ψ_ref)), e_q = |p − p_ref|²_Q through the pseudo-Huber of the error
-    bound (module docstring), and the same as a sum of squares."""
+    bound (module docstring), and the same as a sum of squares. ``lateral`` ([collision]): p_ref moved by
+    a parameter λ [m] along the left normal of the direction of travel (every Function then takes λ after
+    σ); without it the Functions are the thesis's."""
     qx, qy, qpsi = cfg.q
     z, gam, tn, dirn = st.z, st.z[3], st.tn, st.dirn
     x_, y_, psi = z[0], z[1], z[2]
@@ -328,28 +341,37 @@ def _state_cost(st: _Stage, path: Path, cfg: MPCConfig, *, n_obs: int,
 
     px, py = detour_reference(path_p, gam, sigma, detours)
     dx, dy = path.dp(gam, ca)
-    # cos(ψ − ψ_ref), ψ_ref the heading of travel: atan2(dy, dx) for increasing γ, opposite for decreasing
-    cos_err = dirn * (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn
+    lat = ca.SX.sym("enc", 3 if lateral else 0)
+    lat_in = [lat] if lateral else []
+    # t̂, the unit tangent of travel: ψ_ref = atan2(dy, dx) for increasing γ, opposite for decreasing
+    tx, ty = dirn * dx / tn, dirn * dy / tn
+    if lateral:  # an encounter: p_ref moved by λ along the left normal of travel (λ < 0: to starboard), and
+        # ψ_ref turned by φ, (cos φ, sin φ) = (enc[1], enc[2]) (a yielding vehicle's escape heading)
+        tn_ = ca.sqrt(dx * dx + dy * dy)
+        px, py = px - lat[0] * dirn * dy / tn_, py + lat[0] * dirn * dx / tn_
+        tx, ty = lat[1] * tx - lat[2] * ty, lat[2] * tx + lat[1] * ty
+    # cos(ψ − ψ_ref)
+    cos_err = ca.cos(psi) * tx + ca.sin(psi) * ty if lateral else dirn * (ca.cos(psi) * dx + ca.sin(psi) * dy) / tn
     e_q = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2  # |p − p_ref|²_Q
     s_q = max(qx, qy) * cfg.error_bound_m**2
     if s_q > 0:  # pseudo-Huber: = e_q for e_q ≪ s_q, grows like √e_q beyond
         e_q = 2.0 * s_q * (ca.sqrt(1.0 + e_q / s_q) - 1.0)
     l_eta = e_q + qpsi * 2.0 * (1.0 - cos_err)
-    cost_p = ca.Function("l_eta", [z, sigma, P_off], [l_eta])
-    cost = ca.Function("l_eta", [z, sigma], [at_offset(l_eta)], ["z", "sigma"], ["l"])
+    cost_p = ca.Function("l_eta", [z, sigma, *lat_in, P_off], [l_eta])
+    cost = ca.Function("l_eta", [z, sigma, *lat_in], [at_offset(l_eta)], ["z", "sigma", *(["enc"] if lateral else [])],
+                       ["l"])
     # the same ℓ_η as a sum of squares |r_η|²: the pseudo-Huber h(e_q) = e_q·2/(1 + √(1 + e_q/s)), so the
     # position residual is Q^½(p − p_ref)·√(2/(1 + √(1 + e_q/s))) (a smooth, positive factor), and
     # 2(1 − cos(ψ − ψ_ref)) = |(cos ψ, sin ψ) − t̂|², t̂ the unit tangent of travel
     e_plain = qx * (x_ - px) ** 2 + qy * (y_ - py) ** 2
     huber = ca.sqrt(2.0 / (1.0 + ca.sqrt(1.0 + e_plain / s_q))) if s_q > 0 else 1.0
     r_eta = ca.vertcat(math.sqrt(qx) * (x_ - px) * huber, math.sqrt(qy) * (y_ - py) * huber,
-                       math.sqrt(qpsi) * (ca.cos(psi) - dirn * dx / tn),
-                       math.sqrt(qpsi) * (ca.sin(psi) - dirn * dy / tn))  # fmt: skip
-    residual_p = ca.Function("r_eta", [z, sigma, P_off], [r_eta])
+                       math.sqrt(qpsi) * (ca.cos(psi) - tx), math.sqrt(qpsi) * (ca.sin(psi) - ty))  # fmt: skip
+    residual_p = ca.Function("r_eta", [z, sigma, *lat_in, P_off], [r_eta])
     p_mod = ca.vertcat(px, py)
-    reference = ca.Function("p_ref", [gam, sigma], [at_offset(p_mod), at_offset(ca.jacobian(p_mod, gam))],
-                            ["gamma", "sigma"], ["p", "dp"])  # fmt: skip
-    return _StateCost(sigma=sigma, offset_sym=P_off, offset=offset, cost_p=cost_p, cost=cost,
+    reference = ca.Function("p_ref", [gam, sigma, *lat_in], [at_offset(p_mod), at_offset(ca.jacobian(p_mod, gam))],
+                            ["gamma", "sigma", *(["enc"] if lateral else [])], ["p", "dp"])  # fmt: skip
+    return _StateCost(sigma=sigma, lat=lat, offset_sym=P_off, offset=offset, cost_p=cost_p, cost=cost,
                       residual_p=residual_p, reference=reference)
 
 
@@ -382,20 +404,21 @@ class _Params:
     contr: ca.SX  # the contractive row's (a, b, [d], rhs)
     r2: ca.SX  # R_j² of the inflated obstacles
     sigma: ca.SX  # σ_j, the detour sides
+    lat: ca.SX  # the encounter's (λ, cos φ, sin φ): the reference's lateral offset and heading turn ([collision])
     sep: ca.SX  # the separation slots: (c_x, c_y, R) at 3 (k n_sep + j), stage k, slot j
     offset: ca.SX  # the path's offset (2 for a line or a circle, else 0)
 
     @property
     def vector(self) -> ca.SX:
-        return ca.vertcat(self.z0, self.vc, self.vr, self.uc, self.contr, self.r2, self.sigma, self.sep,
+        return ca.vertcat(self.z0, self.vc, self.vr, self.uc, self.contr, self.r2, self.sigma, self.lat, self.sep,
                           self.offset)  # fmt: skip
 
 
 def _parameters(*, nx: int, horizon: int, n_contr: int, n_obs: int, n_sep: int, offset: ca.SX) -> _Params:
     return _Params(z0=ca.SX.sym("z0hat", nx), vc=ca.SX.sym("vc", 2), vr=ca.SX.sym("vr", 1),
                    uc=ca.SX.sym("uc", horizon), contr=ca.SX.sym("contr", n_contr), r2=ca.SX.sym("r2", n_obs),
-                   sigma=ca.SX.sym("sigma", n_obs), sep=ca.SX.sym("sep", 3 * n_sep * horizon),
-                   offset=offset)  # fmt: skip
+                   sigma=ca.SX.sym("sigma", n_obs), lat=ca.SX.sym("enc", 3 if n_sep else 0),
+                   sep=ca.SX.sym("sep", 3 * n_sep * horizon), offset=offset)  # fmt: skip
 
 
 class _NLPBuilder:
@@ -476,10 +499,10 @@ def build_ocp(
     model = _prediction_model(st, cfg, float(control_step_s), hydro)
     detours = [(cx, cy, r + cfg.vehicle_radius_m + cfg.obstacle_margin_m + cfg.detour_clearance_m)
                for cx, cy, r in obstacles] if cfg.detour else []  # fmt: skip
-    ell_eta = _state_cost(st, path, cfg, n_obs=n_obs, detours=detours)
+    n_sep, rho_sep = separation if separation is not None else (0, 0.0)
+    ell_eta = _state_cost(st, path, cfg, n_obs=n_obs, detours=detours, lateral=bool(n_sep))
     control_cost, control_res = _control_cost(st, path, cfg, vt=vt)
     n_contr = (4 if vt else 3) if contractive else 0  # (a, b, [d], rhs)
-    n_sep, rho_sep = separation if separation is not None else (0, 0.0)
     par = _parameters(nx=nx, horizon=N, n_contr=n_contr, n_obs=n_obs, n_sep=n_sep, offset=ell_eta.offset_sym)
 
     # decision variables, stage-wise: [z0, w0, (s), (s_sep,0), z1, w1, (s_sep,1), …, z_N]
@@ -513,8 +536,11 @@ def build_ocp(
             ocp.nu_stage.append(nu_k)
             gap = Z[k + 1] - model(Z[k], W[k], par.vc, par.uc[k], par.vr)
             ocp.idx_gap.append(nlp.con(gap, [0.0] * nx, [0.0] * nx, True))
-            nlp.cost = nlp.cost + control_cost(Z[k], W[k], par.uc[k]) + ell_eta.cost_p(Z[k + 1], par.sigma, par.offset)
-            nlp.lsq.extend([control_res(Z[k], W[k], par.uc[k]), ell_eta.residual_p(Z[k + 1], par.sigma, par.offset)])
+            lat = [par.lat] if n_sep else []
+            nlp.cost = nlp.cost + control_cost(Z[k], W[k], par.uc[k]) + ell_eta.cost_p(Z[k + 1], par.sigma, *lat,
+                                                                                     par.offset)
+            nlp.lsq.extend([control_res(Z[k], W[k], par.uc[k]), ell_eta.residual_p(Z[k + 1], par.sigma, *lat,
+                                                                                   par.offset)])
         else:
             ocp.nu_stage.append(0)
         row0 = nlp.nrow
