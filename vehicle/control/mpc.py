@@ -43,6 +43,7 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from enum import IntEnum
 
 import numpy as np
 
@@ -63,12 +64,25 @@ from vehicle.control.flc import (
     vdot,
     vdot_ref,
 )
-from vehicle.control.ocp import OCP, build_ocp, separation_slack_guess, sway_rate
+from vehicle.control.ocp import OCP, build_ocp, encounter_params, separation_slack_guess, sway_rate
 from vehicle.control.rti import RTIRunner
 from vehicle.control.runner import OCPRunner, SolveResult, SolverRunner, SolveStatus
 from vehicle.control.separation import separation_params
 
 _TWO_PI = 2.0 * math.pi
+
+CONTRACTION_OFF = 1e9  # the contractive row's bound while an encounter lasts: never active [m²/s]
+FALLBACK_DECEL_MPS2 = 0.5  # the avoiding fallback's slow-down [m/s²] (a Medusa stops from 1 m/s in ~3 s)
+
+
+class FallbackKind(IntEnum):
+    """What a step applied instead of its OCP's solution (telemetry ``fallback_kind`` with ``[collision]``)."""
+
+    NONE = 0  # the solution
+    FLC = 1  # the saturated FLC law (no neighbour within collision.trigger_range_m, or no [collision])
+    PLAN = 2  # the last successful plan, shifted (it still keeps the neighbours' separation)
+    BRAKE = 3  # a bounded slow-down with a starboard turn
+
 
 VARIANT_CODE: dict[Controller, float] = {
     Controller.FLC: 0.0,
@@ -149,6 +163,15 @@ class MPC:
         )  # fmt: skip
         # collision avoidance: the neighbour slots' parameters of the next step (all off until set_neighbours)
         self.sep_params = np.zeros(3 * self.ocp.n_sep * cfg.horizon)
+        self.sep_cfg = separation if self.ocp.n_sep else None
+        self.sep_near = False  # a neighbour within collision.trigger_range_m: no FLC fallback (it ignores them)
+        self.lateral_m = 0.0  # λ: the reference moved to port (> 0) or starboard (< 0) of travel in an encounter
+        self.encounter = False  # a role held towards a neighbour: the contractive row (4.31) is switched off
+        self.heading_rad = 0.0  # φ: ψ_ref turned by φ in the heading cost (a yielding vehicle's escape heading)
+        self._good: np.ndarray | None = None  # the last successful solution (the avoiding fallback's plan) …
+        self._good_age = 0  # … and the steps since it
+        self._u_last = 0.0  # the surge command applied at the last step [m/s]
+        self.fallback_counts = {kind: 0 for kind in FallbackKind if kind is not FallbackKind.NONE}
         self.hydro = hydro
         self.solver = make_runner(cfg.solver, self.ocp, cfg)
         self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
@@ -177,7 +200,8 @@ class MPC:
         ``sigma``: the detour sides (default: those of the last step, starboard before any step).
         """
         sig = self._sigma_last if sigma is None else sigma
-        p_mod, dp_mod = self.ocp.reference_np(gamma, sig)
+        enc = (encounter_params(self.lateral_m, self.heading_rad),) if self.ocp.n_sep else ()
+        p_mod, dp_mod = self.ocp.reference_np(gamma, sig, *enc)
         return PathPoint(p_ref=(float(p_mod[0]), float(p_mod[1])), dp=(float(dp_mod[0]), float(dp_mod[1])),
                          gamma_dot=float(gamma_dot))  # fmt: skip
 
@@ -251,6 +275,9 @@ class MPC:
         eps_norm = math.sqrt(2.0 * lyapunov(eta, pt, self.gains))
         if 0 < self.cfg.error_bound_m < eps_norm:
             contr = contr * (self.cfg.error_bound_m / eps_norm)
+        if self.encounter and contr.size:  # separation first: the contractive row off while an encounter lasts
+            contr = contr.copy()
+            contr[-1] = CONTRACTION_OFF
         # obstacles: relax a circle the vehicle is already inside to the current distance
         r_obs = self._r_obs.copy()
         relaxed = 0
@@ -260,20 +287,77 @@ class MPC:
                 r_obs[j] = d0
                 relaxed += 1
         z0 = np.array([eta[0], eta[1], eta[2], g0] + ([float(x.v_r)] if self.cfg.model == "sway-model" else []))
-        p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma, x.v_r, self.sep_params)
+        p = self.ocp.params(z0, x.current, u_c, contr, r_obs**2, sigma, x.v_r, self.sep_params, self.lateral_m,
+                            self.heading_rad)
         return StepProblem(
             p=p, z0=z0, u_c=u_c, fallback=sat, u_bar=u_bar, contr=coefs, vdot_bound=bound, vdot_ref=v_ref,
             lyapunov=lyapunov(eta, pt, self.gains), relaxed=relaxed, v_r=float(x.v_r),
         )  # fmt: skip
 
-    def set_neighbours(self, centres: np.ndarray, radii: np.ndarray) -> None:
+    def set_neighbours(self, centres: np.ndarray, radii: np.ndarray, *, near: bool = False,
+                       lateral_m: float = 0.0, heading_rad: float = 0.0, encounter: bool = False) -> None:
         """The separation parameters of the next steps (``vehicle/cooperation/collision.py``): centres (n_sep, N, 2) of
-        the neighbours' plans at t + k t_s, k = 1 … N, and radii (n_sep, N) [m] (0: slot off)."""
+        the neighbours' plans at t + k t_s, k = 1 … N, and radii (n_sep, N) [m] (0: slot off); ``near``: a
+        neighbour is within ``collision.trigger_range_m`` (a failed solve then falls back to a law that avoids,
+        :meth:`avoiding_fallback`, not to the FLC law); ``lateral_m`` λ: the reference p_ref(γ) moved along the
+        left normal of travel (< 0: to starboard, the encounter's keep-clear side), in the cost, V and the
+        contractive row alike; ``heading_rad`` φ: ψ_ref turned by φ in the heading cost (a yielding vehicle's
+        escape heading, so that a vehicle at a standstill turns away before a 2 s horizon shows it any gain
+        in moving); ``encounter``: a role is held towards a neighbour (a risk of collision), and
+        the L-MPC's contractive row is off (its bound ``CONTRACTION_OFF``) until it ends — far behind its
+        target the row holds the first control at the saturated FLC law, whose V̇ grows with |ε| and
+        outweighs any separation slack (docs/decisions.md "Separation before contraction")."""
         if not self.ocp.n_sep:
             raise ValueError("this OCP has no separation constraints (collision.enabled = false)")
         self.sep_params = separation_params(centres, radii)
         if self.sep_params.size != 3 * self.ocp.n_sep * self.cfg.horizon:
             raise ValueError(f"need {self.ocp.n_sep} slots × {self.cfg.horizon} stages")
+        self.sep_near = bool(near)
+        self.lateral_m = float(lateral_m)
+        self.heading_rad = float(heading_rad)
+        self.encounter = bool(encounter)
+
+    def _plan_clearance_m(self, plan: np.ndarray, sep: np.ndarray) -> float:
+        """min over the slots in use and the stages k = 1 … of |p_k − c_j,k| − R_j,k for a plan p_0, p_1, …
+        (at most N + 1 points, p_0 now) against the separation parameters (inf: no slot in use)."""
+        par = sep.reshape(self.ocp.n_stages, self.ocp.n_sep, 3)
+        n = min(plan.shape[0] - 1, self.ocp.n_stages)
+        d = np.hypot(plan[1:n + 1, None, 0] - par[:n, :, 0], plan[1:n + 1, None, 1] - par[:n, :, 1]) - par[:n, :, 2]
+        used = par[:n, :, 2] > 0
+        return float(np.min(d[used])) if used.any() else math.inf
+
+    def avoiding_fallback(self, prob: StepProblem, vc: tuple[float, float]
+                          ) -> tuple[np.ndarray, np.ndarray, FallbackKind]:
+        """The fallback inside an encounter (a neighbour within ``trigger_range_m``): the last successful
+        plan, shifted by the steps since (its control of this stage), while it still keeps every slot's
+        R − ``margin_m`` from the neighbours' plans as they are now; else a bounded slow-down (by
+        ``FALLBACK_DECEL_MPS2`` per second from the last command, not below u_min) with a starboard turn
+        (−r_max/2), the standard action of a vessel in doubt. Returns (w_0, the plan, the kind)."""
+        ocp, n = self.ocp, self.ocp.n_stages
+        tol = self.sep_cfg.margin_m if self.sep_cfg is not None else 0.0
+        m = self._good_age
+        if self._good is not None and m < n:
+            plan = self._good[ocp.xy_index][m:]
+            if self._plan_clearance_m(plan, self._sep_of(prob)) >= -tol:
+                w0 = self._good[ocp.idx_w[m]].copy()
+                w0[0] = min(max(w0[0], self.inputs.u_min), self.inputs.u_max)
+                w0[1] = min(max(w0[1], -self.inputs.r_max), self.inputs.r_max)
+                return w0, plan, FallbackKind.PLAN
+        u = max(self.inputs.u_min, min(self.inputs.u_max, self._u_last - FALLBACK_DECEL_MPS2 * self.control_step_s))
+        w0 = np.array([u, -0.5 * self.inputs.r_max] + ([0.0] if ocp.nu == 3 else []))
+        return w0, self.plan(self.rollout(prob, vc, w0)), FallbackKind.BRAKE
+
+    def rollout(self, prob: StepProblem, vc: tuple[float, float], w: np.ndarray) -> np.ndarray:
+        """A decision vector of the model (4.24) under the control ``w`` held over the horizon."""
+        ocp = self.ocp
+        xg = np.zeros(ocp.n_var)
+        zk = prob.z0.copy()
+        xg[ocp.idx_z[0]] = zk
+        for k in range(ocp.n_stages):
+            xg[ocp.idx_w[k]] = w
+            zk = ocp.model_np(zk, w, vc, prob.u_c[k], prob.v_r)
+            xg[ocp.idx_z[k + 1]] = zk
+        return xg
 
     def _sep_of(self, prob: StepProblem) -> np.ndarray:
         return prob.p[self.ocp.p_sep]
@@ -281,16 +365,8 @@ class MPC:
     # -- warm start ----------------------------------------------------------------------------
     def cold_guess(self, prob: StepProblem, vc: tuple[float, float]) -> np.ndarray:
         """States propagated by the model under the saturated reference law held over the horizon."""
-        ocp = self.ocp
-        xg = np.zeros(ocp.n_var)
-        w = np.array(list(prob.fallback) + ([0.0] if ocp.nu == 3 else []))
-        zk = prob.z0.copy()
-        xg[ocp.idx_z[0]] = zk
-        for k in range(ocp.n_stages):
-            xg[ocp.idx_w[k]] = w
-            zk = ocp.model_np(zk, w, vc, prob.u_c[k], prob.v_r)
-            xg[ocp.idx_z[k + 1]] = zk
-        return separation_slack_guess(ocp, xg, self._sep_of(prob))
+        w = np.array(list(prob.fallback) + ([0.0] if self.ocp.nu == 3 else []))
+        return separation_slack_guess(self.ocp, self.rollout(prob, vc, w), self._sep_of(prob))
 
     def pursuit_guess(self, prob: StepProblem, vc: tuple[float, float]) -> np.ndarray:
         """A second initial guess from the other basin of the plain MPC's OCP: the model (4.24) rolled
@@ -423,15 +499,28 @@ class MPC:
         vt = self.ocp.nu == 3
         if not ok:
             self.failures += 1
+        kind = FallbackKind.NONE
         if ok:
             w0 = self.first_control(res)
             slack = max(float(res.x[self.ocp.idx_s][0]), 0.0) if self.ocp.has_slack else 0.0
             plan = self.plan(res.x)
+            if self.ocp.n_sep:
+                self._good, self._good_age = res.x.copy(), 0
+        elif self.ocp.n_sep and self.sep_near:  # inside an encounter: a fallback that keeps avoiding
+            self.fallbacks += 1
+            self._good_age += 1
+            w0, plan, kind = self.avoiding_fallback(prob, x.current)
+            slack = 0.0
         else:  # the failure policy: the FLC law saturated to U; the plan shown is that law held
             self.fallbacks += 1
+            self._good_age += 1
             w0 = np.array([*prob.fallback, *([0.0] if vt else [])])
             slack = 0.0
             plan = self.plan(self.cold_guess(prob, x.current))
+            kind = FallbackKind.FLC
+        if kind is not FallbackKind.NONE:
+            self.fallback_counts[kind] += 1
+        self._u_last = float(w0[0])
         v_mps = float(w0[2]) if vt else 0.0
         if slack > 1e-6:
             self.slack_steps += 1
@@ -465,6 +554,7 @@ class MPC:
         if self.ocp.n_sep:  # collision avoidance: the largest separation slack [m] and the slots in use
             tel["sep_slack"] = max(float(np.max(res.x[np.concatenate(self.ocp.idx_s_sep)])), 0.0) if ok else 0.0
             tel["sep_slots"] = float(np.count_nonzero(self.sep_params[2::3][: self.ocp.n_sep] > 0))
+            tel["fallback_kind"] = float(int(kind))
         if self.shadow is not None:
             sh = self.run_solver(self.shadow, prob, x.current)
             both = ok and sh.status is SolveStatus.SUCCESS
