@@ -20,7 +20,7 @@ from fleet.scenario.schema import ScenarioError
 from vehicle.control.flc import FLCGains, InputSet, OuterInput
 from vehicle.control.mpc import MPC
 from vehicle.control.runner import SolveStatus
-from vehicle.cooperation.collision import NeighbourPlans, PlanTrigger, extrapolate
+from vehicle.cooperation.collision import NeighbourPlans, PlanTrigger, Role, extrapolate, shaped_slot
 
 TS = 0.2
 N = 10
@@ -60,7 +60,9 @@ def test_slots_the_nearest_neighbours_with_the_growing_disc():
     assert used == ["b", "c"]  # the two nearest, nearest first
     times = t + TS * np.arange(1, N + 1)
     assert np.allclose(centres[0], np.c_[2.0 + times, 0.5 * times], atol=0.006)  # quantised to 1 cm
-    # R(age) = min_separation + margin + growth·(age − max_age) at age 3 s
+    # R(age) = min_separation + margin + growth·(age − max_age) at age 3 s (no risk of collision with any: b
+    # and c pass a, at rest, at 5.2 m and 8.9 m, so no role shapes them)
+    assert store.roles == {"b": Role.NONE, "c": Role.NONE, "far": Role.NONE}
     assert np.allclose(radii, cfg.min_separation_m + cfg.margin_m + 0.5 * (3.0 - 2.0))
     # an older packet does not replace a newer plan; a plan past forget_s is dropped
     store.receive(3.0, [delivered("b", 2, -1.0, straight(-1.0, (100.0, 0.0)))])
@@ -73,13 +75,16 @@ def test_a_neighbour_is_at_its_start_pose_until_its_first_packet():
     """The prior from the scenario (start pose, straight at the start speed, time-stamped 0): slotted
     like a plan, replaced by the first packet even one stamped 0, and its disc grows past max_age_s."""
     store = NeighbourPlans(CFG, vid="a", control_step_s=TS, horizon=N,
-                           priors={"a": (0.0, 0.0, 0.0, 1.0), "b": (3.0, 0.0, math.pi / 2, 0.5)})
+                           priors={"a": (0.0, 0.0, 0.0, 1.0), "b": (6.0, 0.0, math.pi / 2, 0.5)})
     assert list(store.plans) == ["b"]
     centres, radii, used = store.slots(0.0, (0.0, 0.0))
     times = TS * np.arange(1, N + 1)
-    assert used == ["b"] and np.allclose(centres[0], np.c_[np.full(N, 3.0), 0.5 * times])
-    _, radii, _ = store.slots(3.0, (0.0, 0.0))
-    assert np.allclose(radii[0], store.radius_m("b", 3.0))
+    assert used == ["b"] and np.allclose(store.positions_at("b", times), np.c_[np.full(N, 6.0), 0.5 * times])
+    centres, radii, _ = store.slots(3.0, (0.0, 0.0))
+    own, others = store.tracks(3.0, (0.0, 0.0))
+    want_c, want_r = shaped_slot(store.roles["b"], store.positions_at("b", 3.0 + times), np.full(N, CFG.radius_m(3.0)),
+                                 store.port_normal(own), others["b"].vel / others["b"].speed, CFG)
+    assert np.allclose(radii[0], want_r) and np.allclose(centres[0], want_c)
     store.receive(0.0, [delivered("b", 1, 0.0, straight(0.0, (9.0, 9.0)))])
     assert not store.plans["b"].prior and store.plans["b"].plan_xy[0] == pytest.approx((9.0, 9.0))
 
@@ -187,6 +192,6 @@ def test_bad_collision_keys_name_file_key_and_reason(key, value, reason):
     assert "\n" not in msg
 
 
-def test_collision_is_off_by_default_and_on_in_6abc():
+def test_collision_is_off_by_default_and_on_in_6abcde():
     assert load_scenario("5").collision.enabled is False
-    assert all(load_scenario(n).collision.enabled for n in ("6a", "6b", "6c"))
+    assert all(load_scenario(n).collision.enabled for n in ("6a", "6b", "6c", "6d", "6e"))

@@ -94,7 +94,9 @@ class VehicleCore:
             ts = sc.time.control_step_s
             self.neighbour_plans = NeighbourPlans(
                 sc.collision, vid=vid, control_step_s=ts, horizon=v.mpc.horizon, ids=sc.vehicle_ids,
-                priors={w.id: (*w.start, w.start_speed_mps) for w in sc.vehicles if w.controller is not Controller.FLC})
+                priors={w.id: (*w.start, w.start_speed_mps) for w in sc.vehicles if w.controller is not Controller.FLC},
+                profiles={w.id: (w.path.build(), w.speed.build()) for w in sc.vehicles},
+                gamma0={w.id: w.gamma0 for w in sc.vehicles})
             self.plan_trigger = PlanTrigger(sc.collision, control_step_s=ts)
 
     def rejoin(self, k: int, meas: Meas) -> None:
@@ -257,9 +259,25 @@ class VehicleCore:
     def _avoid(self, t_s: float, eta_hat: np.ndarray) -> dict[str, np.ndarray]:
         """Collision avoidance before the solve: the neighbour plans held, extrapolated over the horizon,
         into the OCP's separation slots; returns the plans used (for the viewer)."""
-        centres, radii, used = self.neighbour_plans.slots(t_s, eta_hat[:2])
-        self.outer.set_neighbours(centres, radii)
+        store = self.neighbour_plans
+        centres, radii, used = store.slots(t_s, eta_hat[:2])
+        near = store.nearest_m(t_s, eta_hat[:2]) <= self.sc.collision.trigger_range_m
+        self.outer.set_neighbours(centres, radii, near=near, lateral_m=store.lateral_m, heading_rad=store.heading_rad,
+                                  encounter=store.in_encounter)
         return {src: centres[j] for j, src in enumerate(used)}
+
+    def _encounter_telemetry(self) -> dict[str, float]:
+        """Collision avoidance: the role towards every other vehicle (``Role`` codes; 0 where none or no
+        plan is held) and the deadlock breaker's state (docs/outputs.md)."""
+        store = self.neighbour_plans
+        enc = store.encounters
+        tel = {f"role_{w}": float(int(store.roles.get(w, 0))) for w in self.sc.vehicle_ids if w != self.vid}
+        tel["lateral_offset"] = store.lateral_m
+        tel["heading_turn"] = store.heading_rad
+        tel["deadlock"] = float(bool(enc.overrides))
+        tel["deadlock_break"] = float(enc.broke_now)
+        tel["deadlock_breaks"] = float(enc.breaks)
+        return tel
 
     def _share_plan(self, t_s: float, eta_hat: np.ndarray, plan: np.ndarray | None) -> list[TrajectoryPacket]:
         """Collision avoidance after the solve: the own plan as a trajectory packet if the trigger says so."""
@@ -270,7 +288,9 @@ class VehicleCore:
             return []
         ids = self.sc.vehicle_ids
         dsts = tuple(d for d in ids if d != self.vid)
-        return [self.plan_trigger.make(self.vid, t_s, plan, dsts, ids.index(self.vid))]
+        pkt = self.plan_trigger.make(self.vid, t_s, plan, dsts, ids.index(self.vid))
+        self.neighbour_plans.sent(pkt)
+        return [pkt]
 
     def step(self, k: int, meas: Meas, rx: tuple[Delivered, ...] = (),
              rx_trajectories: tuple[DeliveredTrajectory, ...] = ()) -> StepResult:
@@ -334,6 +354,8 @@ class VehicleCore:
             }
             telemetry.update(out.telemetry)
             telemetry.update(nav_tel)
+            if self.neighbour_plans is not None:
+                telemetry.update(self._encounter_telemetry())
             telemetry["cx_hat"], telemetry["cy_hat"] = self.current_hat
             if self.nu_hat is not None:
                 telemetry["u_hat"], telemetry["r_hat"] = float(self.nu_hat[0]), float(self.nu_hat[1])
