@@ -77,12 +77,33 @@ COOP_COLUMNS: tuple[tuple[str, str], ...] = (
 )
 
 
-def trace_names(vehicle_ids: tuple[str, ...], cooperative: bool) -> tuple[str, ...]:
+# [collision] runs add the encounter's columns (vehicle/cooperation/collision.py, vehicle/control/mpc.py) and,
+# per other vehicle j, role_<j>: the role towards j (Role codes, docs/outputs.md)
+COLLISION_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("sep_slack", "m, the largest separation slack of the solution (0: every separation row met)"),
+    ("sep_slots", "neighbour slots of the OCP in use"),
+    ("lateral_offset", "m, the reference's offset λ along the left normal of travel (< 0: to starboard)"),
+    ("fallback_kind", "0 the solution, 1 the FLC law, 2 the last plan shifted, 3 slow-down with a starboard turn"),
+    ("deadlock", "1 while the priorities of a broken deadlock are in force"),
+    ("deadlock_break", "1 at the step this vehicle broke a deadlock"),
+)
+ENCOUNTER_METRIC_COLUMNS = ("fallback_kind", "deadlock_break")  # … and role_<j>: what the encounter metrics read
+
+
+def trace_names(vehicle_ids: tuple[str, ...], cooperative: bool, collision: bool = False) -> tuple[str, ...]:
     """The trace.csv header of a run (fixed by the scenario, so every row has the same columns)."""
-    if not cooperative:
-        return TRACE_NAMES
-    per = tuple(f"{stem}_{j}" for j in vehicle_ids for stem in ("gamma_hat", "info_age"))
-    return TRACE_NAMES + tuple(n for n, _ in COOP_COLUMNS) + per
+    names = TRACE_NAMES
+    if cooperative:
+        per = tuple(f"{stem}_{j}" for j in vehicle_ids for stem in ("gamma_hat", "info_age"))
+        names = names + tuple(n for n, _ in COOP_COLUMNS) + per
+    if collision:
+        names = names + tuple(n for n, _ in COLLISION_COLUMNS) + tuple(f"role_{j}" for j in vehicle_ids)
+    return names
+
+
+def is_encounter_column(name: str) -> bool:
+    """A column the [collision] metrics read (spilled by the recorder with the metric columns)."""
+    return name in ENCOUNTER_METRIC_COLUMNS or name.startswith("role_")
 
 TIMING_COLUMNS: tuple[str, ...] = ("t", "k", "vehicle", "key", "value")  # long format, one row per timer
 
