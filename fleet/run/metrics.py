@@ -213,6 +213,133 @@ def separation_metrics(closest: tuple[float, float, str, str] | None, traj_fates
     return out
 
 
+SEPARATION_TOL_M = 0.1  # [collision] verdict: every pair at least min_separation_m − this apart
+ROLE_PREFIX = "role_"  # trace columns role_<id>: the role towards <id> ([collision], vehicle/cooperation/collision.py)
+FALLBACK_KINDS = {1: "fallbacks_flc", 2: "fallbacks_plan", 3: "fallbacks_brake"}  # vehicle/control/mpc.py FallbackKind
+
+
+def pair_separations(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[dict[str, object]]:
+    """Every pair's closest approach over the outer-loop ticks where both have a true position:
+    ``{"pair": [a, b], "min_m", "t_s"}`` (a before b in scenario order; the first tick of the minimum),
+    pairs in scenario order. ``rows`` per vehicle (t, k, x, y)."""
+    cols = {}
+    for vid, vrows in rows.items():
+        k, has = column(vrows, "k")
+        x, y, t = column(vrows, "x")[0], column(vrows, "y")[0], column(vrows, "t")[0]
+        ok = has & np.isfinite(x) & np.isfinite(y)
+        cols[vid] = (k[ok].astype(np.int64), x[ok], y[ok], t[ok])
+    out: list[dict[str, object]] = []
+    ids = list(rows)
+    for i, a in enumerate(ids):
+        for b in ids[i + 1:]:
+            ka, xa, ya, ta = cols[a]
+            kb, xb, yb, _ = cols[b]
+            _, ia, ib = np.intersect1d(ka, kb, return_indices=True)
+            if not ia.size:
+                continue
+            d = np.hypot(xa[ia] - xb[ib], ya[ia] - yb[ib])
+            j = int(np.argmin(d))
+            out.append({"pair": [a, b], "min_m": float(d[j]), "t_s": float(ta[ia][j])})
+    return out
+
+
+def separation_verdict(pairs: Sequence[Mapping[str, object]], *, min_separation_m: float,
+                       hull_radii_m: Mapping[str, float]) -> list[str]:
+    """The mission verdict's separation check with ``[collision]`` on: one line per pair closer than
+    ``min_separation_m`` − 0.1 m at some tick (its closest approach: distance and time), called a contact
+    when closer than the two hulls (the sum of their ``mpc.vehicle_radius_m``). ``pairs`` as
+    :func:`pair_separations` returns them."""
+    failures = []
+    for p in pairs:
+        d, t = float(p["min_m"]), float(p["t_s"])
+        if not d < min_separation_m - SEPARATION_TOL_M:
+            continue
+        a, b = p["pair"]
+        hulls = hull_radii_m.get(a, 0.0) + hull_radii_m.get(b, 0.0)
+        what = f"contact: {a} and {b} {d:.3g} m apart (hulls {hulls:g} m)" if d < hulls else \
+            f"{a} and {b} {d:.3g} m apart"
+        failures.append(f"{what} at t = {t:.4g} s, closer than min_separation_m − {SEPARATION_TOL_M:g} m = "
+                        f"{min_separation_m - SEPARATION_TOL_M:g} m")
+    return failures
+
+
+def encounter_metrics(rows: Sequence[Mapping[str, float]], *, path: Path, speed: SpeedProfile) -> dict[str, float]:
+    """A vehicle's encounters ([collision] on) from its trace rows (t, x, y, gamma, role_<j>,
+    fallback_kind, deadlock_break): the fallbacks by kind (``fallbacks_flc`` (the FLC law: no neighbour
+    near), ``fallbacks_plan``, ``fallbacks_brake``), ``fallbacks_flc_in_encounter`` (FLC fallbacks with a
+    role held: 0 by design), ``encounter_steps`` (steps with a role towards some neighbour),
+    ``deadlock_breaks`` (breaks this vehicle made) and ``encounter_time_lost_s``: the largest growth of
+    its lag behind its virtual target after its first encounter step, the lag τ = (γ − γ_p)/γ̇ (γ_p its
+    path parameter at the closest point, γ̇ the nominal rate at γ), in seconds at the target's speed."""
+    out: dict[str, float] = {}
+    t, _ = column(rows, "t")
+    kind, has_kind = column(rows, "fallback_kind")
+    roles = [column(rows, c)[0] for c in (rows.columns if hasattr(rows, "columns") else
+                                          sorted({k for r in rows for k in r}))
+             if c.startswith(ROLE_PREFIX)]
+    held = np.any(np.stack(roles) > 0, axis=0) if roles else np.zeros(t.size, bool)
+    for code, name in FALLBACK_KINDS.items():
+        out[name] = float(np.count_nonzero(has_kind & (kind == code)))
+    out["fallbacks_flc_in_encounter"] = float(np.count_nonzero(has_kind & (kind == 1) & held))
+    out["encounter_steps"] = float(np.count_nonzero(held))
+    brk, has_brk = column(rows, "deadlock_break")
+    out["deadlock_breaks"] = float(np.count_nonzero(has_brk & (brk > 0)))
+    first = np.flatnonzero(held)
+    x, y, g = column(rows, "x")[0], column(rows, "y")[0], column(rows, "gamma")[0]
+    if first.size:
+        lag = np.full(t.size, np.nan)
+        for i in range(int(first[0]), t.size):
+            if not (math.isfinite(x[i]) and math.isfinite(g[i])):
+                continue
+            gp = float(path.closest_gamma((float(x[i]), float(y[i])), float(g[i])))
+            rate = float(speed.gamma_dot(path, float(g[i])))
+            if rate != 0.0:
+                lag[i] = (float(g[i]) - gp) / rate
+        base = lag[int(first[0])]
+        out["encounter_time_lost_s"] = max(0.0, float(np.nanmax(lag) - base)) if math.isfinite(base) else math.nan
+    else:
+        out["encounter_time_lost_s"] = 0.0
+    return out
+
+
+def deadlock_events(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[dict[str, object]]:
+    """The deadlocks broken in a run: the ticks at which some vehicle broke one (``deadlock_break``), those
+    of one cluster (within ``stall_time_s``… any break within 1 s of another) merged into one event
+    ``{"t_s", "vehicles"}`` (the vehicles that broke it there)."""
+    hits: list[tuple[float, str]] = []
+    for vid, vrows in rows.items():
+        brk, has = column(vrows, "deadlock_break")
+        t = column(vrows, "t")[0]
+        hits += [(float(ti), vid) for ti in t[has & (brk > 0)]]
+    events: list[dict[str, object]] = []
+    for ti, vid in sorted(hits):
+        if events and ti - float(events[-1]["t_last"]) <= 1.0:
+            events[-1]["vehicles"].append(vid)  # type: ignore[union-attr]
+            events[-1]["t_last"] = ti
+        else:
+            events.append({"t_s": ti, "t_last": ti, "vehicles": [vid]})
+    return [{"t_s": e["t_s"], "vehicles": sorted(set(e["vehicles"]))} for e in events]  # type: ignore[arg-type]
+
+
+def encounter_report(
+    rows: Mapping[str, Sequence[Mapping[str, float]]],
+    *,
+    min_separation_m: float,
+    hull_radii_m: Mapping[str, float],
+    profiles: Mapping[str, tuple[Path, SpeedProfile]],
+) -> tuple[dict[str, object], dict[str, dict[str, float]], list[str]]:
+    """What a ``[collision]`` run adds to metrics.json and the verdict, from the trace rows of every vehicle
+    (t, k, x, y, gamma and the encounter columns): (the run keys ``pair_separations``, ``deadlock_breaks``,
+    ``deadlocks``; the vehicle keys of :func:`encounter_metrics`; the verdict's failure lines of
+    :func:`separation_verdict`). ``profiles``: each vehicle's (path, speed assignment)."""
+    pairs = pair_separations(rows)
+    events = deadlock_events(rows)
+    per_vehicle = {vid: encounter_metrics(vrows, path=profiles[vid][0], speed=profiles[vid][1])
+                   for vid, vrows in rows.items() if vid in profiles}
+    run = {"pair_separations": pairs, "deadlock_breaks": float(len(events)), "deadlocks": events}
+    return run, per_vehicle, separation_verdict(pairs, min_separation_m=min_separation_m, hull_radii_m=hull_radii_m)
+
+
 def disagreement(rows: Mapping[str, Sequence[Mapping[str, float]]]) -> list[tuple[float, float]]:
     """(t, max_ij |(γ_i − s_i) − (γ_j − s_j)|) at every control tick where every vehicle has a row
     with γ (s_i = ``gamma_offset``, 0 when absent): the recorder's per-tick γ error, from rows.
