@@ -51,6 +51,7 @@ from fleet.run.metrics import (
     agreement_verdict,
     assigned_progress,
     column,
+    encounter_report,
     estimation_metrics,
     formation_metrics,
     json_safe,
@@ -63,7 +64,16 @@ from fleet.run.metrics import (
     vehicle_verdict,
     verdict_result,
 )
-from fleet.run.trace import EVENT_NAMES, METRIC_COLUMNS, TIMING_COLUMNS, Spill, SpilledRows, fmt, trace_names
+from fleet.run.trace import (
+    EVENT_NAMES,
+    METRIC_COLUMNS,
+    TIMING_COLUMNS,
+    Spill,
+    SpilledRows,
+    fmt,
+    is_encounter_column,
+    trace_names,
+)
 from fleet.scenario.config import Scenario
 
 log = logging.getLogger("recorder")
@@ -138,7 +148,7 @@ class RunRecorder:
         self._timing_f = open(out / "timing.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
         self._events_f = open(out / "events.csv", "w", newline="", encoding="utf-8")  # noqa: SIM115
         self.trace = csv.writer(self._trace_f, lineterminator="\n")
-        self.names = trace_names(sc.vehicle_ids, sc.cooperation.enabled)
+        self.names = trace_names(sc.vehicle_ids, sc.cooperation.enabled, sc.collision.enabled)
         self.known = set(self.names)
         self.trace.writerow(self.names)
         self.fleet_ticks = Spill(4)  # per control tick: (t, γ error, separation, messages)
@@ -149,7 +159,8 @@ class RunRecorder:
         self.truth: dict[int, Truth] = {}
         self.tel: dict[tuple[int, str], Telemetry] = {}
         self.next_k = 0  # next control tick to write
-        metric_cols = METRIC_COLUMNS + tuple(n for n in self.names if n.startswith("info_age_"))
+        metric_cols = METRIC_COLUMNS + tuple(n for n in self.names
+                                             if n.startswith("info_age_") or is_encounter_column(n))
         self.rows: dict[str, SpilledRows] = {vid: SpilledRows(metric_cols) for vid in self.ids}
         self.timings: dict[str, dict[str, Spill]] = {vid: {} for vid in self.ids}
         self.gamma_track = {v.id: v.gamma0 for v in sc.vehicles}
@@ -465,6 +476,17 @@ class RunRecorder:
             metrics.update(formation_metrics(self.fleet_ticks.load(), sim_time))
             metrics["messages_sent"] = sum(vm.get("messages_sent", 0.0) for vm in metrics["vehicles"].values())
         metrics.update(separation_metrics(self.sep_min, self.traj_fates, metrics["vehicles"]))
+        sep_failures: list[str] = []
+        if self.sc.collision.enabled:  # pairs, encounters and the separation verdict (fleet/run/metrics.py)
+            for rows in self.rows.values():
+                rows.load(lazy=True)
+            run_keys, per_vehicle, sep_failures = encounter_report(
+                self.rows, min_separation_m=self.sc.collision.min_separation_m,
+                hull_radii_m={v.id: v.mpc.vehicle_radius_m for v in self.sc.vehicles},
+                profiles={v.id: (self.paths[v.id], v.speed.build()) for v in self.sc.vehicles})
+            metrics.update(run_keys)
+            for vid, keys in per_vehicle.items():
+                metrics["vehicles"][vid].update(keys)
         groups = None
         if self.lost_at:
             metrics["degraded"] = sorted(self.lost_at)
@@ -483,6 +505,7 @@ class RunRecorder:
             failures += agreement_verdict(
                 {vid: rows for vid, rows in self.rows.items() if vid not in self.lost_now},
                 epsilon=self.sc.cooperation.epsilon, groups=groups, named=bool(self.lost_at))
+        failures += sep_failures
         metrics["verdict"] = verdict_result(failures, lost={vid: k * self.tick_s for vid, k in self.lost_at.items()},
                                             lost_at_end=sorted(self.lost_now), groups=groups)
         self.flush()
