@@ -15,6 +15,9 @@ order, as in ``fleet report``).
     world/plan/<vid>       LineStrips2D predicted horizon (receding-horizon laws)
     world/neighbour_plans/<vid>/<src> LineStrips2D the plan of <src> that <vid>'s OCP kept clear of
                            ([collision]: extrapolated to its horizon, in <vid>'s colour, thin)
+    world/roles/<vid>      Points2D at (x̂, ŷ) labelled with the vehicle's roles in an encounter ([collision]:
+                           "asc1: give way asc2 · stand on asc3"; orange while it keeps clear of some
+                           neighbour, green while it only stands on), cleared when the encounter ends
     world/target/<vid>     Points2D p_ref(γ)
     world/links/<src>/<dst> LineStrips2D src → dst while a packet's fate is fresh (green delivered,
                            red lost), cleared LINK_HOLD_S later
@@ -62,6 +65,11 @@ from fleet.scenario.config import Scenario
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127)]
 DELIVERED_RGB, LOST_RGB = (0, 190, 80), (230, 30, 30)
+KEEP_CLEAR_RGB, STAND_ON_RGB = (255, 140, 0), (0, 160, 70)  # the role labels of [collision] (world/roles/<vid>)
+# the role codes of vehicle/cooperation/collision.py Role, as the labels name them
+ROLE_LABELS = {1: "give way", 2: "stand on", 3: "head-on", 4: "overtaking", 5: "keep clear (in doubt)",
+               6: "yield", 7: "priority", 8: "stand-on acting"}
+STAND_ON_CODES = (2, 7)  # stand on, priority (a deadlock's first)
 # Wall seconds between column sends: every send makes one chunk per entity (~30 for three vehicles),
 # and a viewer's cost goes with the number of chunks more than with their size (the web viewer in
 # headless Chromium on 2 shared vCPUs took in ~20 chunks/s); run.rrd is smaller with fewer chunks.
@@ -146,6 +154,7 @@ class RunLog:
         self._trail_next = dict.fromkeys(self.ids, 0.0)
         self._trail_log_next = 0.0
         self._links: dict[str, float] = {}  # lit link entity → sim time at which it goes dark
+        self._in_encounter: set[str] = set()  # vehicles whose role label is shown
 
         sinks: list[Any] = []
         if path is not None:
@@ -293,12 +302,36 @@ class RunLog:
                 self._add(f"world/estimate/{vid}", "pose", k, t, (xh, yh, ph))
             else:
                 self._add(f"world/estimate/{vid}", "point", k, t, (xh, yh))
+        self._roles(vid, k, t, val)
         if "gamma" in val:
             self._scalar(f"plots/gamma/{vid}", k, val["gamma"] - (val.get("gamma_offset") or 0.0))
         for key in ("u_c", "vdot", "vdot_bound"):
             if key in val:
                 self._scalar(f"plots/{key}/{vid}", k, val[key])
         self._maybe_flush()
+
+    def _roles(self, vid: str, k: int, t: float, val: dict[str, float]) -> None:
+        """[collision]: the vehicle's roles towards its neighbours as a label at its estimate (telemetry
+        ``role_<id>``), while it holds any; cleared at the step it holds none."""
+        roles = {key[5:]: round(v) for key, v in val.items()
+                 if key.startswith("role_") and isinstance(v, float) and math.isfinite(v) and round(v) in ROLE_LABELS}
+        if not roles and vid not in self._in_encounter:
+            return
+        entity = f"world/roles/{vid}"
+        self.rec.set_time("tick", sequence=k)
+        self.rec.set_time("sim_time", duration=t)
+        if not roles:
+            self._in_encounter.discard(vid)
+            self.rec.log(entity, rr.Clear(recursive=False))
+            return
+        xh, yh = val.get("x_hat"), val.get("y_hat")
+        if xh is None or yh is None or not (math.isfinite(xh) and math.isfinite(yh)):
+            return
+        self._in_encounter.add(vid)
+        text = " · ".join(f"{ROLE_LABELS[c]} {src}" for src, c in sorted(roles.items()))
+        colour = STAND_ON_RGB if all(c in STAND_ON_CODES for c in roles.values()) else KEEP_CLEAR_RGB
+        self.rec.log(entity, rr.Points2D([(xh, yh)], radii=[1.0], colors=[colour], labels=[f"{vid}: {text}"],
+                                         show_labels=True, draw_order=[38.0]))
 
     def errors(self, vid: str, k: int, tick_s: float, e_pos: float, cross_track: float) -> None:
         self._scalar(f"plots/error/{vid}", k, e_pos)
