@@ -82,7 +82,8 @@ RISK_TIME_S = 20.0  # risk of collision: closest approach within this time …
 PASS_RAMP_S = (10.0, 4.0)  # the starboard offset grows from 0 at this time to the closest approach to full at this
 ESCAPE_RAD = 2.0 * math.pi / 3.0  # a yielding vehicle at close range heads this far to starboard of the bearing
 RELEASE_EXTRA_M = 5.0  # a latched role ends beyond trigger_range_m + this, or once the range opens past …
-RELEASE_GAP_M = 2.0  # … R + side_offset_m + this
+RELEASE_GAP_M = 2.0  # … R + side_offset_m + this, or once it has had no risk (closest approach ≥ R + side_offset_m
+NO_RISK_S = 3.0  # + 1 m, and farther than R + side_offset_m now) for this long
 
 
 class Role(IntEnum):
@@ -95,7 +96,7 @@ class Role(IntEnum):
     OVERTAKING = 4  # coming up from abaft the other's beam (rule 13): keep clear
     DOUBT = 5  # the geometry is within DOUBT_RAD of a sector's edge, or neither rule fits: both keep clear
     YIELD = 6  # a deadlock was broken and the other goes first: keep clear with margin_m more
-    PRIORITY = 7  # a deadlock was broken and this vehicle goes first: the plain R, no offset
+    PRIORITY = 7  # a deadlock was broken and this vehicle goes first: the plain R, passing the others to starboard
     ACTS = 8  # a stand-on whose give-way is not under way, or already within R (rule 17): keep clear
 
     @property
@@ -110,7 +111,7 @@ class Role(IntEnum):
 _KEEP_CLEAR = frozenset({Role.GIVE_WAY, Role.HEAD_ON, Role.OVERTAKING, Role.DOUBT, Role.YIELD, Role.ACTS})
 # the roles whose reference moves to starboard (the symmetric encounters a short horizon would meet by braking,
 # and the overtaker, which would follow): a vehicle giving way in a crossing passes astern by its rows alone
-_PASSING = frozenset({Role.HEAD_ON, Role.OVERTAKING, Role.DOUBT, Role.YIELD, Role.ACTS})
+_PASSING = frozenset({Role.HEAD_ON, Role.OVERTAKING, Role.DOUBT, Role.YIELD, Role.ACTS, Role.PRIORITY})
 
 
 def id_rank(vid: str) -> int:
@@ -242,6 +243,7 @@ class Encounters:
         self.broke_now = False  # … at the last update
         self._stall: tuple[frozenset[str], float] | None = None  # the stalled cluster and since when
         self._breaks_of: dict[frozenset[str], int] = {}  # breaks of each cluster so far
+        self._no_risk_since: dict[str, float] = {}  # a latched pair without risk of collision since
 
     # -- the numbers of one vehicle ------------------------------------------------------------------
     def _path_gamma(self, vid: str, xy: np.ndarray) -> float | None:
@@ -296,8 +298,15 @@ class Encounters:
         for src in sorted(others):
             tr = others[src]
             past = self._clear(own, tr, r_clear)
+            if src in self.latched and not past:  # no risk any more for NO_RISK_S (side by side, diverging): past
+                _, d_cpa = closest_approach(own, tr)
+                if d_cpa < self.risk_m + 1.0 or float(np.hypot(*(tr.xy - own.xy))) <= r_clear:
+                    self._no_risk_since.pop(src, None)
+                elif t_s - self._no_risk_since.setdefault(src, t_s) >= NO_RISK_S - 1e-9:
+                    past = True
             if src in self.latched and past:
                 del self.latched[src]
+                self._no_risk_since.pop(src, None)
             if src in self.overrides and (self._clear(own, tr, r_clear + self.cfg.margin_m)
                                           or float(np.hypot(*(tr.xy - own.xy))) > self.cluster_m):
                 del self.overrides[src]  # the broken deadlock's order holds while the two are within its reach
@@ -350,7 +359,8 @@ class Encounters:
         for src, role in roles.items():
             if role not in _PASSING or src not in others:
                 continue
-            if role in (Role.DOUBT, Role.ACTS) and abs(wrap_to_pi(own.course - others[src].course)) < math.pi / 2:
+            if role in (Role.DOUBT, Role.ACTS) and abs(wrap_to_pi(own.course - others[src].course)) < math.pi / 2 \
+                    and not others[src].slow:
                 continue  # in doubt on courses less than 90° apart, moving both to starboard would not part them
             if role is Role.OVERTAKING:
                 clear = self.r_keep + self.cfg.side_offset_m
@@ -366,14 +376,16 @@ class Encounters:
         return min(starboard) if starboard else max(offsets, default=0.0)
 
     def escape_heading_rad(self, own: Track, others: Mapping[str, Track], roles: Mapping[str, Role]) -> float:
-        """φ, the turn of the heading reference of a vehicle that yields to a priority vehicle within
-        R + ``margin_m`` + ``side_offset_m`` of it: towards ESCAPE_RAD to starboard of the bearing of
-        that vehicle (away from it and aside), relative to the own path's direction of travel; 0 otherwise.
-        At a standstill nose to nose a 2 s horizon sees no gain in moving (every first move closes the
-        range); the heading cost turns it in place first."""
+        """φ, the turn of the heading reference of a vehicle blocked at close range: one that yields to a
+        priority vehicle, or that is itself stalled (slower than ``stall_fraction`` of its target's speed)
+        beside one it keeps clear of, within R + ``margin_m`` + ``side_offset_m``: towards ESCAPE_RAD to
+        starboard of the bearing of the nearest such (away from it and aside), relative to the own path's
+        direction of travel; 0 otherwise. At a standstill nose to nose a 2 s horizon sees no gain in
+        moving (every first move closes the range); the heading cost turns it in place first."""
         reach = self.r_keep + self.cfg.margin_m + self.cfg.side_offset_m
+        stalled = self._stalled(self.vid, own)
         near = [(float(np.hypot(*(others[s].xy - own.xy))), s) for s, r in roles.items()
-                if r is Role.YIELD and s in others]
+                if s in others and (r is Role.YIELD or (stalled and r.keeps_clear))]
         near = [(d, s) for d, s in near if d < reach]
         if not near:
             return 0.0
@@ -408,7 +420,7 @@ class Encounters:
         if not stalled:
             self._stall = None
             return
-        if self._stall is None or self._stall[0] != members:
+        if self._stall is None:  # the members may change while it lasts (one leaves, one joins): one stall
             self._stall = (members, t_s)
             return
         if t_s - self._stall[1] < self.cfg.stall_time_s - 1e-9:
