@@ -1,7 +1,16 @@
-"""Cost of the separation constraints (issue 15, item 5): the L-MPC of scenario 6b with two neighbours'
-constraints against the same OCP without them, solved on identical inputs in the same run.
+"""Cost of the separation constraints: the L-MPC with its neighbours' rows, in process against the same
+OCP without them, or in a whole fleet against warm IPOPT on the same problems.
 
     python bench/bench_collision.py [--repeats 5] [--scenario 6b] [--duration 30] [--solver fatrop|rti|…]
+    python bench/bench_collision.py --fleet [--scenario 6d] [--solver …] [--compile] [--repeats 1]
+
+``--fleet``: ``fleet run SCENARIO`` (real processes over Zenoh, the scenario's own channel and rules of
+the road) with ``vehicles.*.mpc.shadow_solver = "ipopt"``: every step's problem is also solved by IPOPT,
+warm-started from its own shifted solution, on the same inputs in the same process (vehicle/control/mpc.py);
+``solve_ms`` (the primary solver) and ``shadow_solve_ms`` come from timing.csv, the slots in use
+(``sep_slots``) and the fallbacks from trace.csv. Reports the median and p95 per solve over the steps with
+every slot in use, over all steps, per vehicle, the closest approach and the verdict; writes
+bench/results/collision-fleet-<scenario>-<solver>.json. ``--compile``: the solvers compiled (the cache).
 
 The run: the scenario's vehicles (their L-MPCs as the fleet builds them, ``vehicle.core.build_outer_loop``)
 closed around the prediction model (4.24) as the plant, every vehicle holding the others' newest plans
@@ -109,15 +118,91 @@ def one_run(name: str, duration_s: float, overrides: tuple = ()) -> dict:
     }
 
 
+def fleet_run(name: str, solver: str | None, compile_: bool, duration: float | None) -> dict:
+    """One whole-fleet run of ``name`` with IPOPT as every L-MPC's shadow solver; its solve times."""
+    import csv
+    import subprocess
+    import sys
+    import tempfile
+
+    load0 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory(prefix="bench-collision-") as tmp:
+        out = Path(tmp) / "run"
+        cmd = [sys.executable, "-m", "fleet.cli", "-q", "run", name, "--out", str(out), "--no-rrd",
+               "--set", 'vehicles.*.mpc.shadow_solver="ipopt"']
+        cmd += (["--solver", solver] if solver else []) + (["--compile"] if compile_ else [])
+        cmd += ["--duration", repr(duration)] if duration else []
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise SystemExit(f"fleet run {name} failed: {res.stderr.strip().splitlines()[-1:]}")
+        slots, fallbacks = {}, {}
+        with open(out / "trace.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                if row["sep_slots"] not in ("", None):
+                    slots[(row["k"], row["vehicle"])] = float(row["sep_slots"])
+                    fallbacks[(row["k"], row["vehicle"])] = float(row["fallback_kind"] or 0.0)
+        times: dict[str, dict[tuple[str, str], float]] = {"solve_ms": {}, "shadow_solve_ms": {}}
+        with open(out / "timing.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                if row["key"] in times:
+                    times[row["key"]][(row["k"], row["vehicle"])] = float(row["value"])
+        metrics = json.loads((out / "metrics.json").read_text())
+    n_max = max(slots.values(), default=0.0)
+    full = [k for k, n in slots.items() if n == n_max and k in times["solve_ms"]]
+    both = [k for k in full if k in times["shadow_solve_ms"]]
+
+    def stats(keys, which):
+        v = [times[which][k] for k in keys]
+        return {"p50": float(np.median(v)), "p95": float(np.percentile(v, 95)), "n": len(v)} if v else {}
+
+    vids = sorted({v for _, v in times["solve_ms"]})
+    return {
+        "scenario": name, "solver": solver or "scenario's", "compiled": compile_, "slots_in_use_max": n_max,
+        "primary_ms_all_slots": stats(full, "solve_ms"), "ipopt_warm_ms_all_slots": stats(both, "shadow_solve_ms"),
+        "primary_ms_every_step": stats(list(times["solve_ms"]), "solve_ms"),
+        "ipopt_warm_ms_every_step": stats(list(times["shadow_solve_ms"]), "shadow_solve_ms"),
+        "primary_ms_p50_per_vehicle": {v: stats([k for k in full if k[1] == v], "solve_ms").get("p50") for v in vids},
+        "fallbacks": {str(int(kind)): sum(1 for x in fallbacks.values() if x == kind) for kind in (1, 2, 3)},
+        "min_separation_m": metrics.get("min_separation_m"), "verdict": metrics.get("verdict"),
+        "deadlock_breaks": metrics.get("deadlock_breaks"), "load_avg_start": load0, "load_avg_end": os.getloadavg()[0],
+    }
+
+
+def main_fleet(a: argparse.Namespace) -> None:
+    runs = [fleet_run(a.scenario, a.solver, a.compile, a.fleet_duration) for _ in range(a.repeats)]
+    out = {"scenario": a.scenario, "solver": a.solver or "scenario's", "compiled": a.compile, "runs": runs,
+           "median_of_repeats": {"primary_ms_all_slots_p50": statistics.median(r["primary_ms_all_slots"]["p50"]
+                                                                            for r in runs),
+                                 "ipopt_warm_ms_all_slots_p50": statistics.median(
+                                     r["ipopt_warm_ms_all_slots"]["p50"] for r in runs)}}
+    res = Path(__file__).resolve().parent / "results"
+    res.mkdir(exist_ok=True)
+    (res / f"collision-fleet-{a.scenario}-{a.solver or 'default'}.json").write_text(json.dumps(out, indent=2) + "\n")
+    print(json.dumps(out["median_of_repeats"], indent=2))
+    for r in runs:
+        print(f"slots in use (max) {r['slots_in_use_max']:.0f}: primary {r['primary_ms_all_slots']}, "
+              f"IPOPT warm {r['ipopt_warm_ms_all_slots']}, per vehicle {r['primary_ms_p50_per_vehicle']}, "
+              f"fallbacks {r['fallbacks']}, min separation {r['min_separation_m']:.3f} m, "
+              f"verdict ok {r['verdict']['ok']}, load {r['load_avg_start']:.1f}–{r['load_avg_end']:.1f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--scenario", default="6b")
+    ap.add_argument("--scenario", default=None, help="in process: 6b (default); --fleet: 6d (default)")
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--output", default="collision.json")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a scenario override")
     ap.add_argument("--solver", default=None, help="the L-MPC solver of both OCPs (fatrop, ipopt, sqpmethod, rti)")
+    ap.add_argument("--fleet", action="store_true", help="a whole fleet run against warm IPOPT (default 6d)")
+    ap.add_argument("--compile", action="store_true", help="--fleet: the solvers compiled (fleet run --compile)")
+    ap.add_argument("--fleet-duration", type=float, default=None, help="--fleet: the run's duration [s]")
     a = ap.parse_args()
+    if a.fleet:
+        a.scenario = a.scenario or "6d"
+        main_fleet(a)
+        return
+    a.scenario = a.scenario or "6b"
     overrides = tuple((kv.split("=", 1)[0], parse_value(kv.split("=", 1)[1])) for kv in a.set)
     if a.solver:
         overrides += (("vehicles.*.mpc.solver", a.solver),)

@@ -5,12 +5,14 @@ through a common disc, each a complete fleet run (docs/experiments.md "Random en
     python bench/encounters.py run --out DIR [--sizes 2-6] [--count 50] [--jobs 1] [--channels ideal,lossy]
                                   [--variants on,off] [--compile]
     python bench/encounters.py table --out DIR [--sizes 2-6] [--count 50]
+    python bench/encounters.py figure RUN_DIR --png FILE [--until T] [--title TEXT]
 
 ``generate`` writes the scenario files ``DIR/scenarios/n<N>-<i>-<variant>-<channel>.toml``; ``run`` runs
 each as ``fleet run FILE --out DIR/runs/<name>`` (real processes over Zenoh, one fleet per run,
 ``--jobs`` at a time, resumable: a run whose metrics.json says completed is kept — the batch runner of
 ``fleet sweep --resume``); ``table`` checks every run against the requirements and writes
-``DIR/summary.json`` and the Markdown table (stdout, ``DIR/table.md``).
+``DIR/summary.json`` and the Markdown table (stdout, ``DIR/table.md``); ``figure`` draws a run's tracks
+with the role each vehicle held (docs/experiments.md "Encounters by kind").
 
 A geometry (:func:`geometry`, seeded by (N, i) alone): every vehicle's target passes its passage point q
 (uniform in the disc of diameter ``DISC_M`` around the origin) at t_p = ``ARRIVAL_S`` ± 3 s (uniform),
@@ -350,9 +352,79 @@ def cmd_table(a: argparse.Namespace) -> int:
     return 0
 
 
+ROLE_GROUPS = {  # role codes (vehicle/cooperation/collision.py Role) → how the figure draws them
+    "keeping clear": ((1, 3, 4, 5, 6, 8), "#d62728"), "standing on": ((2, 7), "#2ca02c")}
+TRACK_COLOURS = ("#1f77b4", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#7f7f7f")  # no red or green
+
+
+def cmd_figure(a: argparse.Namespace) -> int:
+    """A run's true tracks (trace.csv) with the paths (scenario.toml, dotted), each outer-loop step marked
+    by the vehicle's role (red: keeping clear of some neighbour, green: only standing on or going first,
+    none: no role), a dot and the time every 5 s, the closest approach joined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from fleet.scenario.config import load_scenario
+
+    run = Path(a.run)
+    sc = load_scenario(str(run / "scenario.toml"))
+    trace = read_trace(run / "trace.csv")
+    metrics = json.loads((run / "metrics.json").read_text())
+    fig, ax = plt.subplots(figsize=(7.0, 6.0))
+    colours = TRACK_COLOURS
+    ids = list(sc.vehicle_ids)
+    for i, vid in enumerate(ids):
+        tr = trace[vid]
+        keep = tr["t"] <= a.until
+        c = colours[i % len(colours)]
+        v = sc.vehicle(vid)
+        path = v.path.build()
+        g = np.linspace(v.gamma0, float(path.closest_gamma((tr["x"][keep][-1], tr["y"][keep][-1]), v.gamma0)) + 3, 300)
+        pts = np.array([np.ravel(path.p(x)) for x in g])
+        ax.plot(pts[:, 0], pts[:, 1], ":", color=c, lw=0.8)
+        ax.plot(tr["x"][keep], tr["y"][keep], "-", color=c, lw=1.4, label=f"{vid} ({v.model.value})")
+        roles = np.stack([tr[f"role_{w}"] for w in ids if w != vid and f"role_{w}" in tr])
+        for name, (codes, rc) in ROLE_GROUPS.items():
+            held = np.isin(roles, codes)
+            sel = keep & (held.any(axis=0) if name == "keeping clear" else
+                          held.any(axis=0) & ~np.isin(roles, ROLE_GROUPS["keeping clear"][0]).any(axis=0))
+            ax.plot(tr["x"][sel], tr["y"][sel], "o", ms=2.2, color=rc, label=name if i == 0 else None)
+        for t5 in np.arange(0.0, min(a.until, tr["t"][-1]) + 1e-9, 5.0):
+            j = int(np.argmin(np.abs(tr["t"] - t5)))
+            ax.plot(tr["x"][j], tr["y"][j], "o", ms=4, color=c, mec="k", mew=0.4)
+            ax.annotate(f"{t5:.0f}", (tr["x"][j], tr["y"][j]), fontsize=6, color=c, xytext=(3, 3),
+                        textcoords="offset points")
+    pairs = metrics.get("pair_separations") or []
+    if pairs:
+        p = min(pairs, key=lambda q: q["min_m"])
+        a_, b_ = p["pair"]
+        ja = int(np.argmin(np.abs(trace[a_]["t"] - p["t_s"])))
+        jb = int(np.argmin(np.abs(trace[b_]["t"] - p["t_s"])))
+        ax.plot([trace[a_]["x"][ja], trace[b_]["x"][jb]], [trace[a_]["y"][ja], trace[b_]["y"][jb]], "k-", lw=0.8)
+        ax.annotate(f"closest {p['min_m']:.2f} m at {p['t_s']:.1f} s", (trace[a_]["x"][ja], trace[a_]["y"][ja]),
+                    fontsize=7, xytext=(6, -10), textcoords="offset points")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    ax.set_title(a.title or f"{sc.scenario.name}: tracks, roles (dots every step), time every 5 s", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(a.png, dpi=110)
+    print(a.png)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
+    f = sub.add_parser("figure")
+    f.add_argument("run", help="a run folder of a [collision] run")
+    f.add_argument("--png", required=True)
+    f.add_argument("--until", type=float, default=math.inf, help="draw up to this time [s]")
+    f.add_argument("--title", default=None)
     for name in ("generate", "run", "table"):
         p = sub.add_parser(name)
         p.add_argument("--out", required=True)
@@ -365,6 +437,8 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--compile", action="store_true", help="fleet run --compile (the solver cache)")
             p.add_argument("--run-timeout", type=float, default=1800.0)
     a = ap.parse_args(argv)
+    if a.cmd == "figure":
+        return cmd_figure(a)
     if a.cmd == "generate":
         runs = plan(_sizes(a.sizes), a.count, VARIANTS, CHANNELS)
         print(f"{len(write_scenarios(Path(a.out), runs))} scenario files in {a.out}/scenarios")

@@ -1,0 +1,91 @@
+"""Encounters in the real fleet (processes over Zenoh): four vehicles converging on one point (6d, in the
+default suite), and a subset of bench/encounters.py's random encounters (slow), checked on trace.csv
+against the requirements: every pair at least min_separation_m − 0.1 m apart at every tick, every
+vehicle through the encounter and back on its path, no FLC fallback beside a neighbour; the roles the
+rules give, read from the trace; the metrics recomputed from the trace."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fleet.scenario.config import load_scenario
+
+BENCH = Path(__file__).resolve().parent.parent / "bench"
+
+
+def fleet(tmp_path: Path, scenario: str, name: str, *extra: str) -> tuple[dict, dict[str, dict[str, np.ndarray]]]:
+    out = tmp_path / name
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", scenario, "--out", str(out), "--no-rrd", "-q",
+                          *extra], capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stdout + res.stderr
+    cols: dict[str, dict[str, list[float]]] = {}
+    with open(out / "trace.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            v = cols.setdefault(row["vehicle"], {})
+            for k, val in row.items():
+                if k != "vehicle":
+                    v.setdefault(k, []).append(float(val) if val else math.nan)
+    return json.loads((out / "metrics.json").read_text()), {v: {k: np.asarray(x) for k, x in c.items()}
+                                                             for v, c in cols.items()}
+
+
+@pytest.mark.timeout(900)
+def test_6d_four_vehicles_at_one_point_pass_round_it(tmp_path):
+    """W, S, E, N at 1 m/s, all targets at (0, 0) at t = 20 s: each gives way to the vehicle on its starboard
+    side, stands on for the one on its port side, meets the opposite one head-on; all pass, none closer
+    than 1.9 m, all back on their lines; the verdict is ok."""
+    sc = load_scenario("6d")
+    m, tr = fleet(tmp_path, "6d", "6d", "--duration", "40")
+    assert m["status"] == "completed" and m["verdict"]["ok"], m["verdict"]
+    ids = sc.vehicle_ids  # asc1 from W, asc2 from S, asc3 from E, asc4 from N
+    starboard = {"asc1": "asc2", "asc2": "asc3", "asc3": "asc4", "asc4": "asc1"}
+    opposite = {"asc1": "asc3", "asc2": "asc4", "asc3": "asc1", "asc4": "asc2"}
+    for vid in ids:
+        roles = {w: set(tr[vid][f"role_{w}"][np.isfinite(tr[vid][f"role_{w}"])].astype(int)) for w in ids if w != vid}
+        assert 1 in roles[starboard[vid]], (vid, roles)  # gives way to the one on its starboard side
+        port = next(w for w, s in starboard.items() if s == vid)
+        assert 2 in roles[port] and 3 in roles[opposite[vid]], (vid, roles)
+        assert m["vehicles"][vid]["fallbacks_flc_in_encounter"] == 0
+        assert tr[vid]["cross_track"][-1] < 0.5
+    # the closest approach, from the trace, as metrics.json has it, and at least min_separation_m − 0.1 m
+    d = min(float(np.min(np.hypot(tr[a]["x"] - tr[b]["x"], tr[a]["y"] - tr[b]["y"])))
+            for i, a in enumerate(ids) for b in ids[i + 1:])
+    assert d == pytest.approx(min(p["min_m"] for p in m["pair_separations"]), abs=1e-12)
+    assert d >= sc.collision.min_separation_m - 0.1
+    # without the module the four drive through the point together
+    m_off, _ = fleet(tmp_path, "6d", "off", "--duration", "25", "--set", "collision.enabled=false")
+    assert m_off["min_separation_m"] < 1.0
+
+
+RANDOM = [(4, 0), (5, 3), (6, 1)]  # (N, geometry) of bench/encounters.py
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+@pytest.mark.parametrize("channel", ["ideal", "lossy"])
+@pytest.mark.parametrize("n, index", RANDOM)
+def test_random_encounters_meet_the_requirements(tmp_path, n, index, channel):
+    sys.path.insert(0, str(BENCH))
+    try:
+        import encounters
+    finally:
+        sys.path.remove(str(BENCH))
+    f = tmp_path / f"{encounters.run_name(n, index, 'on', channel)}.toml"
+    f.write_text(encounters.scenario_text(n, index, "on", channel))
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", str(f), "--out", str(out), "--no-rrd", "-q"],
+                         capture_output=True, text=True, timeout=3000)
+    assert res.returncode == 0, res.stderr
+    c = encounters.check(n, index, out)
+    assert c["status"] == "completed"
+    assert c["min_separation_m"] >= encounters.MIN_SEPARATION_M - encounters.SEPARATION_TOL_M, c
+    assert not c["late"], c["late"]
+    assert c["flc_beside_neighbour"] == 0
