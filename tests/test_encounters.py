@@ -203,6 +203,10 @@ def test_the_starboard_offset_ramps_in_with_the_time_to_the_closest_approach():
     enc = Encounters(CFG, vid="a", profiles={"a": LINE_E, "b": LINE_E})
     a, b = track(-2, 0, 0.0, 1.2), track(0, 1.0, 0.0, 0.5)  # b 1 m to port of a's path: pass it to starboard
     assert enc.lateral_offset_m(a, {"b": b}, {"b": Role.OVERTAKING}) == pytest.approx(-(RISK_M - 1.0))
+    # the side is kept for the encounter: b drifting across a's path does not make a change sides
+    drifted = track(0, -1.5, 0.0, 0.5)
+    assert enc.lateral_offset_m(a, {"b": drifted}, {"b": Role.OVERTAKING}) == pytest.approx(-RISK_M)
+    enc = Encounters(CFG, vid="a", profiles={"a": LINE_E, "b": LINE_E})  # a new encounter, b to starboard
     b = track(0, -1.5, 0.0, 0.5)
     assert enc.lateral_offset_m(a, {"b": b}, {"b": Role.OVERTAKING}) == pytest.approx(RISK_M - 1.5)
     assert enc.lateral_offset_m(a, {"b": b}, {"b": Role.GIVE_WAY}) == 0.0

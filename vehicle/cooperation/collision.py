@@ -244,6 +244,7 @@ class Encounters:
         self._stall: tuple[frozenset[str], float] | None = None  # the stalled cluster and since when
         self._breaks_of: dict[frozenset[str], int] = {}  # breaks of each cluster so far
         self._no_risk_since: dict[str, float] = {}  # a latched pair without risk of collision since
+        self._side: dict[str, float] = {}  # the side an overtaker passes on (+1 port, −1 starboard), once chosen
 
     # -- the numbers of one vehicle ------------------------------------------------------------------
     def _path_gamma(self, vid: str, xy: np.ndarray) -> float | None:
@@ -307,6 +308,7 @@ class Encounters:
             if src in self.latched and past:
                 del self.latched[src]
                 self._no_risk_since.pop(src, None)
+                self._side.pop(src, None)
             if src in self.overrides and (self._clear(own, tr, r_clear + self.cfg.margin_m)
                                           or float(np.hypot(*(tr.xy - own.xy))) > self.cluster_m):
                 del self.overrides[src]  # the broken deadlock's order holds while the two are within its reach
@@ -323,6 +325,7 @@ class Encounters:
                 roles[src] = role
         for src in [s for s in self.latched if s not in others]:  # a plan forgotten: the encounter too
             del self.latched[src]
+            self._side.pop(src, None)
         for src in [s for s in self.overrides if s not in others]:
             del self.overrides[src]
         self._watch_stall(t_s, own, others)
@@ -366,8 +369,9 @@ class Encounters:
                 clear = self.r_keep + self.cfg.side_offset_m
                 l_o = self.lateral_of(others[src].xy)
                 l_o = 0.0 if l_o is None else l_o
-                side = 1.0 if l_o < -0.1 else -1.0  # the overtaken to starboard of the path: pass it to port
-                lam = side * min(max(clear - abs(l_o), 0.0), clear)
+                # the side, chosen once per encounter: the overtaken to starboard of the path, pass it to port
+                side = self._side.setdefault(src, 1.0 if l_o < -0.1 else -1.0)
+                lam = side * min(max(clear + side * l_o, 0.0), clear)
             else:
                 lam = -(self.cfg.pass_offset_m + (self.cfg.margin_m if role is Role.YIELD else 0.0))
             t_cpa, _ = closest_approach(own, others[src])
