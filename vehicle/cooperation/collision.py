@@ -97,7 +97,7 @@ class Role(IntEnum):
     DOUBT = 5  # the geometry is within DOUBT_RAD of a sector's edge, or neither rule fits: both keep clear
     YIELD = 6  # a deadlock was broken and the other goes first: keep clear with margin_m more
     PRIORITY = 7  # a deadlock was broken and this vehicle goes first: the plain R, passing the others to starboard
-    ACTS = 8  # a stand-on whose give-way is not under way, or already within R (rule 17): keep clear
+    ACTS = 8  # a stand-on whose give-way is already within R (rule 17): keep clear
 
     @property
     def keeps_clear(self) -> bool:
@@ -313,8 +313,8 @@ class Encounters:
                                           or float(np.hypot(*(tr.xy - own.xy))) > self.cluster_m):
                 del self.overrides[src]  # the broken deadlock's order holds while the two are within its reach
             if src in self.latched:
-                if self.latched[src] is Role.STAND_ON and (tr.slow or np.hypot(*(tr.xy - own.xy)) < self.r_keep):
-                    self.latched[src] = Role.ACTS  # rule 17: the give-way cannot, or did not, keep clear
+                if self.latched[src] is Role.STAND_ON and np.hypot(*(tr.xy - own.xy)) < self.r_keep:
+                    self.latched[src] = Role.ACTS  # rule 17: the give-way did not keep clear
                 roles[src] = self.latched[src]
             elif past:  # a pair past its encounter has no role (and gets none latched) until it closes again
                 roles[src] = Role.NONE
