@@ -104,3 +104,38 @@ def test_the_report_composes_them():
     assert run["pair_separations"] == [{"pair": ["a", "b"], "min_m": pytest.approx(1.2), "t_s": 0.0}]
     assert run["deadlock_breaks"] == 0 and set(per) == {"a", "b"}
     assert failures == ["a and b 1.2 m apart at t = 0 s, closer than min_separation_m − 0.1 m = 1.9 m"]
+
+
+def test_the_viewer_labels_each_vehicles_roles_and_clears_them(tmp_path):
+    """run.rrd (fleet/run/rrlog.py): world/roles/<vid> at the estimate while a role is held, labelled with
+    every role towards every neighbour, orange while keeping clear; a Clear at the step it holds none."""
+    from rerun.chunk import RrdReader
+
+    from fleet.bus.messages import Telemetry
+    from fleet.run.rrlog import KEEP_CLEAR_RGB, RunLog
+    from fleet.scenario.config import load_scenario
+
+    sc = load_scenario("6d")
+    rrd = tmp_path / "run.rrd"
+    log = RunLog(sc, run_id="roles", path=rrd)
+    for k in range(0, 40, 4):
+        held = k < 20
+        vals = {"x_hat": 1.0 + k, "y_hat": 2.0, "x_ref": 0.0, "y_ref": 0.0, "role_asc2": 1.0 * held,
+                "role_asc3": 3.0 * held, "role_asc4": 2.0 * held}
+        log.telemetry(Telemetry(k=k, vid="asc1", values=vals), sc.time.tick_s)
+    log.close()
+    labels, positions, colours, clears = [], [], [], 0
+    for ch in RrdReader(rrd).store().stream():
+        if ch.entity_path.lstrip("/") != "world/roles/asc1":
+            continue
+        b = ch.to_record_batch()
+        if "Clear:is_recursive" in b.schema.names:
+            clears += ch.num_rows
+            continue
+        labels += [x[0] for x in b.column("Points2D:labels").to_pylist()]
+        positions += [x[0] for x in b.column("Points2D:positions").to_pylist()]
+        colours += [x[0] for x in b.column("Points2D:colors").to_pylist()]
+    assert labels == ["asc1: give way asc2 · head-on asc3 · stand on asc4"] * 5
+    assert [p[0] for p in positions] == [1.0, 5.0, 9.0, 13.0, 17.0] and clears == 1
+    r, g, b_ = KEEP_CLEAR_RGB
+    assert all(c == (r << 24) | (g << 16) | (b_ << 8) | 0xFF for c in colours)
