@@ -55,7 +55,7 @@ def test_the_other_commands() -> None:
         ScenarioOptions("2a"), controllers="flc,lmpc", out="c")
     assert options_of(["report", "runs/x"]) == ReportOptions("runs/x")
     assert options_of(["show", "1b", "--duration", "7"]) == ScenarioOptions("1b", duration_s=7.0)
-    assert options_of(["view", "d", "--web"]) == ViewOptions("d", web=True)
+    assert options_of(["view", "d", "--view", "web"]) == ViewOptions("d", view="web")
     assert options_of(["list"]) is None
     assert all(dataclasses.is_dataclass(t) and t.__dataclass_params__.frozen  # type: ignore[attr-defined]
                for t in (RunOptions, CompareOptions, ReportOptions, ScenarioOptions, SweepOptions,
@@ -104,7 +104,7 @@ def test_argparse_stays_at_the_edge(part: str) -> None:
         lines = files[0].read_text().splitlines()
         tree_from = next(i for i, ln in enumerate(lines, start=1) if ln.startswith("# -- the command tree"))
     bad = [(str(f.relative_to(ROOT)), fn, line) for f in files for fn, line in _argparse_uses(f)
-           if fn not in ("main", "<module>") and line < tree_from]  # main: a module's own `python -m` entry
+           if fn not in ("main", "parse_args", "<module>") and line < tree_from]  # a module's own `python -m` entry
     assert not bad, f"argparse below the command line: {bad}"
     assert _argparse_uses(ROOT / "fleet" / "analysis" / "cluster.py")  # the scan sees its entry's parser
     assert all(c.handler.__name__.startswith("cmd_") for c in COMMANDS.values())

@@ -1,7 +1,7 @@
-"""The vehicle fork server (fleet/run/forkserver.py): a child runs MODULE.__main__.main(argv) as
-``python -m MODULE ARGS`` would — its exit code, its output in its log, its command line, its own
-session — and its exit is reported to the launcher's handle. Uses a tiny stand-in module, not the
-vehicle, so it takes a second."""
+"""The vehicle fork server (fleet/run/forkserver.py): a child runs MODULE.__main__'s
+``main(parse_args(argv))`` as ``python -m MODULE ARGS`` would — its exit code, its output in its
+log, its command line, its own session — and its exit is reported to the launcher's handle. Uses
+a tiny stand-in module, not the vehicle, so it takes a second."""
 
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from fleet.run.forkserver import ForkServer
 
 MODULE = '''
 import os, sys, time
+def parse_args(argv):  # as every process kind's entry point: the command line into its conf
+    return list(argv)
 def main(argv):
     print("args", " ".join(argv), "sid", os.getsid(0) == os.getpid(), flush=True)
     print("cmdline", open("/proc/self/cmdline", "rb").read().rstrip(b"\\0").replace(b"\\0", b" ").decode())
@@ -52,7 +54,7 @@ def test_children_run_main_with_their_exit_code_output_and_command_line(server):
         assert kids[name].wait(timeout=30) == code, name
         log = (tmp / f"{name}.log").read_text()
         assert f"args {' '.join(args)} sid True" in log  # its own session, its own log
-        assert f"-m standin {' '.join(args)}" in log  # /proc/PID/cmdline as if exec'd
+        assert f"-P -m standin {' '.join(args)}" in log  # /proc/PID/cmdline as if exec'd (-P: no cwd on the path)
     assert "error: a one-line reason" in (tmp / "die.log").read_text()
     assert "ValueError: boom" in (tmp / "boom.log").read_text()
     assert len({k.pid for k in kids.values()}) == 4 and fs.proc.pid not in {k.pid for k in kids.values()}

@@ -48,6 +48,7 @@ from typing import Any, TextIO
 
 from fleet.analysis.tables import csv_value, markdown_table, write_dict_csv
 from fleet.run.folder import RunFileError, RunFolder
+from fleet.run.hints import install_hint
 from fleet.run.metrics import CONVERGE_THRESHOLD_M
 from fleet.run.options import ScenarioOptions, Setting
 from fleet.scenario.schema import ScenarioError
@@ -396,7 +397,7 @@ class BatchRunner:
                 shutil.rmtree(run_dir)
         if self.cluster is not None:
             return self._execute_on_cluster(spec, run_dir, log_path, t0)
-        cmd = [sys.executable, "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
+        cmd = [sys.executable, "-P", "-c", _CHILD, str(os.getpid()), "run", *spec.argv, "--out", str(run_dir)]
         try:
             with self._lock:  # so that an interrupt either sees this run in _running or stops it here
                 if self._stop.is_set():
@@ -567,7 +568,7 @@ def _matplotlib_missing() -> str | None:
         import matplotlib  # noqa: F401
         from matplotlib.backends import backend_agg  # noqa: F401
     except ImportError:
-        return "matplotlib is not installed (pip install 'cpf-fleet[report]')"
+        return f"matplotlib is not installed ({install_hint('report')})"
     return None
 
 
@@ -577,7 +578,7 @@ SWEEP_MEANS = (  # (title, how to get the value of one run from its metrics)
     ("messages sent", lambda m: m.get("messages_sent")),
     ("to receivers", lambda m: m.get("messages_sent_to_receivers")),
     ("delivered", lambda m: m.get("messages_delivered")),
-    ("cross-track final [m]",
+    ("cross-track final, mean of vehicles [m]",  # sweep.png draws the worst vehicle's: said in both titles
      lambda m: _mean(vm.get("cross_track_error_final_m") for vm in (m.get("vehicles") or {}).values())),
 )
 
@@ -679,11 +680,11 @@ def cmd_sweep(opts: SweepOptions) -> int:
     if missing:
         print(f"fleet sweep: no sweep.png: {missing}")
     else:
-        from fleet.analysis.report import batch_gamma_unit, sweep_figure
+        from fleet.analysis.report import batch_gamma_unit, batch_scenario_name, sweep_figure
 
         try:
             png = sweep_figure(out / "summary.csv", out / "sweep.png", params=params or ["seed"],
-                               gamma_unit=batch_gamma_unit(out))
+                               gamma_unit=batch_gamma_unit(out), scenario=batch_scenario_name(out, {"scenario": spec}))
             print(f"fleet sweep: {png}" if png else "fleet sweep: no sweep.png (nothing numeric to plot)")
         except (RuntimeError, ValueError, OSError) as exc:
             print(f"fleet sweep: {_figure_note(exc)}")
