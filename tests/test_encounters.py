@@ -3,7 +3,8 @@ vehicle/control/mpc.py), against independent answers: the COLREGs sectors worked
 textbook encounters, invariance under rotations and translations, the swap of sides under a reflection,
 the complementarity of the two views of a pair (exact on equal information, never both standing on when
 the information differs by less than the doubt band), the geometry of the shaped discs, the lag of a
-stalled cluster, and the fallback's control against the previous plan and the brake law."""
+stalled cluster, the fallback's control against the previous plan and the brake law; and 6d's four
+vehicles at one point with the fleet's pure cores in lockstep in one process (the roles worked by hand)."""
 
 from __future__ import annotations
 
@@ -411,3 +412,75 @@ def test_a_disc_that_holds_the_own_position_shrinks_to_the_present_distance():
     assert used == ["b"] and store.relaxed == 1
     assert radii[0] == pytest.approx(np.full(10, np.hypot(*centres[0][0])))  # the neighbour at rest: c_k = c_0
     assert radii[0][0] < CFG.radius_m(0.0)
+
+
+# ---- four vehicles at one point, the pure cores in lockstep ----------------------------------------
+
+
+def _pure_fleet(sc) -> tuple[float, dict, dict, dict]:
+    """World + every VehicleCore of ``sc`` in one process, in lockstep (no processes, no bus: the fleet's
+    pure cores). Packets, γ and trajectory alike, are delivered at the next tick to every destination, as
+    the ideal channel delivers them at these ranges (an acoustic delay of < 30 ms, under one tick).
+    Returns the smallest true distance of any pair over the ticks, the roles each vehicle held towards
+    each other one, its FLC fallbacks while holding a role, and its true final position."""
+    from fleet.bus.messages import Delivered, DeliveredTrajectory
+    from vehicle.core import VehicleCore
+    from world.sim import World
+
+    world = World(sc)
+    ids = sc.vehicle_ids
+    cores = {vid: VehicleCore(sc, vid) for vid in ids}
+    inbox: dict[str, list] = {vid: [] for vid in ids}
+    traj: dict[str, list] = {vid: [] for vid in ids}
+    held = {vid: {w: set() for w in ids if w != vid} for vid in ids}
+    blind = dict.fromkeys(ids, 0)
+    closest = math.inf
+    for k in range(sc.ticks):
+        cmds, nxt, nxt_traj = {}, {vid: [] for vid in ids}, {vid: [] for vid in ids}
+        t_next = (k + 1) * sc.time.tick_s
+        for vid, core in cores.items():
+            res = core.step(k, world.measure(vid), tuple(inbox[vid]), tuple(traj[vid]))
+            cmds[vid] = res.tau
+            for pk in res.packets:
+                for d in pk.dsts:
+                    nxt[d].append(Delivered(packet=pk, t_arrival_s=t_next))
+            for pk in res.trajectories:
+                for d in pk.dsts:
+                    nxt_traj[d].append(DeliveredTrajectory(packet=pk, t_arrival_s=t_next))
+            tel = res.telemetry
+            if tel is not None and sc.collision.enabled:
+                now = {w: int(tel[f"role_{w}"]) for w in held[vid]}
+                for w, r in now.items():
+                    held[vid][w].add(r)
+                blind[vid] += int(tel.get("fallback_kind", 0) == int(FallbackKind.FLC) and any(now.values()))
+        inbox, traj = nxt, nxt_traj
+        world.step(cmds)
+        pos = [world.plants[vid].eta[:2] for vid in ids]
+        closest = min(closest, min(math.dist(a, b) for i, a in enumerate(pos) for b in pos[i + 1:]))
+    return closest, held, blind, {vid: world.plants[vid].eta.copy() for vid in ids}
+
+
+def test_6d_four_vehicles_at_one_point_pass_round_it_pure_cores():
+    """6d (W, S, E, N at 1 m/s, all targets at (0, 0) at t = 20 s), 40 s: each gives way to the vehicle on
+    its starboard side, stands on for the one on its port side and meets the opposite one head-on (the
+    sectors of docs/model.md "Right of way", worked by hand for this geometry); all four pass the point,
+    none closer than min_separation_m − 0.1 m, all back on their lines, no FLC fallback in the encounter.
+    Without the module the same cores drive through the point together (closer than 1 m)."""
+    from fleet.scenario.config import load_scenario
+
+    sc = load_scenario("6d", duration_s=40.0)
+    closest, held, blind, final = _pure_fleet(sc)
+    starboard = {"asc1": "asc2", "asc2": "asc3", "asc3": "asc4", "asc4": "asc1"}  # asc1 from W, asc2 from S, …
+    opposite = {"asc1": "asc3", "asc2": "asc4", "asc3": "asc1", "asc4": "asc2"}
+    for vid in sc.vehicle_ids:
+        port = next(w for w, s in starboard.items() if s == vid)
+        assert Role.GIVE_WAY in held[vid][starboard[vid]], (vid, held[vid])
+        assert Role.STAND_ON in held[vid][port] and Role.HEAD_ON in held[vid][opposite[vid]], (vid, held[vid])
+        assert blind[vid] == 0
+        v = sc.vehicle(vid)
+        direction = np.asarray(v.path.direction, float)
+        assert float(np.dot(final[vid][:2], direction)) > 15.0  # through the point and on beyond it
+        assert float(v.path.build().distance(final[vid][:2], 0.0)) < 0.5  # back on its line
+    assert closest >= sc.collision.min_separation_m - 0.1
+    closest_off, *_ = _pure_fleet(load_scenario("6d", duration_s=25.0, overrides=(("collision.enabled", False),)))
+    assert closest_off < 1.0

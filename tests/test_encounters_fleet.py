@@ -1,8 +1,9 @@
-"""Encounters in the real fleet (processes over Zenoh): four vehicles converging on one point (6d, in the
-default suite), and a subset of bench/encounters.py's random encounters (slow), checked on trace.csv
-against the requirements: every pair at least min_separation_m − 0.1 m apart at every tick, every
-vehicle through the encounter and back on its path, no FLC fallback beside a neighbour; the roles the
-rules give, read from the trace; the metrics recomputed from the trace."""
+"""Encounters in the real fleet (processes over Zenoh), slow: four vehicles converging on one point (6d;
+the default suite has it with the pure cores in one process, tests/test_encounters.py), and a subset of
+bench/encounters.py's random encounters, checked on trace.csv against the requirements: every pair at
+least min_separation_m − 0.1 m apart at every tick, every vehicle through the encounter and back on its
+path, no FLC fallback beside a neighbour; the roles the rules give, read from the trace; the metrics
+recomputed from the trace."""
 
 from __future__ import annotations
 
@@ -37,6 +38,7 @@ def fleet(tmp_path: Path, scenario: str, name: str, *extra: str) -> tuple[dict, 
                                                              for v, c in cols.items()}
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_6d_four_vehicles_at_one_point_pass_round_it(tmp_path):
     """W, S, E, N at 1 m/s, all targets at (0, 0) at t = 20 s: each gives way to the vehicle on its starboard
