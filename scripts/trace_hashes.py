@@ -29,7 +29,7 @@ from pathlib import Path
 CASES: dict[str, list[str]] = {
     **{name: [name, "--duration", "30"] for name in (
         "1a", "1b", "2a", "2b", "3a", "3a-cw", "3a-modem", "3b", "4-current", "4a-i", "4a-ii", "4b", "5",
-        "6a", "6b", "6c")},
+        "6a", "6b", "6c", "6d", "6e")},
     "5-lost": ["5-lost", "--duration", "125"],  # AUV3's scheduled crash at 120 s
     "scale-16": ["scale-16", "--duration", "10"],
     "scale-64": ["scale-64", "--duration", "3"],
