@@ -13,6 +13,7 @@ import pytest
 
 from fleet.model.vehicles import MARES, MEDUSA
 from vehicle.inner import InnerLoop
+from vehicle.sway import SwayModel
 from world.plant import ActuatorLimits, Plant, coriolis, damping
 
 
@@ -61,3 +62,62 @@ def test_coupled_law_holds_the_yaw_rate_through_sway_reversals():
     plain, coupled = yaw_overshoot(False), yaw_overshoot(True)
     assert coupled < 0.5 + 0.5 * (plain - 0.5)
     assert math.isfinite(plain) and plain > 0.5
+
+
+def steady_yaw_rate(inner_sway: str | None, r_d: float = 0.033, u_d: float = 1.16) -> tuple[float, float]:
+    """A Mares on (3.26) as printed (no sway in the kinematics) with a *fixed* command (u_d, r_d) — AUV2's
+    circle in the second half of scenario 4b — for 80 s; the mean (r, v) of the last 10 s.
+    ``inner_sway``: None for (4.42); "model" for (4.41) with the nominal sway row on the measured (u, r)."""
+    lim = ActuatorLimits(tau_u_min_n=-100.0, tau_u_max_n=100.0, tau_r_max_nm=100.0)
+    plant = Plant(MARES, eta0=(0.0, 0.0, 0.0), nu_r0=(u_d, 0.0, 0.0), limits=lim, sway_kinematics=False)
+    inner = InnerLoop(MARES, coupling=inner_sway is not None)
+    sway = SwayModel(MARES)
+    tail = []
+    for k in range(round(80.0 / 0.05)):
+        u, _, r = plant.nu_r
+        v_hat = sway.step(u, r, 0.05) if inner_sway == "model" else 0.0
+        plant.step(*inner.step(u_d, r_d, u, r, v_hat), 0.05)
+        if k * 0.05 >= 70.0:
+            tail.append((float(plant.nu_r[2]), float(plant.nu_r[1])))
+    r_mean, v_mean = np.mean(tail, axis=0)
+    return float(r_mean), float(v_mean)
+
+
+def test_the_decoupled_law_cannot_hold_a_slow_turn_on_mares():
+    """(4.42) drops the Munk moment (Y_v̇ − X_u̇) u v = −41 u v N m, which beats K_d = 50 on the yaw
+    rate: a fixed r_d = 0.033 rad/s (R = 35 m at 1.16 m/s) ends in a turn about eight times as fast.
+    (4.41) with the nominal sway row on the measured (u, r) — no sway sensor — tracks it; that sway
+    model is exact for the nominal plant, so v̂ ends at the plant's v."""
+    r_plain, _ = steady_yaw_rate(None)
+    r_coupled, v_coupled = steady_yaw_rate("model")
+    assert r_plain > 5 * 0.033
+    assert r_coupled == pytest.approx(0.033, abs=1e-4)
+    sway = SwayModel(MARES)
+    for _ in range(2000):
+        sway.step(1.16, 0.033, 0.05)
+    assert v_coupled == pytest.approx(sway.v, abs=1e-4)
+
+
+def test_inner_sway_model_reaches_the_inner_loop_only():
+    """``inner.sway = "model"`` on a vehicle whose observer has no sway (``observer.sway = "none"``): the
+    inner loop's τ is (4.41) with v̂ from the nominal sway row run on the measured (u, r) — checked
+    against a second SwayModel and InnerLoop fed the same samples — while the sway the observer and the
+    outer loop see stays 0."""
+    from fleet.bus.messages import Meas
+    from fleet.scenario.config import load_scenario
+    from vehicle.core import VehicleCore
+
+    sc = load_scenario("4-current", overrides=(("vehicles.auv1.controller", "flc"),
+                                               ("vehicles.auv1.observer.sway", "none"),
+                                               ("vehicles.auv1.inner.sway", "model")))
+    core = VehicleCore(sc, "auv1")
+    ref_sway, ref_inner = SwayModel(MARES), InnerLoop(MARES, coupling=True)
+    rng = np.random.default_rng(3)
+    for k in range(40):
+        u, r = 1.0 + 0.1 * rng.standard_normal(), 0.2 * rng.standard_normal()
+        meas = Meas(k=k, vid="auv1", x_m=25.0 + 0.05 * k, y_m=0.05 * k, psi_rad=1.5, u_mps=u, r_radps=r)
+        res = core.step(k, meas)
+        v_ref = ref_sway.step(u, r, sc.time.tick_s)
+        assert res.tau == pytest.approx(ref_inner.step(core.u_d, core.r_d, u, r, v_ref), abs=1e-12)
+        assert core.v_hat == 0.0
+    assert abs(v_ref) > 1e-3  # the sway really entered τ

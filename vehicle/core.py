@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleet.bus.messages import Delivered, DeliveredTrajectory, Meas, Packet, TrajectoryPacket
-from fleet.scenario.config import Controller, Scenario
+from fleet.scenario.config import Controller, InnerSway, Scenario
 from fleet.scenario.estimation import MHEModel, PositionInput, SwayEstimate, VelocityInput
 from vehicle.coop import Cooperation
 from vehicle.flc import FLC, FLCGains, InputSet, OuterInput
@@ -67,6 +67,11 @@ class VehicleCore:
         self.outer = build_outer_loop(sc, vid)
         self.inner = InnerLoop(params=v.model.params, kd=v.inner.kd,  # nominal model, never the plant's
                                coupling=v.inner.coupling)
+        self.inner_sway = None  # inner.sway = "model": (4.41)'s own v̂, seen by the inner loop only
+        if v.inner.coupling and v.inner.sway is InnerSway.MODEL:
+            from vehicle.sway import SwayModel
+
+            self.inner_sway = SwayModel(v.model.params)
         self.gamma = v.gamma0
         self.u_c = 0.0  # cooperative correction ũ_c (0 for a vehicle alone)
         self.v_gamma = 0.0  # L-MPC-VT: the optimised change of the target's speed, held over t_s
@@ -346,7 +351,8 @@ class VehicleCore:
                     telemetry[f"info_age_{j}"] = co.ages[j]
         if self.nav is not None and self.cfg.mhe.inner_loop_estimate and self.nu_hat is not None:
             u_meas, r_meas = float(self.nu_hat[0]), float(self.nu_hat[1])  # the MHE's speeds (estimator wiring)
-        tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas, self.v_hat)
+        v_inner = self.v_hat if self.inner_sway is None else self.inner_sway.step(meas.u_mps, meas.r_radps, self.tick_s)
+        tau = self.inner.step(self.u_d, self.r_d, u_meas, r_meas, v_inner)
         if self.nav is not None:  # what the actuators will apply over this tick, for the MHE's model
             self._tau_applied.append(self.actuator.apply(tau[0], tau[1], self.tick_s))
         if telemetry is not None:

@@ -244,6 +244,14 @@ class FLCConfig:
             raise FieldError("kk", "gains must be positive")
 
 
+class InnerSway(enum.Enum):
+    """Where the sway v̂ of the inner loop's (4.41) coupling terms comes from (``inner.coupling = true``)."""
+
+    ESTIMATE = "estimate"  # the vehicle's sway estimate (observer.sway = "model", the sway-aware MHE); 0 where none
+    MODEL = "model"  # the inner loop's own: the nominal sway row on the measured (u, r) (vehicle/sway.py), seen
+    # by the inner loop only — the observer and the outer loop keep their kinematics (e.g. v_r = 0 on (3.26) as printed)
+
+
 @dataclass(frozen=True)
 class InnerLoopConfig:
     """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (SPEC §2.3)."""
@@ -251,10 +259,13 @@ class InnerLoopConfig:
     kd: tuple[float, float] = (50.0, 50.0)
     # true: keep (4.41)'s C(ν)ν and sway–yaw damping terms with the sway estimate v̂ (vehicle/inner.py)
     coupling: bool = False
+    sway: InnerSway = InnerSway.ESTIMATE
 
     def validate(self) -> None:
         if min(self.kd) <= 0:
             raise FieldError("kd", "gain magnitudes must be positive (the stable sign is applied)")
+        if self.sway is InnerSway.MODEL and not self.coupling:
+            raise FieldError("sway", '"model" needs coupling = true (the sway enters only (4.41)\'s coupling terms)')
 
 
 @dataclass(frozen=True)
