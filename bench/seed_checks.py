@@ -3,8 +3,9 @@
 For every seed (default 1–10) of each scenario it runs ``fleet sweep SCENARIO --seeds K`` (real
 processes over Zenoh, ``--jobs`` at a time), then reads each run's ``trace.csv`` and prints, per
 run: every vehicle's mean cross-track distance over the last 10 % of its rows and its largest over
-the last 20 %, and AUV2's current-estimate error |ĉ − c| averaged over the last 20 %; then whether
-the acceptance thresholds hold (< 0.3 m, < 0.5 m, < 0.02 m/s).
+the last 20 %, AUV2's mean position error ‖p − p_ref(γ)‖ over the last 10 % (the thesis's measure,
+§6.2.4–6.2.5: "< 0.5 m") and its current-estimate error |ĉ − c| averaged over the last 20 %; then
+whether the acceptance thresholds hold (< 0.3 m, < 0.5 m, < 0.5 m, < 0.02 m/s).
 
 Variants: ``--estimator kinematic`` runs the thesis's MHE + observer on AUV2 (no arrival cost,
 tol 1e-8, as before the sway-aware MHE), ``--plant thesis`` sets ``plant.sway_kinematics = false``,
@@ -36,6 +37,7 @@ import tomllib
 XT_MEAN_10 = 0.3  # m, mean cross-track over the last 10 %
 XT_MAX_20 = 0.5  # m, largest cross-track over the last 20 %
 CURRENT_ERR_20 = 0.02  # m/s, AUV2's |ĉ − c| mean over the last 20 % (4b)
+E_POS_10 = 0.5  # m, AUV2's ‖p − p_ref(γ)‖ mean over the last 10 % (thesis §6.2.4, §6.2.5)
 
 KINEMATIC = ("vehicles.auv2.mhe.model=\"kinematic\"", "vehicles.auv2.mhe.arrival_cost=false",
              "vehicles.auv2.mhe.tol=1e-8")
@@ -54,7 +56,7 @@ def tail(values: list[float], fraction: float) -> list[float]:
 
 
 def run_metrics(run_dir: Path) -> dict[str, dict[str, float]]:
-    """Per vehicle: xt_mean_10, xt_max_20, current_err_20 (NaN without a current estimate)."""
+    """Per vehicle: xt_mean_10, xt_max_20, e_pos_10, current_err_20 (NaN without a current estimate)."""
     sc = tomllib.loads((run_dir / "scenario.toml").read_text())
     c = sc.get("current", {}).get("velocity_mps", [0.0, 0.0])
     rows: dict[str, list[dict[str, str]]] = defaultdict(list)
@@ -64,9 +66,11 @@ def run_metrics(run_dir: Path) -> dict[str, dict[str, float]]:
     out = {}
     for vid, rs in rows.items():
         xt = [float(r["cross_track"]) for r in rs]
+        e_pos = [float(r["e_pos"]) for r in rs]
         cerr = [math.hypot(float(r["cx_hat"]) - c[0], float(r["cy_hat"]) - c[1]) for r in rs
                 if r.get("cx_hat") not in (None, "")]
         out[vid] = {"xt_mean_10": sum(tail(xt, 0.1)) / len(tail(xt, 0.1)), "xt_max_20": max(tail(xt, 0.2)),
+                    "e_pos_10": sum(tail(e_pos, 0.1)) / len(tail(e_pos, 0.1)),
                     "current_err_20": (sum(tail(cerr, 0.2)) / len(tail(cerr, 0.2))) if cerr else math.nan}
     return out
 
@@ -87,6 +91,8 @@ def check(scenario: str, metrics: dict[str, dict[str, float]]) -> list[str]:
             bad.append(f"{vid} xt10 {m['xt_mean_10']:.3f}")
         if not m["xt_max_20"] < XT_MAX_20:
             bad.append(f"{vid} xt20max {m['xt_max_20']:.3f}")
+    if "auv2" in metrics and not metrics["auv2"]["e_pos_10"] < E_POS_10:
+        bad.append(f"auv2 e_pos10 {metrics['auv2']['e_pos_10']:.3f}")
     if scenario == "4b" and "auv2" in metrics and not metrics["auv2"]["current_err_20"] < CURRENT_ERR_20:
         bad.append(f"auv2 current {metrics['auv2']['current_err_20']:.4f}")
     return bad
@@ -130,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     tag = f"{args.estimator}-{args.plant}" + (f"-{args.tag}" if args.tag else "")
     print(f"# seed checks: estimator={args.estimator}, plant={args.plant} ({' '.join(sets) or 'as bundled'})")
     print("| scenario | seed | auv1 xt10 / max20 [m] | auv2 xt10 / max20 [m] | auv3 xt10 / max20 [m] | "
-          "auv2 current error, last 20 % [m/s] | misses |")
-    print("|---|---|---|---|---|---|---|")
+          "auv2 ‖p − p_ref‖, last 10 % [m] | auv2 current error, last 20 % [m/s] | misses |")
+    print("|---|---|---|---|---|---|---|---|")
     result: dict = {}
     failures = 0
     for scen in args.scenarios:
@@ -145,9 +151,11 @@ def main(argv: list[str] | None = None) -> int:
             cells = [f"{m[v]['xt_mean_10']:.3f} / {m[v]['xt_max_20']:.3f}" if v in m else "–"
                      for v in ("auv1", "auv2", "auv3")]
             cur = m.get("auv2", {}).get("current_err_20", math.nan)
-            print(f"| {scen} | {seed} | {' | '.join(cells)} | {cur:.4f} | {', '.join(bad) or '–'} |")
+            ep = m.get("auv2", {}).get("e_pos_10", math.nan)
+            print(f"| {scen} | {seed} | {' | '.join(cells)} | {ep:.3f} | {cur:.4f} | {', '.join(bad) or '–'} |")
     print(f"\n{len(result) - failures}/{len(result)} runs meet every threshold "
-          f"(xt10 < {XT_MEAN_10} m, max20 < {XT_MAX_20} m; 4b: AUV2 current < {CURRENT_ERR_20} m/s)")
+          f"(xt10 < {XT_MEAN_10} m, max20 < {XT_MAX_20} m, AUV2 e_pos10 < {E_POS_10} m; "
+          f"4b: AUV2 current < {CURRENT_ERR_20} m/s)")
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
     return 0 if failures == 0 else 1

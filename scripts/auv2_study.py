@@ -108,12 +108,17 @@ def run(scenario: str, sets, seed: int, knobs: set[str], track: str = "auv2") ->
             core.outer.step = outer_step
     inbox = {vid: [] for vid in cores}
     rows = {vid: [] for vid in cores}
-    series = []
+    series, ticks = [], []
     for k in range(sc.ticks):
         cmds, nxt = {}, {vid: [] for vid in cores}
         for vid, core in cores.items():
             plant = world.plants[vid]
-            res = core.step(k, world.measure(vid), tuple(inbox[vid]))
+            meas = world.measure(vid)
+            if vid == track:  # per tick: what AUV2's estimators are given, and the truth (for replays)
+                eta, nu = plant.eta, plant.nu_r
+                ticks.append((k * sc.time.tick_s, meas.x_m, meas.y_m, meas.psi_rad, meas.u_mps, meas.r_radps,
+                              eta[0], eta[1], eta[2], nu[0], nu[1], nu[2], core.u_d, core.r_d))
+            res = core.step(k, meas, tuple(inbox[vid]))
             cmds[vid] = res.tau
             for pk in res.packets:
                 for d in pk.dsts:
@@ -139,12 +144,16 @@ def run(scenario: str, sets, seed: int, knobs: set[str], track: str = "auv2") ->
         n10, n20 = max(1, math.ceil(len(a) * 0.1)), max(1, math.ceil(len(a) * 0.2))
         out[vid] = {"xt10": float(a[-n10:, 0].mean()), "max20": float(a[-n20:, 0].max()),
                     "epos10": float(a[-n10:, 1].mean()), "cerr20": float(a[-n20:, 2].mean())}
-    return {"metrics": out, "series": np.array(series)}
+    return {"metrics": out, "series": np.array(series), "ticks": np.array(ticks)}
 
 
 SERIES_COLS = ("t", "xt", "e_pos", "gamma", "u_d", "r_d", "u", "v", "r", "x", "y", "psi", "x_hat", "y_hat",
                "psi_hat", "cx_hat", "cy_hat", "obs_cx", "obs_cy", "u_c", "tau_u_cmd", "tau_r_cmd", "tau_u",
                "tau_r", "v_hat")
+
+
+TICK_COLS = ("t", "zx", "zy", "zpsi", "zu", "zr", "x", "y", "psi", "u", "v", "r", "u_d", "r_d")  # u_d, r_d: in force
+# over the tick that ends at t (the command the estimators are given at t)
 
 
 def seeds_of(text: str) -> list[int]:
@@ -183,7 +192,8 @@ def main(argv=None) -> int:
 
             d = pathlib.Path(args.save)
             d.mkdir(parents=True, exist_ok=True)
-            np.savez_compressed(d / f"s{seed}.npz", series=res["series"], cols=np.array(SERIES_COLS))
+            np.savez_compressed(d / f"s{seed}.npz", series=res["series"], cols=np.array(SERIES_COLS),
+                                ticks=res["ticks"], tick_cols=np.array(TICK_COLS))
             (d / "metrics.json").write_text(json.dumps({"knobs": sorted(knobs), "sets": args.set, "metrics": allm},
                                                        indent=1))
     keys = ("xt10", "max20", "epos10", "cerr20")

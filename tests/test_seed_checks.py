@@ -15,7 +15,8 @@ def _run(folder, name, seed, cross_track, *, finished):
     d = folder / "runs" / name
     d.mkdir(parents=True)
     (d / "scenario.toml").write_text(f"[scenario]\nseed = {seed}\n")
-    rows = ["t,vehicle,cross_track,cx_hat,cy_hat"] + [f"{0.2 * i},auv1,{e},," for i, e in enumerate(cross_track)]
+    rows = ["t,vehicle,cross_track,e_pos,cx_hat,cy_hat"] + [f"{0.2 * i},auv1,{e},{2 * e},,"
+                                                             for i, e in enumerate(cross_track)]
     (d / "trace.csv").write_text("\n".join(rows) + "\n")
     if finished:
         (d / "metrics.json").write_text("{}")
@@ -31,7 +32,16 @@ def test_collect_leaves_out_an_unfinished_run(tmp_path, capsys):
     assert [seed for seed, _ in got] == [1]
     # the finished run's tails are its last 10 / 20 rows (all on the path)
     assert abs(got[0][1]["auv1"]["xt_mean_10"] - 0.01) < 1e-12 and check("4b", got[0][1]) == []
+    assert abs(got[0][1]["auv1"]["e_pos_10"] - 0.02) < 1e-12  # the e_pos column, its last 10 rows
     assert "001-s2" in capsys.readouterr().err
+
+
+def test_auv2_position_error_is_a_threshold():
+    """AUV2's ‖p − p_ref‖ over the last 10 % (the thesis's "< 0.5 m") is checked, in 4b and in 5."""
+    on_path = {"xt_mean_10": 0.05, "xt_max_20": 0.2, "current_err_20": 0.01}
+    for scen in ("4b", "5"):
+        assert check(scen, {"auv2": {**on_path, "e_pos_10": 0.49}}) == []
+        assert check(scen, {"auv2": {**on_path, "e_pos_10": 0.51}}) == ["auv2 e_pos10 0.510"]
 
 
 def test_a_variant_of_set_keys_runs_in_its_own_folders_and_resume_completes_them(tmp_path, monkeypatch):
