@@ -11,7 +11,8 @@ current estimate to round-off (checked by ``--check``).
 
 Truth substitutions (``--knobs``): ``u_true`` (the observer's u_r is the true u_r), ``psi_true`` (its ψ
 is the true heading), ``p_true`` (its p is the true position), ``nu_true`` (the MHE's u_M is the true
-(u_r, r)).
+(u_r, r)); ``ud_lead`` feeds the command of the interval that starts at the sample instead of the one that
+ends there (a deliberately wrong time index, to test the right one).
 
 Usage: ``python scripts/estimator_replay.py 4b RUN_DIR [--seeds 1-10] [--knobs …] [--set K=V …]``
 """
@@ -64,7 +65,8 @@ def replay(scenario: str, ticks: np.ndarray, cols: list[str], sets, seed: int, k
     cerr, perr, herr, cx = [], [], [], []
     for k in range(n):
         state["k"] = k
-        core.u_d, core.r_d = float(T["u_d"][k]), float(T["r_d"][k])
+        j = min(k + 1, n - 1) if "ud_lead" in knobs else k  # ud_lead: the command of the next interval (a wrong index)
+        core.u_d, core.r_d = float(T["u_d"][j]), float(T["r_d"][j])
         meas = Meas(k=k, vid=vid, x_m=float(T["zx"][k]), y_m=float(T["zy"][k]), psi_rad=float(T["zpsi"][k]),
                     u_mps=float(T["zu"][k]), r_radps=float(T["zr"][k]))
         eta_hat, _ = core._navigate(k, meas)
