@@ -5,7 +5,7 @@ the truth (or by a realisable alternative), and a time series of AUV2 saved for 
 Knobs (comma-separated, ``--knobs a,b``):
 
 - ``inner_v_true``   the inner loop's (4.41) coupling terms get the true relative sway v_r
-- ``inner_v_model``  … get v̂ of the nominal sway row driven by the measured (u, r) (vehicle/sway.py),
+- ``inner_v_model``  … get v̂ of the nominal sway row driven by the measured (u, r) (vehicle/estimation/sway.py),
                      only there (observer and outer loop keep v̂ = 0)
 - ``obs_u_true``     the observer's u_r is the true u_r (not u_d)
 - ``obs_psi_true``   the observer's ψ is the true heading (not the MHE's ψ̂)
@@ -33,7 +33,7 @@ import numpy as np
 from fleet.bus.messages import Delivered
 from fleet.scenario.config import load_scenario, parse_value
 from vehicle.core import VehicleCore
-from vehicle.sway import SwayModel
+from vehicle.estimation.sway import SwayModel
 from world.sim import World
 
 KNOBS = {"inner_v_true", "inner_v_model", "obs_u_true", "obs_psi_true", "obs_p_true", "mhe_nu_true",

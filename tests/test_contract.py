@@ -184,9 +184,6 @@ def test_default_folders_of_runs_in_one_second_differ(tmp_path, monkeypatch):
     (tmp_path / "sc.toml").write_text(GOOD)
     sc = load_scenario("sc.toml")
 
-    class Args:
-        out = None
-
     fixed = cli.datetime.datetime(2026, 1, 2, 3, 4, 5)
 
     class Frozen:  # both "runs" start in the same second
@@ -195,8 +192,8 @@ def test_default_folders_of_runs_in_one_second_differ(tmp_path, monkeypatch):
             return fixed
 
     monkeypatch.setattr(cli.datetime, "datetime", Frozen)
-    a, made_a = cli.claim_out(Args, sc)
-    b, made_b = cli.claim_out(Args, sc)
+    a, made_a = cli.claim_out(None, sc)  # no --out: the default folder
+    b, made_b = cli.claim_out(None, sc)
     assert made_a and made_b and a != b
     assert b.name == a.name + "-2" and a.parent == b.parent == Path("runs")
 
@@ -299,7 +296,7 @@ def test_spilled_metrics_equal_the_metrics_of_the_rows_read_back(tmp_path):
                               assigned={vid: vm["assigned_progress_gamma"] for vid, vm in m["vehicles"].items()},
                               epsilon=sc.cooperation.epsilon, status="completed",
                               penetration_ticks={}, duration_s=sc.ticks * sc.time.tick_s,
-                              control_step_s=sc.time.control_step_s)
+                              control_step_s=sc.time.control_step_s, mission_s=sc.scenario.mission_s)
     assert m["verdict"] == verdict
     by_k: dict[int, dict[str, dict]] = {}
     for vid, vr in rows.items():

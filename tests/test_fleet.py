@@ -13,9 +13,10 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from procs import processes_mentioning, wait_for
+from procs import decoy_folder, entry_point, installed_fleet, processes_mentioning, wait_for
 
 from fleet.bus.session import zenoh_config
+from fleet.run import hints
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -96,7 +97,7 @@ def test_short_run_converges_and_writes_every_file(tmp_path, controller):
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed"
     assert m["ticks"] == 400 and m["sim_time_s"] == pytest.approx(20.0)
-    # launch → tick 0 (issue 13): within the run, before the 400 ticks that followed it
+    # launch → tick 0: within the run, before the 400 ticks that followed it
     assert 0.0 < m["startup_s"] == m["launcher"]["startup_s"] < m["launcher"]["wall_time_s"] - m["lockstep_wall_s"]
     v = m["vehicles"]["asc1"]
     assert v["controller"] == controller
@@ -118,7 +119,8 @@ def test_short_run_converges_and_writes_every_file(tmp_path, controller):
     assert any(ln.startswith("  asc1 (") and "on its path (cross-track < 0.5 m) from" in ln for ln in lines)
     files = next(ln for ln in lines if ln.startswith("  files: "))
     assert all(name in files for name in ("trace.csv", "metrics.json", "events.csv", "run.rrd", "logs/"))
-    assert f"  next: fleet report {out}   fleet view {out}" in lines
+    fleet_cmd = hints.fleet_command()  # the fleet this interpreter runs, as typed from here (test_hints.py)
+    assert f"  next: {fleet_cmd} report {out}   {fleet_cmd} view {out}" in lines
     assert lines[-1] == "verdict: ok"
     assert "None" not in res.stdout
 
@@ -292,3 +294,69 @@ def test_a_closed_pipe_ends_fleet_list_without_a_traceback():
     finally:
         os.close(w)
     assert p.returncode == 1 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr, p.stderr
+
+
+
+def test_every_child_parses_back_what_the_local_placement_meant(tmp_path, monkeypatch):
+    """The launch plan placed on this host, without starting it: each child's own parser (its
+    entry point's ``parse_args``, not the launcher's rendering) gives back the session options the
+    placement built — endpoints, its own credential file, the scenario — and the plan's options."""
+    from fleet.run.launcher import Fleet, LocalPlacement, launch_plan
+    from fleet.scenario.config import load_scenario
+
+    monkeypatch.setenv("FLEET_FORKSERVER", "0")  # no fork server to start: nothing runs
+    sc = load_scenario("3a")
+    out = tmp_path / "run"
+    out.mkdir()
+    url = "rerun+http://127.0.0.1:9876/proxy"
+    fleet = Fleet(sc, out, log_level="INFO", realtime=2.0, rrd=False, viewer_url=url, start_timeout_s=12.0)
+    place = LocalPlacement(fleet, out / "scenario.toml")
+    place.prepare()
+    try:
+        plan = launch_plan(sc, recorder_out=place.recorder_out, realtime=2.0, start_timeout_s=12.0, rrd=False,
+                           viewer_url=url)
+        assert [s.name for s in plan] == ["world", "recorder", "channel", *(f"vehicle-{v}" for v in sc.vehicle_ids)]
+        confs = {}
+        for spec in plan:
+            opts = place.session(spec)
+            conf = entry_point(spec.module).parse_args([*spec.args, *opts.argv()])
+            assert conf.session == opts, spec.name
+            assert (conf.session.run_id, conf.session.scenario, conf.session.log_level) == \
+                (fleet.run_id, str(out / "scenario.toml"), "INFO")
+            own = json.loads(Path(conf.session.credentials).read_text())  # its own file, none other
+            assert own == {"dictionary_file": str(out / "credentials" / "users")} if spec.role == "world" \
+                else own["user"] == f"{spec.role}/{spec.pid}"
+            endpoint = f"tcp/127.0.0.1:{place.port}"
+            assert (conf.session.listen, conf.session.connect) == \
+                (((endpoint,), ()) if spec.role == "world" else ((), (endpoint,)))
+            confs[spec.name] = conf
+        w, r = confs["world"], confs["recorder"]
+        assert (w.realtime, w.start_timeout_s) == (2.0, 12.0)
+        assert (r.out, r.rrd, r.viewer_url) == (str(out), False, url)
+        for vid in sc.vehicle_ids:
+            v = confs[f"vehicle-{vid}"]
+            assert (v.vid, v.rejoin) == (vid, False)
+            again = next(s for s in plan if s.name == f"vehicle-{vid}").rejoining()
+            conf = entry_point(again.module).parse_args([*again.args, *place.session(again).argv()])
+            assert (again.name, conf.vid, conf.rejoin) == (f"vehicle-{vid}-rejoin", vid, True)
+    finally:
+        place.close()
+    assert not (out / "credentials").exists()  # the run's secret goes with the placement
+
+
+@pytest.mark.parametrize("forks", ["1", "0"], ids=["forked-vehicles", "exec-vehicles"])
+def test_a_run_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path, forks):
+    """Started from a folder holding decoy world/, vehicle/, channel/ and fleet/ packages, a run
+    completes with the fleet's own code: no child (fork server included) has the current folder
+    on its module path."""
+    decoys = decoy_folder(tmp_path / "decoys")
+    out = tmp_path / "run"
+    res = subprocess.run([*installed_fleet(), "run", "1b", "--duration", "2", "--out", str(out), "--no-rrd", "-q"],
+                         cwd=decoys, env={**os.environ, "FLEET_FORKSERVER": forks}, capture_output=True, text=True,
+                         timeout=150)
+    logs = "".join(p.read_text(errors="replace") for p in sorted((out / "logs").glob("*.log")))
+    assert "DECOY" not in res.stderr + logs, res.stderr + logs
+    assert res.returncode == 0, res.stderr
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["ticks"] == 40, m.get("reason")
+    assert set(m["launcher"]["processes"]) == {"world", "recorder", "channel", "vehicle-asc1"}

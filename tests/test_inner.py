@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from fleet.model.vehicles import MARES, MEDUSA
-from vehicle.inner import InnerLoop
-from vehicle.sway import SwayModel
+from vehicle.control.inner import InnerLoop
+from vehicle.estimation.sway import SwayModel
 from world.plant import ActuatorLimits, Plant, coriolis, damping
 
 

@@ -1,4 +1,4 @@
-"""A solve never hangs (vehicle/mpc.py, docs/decisions.md "MPC ranking"): bad numbers never reach
+"""A solve never hangs (vehicle/control/mpc.py, docs/decisions.md "MPC ranking"): bad numbers never reach
 the solver, the cost's position error is bounded so that a far-off vehicle is as well conditioned as
 one at the bound, a solve past its CPU cap is abandoned (the FLC law is applied and counted), and a
 vehicle process in a solve still dies on SIGTERM.
@@ -27,8 +27,9 @@ from fleet.model.paths import Circle, SpeedProfile
 from fleet.scenario.config import Controller
 from fleet.scenario.mpc import MPCConfig
 from fleet.scenario.schema import FieldError
-from vehicle.flc import FLCGains, InputSet, OuterInput
-from vehicle.mpc import MPC, SolveStatus
+from vehicle.control.flc import FLCGains, InputSet, OuterInput
+from vehicle.control.mpc import MPC
+from vehicle.control.runner import SolveStatus
 
 pytestmark = pytest.mark.timeout(300)
 
@@ -146,7 +147,8 @@ def test_far_off_fleet_run_completes_with_its_fallbacks_counted(tmp_path, far):
 
 @pytest.mark.slow
 def test_capped_solve_falls_back_and_the_run_goes_on(tmp_path):
-    # the thesis's unbounded quadratic cost at 1e4 m: fatrop does not return (FIELD-NOTES); the cap ends it
+    # the thesis's unbounded quadratic cost at 1e4 m: fatrop does not return
+    # (docs/decisions.md#a-bounded-position-cost); the cap ends it
     out = tmp_path / "capped"
     res = fleet_run(out, "vehicles.asc1.start=[1e4, 35.0, 0.0]", "vehicles.asc1.mpc.error_bound_m=0",
                     "vehicles.asc1.mpc.solve_cap_ms=300")

@@ -1,12 +1,12 @@
 """The world's pure core: all true plants, the current, the sensors and the obstacles of a run.
 
-Where it sits: ``world/__main__.py`` drives it once per bus tick k — :meth:`World.truth` and
+Where it sits: ``world/node.py`` (the world process) drives it once per bus tick k — :meth:`World.truth` and
 :meth:`World.measure` are published, the vehicles' thrust commands come back, and
 :meth:`World.step` integrates every plant over [t_k, t_{k+1}) with τ held (zero-order hold). The
 world owns the integer tick; t = k·tick_s is never accumulated. No I/O here.
 
 A lost vehicle (its process died, its liveliness is gone or its scheduled crash came: the lockstep in
-``world/__main__.py`` decides) is in :attr:`World.lost`: its plant is held at zero thrust — it drifts
+``world/node.py`` decides) is in :attr:`World.lost`: its plant is held at zero thrust — it drifts
 with the current and keeps its momentum — and its truth rows carry ``lost = True``.
 """
 
@@ -17,6 +17,7 @@ import math
 import numpy as np
 
 from fleet.bus.messages import Meas, Truth, VehicleTruth
+from fleet.model.angles import wrap_to_pi
 from fleet.scenario.config import Scenario, VehicleConfig
 from world.plant import ActuatorLimits, Plant
 from world.sensors import SensorNoise, Sensors, rng_for
@@ -93,7 +94,7 @@ class World:
         z_eta, z_nu = self.sensors[vid].measure(p.eta, p.nu_r)
         return Meas(
             k=self.k, vid=vid, x_m=float(z_eta[0]), y_m=float(z_eta[1]),
-            psi_rad=math.atan2(math.sin(z_eta[2]), math.cos(z_eta[2])),  # a compass reads (−π, π]
+            psi_rad=wrap_to_pi(z_eta[2]),  # a compass reads (−π, π]
             u_mps=float(z_nu[0]), r_radps=float(z_nu[1]),
         )  # fmt: skip
 

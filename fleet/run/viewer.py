@@ -6,8 +6,9 @@ streams the run to it and to ``run.rrd``; when the run is over the viewer stays 
 (:func:`hold_open`) until it is closed or Ctrl-C (``--close-viewer``: stopped at once).
 ``fleet view DIR`` replays a recorded run.
 
-    fleet view DIR [--web] [--web-port N]    open DIR/run.rrd (native where a display exists, else web);
-                                             a compare or sweep folder: every run in it
+    fleet view DIR [--view [native|web]] [--web-port N]
+                                             open DIR/run.rrd (native where a display exists, else web;
+                                             --view as for fleet run); a compare or sweep folder: every run
 
 A viewer is the ``rerun`` binary of the installed rerun-sdk, started directly (not through the
 ``rerun`` Python wrapper, whose death would leave the binary running) in its own process group
@@ -21,13 +22,12 @@ Analytics are off in every viewer started here: each runs with its own XDG confi
 (a temporary folder, removed when it stops) in which ``rerun analytics disable`` has been run, so
 nothing is written to ``~/.config/rerun`` and nothing is sent.
 
-Nothing here imports rerun at module level (``fleet`` imports this module to build its parser;
+Nothing here imports rerun at module level (``fleet run`` and ``fleet view`` import this module;
 ``import rerun`` costs ~1 s): the blueprint builder imports it when called.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
 import json
@@ -367,12 +367,12 @@ def _recordings(target: Path) -> list[tuple[Path, Path | None]]:
 
 
 def _load_scenario(run_dir: Path | None) -> Any:
-    if run_dir is None or not (run_dir / "scenario.toml").is_file():
+    if run_dir is None:
         return None
-    from fleet.scenario.config import load_scenario
+    from fleet.run.folder import RunFolder
 
     try:
-        return load_scenario(str(run_dir / "scenario.toml"))
+        return RunFolder(run_dir).scenario()
     except Exception:  # an old folder the schema no longer reads: the generic layout will do
         return None
 
@@ -422,24 +422,34 @@ def _interrupt(_signum: int, _frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def cmd_view(args: argparse.Namespace) -> int:
+@dataclass(frozen=True)
+class ViewOptions:
+    """``fleet view DIR [--view [native|web]] [--web-port N]`` (fleet/cli.py parses them)."""
+
+    dir: str  # a run folder, a folder of runs (fleet compare, sweep) or an .rrd file
+    view: str = "auto"  # which viewer, as fleet run --view: auto (native where a display exists), native, web
+    web_port: int = 9090  # of the web viewer (a free one when it is taken)
+
+
+def cmd_view(opts: ViewOptions) -> int:
+    """``fleet view``: replay the recordings until the viewer is closed or Ctrl-C; the exit code."""
     try:
-        runs = _recordings(Path(args.dir))
+        runs = _recordings(Path(opts.dir))
     except ViewerError as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
-    kind = "web" if args.web or not has_display() else "native"
+    kind = opts.view if opts.view != "auto" else ("native" if has_display() else "web")
     viewer = None
     recs: list[Any] = []
     workdir = Path(tempfile.mkdtemp(prefix="cpf-view-"))
     old = {s: signal.signal(s, _interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        viewer = start_viewer(kind, web_port=args.web_port)
-        if kind == "web" and args.web_port and viewer.web_port != args.web_port:
-            print(f"fleet: port {args.web_port} is taken; serving on {viewer.web_port}", file=sys.stderr)
+        viewer = start_viewer(kind, web_port=opts.web_port)
+        if kind == "web" and opts.web_port and viewer.web_port != opts.web_port:
+            print(f"fleet: port {opts.web_port} is taken; serving on {viewer.web_port}", file=sys.stderr)
         for rrd, run_dir in runs:  # one recording each (its run id); the viewer lists them to switch between
             recs.append(replay(viewer, rrd, blueprint_for(_load_scenario(run_dir)), workdir))
-        what = str(runs[0][0]) if len(runs) == 1 else f"{len(runs)} runs of {args.dir}"
+        what = str(runs[0][0]) if len(runs) == 1 else f"{len(runs)} runs of {opts.dir}"
         if kind == "web":
             print(f"fleet: replaying {what}: open {viewer.url}  (Ctrl-C to stop)", flush=True)
         else:
@@ -464,15 +474,3 @@ def cmd_view(args: argparse.Namespace) -> int:
         if viewer is not None:
             viewer.stop()
         shutil.rmtree(workdir, ignore_errors=True)
-
-
-def add_commands(sub: Any, scenario_args: Any) -> None:  # (sub, scenario_args): the interface of fleet.cli
-    p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
-                       description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
-                       "exists, else (or with --web) the web viewer on 127.0.0.1, whose address is printed. A "
-                       "folder of runs (fleet compare, fleet sweep) opens every run in it, one recording each.")
-    p.add_argument("dir", help="a run folder (fleet run), a folder of runs (fleet compare/sweep) or an .rrd file")
-    p.add_argument("--web", action="store_true", help="serve the web viewer on localhost even where a display exists")
-    p.add_argument("--web-port", type=int, default=9090, help="port of the web viewer (default 9090; a free one if "
-                   "taken)")
-    p.set_defaults(func=cmd_view)
