@@ -260,8 +260,9 @@ class InnerSway(enum.Enum):
     """Where the sway v̂ of the inner loop's (4.41) coupling terms comes from (``inner.coupling = true``)."""
 
     ESTIMATE = "estimate"  # the vehicle's sway estimate (observer.sway = "model", the sway-aware MHE); 0 where none
-    MODEL = "model"  # the inner loop's own: the nominal sway row on the measured (u, r) (vehicle/estimation/sway.py), seen
-    # by the inner loop only — the observer and the outer loop keep their kinematics (e.g. v_r = 0 on (3.26) as printed)
+    # the inner loop's own: the nominal sway row on the measured (u, r) (vehicle/estimation/sway.py), seen by the
+    # inner loop only — the observer and the outer loop keep their kinematics (e.g. v_r = 0 on (3.26) as printed)
+    MODEL = "model"
 
 
 @dataclass(frozen=True)
