@@ -9,12 +9,13 @@ whether the acceptance thresholds hold (< 0.3 m, < 0.5 m, < 0.5 m, < 0.02 m/s).
 
 Variants: ``--estimator kinematic`` runs the thesis's MHE + observer on AUV2 (no arrival cost,
 tol 1e-8, as before the sway-aware MHE), ``--plant thesis`` sets ``plant.sway_kinematics = false``,
-``--set KEY=VALUE`` adds any scenario override (with ``--tag NAME`` naming the variant's folders).
+``--set KEY=VALUE`` adds any scenario override (with ``--tag NAME`` naming the variant's folders),
+``--preset NAME`` runs every fleet in a preset (``fleet run --preset``; the folders are named by it).
 
 Usage::
 
     python -m bench.seed_checks [--scenarios 4b 5] [--seeds 10] [--jobs 1] [--estimator dynamic]
-                                [--plant realistic] [--set KEY=VALUE …] [--tag NAME] [--out DIR]
+                                [--plant realistic] [--preset NAME] [--set KEY=VALUE …] [--tag NAME] [--out DIR]
                                 [--reuse | --resume]
 
 ``--reuse`` reads the sweep folders already under ``--out`` instead of running them again;
@@ -75,9 +76,12 @@ def run_metrics(run_dir: Path) -> dict[str, dict[str, float]]:
     return out
 
 
-def run_sweep(scenario: str, seeds: int, jobs: int, sets: list[str], out: Path, resume: bool = False) -> None:
+def run_sweep(scenario: str, seeds: int, jobs: int, sets: list[str], out: Path, *, resume: bool = False,
+              preset: str | None = None) -> None:
     cmd = [sys.executable, "-m", "fleet.cli", "sweep", scenario, "--seeds", str(seeds), "--jobs", str(jobs),
            "--out", str(out)] + (["--resume"] if resume and out.exists() else [])
+    if preset:
+        cmd += ["--preset", preset]
     for s in sets:
         cmd += ["--set", s]
     subprocess.run(cmd, check=False)
@@ -122,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=1)
     ap.add_argument("--estimator", choices=("dynamic", "kinematic"), default="dynamic")
     ap.add_argument("--plant", choices=("realistic", "thesis"), default="realistic")
+    ap.add_argument("--preset", default=None, metavar="NAME", help="the fleets' preset (fleet run --preset)")
     ap.add_argument("--out", type=Path, default=Path("runs/seed-checks"))
     ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--tag", help="the variant's name in the folder names (with --set)")
@@ -133,8 +138,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.sets and not args.tag:
         ap.error("--set needs --tag NAME (the variant's folders must not mix with the bundled ones)")
     sets = variant_sets(args.estimator, args.plant) + args.sets
-    tag = f"{args.estimator}-{args.plant}" + (f"-{args.tag}" if args.tag else "")
-    print(f"# seed checks: estimator={args.estimator}, plant={args.plant} ({' '.join(sets) or 'as bundled'})")
+    variant = f"{args.estimator}-{args.plant}"
+    if args.preset:  # the preset names the folders; --estimator/--plant only when they add keys
+        variant = args.preset + (f"-{variant}" if variant_sets(args.estimator, args.plant) else "")
+    tag = variant + (f"-{args.tag}" if args.tag else "")
+    print(f"# seed checks: estimator={args.estimator}, plant={args.plant}"
+          + (f", preset {args.preset}" if args.preset else "") + f" ({' '.join(sets) or 'no --set'})")
     print("| scenario | seed | auv1 xt10 / max20 [m] | auv2 xt10 / max20 [m] | auv3 xt10 / max20 [m] | "
           "auv2 ‖p − p_ref‖, last 10 % [m] | auv2 current error, last 20 % [m/s] | misses |")
     print("|---|---|---|---|---|---|---|---|")
@@ -143,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     for scen in args.scenarios:
         folder = args.out / f"{scen}-{tag}"
         if not args.reuse:
-            run_sweep(scen, args.seeds, args.jobs, sets, folder, resume=args.resume)
+            run_sweep(scen, args.seeds, args.jobs, sets, folder, resume=args.resume, preset=args.preset)
         for seed, m in collect(folder):
             bad = check(scen, m)
             failures += bool(bad)

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime
+import json
 import logging
 import math
 import os
@@ -57,6 +58,7 @@ from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
 from fleet.run.metrics import verdict_line, verdict_passed
 from fleet.run.options import ScenarioOptions
+from fleet.scenario.presets import PRESET_NAMES
 from fleet.scenario.schema import ScenarioError
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what every --log-level takes
@@ -126,8 +128,19 @@ def cmd_list(_options: None = None) -> int:
 def cmd_show(opts: ScenarioOptions) -> int:
     from fleet.scenario.config import dump_scenario
 
-    print(dump_scenario(opts.load()), end="")
+    sc = opts.load()
+    preset, changes = opts.preset_changes()
+    if preset is not None:  # as TOML comments: the output stays a scenario file
+        print(f"# preset {preset.name} ({preset.summary}): {len(changes)} key(s) changed, old → new, and why")
+        for c in changes:
+            print(f"#   {c.key}: {_toml_value(c.old)} → {_toml_value(c.new)}  ({c.why})")
+    print(dump_scenario(sc), end="")
     return 0
+
+
+def _toml_value(v: object) -> str:
+    """A value as the scenario files write it (true, 0.005, "lmpc", [1.0, 1.0])."""
+    return json.dumps(v, ensure_ascii=False)
 
 
 @dataclass(frozen=True)
@@ -567,6 +580,9 @@ verdict failed and --strict was given."""
 def _scenario_arguments(p: argparse.ArgumentParser) -> None:
     """SCENARIO and what changes it: run, compare, show, sweep, sensitivity."""
     p.add_argument("scenario", help="bundled scenario name (fleet list) or a .toml file")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help=f"a named set of key overrides, before every --set: {', '.join(PRESET_NAMES)} "
+                   "(fleet show --preset NAME SCENARIO lists them; default: the file's [scenario] preset, else none)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. channel.loss_probability=0.3 "
                    "or vehicles.asc1.flc.delta_m=-0.2")
@@ -578,8 +594,8 @@ def _scenario_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _scenario_options(a: argparse.Namespace) -> ScenarioOptions:
-    return ScenarioOptions(scenario=a.scenario, set=tuple(a.set), seed=a.seed, duration_s=a.duration,
-                           controller=a.controller, solver=a.solver)
+    return ScenarioOptions(scenario=a.scenario, set=tuple(a.set), preset=a.preset, seed=a.seed,
+                           duration_s=a.duration, controller=a.controller, solver=a.solver)
 
 
 def _log_level_argument(p: argparse.ArgumentParser, whose: str) -> None:

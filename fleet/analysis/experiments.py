@@ -168,6 +168,8 @@ def _run_argv(scenario: ScenarioOptions, batch: BatchOptions, settings: Sequence
               seed: int) -> tuple[str, ...]:
     """Arguments of ``fleet run`` (after ``run``, before ``--out``) for one run of a batch."""
     argv = [_scenario_spec(scenario.scenario), "--seed", str(seed)]
+    if scenario.preset is not None:
+        argv += ["--preset", scenario.preset]
     if scenario.duration_s is not None:
         argv += ["--duration", repr(scenario.duration_s)]
     if scenario.controller:

@@ -1,6 +1,6 @@
 """The scenario a command runs, as the command line names and changes it (typed, without argparse).
 
-Where it sits: between the command line (fleet/cli.py, which parses ``SCENARIO --set KEY=VALUE …
+Where it sits: between the command line (fleet/cli.py, which parses ``SCENARIO --preset NAME --set KEY=VALUE …
 --seed --duration --controller --solver`` into a :class:`ScenarioOptions`) and the commands that
 take it: ``fleet run``, ``show`` and ``compare`` (fleet/cli.py) and the batches
 (fleet/analysis/experiments.py), which hand the same options on to each of their ``fleet run``s.
@@ -18,6 +18,7 @@ from fleet.scenario.schema import ScenarioError
 
 if TYPE_CHECKING:
     from fleet.scenario.config import Scenario
+    from fleet.scenario.presets import Change, Preset
 
 SOLVER_KEY = "vehicles.*.mpc.solver"  # what --solver sets, after every --set
 
@@ -53,11 +54,13 @@ class ScenarioOptions:
     """A bundled scenario name or a .toml file, and what the command line changes in it.
 
     ``set``: the ``--set KEY=VALUE`` items as given (parsed by :meth:`settings` when the scenario
-    is loaded, so a bad one is reported where a bad scenario is); ``solver``: ``--solver``, the
-    solver of every receding-horizon loop (applied after every ``--set``)."""
+    is loaded, so a bad one is reported where a bad scenario is); ``preset``: ``--preset``, a
+    preset's name in place of the file's (fleet/scenario/presets.py; applied before every ``--set``);
+    ``solver``: ``--solver``, the solver of every receding-horizon loop (applied after every ``--set``)."""
 
     scenario: str
     set: tuple[str, ...] = ()
+    preset: str | None = None
     seed: int | None = None
     duration_s: float | None = None
     controller: str | None = None
@@ -70,11 +73,19 @@ class ScenarioOptions:
         return (Setting(SOLVER_KEY, json.dumps(self.solver), self.solver),) if self.solver else ()
 
     def load(self, extra: Sequence[Setting] = ()) -> Scenario:
-        """The resolved, validated scenario: the ``--set`` items, then ``extra`` (a batch's grid
+        """The resolved, validated scenario: the preset's keys, the ``--set`` items, then ``extra`` (a batch's grid
         point or plant), then ``--solver``; ``--seed``, ``--duration`` and ``--controller`` over
         the file's values (bad input: ScenarioError)."""
         from fleet.scenario.config import load_scenario
 
         overrides = tuple((s.key, s.value) for s in (*self.settings(), *extra, *self.solver_settings()))
-        return load_scenario(self.scenario, overrides=overrides, seed=self.seed, duration_s=self.duration_s,
-                             controller=self.controller)
+        return load_scenario(self.scenario, preset=self.preset, overrides=overrides, seed=self.seed,
+                             duration_s=self.duration_s, controller=self.controller)
+
+    def preset_changes(self) -> tuple[Preset | None, list[Change]]:
+        """The preset this load applies and each key it changes (old → new, why), the rest as in :meth:`load`."""
+        from fleet.scenario.config import preset_changes
+
+        overrides = tuple((s.key, s.value) for s in (*self.settings(), *self.solver_settings()))
+        return preset_changes(self.scenario, preset=self.preset, overrides=overrides, seed=self.seed,
+                              duration_s=self.duration_s, controller=self.controller)

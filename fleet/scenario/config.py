@@ -30,6 +30,10 @@ from fleet.scenario.extends import EXTENDS, REMOVE, merge_scenario, remove_keys
 from fleet.scenario.faults import FaultsConfig
 from fleet.scenario.groups import expand
 from fleet.scenario.mpc import MPCConfig
+from fleet.scenario.presets import DEFAULT as DEFAULT_PRESET
+from fleet.scenario.presets import PRESET_KEY, Change, Preset, get_preset
+from fleet.scenario.presets import changes as preset_key_changes
+from fleet.scenario.presets import overrides as preset_overrides
 from fleet.scenario.schema import FieldError, ScenarioError, build, check_safe_name, dumps_toml, to_plain
 
 if TYPE_CHECKING:
@@ -608,18 +612,50 @@ def _set_in(table: dict[str, Any], parts: list[str], value: Any, label: str, dot
 def load_scenario(
     spec: str,
     *,
+    preset: str | None = None,
     overrides: tuple[tuple[str, Any], ...] = (),
     seed: int | None = None,
     duration_s: float | None = None,
     controller: str | None = None,
 ) -> Scenario:
-    """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason."""
+    """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason.
+
+    ``preset``: a preset's name (fleet/scenario/presets.py) in place of the file's ``[scenario]
+    preset`` (``"default"``: none); its keys are applied before ``overrides``, which win."""
     chain = read_chain(spec)
     raw, label = chain[0]
     try:
-        return _build(raw, label, overrides=overrides, seed=seed, duration_s=duration_s, controller=controller)
+        return _build(raw, label, preset=preset, overrides=overrides, seed=seed, duration_s=duration_s,
+                      controller=controller)
     except ScenarioError as exc:
         raise _blame(exc, chain) from None
+
+
+def _chosen_preset(raw: dict[str, Any], label: str, preset: str | None) -> Preset | None:
+    """The preset of a run: ``--preset`` if given, else the file's ``[scenario] preset`` (taken out
+    of the tables: the resolved scenario has its keys applied, not its name)."""
+    meta = raw.get("scenario")
+    in_file = meta.pop(PRESET_KEY, None) if isinstance(meta, dict) else None
+    if preset is not None:
+        return get_preset(preset, file="--preset", key="")
+    if in_file is not None:
+        return get_preset(in_file, file=label, key=f"scenario.{PRESET_KEY}")
+    return None
+
+
+def preset_changes(spec: str, *, preset: str | None = None, overrides: tuple[tuple[str, Any], ...] = (),
+                   **load: Any) -> tuple[Preset | None, list[Change]]:
+    """The preset a load of ``spec`` applies (as :func:`load_scenario` chooses it) and each key it
+    changes there: the value without the preset and with it (``overrides`` and ``load`` in both)."""
+    raw, label = read_chain(spec)[0]
+    raw = copy.deepcopy(raw)
+    expand(raw, label, vehicle_keys=frozenset(f.name for f in dataclasses.fields(VehicleConfig)))
+    chosen = _chosen_preset(raw, label, preset)
+    if chosen is None:
+        return None, []
+    before = to_plain(load_scenario(spec, preset=DEFAULT_PRESET, overrides=overrides, **load))
+    after = to_plain(load_scenario(spec, preset=chosen.name, overrides=overrides, **load))
+    return chosen, preset_key_changes(chosen, raw, before, after)
 
 
 def _blame(exc: ScenarioError, chain: list[tuple[dict[str, Any], str]]) -> ScenarioError:
@@ -640,14 +676,19 @@ def _build(
     raw: dict[str, Any],
     label: str,
     *,
+    preset: str | None = None,
     overrides: tuple[tuple[str, Any], ...] = (),
     seed: int | None = None,
     duration_s: float | None = None,
     controller: str | None = None,
 ) -> Scenario:
-    """The raw tables of one resolved file (changed in place) with the overrides, as a Scenario."""
+    """The raw tables of one resolved file (changed in place) with the preset and the overrides, as a Scenario."""
     # [defaults.vehicle] and [[vehicle_groups]] into plain [[vehicles]]
     expand(raw, label, vehicle_keys=frozenset(f.name for f in dataclasses.fields(VehicleConfig)))
+    chosen = _chosen_preset(raw, label, preset)
+    if chosen is not None:  # before --set: the command line's keys win
+        for pk, dotted in preset_overrides(chosen, raw):
+            apply_override(raw, dotted, copy.deepcopy(pk.value), label)
     for key, value in overrides:
         apply_override(raw, key, value, label)
     meta = raw.setdefault("scenario", {})
