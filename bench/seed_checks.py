@@ -142,8 +142,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.preset:  # the preset names the folders; --estimator/--plant only when they add keys
         variant = args.preset + (f"-{variant}" if variant_sets(args.estimator, args.plant) else "")
     tag = variant + (f"-{args.tag}" if args.tag else "")
-    print(f"# seed checks: estimator={args.estimator}, plant={args.plant}"
-          + (f", preset {args.preset}" if args.preset else "") + f" ({' '.join(sets) or 'no --set'})")
+    head = f"preset {args.preset}" if args.preset and variant == args.preset else \
+        f"estimator={args.estimator}, plant={args.plant}" + (f", preset {args.preset}" if args.preset else "")
+    print(f"# seed checks: {head} ({' '.join(sets) or 'no --set'})")
     print("| scenario | seed | auv1 xt10 / max20 [m] | auv2 xt10 / max20 [m] | auv3 xt10 / max20 [m] | "
           "auv2 ‖p − p_ref‖, last 10 % [m] | auv2 current error, last 20 % [m/s] | misses |")
     print("|---|---|---|---|---|---|---|---|")

@@ -16,7 +16,7 @@ Knobs (comma-separated, ``--knobs a,b``):
 - ``outer_eta_true`` the outer loop gets the true pose
 - ``outer_v_true``   the outer loop gets the true v_r as its sway input
 
-Usage: ``python scripts/auv2_study.py SCENARIO --seeds 1-10 [--knobs …] [--set K=V …] [--save DIR]``
+Usage: ``python scripts/auv2_study.py SCENARIO --seeds 1-10 [--preset NAME] [--knobs …] [--set K=V …] [--save DIR]``
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ class _Inner:
         return self._inner.step(u_d, r_d, u, r, self._sway_fn(u, r, v))
 
 
-def run(scenario: str, sets, seed: int, knobs: set[str], track: str = "auv2") -> dict:
-    sc = load_scenario(scenario, overrides=tuple((k, parse_value(v)) for k, v in sets), seed=seed)
+def run(scenario: str, sets, seed: int, knobs: set[str], track: str = "auv2", *, preset: str | None = None) -> dict:
+    sc = load_scenario(scenario, preset=preset, overrides=tuple((k, parse_value(v)) for k, v in sets), seed=seed)
     world = World(sc)
     cores = {v.id: VehicleCore(sc, v.id) for v in sc.vehicles}
     c_true = tuple(float(c) for c in sc.current.velocity_mps)
@@ -168,6 +168,7 @@ def main(argv=None) -> int:
     ap.add_argument("scenario")
     ap.add_argument("--seeds", default="1-10")
     ap.add_argument("--knobs", default="")
+    ap.add_argument("--preset", default=None, metavar="NAME", help="a preset (fleet run --preset), before --set")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--save", help="directory: one npz of AUV2's series per seed, and metrics.json")
     ap.add_argument("--label", default="")
@@ -177,10 +178,10 @@ def main(argv=None) -> int:
         ap.error(f"unknown knobs {sorted(knobs - KNOBS)}")
     sets = [tuple(s.split("=", 1)) for s in args.set]
     allm = {}
-    print(f"# {args.label} {args.scenario} knobs={sorted(knobs)} sets={args.set}", flush=True)
+    print(f"# {args.label} {args.scenario} preset={args.preset} knobs={sorted(knobs)} sets={args.set}", flush=True)
     for seed in seeds_of(args.seeds):
         t0 = time.time()
-        res = run(args.scenario, sets, seed, knobs)
+        res = run(args.scenario, sets, seed, knobs, preset=args.preset)
         m = res["metrics"]
         allm[seed] = m
         line = " | ".join(f"{v} {m[v]['xt10']:.3f}/{m[v]['max20']:.3f}" for v in m)

@@ -14,7 +14,7 @@ is the true heading), ``p_true`` (its p is the true position), ``nu_true`` (the 
 (u_r, r)); ``ud_lead`` feeds the command of the interval that starts at the sample instead of the one that
 ends there (a deliberately wrong time index, to test the right one).
 
-Usage: ``python scripts/estimator_replay.py 4b RUN_DIR [--seeds 1-10] [--knobs …] [--set K=V …]``
+Usage: ``python scripts/estimator_replay.py 4b RUN_DIR [--seeds 1-10] [--preset NAME] [--knobs …] [--set K=V …]``
 """
 
 from __future__ import annotations
@@ -31,10 +31,10 @@ from vehicle.core import VehicleCore
 
 
 def replay(scenario: str, ticks: np.ndarray, cols: list[str], sets, seed: int, knobs: set[str],
-           vid: str = "auv2") -> dict[str, float]:
+           vid: str = "auv2", *, preset: str | None = None) -> dict[str, float]:
     over = [(k, parse_value(v)) for k, v in sets]
     over += [(f"vehicles.{vid}.controller", "flc"), ("cooperation.enabled", False)]
-    sc = load_scenario(scenario, overrides=tuple(over), seed=seed)
+    sc = load_scenario(scenario, preset=preset, overrides=tuple(over), seed=seed)
     core = VehicleCore(sc, vid)
     T = {c: ticks[:, i] for i, c in enumerate(cols)}
     c_true = np.asarray(sc.current.velocity_mps, float)
@@ -91,6 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("run_dir", type=pathlib.Path)
     ap.add_argument("--seeds", default="1-10")
     ap.add_argument("--knobs", default="")
+    ap.add_argument("--preset", default=None, metavar="NAME", help="a preset (fleet run --preset), before --set")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--check", action="store_true", help="compare with the closed loop's own current estimate")
     args = ap.parse_args(argv)
@@ -106,7 +107,7 @@ def main(argv=None) -> int:
         z = np.load(f)
         if "ticks" not in z:
             continue
-        r = replay(args.scenario, z["ticks"], list(z["tick_cols"]), sets, seed, knobs)
+        r = replay(args.scenario, z["ticks"], list(z["tick_cols"]), sets, seed, knobs, preset=args.preset)
         line = (f"seed {seed:2d}: cerr20 {r['cerr20']:.4f} (bias {r['bias20']:.4f}, std/axis {r['std20']:.4f}) "
                 f"pos RMSE {r['pos_rmse20']:.3f} m, ψ RMSE {r['psi_rmse20']:.4f} (mean {r['psi_mean20']:+.4f}) rad")
         if args.check:
