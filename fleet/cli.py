@@ -782,6 +782,30 @@ def _sensitivity_options(a: argparse.Namespace) -> experiments.SensitivityOption
                                           samples_only=a.samples_only)
 
 
+def _add_reproduce(sub: Any) -> None:
+    p = sub.add_parser("reproduce", help="chapter 6's scenarios on the default and the presets, claim by claim: "
+                       "DIR/report.md")
+    p.add_argument("target", choices=("thesis",), help="what to reproduce: thesis (chapter 6, scenarios 1a–5)")
+    p.add_argument("--quick", action="store_true", help="2 seeds of 4b and 5 instead of 10")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="shorten every run to S simulated seconds (a test of the pipeline, not a reproduction)")
+    p.add_argument("--only", default="", metavar="LIST", help="these scenarios only, e.g. 4b,5 (default: 1a–5)")
+    _batch_arguments(p)
+
+
+def _reproduce_options(a: argparse.Namespace) -> Any:
+    from fleet.analysis.reproduce import ReproduceOptions
+
+    return ReproduceOptions(target=a.target, batch=_batch_options(a), quick=a.quick, duration_s=a.duration,
+                            only=tuple(s.strip() for s in a.only.split(",") if s.strip()))
+
+
+def _cmd_reproduce(opts: Any) -> int:
+    from fleet.analysis.reproduce import cmd_reproduce
+
+    return cmd_reproduce(opts)
+
+
 def _add_view(sub: Any) -> None:
     p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
                        description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
@@ -814,6 +838,7 @@ COMMANDS: dict[str, Command] = {
     "new": Command(_add_new, lambda a: NewOptions(name=a.name, base=a.base), cmd_new),
     "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
+    "reproduce": Command(_add_reproduce, _reproduce_options, _cmd_reproduce),
     "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, view=a.view or "auto",
                                                              web_port=_web_port(a, a.view or "auto")),
                     viewers.cmd_view),

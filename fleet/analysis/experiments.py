@@ -184,7 +184,7 @@ def _run_argv(scenario: ScenarioOptions, batch: BatchOptions, settings: Sequence
     return tuple(argv)
 
 
-def _out_dir(batch: BatchOptions, kind: str, name: str) -> Path:
+def batch_folder(batch: BatchOptions, kind: str, name: str) -> Path:
     """The batch folder: new or empty, or with ``--resume`` the folder of the same batch to complete."""
     if batch.resume and not batch.out:
         raise ScenarioError("--resume", "", "needs --out DIR, the batch folder to complete")
@@ -197,7 +197,7 @@ def _out_dir(batch: BatchOptions, kind: str, name: str) -> Path:
     return out
 
 
-def _write_plan(out: Path, name: str, plan: dict[str, Any], *, resume: bool) -> None:
+def write_plan(out: Path, name: str, plan: dict[str, Any], *, resume: bool) -> None:
     """``DIR/<name>`` (sweep.json, sensitivity.json): the batch's plan. With ``--resume`` in a
     folder that has one, every run of both plans must have the same ``fleet run`` arguments (a
     resumed batch may add runs, e.g. more ``--samples-only``, never change one)."""
@@ -220,14 +220,14 @@ def _write_plan(out: Path, name: str, plan: dict[str, Any], *, resume: bool) -> 
     path.write_text(text)
 
 
-def _jobs(batch: BatchOptions, cluster: Any = None) -> int:
+def batch_jobs(batch: BatchOptions, cluster: Any = None) -> int:
     """``--jobs``; by default the cores here, or the cluster's worker threads."""
     if batch.jobs is not None and batch.jobs < 1:
         raise ScenarioError("--jobs", str(batch.jobs), "must be at least 1")
     return batch.jobs or (cluster.threads() if cluster is not None else os.cpu_count() or 1)
 
 
-def _cluster(batch: BatchOptions) -> Any:
+def batch_cluster(batch: BatchOptions) -> Any:
     """The Dask cluster of ``--cluster ADDRESS`` (fleet/analysis/cluster.py), or None."""
     if not batch.cluster:
         return None
@@ -236,7 +236,7 @@ def _cluster(batch: BatchOptions) -> Any:
     return ClusterBackend(batch.cluster, batch.cluster_tls)
 
 
-def _where(batch: BatchOptions) -> str:
+def batch_where(batch: BatchOptions) -> str:
     return f" on the cluster at {batch.cluster}" if batch.cluster else ""
 
 
@@ -651,10 +651,10 @@ def cmd_sweep(opts: SweepOptions) -> int:
     """``fleet sweep``: plan, run and tabulate the batch; the exit code (0: every run completed)."""
     batch, spec = opts.batch, opts.scenario.scenario
     grids, seeds, specs = plan_sweep(opts)
-    out = _out_dir(batch, "sweep", Path(spec).stem)
-    cluster = _cluster(batch)
-    jobs = _jobs(batch, cluster)
-    _write_plan(out, "sweep.json", {
+    out = batch_folder(batch, "sweep", Path(spec).stem)
+    cluster = batch_cluster(batch)
+    jobs = batch_jobs(batch, cluster)
+    write_plan(out, "sweep.json", {
         "scenario": _scenario_spec(spec),
         "grid": {g.key: [s.raw for s in g.values] for g in grids},
         "seeds": seeds,
@@ -665,7 +665,7 @@ def cmd_sweep(opts: SweepOptions) -> int:
                          cluster=cluster)
     kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
     print(f"fleet sweep: {spec}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
-          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time{_where(batch)} → {out}"
+          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time{batch_where(batch)} → {out}"
           + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
     try:
         outcomes, interrupted = runner.run(specs)
@@ -847,11 +847,11 @@ def cmd_sensitivity(opts: SensitivityOptions) -> int:
     """``fleet sensitivity``: plan, run and tabulate the batch; the exit code (0: every run completed)."""
     batch = opts.batch
     sc, mares, specs = plan_sensitivity(opts)
-    out = _out_dir(batch, "sensitivity", sc.scenario.name)
-    cluster = _cluster(batch)
-    jobs = _jobs(batch, cluster)
+    out = batch_folder(batch, "sensitivity", sc.scenario.name)
+    cluster = batch_cluster(batch)
+    jobs = batch_jobs(batch, cluster)
     n = len(specs) - 1
-    _write_plan(out, "sensitivity.json", {
+    write_plan(out, "sensitivity.json", {
         "scenario": _scenario_spec(opts.scenario.scenario),
         "samples": opts.samples or f"fleet/{SAMPLES_RESOURCE}",
         "samples_only": opts.samples_only,
@@ -864,7 +864,7 @@ def cmd_sensitivity(opts: SensitivityOptions) -> int:
                          resume=batch.resume, cluster=cluster)
     kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
     print(f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on "
-          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time{_where(batch)} → {out}"
+          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time{batch_where(batch)} → {out}"
           + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
     try:
         outcomes, interrupted = runner.run(specs)
