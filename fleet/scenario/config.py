@@ -130,7 +130,7 @@ class CurrentConfig:
 @dataclass(frozen=True)
 class PlantConfig:
     """The true plant's model options (docs/model.md#plant); read by the world (``world/plant.py``)
-    and by the vehicles' model-based estimator (``vehicle/mhe_nav.py``), which models its own physics.
+    and by the vehicles' model-based estimator (``vehicle/estimation/mhe_nav.py``), which models its own physics.
 
     ``sway_kinematics``: true (default, realistic) keeps the relative sway in the kinematics,
     η̇ = J(ψ) ν_r + v_c; false reads the thesis's (3.26) literally, η̇ = J(ψ)(u_r, 0, r) + v_c ("0 + v_c";
