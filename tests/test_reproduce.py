@@ -5,6 +5,7 @@ resumes."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -65,6 +66,12 @@ def test_the_claim_table_passes_and_fails_as_the_runs_say(tmp_path):
     current = next(ln for ln in text.splitlines() if "current is compensated" in ln)
     assert current.count("**pass** 2/2 (0.0100 m/s") == 3
     assert text.count("| completed | `fleet run 4b --preset ") == 6
+    claims = [ln for ln in text.splitlines() if ln.startswith("| §")]
+    assert claims and all(len(re.split(r"(?<!\\)\|", ln)) == 2 + 3 + len(PRESETS) for ln in claims)  # no stray |
+    # a run that did not complete: the cell is not a pass
+    text = report(opts, specs, [*outcomes[:-1], RunOutcome(specs[-1], 1, "failed", "world died", {}, tmp_path)])
+    line = next(ln for ln in text.splitlines() if "AUV2's steady error" in ln)
+    assert line.split(" | ")[-1].startswith("incomplete 1/1") and "| failed (world died) |" in text
 
 
 @pytest.mark.slow

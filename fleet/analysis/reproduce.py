@@ -222,7 +222,12 @@ def _cell(results: list[tuple[str, bool]], expected: int) -> str:
     ok = sum(p for _, p in results)
     verdict = "**pass**" if ok == len(results) == expected else ("**FAIL**" if ok < len(results) else "incomplete")
     values = ", ".join(v for v, _ in results[:3]) + (", …" if len(results) > 3 else "")
-    return f"{verdict} {ok}/{len(results)} ({values})"
+    return _md(f"{verdict} {ok}/{len(results)} ({values})")
+
+
+def _md(text: str) -> str:
+    """``text`` in a cell of a markdown table (a ``|`` of its own would end the cell)."""
+    return text.replace("|", "\\|")
 
 
 def report(opts: ReproduceOptions, specs: Sequence[RunSpec], outcomes: Sequence[RunOutcome]) -> str:
@@ -251,7 +256,7 @@ def report(opts: ReproduceOptions, specs: Sequence[RunSpec], outcomes: Sequence[
         for scenario in claim.scenarios:
             cells = [_cell([claim.check(r) for r in sorted(runs.get((scenario, p), []), key=lambda r: r.seed)],
                            expected.get((scenario, p), 0)) for p in PRESETS]
-            lines.append(f"| {claim.section} {claim.text} | {scenario} | {claim.measure} | {' | '.join(cells)} |")
+            lines.append(f"| {claim.section} {claim.text} | {scenario} | {_md(claim.measure)} | {' | '.join(cells)} |")
     mhe = [_mhe_filtering(runs, p) for p in PRESETS]
     lines.append("| §6.2.4 4a-ii filters better than 4a-i | 4a-i, 4a-ii | AUV1's estimate RMSE (x, y), 4a-ii < 4a-i | "
                  + " | ".join(_cell([m], 1) if m else "not run" for m in mhe) + " |")
