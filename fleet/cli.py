@@ -52,7 +52,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fleet.analysis import experiments
+from fleet.analysis import experiments, reproduce
 from fleet.run import export, hints
 from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFolder, TraceTail
@@ -793,17 +793,9 @@ def _add_reproduce(sub: Any) -> None:
     _batch_arguments(p)
 
 
-def _reproduce_options(a: argparse.Namespace) -> Any:
-    from fleet.analysis.reproduce import ReproduceOptions
-
-    return ReproduceOptions(target=a.target, batch=_batch_options(a), quick=a.quick, duration_s=a.duration,
-                            only=tuple(s.strip() for s in a.only.split(",") if s.strip()))
-
-
-def _cmd_reproduce(opts: Any) -> int:
-    from fleet.analysis.reproduce import cmd_reproduce
-
-    return cmd_reproduce(opts)
+def _reproduce_options(a: argparse.Namespace) -> reproduce.ReproduceOptions:
+    return reproduce.ReproduceOptions(target=a.target, batch=_batch_options(a), quick=a.quick, duration_s=a.duration,
+                                      only=tuple(s.strip() for s in a.only.split(",") if s.strip()))
 
 
 def _add_view(sub: Any) -> None:
@@ -838,7 +830,7 @@ COMMANDS: dict[str, Command] = {
     "new": Command(_add_new, lambda a: NewOptions(name=a.name, base=a.base), cmd_new),
     "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
-    "reproduce": Command(_add_reproduce, _reproduce_options, _cmd_reproduce),
+    "reproduce": Command(_add_reproduce, _reproduce_options, reproduce.cmd_reproduce),
     "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, view=a.view or "auto",
                                                              web_port=_web_port(a, a.view or "auto")),
                     viewers.cmd_view),
