@@ -44,6 +44,7 @@ if __name__ == "__main__":  # python -m fleet.cli: Ctrl-C during the second of i
 import argparse
 import contextlib
 import datetime
+import json
 import logging
 import math
 import os
@@ -59,12 +60,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fleet.analysis import experiments
+from fleet.analysis import experiments, reproduce
 from fleet.run import export, hints
 from fleet.run import viewer as viewers
 from fleet.run.folder import RECORDING, SCENARIO, TRACE, RunFileError, RunFolder, RunFolderWarning, TraceTail
 from fleet.run.metrics import verdict_line, verdict_passed
 from fleet.run.options import ScenarioOptions
+from fleet.scenario.presets import PRESET_NAMES
 from fleet.scenario.schema import ScenarioError
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # what every --log-level takes
@@ -135,8 +137,19 @@ def cmd_list(_options: None = None) -> int:
 def cmd_show(opts: ScenarioOptions) -> int:
     from fleet.scenario.config import dump_scenario
 
-    print(dump_scenario(opts.load()), end="")
+    sc = opts.load()
+    preset, changes = opts.preset_changes()
+    if preset is not None:  # as TOML comments: the output stays a scenario file
+        print(f"# preset {preset.name} ({preset.summary}): {len(changes)} key(s) changed, old → new, and why")
+        for c in changes:
+            print(f"#   {c.key}: {_toml_value(c.old)} → {_toml_value(c.new)}  ({c.why})")
+    print(dump_scenario(sc), end="")
     return 0
+
+
+def _toml_value(v: object) -> str:
+    """A value as the scenario files write it (true, 0.005, "lmpc", [1.0, 1.0])."""
+    return json.dumps(v, ensure_ascii=False)
 
 
 @dataclass(frozen=True)
@@ -629,6 +642,9 @@ verdict failed and --strict was given."""
 def _scenario_arguments(p: argparse.ArgumentParser) -> None:
     """SCENARIO and what changes it: run, compare, show, sweep, sensitivity."""
     p.add_argument("scenario", help="bundled scenario name (fleet list) or a .toml file")
+    p.add_argument("--preset", default=None, metavar="NAME",
+                   help=f"a named set of key overrides, before every --set: {', '.join(PRESET_NAMES)} "
+                   "(fleet show --preset NAME SCENARIO lists them; default: the file's [scenario] preset, else none)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key, e.g. channel.loss_probability=0.3 "
                    "or vehicles.asc1.flc.delta_m=-0.2")
@@ -640,8 +656,8 @@ def _scenario_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _scenario_options(a: argparse.Namespace) -> ScenarioOptions:
-    return ScenarioOptions(scenario=a.scenario, set=tuple(a.set), seed=a.seed, duration_s=a.duration,
-                           controller=a.controller, solver=a.solver)
+    return ScenarioOptions(scenario=a.scenario, set=tuple(a.set), preset=a.preset, seed=a.seed,
+                           duration_s=a.duration, controller=a.controller, solver=a.solver)
 
 
 def _log_level_argument(p: argparse.ArgumentParser, whose: str) -> None:
@@ -829,6 +845,22 @@ def _sensitivity_options(a: argparse.Namespace) -> experiments.SensitivityOption
                                           samples_only=a.samples_only)
 
 
+def _add_reproduce(sub: Any) -> None:
+    p = sub.add_parser("reproduce", help="chapter 6's scenarios on the default and the presets, claim by claim: "
+                       "DIR/report.md")
+    p.add_argument("target", choices=("thesis",), help="what to reproduce: thesis (chapter 6, scenarios 1a–5)")
+    p.add_argument("--quick", action="store_true", help="2 seeds of 4b and 5 instead of 10")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="shorten every run to S simulated seconds (a test of the pipeline, not a reproduction)")
+    p.add_argument("--only", default="", metavar="LIST", help="these scenarios only, e.g. 4b,5 (default: 1a–5)")
+    _batch_arguments(p)
+
+
+def _reproduce_options(a: argparse.Namespace) -> reproduce.ReproduceOptions:
+    return reproduce.ReproduceOptions(target=a.target, batch=_batch_options(a), quick=a.quick, duration_s=a.duration,
+                                      only=tuple(s.strip() for s in a.only.split(",") if s.strip()))
+
+
 def _add_view(sub: Any) -> None:
     p = sub.add_parser("view", help="replay recorded runs (run.rrd) in the rerun viewer",
                        description="Open DIR/run.rrd with the fleet's layout: the native viewer where a display "
@@ -861,6 +893,7 @@ COMMANDS: dict[str, Command] = {
     "new": Command(_add_new, lambda a: NewOptions(name=a.name, base=a.base), cmd_new),
     "sweep": Command(_add_sweep, _sweep_options, experiments.cmd_sweep),
     "sensitivity": Command(_add_sensitivity, _sensitivity_options, experiments.cmd_sensitivity),
+    "reproduce": Command(_add_reproduce, _reproduce_options, reproduce.cmd_reproduce),
     "view": Command(_add_view, lambda a: viewers.ViewOptions(dir=a.dir, view=a.view or "auto",
                                                              web_port=_web_port(a, a.view or "auto")),
                     viewers.cmd_view),

@@ -31,6 +31,10 @@ from fleet.scenario.extends import EXTENDS, REMOVE, merge_scenario, remove_keys
 from fleet.scenario.faults import FaultsConfig
 from fleet.scenario.groups import expand
 from fleet.scenario.mpc import MPCConfig
+from fleet.scenario.presets import DEFAULT as DEFAULT_PRESET
+from fleet.scenario.presets import PRESET_KEY, Change, Preset, get_preset
+from fleet.scenario.presets import changes as preset_key_changes
+from fleet.scenario.presets import overrides as preset_overrides
 from fleet.scenario.schema import (
     MAX_FILE_BYTES,
     MAX_NESTING,
@@ -267,6 +271,15 @@ class FLCConfig:
             raise FieldError("kk", "gains must be positive")
 
 
+class InnerSway(enum.Enum):
+    """Where the sway v̂ of the inner loop's (4.41) coupling terms comes from (``inner.coupling = true``)."""
+
+    ESTIMATE = "estimate"  # the vehicle's sway estimate (observer.sway = "model", the sway-aware MHE); 0 where none
+    # the inner loop's own: the nominal sway row on the measured (u, r) (vehicle/estimation/sway.py), seen by the
+    # inner loop only — the observer and the outer loop keep their kinematics (e.g. v_r = 0 on (3.26) as printed)
+    MODEL = "model"
+
+
 @dataclass(frozen=True)
 class InnerLoopConfig:
     """Inner loop (4.38)–(4.43): τ = K_d (u_d − u) + D(u) u_d, gain magnitudes (docs/model.md#inner-loop)."""
@@ -274,10 +287,13 @@ class InnerLoopConfig:
     kd: tuple[float, float] = (50.0, 50.0)
     # true: keep (4.41)'s C(ν)ν and sway–yaw damping terms with the sway estimate v̂ (vehicle/control/inner.py)
     coupling: bool = False
+    sway: InnerSway = InnerSway.ESTIMATE
 
     def validate(self) -> None:
         if min(self.kd) <= 0:
             raise FieldError("kd", "gain magnitudes must be positive (the stable sign is applied)")
+        if self.sway is InnerSway.MODEL and not self.coupling:
+            raise FieldError("sway", '"model" needs coupling = true (the sway enters only (4.41)\'s coupling terms)')
 
 
 @dataclass(frozen=True)
@@ -665,18 +681,50 @@ def _set_in(table: dict[str, Any], parts: list[str], value: Any, label: str, dot
 def load_scenario(
     spec: str,
     *,
+    preset: str | None = None,
     overrides: tuple[tuple[str, Any], ...] = (),
     seed: int | None = None,
     duration_s: float | None = None,
     controller: str | None = None,
 ) -> Scenario:
-    """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason."""
+    """Load, override and validate. Raises :class:`ScenarioError` with file, key and reason.
+
+    ``preset``: a preset's name (fleet/scenario/presets.py) in place of the file's ``[scenario]
+    preset`` (``"default"``: none); its keys are applied before ``overrides``, which win."""
     chain = read_chain(spec)
     raw, label = chain[0]
     try:
-        return _build(raw, label, overrides=overrides, seed=seed, duration_s=duration_s, controller=controller)
+        return _build(raw, label, preset=preset, overrides=overrides, seed=seed, duration_s=duration_s,
+                      controller=controller)
     except ScenarioError as exc:
         raise _blame(exc, chain) from None
+
+
+def _chosen_preset(raw: dict[str, Any], label: str, preset: str | None) -> Preset | None:
+    """The preset of a run: ``--preset`` if given, else the file's ``[scenario] preset`` (taken out
+    of the tables: the resolved scenario has its keys applied, not its name)."""
+    meta = raw.get("scenario")
+    in_file = meta.pop(PRESET_KEY, None) if isinstance(meta, dict) else None
+    if preset is not None:
+        return get_preset(preset, file="--preset", key="")
+    if in_file is not None:
+        return get_preset(in_file, file=label, key=f"scenario.{PRESET_KEY}")
+    return None
+
+
+def preset_changes(spec: str, *, preset: str | None = None, overrides: tuple[tuple[str, Any], ...] = (),
+                   **load: Any) -> tuple[Preset | None, list[Change]]:
+    """The preset a load of ``spec`` applies (as :func:`load_scenario` chooses it) and each key it
+    changes there: the value without the preset and with it (``overrides`` and ``load`` in both)."""
+    raw, label = read_chain(spec)[0]
+    raw = copy.deepcopy(raw)
+    expand(raw, label, vehicle_keys=frozenset(f.name for f in dataclasses.fields(VehicleConfig)))
+    chosen = _chosen_preset(raw, label, preset)
+    if chosen is None:
+        return None, []
+    before = to_plain(load_scenario(spec, preset=DEFAULT_PRESET, overrides=overrides, **load))
+    after = to_plain(load_scenario(spec, preset=chosen.name, overrides=overrides, **load))
+    return chosen, preset_key_changes(chosen, raw, before, after)
 
 
 def _blame(exc: ScenarioError, chain: list[tuple[dict[str, Any], str]]) -> ScenarioError:
@@ -697,14 +745,19 @@ def _build(
     raw: dict[str, Any],
     label: str,
     *,
+    preset: str | None = None,
     overrides: tuple[tuple[str, Any], ...] = (),
     seed: int | None = None,
     duration_s: float | None = None,
     controller: str | None = None,
 ) -> Scenario:
-    """The raw tables of one resolved file (changed in place) with the overrides, as a Scenario."""
+    """The raw tables of one resolved file (changed in place) with the preset and the overrides, as a Scenario."""
     # [defaults.vehicle] and [[vehicle_groups]] into plain [[vehicles]]
     expand(raw, label, vehicle_keys=frozenset(f.name for f in dataclasses.fields(VehicleConfig)))
+    chosen = _chosen_preset(raw, label, preset)
+    if chosen is not None:  # before --set: the command line's keys win
+        for pk, dotted in preset_overrides(chosen, raw):
+            apply_override(raw, dotted, copy.deepcopy(pk.value), label)
     for key, value in overrides:
         apply_override(raw, key, value, label)
     meta = raw.setdefault("scenario", {})
