@@ -317,10 +317,14 @@ def test_spilled_metrics_equal_the_metrics_of_the_rows_read_back(tmp_path):
         assert _same(m[key], x), key
 
 
-def test_recorder_memory_does_not_hold_rows(tmp_path):
+def test_recorder_memory_does_not_hold_rows(tmp_path, monkeypatch):
     """What the recorder keeps per row in memory: nothing (the spill is on disk). tracemalloc's
-    net allocation over a second, longer feed stays at the first one's (a dict per row was ~3.6 KB)."""
+    net allocation over a second, longer feed stays at the first one's (a dict per row was ~3.6 KB).
+    The rows not yet flushed are bounded by ``FLUSH_BYTES`` (or a second); set small here so that the
+    feeds, which take well under a second, flush by size and the bound is what is measured."""
     import tracemalloc
+
+    monkeypatch.setattr("fleet.run.recorder.FLUSH_BYTES", 16 * 1024)
 
     def feed(n_ticks: int) -> int:
         sc = load_scenario("1a", duration_s=n_ticks * 0.05)
@@ -557,6 +561,7 @@ def _cpu_s(pid: int) -> float:
     return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
 
 
+@pytest.mark.full
 def test_no_orphan_when_the_launcher_is_killed_mid_solve(tmp_path):
     """A vehicle far off its path with no solve cap and the plain quadratic cost stays in its first
     fatrop solve (tests/test_solve_bounds.py); the launcher is then killed with SIGKILL: every

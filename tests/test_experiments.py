@@ -116,6 +116,7 @@ def test_sweep_1b_two_delays_in_parallel(sweep_1b) -> None:
     assert (out / "sweep.png").is_file() == HAVE_MPL
 
 
+@pytest.mark.full
 def test_a_batch_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path: Path) -> None:
     """Each run of a batch is started without the current folder on its module path: from a folder
     of decoy world/, vehicle/, channel/ and fleet/ packages, a sweep's run completes."""
@@ -131,6 +132,7 @@ def test_a_batch_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path
     assert json.loads((run / "metrics.json").read_text())["status"] == "completed"
 
 
+@pytest.mark.full
 def test_sweep_bad_input_starts_nothing(tmp_path: Path) -> None:
     out = tmp_path / "never"
     cases = {("--grid", "channel.nope=0,1"): "channel.nope",
@@ -150,6 +152,7 @@ def test_sweep_bad_input_starts_nothing(tmp_path: Path) -> None:
     assert res.returncode == 2 and "not empty" in res.stderr
 
 
+@pytest.mark.full
 def test_sweep_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
     """Started as a background job of a shell without job control (SIGINT inherited as ignored, so
     Python installs no KeyboardInterrupt of its own), Ctrl-C still stops the batch in its first run."""
@@ -175,6 +178,7 @@ def test_sweep_ctrl_c_stops_cleanly(tmp_path: Path) -> None:
 
 
 # -- fleet sensitivity ----------------------------------------------------------------------------
+@pytest.mark.full
 def test_sensitivity_two_plants_reach_the_world(tmp_path: Path) -> None:
     samples = tmp_path / "samples.csv"
     # two plants far from Mares' nominal one (Table B3: m 32, Iz 4.73, Xuu −4.05, Yvv −113, Nrr −1.57)
@@ -221,6 +225,7 @@ def test_sensitivity_needs_a_mares(tmp_path: Path) -> None:
 
 
 # -- resuming a batch, and a subset of the plants -------------------------------------------------
+@pytest.mark.full
 def test_sweep_resume_keeps_completed_runs_and_redoes_the_rest(sweep_1b, tmp_path: Path) -> None:
     # the session's batch (tests/conftest.py), copied: the same folder as after `fleet(*args)`
     out = Path(shutil.copytree(sweep_1b[0], tmp_path / "sweep", symlinks=True))
@@ -260,6 +265,7 @@ def test_parse_sample_list() -> None:
             experiments.parse_sample_list(bad, 30)
 
 
+@pytest.mark.full
 def test_sensitivity_samples_only_runs_those_bundled_plants(tmp_path: Path) -> None:
     out = tmp_path / "sens"
     res = fleet("sensitivity", "4-current", "--duration", "2", "--samples-only", "2,4-5", "--jobs", "2",

@@ -55,6 +55,7 @@ def disagreement(trace: list[dict], vids: list[str]) -> list[float]:
 
 
 # -- a scheduled crash ------------------------------------------------------------------------------
+@pytest.mark.full
 def test_scheduled_crash_is_reproducible_flagged_and_the_others_keep_formation(tmp_path):
     crash = events_arg({"at_s": 15.0, "vehicle": "auv2", "kind": "crash"})
     outs = [tmp_path / "a", tmp_path / "b"]
@@ -130,6 +131,7 @@ def faulty(tmp_path_factory):
     return load(out)
 
 
+@pytest.mark.full
 def test_modem_silent_sends_and_hears_nothing_in_its_window(faulty):
     m, _, events = faulty
     sent = sorted({float(e["t_sent"]) for e in events if e["src"] == "auv1"})
@@ -177,6 +179,7 @@ def test_sensor_dropout_dead_reckons_then_recovers(faulty):
 
 
 # -- losses that are not scheduled, abort mode, a restart -----------------------------------------
+@pytest.mark.full
 def test_kill_9_of_a_vehicle_is_survived(tmp_path):
     out = tmp_path / "kill"
     duration = 20.0  # at --realtime 2: 10 s of wall; the kill comes ~4 s of simulated time in (60 rows)
@@ -216,6 +219,7 @@ def test_abort_mode_ends_the_run_at_the_loss(tmp_path):
     assert not processes_mentioning(str(out))
 
 
+@pytest.mark.full
 def test_restart_lost_brings_the_vehicle_back_to_its_path(tmp_path):
     out = tmp_path / "restart"
     # the restart takes wall time (a new process), so the rejoin tick depends on the machine's load;
