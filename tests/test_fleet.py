@@ -197,10 +197,10 @@ def test_sigint_stops_the_fleet_cleanly(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 1 and "interrupted" in err
+    assert proc.returncode == 130 and "interrupted" in err and "SIGINT" in err  # 128 + SIGINT, named
     assert wait_for(lambda: not processes_mentioning(str(out)), 5, "no orphans") is True
     m = json.loads((out / "metrics.json").read_text())
-    assert m["status"] in ("aborted", "interrupted")
+    assert m["status"] == "interrupted"
     rows = (out / "trace.csv").read_text().splitlines()
     assert len(rows) > 5 and all(r.count(",") == rows[0].count(",") for r in rows)  # complete lines only
 

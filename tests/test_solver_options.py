@@ -43,6 +43,8 @@ def test_bad_requests_are_refused():
         nlpsol_options("fatrop", tol=1e-8, max_iter=10)
     with pytest.raises(ValueError, match="plug-in"):
         nlpsol_options("snopt", tol=1e-8, max_iter=10)
-    assert {mhe_plugin(k) for k in MHESolver if k is not MHESolver.GAUSS_NEWTON} == set(PLUGINS)
-    with pytest.raises(ValueError, match="MHE solver"):
-        mhe_plugin(MHESolver.GAUSS_NEWTON)  # the sway-aware MHE's own, not a CasADi plug-in
+    own = {MHESolver.GAUSS_NEWTON, MHESolver.RTI}  # the sway-aware MHE's own solvers, not CasADi plug-ins
+    assert {mhe_plugin(k) for k in MHESolver if k not in own} == set(PLUGINS)
+    for kind in own:
+        with pytest.raises(ValueError, match="MHE solver"):
+            mhe_plugin(kind)
