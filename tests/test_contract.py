@@ -392,6 +392,7 @@ def test_killed_recorder_is_the_reason(tmp_path):
     assert k > 0 and m["ticks"] == k and m["sim_time_s"] == pytest.approx(k * 0.05)
 
 
+@pytest.mark.full
 def test_killed_channel_is_the_reason(tmp_path):
     res, m = _run_and_inject(tmp_path, "channel", signal.SIGKILL, "1b", "--controller", "flc", "--duration", "60")
     assert res.returncode == 1
@@ -453,6 +454,7 @@ def test_world_dying_at_start_up_is_reported_at_once(tmp_path):
     assert res.reason.startswith("world exited with code 3 during start-up: error: injected start-up failure")
 
 
+@pytest.mark.full
 def test_vehicle_dying_at_start_up_is_reported_at_once(tmp_path):
     (tmp_path / "sc.toml").write_text(GOOD)
     res = _FakeChild(load_scenario(str(tmp_path / "sc.toml")), tmp_path / "run", role="vehicle-asc1",
@@ -625,6 +627,7 @@ def test_streamed_disagreement_equals_the_dict_of_every_tick():
 # ---- the fork server: supervised like every child -------------------------------------------------------
 
 
+@pytest.mark.full
 def test_killed_fork_server_is_the_reason(tmp_path):
     """kill -9 of the vehicles' parent: every vehicle dies with it (PDEATHSIG); its death is the
     run's failure, named with its status, and the verdict fails on the empty fleet."""
@@ -705,6 +708,7 @@ def test_a_full_disk_is_named_and_tears_no_row(full_disk):
     assert 0 < m["files"]["trace.csv"]["rows"] < 3 * 300  # part of the run, every row it has whole
 
 
+@pytest.mark.full
 def test_report_on_a_full_disk_is_one_line(full_disk):
     out, _ = full_disk
     res = subprocess.run(fleet_cmd("report", str(out)), capture_output=True, text=True, timeout=300)
@@ -719,6 +723,7 @@ def test_report_on_a_full_disk_is_one_line(full_disk):
     assert len(run.trace) == json.loads((out / "metrics.json").read_text())["files"]["trace.csv"]["rows"] > 0
 
 
+@pytest.mark.full
 def test_a_disk_too_full_to_start_is_named_at_once(tmp_path):
     with small_disk(tmp_path / "disk", "120k") as disk:
         out = disk / "run"
@@ -897,6 +902,7 @@ def test_sigterm_exits_143_and_says_so(tmp_path):
 # ---- readers say what is missing -----------------------------------------------------------------------------
 
 
+@pytest.mark.full
 def test_readers_say_a_folder_is_cut_short(tmp_path):
     """A real run's folder, cut: the torn last row of trace.csv and a trace cut in half are said (and
     read as far as they are whole) by fleet report and load_run; a broken metrics.json is named."""

@@ -186,6 +186,7 @@ def fleet_runs(tmp_path_factory) -> tuple[Path, dict]:
     return cache, runs
 
 
+@pytest.mark.full
 def test_a_fleet_run_gives_the_same_trace_from_a_cold_and_a_warm_cache(fleet_runs):
     _, runs = fleet_runs
     for name, r in runs.items():
