@@ -363,4 +363,5 @@ def test_a_run_runs_the_installed_code_whatever_folder_it_starts_from(tmp_path, 
     assert res.returncode == 0, res.stderr
     m = json.loads((out / "metrics.json").read_text())
     assert m["status"] == "completed" and m["ticks"] == 40, m.get("reason")
-    assert set(m["launcher"]["processes"]) == {"world", "recorder", "channel", "vehicle-asc1"}
+    forkserver = {"forkserver"} if forks == "1" else set()  # supervised like every child when it exists
+    assert set(m["launcher"]["processes"]) == {"world", "recorder", "channel", "vehicle-asc1"} | forkserver
