@@ -173,7 +173,10 @@ def test_the_recorder_drops_telemetry_no_vehicle_can_have_sent(tmp_path: Path) -
 
 # -- real fleets under attack ----------------------------------------------------------------------
 
-SCENARIO = ["3a", "--duration", "12", "--no-rrd"]  # three vehicles, consensus + ETC: every attack applies
+# three vehicles, consensus + ETC: every attack applies; paced at real time (the trace is the same
+# paced or not) so that the run is still going when the attacks land: unpaced, 12 s of 3a can end
+# within the rogue's connect and its attacks, which then reach no one
+SCENARIO = ["3a", "--duration", "12", "--no-rrd", "--realtime", "1"]
 
 
 def start(out: Path) -> subprocess.Popen:
