@@ -280,7 +280,7 @@ def test_ctrl_c_reaps_every_host(hosts: Hosts, single_host: Path, tmp_path: Path
         proc.send_signal(signal.SIGINT)
     finally:
         text = finish(proc, hosts, 120)
-    assert proc.returncode == 1, text
+    assert proc.returncode == 130, text  # 128 + SIGINT
     assert "interrupted (SIGINT)" in text
     assert not processes_mentioning(str(out))
     assert not (out / "credentials").exists()
