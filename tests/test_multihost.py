@@ -140,11 +140,12 @@ def assert_same_prefix(out: Path, ref: Path) -> None:
 @pytest.mark.netns
 @pytest.mark.timeout(600)
 def test_across_three_hosts_same_trace_no_secret_in_sight(hosts: Hosts, single_host: Path, tmp_path: Path):
-    # six times the reference's duration, in lockstep, so that the strangers' probes end while the run
-    # is on; its rows up to the reference's end are the reference's (a scenario's duration changes
-    # nothing before its end). Not paced: under --realtime a command that misses its tick's deadline
-    # is replaced by the previous one, and on a loaded machine one did (auv2 at k = 116, once)
-    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts), "--duration", "60")
+    # 24 times the reference's duration, in lockstep, so that the strangers' probes end while the run
+    # is on (60 s of 3a could end before them); its rows up to the reference's end are the
+    # reference's (a scenario's duration changes nothing before its end). Not paced: under --realtime
+    # a command that misses its tick's deadline is replaced by the previous one, and on a loaded
+    # machine one did (auv2 at k = 116, once)
+    proc, out = start_run(tmp_path, hosts_file(tmp_path / "hosts.toml", hosts), "--duration", "240")
     try:
         creds = wait_for(lambda: sorted((out / "credentials").glob("*.json")) if trace_rows(out) >= 2 else None,
                          120, "the run's first ticks")
@@ -290,7 +291,7 @@ def test_ctrl_c_reaps_every_host(hosts: Hosts, single_host: Path, tmp_path: Path
     head = (single_host / "trace.csv").read_bytes().splitlines()[:16]  # the header and five ticks of 3 rows
     assert (out / "trace.csv").read_bytes().splitlines()[:16] == head  # the lockstep's ticks, as on one host
     m = json.loads((out / "metrics.json").read_text())  # the recorder's, with the launcher's view added
-    assert m["status"] != "completed" and m["ticks"] >= 5 and m["launcher"]["exit_code"] == 1, m
+    assert m["status"] != "completed" and m["ticks"] >= 5 and m["launcher"]["exit_code"] == 130, m
 
 
 @pytest.mark.netns
