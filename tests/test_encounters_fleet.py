@@ -17,9 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import bench.encounters as encounters
 from fleet.scenario.config import load_scenario
-
-BENCH = Path(__file__).resolve().parent.parent / "bench"
 
 
 def fleet(tmp_path: Path, scenario: str, name: str, *extra: str) -> tuple[dict, dict[str, dict[str, np.ndarray]]]:
@@ -80,11 +79,6 @@ KNOWN_LATE = {(4, 0, "lossy"), (5, 3, "lossy")}
 @pytest.mark.parametrize("channel", ["ideal", "lossy"])
 @pytest.mark.parametrize("n, index", RANDOM)
 def test_random_encounters_meet_the_requirements(tmp_path, n, index, channel):
-    sys.path.insert(0, str(BENCH))
-    try:
-        import encounters
-    finally:
-        sys.path.remove(str(BENCH))
     f = tmp_path / f"{encounters.run_name(n, index, 'on', channel)}.toml"
     f.write_text(encounters.scenario_text(n, index, "on", channel))
     out = tmp_path / "run"
