@@ -536,6 +536,23 @@ class BatchRunner:
         return [results[s.index] for s in specs], interrupted
 
 
+def run_batch(out: Path, specs: Sequence[RunSpec], batch: BatchOptions, *, jobs: int, cluster: Any, label: str,
+              head: str) -> tuple[list[RunOutcome], bool]:
+    """A batch's runs on the :class:`BatchRunner` (``label`` names it in its lines), announced as
+    ``head``, how many at a time, where and into which folder (and what a resume kept); the cluster
+    is closed after. Returns the outcomes and whether the batch was interrupted."""
+    runner = BatchRunner(out, jobs=jobs, run_timeout_s=batch.run_timeout_s, label=label, resume=batch.resume,
+                         cluster=cluster)
+    kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
+    print(f"{head}, {min(jobs, len(specs))} at a time{batch_where(batch)} → {out}"
+          + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
+    try:
+        return runner.run(specs)
+    finally:
+        if cluster is not None:
+            cluster.close()
+
+
 # -- summary files -----------------------------------------------------------------------------
 def flatten_metrics(metrics: dict) -> dict[str, Any]:
     """metrics.json as columns: the run keys, then ``<vid>.<key>`` for each vehicle.
@@ -670,17 +687,10 @@ def cmd_sweep(opts: SweepOptions) -> int:
         "set": list(opts.scenario.set),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
     }, resume=batch.resume)
-    runner = BatchRunner(out, jobs=jobs, run_timeout_s=batch.run_timeout_s, label="fleet sweep", resume=batch.resume,
-                         cluster=cluster)
-    kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
-    print(f"fleet sweep: {spec}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
-          f"{len(seeds)} seed(s)), {min(jobs, len(specs))} at a time{batch_where(batch)} → {out}"
-          + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
-    try:
-        outcomes, interrupted = runner.run(specs)
-    finally:
-        if cluster is not None:
-            cluster.close()
+    outcomes, interrupted = run_batch(
+        out, specs, batch, jobs=jobs, cluster=cluster, label="fleet sweep",
+        head=f"fleet sweep: {spec}, {len(specs)} run(s) ({len(specs) // len(seeds)} grid point(s) × "
+             f"{len(seeds)} seed(s))")
     params = [g.key for g in grids]
     write_csv(out / "summary.csv", sweep_rows(outcomes), ["run", *params, "seed", "exit_code", "status", "reason"])
     head, rows = sweep_means(grids, outcomes)
@@ -869,17 +879,9 @@ def cmd_sensitivity(opts: SensitivityOptions) -> int:
         "runs": [{"sample": s.columns["sample"], "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]}
                  for s in specs],
     }, resume=batch.resume)
-    runner = BatchRunner(out, jobs=jobs, run_timeout_s=batch.run_timeout_s, label="fleet sensitivity",
-                         resume=batch.resume, cluster=cluster)
-    kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
-    print(f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on "
-          f"{', '.join(mares)}, {min(jobs, len(specs))} at a time{batch_where(batch)} → {out}"
-          + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
-    try:
-        outcomes, interrupted = runner.run(specs)
-    finally:
-        if cluster is not None:
-            cluster.close()
+    outcomes, interrupted = run_batch(
+        out, specs, batch, jobs=jobs, cluster=cluster, label="fleet sensitivity",
+        head=f"fleet sensitivity: {sc.scenario.name}, the nominal plant and {n} sampled plant(s) on {', '.join(mares)}")
     rows = sensitivity_rows(sc, outcomes)
     write_csv(out / "summary.csv", rows, list(rows[0]))  # the order of sensitivity_rows
     ids = list(sc.vehicle_ids)

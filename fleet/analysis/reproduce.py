@@ -27,13 +27,12 @@ from typing import Any
 
 from fleet.analysis.experiments import (
     BatchOptions,
-    BatchRunner,
     RunOutcome,
     RunSpec,
     batch_cluster,
     batch_folder,
     batch_jobs,
-    batch_where,
+    run_batch,
     write_plan,
 )
 from fleet.scenario.schema import ScenarioError
@@ -291,18 +290,10 @@ def cmd_reproduce(opts: ReproduceOptions) -> int:
         "target": opts.target, "quick": opts.quick, "duration_s": opts.duration_s, "only": list(opts.only),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
     }, resume=batch.resume)
-    runner = BatchRunner(out, jobs=jobs, run_timeout_s=batch.run_timeout_s, label="fleet reproduce",
-                         resume=batch.resume, cluster=cluster)
-    kept = sum(1 for s in specs if runner.completed(s) is not None) if batch.resume else 0
-    print(f"fleet reproduce {opts.target}: {len(specs)} run(s) ({len(opts.only or SCENARIOS)} scenario(s) × "
-          f"{len(PRESETS)} presets"
-          f"{', quick' if opts.quick else ''}), {min(jobs, len(specs))} at a time{batch_where(batch)} → {out}"
-          + (f" (resumed: {kept} completed run(s) kept)" if batch.resume else ""), flush=True)
-    try:
-        outcomes, interrupted = runner.run(specs)
-    finally:
-        if cluster is not None:
-            cluster.close()
+    outcomes, interrupted = run_batch(
+        out, specs, batch, jobs=jobs, cluster=cluster, label="fleet reproduce",
+        head=f"fleet reproduce {opts.target}: {len(specs)} run(s) ({len(opts.only or SCENARIOS)} scenario(s) × "
+             f"{len(PRESETS)} presets{', quick' if opts.quick else ''})")
     (out / "report.md").write_text(report(opts, specs, outcomes), encoding="utf-8")
     done = sum(o.ok for o in outcomes)
     print(f"  report: {out / 'report.md'} ({done}/{len(outcomes)} runs completed"
