@@ -849,16 +849,23 @@ def _add_reproduce(sub: Any) -> None:
     p = sub.add_parser("reproduce", help="chapter 6's scenarios on the default and the presets, claim by claim: "
                        "DIR/report.md")
     p.add_argument("target", choices=("thesis",), help="what to reproduce: thesis (chapter 6, scenarios 1a–5)")
-    p.add_argument("--quick", action="store_true", help="2 seeds of 4b and 5 instead of 10")
+    p.add_argument("--quick", action="store_true",
+                   help=f"2 seeds of 4b and 5 instead of 10, the sampled plants {reproduce.SAMPLES_QUICK} of 30")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="shorten every run to S simulated seconds (a test of the pipeline, not a reproduction)")
     p.add_argument("--only", default="", metavar="LIST", help="these scenarios only, e.g. 4b,5 (default: 1a–5)")
+    p.add_argument("--parts", default="", metavar="LIST",
+                   help=f"these parts only, from {','.join(reproduce.PARTS)} (default: all)")
     _batch_arguments(p)
 
 
 def _reproduce_options(a: argparse.Namespace) -> reproduce.ReproduceOptions:
     return reproduce.ReproduceOptions(target=a.target, batch=_batch_options(a), quick=a.quick, duration_s=a.duration,
-                                      only=tuple(s.strip() for s in a.only.split(",") if s.strip()))
+                                      only=_items(a.only), parts=_items(a.parts))
+
+
+def _items(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
 
 
 def _add_view(sub: Any) -> None:

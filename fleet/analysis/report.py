@@ -31,7 +31,7 @@ import csv
 import json
 import logging
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -1180,6 +1180,24 @@ def _save(fig: Any, path: Path, written: list[Path]) -> None:
     written.append(path)
 
 
+RUN_FIGURES = ("paths", "error", "controls", "vdot", "gamma", "u_c", "comms", "separation", "estimates")
+
+
+def _makers(run: RunData, Figure: Any, Circle: Any) -> dict[str, Callable[[], Any]]:
+    """The figures of one run by name (:data:`RUN_FIGURES`), each a maker returning None without data."""
+    return {
+        "paths": lambda: fig_paths(run, Figure, Circle),
+        "error": lambda: fig_error(run, Figure),
+        "controls": lambda: fig_controls(run, Figure),
+        "vdot": lambda: fig_vdot(run, Figure),
+        "gamma": lambda: fig_gamma(run, Figure),
+        "u_c": lambda: fig_u_c(run, Figure),
+        "comms": lambda: fig_comms(run, Figure),
+        "separation": lambda: fig_separation(run, Figure),
+        "estimates": lambda: fig_estimates(run, Figure),
+    }
+
+
 def report_run(run: RunData, out_dir: Path) -> list[Path]:
     """Every figure of one run folder that has data, written to ``out_dir``."""
     from matplotlib.figure import Figure
@@ -1187,25 +1205,45 @@ def report_run(run: RunData, out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
-    makers = (
-        ("paths.png", lambda: fig_paths(run, Figure, Circle)),
-        ("error.png", lambda: fig_error(run, Figure)),
-        ("controls.png", lambda: fig_controls(run, Figure)),
-        ("vdot.png", lambda: fig_vdot(run, Figure)),
-        ("gamma.png", lambda: fig_gamma(run, Figure)),
-        ("u_c.png", lambda: fig_u_c(run, Figure)),
-        ("comms.png", lambda: fig_comms(run, Figure)),
-        ("separation.png", lambda: fig_separation(run, Figure)),
-        ("estimates.png", lambda: fig_estimates(run, Figure)),
-    )
     with _style():
-        for name, make in makers:
+        for name, make in _makers(run, Figure, Circle).items():
             fig = make()
             if fig is None:
-                log.info("%s: no data for %s, skipped", run.run_dir, name)
+                log.info("%s: no data for %s.png, skipped", run.run_dir, name)
                 continue
-            _save(fig, out_dir / name, written)
+            _save(fig, out_dir / f"{name}.png", written)
     return written
+
+
+def run_figure(run: RunData, kind: str, path: Path) -> Path | None:
+    """One figure of a run (``kind``, a name of :data:`RUN_FIGURES`) written to ``path``; None without its data."""
+    _require_matplotlib()
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    with _style():
+        fig = _makers(run, Figure, Circle)[kind]()
+        if fig is None:
+            return None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _save(fig, path, [])
+    return path
+
+
+def compare_figure(runs: list[tuple[str, RunData]], path: Path) -> Path | None:
+    """The paths, position error norms and cross-track distances of several runs of one case, each
+    labelled (``fleet compare``'s compare.png), written to ``path``; None without data."""
+    _require_matplotlib()
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Circle
+
+    with _style():
+        fig = fig_compare(runs, Figure, Circle)
+        if fig is None:
+            return None
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _save(fig, path, [])
+    return path
 
 
 def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:

@@ -1,16 +1,14 @@
-"""``fleet reproduce thesis``: chapter 6's scenarios on the default and on the presets, claim by claim.
+"""``fleet reproduce thesis``: chapter 6 on the default and on the presets, claim by claim.
 
 Where it sits: a batch beside ``fleet sweep`` and ``fleet sensitivity`` (fleet/analysis/experiments.py,
 whose runner it uses: every run a real ``fleet run`` with its own processes, ``--jobs`` at a time or
-on a cluster, ``--resume`` keeping the runs that completed). It plans one run per scenario × preset ×
-seed (:func:`plan`), runs them, reads each run folder's ``metrics.json`` and ``trace.csv`` and writes
-``DIR/report.md``: for each claim of the thesis (its section, in its words) the measured value on
-the default (the bundled scenarios) and on each preset (fleet/scenario/presets.py), pass/fail, and
-the ``fleet run`` command of every run.
-
-What it covers: the scenarios 1a–5 of §6.1–§6.2. What it does not (each has its own command,
-docs/experiments.md): the controller ranking (``fleet compare``), ETC against periodic broadcasting,
-the 30 sampled plants of §6.3 (``fleet sensitivity 5``), the figures.
+on a cluster, ``--resume`` keeping the runs that completed). It plans (:func:`plan`), per preset, the
+runs of four parts (:data:`PARTS`): the scenarios 1a–5 of §6.2, the outer loops they are ranked
+against (§6.2.1–§6.2.2), periodic broadcasting against ETC (§6.2.3), the sampled plants of §6.3. It
+runs them, reads each run folder's ``metrics.json`` and ``trace.csv`` and writes ``DIR/report.md``:
+for each claim of the thesis (its section, in its words) the measured value on the default (the
+bundled scenarios) and on each preset (fleet/scenario/presets.py), pass/fail, the figures under
+their thesis numbers (``DIR/figures/``, with matplotlib) and the ``fleet run`` command of every run.
 """
 
 from __future__ import annotations
@@ -29,9 +27,13 @@ from fleet.analysis.experiments import (
     BatchOptions,
     RunOutcome,
     RunSpec,
+    SensitivityOptions,
+    _matplotlib_missing,
     batch_cluster,
     batch_folder,
     batch_jobs,
+    converged,
+    plan_sensitivity,
     run_batch,
     write_plan,
 )
@@ -43,20 +45,32 @@ SCENARIOS = ("1a", "1b", "2a", "2b", "3a", "3b", "4a-i", "4a-ii", "4b", "5")
 NOISY = ("4b", "5")  # noisy sensors: several seeds (the others are deterministic but for the channel)
 SEEDS_FULL, SEEDS_QUICK = 10, 2
 
+# the parts of a reproduction: the scenarios themselves, then the runs that compare them with something
+PARTS = ("scenarios", "ranking", "etc", "sensitivity")
+RIVALS = {"1a": ("flc", "mpc"), "1b": ("flc", "mpc"), "2a": ("mpc",), "2b": ("mpc",)}  # §6.2.1, §6.2.2
+PERIODIC = ("3a", "4b")  # ETC against a broadcast at every control step
+PERIODIC_SET = 'cooperation.mode="continuous"'
+SENSITIVITY = "5"  # §6.3: the scenario of the 30 sampled plants
+SAMPLES_QUICK = "1-5,19"
+
 XT_MEAN_10_M, XT_MAX_20_M, E_POS_10_M, CURRENT_ERR_20_MPS = 0.3, 0.5, 0.5, 0.02  # as bench/seed_checks.py
+QUIET_RATIO = 0.1  # "the communication events vanish": the last 20 %'s broadcast rate ≤ this × the first 20 %'s
+ETC_MESSAGES_RATIO, ETC_AGREEMENT_RATIO = 0.1, 1.1  # ETC: ≤ 10 % of the broadcasts, formation error ≤ 1.1×
 
 
 @dataclass(frozen=True)
 class ReproduceOptions:
-    """``fleet reproduce TARGET``: ``quick`` (fewer seeds), ``duration_s`` (every run shortened: a
-    smoke test of the pipeline, not a reproduction), ``only`` (a subset of the scenarios), and how
-    the batch runs."""
+    """``fleet reproduce TARGET``: ``quick`` (fewer seeds and sampled plants), ``duration_s`` (every
+    run shortened: a smoke test of the pipeline, not a reproduction), ``only`` (a subset of the
+    scenarios: each brings the runs of every part that compare it), ``parts`` (a subset of
+    :data:`PARTS`), and how the batch runs."""
 
     target: str
     batch: BatchOptions
     quick: bool = False
     duration_s: float | None = None
     only: tuple[str, ...] = ()  # these scenarios only (default: every one of SCENARIOS)
+    parts: tuple[str, ...] = ()  # these parts only (default: every one of PARTS)
 
 
 def seeds_of(scenario: str, quick: bool) -> list[int]:
@@ -64,21 +78,70 @@ def seeds_of(scenario: str, quick: bool) -> list[int]:
     return list(range(1, n + 1))
 
 
+def _tail_argv(opts: ReproduceOptions) -> list[str]:
+    argv = ["--duration", repr(opts.duration_s)] if opts.duration_s is not None else []
+    argv += ["--log-level", opts.batch.log_level or "WARNING"]
+    return argv + ([] if opts.batch.rrd else ["--no-rrd"])
+
+
+def _spec(specs: list[RunSpec], name: str, argv: list[str], columns: dict[str, Any]) -> None:
+    specs.append(RunSpec(len(specs), name, tuple(argv), {"variant": "", "seed": 1, **columns}))
+
+
 def plan(opts: ReproduceOptions) -> list[RunSpec]:
-    """One ``fleet run`` per scenario × preset × seed."""
-    specs = []
-    for scenario in opts.only or SCENARIOS:
-        for preset in PRESETS:
+    """The runs of every part, part by part, per scenario and preset: one ``fleet run`` each.
+
+    - scenarios: every scenario × preset × seed (:func:`seeds_of`), as bundled (``variant`` "");
+    - ranking: 1a–2b with each outer loop of :data:`RIVALS` (``variant`` the controller), seed 1;
+    - etc: 3a and 4b broadcasting at every control step (``variant`` "periodic"), seed 1;
+    - sensitivity: scenario 5 with each sampled plant of §6.3 (``variant`` "sample-NN", ``--quick``:
+      :data:`SAMPLES_QUICK`), seed 1 — whose nominal plant is the scenarios part's seed-1 run.
+    """
+    specs: list[RunSpec] = []
+    parts = opts.parts or PARTS
+    tail = _tail_argv(opts)
+    scenarios = opts.only or SCENARIOS
+    cases = [(s, p) for s in scenarios for p in PRESETS]
+    if "scenarios" in parts:
+        for scenario, preset in cases:
             for seed in seeds_of(scenario, opts.quick):
-                argv = [scenario, "--preset", preset, "--seed", str(seed)]
-                if opts.duration_s is not None:
-                    argv += ["--duration", repr(opts.duration_s)]
-                argv += ["--log-level", opts.batch.log_level or "WARNING"]
-                if not opts.batch.rrd:
-                    argv.append("--no-rrd")
-                specs.append(RunSpec(len(specs), f"{scenario}-{preset}-s{seed}", tuple(argv),
-                                     {"scenario": scenario, "preset": preset, "seed": seed}))
+                _spec(specs, f"{scenario}-{preset}-s{seed}", [scenario, "--preset", preset, "--seed", str(seed), *tail],
+                      {"scenario": scenario, "preset": preset, "seed": seed})
+    if "ranking" in parts:
+        for scenario, preset in cases:
+            for controller in RIVALS.get(scenario, ()):
+                _spec(specs, f"{scenario}-{preset}-{controller}-s1",
+                      [scenario, "--preset", preset, "--seed", "1", "--controller", controller, *tail],
+                      {"scenario": scenario, "preset": preset, "variant": controller})
+    if "etc" in parts:
+        for scenario, preset in cases:
+            if scenario in PERIODIC:
+                _spec(specs, f"{scenario}-{preset}-periodic-s1",
+                      [scenario, "--preset", preset, "--seed", "1", "--set", PERIODIC_SET, *tail],
+                      {"scenario": scenario, "preset": preset, "variant": "periodic"})
+    if "sensitivity" in parts and SENSITIVITY in scenarios:
+        for preset in PRESETS:
+            for name, i, settings in _samples(preset, opts):
+                _spec(specs, f"{SENSITIVITY}-{preset}-{name}",
+                      [SENSITIVITY, "--preset", preset, "--seed", "1", *settings, *tail],
+                      {"scenario": SENSITIVITY, "preset": preset, "variant": name, "sample": i})
     return specs
+
+
+def _samples(preset: str, opts: ReproduceOptions) -> list[tuple[str, int, list[str]]]:
+    """(variant, sample number, ``--set`` arguments) of each sampled plant of §6.3 on scenario 5 in
+    ``preset``: the plans of ``fleet sensitivity 5 --preset PRESET`` (its nominal run left out)."""
+    from fleet.run.options import ScenarioOptions
+
+    sens = SensitivityOptions(ScenarioOptions(SENSITIVITY, preset=preset, seed=1), opts.batch,
+                              samples_only=SAMPLES_QUICK if opts.quick else None)
+    out = []
+    for spec in plan_sensitivity(sens)[2][1:]:
+        argv = list(spec.argv)
+        settings = [a for i, a in enumerate(argv) if a == "--set" or (i and argv[i - 1] == "--set")]
+        n = int(spec.columns["sample"])
+        out.append((f"sample-{n:02d}", n, settings))
+    return out
 
 
 # -- what a run shows -----------------------------------------------------------------------------
@@ -114,20 +177,30 @@ def _mean(values: Sequence[float]) -> float:
 
 @dataclass(frozen=True)
 class Run:
-    """A completed run: its metrics.json and its trace's tail statistics."""
+    """A completed run: its part's ``variant`` ("" for the scenario as bundled), metrics.json and its
+    trace's tail statistics."""
 
     scenario: str
     preset: str
+    variant: str
     seed: int
-    metrics: dict[str, Any]
+    outcome: RunOutcome
     stats: dict[str, dict[str, float]]
+
+    @property
+    def metrics(self) -> dict[str, Any]:
+        return self.outcome.metrics
 
     def vehicles(self) -> dict[str, dict[str, Any]]:
         return self.metrics.get("vehicles", {})
 
 
-# A claim's check: the completed runs of one scenario in one preset → (value text, passed) per run
+Runs = dict[tuple[str, str, str], list[Run]]  # (scenario, preset, variant) → its completed runs, by seed
+Result = tuple[str, "bool | None"]  # the measured value's text, and passed (None: a run it needs is missing)
+# A claim's check of one run of the scenarios part, or a comparison of the runs of several parts
 Check = Callable[[Run], tuple[str, bool]]
+Planned = dict[tuple[str, str, str], int]  # (scenario, preset, variant) → the runs the batch planned
+Compare = Callable[[Runs, str, str, Planned], Result]  # (runs, scenario, preset, planned) → one result
 
 
 @dataclass(frozen=True)
@@ -135,8 +208,9 @@ class Claim:
     section: str
     text: str  # the thesis's claim, in its words where it has them
     scenarios: tuple[str, ...]
-    check: Check
     measure: str  # how it is measured here
+    check: Check | None = None  # per run of the scenarios part ...
+    compare: Compare | None = None  # ... or once per scenario and preset, from the runs of several parts
 
 
 def _final_xt(r: Run) -> tuple[str, bool]:
@@ -155,10 +229,17 @@ def _vdot(r: Run) -> tuple[str, bool]:
     return f"{n:g} steps above", n == 0
 
 
+def _inside(r: Run) -> float:
+    return sum(v.get("penetration_ticks", 0) for v in r.vehicles().values())
+
+
 def _avoid(r: Run) -> tuple[str, bool]:
-    n = sum(v.get("penetration_ticks", 0) for v in r.vehicles().values())
     worst = max(v["cross_track_error_final_m"] for v in r.vehicles().values())
-    return f"{n:g} ticks inside, final {worst:.3f} m", n == 0 and worst < 0.1
+    return f"{_inside(r):g} ticks inside, final {worst:.3f} m", _inside(r) == 0 and worst < 0.1
+
+
+def _clear(r: Run) -> tuple[str, bool]:
+    return f"{_inside(r):g} ticks inside", _inside(r) == 0
 
 
 def _verdict(r: Run) -> tuple[str, bool]:
@@ -183,35 +264,241 @@ def _current(r: Run) -> tuple[str, bool]:
     return f"{e:.4f} m/s", e < CURRENT_ERR_20_MPS
 
 
+def _quiet(r: Run) -> tuple[str, bool]:
+    first, last = (float(r.metrics.get(k) or 0.0) for k in ("message_rate_first_20pct_hz",
+                                                             "message_rate_last_20pct_hz"))
+    return f"{first:.3f} → {last:.3f} Hz", last <= QUIET_RATIO * first
+
+
+def _first(runs: Runs, scenario: str, preset: str, variant: str = "") -> Run | None:
+    got = runs.get((scenario, preset, variant))
+    return got[0] if got else None
+
+
+def _time(r: Run, key: str) -> float:
+    """The vehicle's ``key`` (reach_time_s, converge_time_s); ∞ when it never got there."""
+    v = next(iter(r.vehicles().values()), {}).get(key)
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(v) else math.inf
+
+
+def _ranking(key: str, rivals: tuple[str, ...]) -> Compare:
+    """MPC ≤ L-MPC (< FLC, when it is ranked): the times ``key`` of the seed-1 runs of each outer loop."""
+
+    def compare(runs: Runs, scenario: str, preset: str, planned: Planned) -> Result:
+        lmpc = _first(runs, scenario, preset)
+        others = {c: _first(runs, scenario, preset, c) for c in rivals}
+        if lmpc is None or any(r is None for r in others.values()):
+            return "a run is missing", None
+        t = {"lmpc": _time(lmpc, key), **{c: _time(r, key) for c, r in others.items() if r is not None}}
+        ok = t["mpc"] <= t["lmpc"] and ("flc" not in t or t["lmpc"] < t["flc"])
+        text = f"MPC {t['mpc']:.1f} ≤ L-MPC {t['lmpc']:.1f}" + (f" < FLC {t['flc']:.1f}" if "flc" in t else "") + " s"
+        if "flc" not in t:  # §6.2.2: and the MPC, too, keeps out of the obstacle
+            mpc = others["mpc"]
+            assert mpc is not None
+            text += f"; MPC {_inside(mpc):g} ticks inside"
+            ok = ok and _inside(mpc) == 0
+        return text, ok
+
+    return compare
+
+
+def _etc_vs_periodic(runs: Runs, scenario: str, preset: str, planned: Planned) -> Result:
+    etc, per = _first(runs, scenario, preset), _first(runs, scenario, preset, "periodic")
+    if etc is None or per is None:
+        return "a run is missing", None
+    n_etc, n_per = (float(r.metrics.get("messages_sent") or 0.0) for r in (etc, per))
+    e_etc, e_per = (float(r.metrics.get("formation_error_rms") or math.nan) for r in (etc, per))
+    ok = n_etc <= ETC_MESSAGES_RATIO * n_per and e_etc <= ETC_AGREEMENT_RATIO * e_per
+    return (f"{n_etc:g} vs {n_per:g} broadcasts ({100 * n_etc / max(n_per, 1):.1f} %), formation error RMS "
+            f"{e_etc:.4f} vs {e_per:.4f}", ok)
+
+
+def _mhe_filtering(runs: Runs, scenario: str, preset: str, planned: Planned) -> Result:
+    """§6.2.4: 4a-ii (t_s = 0.1 s, N = 10) filters better than 4a-i (t_s = 0.2 s, N = 5)."""
+    a, b = _first(runs, "4a-i", preset), _first(runs, "4a-ii", preset)
+    if a is None or b is None:
+        return "a run is missing", None
+    ea = a.vehicles()["auv1"]["estimate_rmse_xy_m"]
+    eb = b.vehicles()["auv1"]["estimate_rmse_xy_m"]
+    return f"{eb:.3f} < {ea:.3f} m", eb < ea
+
+
+def _sensitivity(runs: Runs, scenario: str, preset: str, planned: Planned) -> Result:
+    """§6.3: the nominal plant and every sampled one converge (``fleet sensitivity``'s verdict)."""
+    nominal = _first(runs, scenario, preset)
+    samples = [r for (s, p, v), rs in runs.items() if s == scenario and p == preset and v.startswith("sample-")
+               for r in rs]
+    ok = sum(converged(r.outcome, list(r.vehicles())) for r in samples)
+    n_planned = sum(n for (s, p, v), n in planned.items() if s == scenario and p == preset and v.startswith("sample-"))
+    if nominal is None or len(samples) < n_planned:
+        return f"{len(samples)} of {n_planned} sampled plants run" + ("" if nominal else ", no nominal"), None
+    nom = converged(nominal.outcome, list(nominal.vehicles()))
+    worst = max((max(v["cross_track_error_final_m"] for v in r.vehicles().values()) for r in samples), default=math.nan)
+    return (f"{ok}/{len(samples)} sampled plants, nominal {'converged' if nom else 'not converged'}, final cross-track "
+            f"≤ {worst:.3f} m", ok == len(samples) and nom)
+
+
 CLAIMS: tuple[Claim, ...] = (
-    Claim("§6.2.1", "the L-MPC converges to the path", ("1a", "1b"), _final_xt,
-          "final cross-track < 0.1 m"),
+    Claim("§6.2.1", "the L-MPC converges to the path", ("1a", "1b"), "final cross-track < 0.1 m", _final_xt),
+    Claim("§6.2.1", "the MPC converges faster to the reference path than the FLC; the L-MPC presents intermediate "
+          "performance", ("1a", "1b"), "time after which the cross-track distance stays below 0.5 m: "
+          "MPC ≤ L-MPC < FLC", compare=_ranking("converge_time_s", ("flc", "mpc"))),
     Claim("§6.2.1", "the surge saturates at 1.5 m/s while approaching, then settles at the assigned 1.0 m/s",
-          ("1a", "1b"), _surge, "u_d max ≥ 1.49 m/s, final within 0.05 of 1.0 m/s"),
-    Claim("§6.2.1", "along the L-MPC, V̇ stays at or below the FLC's bound", ("1a", "1b"), _vdot,
-          "steps with V̇ above the bound: 0"),
-    Claim("§6.2.2", "both avoid the obstacle and reach the path", ("2a", "2b"), _avoid,
-          "no tick inside the obstacle, final cross-track < 0.1 m"),
+          ("1a", "1b"), "u_d max ≥ 1.49 m/s, final within 0.05 of 1.0 m/s", _surge),
+    Claim("§6.2.1", "along the L-MPC, V̇ stays at or below the FLC's bound", ("1a", "1b"),
+          "steps with V̇ above the bound: 0", _vdot),
+    Claim("§6.2.2", "both avoid the obstacle and reach the path", ("2a", "2b"),
+          "no tick inside the obstacle, final cross-track < 0.1 m", _avoid),
+    Claim("§6.2.2", "the MPC converges slightly faster to the path than the L-MPC; after reaching it, both perform "
+          "practically the same, even while avoiding the obstacle", ("2a", "2b"),
+          "first time within 0.5 m of the path: MPC ≤ L-MPC; the MPC too never inside the obstacle",
+          compare=_ranking("reach_time_s", ("mpc",))),
     Claim("§6.2.3", "the paths converge and the γ agree; the formation patterns switch as commanded",
-          ("3a", "3b"), _verdict, "the mission verdict (paths over the last 10 %, agreement, progress)"),
-    Claim("§6.2.4", "all three AUVs converge", ("4b", "5"), _all_converge,
+          ("3a", "3b"), "the mission verdict (paths over the last 10 %, agreement, progress)", _verdict),
+    Claim("§6.2.3–§6.2.5", "the communication events vanish once the γ agree", ("3a", "3b", "4b", "5"),
+          f"broadcast rate over the last 20 % ≤ {QUIET_RATIO:g} × the first 20 %'s", _quiet),
+    Claim("§5.3, §6.2.3", "event-triggered communication reduces the messages without degrading the agreement",
+          PERIODIC, f"against a broadcast at every control step: ≤ {ETC_MESSAGES_RATIO:.0%} of the broadcasts, "
+          f"formation error RMS ≤ {ETC_AGREEMENT_RATIO:g}×", compare=_etc_vs_periodic),
+    Claim("§6.2.4", "4a-ii filters better than 4a-i", ("4a-ii",), "AUV1's estimate RMSE (x, y), 4a-ii < 4a-i",
+          compare=_mhe_filtering),
+    Claim("§6.2.4", "all three AUVs converge", NOISY,
           f"every vehicle: mean cross-track over the last 10 % < {XT_MEAN_10_M} m, largest over the last 20 % "
-          f"< {XT_MAX_20_M} m"),
-    Claim("§6.2.4–§6.2.5", "AUV2's steady error stays below 0.5 m", ("4b", "5"), _auv2_steady,
-          "AUV2's mean ‖p − p_ref(γ)‖ over the last 10 % < 0.5 m"),
-    Claim("§6.2.4", "the current is compensated", ("4b",), _current,
-          f"AUV2's mean |ĉ − c| over the last 20 % < {CURRENT_ERR_20_MPS} m/s"),
+          f"< {XT_MAX_20_M} m", _all_converge),
+    Claim("§6.2.4–§6.2.5", "AUV2's steady error stays below 0.5 m", NOISY,
+          "AUV2's mean ‖p − p_ref(γ)‖ over the last 10 % < 0.5 m", _auv2_steady),
+    Claim("§6.2.4–§6.2.5", "the obstacle is avoided", NOISY, "no tick inside the obstacle", _clear),
+    Claim("§6.2.4", "the current is compensated", ("4b",),
+          f"AUV2's mean |ĉ − c| over the last 20 % < {CURRENT_ERR_20_MPS} m/s", _current),
+    Claim("§6.3", "the system is stable and convergent for all 30 sampled plants", (SENSITIVITY,),
+          "every vehicle's final cross-track < 0.5 m (`fleet sensitivity`'s verdict), nominal and each sample",
+          compare=_sensitivity),
 )
 
 
-def _mhe_filtering(runs: dict[tuple[str, str], list[Run]], preset: str) -> tuple[str, bool] | None:
-    """§6.2.4: 4a-ii (t_s = 0.1 s, N = 10) filters better than 4a-i (t_s = 0.2 s, N = 5)."""
-    a, b = runs.get(("4a-i", preset)), runs.get(("4a-ii", preset))
-    if not a or not b:
-        return None
-    ea = a[0].vehicles()["auv1"]["estimate_rmse_xy_m"]
-    eb = b[0].vehicles()["auv1"]["estimate_rmse_xy_m"]
-    return f"{eb:.3f} < {ea:.3f} m", eb < ea
+# -- the figures ----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ThesisFigure:
+    """A figure of chapter 6 drawn from the runs: its numbers in the thesis, what it shows, the
+    scenario, and how: a name of fleet/analysis/report.py's ``RUN_FIGURES`` (of the seed-1 run),
+    ``compare`` (the outer loops of the ranking on one figure), ``compare-4a`` (4a-i and 4a-ii) or
+    ``sensitivity`` (the nominal and every sampled plant)."""
+
+    numbers: tuple[str, ...]
+    caption: str
+    scenario: str
+    kind: str
+
+    def file(self, preset: str) -> str:
+        return f"fig-{'_'.join(self.numbers)}-{self.scenario}-{preset}.png"
+
+
+def _cooperative(first: int, scenario: str, case: str) -> tuple[ThesisFigure, ...]:
+    n = [f"6-{first + i}" for i in range(7)]
+    return (ThesisFigure((n[0], n[1]), f"Scenario 3 ({case}): cooperative L-MPC paths", scenario, "paths"),
+            ThesisFigure((n[2],), f"Scenario 3 ({case}): outer loop control signals", scenario, "controls"),
+            ThesisFigure((n[3],), f"Scenario 3 ({case}): position error norms", scenario, "error"),
+            ThesisFigure((n[4],), f"Scenario 3 ({case}): correction speeds", scenario, "u_c"),
+            ThesisFigure((n[5],), f"Scenario 3 ({case}): synchronisation parameter γ", scenario, "gamma"),
+            ThesisFigure((n[6],), f"Scenario 3 ({case}): communication events", scenario, "comms"))
+
+
+FIGURES: tuple[ThesisFigure, ...] = (
+    ThesisFigure(("6-3", "6-5"), "Scenario 1 (Case A): FLC/MPC/L-MPC paths and position error norms", "1a", "compare"),
+    ThesisFigure(("6-4",), "Scenario 1 (Case A): L-MPC control signals (outer loop, with the actual speeds)", "1a",
+                 "controls"),
+    ThesisFigure(("6-6",), "Scenario 1 (Case A): contractive constraint", "1a", "vdot"),
+    ThesisFigure(("6-7", "6-9"), "Scenario 1 (Case B): FLC/MPC/L-MPC paths and position error norms", "1b", "compare"),
+    ThesisFigure(("6-8",), "Scenario 1 (Case B): L-MPC control signals (outer loop, with the actual speeds)", "1b",
+                 "controls"),
+    ThesisFigure(("6-10",), "Scenario 1 (Case B): contractive constraint", "1b", "vdot"),
+    ThesisFigure(("6-11", "6-12", "6-15"), "Scenario 2 (Case A): MPC/L-MPC paths and position error norms", "2a",
+                 "compare"),
+    ThesisFigure(("6-13", "6-14"), "Scenario 2 (Case A): L-MPC control signals, outer and inner loop", "2a",
+                 "controls"),
+    ThesisFigure(("6-16",), "Scenario 2 (Case A): contractive constraint", "2a", "vdot"),
+    ThesisFigure(("6-17", "6-18", "6-21"), "Scenario 2 (Case B): MPC/L-MPC paths and position error norms", "2b",
+                 "compare"),
+    ThesisFigure(("6-19", "6-20"), "Scenario 2 (Case B): L-MPC control signals, outer and inner loop", "2b",
+                 "controls"),
+    ThesisFigure(("6-22",), "Scenario 2 (Case B): contractive constraint", "2b", "vdot"),
+    *_cooperative(23, "3a", "Case A"),
+    *_cooperative(30, "3b", "Case B"),
+    ThesisFigure(("6-37", "6-38"), "Scenario 4 (Cases A-i and A-ii): paths", "4a-ii", "compare-4a"),
+    ThesisFigure(("6-39", "6-40"), "Scenario 4 (Case A-i): MHE filtering", "4a-i", "estimates"),
+    ThesisFigure(("6-39", "6-40"), "Scenario 4 (Case A-ii): MHE filtering", "4a-ii", "estimates"),
+    ThesisFigure(("6-41",), "Scenario 4 (Case A-ii): outer loop control signals", "4a-ii", "controls"),
+    ThesisFigure(("6-42",), "Scenario 4 (Case B): paths", "4b", "paths"),
+    ThesisFigure(("6-43", "6-45", "6-46"), "Scenario 4 (Case B): speed assignments, outer and inner loop", "4b",
+                 "controls"),
+    ThesisFigure(("6-44",), "Scenario 4 (Case B): AUV error norms", "4b", "error"),
+    ThesisFigure(("6-47",), "Scenario 4 (Case B): effect of the contractive constraint", "4b", "vdot"),
+    ThesisFigure(("6-48",), "Scenario 4 (Case B): MHE filtering performance", "4b", "estimates"),
+    ThesisFigure(("6-49",), "Scenario 4 (Case B): correction speeds", "4b", "u_c"),
+    ThesisFigure(("6-50",), "Scenario 4 (Case B): synchronisation parameter γ", "4b", "gamma"),
+    ThesisFigure(("6-51",), "Scenario 4 (Case B): communication events", "4b", "comms"),
+    ThesisFigure(("6-52",), "Scenario 5: paths", "5", "paths"),
+    ThesisFigure(("6-53", "6-56", "6-57"), "Scenario 5: speed assignments, outer and inner loop", "5", "controls"),
+    ThesisFigure(("6-54", "6-59"), "Scenario 5: ocean current observer and MHE filtering", "5", "estimates"),
+    ThesisFigure(("6-55",), "Scenario 5: AUV error norms", "5", "error"),
+    ThesisFigure(("6-58",), "Scenario 5: effect of the contractive constraint", "5", "vdot"),
+    ThesisFigure(("6-60",), "Scenario 5: correction speeds", "5", "u_c"),
+    ThesisFigure(("6-61",), "Scenario 5: synchronisation parameter γ", "5", "gamma"),
+    ThesisFigure(("6-62",), "Scenario 5: communication events", "5", "comms"),
+    ThesisFigure(("6-65",), "§6.3: path following error (cross-track) of the nominal and the sampled plants", "5",
+                 "sensitivity"),
+)
+NOT_DRAWN = ("6-1 and 6-2 (control schemes), 6-63 (the plant samples: `fleet/data`'s table, drawn by nothing here) "
+             "and 6-64 (the cost function's surface)")
+
+
+def draw_figures(out: Path, runs: Runs) -> dict[tuple[int, str], str]:
+    """Every figure of :data:`FIGURES` that its runs allow, per preset, under ``out/figures/``:
+    (index in FIGURES, preset) → the file's path relative to ``out``."""
+    from fleet.analysis import report as rep
+    from fleet.run.metrics import CONVERGE_THRESHOLD_M
+
+    cache: dict[Path, Any] = {}
+
+    def data(r: Run) -> Any:
+        if r.outcome.run_dir not in cache:
+            cache[r.outcome.run_dir] = rep.load_run(r.outcome.run_dir)
+        return cache[r.outcome.run_dir]
+
+    drawn: dict[tuple[int, str], str] = {}
+    for i, f in enumerate(FIGURES):
+        for preset in PRESETS:
+            main = _first(runs, f.scenario, preset)
+            if main is None:
+                continue
+            path = out / "figures" / f.file(preset)
+            if f.kind == "compare":
+                rivals = [(c, _first(runs, f.scenario, preset, c)) for c in RIVALS.get(f.scenario, ())]
+                if any(r is None for _, r in rivals):
+                    continue
+                labelled = [(c.upper(), data(r)) for c, r in rivals if r is not None] + [("L-MPC", data(main))]
+                got = rep.compare_figure(labelled, path)
+            elif f.kind == "compare-4a":
+                other = _first(runs, "4a-i", preset)
+                got = rep.compare_figure([("4a-i", data(other)), ("4a-ii", data(main))], path) if other else None
+            elif f.kind == "sensitivity":
+                samples = sorted((r for (s, p, v), rs in runs.items() if s == f.scenario and p == preset
+                                  and v.startswith("sample-") for r in rs), key=lambda r: r.variant)
+                if not samples:
+                    continue
+                sens = [rep.SensitivityRun("nominal", main.outcome.run_dir,
+                                           converged(main.outcome, list(main.vehicles())))]
+                sens += [rep.SensitivityRun(r.variant.removeprefix("sample-").lstrip("0"), r.outcome.run_dir,
+                                            converged(r.outcome, list(r.vehicles()))) for r in samples]
+                ok = sum(s.converged for s in sens[1:])
+                got = rep.sensitivity_figure(sens, list(main.vehicles()), path, threshold_m=CONVERGE_THRESHOLD_M,
+                                             title=f"{f.scenario} (--preset {preset}): nominal plant and "
+                                                   f"{len(samples)} sampled plants ({ok}/{len(samples)} converged)")
+            else:
+                got = rep.run_figure(data(main), f.kind, path)
+            if got is not None:
+                drawn[(i, preset)] = str(got.relative_to(out))
+    return drawn
 
 
 # -- the report -----------------------------------------------------------------------------------
@@ -224,56 +511,96 @@ def _cell(results: list[tuple[str, bool]], expected: int) -> str:
     return _md(f"{verdict} {ok}/{len(results)} ({values})")
 
 
+def _compare_cell(result: Result, planned: bool) -> str:
+    if not planned:
+        return "not run"
+    text, ok = result
+    return _md(("incomplete" if ok is None else "**pass**" if ok else "**FAIL**") + f" ({text})")
+
+
+def _measured(measure: Callable[..., Any], *args: Any) -> Any:
+    """A claim's measure of runs; a metrics.json without a value it reads (another version's) fails it."""
+    try:
+        return measure(*args)
+    except (KeyError, TypeError, ValueError, StopIteration) as exc:
+        return f"no value ({type(exc).__name__}: {exc})", False
+
+
 def _md(text: str) -> str:
     """``text`` in a cell of a markdown table (a ``|`` of its own would end the cell)."""
     return text.replace("|", "\\|")
 
 
-def report(opts: ReproduceOptions, specs: Sequence[RunSpec], outcomes: Sequence[RunOutcome]) -> str:
-    """DIR/report.md's text."""
-    runs: dict[tuple[str, str], list[Run]] = defaultdict(list)
+def completed_runs(outcomes: Sequence[RunOutcome]) -> Runs:
+    """The completed runs of a batch by (scenario, preset, variant), each list in the order of the seeds."""
+    runs: Runs = defaultdict(list)
     for o in outcomes:
         if o.ok:
             col = o.spec.columns
-            runs[(col["scenario"], col["preset"])].append(
-                Run(col["scenario"], col["preset"], col["seed"], o.metrics, tail_stats(o.run_dir)))
-    expected = {(s.columns["scenario"], s.columns["preset"]): 0 for s in specs}
+            runs[(col["scenario"], col["preset"], col.get("variant", ""))].append(
+                Run(col["scenario"], col["preset"], col.get("variant", ""), col["seed"], o, tail_stats(o.run_dir)))
+    for rs in runs.values():
+        rs.sort(key=lambda r: r.seed)
+    return runs
+
+
+def report(opts: ReproduceOptions, specs: Sequence[RunSpec], outcomes: Sequence[RunOutcome], *,
+           runs: Runs | None = None, figures: dict[tuple[int, str], str] | None = None,
+           figures_note: str = "") -> str:
+    """DIR/report.md's text; ``figures`` as :func:`draw_figures` returns them (``figures_note``: why none)."""
+    runs = completed_runs(outcomes) if runs is None else runs
+    planned: Planned = defaultdict(int)
     for s in specs:
-        expected[(s.columns["scenario"], s.columns["preset"])] += 1
+        planned[(s.columns["scenario"], s.columns["preset"], s.columns.get("variant", ""))] += 1
     head = " | ".join(f"`{p}`" for p in PRESETS)
+    seeds = max(seeds_of("4b", opts.quick))
     lines = [f"# fleet reproduce {opts.target}: chapter 6 on the default and the presets", "",
-             "Each claim of the thesis (its section, its words) measured on every run of its scenarios, per "
+             "Each claim of the thesis (its section, its words) measured on the runs of its scenarios, per "
              "preset (`default`: the bundled scenarios; `thesis`: every choice as the thesis writes it; "
              "`thesis-41`: the same with (4.41), K_c = 0.1 on AUV2 and the dead zone — fleet/scenario/presets.py). "
              "A cell: pass/FAIL, the runs that meet the measure, the first values. Real fleets (`fleet run`), "
-             f"seeds 1–{max(seeds_of('4b', opts.quick))} on 4b and 5, seed 1 elsewhere.", ""]
+             f"seeds 1–{seeds} on 4b and 5, seed 1 elsewhere"
+             + (f"; the sampled plants {SAMPLES_QUICK} of §6.3 (`--quick`)" if opts.quick else "") + ".", ""]
     if opts.duration_s is not None:
         lines += [f"**Every run was shortened to {opts.duration_s:g} s (`--duration`): a test of the pipeline, "
                   "not a reproduction.**", ""]
     lines += [f"| claim | scenario | measure | {head} |", "|---|---|---|" + "---|" * len(PRESETS)]
     for claim in CLAIMS:
         for scenario in claim.scenarios:
-            cells = [_cell([claim.check(r) for r in sorted(runs.get((scenario, p), []), key=lambda r: r.seed)],
-                           expected.get((scenario, p), 0)) for p in PRESETS]
+            cells = []
+            for p in PRESETS:
+                if claim.check is not None:
+                    results = [_measured(claim.check, r) for r in runs.get((scenario, p, ""), [])]
+                    cells.append(_cell(results, planned.get((scenario, p, ""), 0)))
+                else:
+                    assert claim.compare is not None
+                    cells.append(_compare_cell(_measured(claim.compare, runs, scenario, p, planned),
+                                               any(k[0] == scenario and k[1] == p for k in planned)))
             lines.append(f"| {claim.section} {claim.text} | {scenario} | {_md(claim.measure)} | {' | '.join(cells)} |")
-    mhe = [_mhe_filtering(runs, p) for p in PRESETS]
-    lines.append("| §6.2.4 4a-ii filters better than 4a-i | 4a-i, 4a-ii | AUV1's estimate RMSE (x, y), 4a-ii < 4a-i | "
-                 + " | ".join(_cell([m], 1) if m else "not run" for m in mhe) + " |")
+    lines += ["", "## Figures", ""]
+    if figures:
+        lines += [f"Under the thesis's numbers, drawn from the seed-1 runs (`figures/`). Not drawn: {NOT_DRAWN}.", "",
+                  f"| thesis figure | what | scenario | {head} |", "|---|---|---|" + "---|" * len(PRESETS)]
+        for i, f in enumerate(FIGURES):
+            cells = [f"[{Path(figures[(i, p)]).name}]({figures[(i, p)]})" if (i, p) in figures else "–"
+                     for p in PRESETS]
+            if any(c != "–" for c in cells):
+                lines.append(f"| {', '.join(f.numbers)} | {_md(f.caption)} | {f.scenario} | {' | '.join(cells)} |")
+    else:
+        lines.append(f"No figures: {figures_note or 'none of their runs completed'}.")
     failed = [o for o in outcomes if not o.ok]
-    lines += ["", "Not covered here (their own commands, docs/experiments.md): the controller ranking (`fleet compare "
-              "1a|1b|2a|2b`), ETC against periodic broadcasting, the 30 sampled plants of §6.3 (`fleet sensitivity "
-              "5 [--preset …]`), the figures.", "",
-              f"## Runs ({len(outcomes) - len(failed)} of {len(outcomes)} completed)", "",
+    lines += ["", f"## Runs ({len(outcomes) - len(failed)} of {len(outcomes)} completed)", "",
               "| run | status | command |", "|---|---|---|"]
     for o in outcomes:
         cmd = shlex.join(["fleet", "run", *o.spec.argv, "--out", f"runs/{o.spec.name}"])
         lines.append(f"| [{o.spec.name}](runs/{o.spec.name}) | {o.status}"
-                     + (f" ({o.reason})" if o.reason and not o.ok else "") + f" | `{cmd}` |")
+                     + (f" ({o.reason})" if o.reason and not o.ok else "") + f" | `{_md(cmd)}` |")
     return "\n".join(lines) + "\n"
 
 
 def cmd_reproduce(opts: ReproduceOptions) -> int:
-    """``fleet reproduce thesis``: plan, run, write DIR/report.md; the exit code (0: every run completed)."""
+    """``fleet reproduce thesis``: plan, run, write DIR/report.md and the figures; the exit code (0: every run
+    completed)."""
     if opts.target not in TARGETS:
         raise ScenarioError("fleet reproduce", opts.target, f"unknown target (choose from {', '.join(TARGETS)})")
     if opts.duration_s is not None and not opts.duration_s > 0:
@@ -281,22 +608,33 @@ def cmd_reproduce(opts: ReproduceOptions) -> int:
     unknown = [s for s in opts.only if s not in SCENARIOS]
     if unknown:
         raise ScenarioError("--only", unknown[0], f"not a scenario of this reproduction ({', '.join(SCENARIOS)})")
+    bad = [p for p in opts.parts if p not in PARTS]
+    if bad:
+        raise ScenarioError("--parts", bad[0], f"not a part of this reproduction ({', '.join(PARTS)})")
     batch = opts.batch
     specs = plan(opts)
+    if not specs:
+        raise ScenarioError("--only", ",".join(opts.only),
+                            f"no run of the parts {', '.join(opts.parts)} on these scenarios")
     out = batch_folder(batch, "reproduce", opts.target)
     cluster = batch_cluster(batch)
     jobs = batch_jobs(batch, cluster)
     write_plan(out, "reproduce.json", {
         "target": opts.target, "quick": opts.quick, "duration_s": opts.duration_s, "only": list(opts.only),
+        "parts": list(opts.parts or PARTS),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
     }, resume=batch.resume)
     outcomes, interrupted = run_batch(
         out, specs, batch, jobs=jobs, cluster=cluster, label="fleet reproduce",
         head=f"fleet reproduce {opts.target}: {len(specs)} run(s) ({len(opts.only or SCENARIOS)} scenario(s) × "
-             f"{len(PRESETS)} presets{', quick' if opts.quick else ''})")
-    (out / "report.md").write_text(report(opts, specs, outcomes), encoding="utf-8")
+             f"{len(PRESETS)} presets, parts {', '.join(opts.parts or PARTS)}{', quick' if opts.quick else ''})")
+    runs = completed_runs(outcomes)
+    missing = _matplotlib_missing()
+    figures = {} if missing else draw_figures(out, runs)
+    (out / "report.md").write_text(report(opts, specs, outcomes, runs=runs, figures=figures,
+                                          figures_note=missing or ""), encoding="utf-8")
     done = sum(o.ok for o in outcomes)
-    print(f"  report: {out / 'report.md'} ({done}/{len(outcomes)} runs completed"
+    print(f"  report: {out / 'report.md'} ({done}/{len(outcomes)} runs completed, {len(figures)} figures"
           + ("; interrupted: rerun with --resume --out to complete it" if interrupted else "") + ")",
           file=sys.stdout, flush=True)
     return 0 if done == len(outcomes) and not interrupted else 1
