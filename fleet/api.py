@@ -39,7 +39,8 @@ from fleet.scenario.schema import ScenarioError
 PANDAS_MISSING = "fleet.api needs pandas: {install}"  # the extra api (fleet.run.hints)
 
 # keyword arguments of run() that are not scenario keys
-_RUN_OPTIONS = ("out", "seed", "duration_s", "controller", "realtime", "rrd", "log_level", "check", "quiet")
+_RUN_OPTIONS = ("out", "seed", "duration_s", "controller", "preset", "realtime", "rrd", "log_level", "check",
+                "quiet")
 
 
 class MissionError(RuntimeError):
@@ -161,13 +162,15 @@ def _default_out(sc: Scenario) -> Path:
 
 
 def resolve(scenario: str | Path | Scenario, *, seed: int | None = None, duration_s: float | None = None,
-            controller: str | None = None, overrides: dict[str, Any] | None = None) -> Scenario:
-    """The scenario as ``fleet run`` resolves it (raises ScenarioError for bad input)."""
+            controller: str | None = None, preset: str | None = None,
+            overrides: dict[str, Any] | None = None) -> Scenario:
+    """The scenario as ``fleet run`` resolves it (raises ScenarioError for bad input); ``preset`` as
+    ``--preset`` (fleet/scenario/presets.py), applied before the overrides."""
     items = tuple((_scenario_key(k), v) for k, v in (overrides or {}).items())
     if isinstance(scenario, Scenario):
-        if items or controller is not None:
-            raise ScenarioError("fleet.api.run", "", "overrides and controller need a scenario name or file; "
-                                "change a Scenario object with dataclasses.replace")
+        if items or controller is not None or preset is not None:
+            raise ScenarioError("fleet.api.run", "", "overrides, controller and preset need a scenario name or "
+                                "file; change a Scenario object with dataclasses.replace")
         from dataclasses import replace
 
         meta = scenario.scenario
@@ -175,7 +178,8 @@ def resolve(scenario: str | Path | Scenario, *, seed: int | None = None, duratio
         meta = replace(meta, seed=meta.seed if seed is None else seed, mission_s=mission,
                        duration_s=meta.duration_s if duration_s is None else float(duration_s))
         return replace(scenario, scenario=meta)
-    return load_scenario(str(scenario), overrides=items, seed=seed, duration_s=duration_s, controller=controller)
+    return load_scenario(str(scenario), preset=preset, overrides=items, seed=seed, duration_s=duration_s,
+                         controller=controller)
 
 
 def _check_keywords(overrides: dict[str, Any]) -> None:
@@ -199,7 +203,8 @@ def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
     ``out`` (run folder; default ``runs/<name>-<time>-s<seed>``, which must not hold files),
     ``seed``, ``duration_s`` (the run's length; the mission stays the scenario's own, and a shorter
     run is judged on what it can show: docs/outputs.md, "Mission verdict"), ``controller``
-    (``flc``, ``mpc``, ``lmpc``, ``lmpc-vt``), ``realtime`` (pace to that factor of wall clock),
+    (``flc``, ``mpc``, ``lmpc``, ``lmpc-vt``), ``preset`` (``"thesis"``, ``"thesis-41"``: as
+    ``--preset``, applied before the other keywords), ``realtime`` (pace to that factor of wall clock),
     ``rrd`` (write run.rrd; default False), ``log_level``, ``check`` (raise :class:`MissionError`
     when the run or its mission verdict fails; default False: the run is returned, look at
     ``r.passed``, ``r.verdict_line``) and ``quiet`` (do not print the verdict line); every other
@@ -213,7 +218,7 @@ def run(scenario: str | Path | Scenario, **overrides: Any) -> Run:
     _check_keywords(overrides)
     _pandas()  # before the run: without pandas, the one line that says how to get it, nothing started
     sc = resolve(scenario, seed=opts.get("seed"), duration_s=opts.get("duration_s"),
-                 controller=opts.get("controller"), overrides=overrides)
+                 controller=opts.get("controller"), preset=opts.get("preset"), overrides=overrides)
     out = Path(opts["out"]) if opts.get("out") is not None else _default_out(sc)
     if out.exists() and any(out.iterdir()):
         raise ScenarioError("out", str(out), "folder exists and is not empty")

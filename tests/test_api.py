@@ -90,7 +90,19 @@ def test_bad_input_starts_nothing(tmp_path: Path) -> None:
         api.run("1b", duration_s=5, out=tmp_path / "x", channel__nope=1)
     with pytest.raises(ScenarioError, match="unknown controller"):
         api.run("1b", controller="pid", out=tmp_path / "x")
+    with pytest.raises(ScenarioError, match="unknown preset 'thesis-42'"):
+        api.run("4b", preset="thesis-42", out=tmp_path / "x")
     assert not (tmp_path / "x").exists()
+
+
+def test_a_preset_is_the_command_lines_preset() -> None:
+    """``preset=`` resolves as ``--preset`` does (a second path: load_scenario), the keywords after it."""
+    from fleet.scenario.config import load_scenario
+
+    got = api.resolve("4b", preset="thesis", overrides={"channel__loss_probability": 0.1})
+    want = load_scenario("4b", preset="thesis", overrides=(("channel.loss_probability", 0.1),))
+    assert got == want and got != api.resolve("4b", overrides={"channel__loss_probability": 0.1})
+    assert got.plant.sway_kinematics is False and got.channel.loss_probability == 0.1
 
 
 def test_a_mistyped_keyword_names_the_keywords_of_run(tmp_path: Path) -> None:
