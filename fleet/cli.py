@@ -856,12 +856,14 @@ def _add_reproduce(sub: Any) -> None:
     p.add_argument("--only", default="", metavar="LIST", help="these scenarios only, e.g. 4b,5 (default: 1a–5)")
     p.add_argument("--parts", default="", metavar="LIST",
                    help=f"these parts only, from {','.join(reproduce.PARTS)} (default: all)")
+    p.add_argument("--presets", default="", metavar="LIST",
+                   help=f"these presets only, from {','.join(reproduce.PRESETS)} (default: all)")
     _batch_arguments(p)
 
 
 def _reproduce_options(a: argparse.Namespace) -> reproduce.ReproduceOptions:
     return reproduce.ReproduceOptions(target=a.target, batch=_batch_options(a), quick=a.quick, duration_s=a.duration,
-                                      only=_items(a.only), parts=_items(a.parts))
+                                      only=_items(a.only), parts=_items(a.parts), presets=_items(a.presets))
 
 
 def _items(text: str) -> tuple[str, ...]:

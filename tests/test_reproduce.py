@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 import sys
 from collections import Counter
@@ -140,11 +141,19 @@ def test_a_short_real_reproduction_writes_its_report_and_figures_and_resumes(tmp
     assert [r["fleet_run"][1:4] for r in plan_json["runs"][:3]] == [["1a", "--preset", p] for p in PRESETS]
     # the figures under the thesis's numbers: the three outer loops on one (6-3, 6-5), the L-MPC's V̇ (6-6)
     for p in PRESETS:
-        for name in (f"fig-6-3_6-5-1a-{p}.png", f"fig-6-4-1a-{p}.png", f"fig-6-6-1a-{p}.png"):
+        for name in (f"fig-6-03_6-05-1a-{p}.png", f"fig-6-04-1a-{p}.png", f"fig-6-06-1a-{p}.png"):
             assert (out / "figures" / name).stat().st_size > 10_000 and f"(figures/{name})" in text
     again = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
     assert again.returncode == 0 and "resumed: 9 completed run(s) kept" in again.stdout
     assert (out / "report.md").read_text() == text
+    # fleet report DIR: the same report and figures from the folder, nothing run
+    shutil.rmtree(out / "figures")
+    (out / "report.md").unlink()
+    redo = subprocess.run([sys.executable, "-m", "fleet.cli", "report", str(out)], capture_output=True, text=True,
+                          timeout=300)
+    assert redo.returncode == 0, redo.stderr
+    assert (out / "report.md").read_text() == text and len(list((out / "figures").glob("*.png"))) == 3 * 3
+    assert str(out / "report.md") in redo.stdout.splitlines()
 
 
 def test_bad_input_is_one_line_and_starts_nothing(tmp_path):

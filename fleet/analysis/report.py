@@ -1230,9 +1230,10 @@ def run_figure(run: RunData, kind: str, path: Path) -> Path | None:
     return path
 
 
-def compare_figure(runs: list[tuple[str, RunData]], path: Path) -> Path | None:
+def compare_figure(runs: list[tuple[str, RunData]], path: Path, *, title: str | None = None) -> Path | None:
     """The paths, position error norms and cross-track distances of several runs of one case, each
-    labelled (``fleet compare``'s compare.png), written to ``path``; None without data."""
+    labelled (``fleet compare``'s compare.png, under ``title`` if given), written to ``path``; None
+    without data."""
     _require_matplotlib()
     from matplotlib.figure import Figure
     from matplotlib.patches import Circle
@@ -1241,13 +1242,16 @@ def compare_figure(runs: list[tuple[str, RunData]], path: Path) -> Path | None:
         fig = fig_compare(runs, Figure, Circle)
         if fig is None:
             return None
+        if title:
+            fig.suptitle(title)
         path.parent.mkdir(parents=True, exist_ok=True)
         _save(fig, path, [])
     return path
 
 
 def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
-    """Draw the figures of a run folder (``fleet run``), a ``fleet compare`` folder or a sweep folder.
+    """Draw the figures of a run folder (``fleet run``), a ``fleet compare`` folder, a sweep folder or
+    a reproduction's folder (``fleet reproduce``: its report.md and figures again, in the folder).
 
     ``out_dir`` defaults to ``run_dir/report``. A compare folder gives ``compare.png`` and, under
     ``out_dir/<controller>/``, each run's own figures; a folder with ``summary.csv`` gives
@@ -1258,6 +1262,15 @@ def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ReportError(f"{run_dir}: no such run folder")
+    if (run_dir / "reproduce.json").is_file():  # fleet reproduce: its report.md and figures, where it writes them
+        from fleet.analysis.reproduce import rewrite_report
+
+        if out_dir is not None:
+            raise ReportError(f"{run_dir}: a reproduction's report is written in its folder (no --out)")
+        try:
+            return rewrite_report(run_dir)
+        except ValueError as exc:
+            raise ReportError(str(exc)) from None
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "report"
     written: list[Path] = []
     if RunFolder(run_dir).has_trace:

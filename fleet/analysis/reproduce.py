@@ -14,6 +14,7 @@ their thesis numbers (``DIR/figures/``, with matplotlib) and the ``fleet run`` c
 from __future__ import annotations
 
 import csv
+import json
 import math
 import shlex
 import sys
@@ -63,7 +64,7 @@ class ReproduceOptions:
     """``fleet reproduce TARGET``: ``quick`` (fewer seeds and sampled plants), ``duration_s`` (every
     run shortened: a smoke test of the pipeline, not a reproduction), ``only`` (a subset of the
     scenarios: each brings the runs of every part that compare it), ``parts`` (a subset of
-    :data:`PARTS`), and how the batch runs."""
+    :data:`PARTS`), ``presets`` (a subset of :data:`PRESETS`), and how the batch runs."""
 
     target: str
     batch: BatchOptions
@@ -71,6 +72,7 @@ class ReproduceOptions:
     duration_s: float | None = None
     only: tuple[str, ...] = ()  # these scenarios only (default: every one of SCENARIOS)
     parts: tuple[str, ...] = ()  # these parts only (default: every one of PARTS)
+    presets: tuple[str, ...] = ()  # these presets only (default: every one of PRESETS)
 
 
 def seeds_of(scenario: str, quick: bool) -> list[int]:
@@ -101,7 +103,8 @@ def plan(opts: ReproduceOptions) -> list[RunSpec]:
     parts = opts.parts or PARTS
     tail = _tail_argv(opts)
     scenarios = opts.only or SCENARIOS
-    cases = [(s, p) for s in scenarios for p in PRESETS]
+    presets = [p for p in PRESETS if p in (opts.presets or PRESETS)]
+    cases = [(s, p) for s in scenarios for p in presets]
     if "scenarios" in parts:
         for scenario, preset in cases:
             for seed in seeds_of(scenario, opts.quick):
@@ -120,7 +123,7 @@ def plan(opts: ReproduceOptions) -> list[RunSpec]:
                       [scenario, "--preset", preset, "--seed", "1", "--set", PERIODIC_SET, *tail],
                       {"scenario": scenario, "preset": preset, "variant": "periodic"})
     if "sensitivity" in parts and SENSITIVITY in scenarios:
-        for preset in PRESETS:
+        for preset in presets:
             for name, i, settings in _samples(preset, opts):
                 _spec(specs, f"{SENSITIVITY}-{preset}-{name}",
                       [SENSITIVITY, "--preset", preset, "--seed", "1", *settings, *tail],
@@ -390,7 +393,9 @@ class ThesisFigure:
     kind: str
 
     def file(self, preset: str) -> str:
-        return f"fig-{'_'.join(self.numbers)}-{self.scenario}-{preset}.png"
+        """``fig-6-03_6-05-1a-default.png``: the numbers zero-padded, so that a listing is in the thesis's order."""
+        numbers = "_".join(f"{a}-{int(b):02d}" for a, b in (n.split("-") for n in self.numbers))
+        return f"fig-{numbers}-{self.scenario}-{preset}.png"
 
 
 def _cooperative(first: int, scenario: str, case: str) -> tuple[ThesisFigure, ...]:
@@ -448,8 +453,7 @@ FIGURES: tuple[ThesisFigure, ...] = (
     ThesisFigure(("6-65",), "§6.3: path following error (cross-track) of the nominal and the sampled plants", "5",
                  "sensitivity"),
 )
-NOT_DRAWN = ("6-1 and 6-2 (control schemes), 6-63 (the plant samples: `fleet/data`'s table, drawn by nothing here) "
-             "and 6-64 (the cost function's surface)")
+NOT_DRAWN = "6-1 and 6-2 (control schemes), 6-63 (the distribution of the plant samples) and 6-64 (a cost function)"
 
 
 def draw_figures(out: Path, runs: Runs) -> dict[tuple[int, str], str]:
@@ -477,10 +481,12 @@ def draw_figures(out: Path, runs: Runs) -> dict[tuple[int, str], str]:
                 if any(r is None for _, r in rivals):
                     continue
                 labelled = [(c.upper(), data(r)) for c, r in rivals if r is not None] + [("L-MPC", data(main))]
-                got = rep.compare_figure(labelled, path)
+                got = rep.compare_figure(labelled, path, title=f"{f.scenario} (--preset {preset}): "
+                                         + ", ".join(n for n, _ in labelled) + " compared")
             elif f.kind == "compare-4a":
                 other = _first(runs, "4a-i", preset)
-                got = rep.compare_figure([("4a-i", data(other)), ("4a-ii", data(main))], path) if other else None
+                got = rep.compare_figure([("4a-i", data(other)), ("4a-ii", data(main))], path,
+                                         title=f"4a-i and 4a-ii (--preset {preset})") if other else None
             elif f.kind == "sensitivity":
                 samples = sorted((r for (s, p, v), rs in runs.items() if s == f.scenario and p == preset
                                   and v.startswith("sample-") for r in rs), key=lambda r: r.variant)
@@ -598,19 +604,68 @@ def report(opts: ReproduceOptions, specs: Sequence[RunSpec], outcomes: Sequence[
     return "\n".join(lines) + "\n"
 
 
-def cmd_reproduce(opts: ReproduceOptions) -> int:
-    """``fleet reproduce thesis``: plan, run, write DIR/report.md and the figures; the exit code (0: every run
-    completed)."""
+def _check(opts: ReproduceOptions) -> None:
     if opts.target not in TARGETS:
         raise ScenarioError("fleet reproduce", opts.target, f"unknown target (choose from {', '.join(TARGETS)})")
     if opts.duration_s is not None and not opts.duration_s > 0:
         raise ScenarioError("--duration", repr(opts.duration_s), "must be positive")
-    unknown = [s for s in opts.only if s not in SCENARIOS]
-    if unknown:
-        raise ScenarioError("--only", unknown[0], f"not a scenario of this reproduction ({', '.join(SCENARIOS)})")
-    bad = [p for p in opts.parts if p not in PARTS]
-    if bad:
-        raise ScenarioError("--parts", bad[0], f"not a part of this reproduction ({', '.join(PARTS)})")
+    for flag, given, known in (("--only", opts.only, SCENARIOS), ("--parts", opts.parts, PARTS),
+                               ("--presets", opts.presets, PRESETS)):
+        bad = [x for x in given if x not in known]
+        if bad:
+            what = {"--only": "scenario", "--parts": "part", "--presets": "preset"}[flag]
+            raise ScenarioError(flag, bad[0], f"not a {what} of this reproduction ({', '.join(known)})")
+
+
+def write_report(out: Path, opts: ReproduceOptions, specs: Sequence[RunSpec],
+                 outcomes: Sequence[RunOutcome]) -> tuple[Path, int]:
+    """``out/report.md`` and, with matplotlib, ``out/figures/``: (the report's path, figures drawn)."""
+    runs = completed_runs(outcomes)
+    missing = _matplotlib_missing()
+    figures = {} if missing else draw_figures(out, runs)
+    path = out / "report.md"
+    path.write_text(report(opts, specs, outcomes, runs=runs, figures=figures, figures_note=missing or ""),
+                    encoding="utf-8")
+    return path, len(figures)
+
+
+def rewrite_report(batch_dir: Path) -> list[Path]:
+    """``fleet report DIR`` on a reproduction's folder: report.md and the figures again from the runs
+    there, nothing run (a batch stopped early, or its runs completed on a cluster). Returns the
+    files written; ValueError when ``DIR/reproduce.json`` is not a reproduction's plan."""
+    from fleet.analysis.experiments import BatchRunner
+
+    try:
+        recorded = json.loads((batch_dir / "reproduce.json").read_text(encoding="utf-8"))
+        opts = ReproduceOptions(str(recorded["target"]), BatchOptions(), quick=bool(recorded.get("quick")),
+                                duration_s=recorded.get("duration_s"), only=tuple(recorded.get("only") or ()),
+                                parts=tuple(recorded.get("parts") or ()), presets=tuple(recorded.get("presets") or ()))
+        argv = {Path(r["folder"]).name: tuple(r["fleet_run"][1:]) for r in recorded["runs"]}
+        _check(opts)
+    except (OSError, ValueError, KeyError, TypeError, ScenarioError) as exc:
+        raise ValueError(f"{batch_dir / 'reproduce.json'}: not the plan of a reproduction ({exc})") from None
+    specs = [RunSpec(s.index, s.name, argv.get(s.name, s.argv), s.columns) for s in plan(opts) if s.name in argv]
+    runner = BatchRunner(batch_dir, jobs=1, resume=True, label="fleet report")
+    outcomes = []
+    for spec in specs:
+        kept = runner.completed(spec)
+        run_dir = batch_dir / "runs" / spec.name
+        if kept is None:
+            try:
+                metrics = json.loads((run_dir / "metrics.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                metrics = {}
+            kept = RunOutcome(spec, None if not metrics else 1, str(metrics.get("status") or "not_started"),
+                              str(metrics.get("reason") or ""), metrics if isinstance(metrics, dict) else {}, run_dir)
+        outcomes.append(kept)
+    path, _ = write_report(batch_dir, opts, specs, outcomes)
+    return [path, *sorted((batch_dir / "figures").glob("*.png"))]
+
+
+def cmd_reproduce(opts: ReproduceOptions) -> int:
+    """``fleet reproduce thesis``: plan, run, write DIR/report.md and the figures; the exit code (0: every run
+    completed)."""
+    _check(opts)
     batch = opts.batch
     specs = plan(opts)
     if not specs:
@@ -621,20 +676,17 @@ def cmd_reproduce(opts: ReproduceOptions) -> int:
     jobs = batch_jobs(batch, cluster)
     write_plan(out, "reproduce.json", {
         "target": opts.target, "quick": opts.quick, "duration_s": opts.duration_s, "only": list(opts.only),
-        "parts": list(opts.parts or PARTS),
+        "parts": list(opts.parts or PARTS), "presets": list(opts.presets or PRESETS),
         "runs": [{"run": s.index, "folder": f"runs/{s.name}", "fleet_run": ["run", *s.argv]} for s in specs],
     }, resume=batch.resume)
+    presets = [p for p in PRESETS if p in (opts.presets or PRESETS)]
     outcomes, interrupted = run_batch(
         out, specs, batch, jobs=jobs, cluster=cluster, label="fleet reproduce",
         head=f"fleet reproduce {opts.target}: {len(specs)} run(s) ({len(opts.only or SCENARIOS)} scenario(s) × "
-             f"{len(PRESETS)} presets, parts {', '.join(opts.parts or PARTS)}{', quick' if opts.quick else ''})")
-    runs = completed_runs(outcomes)
-    missing = _matplotlib_missing()
-    figures = {} if missing else draw_figures(out, runs)
-    (out / "report.md").write_text(report(opts, specs, outcomes, runs=runs, figures=figures,
-                                          figures_note=missing or ""), encoding="utf-8")
+             f"{len(presets)} preset(s), parts {', '.join(opts.parts or PARTS)}{', quick' if opts.quick else ''})")
+    path, n_figures = write_report(out, opts, specs, outcomes)
     done = sum(o.ok for o in outcomes)
-    print(f"  report: {out / 'report.md'} ({done}/{len(outcomes)} runs completed, {len(figures)} figures"
+    print(f"  report: {path} ({done}/{len(outcomes)} runs completed, {n_figures} figures"
           + ("; interrupted: rerun with --resume --out to complete it" if interrupted else "") + ")",
           file=sys.stdout, flush=True)
     return 0 if done == len(outcomes) and not interrupted else 1
