@@ -29,6 +29,11 @@ def _with_mhe(v) -> bool:
     return v.mhe.enabled
 
 
+def read_scenario_controller(name, vid):
+    """The outer loop of vehicle ``vid`` as the bundled file has it (no preset)."""
+    return load_scenario(name).vehicle(vid).controller
+
+
 @pytest.mark.parametrize("name", THESIS_SCENARIOS)
 def test_every_thesis_scenario_loads_in_the_literal_preset_as_the_thesis_writes_it(name):
     sc = load_scenario(name, preset="thesis")
@@ -53,9 +58,10 @@ def test_every_thesis_scenario_loads_in_thesis_41_with_only_its_changes(name):
     for lv, v in zip(literal.vehicles, sc.vehicles, strict=True):
         assert v.inner.coupling is True and v.inner.sway.value == "model"  # (4.41) with its own v̂
         assert v.observer.kc == ((0.1, 0.1) if _with_mhe(v) else (1.0, 1.0))
+        assert v.controller == read_scenario_controller(name, v.id)  # the scenario's own outer loop
         # everything else as the literal preset
-        same = {k: x for k, x in to_plain(v).items() if k not in ("inner", "observer")}
-        assert same == {k: x for k, x in to_plain(lv).items() if k not in ("inner", "observer")}
+        same = {k: x for k, x in to_plain(v).items() if k not in ("inner", "observer", "controller")}
+        assert same == {k: x for k, x in to_plain(lv).items() if k not in ("inner", "observer", "controller")}
         assert dict(to_plain(v.observer), kc=None) == dict(to_plain(lv.observer), kc=None)
 
 
@@ -120,10 +126,12 @@ def test_show_lists_each_key_the_preset_changes_old_new_and_why(capsys):
     assert "#   plant.sway_kinematics: true → false  ((3.26) as printed" in out
     assert '#   vehicles.auv2.observer.kc: [0.25, 0.25] → [1.0, 1.0]  (Table B1' in out
     assert tomllib.loads(out) == tomllib.loads(dump_scenario(load_scenario("4b", preset="thesis")))
-    # on 5 the literal preset also puts back the L-MPC; thesis-41 keeps 4b's coupling and dead zone
+    # on 5 the literal preset also puts back the L-MPC; thesis-41 keeps 5's variable target, 4b's coupling and
+    # the dead zone
+    assert "vehicles.auv2.controller" in {c.key for c in preset_changes("5", preset="thesis")[1]}
     _, c5 = preset_changes("5", preset="thesis-41")
     keys = {c.key for c in c5}
-    assert "vehicles.auv2.controller" in keys and "cooperation.deadband" not in keys
+    assert "vehicles.auv2.controller" not in keys and "cooperation.deadband" not in keys
     assert not any(k.endswith("inner.coupling") for k in keys)
     assert {c.key: c.new for c in c5 if c.key.endswith("observer.kc")} == {"vehicles.auv2.observer.kc": [0.1, 0.1]}
     # every key has its reason, and no preset key is left without one

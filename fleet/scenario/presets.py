@@ -15,8 +15,8 @@ claims hold on the plant (3.18) (docs/decisions.md). The presets undo them:
   zone, the L-MPC as the outer loop.
 - ``thesis-41`` — ``thesis`` with only the assumptions that measurably fail on Mares changed
   (docs/experiments.md "Why AUV2 does not settle in the literal preset"): the inner law (4.41) with a
-  sway of its own instead of (4.42), a lower observer gain on the vehicle with noisy fixes, and the
-  scenario's dead zone on ξ̂.
+  sway of its own instead of (4.42), a lower observer gain on the vehicle with noisy fixes, the
+  scenario's dead zone on ξ̂ and the scenario's outer loop (on 5 the L-MPC with a variable target).
 
 A key of a preset applies to the scenario's top-level tables, to every vehicle (``vehicles.*.KEY``)
 or only to the vehicles that run an MHE (``mhe.enabled = true``, the vehicles with noisy fixes in
@@ -91,7 +91,9 @@ _THESIS_41_CHANGED = (
               "Table B1's K_c = I with σ² = 0.1 m² fixes: a current-estimate noise floor of 0.05 m/s per axis",
               Vehicles.MHE),
 )
-_THESIS_41_DROPPED = ("cooperation.deadband",)  # the scenario's own: ε/2 (ETC without it freezes a common ũ_c)
+# the scenario's own: ε/2 (ETC without it freezes a common ũ_c); the scenario's outer loop (5: the thesis's
+# variable-target variant, without which AUV3 cannot follow the speed step on some sampled plants of §6.3)
+_THESIS_41_DROPPED = ("cooperation.deadband", "vehicles.*.controller")
 
 
 def _thesis_41() -> tuple[PresetKey, ...]:
@@ -101,8 +103,8 @@ def _thesis_41() -> tuple[PresetKey, ...]:
 
 PRESETS: dict[str, Preset] = {
     "thesis": Preset("thesis", "every choice as the thesis writes it", _THESIS),
-    "thesis-41": Preset("thesis-41", "thesis with (4.41) for (4.42), K_c = 0.1 I on the vehicles with an MHE "
-                        "and the scenario's dead zone on ξ̂", _thesis_41()),
+    "thesis-41": Preset("thesis-41", "thesis with (4.41) for (4.42), K_c = 0.1 I on the vehicles with an MHE, "
+                        "the scenario's dead zone on ξ̂ and the scenario's outer loop", _thesis_41()),
 }
 PRESET_NAMES = (DEFAULT, *PRESETS)
 
