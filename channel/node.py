@@ -119,12 +119,14 @@ class ChannelInputs:
 
 @dataclass(frozen=True)
 class ChannelOutputs:
-    """Tick k's results: who gets an RxBatch(k), what each receives, the fates decided at k."""
+    """Tick k's results: who gets an RxBatch(k), what each receives, the fates decided at k, and the
+    vehicles' encounter events of the batches taken at k (passed on to the recorder, in scenario order)."""
 
     roster: list[str]
     packets: dict[str, list[Delivered]]
     trajectories: dict[str, list[DeliveredTrajectory]]
     fates: list
+    events: list = dataclasses.field(default_factory=list)
 
 
 class ChannelNode(Node[ChannelInputs, ChannelOutputs]):
@@ -224,6 +226,7 @@ class ChannelNode(Node[ChannelInputs, ChannelOutputs]):
     def step(self, k: int, inputs: ChannelInputs) -> ChannelOutputs:
         truth, ids = inputs.truth, self.ids
         roster = [v for v in ids if v not in lost_in(truth) and self.crash_tick[v] != k]
+        events = []
         if k > 0:
             positions = predicted_positions(truth, self.tick_s)
             for vid in self.senders:  # scenario order: deterministic whatever the arrival order
@@ -233,6 +236,7 @@ class ChannelNode(Node[ChannelInputs, ChannelOutputs]):
                         roster.remove(vid)
                     continue
                 self.counts["packets_in"] += self.transmit(k - 1, vid, batch)
+                events.extend(batch.events)
         else:
             positions = {v.vid: (v.x_m, v.y_m) for v in truth.vehicles}
         deliveries, fates = self.model.step(k, positions)
@@ -257,27 +261,31 @@ class ChannelNode(Node[ChannelInputs, ChannelOutputs]):
             else:
                 per_dst[d.dst].append(Delivered(packet=pkt, t_arrival_s=d.t_arrival))
             self.counts["deliveries"] += 1
-        return ChannelOutputs(roster, per_dst, per_dst_traj, fates)
+        return ChannelOutputs(roster, per_dst, per_dst_traj, fates, events)
 
     def publish(self, k: int, outputs: ChannelOutputs) -> None:
         for vid in outputs.roster if self.senders else ():
             self.pub_rx[vid].put(RxBatch(k=k, vid=vid, packets=tuple(outputs.packets[vid]),
                                          trajectories=tuple(outputs.trajectories[vid])).encode())
-        if outputs.fates:
-            self.pub_events.put(ChannelEvents(k=k, fates=tuple(self.fate_out(f) for f in outputs.fates)).encode())
+        if outputs.fates or outputs.events:
+            self.pub_events.put(ChannelEvents(k=k, fates=tuple(self.fate_out(f) for f in outputs.fates),
+                                              encounters=tuple(outputs.events)).encode())
             self.counts["fates_sent"] += len(outputs.fates)
 
     # -- the end ------------------------------------------------------------------------------------
     def goodbye(self, end: End) -> None:
         """The vehicles' last batch (tick K−1) and whatever is still in flight get their fates."""
         k = self.k
+        events = []
         for vid in self.senders:
             batch = self.mb.pop(("tx", k - 1, vid)) if k > 0 else None
             if batch is not None:
                 self.transmit(k - 1, vid, batch)
+                events.extend(batch.events)
         rest = self.model.flush()
-        if rest:
-            self.pub_events.put(ChannelEvents(k=k, fates=tuple(self.fate_out(f) for f in rest)).encode())
+        if rest or events:
+            self.pub_events.put(ChannelEvents(k=k, fates=tuple(self.fate_out(f) for f in rest),
+                                              encounters=tuple(events)).encode())
             self.counts["fates_sent"] += len(rest)
 
     def stats(self, end: End) -> dict[str, float]:

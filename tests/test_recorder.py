@@ -86,3 +86,33 @@ def test_missing_goodbyes_and_telemetry_are_named(tmp_path: Path) -> None:
     rec.handle(Finished(role="vehicle", pid="asc1", stats={"telemetry_sent": float(len(controls))}))
     assert rec.missing(EXPECTED) == ["channel/channel goodbye", "world/world goodbye",
                                      f"asc1 telemetry ({len(controls) - 1} of {len(controls)})"]
+
+
+def test_a_broken_deadlock_is_an_events_csv_row_after_the_fates_of_its_tick(tmp_path: Path) -> None:
+    """An encounter event (a deadlock broken, passed on by the channel with the fates) is a row of
+    events.csv as docs/outputs.md lists its columns, after the tick's fates; the packet readers skip it
+    and the encounter reader returns it alone."""
+    from fleet.bus.messages import EncounterEvent
+    from fleet.run.folder import read_events
+
+    rec, controls = recorder(tmp_path)
+    for k in range(11):
+        rec.handle(truth(k))
+    for k in controls:
+        rec.handle(telemetry(k))
+    fate = PacketFate(src="asc1", dst="asc2", seq=7, fate="lost", t_sent_s=0.1, t_delivered_s=float("nan"),
+                      delay_s=float("nan"), detail="bernoulli", kind="trajectory")
+    brk = EncounterEvent(vid="asc1", t_s=0.2, kind="deadlock_break", members=("asc1", "asc2"),
+                         order=("asc2", "asc1"), count=3)
+    rec.handle(ChannelEvents(k=2, fates=(fate,), encounters=(brk,)))
+    goodbyes(rec, controls, fates_sent=1)
+    assert rec.complete(EXPECTED)
+    rec.finalize(status="completed", reason="", wall_time_s=1.0)
+    with open(rec.out / "events.csv", newline="") as f:
+        written = list(csv.DictReader(f))
+    assert [r["kind"] for r in written] == ["trajectory", "deadlock_break"]
+    assert written[1] == {"t_sent": "0.2", "t_delivered": "", "src": "asc1", "dst": "asc2", "seq": "3",
+                          "fate": "yield", "delay_s": "", "detail": "members asc1 asc2; order asc2 asc1",
+                          "kind": "deadlock_break"}
+    assert [r["kind"] for r in read_events(rec.out / "events.csv")] == ["trajectory"]
+    assert [r["src"] for r in read_events(rec.out / "events.csv", encounters=True)] == ["asc1"]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleet.bus.messages import Delivered, DeliveredTrajectory, Meas, Packet, TrajectoryPacket
+from fleet.bus.messages import Delivered, DeliveredTrajectory, EncounterEvent, Meas, Packet, TrajectoryPacket
 from fleet.scenario.config import Controller, InnerSway, Scenario
 from fleet.scenario.estimation import MHEModel, PositionInput, SwayEstimate, VelocityInput
 from vehicle.control.flc import FLC, FLCGains, InputSet, OuterInput
@@ -58,6 +58,7 @@ class StepResult:
     plan: np.ndarray | None = None
     trajectories: list[TrajectoryPacket] = field(default_factory=list)  # collision avoidance: the own plan
     neighbour_plans: dict[str, np.ndarray] = field(default_factory=dict)  # … the neighbours' plans used
+    events: list[EncounterEvent] = field(default_factory=list)  # … and a deadlock broken at this step
 
 
 class VehicleCore:
@@ -284,6 +285,15 @@ class VehicleCore:
         tel["deadlock_breaks"] = float(enc.breaks)
         return tel
 
+    def _encounter_events(self, t_s: float) -> list[EncounterEvent]:
+        """A deadlock broken at this step (docs/outputs.md events.csv): who, when, the members, the order."""
+        enc = self.neighbour_plans.encounters
+        if not enc.broke_now or enc.deadlock is None:
+            return []
+        order = enc.deadlock.order
+        return [EncounterEvent(vid=self.vid, t_s=t_s, kind="deadlock_break", members=tuple(sorted(order)),
+                               order=order, count=enc.breaks)]
+
     def _share_plan(self, t_s: float, eta_hat: np.ndarray, plan: np.ndarray | None) -> list[TrajectoryPacket]:
         """Collision avoidance after the solve: the own plan as a trajectory packet if the trigger says so."""
         if plan is None:
@@ -307,6 +317,7 @@ class VehicleCore:
         packets: list[Packet] = []
         trajectories: list[TrajectoryPacket] = []
         held: dict[str, np.ndarray] = {}
+        events: list[EncounterEvent] = []
         self.inbox.extend(rx)
         if self.neighbour_plans is not None:
             self.neighbour_plans.receive(k * self.tick_s, rx_trajectories)
@@ -334,6 +345,7 @@ class VehicleCore:
             x = OuterInput(eta=eta_hat, v_r=self.v_hat, current=self.current_hat, gamma=self.gamma, u_c=self.u_c)
             if self.neighbour_plans is not None:
                 held = self._avoid(k * self.tick_s, eta_hat)
+                events = self._encounter_events(k * self.tick_s)
             out = self.outer.step(x, u_c_stages) if u_c_stages is not None else self.outer.step(x)
             self.u_d, self.r_d = out.u_d, out.r_d
             self.v_gamma = float(out.telemetry.get("v_gamma", 0.0))
@@ -385,7 +397,7 @@ class VehicleCore:
             telemetry["tau_u"], telemetry["tau_r"] = tau
         self._advance_gamma()
         return StepResult(tau=tau, packets=packets, telemetry=telemetry, plan=plan, trajectories=trajectories,
-                          neighbour_plans=held)
+                          neighbour_plans=held, events=events)
 
     def stats(self) -> dict[str, float]:
         """Counters for the vehicle's Finished message (fallbacks of a receding-horizon loop …)."""

@@ -109,6 +109,7 @@ class VehicleOutputs:
     trajectories: tuple
     result: Any
     dropout: bool
+    events: tuple = ()  # encounter events (a deadlock broken): records, not modem traffic
 
 
 class VehicleNode(Node[VehicleInputs, VehicleOutputs]):
@@ -226,7 +227,8 @@ class VehicleNode(Node[VehicleInputs, VehicleOutputs]):
         self.last_tau = (tau_u, tau_r)
         silent = self.fault(FaultKind.MODEM_SILENT, k)
         return VehicleOutputs(tau=(tau_u, tau_r), packets=() if silent else tuple(res.packets),
-                              trajectories=() if silent else tuple(res.trajectories), result=res, dropout=dropout)
+                              trajectories=() if silent else tuple(res.trajectories), result=res, dropout=dropout,
+                              events=tuple(res.events))
 
     def publish(self, k: int, outputs: VehicleOutputs) -> None:
         # the two messages the next tick waits for first, the recorder's after them
@@ -237,7 +239,7 @@ class VehicleNode(Node[VehicleInputs, VehicleOutputs]):
         TRACE.mark("cmd_put_done", k)
         if self.pub_tx is not None:
             self.pub_tx.put(TxBatch(k=k, vid=self.vid, packets=outputs.packets,
-                                    trajectories=outputs.trajectories).encode())
+                                    trajectories=outputs.trajectories, events=outputs.events).encode())
         self.packets_sent += len(outputs.packets)
         res = outputs.result
         if res.telemetry is not None:

@@ -377,15 +377,34 @@ class TrajectoryPacket(Message):
 
 
 @dataclass(frozen=True)
+class EncounterEvent(Message):
+    """An encounter's event decided in vehicle ``vid`` (collision avoidance), on its way to events.csv
+    (vehicle → channel in TxBatch, channel → recorder in ChannelEvents, as the packet fates). ``kind``
+    ``deadlock_break``: at ``t_s`` the vehicle broke the stall of the cluster ``members``, ordered
+    ``order`` (the first goes first: the one given priority); ``count``: its breaks so far, this one
+    included."""
+
+    TYPE: ClassVar[str] = "encounter_event"
+    vid: str
+    t_s: float
+    kind: str
+    members: tuple[str, ...] = ()
+    order: tuple[str, ...] = ()
+    count: int = 0
+
+
+@dataclass(frozen=True)
 class TxBatch(Message):
     """The packets vehicle ``vid`` hands its modem at tick k (often none: the barrier still needs it).
-    ``trajectories``: its trajectory packets (collision avoidance), after the γ packets in the modem's FIFO."""
+    ``trajectories``: its trajectory packets (collision avoidance), after the γ packets in the modem's FIFO.
+    ``events``: its encounter events of tick k (no packets: the channel passes them to the recorder)."""
 
     TYPE: ClassVar[str] = "tx"
     k: int
     vid: str
     packets: tuple[Packet, ...] = ()
     trajectories: tuple[TrajectoryPacket, ...] = ()
+    events: tuple[EncounterEvent, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -446,9 +465,13 @@ class PacketFate(Message):
 
 @dataclass(frozen=True)
 class ChannelEvents(Message):
+    """The fates decided at tick k and the vehicles' encounter events of the batches taken at k
+    (events.csv rows, in that order)."""
+
     TYPE: ClassVar[str] = "events"
     k: int
     fates: tuple[PacketFate, ...] = ()
+    encounters: tuple[EncounterEvent, ...] = ()
 
 
 # -- control ------------------------------------------------------------------------------------

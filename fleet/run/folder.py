@@ -217,8 +217,13 @@ def _check_reach(path: Path, series: dict[str, dict[str, np.ndarray]], metrics: 
               "was cut short; read as it is")
 
 
-def read_events(path: Path, metrics: dict[str, Any] | None = None) -> list[dict[str, str]]:
-    """events.csv → its rows that name their link (``src`` and ``dst``); [] without the file."""
+ENCOUNTER_KINDS = frozenset({"deadlock_break"})  # events.csv rows that are no packet's fate (docs/outputs.md)
+
+
+def read_events(path: Path, metrics: dict[str, Any] | None = None, *, encounters: bool = False
+                ) -> list[dict[str, str]]:
+    """events.csv → its packet rows that name their link (``src`` and ``dst``), or with ``encounters``
+    its encounter rows (``kind`` in ENCOUNTER_KINDS: a deadlock broken); [] without the file."""
     if not path.is_file():
         return []
     out = []
@@ -230,7 +235,9 @@ def read_events(path: Path, metrics: dict[str, Any] | None = None) -> list[dict[
         raise RunFileError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     if metrics:
         check_rows(path, len(out), metrics)
-    return [r for r in out if r.get("src") and r.get("dst")]
+    if encounters:
+        return [r for r in out if r.get("kind") in ENCOUNTER_KINDS]
+    return [r for r in out if r.get("src") and r.get("dst") and r.get("kind") not in ENCOUNTER_KINDS]
 
 
 def read_metrics(path: Path) -> dict[str, Any]:

@@ -46,7 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from fleet.bus.messages import Ack, ChannelEvents, Control, Finished, Message, Telemetry, Truth
+from fleet.bus.messages import Ack, ChannelEvents, Control, EncounterEvent, Finished, Message, Telemetry, Truth
 from fleet.bus.node import RECORDER, WORLD, End, Node, ack_window, load_scenario_of, run_processes
 from fleet.bus.options import SessionOptions, add_session_arguments
 from fleet.bus.session import die
@@ -112,6 +112,15 @@ def release_free_memory() -> None:
 
 _malloc_trim = None
 START_BYTES = 64 * 1024  # free at the start beyond the reserve, or the run is refused (a full disk)
+
+
+def encounter_row(e: EncounterEvent) -> list[Any]:
+    """An encounter event as an events.csv row (docs/outputs.md): ``t_sent`` its time, ``src`` the vehicle,
+    ``dst`` the one the order puts first, ``seq`` the vehicle's count, ``fate`` what the vehicle does
+    (``priority``: it goes first; ``yield``), ``detail`` the members and the order, ``kind`` its kind."""
+    first = e.order[0] if e.order else ""
+    detail = f"members {' '.join(e.members)}; order {' '.join(e.order)}"
+    return [fmt(e.t_s), "", e.vid, first, e.count, "priority" if first == e.vid else "yield", "", detail, e.kind]
 
 
 def link_metrics(fates: list[tuple[str, str, str, float, int]]) -> dict[str, dict[str, float]]:
@@ -250,6 +259,8 @@ class RunRecorder:
                 self.delivered_count += f.fate == "delivered"
                 if self.rr is not None:
                     self.rr.fate(f)
+            for e in msg.encounters:  # a deadlock broken (docs/outputs.md events.csv): after the tick's fates
+                self.events.writerow(encounter_row(e))
         elif isinstance(msg, Finished):
             if (msg.role, msg.pid) in self.finished or not (
                     (msg.role, msg.pid) in (("world", "world"), ("channel", "channel"))

@@ -34,7 +34,8 @@ see it).
   its target's speed for ``stall_time_s`` with the same members, the cluster is ordered (by the number
   of members each must keep clear of by the rules, fewer first, then by :func:`id_rank`) and every
   vehicle stands on towards the members after it and yields (keeps clear with ``margin_m`` more)
-  to those before it.
+  to those before it. Each break is an events.csv row (``vehicle/core.py`` hands the recorder an
+  :class:`fleet.bus.messages.EncounterEvent` through the channel, as the packets' fates).
 - The send trigger (event-triggered, as the γ packets (5.8)–(5.10)): a vehicle sends its plan when it
   differs from what its neighbours extrapolate from its last packet (the same :func:`extrapolate`) by
   more than ``trigger_threshold_m`` at any stage, or when a neighbour it holds a plan of is within
