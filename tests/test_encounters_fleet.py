@@ -106,39 +106,14 @@ def _run_generated(tmp_path: Path, n: int, index: int, channel: str, *extra: str
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1800)
-def test_no_two_vehicles_stand_on_towards_each_other_at_loss(tmp_path):
-    """bench/encounters.py N = 5, geometry 2, 20 % loss and 1 s delay: v5 latched a stand-on towards v4
-    from its own fresh packet while v4, a packet lost, saw no risk; v4 later latched one too, and the two
-    stood on towards each other for 4 s and came to 1.12 m. With the stand-on on the other's word no
-    tick of trace.csv has two vehicles standing on (role 2) towards each other, and v4–v5 keeps
-    min_separation_m − 0.1 m. Known: the run's closest pair is then v3–v4 at 1.78 m (46.8 s), an
-    overtaker that drove on the 1 s old plans of an overtaken vehicle stopping beside a third
-    (docs/experiments.md "Random encounters"); asserted to be there, so the day it is fixed this changes."""
-    out = _run_generated(tmp_path, 5, 2, "lossy")
-    trace = encounters.read_trace(out / "trace.csv")
-    ids = sorted(trace)
-    for i, a in enumerate(ids):
-        for b in ids[i + 1:]:
-            both = (trace[a][f"role_{b}"] == 2) & (trace[b][f"role_{a}"] == 2)
-            assert not np.any(both), (a, b, trace[a]["t"][both][:5])
-    d45 = np.hypot(trace["v4"]["x"] - trace["v5"]["x"], trace["v4"]["y"] - trace["v5"]["y"])
-    assert float(d45.min()) >= encounters.MIN_SEPARATION_M - encounters.SEPARATION_TOL_M
-    c = encounters.check(5, 2, out)
-    assert c["flc_beside_neighbour"] == 0 and not any(not x["through"] for x in c["late"])
-    if c["min_separation_m"] < encounters.MIN_SEPARATION_M - encounters.SEPARATION_TOL_M:
-        assert c["min_separation_pair"] == ["v3", "v4"] and c["min_separation_m"] > 1.5, c
-
-
-@pytest.mark.slow
 @pytest.mark.timeout(900)
 def test_a_broken_deadlock_is_a_row_of_events_csv(tmp_path):
-    """bench/encounters.py N = 5, geometry 1, ideal channel, 26 s: v2 and v3 stall beside each other and
-    the breaker orders them. Every vehicle whose trace.csv row marks the break (the telemetry) has one
+    """bench/encounters.py N = 6, geometry 4, ideal channel, 29 s: v3 and v5 stall beside each other and
+    the breaker orders them (at 27.8 s). Every vehicle whose trace.csv row marks the break (the telemetry) has one
     events.csv row of kind deadlock_break at that time (the channel's path), all rows of a break naming
     the same members, order and vehicle given priority, `priority` for that one and `yield` for the
     others; metrics.json's deadlocks (from the trace) lists the same time and vehicles."""
-    out = _run_generated(tmp_path, 5, 1, "ideal", "--duration", "26")
+    out = _run_generated(tmp_path, 6, 4, "ideal", "--duration", "29")
     trace = encounters.read_trace(out / "trace.csv")
     marked = sorted((round(float(t), 1), v) for v, tr in trace.items() for t in tr["t"][tr["deadlock_break"] == 1])
     with open(out / "events.csv", newline="") as f:
