@@ -93,3 +93,41 @@ def test_random_encounters_meet_the_requirements(tmp_path, n, index, channel):
         assert c["late"] and all(x["through"] for x in c["late"]), c["late"]
     else:
         assert not c["late"], c["late"]
+
+
+def _run_generated(tmp_path: Path, n: int, index: int, channel: str, *extra: str) -> Path:
+    f = tmp_path / f"{encounters.run_name(n, index, 'on', channel)}.toml"
+    f.write_text(encounters.scenario_text(n, index, "on", channel))
+    out = tmp_path / "run"
+    res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", str(f), "--out", str(out), "--no-rrd", "-q",
+                          *extra], capture_output=True, text=True, timeout=1500)
+    assert res.returncode in (0, 3), res.stderr  # 3: the verdict failed (checked here, not by the exit code)
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+def test_a_broken_deadlock_is_a_row_of_events_csv(tmp_path):
+    """bench/encounters.py N = 6, geometry 4, ideal channel, 29 s: v3 and v5 stall beside each other and
+    the breaker orders them (at 27.8 s). Every vehicle whose trace.csv row marks the break (the telemetry) has one
+    events.csv row of kind deadlock_break at that time (the channel's path), all rows of a break naming
+    the same members, order and vehicle given priority, `priority` for that one and `yield` for the
+    others; metrics.json's deadlocks (from the trace) lists the same time and vehicles."""
+    out = _run_generated(tmp_path, 6, 4, "ideal", "--duration", "29")
+    trace = encounters.read_trace(out / "trace.csv")
+    marked = sorted((round(float(t), 1), v) for v, tr in trace.items() for t in tr["t"][tr["deadlock_break"] == 1])
+    with open(out / "events.csv", newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r["kind"] == "deadlock_break"]
+    assert marked, "no deadlock broken in this geometry any more: pick another (bench/encounters.py table)"
+    assert sorted((round(float(r["t_sent"]), 1), r["src"]) for r in rows) == marked
+    for t in {t for t, _ in marked}:
+        of_break = [r for r in rows if round(float(r["t_sent"]), 1) == t]
+        first = {r["dst"] for r in of_break}
+        assert len(first) == 1 and len({r["detail"] for r in of_break}) == 1
+        members = of_break[0]["detail"].split(";")[0].split()[1:]
+        order = of_break[0]["detail"].split("order")[1].split()
+        assert sorted(order) == members and order[0] == first.pop()
+        assert {r["src"] for r in of_break} <= set(members)
+        assert all(r["fate"] == ("priority" if r["src"] == r["dst"] else "yield") for r in of_break)
+    m = json.loads((out / "metrics.json").read_text())
+    assert sorted((round(d["t_s"], 1), v) for d in m["deadlocks"] for v in d["vehicles"]) == marked
