@@ -57,12 +57,14 @@ def test_tail_statistics_are_the_last_10_and_20_percent(tmp_path):
     # 20 rows: the last 10 % are rows 18, 19, the last 20 % rows 16–19
     rows = [("auv2", k / 10, 2 * k / 10, -0.2 + (0.03 if k >= 16 else 0.0), 0.04 if k >= 16 else 0.0)
             for k in range(20)] + [("auv1", 0.01, 0.02, "", "")]
+    rows += [("auv3", "", "", "", ""), ("auv3", 0.4, 0.5, "", "")]
     s = tail_stats(_run_folder(tmp_path / "r", rows))
     assert s["auv2"]["xt10"] == pytest.approx((1.8 + 1.9) / 2)
     assert s["auv2"]["max20"] == pytest.approx(1.9)
     assert s["auv2"]["epos10"] == pytest.approx((3.6 + 3.8) / 2)
     assert s["auv2"]["cerr20"] == pytest.approx(0.05)  # |(0.03, 0.04)|
     assert s["auv1"]["cerr20"] != s["auv1"]["cerr20"]  # NaN: no current estimate
+    assert s["auv3"]["xt10"] == s["auv3"]["max20"] == pytest.approx(0.4)  # a tick without a value is skipped
 
 
 def test_the_claim_table_passes_and_fails_as_the_runs_say(tmp_path):

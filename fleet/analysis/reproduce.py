@@ -166,8 +166,8 @@ def tail_stats(run_dir: Path) -> dict[str, dict[str, float]]:
 
     out = {}
     for vid, rs in rows.items():
-        xt = [float(r["cross_track"]) for r in rs]
-        ep = [float(r["e_pos"]) for r in rs]
+        xt = [float(r["cross_track"]) for r in rs if r.get("cross_track")]  # empty: no value that tick
+        ep = [float(r["e_pos"]) for r in rs if r.get("e_pos")]
         ce = [math.hypot(float(r["cx_hat"]) - c[0], float(r["cy_hat"]) - c[1]) for r in rs if r.get("cx_hat")]
         out[vid] = {"xt10": _mean(tail(xt, 0.1)), "max20": max(tail(xt, 0.2)), "epos10": _mean(tail(ep, 0.1)),
                     "cerr20": _mean(tail(ce, 0.2)) if ce else math.nan}
