@@ -594,8 +594,13 @@ def cmd_report(opts: ReportOptions) -> int:
     from fleet.analysis.report import make_report
 
     try:
-        written = make_report(Path(opts.dir), Path(opts.out) if opts.out else None)
-    except (RuntimeError, RunFileError) as exc:
+        if (Path(opts.dir) / "reproduce.json").is_file():  # fleet reproduce: its report.md and figures, in DIR
+            if opts.out:
+                raise RuntimeError(f"{opts.dir}: a reproduction's report is written in its folder (no --out)")
+            written = reproduce.rewrite_report(Path(opts.dir))
+        else:
+            written = make_report(Path(opts.dir), Path(opts.out) if opts.out else None)
+    except (RuntimeError, RunFileError, ValueError) as exc:
         print(f"fleet: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # the figures cannot be written (a full disk, a folder not ours)

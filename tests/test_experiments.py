@@ -31,7 +31,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 pytestmark = pytest.mark.timeout(120)
 
-HAVE_MPL = experiments._matplotlib_missing() is None
+HAVE_MPL = experiments.matplotlib_missing() is None
 
 
 def fleet(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:

@@ -591,7 +591,7 @@ def _figure_note(exc: Exception) -> str:
     return f"no figure: {exc}"
 
 
-def _matplotlib_missing() -> str | None:
+def matplotlib_missing() -> str | None:
     try:
         import matplotlib  # noqa: F401
         from matplotlib.backends import backend_agg  # noqa: F401
@@ -697,7 +697,7 @@ def cmd_sweep(opts: SweepOptions) -> int:
     table = markdown_table(head, rows)
     (out / "summary.md").write_text(f"# sweep of {spec}: mean over {len(seeds)} seed(s)\n\n{table}\n")
     print(table)
-    missing = _matplotlib_missing()
+    missing = matplotlib_missing()
     if missing:
         print(f"fleet sweep: no sweep.png: {missing}")
     else:
@@ -895,7 +895,7 @@ def cmd_sensitivity(opts: SensitivityOptions) -> int:
                f"{CONVERGE_THRESHOLD_M:g} m); nominal: {'converged' if rows[0]['converged'] else 'not converged'}")
     (out / "summary.md").write_text(f"# sensitivity of {sc.scenario.name} (§6.3)\n\n{table}\n\n{verdict}\n")
     print(table)
-    missing = _matplotlib_missing()
+    missing = matplotlib_missing()
     if missing:
         print(f"fleet sensitivity: no sensitivity.png: {missing}")
     else:

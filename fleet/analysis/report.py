@@ -1250,8 +1250,8 @@ def compare_figure(runs: list[tuple[str, RunData]], path: Path, *, title: str | 
 
 
 def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
-    """Draw the figures of a run folder (``fleet run``), a ``fleet compare`` folder, a sweep folder or
-    a reproduction's folder (``fleet reproduce``: its report.md and figures again, in the folder).
+    """Draw the figures of a run folder (``fleet run``), a ``fleet compare`` folder or a sweep folder
+    (a reproduction's folder: fleet/analysis/reproduce.py ``rewrite_report``).
 
     ``out_dir`` defaults to ``run_dir/report``. A compare folder gives ``compare.png`` and, under
     ``out_dir/<controller>/``, each run's own figures; a folder with ``summary.csv`` gives
@@ -1262,15 +1262,6 @@ def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ReportError(f"{run_dir}: no such run folder")
-    if (run_dir / "reproduce.json").is_file():  # fleet reproduce: its report.md and figures, where it writes them
-        from fleet.analysis.reproduce import rewrite_report
-
-        if out_dir is not None:
-            raise ReportError(f"{run_dir}: a reproduction's report is written in its folder (no --out)")
-        try:
-            return rewrite_report(run_dir)
-        except ValueError as exc:
-            raise ReportError(str(exc)) from None
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "report"
     written: list[Path] = []
     if RunFolder(run_dir).has_trace:

@@ -29,11 +29,11 @@ from fleet.analysis.experiments import (
     RunOutcome,
     RunSpec,
     SensitivityOptions,
-    _matplotlib_missing,
     batch_cluster,
     batch_folder,
     batch_jobs,
     converged,
+    matplotlib_missing,
     plan_sensitivity,
     run_batch,
     write_plan,
@@ -621,7 +621,7 @@ def write_report(out: Path, opts: ReproduceOptions, specs: Sequence[RunSpec],
                  outcomes: Sequence[RunOutcome]) -> tuple[Path, int]:
     """``out/report.md`` and, with matplotlib, ``out/figures/``: (the report's path, figures drawn)."""
     runs = completed_runs(outcomes)
-    missing = _matplotlib_missing()
+    missing = matplotlib_missing()
     figures = {} if missing else draw_figures(out, runs)
     path = out / "report.md"
     path.write_text(report(opts, specs, outcomes, runs=runs, figures=figures, figures_note=missing or ""),
