@@ -199,11 +199,22 @@ def finish(proc: subprocess.Popen, out: Path) -> dict:
     return json.loads((out / "metrics.json").read_text())
 
 
+def deadline_misses(m: dict) -> float:
+    """Commands that came after their real-time deadline (the world held the previous one instead)."""
+    return sum(float(v.get("deadline_misses") or 0.0) for v in (m.get("vehicles") or {}).values())
+
+
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory) -> bytes:
-    out = tmp_path_factory.mktemp("clean") / "run"
-    m = finish(start(out), out)
-    assert m["status"] == "completed" and m["forged_messages"] == 0
+    """The paced run without an attacker. A paced run is the unpaced one only if no command missed its
+    real-time deadline (``--realtime`` holds the previous command then): made again, up to three times,
+    until none did, so that a loaded machine does not make the reference differ from the lockstep's."""
+    for attempt in range(3):
+        out = tmp_path_factory.mktemp(f"clean{attempt}") / "run"
+        m = finish(start(out), out)
+        assert m["status"] == "completed" and m["forged_messages"] == 0
+        if deadline_misses(m) == 0:
+            break
     return (out / "trace.csv").read_bytes()
 
 
@@ -267,7 +278,7 @@ def test_a_stranger_changes_nothing_and_no_secret_is_on_a_command_line(tmp_path:
     m = finish(proc, out)
     assert (m["status"], m["forged_messages"], m["malformed_messages"]) == ("completed", 0, 0)
     assert not (out / "credentials").exists()  # the run's secret dies with the run
-    assert (out / "trace.csv").read_bytes() == clean
+    assert (out / "trace.csv").read_bytes() == clean, f"{deadline_misses(m):g} deadline misses in this paced run"
 
 
 @pytest.mark.slow
@@ -290,5 +301,5 @@ def test_an_insider_playing_another_role_is_dropped_and_counted(tmp_path: Path, 
     m = finish(proc, out)
     assert m["status"] == "completed", m["reason"]
     assert m["forged_messages"] == rogue.reaching > 0
-    assert (out / "trace.csv").read_bytes() == clean
+    assert (out / "trace.csv").read_bytes() == clean, f"{deadline_misses(m):g} deadline misses in this paced run"
     assert os.path.exists(out / "metrics.json")
