@@ -1109,13 +1109,7 @@ def sensitivity_figure(runs: Sequence[SensitivityRun], vehicle_ids: Sequence[str
     from matplotlib.figure import Figure
 
     with _style():
-        fig = fig_sensitivity(runs, vehicle_ids, Figure, title=title, threshold_m=threshold_m)
-        if fig is None:
-            return None
-        out = Path(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        _save(fig, out, [])
-    return out
+        return _write(fig_sensitivity(runs, vehicle_ids, Figure, title=title, threshold_m=threshold_m), Path(out))
 
 
 def _is_number(text: str) -> bool:
@@ -1198,6 +1192,15 @@ def _makers(run: RunData, Figure: Any, Circle: Any) -> dict[str, Callable[[], An
     }
 
 
+def _write(fig: Any, path: Path) -> Path | None:
+    """One figure (None: no data, nothing written) saved as ``path``, its folder made."""
+    if fig is None:
+        return None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _save(fig, path, [])
+    return path
+
+
 def report_run(run: RunData, out_dir: Path) -> list[Path]:
     """Every figure of one run folder that has data, written to ``out_dir``."""
     from matplotlib.figure import Figure
@@ -1223,11 +1226,7 @@ def run_figure(run: RunData, kind: str, path: Path) -> Path | None:
 
     with _style():
         fig = _makers(run, Figure, Circle)[kind]()
-        if fig is None:
-            return None
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _save(fig, path, [])
-    return path
+        return _write(fig, path)
 
 
 def compare_figure(runs: list[tuple[str, RunData]], path: Path, *, title: str | None = None) -> Path | None:
@@ -1240,13 +1239,9 @@ def compare_figure(runs: list[tuple[str, RunData]], path: Path, *, title: str | 
 
     with _style():
         fig = fig_compare(runs, Figure, Circle)
-        if fig is None:
-            return None
-        if title:
+        if fig is not None and title:
             fig.suptitle(title)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        _save(fig, path, [])
-    return path
+        return _write(fig, path)
 
 
 def make_report(run_dir: Path, out_dir: Path | None = None) -> list[Path]:

@@ -326,11 +326,16 @@ def _mhe_filtering(runs: Runs, scenario: str, preset: str, planned: Planned) -> 
     return f"{eb:.3f} < {ea:.3f} m", eb < ea
 
 
+def _sampled(runs: Runs, scenario: str, preset: str) -> list[Run]:
+    """The completed runs of the sensitivity part (variant ``sample-NN``) of ``scenario`` in ``preset``, by sample."""
+    return sorted((r for (s, p, v), rs in runs.items() if s == scenario and p == preset and v.startswith("sample-")
+                   for r in rs), key=lambda r: r.variant)
+
+
 def _sensitivity(runs: Runs, scenario: str, preset: str, planned: Planned) -> Result:
     """§6.3: the nominal plant and every sampled one converge (``fleet sensitivity``'s verdict)."""
     nominal = _first(runs, scenario, preset)
-    samples = [r for (s, p, v), rs in runs.items() if s == scenario and p == preset and v.startswith("sample-")
-               for r in rs]
+    samples = _sampled(runs, scenario, preset)
     ok = sum(converged(r.outcome, list(r.vehicles())) for r in samples)
     n_planned = sum(n for (s, p, v), n in planned.items() if s == scenario and p == preset and v.startswith("sample-"))
     if nominal is None or len(samples) < n_planned:
@@ -488,8 +493,7 @@ def draw_figures(out: Path, runs: Runs) -> dict[tuple[int, str], str]:
                 got = rep.compare_figure([("4a-i", data(other)), ("4a-ii", data(main))], path,
                                          title=f"4a-i and 4a-ii (--preset {preset})") if other else None
             elif f.kind == "sensitivity":
-                samples = sorted((r for (s, p, v), rs in runs.items() if s == f.scenario and p == preset
-                                  and v.startswith("sample-") for r in rs), key=lambda r: r.variant)
+                samples = _sampled(runs, f.scenario, preset)
                 if not samples:
                     continue
                 sens = [rep.SensitivityRun("nominal", main.outcome.run_dir,
@@ -563,7 +567,8 @@ def report(opts: ReproduceOptions, specs: Sequence[RunSpec], outcomes: Sequence[
     lines = [f"# fleet reproduce {opts.target}: chapter 6 on the default and the presets", "",
              "Each claim of the thesis (its section, its words) measured on the runs of its scenarios, per "
              "preset (`default`: the bundled scenarios; `thesis`: every choice as the thesis writes it; "
-             "`thesis-41`: the same with (4.41), K_c = 0.1 on AUV2 and the dead zone — fleet/scenario/presets.py). "
+             "`thesis-41`: the same with (4.41), K_c = 0.1 on AUV2, the dead zone and the scenario's outer loop — "
+             "fleet/scenario/presets.py). "
              "A cell: pass/FAIL, the runs that meet the measure, the first values. Real fleets (`fleet run`), "
              f"seeds 1–{seeds} on 4b and 5, seed 1 elsewhere"
              + (f"; the sampled plants {SAMPLES_QUICK} of §6.3 (`--quick`)" if opts.quick else "") + ".", ""]
@@ -618,15 +623,15 @@ def _check(opts: ReproduceOptions) -> None:
 
 
 def write_report(out: Path, opts: ReproduceOptions, specs: Sequence[RunSpec],
-                 outcomes: Sequence[RunOutcome]) -> tuple[Path, int]:
-    """``out/report.md`` and, with matplotlib, ``out/figures/``: (the report's path, figures drawn)."""
+                 outcomes: Sequence[RunOutcome]) -> list[Path]:
+    """``out/report.md`` and, with matplotlib, ``out/figures/``: the files written, the report first."""
     runs = completed_runs(outcomes)
     missing = matplotlib_missing()
     figures = {} if missing else draw_figures(out, runs)
     path = out / "report.md"
     path.write_text(report(opts, specs, outcomes, runs=runs, figures=figures, figures_note=missing or ""),
                     encoding="utf-8")
-    return path, len(figures)
+    return [path, *(out / f for f in figures.values())]
 
 
 def rewrite_report(batch_dir: Path) -> list[Path]:
@@ -658,8 +663,7 @@ def rewrite_report(batch_dir: Path) -> list[Path]:
             kept = RunOutcome(spec, None if not metrics else 1, str(metrics.get("status") or "not_started"),
                               str(metrics.get("reason") or ""), metrics if isinstance(metrics, dict) else {}, run_dir)
         outcomes.append(kept)
-    path, _ = write_report(batch_dir, opts, specs, outcomes)
-    return [path, *sorted((batch_dir / "figures").glob("*.png"))]
+    return write_report(batch_dir, opts, specs, outcomes)
 
 
 def cmd_reproduce(opts: ReproduceOptions) -> int:
@@ -684,9 +688,9 @@ def cmd_reproduce(opts: ReproduceOptions) -> int:
         out, specs, batch, jobs=jobs, cluster=cluster, label="fleet reproduce",
         head=f"fleet reproduce {opts.target}: {len(specs)} run(s) ({len(opts.only or SCENARIOS)} scenario(s) × "
              f"{len(presets)} preset(s), parts {', '.join(opts.parts or PARTS)}{', quick' if opts.quick else ''})")
-    path, n_figures = write_report(out, opts, specs, outcomes)
+    path, *figures = write_report(out, opts, specs, outcomes)
     done = sum(o.ok for o in outcomes)
-    print(f"  report: {path} ({done}/{len(outcomes)} runs completed, {n_figures} figures"
+    print(f"  report: {path} ({done}/{len(outcomes)} runs completed, {len(figures)} figures"
           + ("; interrupted: rerun with --resume --out to complete it" if interrupted else "") + ")",
           file=sys.stdout, flush=True)
     return 0 if done == len(outcomes) and not interrupted else 1
