@@ -13,8 +13,9 @@ threshold moves a settle time by seconds. Per vehicle it compares, from metrics.
 - tracking: the settle time (``converge_time_s``), the final and the RMS cross-track error and the largest
   cross-track error over the last 10 % of the run;
 - clearance: the smallest distance to an obstacle (scenarios with obstacles);
-- the contractive bound (4.31): the solved steps with V̇ above bound + slack, and the steps that needed a
-  slack (``slack_steps``);
+- the contractive bound (4.31): the solved steps with V̇ above bound + slack (judged for the L-MPC and the
+  L-MPC-VT, whose OCP has the row; listed for the plain MPC), and the steps that needed a slack
+  (``slack_steps``);
 - fallbacks (the FLC law applied) and the mission verdict.
 
 A quantity passes when the RTI is better, or worse by at most ``REL_TOL`` = 5 % of fatrop's value or by at
@@ -51,6 +52,10 @@ CASES: dict[str, list[str]] = {
 }
 NOISY = frozenset({"4a-i", "4a-ii", "4b", "5", "5-lost", "5-lmpc"})  # cases with noisy sensors: several seeds
 COUNTS = frozenset({"vdot_above_bound_steps", "fallbacks"})  # summed over the seeds (the others: median)
+# the contractive bound (4.31) is a row of the L-MPC's OCP only: for the plain MPC, V̇ above the FLC's bound
+# is how far its control strays from the FLC's decrease, not a violation — listed, not judged
+CONTRACTIVE = frozenset({"lmpc", "lmpc-vt"})
+UNBOUNDED = frozenset({"vdot_above_bound_steps"})  # judged only for the outer loops of CONTRACTIVE
 REL_TOL = 0.05
 # (metric, lower is better?, absolute resolution): a difference within max(REL_TOL·|fatrop|, resolution) passes
 CONTROL_STEP = "control step"
@@ -127,8 +132,10 @@ def compare(case_dir: Path, seeds: list[int], control_step_s: float) -> dict:
         for key, (lower, floor) in FLOORS.items():
             fl = control_step_s if floor == CONTROL_STEP else float(floor)
             passed, worse = judge(r_row.get(key), f_row.get(key), lower, fl)
-            checks[key] = {"rti": r_row.get(key), "fatrop": f_row.get(key), "worse_by": worse, "pass": passed}
-            ok &= passed
+            judged = key not in UNBOUNDED or f_row.get("controller") in CONTRACTIVE
+            checks[key] = {"rti": r_row.get(key), "fatrop": f_row.get(key), "worse_by": worse,
+                           "pass": passed or not judged, "judged": judged}
+            ok &= passed or not judged
         checks["solve_ms_p50"] = {"rti": r_row.get("solve_ms_p50"), "fatrop": f_row.get("solve_ms_p50")}
         rows[vid] = {"controller": f_row.get("controller"), "checks": checks}
     verdict_ok = verdicts["rti"] or not verdicts["fatrop"]
@@ -179,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                     cells.append(f"solve p50 {c['rti']:.3g}/{c['fatrop']:.3g} ms" if c["rti"] is not None else "")
                 elif c["fatrop"] is not None or c["rti"] is not None:
                     mark = "" if c["pass"] else " FAIL"
+                    mark += "" if c.get("judged", True) else " (not judged)"
                     cells.append(f"{key} {c['rti']:.4g}/{c['fatrop']:.4g}{mark}" if c["rti"] is not None
                                  else f"{key} –/{c['fatrop']}{mark}")
             print(f"  {vid} ({row['controller']}): " + "; ".join(x for x in cells if x))
