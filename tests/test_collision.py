@@ -134,7 +134,7 @@ def parked(at, radius, n_sep=2):
 def test_switched_off_slots_give_the_ocp_without_separation(variant):
     # at fatrop's tol 1e-9: at 1e-6 the unused slots' slacks (held at ~−1e-8 by the interior point, their
     # bound multipliers ρ = 1e6) move the controls by up to 3e-3 (measured), within that tolerance's reach
-    plain, with_slots = make(variant, sep=None, tol=1e-9), make(variant, tol=1e-9)
+    plain, with_slots = make(variant, sep=None, tol=1e-9, solver="fatrop"), make(variant, tol=1e-9, solver="fatrop")
     assert with_slots.ocp.n_sep == CFG.max_neighbours and plain.ocp.n_sep == 0
     for eta, g in (((0.0, 1.0, 0.2), 0.5), ((3.0, -2.0, 0.8), 1.0)):
         a, b = plain.step(inp(eta, g)), with_slots.step(inp(eta, g))

@@ -572,7 +572,7 @@ def test_no_orphan_when_the_launcher_is_killed_mid_solve(tmp_path):
     proc = subprocess.Popen(fleet_cmd("run", "1b", "--duration", "60", "--out", str(out), "--no-rrd",
                                       "--set", "vehicles.asc1.start=[1e4, 35.0, 0.0]",
                                       "--set", "vehicles.asc1.mpc.error_bound_m=0",
-                                      "--set", "vehicles.asc1.mpc.solve_cap_ms=0"),
+                                      "--set", "vehicles.asc1.mpc.solve_cap_ms=0", "--solver", "fatrop"),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         pid = _pid_of(out, "asc1")

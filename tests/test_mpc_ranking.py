@@ -122,7 +122,7 @@ def test_closed_loop_mpc_is_no_slower_than_lmpc_which_beats_flc(path, start):
 def test_sway_model_with_zero_sway_gives_the_kinematic_solution():
     x = inp((40.0, -5.0, 2.0), gamma=0.1, v_r=0.0, current=(0.1, -0.05))
     for variant in (Controller.MPC, Controller.LMPC):
-        a, b = make(variant, model="kinematic"), make(variant, model="sway")
+        a, b = make(variant, model="kinematic", solver="fatrop"), make(variant, model="sway")  # both converged
         a.step(x)
         b.step(x)
         np.testing.assert_allclose(b.last_result.x, a.last_result.x, atol=1e-8)

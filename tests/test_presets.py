@@ -114,6 +114,7 @@ LITERAL_4B = {
     "cooperation.deadband": (0.005, 0.0),
     **{f"vehicles.{v}.observer.sway": ("model", "none") for v in ("auv1", "auv2", "auv3")},
     **{f"vehicles.{v}.inner.coupling": (True, False) for v in ("auv1", "auv2", "auv3")},
+    **{f"vehicles.{v}.mpc.solver": (None, "fatrop") for v in ("auv1", "auv2", "auv3")},  # converged, as IPOPT
 }
 
 

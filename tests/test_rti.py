@@ -31,10 +31,11 @@ LINE = Line(origin=(30.0, 30.0), direction=(0.7, 0.7))  # 2a
 OBSTACLE_2A = (72.0, 72.0, 2.5)
 
 
-def make(variant=Controller.LMPC, *, path=CIRCLE, obstacles=(), **cfg) -> MPC:
+def make(variant=Controller.LMPC, *, path=CIRCLE, obstacles=(), separation=None, **cfg) -> MPC:
     cfg.setdefault("solve_cap_ms", 0.0)
     return MPC(path=path, speed=SpeedProfile(unit="mps", base=1.0), gains=FLCGains(delta=-0.2), inputs=InputSet(),
-               cfg=MPCConfig(**cfg), obstacles=obstacles, control_step_s=TS, variant=variant)  # fmt: skip
+               cfg=MPCConfig(**cfg), obstacles=obstacles, control_step_s=TS, variant=variant,
+               separation=separation)  # fmt: skip
 
 
 def inp(eta, gamma) -> OuterInput:
@@ -54,7 +55,7 @@ CASES = {
 def step_problem(name):
     """The fatrop MPC after ``steps`` of its own closed loop (Euler plant) and the next step's problem."""
     variant, path, obstacles, eta, g, steps = CASES[name]
-    mpc = make(variant, path=path, obstacles=obstacles, guess="warm")
+    mpc = make(variant, path=path, obstacles=obstacles, guess="warm", solver="fatrop")
     eta = np.array(eta, float)
     for _ in range(steps):
         out = mpc.step(inp(eta, g))
@@ -311,3 +312,16 @@ def test_short_fleet_run_with_rti_completes_and_repeats_byte_for_byte(tmp_path):
         assert v["samples"] == 25 and v["fallbacks"] == 0
         traces.append((tmp_path / name / "trace.csv").read_bytes())
     assert traces[0] == traces[1]
+
+
+@pytest.mark.parametrize("variant", [Controller.MPC, Controller.LMPC, Controller.LMPC_VT])
+def test_the_default_solver_is_the_rti_where_it_was_validated_and_fatrop_elsewhere(variant):
+    """``mpc.solver`` unset: the RTI for the MPC, the L-MPC and the L-MPC-VT with the kinematic prediction
+    model (validated against fatrop closed loop, docs/benchmarks.md "SQP-RTI"), fatrop for the sway
+    prediction models and an OCP with collision avoidance's separation rows; a solver given always wins."""
+    assert make(variant).solver_name == "rti"
+    assert make(variant, model="sway").solver_name == "fatrop"
+    sep = CollisionConfig(enabled=True)
+    assert make(variant, separation=sep).solver_name == "fatrop"
+    assert make(variant, solver="ipopt").solver_name == "ipopt"
+    assert make(variant, separation=sep, solver="rti").solver_name == "rti"

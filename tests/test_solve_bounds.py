@@ -118,8 +118,9 @@ def test_bad_bounds_are_rejected():
 
 
 def fleet_run(out: Path, *sets: str, duration: float = 5.0, timeout: float = 120.0) -> subprocess.CompletedProcess:
+    """1b solved by fatrop (these runs are about an NLP solve that does not return; the RTI's is bounded)."""
     args = [sys.executable, "-m", "fleet.cli", "run", "1b", "--duration", str(duration), "--out", str(out),
-            "--no-rrd"]
+            "--no-rrd", "--solver", "fatrop"]
     for s in sets:
         args += ["--set", s]
     return subprocess.run(args, capture_output=True, text=True, timeout=timeout)
@@ -170,7 +171,7 @@ def test_vehicle_in_a_never_ending_solve_dies_on_sigterm(tmp_path):
     out = tmp_path / "stuck"
     args = [sys.executable, "-m", "fleet.cli", "run", "1b", "--duration", "60", "--out", str(out), "--no-rrd",
             "--set", "vehicles.asc1.start=[1e4, 35.0, 0.0]", "--set", "vehicles.asc1.mpc.error_bound_m=0",
-            "--set", "vehicles.asc1.mpc.solve_cap_ms=0",
+            "--set", "vehicles.asc1.mpc.solve_cap_ms=0", "--solver", "fatrop",
             "--set", 'faults.on_vehicle_loss="abort"']  # fmt: skip (the default "continue" would hold it and go on)
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:

@@ -52,7 +52,7 @@ def is_compiled(fn: ca.Function) -> bool:
 def lmpc(monkeypatch, cache: str) -> MPC:
     monkeypatch.setenv("CPF_SOLVER_CACHE", cache)
     return MPC(path=Circle(center=(0.0, 0.0), radius=30.0), speed=SpeedProfile(unit="mps", base=1.0),
-               gains=FLCGains(delta=-0.2), inputs=InputSet(), cfg=MPCConfig(), obstacles=(),
+               gains=FLCGains(delta=-0.2), inputs=InputSet(), cfg=MPCConfig(solver="fatrop"), obstacles=(),
                control_step_s=0.2, variant=Controller.LMPC)  # fmt: skip
 
 
@@ -178,7 +178,7 @@ def fleet_runs(tmp_path_factory) -> tuple[Path, dict]:
         out = tmp / name
         env = dict(os.environ, CPF_SOLVER_CACHE=val)  # empty: the default, uncompiled
         res = subprocess.run([sys.executable, "-m", "fleet.cli", "run", "1b", "--controller", "lmpc",
-                              "--duration", "5", "--out", str(out), "--no-rrd", "-q"],
+                              "--solver", "fatrop", "--duration", "5", "--out", str(out), "--no-rrd", "-q"],
                              env=env, capture_output=True, text=True, timeout=280)  # fmt: skip
         runs[name] = {"res": res, "logs": "".join(p.read_text() for p in (out / "logs").glob("*.log")),
                       "trace": (out / "trace.csv").read_bytes() if (out / "trace.csv").is_file() else None,

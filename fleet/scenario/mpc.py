@@ -15,9 +15,9 @@ from fleet.scenario.schema import FieldError
 # "rti" is the real-time iteration of vehicle/control/rti.py (one Gauss-Newton QP per step, not converged)
 SOLVER_NAMES: tuple[str, ...] = ("fatrop", "ipopt", "sqpmethod", "rti")
 # the outer loops (``controller``) whose OCP the real-time iteration is the default solver of, with the
-# kinematic prediction model and without separation rows; fatrop everywhere else. Empty: none has passed
-# every check yet (docs/decisions.md, "The outer loop's default solver")
-RTI_CONTROLLERS: tuple[str, ...] = ()
+# kinematic prediction model and without separation rows; fatrop everywhere else: those that passed every
+# check against fatrop (docs/decisions.md, "The outer loop's default solver")
+RTI_CONTROLLERS: tuple[str, ...] = ("mpc", "lmpc", "lmpc-vt")
 # the CPU cap of one NLP solve when ``solve_cap_ms`` is unset [ms] (the RTI's default: none, see cap_ms)
 NLP_SOLVE_CAP_MS = 2000.0
 # prediction models: the thesis's (4.24) without sway, with the estimated sway v̂_r held, or with v
@@ -83,7 +83,7 @@ class MPCConfig:
         """``solver``, or when unset: ``"rti"`` for the outer loops of :data:`RTI_CONTROLLERS` with the
         kinematic prediction model and no separation rows (``separation``: collision avoidance's rows are
         in the OCP), where the real-time iteration was validated against fatrop; ``"fatrop"`` otherwise
-        (the plain MPC, the sway prediction models, collision avoidance: docs/decisions.md)."""
+        (the sway prediction models, collision avoidance: docs/decisions.md)."""
         if self.solver is not None:
             return self.solver
         if controller in RTI_CONTROLLERS and self.model == "kinematic" and not separation:

@@ -12,7 +12,7 @@ claims hold on the plant (3.18) (docs/decisions.md). The presets undo them:
 - ``thesis`` — every choice as the thesis writes it: the plant (3.26) without relative sway in the
   kinematics, the kinematic MHE (4.44)–(4.51) without arrival cost, the observer (4.52)–(4.58) with
   Table B1's gains fed by the MHE's estimate, the inner law (4.42), ETC (5.8)–(5.10) without a dead
-  zone, the L-MPC as the outer loop.
+  zone, the L-MPC as the outer loop, its OCP solved to convergence (fatrop).
 - ``thesis-41`` — ``thesis`` with only the assumptions that measurably fail on Mares changed
   (docs/experiments.md "Why AUV2 does not settle in the literal preset"): the inner law (4.41) with a
   sway of its own instead of (4.42), a lower observer gain on the vehicle with noisy fixes, the
@@ -79,6 +79,9 @@ _THESIS = (
               "(4.42): C(ν)ν and u̇_d neglected as input perturbations (§4.2)"),
     PresetKey("cooperation.deadband", 0.0, "ETC (5.8)–(5.10) as written: no dead zone on ξ̂"),
     PresetKey("vehicles.*.controller", "lmpc", "the thesis's L-MPC (scenario 5 bundles the variable-target one)"),
+    PresetKey("vehicles.*.mpc.solver", "fatrop",
+              "the OCP solved to convergence at every step, as the thesis's IPOPT does (fatrop reaches its "
+              "solutions within tolerance), not the default's one Gauss-Newton QP per step"),
 )
 
 # thesis, with only the assumptions that measurably fail on Mares changed (docs/experiments.md)
