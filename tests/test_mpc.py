@@ -223,16 +223,29 @@ def test_detour_reference_clears_the_inflated_obstacle_and_leaves_the_path_elsew
                 np.testing.assert_allclose(p_mod, LINE.p(g), atol=1e-12)
 
 
-def test_a_position_inside_the_margin_relaxes_the_obstacle_and_leads_out():
+@pytest.mark.parametrize("variant", [Controller.MPC, Controller.LMPC, Controller.LMPC_VT])
+@pytest.mark.parametrize("solver", [None, "fatrop"])
+def test_a_position_inside_the_margin_relaxes_the_obstacle_and_leads_out(variant, solver):
+    """From inside the obstacle's margin, facing its centre: the plan keeps the distance it has and leads
+    out. By default (the RTI) its first QP fails there and fatrop, its backup, solves the step; the RTI
+    then goes on from that solution."""
     cx, cy, r_obs = OBSTACLE_2A
-    mpc = make(Controller.MPC, path=LINE, obstacles=(OBSTACLE_2A,))
+    mpc = make(variant, path=LINE, obstacles=(OBSTACLE_2A,), solver=solver)
+    assert mpc.solver_name == (solver or "rti")
     d0 = r_obs + mpc.cfg.vehicle_radius_m + 0.2  # inside the 0.5 m margin
     eta = np.array([cx - d0 / math.sqrt(2), cy - d0 / math.sqrt(2), math.pi / 4])  # facing the centre
-    out = mpc.step(inp(eta, (eta[0] - 30.0) / 0.7 + 2.0))
-    assert out.telemetry["solver_status"] == SolveStatus.SUCCESS
+    g = (eta[0] - 30.0) / 0.7 + 2.0
+    out = mpc.step(inp(eta, g))
+    assert out.telemetry["solver_status"] == SolveStatus.SUCCESS and out.telemetry["fallback"] == 0.0
     assert out.telemetry["obstacle_relaxed"] == 1.0
     dist = np.hypot(out.plan[:, 0] - cx, out.plan[:, 1] - cy)
     assert np.all(dist >= d0 - 1e-5)
+    assert mpc.backup_solves == (1 if solver is None else 0)
+    for _ in range(5):  # a few steps along the plan: the primary solver (the RTI by default) takes over
+        eta, g = [*out.plan[1].tolist(), float(eta[2]) + TS * out.r_d], g + TS * out.telemetry["gamma_dot"]
+        out = mpc.step(inp(np.array(eta), g))
+        assert out.telemetry["solver_status"] == SolveStatus.SUCCESS
+    assert mpc.backup_solves == (1 if solver is None else 0) and mpc.fallbacks == 0
 
 
 # ---- failures --------------------------------------------------------------------------------

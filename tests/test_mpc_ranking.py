@@ -47,7 +47,7 @@ def controls(mpc: MPC, x: np.ndarray) -> np.ndarray:
 
 
 def test_1b_start_the_ocp_does_not_return_u_zero_and_its_cost_is_lower_than_idling():
-    default, literal = make(), make(guess="warm")
+    default, literal = make(solver="fatrop"), make(guess="warm", solver="fatrop")  # the NLP's basins
     x = inp(START_1B)
     default.step(x)
     literal.step(x)

@@ -33,7 +33,9 @@ or infeasible point, that overruns ``budget_ms`` of thread CPU time, or that the
 (never given to the solver) are not applied; the FLC law ū_d saturated to U is applied instead (it
 meets the L-MPC's enforced bound with equality) and counted (``fallback`` = 1, attribute
 ``fallbacks``). Before that, a failed warm-started solve is repeated once from the cold guess if the
-budget allows (``retry_cold``; telemetry ``retried``). Status codes are
+budget allows (``retry_cold``; telemetry ``retried``), and where the RTI is the solver by default
+(``mpc.solver`` unset) a step it fails is solved to convergence by fatrop (``backup``, counted in
+``backup_solves``; ``retried`` = 1), from which the RTI goes on. Status codes are
 :class:`~vehicle.control.runner.SolveStatus`. ``MPCConfig.max_iter = 1`` or a tiny ``budget_ms``
 forces the fallback (used by the tests).
 """
@@ -177,6 +179,11 @@ class MPC:
         # the primary solver: the scenario's, or the validated default of this outer loop (MPCConfig.resolved_solver)
         self.solver_name = cfg.resolved_solver(variant.value, separation=self.ocp.n_sep > 0)
         self.solver = make_runner(self.solver_name, self.ocp, cfg)
+        # the default RTI's backup: where its QP fails, the step is solved to convergence by fatrop (built on
+        # first use) before any fallback, and the RTI goes on from that solution (docs/decisions.md)
+        self._backup_name = "fatrop" if self.solver_name == "rti" and cfg.solver is None else None
+        self.backup: OCPRunner | None = None
+        self.backup_solves = 0  # steps solved by the backup
         self.multistart = cfg.guess == "multistart" or (cfg.guess == "auto" and variant is Controller.MPC)
         self.shadow = make_runner(shadow_solver, self.ocp, cfg) if shadow_solver else None
         self._sigma = np.full(len(self.obstacles), np.nan)  # detour side per obstacle, latched when near
@@ -463,6 +470,21 @@ class MPC:
         runner.prev = res if res.status in (SolveStatus.SUCCESS, SolveStatus.OVER_BUDGET) else None
         return res
 
+    def _solve_by_backup(self, prob: StepProblem, vc: tuple[float, float], failed: SolveResult) -> SolveResult:
+        """The step the RTI failed, solved to convergence by the backup (from its cold and, for the plain MPC,
+        pursuit guesses); on success the RTI's next step starts from that solution."""
+        if self.backup is None:
+            self.backup = make_runner(self._backup_name, self.ocp, self.cfg)
+        self.backup.prev = None  # the backup's last solution is stale: solve this step cold
+        res = self.run_solver(self.backup, prob, vc)
+        res.solve_ms += failed.solve_ms
+        res.retried = True
+        if res.status is SolveStatus.SUCCESS:
+            self.backup_solves += 1
+            self.solver.prev = res
+            return res
+        return failed
+
     def first_control(self, res: SolveResult) -> np.ndarray:
         """w_0 of a solution, clipped into U (it is inside to the solver's tolerance)."""
         w0 = res.x[self.ocp.idx_w[0]].copy()
@@ -496,6 +518,8 @@ class MPC:
         prob = self.problem(x, u_c_stages)
         self.last_problem = prob
         res = self.run_solver(self.solver, prob, x.current)
+        if res.status is not SolveStatus.SUCCESS and self._backup_name is not None:
+            res = self._solve_by_backup(prob, x.current, res)
         self.last_result = res
         self.steps += 1
         ok = res.status is SolveStatus.SUCCESS
