@@ -76,39 +76,65 @@ def _drift(psi: float, v_r: float, current: tuple[float, float], pt: PathPoint) 
     return cx - tx, v_r + cy - ty
 
 
+def error_terms(
+    eta: np.ndarray, v_r: float, current: tuple[float, float], pt: PathPoint, gains: FLCGains
+) -> tuple[float, float, float, float]:
+    """(ε₁, ε₂, d₁, d₂): ε = e − δ_vec (4.5) and the drift d of :func:`_drift`, everything the laws
+    below need of the state, computed once per step by the MPC (``vehicle/control/mpc.py``)."""
+    e1, e2 = path_error(eta, pt.p_ref)
+    d1, d2 = _drift(float(eta[2]), v_r, current, pt)
+    return e1 - gains.delta, e2, d1, d2
+
+
+def reference_law_at(terms: tuple[float, float, float, float], gains: FLCGains) -> tuple[float, float]:
+    """Unsaturated ū_d = (u, r) of (4.15) from :func:`error_terms`."""
+    eps1, eps2, d1, d2 = terms
+    a1 = -gains.kk[0] * math.tanh(eps1) - d1
+    a2 = -gains.kk[1] * math.tanh(eps2) - d2
+    return a1, a2 / (-gains.delta)  # Δ⁻¹ = diag(1, −1/δ)
+
+
+def vdot_at(terms: tuple[float, float, float, float], u: float, r: float, gains: FLCGains) -> float:
+    """V̇ along the control (u, r) from :func:`error_terms`: the left side of (4.31)."""
+    eps1, eps2, d1, d2 = terms
+    return eps1 * (u + d1) + eps2 * (-gains.delta * r + d2)
+
+
+def vdot_ref_at(terms: tuple[float, float, float, float], gains: FLCGains) -> float:
+    """The FLC bound −εᵀ K_k tanh(ε) (4.21) from :func:`error_terms`."""
+    eps1, eps2 = terms[0], terms[1]
+    return -(eps1 * gains.kk[0] * math.tanh(eps1) + eps2 * gains.kk[1] * math.tanh(eps2))
+
+
+def lyapunov_at(terms: tuple[float, float, float, float]) -> float:
+    """V = ½|ε|² from :func:`error_terms`."""
+    return 0.5 * (terms[0] ** 2 + terms[1] ** 2)
+
+
 def reference_law(
     eta: np.ndarray, v_r: float, current: tuple[float, float], pt: PathPoint, gains: FLCGains
 ) -> tuple[float, float]:
     """Unsaturated ū_d = (u, r) of (4.15)."""
-    e1, e2 = path_error(eta, pt.p_ref)
-    eps1, eps2 = e1 - gains.delta, e2
-    d1, d2 = _drift(float(eta[2]), v_r, current, pt)
-    a1 = -gains.kk[0] * math.tanh(eps1) - d1
-    a2 = -gains.kk[1] * math.tanh(eps2) - d2
-    return a1, a2 / (-gains.delta)  # Δ⁻¹ = diag(1, −1/δ)
+    return reference_law_at(error_terms(eta, v_r, current, pt, gains), gains)
 
 
 def vdot(
     eta: np.ndarray, u: float, r: float, v_r: float, current: tuple[float, float], pt: PathPoint, gains: FLCGains
 ) -> float:
     """V̇ along the control (u, r): the left side of the contractive constraint (4.31)."""
-    e1, e2 = path_error(eta, pt.p_ref)
-    eps1, eps2 = e1 - gains.delta, e2
-    d1, d2 = _drift(float(eta[2]), v_r, current, pt)
-    return eps1 * (u + d1) + eps2 * (-gains.delta * r + d2)
+    return vdot_at(error_terms(eta, v_r, current, pt, gains), u, r, gains)
 
 
 def vdot_ref(eta: np.ndarray, pt: PathPoint, gains: FLCGains) -> float:
     """The FLC bound −εᵀ K_k tanh(ε) (4.21)."""
     e1, e2 = path_error(eta, pt.p_ref)
-    eps1, eps2 = e1 - gains.delta, e2
-    return -(eps1 * gains.kk[0] * math.tanh(eps1) + eps2 * gains.kk[1] * math.tanh(eps2))
+    return vdot_ref_at((e1 - gains.delta, e2, 0.0, 0.0), gains)
 
 
 def lyapunov(eta: np.ndarray, pt: PathPoint, gains: FLCGains) -> float:
     """V = ½|e − δ_vec|²."""
     e1, e2 = path_error(eta, pt.p_ref)
-    return 0.5 * ((e1 - gains.delta) ** 2 + e2**2)
+    return lyapunov_at((e1 - gains.delta, e2, 0.0, 0.0))
 
 
 @dataclass(frozen=True)

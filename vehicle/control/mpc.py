@@ -62,10 +62,11 @@ from vehicle.control.flc import (
     OuterInput,
     OuterOutput,
     PathPoint,
-    lyapunov,
-    reference_law,
-    vdot,
-    vdot_ref,
+    error_terms,
+    lyapunov_at,
+    reference_law_at,
+    vdot_at,
+    vdot_ref_at,
 )
 from vehicle.control.ocp import OCP, build_ocp, encounter_params, separation_slack_guess, sway_rate
 from vehicle.control.rti import RTIRunner
@@ -260,19 +261,21 @@ class MPC:
         sigma = self.detour_sides(eta, g0)
         gd0 = float(self.speed.gamma_dot(self.path, g0)) + float(u_c[0])
         pt = self.path_point(g0, gd0, sigma)
-        u_bar = reference_law(eta, x.v_r, x.current, pt, self.gains)  # (4.15)
+        terms = error_terms(eta, x.v_r, x.current, pt, self.gains)  # ε and the drift, once for the laws below
+        u_bar = reference_law_at(terms, self.gains)  # (4.15)
         sat = self.inputs.saturate(*u_bar)
 
-        def vd(u: float, r: float, point: PathPoint = pt) -> float:
-            return vdot(eta, u, r, x.v_r, x.current, point, self.gains)
+        def vd(u: float, r: float) -> float:
+            return vdot_at(terms, u, r, self.gains)
 
         c = vd(0.0, 0.0)  # V̇ is affine in (u, r): V̇ = a u + b r + c
         a, b = vd(1.0, 0.0) - c, vd(0.0, 1.0) - c
-        v_ref = vdot_ref(eta, pt, self.gains)  # (4.21)
+        v_ref = vdot_ref_at(terms, self.gains)  # (4.21)
         if self.variant is Controller.LMPC_VT:
             tn = float(self.path.tangent_norm(g0))
             dirn = self._direction(g0)
-            d = vd(0.0, 0.0, self.path_point(g0, gd0 + dirn / tn, sigma)) - c  # ∂V̇/∂v, v in m/s along travel
+            pt_v = PathPoint(p_ref=pt.p_ref, dp=pt.dp, gamma_dot=float(gd0 + dirn / tn))  # the same point, γ̇ + 1 m/s
+            d = vdot_at(error_terms(eta, x.v_r, x.current, pt_v, self.gains), 0.0, 0.0, self.gains) - c  # ∂V̇/∂v
             bound = v_ref  # L-MPC-VT: the unsaturated (4.21)
             contr = np.array([a, b, d, bound - c])
             coefs = np.array([a, b, d, c])
@@ -280,9 +283,10 @@ class MPC:
             bound = vd(*sat)  # L-MPC: V̇ at sat_U(ū_d), reachable within U
             contr = np.array([a, b, bound - c]) if self.variant is Controller.LMPC else np.zeros(0)
             coefs = np.array([a, b, c])
+        v_lyap = lyapunov_at(terms)
         # the row's coefficients grow like |ε|: beyond the error bound D it is divided by |ε|/D (the same
         # constraint; its slack is then in units of (D/|ε|)·V̇), so the NLP stays as well scaled as at D
-        eps_norm = math.sqrt(2.0 * lyapunov(eta, pt, self.gains))
+        eps_norm = math.sqrt(2.0 * v_lyap)
         if 0 < self.cfg.error_bound_m < eps_norm:
             contr = contr * (self.cfg.error_bound_m / eps_norm)
         if self.encounter and contr.size:  # separation first: the contractive row off while an encounter lasts
@@ -301,7 +305,7 @@ class MPC:
                             self.heading_rad)
         return StepProblem(
             p=p, z0=z0, u_c=u_c, fallback=sat, u_bar=u_bar, contr=coefs, vdot_bound=bound, vdot_ref=v_ref,
-            lyapunov=lyapunov(eta, pt, self.gains), relaxed=relaxed, v_r=float(x.v_r),
+            lyapunov=v_lyap, relaxed=relaxed, v_r=float(x.v_r),
         )  # fmt: skip
 
     def set_neighbours(self, centres: np.ndarray, radii: np.ndarray, *, near: bool = False,
