@@ -1,8 +1,8 @@
 """The sway-aware MHE's solve time in a whole fleet run, against warm IPOPT on the same problems.
 
 Runs ``fleet run 5`` (real processes) with ``vehicles.auv2.mhe.shadow_solver = "ipopt"``: AUV2's
-vehicle process solves every MHE window with its solver (the scenario's: Gauss-Newton since Dec 16,
-fatrop before; ``--mhe-solver`` overrides it; applied) and again with IPOPT
+vehicle process solves every MHE window with its solver (the scenario's: by default one Gauss-Newton
+step per sample; ``--mhe-solver`` overrides it; applied) and again with IPOPT
 (warm-started from its own previous solution, not applied), and logs both CPU times (thread time
 of the solver call) to ``timing.csv`` (``mhe_ms``, ``mhe_shadow_ms``) with the largest state
 difference between the two (``shadow_mhe_dx``). Prints medians, p95, the ratio and the agreement.
@@ -10,7 +10,7 @@ Not a timed test (wall and CPU time on the shared VM vary 3–10×; the ratio in
 is the meaningful number).
 
 ``--lmpc`` also sets ``vehicles.*.mpc.shadow_solver = "ipopt"``: every vehicle's L-MPC step is solved
-by its solver (the scenario's, fatrop as bundled; ``--set 'vehicles.*.mpc.solver="rti"'`` for the RTI;
+by its solver (the scenario's, the RTI by default; ``--set 'vehicles.*.mpc.solver="fatrop"'`` for fatrop;
 applied) and by warm IPOPT (shadow) in the same run (``solve_ms``, ``shadow_solve_ms``,
 ``shadow_du`` the largest difference of the first control), so both targets (MHE ≤ 1 ms, L-MPC
 ≤ 0.7 ms median) come from one fleet run.

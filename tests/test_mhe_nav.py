@@ -266,8 +266,8 @@ def test_the_real_time_iteration_is_the_ekf_and_one_gauss_newton_step(absorb):
             x = np.asarray(f(x, tau[:, i])).ravel() + np.concatenate([np.zeros(3), w])
 
 
-def test_gauss_newton_is_the_default_where_it_applies():
-    assert dyn_cfg().resolved_solver is MHESolver.GAUSS_NEWTON
+def test_the_real_time_iteration_is_the_default_where_it_applies():
+    assert dyn_cfg().resolved_solver is MHESolver.RTI
     assert dyn_cfg(arrival_cost=False).resolved_solver is MHESolver.FATROP
     assert MHEConfig(enabled=True).resolved_solver is MHESolver.FATROP  # the thesis's kinematic MHE
     assert dyn_cfg(solver=MHESolver.IPOPT).resolved_solver is MHESolver.IPOPT

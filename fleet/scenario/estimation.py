@@ -94,7 +94,7 @@ class MHEConfig:
     velocity_input: VelocityInput = VelocityInput.MEASUREMENT
     command_sigma2_nu: tuple[float, float] = (0.01, 0.1)  # σ_u,cmd = 0.1 m/s, σ_r,cmd ≈ 0.32 rad/s
     min_sigma2: float = 1e-6  # variance floor: weight ≤ 1e6
-    solver: MHESolver | None = None  # unset: resolved_solver (gauss-newton where it applies, else fatrop)
+    solver: MHESolver | None = None  # unset: resolved_solver (rti where it applies, else fatrop)
     tol: float = 1e-8  # NLP tolerance, the same for every solver
     max_iter: int = 100
     arrival_cost: bool = False
@@ -107,12 +107,14 @@ class MHEConfig:
 
     @property
     def resolved_solver(self) -> MHESolver:
-        """``solver``, or when unset: Gauss-Newton for the sway-aware MHE with its arrival cost (an
-        unconstrained least-squares window, ``vehicle/estimation/mhe_nav.py``), fatrop otherwise."""
+        """``solver``, or when unset: for the sway-aware MHE with its arrival cost (an unconstrained
+        least-squares window, ``vehicle/estimation/mhe_nav.py``) the real-time iteration, one Gauss-Newton
+        step per sample (validated in closed loop against the converged Gauss-Newton: docs/decisions.md
+        "The sway-aware MHE's default"), fatrop otherwise."""
         if self.solver is not None:
             return self.solver
         if self.model is MHEModel.DYNAMIC and self.arrival_cost:
-            return MHESolver.GAUSS_NEWTON
+            return MHESolver.RTI
         return MHESolver.FATROP
 
     def validate(self) -> None:

@@ -55,8 +55,9 @@ Decisions (docs/decisions.md, "A sway-aware MHE"):
   on one window of data (1 s): ``tests/test_mhe_nav.py`` shows the difference.
 - **Heading branch**, **variance floor** (of the measurement variances; the process variances are
   used as given) and the timing of u_M are those of ``vehicle/estimation/mhe.py``.
-- **Solver**: Gauss-Newton on the condensed window (:class:`GaussNewtonWindow`, the default with the
-  arrival cost), or fatrop on the structure above (gap rows first); IPOPT as the reference.
+- **Solver**: Gauss-Newton on the condensed window, one step per sample (:class:`RTIWindows`, the
+  default with the arrival cost) or iterated to convergence (:class:`GaussNewtonWindow`), or fatrop on
+  the structure above (gap rows first); IPOPT as the reference.
   Status checked at every solve; on failure the output is the model's one-step prediction of the
   previous estimate, corrected by nothing (counted in :attr:`failures`), and the next warm start
   restarts from that prediction.
@@ -439,7 +440,7 @@ class RTIWindows:
     ~10⁻³ per step on this problem (docs/decisions.md "Gauss-Newton with Riccati steps"), and the next
     sample's step continues from this one's point (the iteration runs over the samples, as the L-MPC's
     real-time iteration runs over its steps). Validated against the converged Gauss-Newton in closed
-    loop over 4b and 5 (docs/benchmarks.md "Sway-aware MHE"). A step fails (the estimator's fallback)
+    loop over 4b and 5 (docs/decisions.md "The sway-aware MHE's default"). A step fails (the estimator's fallback)
     when its numbers are not finite or λ² < 0 (no descent: the window does not observe the state)."""
 
     def __init__(self, n_max: int, f_disc: ca.Function, *, w_z: np.ndarray, w_w: np.ndarray) -> None:
