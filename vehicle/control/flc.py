@@ -80,7 +80,7 @@ def error_terms(
     eta: np.ndarray, v_r: float, current: tuple[float, float], pt: PathPoint, gains: FLCGains
 ) -> tuple[float, float, float, float]:
     """(ε₁, ε₂, d₁, d₂): ε = e − δ_vec (4.5) and the drift d of :func:`_drift`, everything the laws
-    below need of the state, computed once per step by the MPC (``vehicle/control/mpc.py``)."""
+    below need of the state, computed once per step by :class:`FLC` and the MPC (``vehicle/control/mpc.py``)."""
     e1, e2 = path_error(eta, pt.p_ref)
     d1, d2 = _drift(float(eta[2]), v_r, current, pt)
     return e1 - gains.delta, e2, d1, d2
@@ -172,14 +172,15 @@ class FLC:
 
     def step(self, x: OuterInput) -> OuterOutput:
         pt = self.path_point(x.gamma, x.u_c)
-        u_bar, r_bar = reference_law(x.eta, x.v_r, x.current, pt, self.gains)
+        terms = error_terms(x.eta, x.v_r, x.current, pt, self.gains)  # ε and the drift, once per step
+        u_bar, r_bar = reference_law_at(terms, self.gains)
         u_d, r_d = self.inputs.saturate(u_bar, r_bar)
-        vd = vdot(x.eta, u_d, r_d, x.v_r, x.current, pt, self.gains)
+        vd = vdot_at(terms, u_d, r_d, self.gains)
         tel = {
             "vdot": vd,
             "vdot_bound": vd,  # the saturated reference meets the enforced bound with equality
-            "vdot_ref": vdot_ref(x.eta, pt, self.gains),
-            "lyapunov": lyapunov(x.eta, pt, self.gains),
+            "vdot_ref": vdot_ref_at(terms, self.gains),
+            "lyapunov": lyapunov_at(terms),
             "saturated": float(not self.inputs.contains(u_bar, r_bar)),
             "u_bar": u_bar,
             "r_bar": r_bar,
