@@ -2,7 +2,7 @@
 count set to N), whole fleet runs over Zenoh, one OS process per vehicle.
 
     python bench/bench_scale.py [--n 1,4,16,32,64] [--duration 10] [--py-spy DIR] [--output scale.json]
-                                [--compile] [--set KEY=VALUE]…
+                                [--compile] [--set KEY=VALUE]… [--scenario NAME --n N]
 
 Per N it runs ``fleet run`` and samples every process of the run from /proc (CPU time per process
 and per thread, RSS) every 0.2 s, and reports:
@@ -20,6 +20,9 @@ and per thread, RSS) every 0.2 s, and reports:
 - ``startup_cpu_s``: the CPU time every process of the run spent before tick 0 (load-independent);
 - ``threads``: the CPU per tick of each process kind's threads by name (``comm``), the bus's
   Rust threads included, which a Python profiler does not see.
+
+``--scenario NAME`` measures a bundled scenario (or a scenario file) the same way instead of the
+generated Mares (``--n`` then only labels its row).
 
 ``--py-spy DIR``: also records one vehicle, the world, the channel and the recorder with py-spy
 (collapsed stacks, 50 Hz, ``--native``) for ``--profile-s`` seconds after tick 10 and prints the
@@ -192,9 +195,12 @@ def top_frames(raw: Path, n: int = 12) -> list[tuple[str, float]]:
 
 
 def run_one(n: int, duration: float, out_root: Path, spy_dir: Path | None, spy_s: float,
-            extra: tuple[str, ...] = ()) -> dict:
-    scen = out_root / f"scale-{n}.toml"
-    scen.write_text(scenario_text(n), encoding="utf-8")
+            extra: tuple[str, ...] = (), scenario: str | None = None) -> dict:
+    if scenario is None:
+        scen: Path | str = out_root / f"scale-{n}.toml"
+        scen.write_text(scenario_text(n), encoding="utf-8")
+    else:
+        scen = scenario
     out = out_root / f"run-{n}"
     cmd = [sys.executable, "-m", "fleet.cli", "run", str(scen), "--duration", str(duration), "--out", str(out),
            *extra]
@@ -320,12 +326,15 @@ def main() -> int:
     ap.add_argument("--compile", action="store_true", help="compiled solvers (fleet run --compile)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="passed to every run's fleet run --set (e.g. 'vehicles.*.mpc.solver=\"rti\"')")
+    ap.add_argument("--scenario", default=None, metavar="NAME",
+                    help="run this scenario (a bundled name or a file) as it is instead of N Mares; --n then "
+                         "only labels the rows (give one value)")
     args = ap.parse_args()
     rows = []
     extra = (*(("--compile",) if args.compile else ()), *(a for kv in args.set for a in ("--set", kv)))
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as tmp:
         for n in [int(x) for x in args.n.split(",")]:
-            row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s, extra)
+            row = run_one(n, args.duration, Path(tmp), args.py_spy, args.profile_s, extra, args.scenario)
             row["set"], row["compile"] = list(args.set), args.compile
             rows.append(row)
             cpu = " ".join(f"{r} {v:.2f}" for r, v in row["cpu_ms"].items())

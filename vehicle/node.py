@@ -24,6 +24,7 @@ the same happens to a vehicle that finds the world ahead of it (it was dropped a
 
 from __future__ import annotations
 
+import _signal  # signal's C module: signal.signal's enum conversions cost 4× the swap itself, every tick
 import dataclasses
 import logging
 import math
@@ -56,12 +57,12 @@ def solving(fn, *args):
     SIGTERM. During the step the kernel acts on the signal at once instead; outside it (waiting for
     messages) the node's clean stop handlers are in force, and a normal end still publishes
     Finished."""
-    old = [signal.signal(s, signal.SIG_DFL) for s in _STOP_SIGNALS]
+    old = [_signal.signal(s, _signal.SIG_DFL) for s in _STOP_SIGNALS]
     try:
         return fn(*args)
     finally:
         for s, h in zip(_STOP_SIGNALS, old, strict=True):
-            signal.signal(s, h)
+            _signal.signal(s, h)
 
 
 def dead_reckon(eta_hat, psi_meas: float, u_mps: float, v_mps: float, current: tuple[float, float],

@@ -23,9 +23,12 @@ def parse_args(argv: list[str] | None = None) -> WorldConf:
                     help="pace ticks to F × wall clock (0: as fast as lockstep allows)")
     ap.add_argument("--start-timeout", type=float, default=60.0, help="seconds to wait for all processes")
     ap.add_argument("--stall-timeout", type=float, default=300.0, help="seconds without progress before aborting")
+    ap.add_argument("--pipelined", action="store_true",
+                    help="step each plant as soon as its command is in and send its next measurement at once "
+                         "(the same trace as the barrier's; docs/decisions.md)")
     args = ap.parse_args(argv)
     return WorldConf(session=SessionOptions.from_args(args), realtime=args.realtime,
-                     start_timeout_s=args.start_timeout, stall_timeout_s=args.stall_timeout)
+                     start_timeout_s=args.start_timeout, stall_timeout_s=args.stall_timeout, pipelined=args.pipelined)
 
 
 def main(conf: WorldConf) -> int:

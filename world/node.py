@@ -6,7 +6,8 @@ Where it sits: ``world/__main__.py`` parses the command line into a :class:`Worl
 
 Lockstep (docs/architecture.md §One tick): wait until every expected process holds its liveliness
 token; then per tick k publish each vehicle's Meas(k) and Truth(k), wait for every vehicle's
-Cmd(k), integrate to k+1. After the last tick publish the final Truth and Control(done). A lost
+Cmd(k), integrate to k+1 (``--pipelined``: each plant as soon as its Cmd(k) is in, its Meas(k+1)
+at once; the same trace). After the last tick publish the final Truth and Control(done). A lost
 token of the channel or the recorder, a stall or a signal ends the run with Control(abort, reason).
 Tick k opens only once the recorder has acknowledged Truth(k − W) (``Ack``, W =
 :func:`fleet.bus.node.ack_window`): a recorder that falls behind, or is paused for less than the
@@ -49,12 +50,15 @@ class WorldConf:
     """The world process's options: its session; ``realtime``: pace ticks to this factor of the
     wall clock (0: as fast as the lockstep allows; a command late for its tick's deadline is a
     miss and the previous one is held); ``start_timeout_s``: how long to wait for every process;
-    ``stall_timeout_s``: how long a tick may wait for its commands before the run is aborted."""
+    ``stall_timeout_s``: how long a tick may wait for its commands before the run is aborted;
+    ``pipelined``: step each plant as soon as its command is in and send its next Meas at once,
+    instead of once every command of the tick is in (the same trace; never in a paced run)."""
 
     session: SessionOptions
     realtime: float = 0.0
     start_timeout_s: float = 60.0
     stall_timeout_s: float = 300.0
+    pipelined: bool = False
 
 
 class WorldNode(Node[dict[str, Thrust], None]):
@@ -87,6 +91,13 @@ class WorldNode(Node[dict[str, Thrust], None]):
         self.acked = 0  # the newest tick whose Truth the recorder has acknowledged
         self.wall0 = 0.0  # time.monotonic() of tick 0 (the realtime schedule)
         self.t_start = 0.0  # time.perf_counter() from which lockstep_wall_s counts
+        # pipelined: a plant steps as soon as its Cmd(k) is in and its Meas(k+1) goes out at once
+        # (not paced: a paced tick opens on the clock)
+        self.early = conf.pipelined and not self.pace
+        self.arrivals: dict[int, dict[str, None]] = {}  # per tick, whose Cmd was filed, in order (under the lock)
+        self.seen = 0  # how many of tick k's arrivals step_ahead has looked at
+        self.stepped: set[str] = set()  # plants already at k+1 during tick k
+        self.sent_ahead: set[str] = set()  # vehicles whose Meas(k+1) went out during tick k (under the lock)
 
     def build(self) -> None:
         self.world = World(self.sc)
@@ -111,8 +122,10 @@ class WorldNode(Node[dict[str, Thrust], None]):
             return FORGED  # no vehicle of this run
         if m.k < self.k and self.pace:
             return None  # a command that missed its realtime deadline (counted as a miss)
-        if m.k != self.k or ("cmd", m.k, m.vid) in self.mb.slots:
+        ahead = m.k == self.k + 1 and m.vid in self.sent_ahead  # its Meas(k+1) went out before tick k+1 opened
+        if (m.k != self.k and not ahead) or m.vid in self.arrivals.get(m.k, ()):
             return FORGED  # lockstep: one Cmd(k) per vehicle, only after Meas(k) (docs/keys.md §Trust)
+        self.arrivals.setdefault(m.k, {})[m.vid] = None
         return ("cmd", m.k, m.vid)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
@@ -141,8 +154,8 @@ class WorldNode(Node[dict[str, Thrust], None]):
 
     def waited(self, k: int) -> list[str]:
         """The vehicles whose Cmd(k) the tick still waits for."""
-        return [vid for vid in self.ids
-                if vid in self.active and vid not in self.pending and ("cmd", k, vid) not in self.mb.slots]
+        return [vid for vid in self.ids if vid in self.active and vid not in self.pending
+                and vid not in self.stepped and ("cmd", k, vid) not in self.mb.slots]
 
     # -- the lockstep ---------------------------------------------------------------------------------
     def start(self) -> End | None:
@@ -191,11 +204,13 @@ class WorldNode(Node[dict[str, Thrust], None]):
                 time.sleep(delay)
         TRACE.mark("world_top", k)
         for vid in self.ids:  # the vehicles wait for these; the channel needs Truth(k) only at k + 1
-            if vid in self.active:
+            if vid in self.active and vid not in self.sent_ahead:
                 body = self.world.measure(vid).encode()
                 TRACE.mark("meas_put", k)
                 self.pub_meas[vid].put(body)
                 TRACE.mark("meas_put_done", k)
+        with self.mb.cond:
+            self.sent_ahead.clear()
         self.pub_truth.put(self.world.truth().encode())
         return None
 
@@ -217,6 +232,8 @@ class WorldNode(Node[dict[str, Thrust], None]):
         return None
 
     def ready(self, k: int) -> bool:
+        if self.early and len(self.arrivals.get(k, ())) > self.seen:
+            return True  # a command to step ahead with
         return not self.waited(k) or bool(self.other_lost()) or any(
             not self.alive(vid) for vid in self.active if vid not in self.pending)
 
@@ -235,12 +252,45 @@ class WorldNode(Node[dict[str, Thrust], None]):
             self.pending.update(gone)  # held from k + 1; its Cmd(k), if it came, is still applied
             if self.waited(k):
                 return False  # the others' commands
+        if self.early:
+            self.step_ahead(k)
+            if ok and self.waited(k):
+                return False  # a command came, not the last: wait for the others
         if not ok and not self.pace and self.waited(k):
             return self.abort(f"stalled: no command for tick {k} from {', '.join(self.waited(k))}", k)
         return True
 
+    def step_ahead(self, k: int) -> None:
+        """Every plant whose Cmd(k) is in steps to k+1 now, and its Meas(k+1) goes out at once
+        when tick k+1 will open for it (not the last tick, the recorder within its window, no
+        crash scheduled at k+1, no loss pending, a finite state); the rest of the tick waits for
+        the others. The plants are independent and each vehicle's sensor noise its own stream, so
+        the trace is the barrier's (docs/decisions.md "A tick that waits only for what it needs")."""
+        with self.mb.cond:
+            fresh = list(self.arrivals.get(k, ()))[self.seen:]
+            self.seen += len(fresh)
+        for vid in fresh:
+            if vid not in self.active:
+                continue  # take() holds its plant at zero thrust
+            msg = self.mb.pop(("cmd", k, vid))
+            assert isinstance(msg, Cmd)
+            self.held[vid] = (msg.tau_u_n, msg.tau_r_nm)
+            self.world.step_vehicle(vid, self.held[vid])
+            self.stepped.add(vid)
+            self.counters["stepped_ahead"] = self.counters.get("stepped_ahead", 0.0) + 1.0
+            if (k + 1 < self.n_ticks and k + 1 - self.acked <= self.window and self.crash_tick[vid] != k + 1
+                    and vid not in self.pending and self.world.non_finite_state(vid) is None):
+                body = self.world.measure(vid, k + 1).encode()
+                with self.mb.cond:  # before the put: its Cmd(k+1) may be back before the put returns
+                    self.sent_ahead.add(vid)
+                TRACE.mark("meas_put", k + 1)
+                self.pub_meas[vid].put(body)
+                TRACE.mark("meas_put_done", k + 1)
+
     def take(self, k: int) -> dict[str, Thrust]:
         for vid in self.ids:
+            if vid in self.stepped:
+                continue  # stepped ahead with its Cmd(k)
             msg = self.mb.pop(("cmd", k, vid))
             if vid not in self.active:
                 self.held[vid] = (0.0, 0.0)
@@ -254,7 +304,11 @@ class WorldNode(Node[dict[str, Thrust], None]):
         return self.held
 
     def step(self, k: int, inputs: dict[str, Thrust]) -> End | None:
-        self.world.step(inputs)
+        self.world.step(inputs, done=self.stepped)
+        with self.mb.cond:  # tick k is over: the next tick's arrivals count from here
+            self.stepped.clear()
+            self.arrivals.pop(k, None)
+            self.seen = 0
         blown = self.world.non_finite()  # a NaN/inf plant state ends the run, naming vehicle and tick
         if blown is not None:
             vid, what = blown

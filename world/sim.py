@@ -2,8 +2,9 @@
 
 Where it sits: ``world/node.py`` (the world process) drives it once per bus tick k — :meth:`World.truth` and
 :meth:`World.measure` are published, the vehicles' thrust commands come back, and
-:meth:`World.step` integrates every plant over [t_k, t_{k+1}) with τ held (zero-order hold). The
-world owns the integer tick; t = k·tick_s is never accumulated. No I/O here.
+:meth:`World.step` integrates every plant over [t_k, t_{k+1}) with τ held (zero-order hold), or
+:meth:`World.step_vehicle` one plant as soon as its command is in. The world owns the integer tick;
+t = k·tick_s is never accumulated. No I/O here.
 
 A lost vehicle (its process died, its liveliness is gone or its scheduled crash came: the lockstep in
 ``world/node.py`` decides) is in :attr:`World.lost`: its plant is held at zero thrust — it drifts
@@ -89,33 +90,52 @@ class World:
             ))  # fmt: skip
         return Truth(k=self.k, vehicles=tuple(rows))
 
-    def measure(self, vid: str) -> Meas:
+    def measure(self, vid: str, k: int | None = None) -> Meas:
+        """Meas(k) of one vehicle from its plant as it is now: ``k`` is the world's tick, or the
+        next one for a plant already stepped ahead of the others (:meth:`step_vehicle`)."""
         p = self.plants[vid]
         z_eta, z_nu = self.sensors[vid].measure(p.eta, p.nu_r)
         return Meas(
-            k=self.k, vid=vid, x_m=float(z_eta[0]), y_m=float(z_eta[1]),
+            k=self.k if k is None else k, vid=vid, x_m=float(z_eta[0]), y_m=float(z_eta[1]),
             psi_rad=wrap_to_pi(z_eta[2]),  # a compass reads (−π, π]
             u_mps=float(z_nu[0]), r_radps=float(z_nu[1]),
         )  # fmt: skip
 
-    def step(self, cmds: dict[str, tuple[float, float]]) -> None:
+    def step(self, cmds: dict[str, tuple[float, float]], done: frozenset[str] | set[str] = frozenset()) -> None:
         """Integrate every plant over one tick with its held command (zero thrust for a lost
-        vehicle, whatever ``cmds`` holds for it); k → k+1."""
-        for vid, p in self.plants.items():
-            tau_u, tau_r = (0.0, 0.0) if vid in self.lost else cmds[vid]
-            p.step(tau_u, tau_r, self.tick_s)
+        vehicle, whatever ``cmds`` holds for it); k → k+1. ``done``: plants already stepped over
+        this tick by :meth:`step_vehicle` (the plants are independent: the same states, whichever
+        the order)."""
+        for vid in self.plants:
+            if vid not in done:
+                self.step_vehicle(vid, cmds[vid])
         self.k += 1
-        self._record_clearance()
+
+    def step_vehicle(self, vid: str, cmd: tuple[float, float]) -> None:
+        """One plant over tick k with its held command (zero thrust if lost), its clearance kept;
+        the world's tick moves on in :meth:`step`, once every plant is at k+1."""
+        tau_u, tau_r = (0.0, 0.0) if vid in self.lost else cmd
+        self.plants[vid].step(tau_u, tau_r, self.tick_s)
+        c = self.clearance(vid)
+        self.min_clearance[vid] = min(self.min_clearance[vid], c)
+        if c < 0:
+            self.penetration_ticks[vid] += 1
 
     def non_finite(self) -> tuple[str, str] | None:
         """The first vehicle (scenario order) whose true state η, ν_r holds a NaN or inf, and the
         bad components (``x=nan, u_r=inf``); None when every state is finite."""
-        for vid, p in self.plants.items():
-            state = dict(zip(("x", "y", "psi", "u_r", "v_r", "r"), (*p.eta, *p.nu_r), strict=True))
-            bad = {k: float(v) for k, v in state.items() if not math.isfinite(v)}
-            if bad:
-                return vid, ", ".join(f"{k}={v}" for k, v in bad.items())
+        for vid in self.plants:
+            bad = self.non_finite_state(vid)
+            if bad is not None:
+                return vid, bad
         return None
+
+    def non_finite_state(self, vid: str) -> str | None:
+        """The bad components of one vehicle's true state (``x=nan, u_r=inf``), None if finite."""
+        p = self.plants[vid]
+        state = dict(zip(("x", "y", "psi", "u_r", "v_r", "r"), (*p.eta, *p.nu_r), strict=True))
+        bad = {k: float(v) for k, v in state.items() if not math.isfinite(v)}
+        return ", ".join(f"{k}={v}" for k, v in bad.items()) if bad else None
 
     def positions(self) -> dict[str, np.ndarray]:
         return {vid: p.eta[:2].copy() for vid, p in self.plants.items()}

@@ -242,7 +242,8 @@ def launch_plan(sc: Scenario, *, recorder_out: str, realtime: float = 0.0, start
     """The processes of a run, in the order they start: the world (the bus's router), the
     recorder, the channel, then one per vehicle. ``recorder_out``: the folder the recorder writes
     (its placement's)."""
-    world = ["--start-timeout", str(start_timeout_s), *(["--realtime", str(realtime)] if realtime > 0 else [])]
+    world = ["--start-timeout", str(start_timeout_s), *(["--realtime", str(realtime)] if realtime > 0 else []),
+             *(["--pipelined"] if os.environ.get("CPF_WORLD_PIPELINED", "0") == "1" else [])]
     recorder = ["--out", recorder_out, *([] if rrd else ["--no-rrd"]),
                 *(["--viewer-url", viewer_url] if viewer_url else [])]
     return [ProcessSpec("world", "world", "world", "world", tuple(world)),

@@ -455,6 +455,8 @@ class RunRecorder:
         if "recorder_wait_s" in wstats:  # the world held back by this recorder (its Ack window)
             metrics["recorder_wait_s"] = wstats["recorder_wait_s"]
             metrics["recorder_waits"] = wstats.get("recorder_waits", 0.0)
+        if "stepped_ahead" in wstats:  # a pipelined world (python -m world --pipelined)
+            metrics["plants_stepped_ahead"] = wstats["stepped_ahead"]
         # assigned progress over the time each vehicle's trace covers (0 … its last row; the verdict
         # checks that this is the run's duration, to one control step)
         t_end = {vid: rows.load(("t",), lazy=True)[-1]["t"] if rows else 0.0 for vid, rows in self.rows.items()}
