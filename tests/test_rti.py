@@ -310,6 +310,7 @@ def test_short_fleet_run_with_rti_completes_and_repeats_byte_for_byte(tmp_path):
         assert m["status"] == "completed"
         v = m["vehicles"]["asc1"]
         assert v["samples"] == 25 and v["fallbacks"] == 0
+        assert v["backup_solves"] == 0  # reported (the backup's steps are no fallbacks: tests/test_mpc.py)
         traces.append((tmp_path / name / "trace.csv").read_bytes())
     assert traces[0] == traces[1]
 

@@ -402,7 +402,7 @@ class VehicleCore:
     def stats(self) -> dict[str, float]:
         """Counters for the vehicle's Finished message (fallbacks of a receding-horizon loop …)."""
         out = {}
-        for name in ("fallbacks", "slack_steps", "failures"):
+        for name in ("fallbacks", "slack_steps", "failures", "backup_solves"):
             if hasattr(self.outer, name):
                 out[name] = float(getattr(self.outer, name))
         if self.coop is not None:

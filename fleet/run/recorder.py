@@ -474,9 +474,9 @@ class RunRecorder:
                 vm["progress_ratio"] = vm["progress_gamma"] / assigned[v.id]
             fin = self.finished.get(("vehicle", v.id))
             if fin is not None:
-                for key in ("fallbacks", "slack_steps", "failures", "packets_sent", "mhe_ms_p50", "mhe_ms_p95",
-                            "mhe_ms_max", "mhe_solves", "mhe_failures", "messages_sent", "packets_received",
-                            "packets_discarded", "trajectory_packets_sent", "trajectory_bytes_sent",
+                for key in ("fallbacks", "slack_steps", "failures", "backup_solves", "packets_sent", "mhe_ms_p50",
+                            "mhe_ms_p95", "mhe_ms_max", "mhe_solves", "mhe_failures", "messages_sent",
+                            "packets_received", "packets_discarded", "trajectory_packets_sent", "trajectory_bytes_sent",
                             "trajectory_packets_received"):
                     if key in fin.stats:
                         vm[key] = fin.stats[key]
