@@ -62,9 +62,13 @@ def test_good_file_and_defaults(tmp_path):
         (("mps = 1.0", "mps = 1.0\ngamma_rate = [0.1]"), r"vehicles\[0\]\.speed\.mps: give exactly one"),
         (('id = "asc1"', 'id = "a/b"'), r"vehicles\[0\]\.id: must be a non-empty name"),
         (("[scenario]", "[scenario]\n[time]\ntick_s = 0.03\n[scenario2]"), r"unknown key"),
+        # (4.41) asked for with nothing to estimate v̂ from: it would silently be (4.42)
+        (('id = "asc1"', 'id = "asc1"\ninner = { coupling = true }'),
+         r"vehicles\[0\]\.inner\.coupling: true needs a sway estimate"),
     ],
 )
 def test_bad_values_are_rejected_with_file_key_reason(tmp_path, patch, match):
+    """(One more rule, checked where its three alternatives pass: test_sway_sources_of_the_coupled_law.)"""
     old, new = patch
     with pytest.raises(ScenarioError, match=match):
         load_scenario(write(tmp_path, GOOD.replace(old, new, 1)))
@@ -141,3 +145,13 @@ def test_a_folder_named_like_a_bundled_scenario_does_not_hide_it(tmp_path, monke
     assert load_scenario("1b").scenario.name == "1b"
     with pytest.raises(ScenarioError, match="no such scenario file"):
         load_scenario(str(tmp_path / "nothing.toml"))
+
+
+@pytest.mark.parametrize("source", ['inner = { coupling = true, sway = "model" }',
+                                    'inner = { coupling = true }\nobserver = { enabled = true, sway = "model" }'])
+def test_sway_sources_of_the_coupled_law(tmp_path, source):
+    """(4.41) with a v̂ to use: the inner loop's own sway model, or the observer's (the sway-aware MHE: 4b)."""
+    sc = load_scenario(write(tmp_path, GOOD.replace('id = "asc1"', f'id = "asc1"\n{source}', 1)))
+    v = sc.vehicle("asc1")
+    assert v.inner.coupling and (v.has_sway_estimate or v.inner.sway.value == "model")
+    assert load_scenario("4b").vehicle("auv2").has_sway_estimate  # the sway-aware MHE

@@ -67,6 +67,7 @@ def test_every_thesis_scenario_loads_in_thesis_41_with_only_its_changes(name):
 
 def test_set_wins_over_the_preset_and_the_preset_over_the_file():
     sc = load_scenario("4b", preset="thesis", overrides=(("vehicles.auv2.inner.coupling", True),
+                                                         ("vehicles.auv2.inner.sway", "model"),
                                                          ("cooperation.deadband", 0.002)))
     assert [v.inner.coupling for v in sc.vehicles] == [False, True, False]
     assert sc.cooperation.deadband == 0.002

@@ -26,7 +26,7 @@ from fleet.model.vehicles import VehicleModel
 from fleet.scenario.channel import ChannelConfig
 from fleet.scenario.collision import CollisionConfig
 from fleet.scenario.coop import CooperationConfig
-from fleet.scenario.estimation import MHEConfig, ObserverConfig
+from fleet.scenario.estimation import MHEConfig, MHEModel, ObserverConfig, SwayEstimate
 from fleet.scenario.extends import EXTENDS, REMOVE, merge_scenario, remove_keys
 from fleet.scenario.faults import FaultsConfig
 from fleet.scenario.groups import expand
@@ -357,6 +357,13 @@ class VehicleConfig:
     observer: ObserverConfig = field(default_factory=ObserverConfig)
     plant_overrides: dict[str, float] = field(default_factory=dict)  # true-plant coefficients (§6.3)
 
+    @property
+    def has_sway_estimate(self) -> bool:
+        """Does the vehicle estimate its sway v̂ (vehicle/core.py): the sway-aware MHE, or the observer
+        with its sway model?"""
+        return (self.mhe.enabled and self.mhe.model is MHEModel.DYNAMIC) or (
+            self.observer.enabled and self.observer.sway is SwayEstimate.MODEL)
+
     def validate(self) -> None:
         check_safe_name("id", self.id)  # a Zenoh key chunk, a TOML key, a file name: ASCII only
         try:
@@ -419,6 +426,11 @@ class Scenario:
             ratio = v.mhe.step_s / self.time.tick_s
             if v.mhe.enabled and (round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9):
                 raise FieldError(f"vehicles[{i}].mhe.step_s", "must be an integer multiple of time.tick_s")
+            if v.inner.coupling and v.inner.sway is InnerSway.ESTIMATE and not v.has_sway_estimate:
+                raise FieldError(f"vehicles[{i}].inner.coupling",
+                                 'true needs a sway estimate v̂ (observer.sway = "model" with the observer on, or '
+                                 'mhe.model = "dynamic") or inner.sway = "model"; without one v̂ = 0 and the law '
+                                 "is (4.42)")
         self.channel.check_ids(ids)
         self.cooperation.check_ids(ids)
         timeout = self.cooperation.neighbour_timeout_s

@@ -77,6 +77,7 @@ _THESIS = (
               Vehicles.MHE),
     PresetKey("vehicles.*.inner.coupling", False,
               "(4.42): C(ν)ν and u̇_d neglected as input perturbations (§4.2)"),
+    PresetKey("vehicles.*.inner.sway", "estimate", "(4.42) has no sway term: no sway model of the inner loop's own"),
     PresetKey("cooperation.deadband", 0.0, "ETC (5.8)–(5.10) as written: no dead zone on ξ̂"),
     PresetKey("vehicles.*.controller", "lmpc", "the thesis's L-MPC (scenario 5 bundles the variable-target one)"),
     PresetKey("vehicles.*.mpc.solver", "fatrop",
@@ -100,7 +101,8 @@ _THESIS_41_DROPPED = ("cooperation.deadband", "vehicles.*.controller")
 
 
 def _thesis_41() -> tuple[PresetKey, ...]:
-    keys = [k for k in _THESIS if k.key not in _THESIS_41_DROPPED and k.key != "vehicles.*.inner.coupling"]
+    keys = [k for k in _THESIS if k.key not in _THESIS_41_DROPPED
+            and k.key not in ("vehicles.*.inner.coupling", "vehicles.*.inner.sway")]
     return (*keys, *_THESIS_41_CHANGED)
 
 
