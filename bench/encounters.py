@@ -155,9 +155,9 @@ def scenario_text(n: int, index: int, variant: str, channel: str) -> str:
                       f"direction = [{_num(p['direction'][0])}, {_num(p['direction'][1])}]"]
         else:
             lines += [f"center = [{_num(p['center'][0])}, {_num(p['center'][1])}]", f"radius = {_num(p['radius'])}"]
+        # the inner law (4.42) for both models: these vehicles estimate no sway (no observer, no MHE), and
+        # the measured table (docs/experiments.md "Random encounters") was run so
         lines += ["[vehicles.speed]", f"mps = {_num(t['speed']['mps'])}", "[vehicles.flc]", "delta_m = -0.2"]
-        if leg.model == "mares":  # Mares with the thesis's full inner law, as the bundled 4b, 5 and 6c
-            lines += ["[vehicles.inner]", "coupling = true"]
         lines.append("")
     return "\n".join(lines)
 
