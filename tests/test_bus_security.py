@@ -20,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -244,9 +245,27 @@ def children_of(pid: int) -> list[int]:
     return out
 
 
+def paced(tmp_path: Path, name: str, attempt: Callable[[Path], dict]) -> tuple[Path, dict]:
+    """``attempt(out)`` (a paced run with its attack, its own checks inside) made again, up to three
+    times, while a command of the run missed its real-time deadline: only a run without a miss is the
+    lockstep's trace (as :func:`clean`), whatever the load of the machine."""
+    for k in range(3):
+        out = tmp_path / f"{name}{k}"
+        m = attempt(out)
+        if deadline_misses(m) == 0:
+            break
+    return out, m
+
+
 @pytest.mark.slow
 def test_a_stranger_changes_nothing_and_no_secret_is_on_a_command_line(tmp_path: Path, clean: bytes) -> None:
-    out = tmp_path / "stranger"
+    out, m = paced(tmp_path, "stranger", _stranger)
+    assert (m["status"], m["forged_messages"], m["malformed_messages"]) == ("completed", 0, 0)
+    assert not (out / "credentials").exists()  # the run's secret dies with the run
+    assert (out / "trace.csv").read_bytes() == clean, f"{deadline_misses(m):g} deadline misses in this paced run"
+
+
+def _stranger(out: Path) -> dict:
     proc = start(out)
     try:
         started(out)
@@ -275,15 +294,19 @@ def test_a_stranger_changes_nothing_and_no_secret_is_on_a_command_line(tmp_path:
     except BaseException:
         proc.kill()
         raise
-    m = finish(proc, out)
-    assert (m["status"], m["forged_messages"], m["malformed_messages"]) == ("completed", 0, 0)
-    assert not (out / "credentials").exists()  # the run's secret dies with the run
-    assert (out / "trace.csv").read_bytes() == clean, f"{deadline_misses(m):g} deadline misses in this paced run"
+    return finish(proc, out)
 
 
 @pytest.mark.slow
 def test_an_insider_playing_another_role_is_dropped_and_counted(tmp_path: Path, clean: bytes) -> None:
-    out = tmp_path / "insider"
+    out, m = paced(tmp_path, "insider", _insider)
+    assert m["status"] == "completed", m["reason"]
+    assert m["forged_messages"] == m["_reaching"] > 0
+    assert (out / "trace.csv").read_bytes() == clean, f"{deadline_misses(m):g} deadline misses in this paced run"
+    assert os.path.exists(out / "metrics.json")
+
+
+def _insider(out: Path) -> dict:
     proc = start(out)
     try:
         started(out)
@@ -299,7 +322,5 @@ def test_an_insider_playing_another_role_is_dropped_and_counted(tmp_path: Path, 
         proc.kill()
         raise
     m = finish(proc, out)
-    assert m["status"] == "completed", m["reason"]
-    assert m["forged_messages"] == rogue.reaching > 0
-    assert (out / "trace.csv").read_bytes() == clean, f"{deadline_misses(m):g} deadline misses in this paced run"
-    assert os.path.exists(out / "metrics.json")
+    m["_reaching"] = rogue.reaching  # what of the attack reached the fleet's processes
+    return m
