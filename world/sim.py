@@ -59,7 +59,8 @@ class World:
         self.lost: set[str] = set()  # vehicles held at zero thrust (no command from them)
         self.min_clearance = {vid: math.inf for vid in self.plants}
         self.penetration_ticks = {vid: 0 for vid in self.plants}
-        self._record_clearance()
+        for vid in self.plants:
+            self._record_clearance(vid)
 
     @property
     def t(self) -> float:
@@ -70,12 +71,11 @@ class World:
         x, y = self.plants[vid].eta[:2]
         return min((math.hypot(x - cx, y - cy) - r for cx, cy, r in self.obstacles), default=math.inf)
 
-    def _record_clearance(self) -> None:
-        for vid in self.plants:
-            c = self.clearance(vid)
-            self.min_clearance[vid] = min(self.min_clearance[vid], c)
-            if c < 0:
-                self.penetration_ticks[vid] += 1
+    def _record_clearance(self, vid: str) -> None:
+        c = self.clearance(vid)
+        self.min_clearance[vid] = min(self.min_clearance[vid], c)
+        if c < 0:
+            self.penetration_ticks[vid] += 1
 
     def truth(self) -> Truth:
         rows = []
@@ -116,10 +116,7 @@ class World:
         the world's tick moves on in :meth:`step`, once every plant is at k+1."""
         tau_u, tau_r = (0.0, 0.0) if vid in self.lost else cmd
         self.plants[vid].step(tau_u, tau_r, self.tick_s)
-        c = self.clearance(vid)
-        self.min_clearance[vid] = min(self.min_clearance[vid], c)
-        if c < 0:
-            self.penetration_ticks[vid] += 1
+        self._record_clearance(vid)
 
     def non_finite(self) -> tuple[str, str] | None:
         """The first vehicle (scenario order) whose true state η, ν_r holds a NaN or inf, and the
