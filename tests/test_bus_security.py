@@ -30,7 +30,7 @@ from rogue import Rogue
 
 from fleet.bus.keys import Keys
 from fleet.bus.messages import Cmd, Control, Telemetry
-from fleet.bus.session import FORGED, Mailbox, acl_config, write_credentials, zenoh_config
+from fleet.bus.session import FORGED, Mailbox, acl_config, listener_acl, write_credentials, zenoh_config
 from fleet.run.recorder import RunRecorder
 from fleet.scenario.config import load_scenario
 
@@ -115,6 +115,58 @@ def test_each_role_puts_only_on_its_own_keys(bus) -> None:
     assert alive == [(keys.alive("vehicle", "a"), "SampleKind.PUT")]
     token.undeclare()
     own_token.undeclare()
+
+
+def test_a_listener_admits_only_who_links_to_it_each_on_its_own_keys(tmp_path: Path) -> None:
+    """Direct links (docs/keys.md §Topology): the channel listens with a dictionary of the vehicles
+    alone and its own access control; a vehicle's packets reach it directly, once (the world brokers
+    nothing between peers), another vehicle's key from it is dropped, and a role that does not link to
+    the channel (the observer), or a wrong password, cannot link."""
+    keys = Keys("t")
+    files = write_credentials(tmp_path / "credentials", b"0123456789abcdef" * 2, IDS, peer=True)
+    creds = {who: json.loads(f.read_text()) for who, f in files.items()}
+    users = (tmp_path / "credentials" / "channel-users").read_text().split()
+    assert [u.split(":")[0] for u in users] == ["vehicle/a", "vehicle/b"]
+    assert not (tmp_path / "credentials" / "recorder-users").exists()  # the recorder stays a client
+    assert stat.S_IMODE((tmp_path / "credentials" / "channel-users").stat().st_mode) == 0o600
+    world_ep, chan_ep = free_endpoint(), free_endpoint()
+    opened = [zenoh.open(zenoh_config(listen=[world_ep], connect=[], role="world", peer=True,
+                                      credentials=creds[("world", "world")], acl=acl_config(keys, IDS)))]
+    world = opened[0]
+    opened.append(zenoh.open(zenoh_config(listen=[chan_ep], connect=[world_ep], role="channel", peer=True,
+                                          credentials=creds[("channel", "channel")],
+                                          acl=listener_acl(keys, IDS, "channel"))))
+    channel = opened[1]
+
+    def peer(who: tuple[str, str], password: str | None = None) -> zenoh.Session:
+        c = dict(creds[who], **({"password": password} if password else {}))
+        cfg = zenoh_config(listen=[], connect=[world_ep, chan_ep], role=who[0], credentials=c, peer=True)
+        cfg.insert_json5("connect/timeout_ms", "1500")
+        opened.append(zenoh.open(cfg))
+        return opened[-1]
+
+    try:
+        at_channel = heard(channel, keys.everything)
+        at_world = heard(world, keys.everything)
+        a = peer(("vehicle", "a"))
+        b_hears = heard(peer(("vehicle", "b")), keys.rx("b"))
+        time.sleep(0.3)
+        a.put(keys.tx("b"), b"forged")  # another vehicle's packets, straight to the channel
+        a.put(keys.rx("b"), b"forged")  # the channel's own key
+        a.put(keys.tx("a"), b"own")
+        world.put(keys.truth, b"truth")  # the world's, on the link the channel opened to it
+        channel.put(keys.rx("b"), b"rx")  # to vehicle b, directly
+        wait_for(lambda: len(at_channel) >= 2 and b_hears, 10, "the allowed puts")
+        time.sleep(0.3)
+        assert sorted(at_channel) == sorted([keys.rx("b"), keys.tx("a"), keys.truth])  # once each (rx: its own)
+        assert b_hears == [keys.rx("b")]
+        assert sorted(at_world) == sorted([keys.rx("b"), keys.tx("a"), keys.truth])  # it listens to all: once each
+        for who, password in ((("observer", "observer"), None), (("vehicle", "a"), "guess")):
+            with pytest.raises(zenoh.ZError):  # not in the channel's dictionary / a wrong password
+                peer(who, password)
+    finally:
+        for x in reversed(opened):
+            x.close()
 
 
 def test_receivers_drop_and_count_what_cannot_be_genuine(bus) -> None:

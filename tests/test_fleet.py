@@ -329,9 +329,14 @@ def test_every_child_parses_back_what_the_local_placement_meant(tmp_path, monkey
             own = json.loads(Path(conf.session.credentials).read_text())  # its own file, none other
             assert own == {"dictionary_file": str(out / "credentials" / "users")} if spec.role == "world" \
                 else own["user"] == f"{spec.role}/{spec.pid}"
-            endpoint = f"tcp/127.0.0.1:{place.port}"
-            assert (conf.session.listen, conf.session.connect) == \
-                (((endpoint,), ()) if spec.role == "world" else ((), (endpoint,)))
+            if spec.role == "channel":  # the listener's dictionary: of the roles that link to it
+                assert own["dictionary_file"] == str(out / "credentials" / "channel-users")
+            # direct links (the default): the world, the channel's listener, the recorder a client
+            world, chan = f"tcp/127.0.0.1:{place.port}", place.p2p["channel"]
+            assert conf.session.peer == (spec.role != "recorder"), spec.name
+            assert (conf.session.listen, conf.session.connect) == {
+                "world": ((world,), ()), "recorder": ((), (world,)), "channel": ((chan,), (world,)),
+            }.get(spec.role, ((), (world, chan))), spec.name
             confs[spec.name] = conf
         w, r = confs["world"], confs["recorder"]
         assert (w.realtime, w.start_timeout_s) == (2.0, 12.0)

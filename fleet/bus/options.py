@@ -22,7 +22,9 @@ class SessionOptions:
     ``run_id``: every key lives under ``cpf/<run_id>/``; ``scenario``: the resolved scenario file
     (the run folder's ``scenario.toml``); ``connect``/``listen``: Zenoh endpoints
     (``tcp/10.0.0.5:7447``); ``zenoh_config``: a Zenoh JSON5 file to start from; ``credentials``:
-    this process's credential file (none: an unauthenticated bus); ``log_level``: Python's;
+    this process's credential file (none: an unauthenticated bus); ``peer``: the local bus's direct
+    links (the vehicles, the channel and the recorder are Zenoh peers, the channel and the recorder
+    listen: docs/keys.md §Topology); ``log_level``: Python's;
     ``lease_s``: the transport lease (the scenario's ``faults.lease_s``; None: Zenoh's 10 s), set by
     the node from the scenario, never on a command line."""
 
@@ -32,6 +34,7 @@ class SessionOptions:
     listen: tuple[str, ...] = ()
     zenoh_config: str | None = None
     credentials: str | None = None
+    peer: bool = False
     log_level: str = "WARNING"
     lease_s: float | None = None
 
@@ -40,7 +43,7 @@ class SessionOptions:
         """The options :func:`add_session_arguments` parsed."""
         return cls(run_id=args.run_id, scenario=args.scenario, connect=tuple(args.connect),
                    listen=tuple(args.listen), zenoh_config=args.zenoh_config, credentials=args.credentials,
-                   log_level=args.log_level)
+                   peer=args.peer, log_level=args.log_level)
 
     def argv(self) -> list[str]:
         """These options as the command line :func:`add_session_arguments` parses (``lease_s``
@@ -54,6 +57,8 @@ class SessionOptions:
             out += ["--zenoh-config", self.zenoh_config]
         if self.credentials is not None:
             out += ["--credentials", self.credentials]
+        if self.peer:
+            out.append("--peer")
         return out
 
 
@@ -70,4 +75,7 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--credentials", default=None, metavar="FILE",
                         help="this process's bus credentials (0600 JSON written by fleet run: docs/keys.md §Trust); "
                              "without it the bus is unauthenticated")
+    parser.add_argument("--peer", action="store_true",
+                        help="direct links: vehicles, channel and recorder are Zenoh peers, the channel and the "
+                             "recorder listen (the world: broker nothing between peers; docs/keys.md §Topology)")
     parser.add_argument("--log-level", default="WARNING", help="Python log level (DEBUG, INFO, WARNING …)")

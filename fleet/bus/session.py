@@ -12,9 +12,11 @@ Trust (docs/keys.md §Trust, docs/decisions.md): the world's session is a Zenoh 
 accepts only clients proving a per-role password (``transport/auth/usrpwd``, the run's dictionary
 file) and lets each role publish only its own keys (``access_control``, :func:`acl_config`); every
 other process is a *client* of it, so every message between two processes crosses the world's
-access control. Receivers check what they can themselves: one message type per key, the sender's
-id against the key (:meth:`Keys.sender`), the tick they expect (``FORGED`` from a ``file``
-callback); what fails is dropped and counted (``forged``).
+access control; with direct links (``SessionOptions.peer``, one host) the channel and the vehicles
+are peers and the vehicles' packets go straight to the channel's listener, which has its own
+dictionary and access control (:func:`listener_acl`). Receivers check what they can themselves:
+one message type per key, the sender's id against the key (:meth:`Keys.sender`), the tick they
+expect (``FORGED`` from a ``file`` callback); what fails is dropped and counted (``forged``).
 """
 
 from __future__ import annotations
@@ -46,10 +48,13 @@ BLOCK_BEFORE_CLOSE_S = 5.0  # Zenoh's own wait_before_close: the least a blocked
 
 def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | None = None,
                  role: str | None = None, credentials: dict[str, Any] | None = None,
-                 acl: dict[str, Any] | None = None, lease_s: float | None = None) -> zenoh.Config:
+                 acl: dict[str, Any] | None = None, lease_s: float | None = None, peer: bool = False) -> zenoh.Config:
     """The world (``role="world"``) is a router listening on ``listen``; every other session is a
-    client of it (``connect``). No multicast scouting (values are JSON5). ``credentials``:
-    a client's ``user``/``password``, or the router's ``dictionary_file``; ``acl``: the router's
+    client of it (``connect``), or with ``peer`` a Zenoh peer linked to ``connect`` alone (the world
+    and the listeners of :data:`PEER_LISTENERS`), listening on ``listen`` (a listener's; a vehicle's
+    is empty); the world then brokers nothing between peers. No multicast or gossip scouting
+    (values are JSON5). ``credentials``: a client's ``user``/``password``, a listener's also its
+    ``dictionary_file``, or the router's ``dictionary_file``; ``acl``: the router's or a listener's
     access control (:func:`acl_config`).
 
     ``lease_s``: the transport lease (``transport/link/tx/lease``, ms in Zenoh; its default 10 s):
@@ -60,7 +65,15 @@ def zenoh_config(*, listen: list[str], connect: list[str], config_file: str | No
     less than the lease loses nothing (docs/decisions.md "A stall within the lease costs nothing")."""
     cfg = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     router = role == "world"
-    cfg.insert_json5("mode", '"router"' if router else '"client"')
+    peer_mode = peer and not router
+    cfg.insert_json5("mode", '"router"' if router else '"peer"' if peer_mode else '"client"')
+    if peer_mode:  # explicit links only: the world, and the listeners (started at the same time: retried)
+        cfg.insert_json5("scouting/gossip/enabled", "false")
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        cfg.insert_json5("connect/exit_on_failure", "true")
+        cfg.insert_json5("connect/retry", '{"period_init_ms": 20, "period_max_ms": 200, "period_increase_factor": 1.5}')
+    if router and peer:  # peers linked to each other talk directly: no second copy through the router
+        cfg.insert_json5("routing/router/peers_failover_brokering", "false")
     if lease_s is not None:
         cfg.insert_json5("transport/link/tx/lease", str(round(lease_s * 1000.0)))
         cfg.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
@@ -170,6 +183,9 @@ def write_certificates(folder: Path, ca_name: str, leaves: list[tuple[str, list[
 
 
 CONNECT_TIMEOUT_MS = 30000
+# With direct links (``SessionOptions.peer``) these roles listen, and these link to each: every
+# vehicle to the channel. Only the listener's link to the world has no username at the listener.
+PEER_LISTENERS: dict[str, tuple[str, ...]] = {"channel": ("vehicle",)}
 
 
 def role_user(role: str, pid: str) -> str:
@@ -198,20 +214,30 @@ def _write_private(path: Path, text: str) -> None:
         f.write(text)
 
 
-def write_credentials(folder: Path, secret: bytes, vehicle_ids: list[str]) -> dict[tuple[str, str], Path]:
+def write_credentials(folder: Path, secret: bytes, vehicle_ids: list[str], *,
+                      peer: bool = False) -> dict[tuple[str, str], Path]:
     """The run's credentials: ``folder`` (0700) with the world's password dictionary ``users``
-    and one ``<role>-<id>.json`` per client role (0600 each). Returns the file of each process."""
+    and one ``<role>-<id>.json`` per client role (0600 each). With ``peer`` (direct links) each
+    listener of :data:`PEER_LISTENERS` also gets ``<role>-users``, the dictionary of the roles that
+    link to it alone, named in its file. Returns the file of each process."""
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(folder, 0o700)
     users = folder / "users"
     files: dict[tuple[str, str], Path] = {}
-    lines = []
+    lines: dict[tuple[str, str], str] = {}
     for role, pid in run_roles(vehicle_ids):
         user, password = role_user(role, pid), role_password(secret, role, pid)
-        lines.append(f"{user}:{password}")
+        lines[(role, pid)] = f"{user}:{password}"
         files[(role, pid)] = folder / f"{role}-{pid}.json"
-        _write_private(files[(role, pid)], json.dumps({"user": user, "password": password}) + "\n")
-    _write_private(users, "\n".join(lines) + "\n")
+        own: dict[str, str] = {"user": user, "password": password}
+        if peer and role in PEER_LISTENERS:
+            own["dictionary_file"] = str(folder / f"{role}-users")
+        _write_private(files[(role, pid)], json.dumps(own) + "\n")
+    if peer:
+        for role, linked in PEER_LISTENERS.items():
+            _write_private(folder / f"{role}-users",
+                           "".join(f"{line}\n" for (r, _), line in lines.items() if r in linked))
+    _write_private(users, "\n".join(lines.values()) + "\n")
     files[("world", "world")] = folder / "world.json"
     _write_private(files[("world", "world")], json.dumps({"dictionary_file": str(users)}) + "\n")
     return files
@@ -262,6 +288,32 @@ def acl_config(keys: Keys, vehicle_ids: list[str]) -> dict[str, Any]:
             "policies": policies}
 
 
+def listener_acl(keys: Keys, vehicle_ids: list[str], listener: str) -> dict[str, Any]:
+    """A listener's access control (direct links, :data:`PEER_LISTENERS`): each role that links to
+    it may put on no key another process owns (every key of the world, the other roles and the other
+    vehicles, their goodbyes and liveliness tokens). The default is allow: the link the listener
+    opened to the world carries no username, and the world (trusted: it is the router) sends and
+    relays what it must on it."""
+    b = keys.base
+    owned: dict[tuple[str, str], list[str]] = {
+        ("world", "world"): [f"{b}/world/**"], ("channel", "channel"): [f"{b}/channel/**"],
+        ("recorder", "recorder"): [f"{b}/recorder/**"],
+        **{("vehicle", v): [f"{b}/vehicle/{v}/**"] for v in vehicle_ids}}
+    for role, pid in [("world", "world"), *run_roles(vehicle_ids)]:
+        owned.setdefault((role, pid), []).extend([keys.finished(role, pid), f"{b}/alive/{role}/{pid}"])
+    rules, subjects, policies = [], [], []
+    for i, (role, pid) in enumerate(run_roles(vehicle_ids)):
+        if role not in PEER_LISTENERS[listener]:
+            continue
+        rules.append({"id": f"others{i}", "permission": "deny", "flows": ["ingress"],
+                      "messages": ["put", "delete", "liveliness_token", "query", "reply"],
+                      "key_exprs": [k for who, ks in owned.items() if who != (role, pid) for k in ks]})
+        subjects.append({"id": f"s{i}", "usernames": [role_user(role, pid)]})
+        policies.append({"rules": [f"others{i}"], "subjects": [f"s{i}"]})
+    return {"enabled": True, "default_permission": "allow", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
 def _is_loopback(endpoint: str) -> bool:
     host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0]
     return host.startswith("127.") or host in ("localhost", "[::1]")
@@ -273,9 +325,13 @@ def open_session(opts: SessionOptions, role: str | None = None,
     """The process's session (:func:`zenoh_config` from ``opts``); the world's (``role="world"``)
     enforces the run's access control when it has credentials (``vehicle_ids``: the scenario's)."""
     creds = read_credentials(opts.credentials) if opts.credentials else None
-    acl = acl_config(Keys(opts.run_id), list(vehicle_ids)) if creds and role == "world" else None
+    acl = None
+    if creds and role == "world":
+        acl = acl_config(Keys(opts.run_id), list(vehicle_ids))
+    elif creds and opts.peer and role in PEER_LISTENERS:
+        acl = listener_acl(Keys(opts.run_id), list(vehicle_ids), role)
     cfg = zenoh_config(listen=list(opts.listen), connect=list(opts.connect), config_file=opts.zenoh_config,
-                       role=role, credentials=creds, acl=acl, lease_s=opts.lease_s)
+                       role=role, credentials=creds, acl=acl, lease_s=opts.lease_s, peer=opts.peer)
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as exc:  # refused credentials, an unreachable world: one line, exit 2

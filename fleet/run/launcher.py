@@ -52,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from fleet.bus.options import SessionOptions
-from fleet.bus.session import TICK_MARK, TLS_FILES, write_credentials, write_tls
+from fleet.bus.session import PEER_LISTENERS, TICK_MARK, TLS_FILES, write_credentials, write_tls
 from fleet.run import interrupt
 from fleet.run.forkserver import ForkServer
 from fleet.run.hosts import Host, HostPlan, fetch_folder
@@ -267,15 +267,20 @@ class LocalPlacement:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.creds: dict[tuple[str, str], Path] = {}
         self.forks: ForkServer | None = None
+        # direct links (docs/keys.md §Topology) unless CPF_BUS_PEER=0: the listeners' endpoints
+        self.p2p = {} if os.environ.get("CPF_BUS_PEER", "1") == "0" else \
+            {r: f"tcp/127.0.0.1:{free_port()}" for r in PEER_LISTENERS}
 
     def prepare(self) -> None:
         f = self.fleet
         bus_json = os.open(f.out / "bus.json", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         os.fchmod(bus_json, 0o600)  # the endpoint is the owner's business only
         with os.fdopen(bus_json, "w") as fh:
-            fh.write(json.dumps({"run_id": f.run_id, "endpoint": self.endpoint}) + "\n")
+            fh.write(json.dumps({"run_id": f.run_id, "endpoint": self.endpoint,
+                                 **({"listeners": self.p2p} if self.p2p else {})}) + "\n")
         if f.auth:
-            self.creds = write_credentials(f.out / "credentials", secrets.token_bytes(32), list(f.sc.vehicle_ids))
+            self.creds = write_credentials(f.out / "credentials", secrets.token_bytes(32), list(f.sc.vehicle_ids),
+                                           peer=bool(self.p2p))
         if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
             (f.out / "logs").mkdir(parents=True, exist_ok=True)
             parent = os.getpid()
@@ -300,8 +305,15 @@ class LocalPlacement:
     def session(self, spec: ProcessSpec) -> SessionOptions:
         world = spec.role == "world"
         cred = self.creds.get((spec.role, spec.pid))  # a path on the command line, never the secret
+        connect = () if world else (self.endpoint,)
+        listen = (self.endpoint,) if world else ()
+        peer = bool(self.p2p) and spec.role in ("world", "vehicle", *self.p2p)  # the recorder stays a client
+        if peer and spec.role in self.p2p:
+            listen = (self.p2p[spec.role],)
+        elif peer and spec.role == "vehicle":
+            connect = (self.endpoint, *self.p2p.values())
         return SessionOptions(run_id=self.fleet.run_id, scenario=str(self.scenario_file),
-                              connect=() if world else (self.endpoint,), listen=(self.endpoint,) if world else (),
+                              connect=connect, listen=listen, peer=peer,
                               credentials=None if cred is None else str(cred), log_level=self.fleet.log_level)
 
     def popen(self, name: str, args: list[str], log_path: Path, out_fd: int) -> Any:
@@ -317,7 +329,7 @@ class LocalPlacement:
     def started(self, spec: ProcessSpec, child: Child) -> None:
         """After the world: its port open before anyone connects (at once if it died: with why;
         nothing more to wait for once the launcher is asked to stop)."""
-        if spec.role != "world":
+        if spec.role != "world":  # the listeners are not waited for: a peer retries its links (20 ms)
             return
         alive = lambda: child.exited() is None and not self.fleet.stop_requested  # noqa: E731
         if not wait_port(self.port, time.monotonic() + 30.0, alive=alive) and not self.fleet.stop_requested:
