@@ -3,7 +3,7 @@ through a common disc, each a complete fleet run (docs/experiments.md "Random en
 
     python bench/encounters.py generate --out DIR [--sizes 2-6] [--count 50]
     python bench/encounters.py run --out DIR [--sizes 2-6] [--count 50] [--jobs 1] [--channels ideal,lossy]
-                                  [--variants on,off] [--compile]
+                                  [--variants on,off] [--compile] [--set KEY=VALUE]…
     python bench/encounters.py table --out DIR [--sizes 2-6] [--count 50]
     python bench/encounters.py figure RUN_DIR --png FILE [--until T] [--title TEXT]
 
@@ -269,6 +269,13 @@ def _sizes(text: str) -> list[int]:
     return out
 
 
+def run_argv(scenario: Path, variant: str, *, compile: bool = False, sets: list[str] = ()) -> tuple[str, ...]:
+    """``fleet run``'s arguments for one scenario file: ``sets`` (``KEY=VALUE``) only where the module
+    is on, so that the runs without it stay the baseline of the same folder."""
+    return (str(scenario.resolve()), "--no-rrd", "--log-level", "WARNING", *(["--compile"] if compile else []),
+            *([x for kv in sets for x in ("--set", kv)] if variant == "on" else []))
+
+
 def cmd_run(a: argparse.Namespace) -> int:
     from fleet.analysis.experiments import BatchRunner, RunSpec
 
@@ -277,8 +284,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     files = write_scenarios(out, runs)
     specs = []
     for k, ((n, i, variant, channel), f) in enumerate(zip(runs, files, strict=True)):
-        argv = [str(f.resolve()), "--no-rrd", "--log-level", "WARNING"] + (["--compile"] if a.compile else [])
-        specs.append(RunSpec(index=k, name=run_name(n, i, variant, channel), argv=tuple(argv)))
+        specs.append(RunSpec(index=k, name=run_name(n, i, variant, channel),
+                             argv=run_argv(f, variant, compile=a.compile, sets=a.set)))
     outcomes, interrupted = BatchRunner(out, jobs=a.jobs, label="encounters", resume=True,
                                         run_timeout_s=a.run_timeout).run(specs)
     failed = [o.spec.name for o in outcomes if not o.ok]
@@ -436,6 +443,8 @@ def main(argv: list[str] | None = None) -> int:
             p.add_argument("--variants", default=",".join(VARIANTS))
             p.add_argument("--compile", action="store_true", help="fleet run --compile (the solver cache)")
             p.add_argument("--run-timeout", type=float, default=1800.0)
+            p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                           help="fleet run --set for the runs with the module (repeatable): a setting measured")
     a = ap.parse_args(argv)
     if a.cmd == "figure":
         return cmd_figure(a)

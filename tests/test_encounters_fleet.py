@@ -131,3 +131,14 @@ def test_a_broken_deadlock_is_a_row_of_events_csv(tmp_path):
         assert all(r["fate"] == ("priority" if r["src"] == r["dst"] else "yield") for r in of_break)
     m = json.loads((out / "metrics.json").read_text())
     assert sorted((round(d["t_s"], 1), v) for d in m["deadlocks"] for v in d["vehicles"]) == marked
+
+
+def test_a_setting_measured_goes_only_to_the_runs_with_the_module(tmp_path):
+    """``run --set``: the runs with the module get it, the runs without it stay the folder's baseline."""
+    f = tmp_path / "n4-00-on-lossy.toml"
+    sets = ["collision.max_age_s=0.1", "collision.margin_m=1.5"]
+    on = encounters.run_argv(f, "on", compile=True, sets=sets)
+    assert on[0] == str(f.resolve()) and "--compile" in on
+    assert on[-4:] == ("--set", sets[0], "--set", sets[1])
+    assert encounters.run_argv(f, "off", sets=sets) == encounters.run_argv(f, "off") == \
+        (str(f.resolve()), "--no-rrd", "--log-level", "WARNING")
