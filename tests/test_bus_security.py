@@ -118,7 +118,7 @@ def test_each_role_puts_only_on_its_own_keys(bus) -> None:
 
 
 def test_a_listener_admits_only_who_links_to_it_each_on_its_own_keys(tmp_path: Path) -> None:
-    """Direct links (docs/keys.md §Topology): the channel listens with a dictionary of the vehicles
+    """Direct links (docs/keys.md §Trust): the channel listens with a dictionary of the vehicles
     alone and its own access control; a vehicle's packets reach it directly, once (the world brokers
     nothing between peers), another vehicle's key from it is dropped, and a role that does not link to
     the channel (the observer), or a wrong password, cannot link."""
@@ -150,14 +150,16 @@ def test_a_listener_admits_only_who_links_to_it_each_on_its_own_keys(tmp_path: P
         at_world = heard(world, keys.everything)
         a = peer(("vehicle", "a"))
         b_hears = heard(peer(("vehicle", "b")), keys.rx("b"))
+        # the subscriptions' way to each peer: a matching status says only that some subscriber matches
+        # (the world's, to everything), not the channel's, so this waits as the file's other tests do
         time.sleep(0.3)
         a.put(keys.tx("b"), b"forged")  # another vehicle's packets, straight to the channel
         a.put(keys.rx("b"), b"forged")  # the channel's own key
         a.put(keys.tx("a"), b"own")
         world.put(keys.truth, b"truth")  # the world's, on the link the channel opened to it
         channel.put(keys.rx("b"), b"rx")  # to vehicle b, directly
-        wait_for(lambda: len(at_channel) >= 2 and b_hears, 10, "the allowed puts")
-        time.sleep(0.3)
+        wait_for(lambda: len(at_channel) >= 3 and len(at_world) >= 3 and b_hears, 10, "the allowed puts")
+        time.sleep(0.3)  # what was dropped or duplicated would have come by now
         assert sorted(at_channel) == sorted([keys.rx("b"), keys.tx("a"), keys.truth])  # once each (rx: its own)
         assert b_hears == [keys.rx("b")]
         assert sorted(at_world) == sorted([keys.rx("b"), keys.tx("a"), keys.truth])  # it listens to all: once each

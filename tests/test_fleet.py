@@ -332,7 +332,7 @@ def test_every_child_parses_back_what_the_local_placement_meant(tmp_path, monkey
             if spec.role == "channel":  # the listener's dictionary: of the roles that link to it
                 assert own["dictionary_file"] == str(out / "credentials" / "channel-users")
             # direct links (the default): the world, the channel's listener, the recorder a client
-            world, chan = f"tcp/127.0.0.1:{place.port}", place.p2p["channel"]
+            world, chan = f"tcp/127.0.0.1:{place.port}", place.listeners["channel"]
             assert conf.session.peer == (spec.role != "recorder"), spec.name
             assert (conf.session.listen, conf.session.connect) == {
                 "world": ((world,), ()), "recorder": ((), (world,)), "channel": ((chan,), (world,)),

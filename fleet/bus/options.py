@@ -23,8 +23,8 @@ class SessionOptions:
     (the run folder's ``scenario.toml``); ``connect``/``listen``: Zenoh endpoints
     (``tcp/10.0.0.5:7447``); ``zenoh_config``: a Zenoh JSON5 file to start from; ``credentials``:
     this process's credential file (none: an unauthenticated bus); ``peer``: the local bus's direct
-    links (the vehicles, the channel and the recorder are Zenoh peers, the channel and the recorder
-    listen: docs/keys.md §Topology); ``log_level``: Python's;
+    links (the vehicles and the channel are Zenoh peers, the channel listens for the vehicles, the
+    world brokers nothing between peers: docs/keys.md §Trust); ``log_level``: Python's;
     ``lease_s``: the transport lease (the scenario's ``faults.lease_s``; None: Zenoh's 10 s), set by
     the node from the scenario, never on a command line."""
 
@@ -76,6 +76,6 @@ def add_session_arguments(parser: argparse.ArgumentParser) -> None:
                         help="this process's bus credentials (0600 JSON written by fleet run: docs/keys.md §Trust); "
                              "without it the bus is unauthenticated")
     parser.add_argument("--peer", action="store_true",
-                        help="direct links: vehicles, channel and recorder are Zenoh peers, the channel and the "
-                             "recorder listen (the world: broker nothing between peers; docs/keys.md §Topology)")
+                        help="direct links: the vehicles and the channel are Zenoh peers, the channel listens for "
+                             "the vehicles (the world: broker nothing between peers; docs/keys.md §Trust)")
     parser.add_argument("--log-level", default="WARNING", help="Python log level (DEBUG, INFO, WARNING …)")

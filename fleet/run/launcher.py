@@ -267,8 +267,8 @@ class LocalPlacement:
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.creds: dict[tuple[str, str], Path] = {}
         self.forks: ForkServer | None = None
-        # direct links (docs/keys.md §Topology) unless CPF_BUS_PEER=0: the listeners' endpoints
-        self.p2p = {} if os.environ.get("CPF_BUS_PEER", "1") == "0" else \
+        # direct links (docs/keys.md §Trust) unless CPF_BUS_PEER=0: the listeners' endpoints
+        self.listeners = {} if os.environ.get("CPF_BUS_PEER", "1") == "0" else \
             {r: f"tcp/127.0.0.1:{free_port()}" for r in PEER_LISTENERS}
 
     def prepare(self) -> None:
@@ -277,10 +277,10 @@ class LocalPlacement:
         os.fchmod(bus_json, 0o600)  # the endpoint is the owner's business only
         with os.fdopen(bus_json, "w") as fh:
             fh.write(json.dumps({"run_id": f.run_id, "endpoint": self.endpoint,
-                                 **({"listeners": self.p2p} if self.p2p else {})}) + "\n")
+                                 **({"listeners": self.listeners} if self.listeners else {})}) + "\n")
         if f.auth:
             self.creds = write_credentials(f.out / "credentials", secrets.token_bytes(32), list(f.sc.vehicle_ids),
-                                           peer=bool(self.p2p))
+                                           peer=bool(self.listeners))
         if os.environ.get("FLEET_FORKSERVER", "1") != "0":  # importing while the world starts
             (f.out / "logs").mkdir(parents=True, exist_ok=True)
             parent = os.getpid()
@@ -307,11 +307,12 @@ class LocalPlacement:
         cred = self.creds.get((spec.role, spec.pid))  # a path on the command line, never the secret
         connect = () if world else (self.endpoint,)
         listen = (self.endpoint,) if world else ()
-        peer = bool(self.p2p) and spec.role in ("world", "vehicle", *self.p2p)  # the recorder stays a client
-        if peer and spec.role in self.p2p:
-            listen = (self.p2p[spec.role],)
+        # the recorder stays a client of the world
+        peer = bool(self.listeners) and spec.role in ("world", "vehicle", *self.listeners)
+        if peer and spec.role in self.listeners:
+            listen = (self.listeners[spec.role],)
         elif peer and spec.role == "vehicle":
-            connect = (self.endpoint, *self.p2p.values())
+            connect = (self.endpoint, *self.listeners.values())
         return SessionOptions(run_id=self.fleet.run_id, scenario=str(self.scenario_file),
                               connect=connect, listen=listen, peer=peer,
                               credentials=None if cred is None else str(cred), log_level=self.fleet.log_level)
